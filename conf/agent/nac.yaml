@@ -1,0 +1,11 @@
+# Natural actor-critic, Bhatnagar et al. 2009 algorithm 3 (thesis table 2.1).
+actions: [-2, -1, 0, 1, 2]  # vergence changes in px
+alpha: 0.1                  # critic and natural-gradient step
+beta: 0.01                  # actor step
+xi: 0.01                    # average-reward step
+weight_decay: 0.01          # λ in θ ← θ(1 − βλ) + βw; 0 = the thesis' plain update
+feature_transform: none     # none | sqrt of the pooled activity
+feature_scaling: standardize # standardize (running mean/var) | l2 | none
+feature_rate: 0.001         # EMA rate of the running statistics
+feature_gain: 1.0           # standardised features are scaled by gain/sqrt(F)
+init_std: 0.01              # initial random weights of v and θ

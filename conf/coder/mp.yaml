@@ -1,0 +1,7 @@
+# Sparse coder: matching pursuit, one dictionary per scale (thesis sections 2.2 and 2.4.1).
+n_atoms: 288
+k: 10          # non-zero picks per patch
+lr: 0.5        # η of the dictionary's gradient step on the reconstruction error (eq. 2.3)
+scales:
+  coarse: {window: 128, downsample: 8, stride: 1}   # 81 patches of 8x8
+  fine: {window: 80, downsample: 2, stride: 4}      # 81 patches of 8x8

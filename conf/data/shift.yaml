@@ -1,0 +1,9 @@
+# Shift source: the right eye sees the image shifted by the input disparity (thesis section 2.2).
+source: shift
+images: null            # folder of PNG/JPEG/TIFF images; null = the built-in procedural set
+builtin_count: 32       # images in the built-in set
+builtin_size: 320       # their side in px
+max_disparity: 10       # input disparities in [-max, max] px
+integer_disparity: true # whole-pixel disparities (the thesis); false = continuous
+max_vergence: 16        # the vergence is clipped to [-max, max] px
+random_center: true     # windows at random positions (false: the image centre, as the thesis)

@@ -1,0 +1,110 @@
+"""Builders: a composed config → the retina, coder, image bank, env and agent (used by every app)."""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from .agent import GibbsPolicy, make_agent
+from .coder import MultiScaleCoder
+from .envs.vergence import VergenceEnv
+from .image_bank import ImageBank
+from .images import builtin_images, load_folder
+from .nac import NaturalActorCriticLoss
+from .retina import Retina, ScaleSpec
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot work; the message names the key and the fix."""
+
+
+def seed_everything(seed: int) -> None:
+    """One seed for Python, NumPy and torch (envs take it too, through their own generators)."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def build_retina(coder_cfg) -> Retina:
+    scales = coder_cfg.scales
+    if not scales:
+        raise ConfigError("coder.scales is empty: give at least one scale, e.g. coarse: {window: 128, downsample: 8, stride: 1}")
+    try:
+        return Retina({name: ScaleSpec(**dict(spec)) for name, spec in scales.items()})
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"coder.scales: {e}") from e
+
+
+def build_coder(coder_cfg, retina: Retina, generator: torch.Generator | None = None) -> MultiScaleCoder:
+    if coder_cfg.k > coder_cfg.n_atoms or coder_cfg.k < 1:
+        raise ConfigError(f"coder.k={coder_cfg.k} must lie in [1, coder.n_atoms={coder_cfg.n_atoms}]")
+    return MultiScaleCoder(list(retina.scales), n_atoms=int(coder_cfg.n_atoms), atom_dim=retina.vector_dim,
+                           k=int(coder_cfg.k), lr=float(coder_cfg.lr), generator=generator)
+
+
+def shift_margin(data_cfg) -> float:
+    return float(data_cfg.max_disparity) + float(data_cfg.max_vergence)
+
+
+def load_images(data_cfg, view: int) -> list[np.ndarray]:
+    margin = shift_margin(data_cfg)
+    if data_cfg.get("images"):
+        return load_folder(data_cfg.images, view, view + 2 * int(np.ceil(margin)) + 2)
+    return builtin_images(int(data_cfg.builtin_count), int(data_cfg.builtin_size))
+
+
+def check_common(cfg: DictConfig) -> None:
+    if not cfg.agent.actions:
+        raise ConfigError("agent.actions is empty: give the vergence changes in px, e.g. [-2,-1,0,1,2]")
+    if cfg.train.num_envs < 1:
+        raise ConfigError(f"train.num_envs={cfg.train.num_envs} must be ≥ 1")
+    if cfg.task.ame_iteration > cfg.task.stimulus_period:
+        raise ConfigError(f"task.ame_iteration={cfg.task.ame_iteration} exceeds task.stimulus_period={cfg.task.stimulus_period}")
+    if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device={cfg.device} but no CUDA device is available: use device=cpu")
+
+
+@dataclass
+class Agent:
+    """The learning agent: feature scaler, Gibbs policy (θ), critic (v) and the NAC loss (w, Ĵ)."""
+
+    scaler: torch.nn.Module
+    gibbs: GibbsPolicy
+    policy: torch.nn.Module
+    critic: torch.nn.Module
+    loss: NaturalActorCriticLoss
+
+    def state_dict(self) -> dict:
+        return {"loss": self.loss.state_dict()}  # holds scaler, actor and critic as submodules
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.loss.load_state_dict(sd["loss"])
+
+
+def build_agent(agent_cfg, n_features: int, device, generator: torch.Generator | None = None) -> Agent:
+    scaler, gibbs, policy, critic = make_agent(
+        n_features, len(agent_cfg.actions), feature_transform=agent_cfg.feature_transform,
+        feature_scaling=agent_cfg.feature_scaling, feature_rate=float(agent_cfg.feature_rate),
+        feature_gain=float(agent_cfg.feature_gain), init_std=float(agent_cfg.init_std), generator=generator)
+    loss = NaturalActorCriticLoss(scaler, gibbs, critic, alpha=float(agent_cfg.alpha), beta=float(agent_cfg.beta),
+                                  xi=float(agent_cfg.xi), weight_decay=float(agent_cfg.weight_decay))
+    loss.to(device)
+    return Agent(scaler, gibbs, policy.to(device), critic, loss)
+
+
+def build_vergence_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int,
+                       learn_coder: bool = True, images: list[np.ndarray] | None = None,
+                       stimulus_period: int | None = None) -> VergenceEnv:
+    d = cfg.data
+    if images is None:
+        images = load_images(d, retina.view_size)
+    bank = ImageBank(images, retina.view_size, shift_margin(d), device=cfg.device)
+    return VergenceEnv(
+        bank, retina, coder, actions=list(cfg.agent.actions), max_disparity=float(d.max_disparity),
+        integer_disparity=bool(d.integer_disparity), max_vergence=float(d.max_vergence),
+        stimulus_period=int(stimulus_period or cfg.task.stimulus_period), random_center=bool(d.random_center),
+        combine=cfg.task.combine, learn_coder=learn_coder, batch_size=[batch], device=cfg.device, seed=seed)

@@ -1,0 +1,167 @@
+"""Sparse coder: matching pursuit over a learnable unit-norm dictionary (thesis section 2.2).
+
+The dictionary ``Φ`` holds ``N`` atoms of dimension ``D`` (default 288 atoms of 128 = two 8×8 patches,
+left|right).  Encoding is plain matching pursuit with ``k`` picks, written in the Gram-matrix form:
+the correlations ``c = XΦᵀ`` are computed once, then each pick takes the atom of largest ``|c|`` per
+patch, adds ``c_k`` to that atom's coefficient (an atom picked twice accumulates) and removes the
+pick from the correlations with one row of ``G = ΦΦᵀ``.  The residual ``X − AΦ`` is formed once at the
+end.  Learning is one gradient step on the reconstruction error of eq. 2.3, then the atoms are
+renormalised to unit length.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+_EPS = 1e-8
+
+
+class SparseCode(NamedTuple):
+    """Result of :meth:`SparseCoder.forward`.
+
+    Shapes (``*B`` any leading batch dims, ``P`` patches, ``N`` atoms, ``D`` patch dimension):
+        coefficients: ``(*B, P, N)``, at most ``k`` non-zeros per patch.
+        residual: ``(*B, P, D)``, ``x − coefficients @ Φ``.
+        error: ``(*B,)``, eq. 2.3: mean over patches of ``‖residual‖² / ‖x‖²``.
+    """
+
+    coefficients: torch.Tensor
+    residual: torch.Tensor
+    error: torch.Tensor
+
+
+def matching_pursuit(
+    x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Matching pursuit with ``k`` picks, batched over every leading dim of ``x``.
+
+    Args:
+        x: ``(..., D)`` signals.
+        dictionary: ``(N, D)`` unit-norm atoms.
+        k: number of picks.
+        gram: ``(N, N)`` ``ΦΦᵀ``; computed when not given.
+
+    Returns:
+        ``(coefficients (..., N), residual (..., D))``.
+    """
+    if gram is None:
+        gram = dictionary @ dictionary.T
+    lead = x.shape[:-1]
+    flat = x.reshape(-1, x.shape[-1])
+    corr = flat @ dictionary.T  # (M, N)
+    coef = torch.zeros_like(corr)
+    mag = torch.empty_like(corr)
+    rows = torch.empty_like(corr)
+    for _ in range(k):
+        torch.abs(corr, out=mag)
+        idx = mag.max(dim=-1, keepdim=True).indices  # (M, 1) the best atom of each patch
+        c = corr.gather(-1, idx)  # (M, 1) its correlation = the coefficient to add
+        coef.scatter_add_(-1, idx, c)
+        torch.index_select(gram, 0, idx.view(-1), out=rows)
+        corr.addcmul_(c, rows, value=-1.0)  # correlations of the new residual
+    residual = flat - coef @ dictionary
+    return coef.reshape(*lead, -1), residual.reshape(*lead, -1)
+
+
+class SparseCoder(nn.Module):
+    """Matching-pursuit sparse coder with a learnable unit-norm dictionary.
+
+    Args:
+        n_atoms: number of atoms ``N`` (thesis: 288).
+        atom_dim: dimension ``D`` of an atom (thesis: 128, two 8×8 patches).
+        k: non-zero picks per patch (thesis: 10).
+        lr: learning rate ``η`` of the dictionary's gradient step.
+        generator: optional RNG for the random initial dictionary.
+
+    Shape:
+        input ``x``: ``(*B, P, D)``; output: :class:`SparseCode`.
+    """
+
+    def __init__(
+        self,
+        n_atoms: int = 288,
+        atom_dim: int = 128,
+        k: int = 10,
+        lr: float = 0.5,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        if not 1 <= k <= n_atoms:
+            raise ValueError(f"coder.k={k} must lie in [1, n_atoms={n_atoms}]: lower k or raise n_atoms")
+        self.n_atoms, self.atom_dim, self.k, self.lr = n_atoms, atom_dim, k, float(lr)
+        phi = torch.randn(n_atoms, atom_dim, generator=generator)
+        self.register_buffer("dictionary", phi / phi.norm(dim=1, keepdim=True))
+        self.register_buffer("gram", self.dictionary @ self.dictionary.T, persistent=False)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self.gram = self.dictionary @ self.dictionary.T
+
+    def _apply(self, fn, recurse=True):  # keep the Gram matrix on the dictionary's device/dtype
+        out = super()._apply(fn, recurse)
+        self.gram = self.dictionary @ self.dictionary.T
+        return out
+
+    def forward(self, x: torch.Tensor) -> SparseCode:
+        if x.shape[-1] != self.atom_dim:
+            raise ValueError(f"patch vectors have dimension {x.shape[-1]}, the coder expects {self.atom_dim}")
+        coef, residual = matching_pursuit(x, self.dictionary, self.k, self.gram)
+        return SparseCode(coef, residual, reconstruction_error(x, residual))
+
+    @torch.no_grad()
+    def learn(self, x: torch.Tensor, code: SparseCode) -> None:
+        """One gradient-descent step on the mean reconstruction error (eq. 2.3), then renormalise.
+
+        The gradient of ``e = 1/P Σ_i ‖x_i − a_iΦ‖² / ‖x_i‖²`` with respect to ``Φ`` is
+        ``−2/P Σ_i a_iᵀ r_i / ‖x_i‖²``; it is averaged over every leading batch dim.
+        """
+        scale = 1.0 / (x.pow(2).sum(-1, keepdim=True) + _EPS)  # (*B, P, 1)
+        a = code.coefficients.reshape(-1, self.n_atoms)
+        r = (code.residual * scale).reshape(-1, self.atom_dim)
+        grad = -2.0 * (a.T @ r) / a.shape[0]
+        self.dictionary.sub_(self.lr * grad)
+        self.normalize_atoms()
+
+    @torch.no_grad()
+    def normalize_atoms(self) -> None:
+        self.dictionary.div_(self.dictionary.norm(dim=1, keepdim=True).clamp_min(_EPS))
+        self.gram = self.dictionary @ self.dictionary.T
+
+
+def reconstruction_error(x: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
+    """Eq. 2.3: ``(*B, P, D)`` signals and residuals → ``(*B,)`` mean relative squared error."""
+    return (residual.pow(2).sum(-1) / (x.pow(2).sum(-1) + _EPS)).mean(-1)
+
+
+def pooled_activity(coefficients: torch.Tensor) -> torch.Tensor:
+    """Eq. 2.2: ``(*B, P, N)`` coefficients → ``(*B, N)`` summed squared activity per atom."""
+    return coefficients.pow(2).sum(-2)
+
+
+class MultiScaleCoder(nn.Module):
+    """One :class:`SparseCoder` per scale (thesis section 2.4.1), keyed by scale name.
+
+    ``forward`` takes a mapping ``scale -> (*B, P_s, D)`` and returns ``scale -> SparseCode``.
+    """
+
+    def __init__(self, scales: list[str], **coder_kwargs) -> None:
+        super().__init__()
+        if not scales:
+            raise ValueError("at least one scale is needed: set retina.scales")
+        self.coders = nn.ModuleDict({s: SparseCoder(**coder_kwargs) for s in scales})
+
+    @property
+    def scales(self) -> list[str]:
+        return list(self.coders.keys())
+
+    def forward(self, patches: dict[str, torch.Tensor]) -> dict[str, SparseCode]:
+        return {s: self.coders[s](patches[s]) for s in self.coders}
+
+    @torch.no_grad()
+    def learn(self, patches: dict[str, torch.Tensor], codes: dict[str, SparseCode]) -> None:
+        for s, coder in self.coders.items():
+            coder.learn(patches[s], codes[s])

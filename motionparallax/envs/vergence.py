@@ -1,0 +1,196 @@
+"""Vergence on the shift source (thesis chapter 2), as a batched TorchRL environment.
+
+Each of the ``B`` eyes looks at an image; the left eye's window is fixed, the right eye sees the image
+shifted by the input disparity ``d`` and its window moves with the vergence ``v``, so the retinal
+disparity is ``d − v`` (section 2.2).  A stimulus (an image, a window position and a disparity) lasts
+``stimulus_period`` actions (thesis: 10); its last step is flagged ``truncated`` and the next reset draws
+a new one.  The views go through the retina and the sparse coder, which learns from every view it
+encodes; the observation is the pooled activity of both scales and the reward is ``−Σ_scales e``
+(eq. 2.15).
+
+Disparity sign: ``d = x_left − x_right`` of the same scene point, positive when the point is seen
+farther left in the right image.  Vergence follows the same sign: ``v = d`` fixates.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from ..coder import MultiScaleCoder, pooled_activity
+from ..image_bank import ImageBank
+from ..retina import Retina
+
+COMBINE = ("concat", "sum")
+
+
+def combine_pooled(pooled: list[torch.Tensor], how: str) -> torch.Tensor:
+    """Pooled activity of all scales → one feature vector: concatenated, or summed as in eq. 2.14."""
+    return torch.cat(pooled, -1) if how == "concat" else torch.stack(pooled, 0).sum(0)
+
+
+class ActiveCodingMixin:
+    """Shared by the vergence and parallax envs: views → patches → codes → observation and reward."""
+
+    retina: Retina
+    coder: MultiScaleCoder
+    combine: str
+    learn_coder: bool
+
+    def _n_features(self) -> int:
+        n = self.coder.coders[self.coder.scales[0]].n_atoms
+        return n * len(self.coder.scales) if self.combine == "concat" else n
+
+    def encode(self, left: torch.Tensor, right: torch.Tensor, learn: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B, S, S)`` views → pooled activity ``(B, F)`` and reconstruction error per scale ``(B, n_scales)``."""
+        patches = self.retina(left, right)
+        codes = self.coder(patches)
+        if learn:
+            self.coder.learn(patches, codes)
+        pooled = combine_pooled([pooled_activity(codes[s].coefficients) for s in self.coder.scales], self.combine)
+        errors = torch.stack([codes[s].error for s in self.coder.scales], -1)
+        return pooled, errors
+
+
+class VergenceEnv(ActiveCodingMixin, EnvBase):
+    """Batched binocular vergence on shifted images.
+
+    Args:
+        bank: the :class:`ImageBank` of stimuli; its margin must cover ``max_disparity + max_vergence``.
+        retina: the :class:`Retina`.
+        coder: the :class:`MultiScaleCoder` (one coder per retina scale).
+
+    Keyword Args:
+        actions: the vergence changes in px that action indices map to (thesis: −2..2).
+        max_disparity: input disparities are drawn from ``[−max_disparity, max_disparity]``.
+        integer_disparity: draw whole-pixel disparities (thesis) instead of continuous ones.
+        max_vergence: the vergence is clipped to ``[−max_vergence, max_vergence]``.
+        stimulus_period: actions per stimulus (thesis: 10).
+        random_center: window at a random position of the image (else the centre, as the thesis).
+        combine: ``"concat"`` or ``"sum"`` (eq. 2.14) for the two scales' pooled activity.
+        learn_coder: the coder learns from every view it encodes.
+        batch_size: ``[B]``.
+        device: torch device.
+        seed: seeds the env's own ``torch.Generator``.
+    """
+
+    def __init__(self, bank: ImageBank, retina: Retina, coder: MultiScaleCoder, *, actions=(-2, -1, 0, 1, 2),
+                 max_disparity: float = 10.0, integer_disparity: bool = True, max_vergence: float = 16.0,
+                 stimulus_period: int = 10, random_center: bool = True, combine: str = "concat",
+                 learn_coder: bool = True, batch_size=(1,), device="cpu", seed: int | None = None) -> None:
+        super().__init__(device=device, batch_size=torch.Size(batch_size))
+        if len(self.batch_size) != 1:
+            raise ValueError(f"batch_size must be one dim [B], got {list(self.batch_size)}")
+        if combine not in COMBINE:
+            raise ValueError(f"task.combine={combine!r}: choose one of {COMBINE}")
+        if not actions:
+            raise ValueError("agent.actions is empty: give at least one vergence change, e.g. [-2,-1,0,1,2]")
+        if stimulus_period < 1:
+            raise ValueError(f"data.stimulus_period={stimulus_period} must be ≥ 1")
+        if bank.view != retina.view_size:
+            raise ValueError(f"image bank crops {bank.view} px views, the retina needs {retina.view_size}")
+        if bank.margin < max_disparity + max_vergence:
+            raise ValueError("image bank margin must cover max_disparity + max_vergence")
+        if set(coder.scales) != set(retina.scales):
+            raise ValueError(f"coder scales {coder.scales} differ from retina scales {list(retina.scales)}")
+        self.bank, self.retina, self.coder = bank, retina, coder
+        self.actions = torch.as_tensor(list(actions), dtype=torch.float32, device=self.device)
+        self.max_disparity, self.integer_disparity = float(max_disparity), bool(integer_disparity)
+        self.max_vergence, self.stimulus_period = float(max_vergence), int(stimulus_period)
+        self.random_center, self.combine, self.learn_coder = bool(random_center), combine, bool(learn_coder)
+        self.override_disparity: torch.Tensor | None = None  # evaluation can set the next disparities
+
+        b = self.batch_size
+        nf = self._n_features()
+        self.observation_spec = Composite(
+            pooled_activity=Unbounded((*b, nf), device=self.device),
+            reconstruction_error=Unbounded((*b, len(coder.scales)), device=self.device),
+            disparity=Unbounded((*b, 1), device=self.device),
+            vergence=Bounded(-self.max_vergence, self.max_vergence, (*b, 1), device=self.device),
+            retinal_disparity=Unbounded((*b, 1), device=self.device),
+            iteration=Unbounded((*b, 1), dtype=torch.int64, device=self.device),
+            shape=b,
+            device=self.device,
+        )
+        self.action_spec = Categorical(len(self.actions), shape=b, device=self.device)
+        self.reward_spec = Unbounded((*b, 1), device=self.device)
+        self.full_done_spec = Composite(
+            done=Categorical(2, (*b, 1), dtype=torch.bool, device=self.device),
+            terminated=Categorical(2, (*b, 1), dtype=torch.bool, device=self.device),
+            truncated=Categorical(2, (*b, 1), dtype=torch.bool, device=self.device),
+            shape=b,
+            device=self.device,
+        )
+        n = b[0]
+        z = lambda dtype=torch.float32: torch.zeros(n, dtype=dtype, device=self.device)  # noqa: E731
+        self._index, self._x0, self._y0 = z(torch.long), z(torch.long), z(torch.long)
+        self._disparity, self._vergence, self._iteration = z(), z(), z(torch.long)
+        self.rng = torch.Generator(device=self.device)
+        self._set_seed(seed)
+
+    # --- TorchRL hooks -------------------------------------------------------------------------
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            seed = int(torch.empty((), dtype=torch.int64).random_().item())
+        self.rng.manual_seed(int(seed))
+
+    def _new_stimuli(self, mask: torch.Tensor) -> None:
+        idx = mask.nonzero().squeeze(-1)
+        m = idx.numel()
+        if m == 0:
+            return
+        dev = self.device
+        img = torch.randint(len(self.bank), (m,), generator=self.rng, device=dev)
+        x0, y0 = self.bank.sample_origins(img, self.random_center, self.rng)
+        if self.override_disparity is not None:
+            d = self.override_disparity.to(dev, torch.float32)[idx]
+        elif self.integer_disparity:
+            md = int(self.max_disparity)
+            d = torch.randint(-md, md + 1, (m,), generator=self.rng, device=dev).float()
+        else:
+            d = (torch.rand(m, generator=self.rng, device=dev) * 2 - 1) * self.max_disparity
+        self._index[idx], self._x0[idx], self._y0[idx] = img, x0, y0
+        self._disparity[idx] = d
+        self._vergence[idx] = 0.0
+        self._iteration[idx] = 0
+
+    def _observe(self, learn: bool) -> TensorDict:
+        retinal = self._disparity - self._vergence
+        left = self.bank.crop(self._index, self._x0, self._y0)
+        right = self.bank.crop(self._index, self._x0, self._y0, retinal)
+        pooled, errors = self.encode(left, right, learn)
+        return TensorDict(
+            {
+                "pooled_activity": pooled,
+                "reconstruction_error": errors,
+                "disparity": self._disparity.unsqueeze(-1).clone(),
+                "vergence": self._vergence.unsqueeze(-1).clone(),
+                "retinal_disparity": retinal.unsqueeze(-1),
+                "iteration": self._iteration.unsqueeze(-1).clone(),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDict:
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(self.batch_size)
+        else:
+            mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
+        self._new_stimuli(mask)
+        out = self._observe(learn=False)
+        f = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
+        out.update({"done": f, "terminated": f.clone(), "truncated": f.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDict:
+        a = tensordict.get("action").reshape(self.batch_size).long()
+        self._vergence = (self._vergence + self.actions[a]).clamp(-self.max_vergence, self.max_vergence)
+        self._iteration = self._iteration + 1
+        out = self._observe(learn=self.learn_coder)
+        out.set("reward", -out.get("reconstruction_error").sum(-1, keepdim=True))
+        trunc = (self._iteration >= self.stimulus_period).unsqueeze(-1)
+        out.update({"done": trunc, "terminated": torch.zeros_like(trunc), "truncated": trunc.clone()})
+        return out

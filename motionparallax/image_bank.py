@@ -1,0 +1,64 @@
+"""A bank of grey images on one device, from which batched, sub-pixel views are cropped.
+
+Images of different sizes are padded into one ``(n, H_max, W_max)`` tensor; each image's own size is
+kept so that window centres are only drawn where the whole window, plus the largest horizontal shift,
+lies inside that image.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .images import ImageError, check_size
+from .retina import crop_views
+
+
+class ImageBank:
+    """Args:
+        images: grey float32 ``(H, W)`` arrays in [0, 1].
+        view: side of the square views that will be cropped.
+        margin: the largest horizontal shift (px) a view may be displaced by, on either side.
+        device: where the bank lives.
+    """
+
+    def __init__(self, images: list[np.ndarray], view: int, margin: float, device: torch.device | str = "cpu") -> None:
+        if not images:
+            raise ImageError("no images given")
+        self.view, self.margin = int(view), float(margin)
+        need_w = self.view + 2 * int(np.ceil(self.margin)) + 2
+        for i, img in enumerate(images):
+            check_size(img, self.view, need_w, f"image {i}")
+        h = max(im.shape[0] for im in images)
+        w = max(im.shape[1] for im in images)
+        bank = np.zeros((len(images), h, w), np.float32)
+        for i, im in enumerate(images):
+            bank[i, : im.shape[0], : im.shape[1]] = im
+        self.images = torch.from_numpy(bank).to(device)
+        self.heights = torch.tensor([im.shape[0] for im in images], device=device)
+        self.widths = torch.tensor([im.shape[1] for im in images], device=device)
+
+    def __len__(self) -> int:
+        return self.images.shape[0]
+
+    def to(self, device) -> "ImageBank":
+        self.images, self.heights, self.widths = (t.to(device) for t in (self.images, self.heights, self.widths))
+        return self
+
+    def sample_origins(self, index: torch.Tensor, random: bool, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Top-left corner ``(x0, y0)`` of the unshifted view for each image index: centred, or uniform
+        over the positions that leave room for ``margin`` on both sides."""
+        lo = int(np.ceil(self.margin)) + 1
+        x_hi = self.widths[index] - self.view - lo  # inclusive range [lo, x_hi]
+        y_hi = self.heights[index] - self.view
+        if not random:
+            return (self.widths[index] - self.view) // 2, (self.heights[index] - self.view) // 2
+        u = torch.rand(index.shape[0], 2, generator=generator, device=self.images.device)
+        x0 = lo + (u[:, 0] * (x_hi - lo + 1).to(u.dtype)).long().clamp_max(x_hi - lo)
+        y0 = (u[:, 1] * (y_hi + 1).to(u.dtype)).long().clamp_max(y_hi)
+        return x0, y0
+
+    def crop(self, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, shift: torch.Tensor | None = None) -> torch.Tensor:
+        """``(B, view, view)`` views at ``x0 + shift`` (shift may be fractional), ``y0``."""
+        x = x0.to(self.images.dtype) if shift is None else x0.to(self.images.dtype) + shift.to(self.images.dtype)
+        return crop_views(self.images, index, x, y0, self.view)

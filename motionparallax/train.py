@@ -1,0 +1,155 @@
+"""Training app: ``python -m motionparallax.train`` / ``mp-train`` (Hydra 1.3).
+
+One readable loop: the policy picks a vergence change for each of the ``B`` eyes, the env moves the
+eyes, codes the new views (the coder learns from them) and returns the pooled activity and the reward
+``−(e_C + e_F)``; the natural actor-critic loss steps θ, v, w and Ĵ with plain SGD at lr = 1 (see
+:mod:`motionparallax.nac`), and the feature statistics absorb the new pooled activity.  Everything is
+written under the run's output dir: TensorBoard events in ``tb/``, checkpoints in ``checkpoints/``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import deque
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+from .build import build_agent, build_coder, build_retina, build_vergence_env, check_common, seed_everything
+from .checkpoint import atomic_write_bytes, save_checkpoint
+
+CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+
+
+def atoms_image(dictionary: torch.Tensor, patch: int) -> torch.Tensor:
+    """``(N, 2·patch²)`` atoms → a ``(1, H, W)`` grid image in [0, 1]; each cell is left|right."""
+    n = dictionary.shape[0]
+    cells = dictionary.detach().float().cpu().view(n, 2, patch, patch)
+    cells = torch.cat([cells[:, 0], cells[:, 1]], -1)  # (N, p, 2p)
+    lo = cells.amin((1, 2), keepdim=True)
+    hi = cells.amax((1, 2), keepdim=True)
+    cells = (cells - lo) / (hi - lo + 1e-8)
+    cols = 16
+    rows = (n + cols - 1) // cols
+    grid = torch.ones(rows * (patch + 1), cols * (2 * patch + 1))
+    for i in range(n):
+        r, c = divmod(i, cols)
+        grid[r * (patch + 1) : r * (patch + 1) + patch, c * (2 * patch + 1) : c * (2 * patch + 1) + 2 * patch] = cells[i]
+    return grid.unsqueeze(0)
+
+
+def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
+    """Train as configured, writing TensorBoard events and checkpoints under ``out_dir``; returns a summary."""
+    out_dir = Path(out_dir)
+    check_common(cfg)
+    if cfg.task.name != "vergence":
+        raise ValueError(f"task={cfg.task.name} is not available yet; use task=vergence")
+    if cfg.train.threads:
+        torch.set_num_threads(int(cfg.train.threads))
+    seed_everything(int(cfg.seed))
+    device = torch.device(cfg.device)
+    gen = torch.Generator().manual_seed(int(cfg.seed))
+    B = int(cfg.train.num_envs)
+
+    retina = build_retina(cfg.coder).to(device)
+    coder = build_coder(cfg.coder, retina, gen).to(device)
+    env = build_vergence_env(cfg, retina, coder, batch=B, seed=int(cfg.seed))
+    agent = build_agent(cfg.agent, env._n_features(), device, gen)
+    optim = torch.optim.SGD(agent.loss.parameters(), lr=1.0)
+
+    ck_dir = out_dir / "checkpoints"
+    ck_dir.mkdir(parents=True, exist_ok=True)
+    writer = SummaryWriter(str(out_dir / "tb"))
+    cfg_yaml = OmegaConf.to_yaml(cfg, resolve=True)
+    writer.add_text("hyperparameters", "```\n" + cfg_yaml + "\n```", 0)
+
+    history: list[list[float]] = []
+    trials: deque[float] = deque(maxlen=100)  # eq. 2.16: AME over the last 100 trials
+    steps = int(cfg.train.steps)
+    ame_it = int(cfg.task.ame_iteration)
+    n_actions = len(cfg.agent.actions)
+
+    def payload(step: int) -> dict:
+        return {"step": step, "config": cfg_yaml, "coder": coder.state_dict(), "agent": agent.state_dict(),
+                "optimizer": optim.state_dict(), "history": history}
+
+    td = env.reset()
+    agent.scaler.update(td["pooled_activity"])
+    acc = {"reward": [], "err": [], "ent": [], "act": [], "ret": [], "mask": [], "td": []}
+    t0 = t_log = time.perf_counter()
+    bar = tqdm(total=steps, disable=not cfg.train.progress, unit="step", dynamic_ncols=True)
+    for step in range(1, steps + 1):
+        with torch.no_grad():
+            agent.policy(td)
+        out, td = env.step_and_maybe_reset(td)
+        losses = agent.loss(out)
+        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        optim.zero_grad(set_to_none=True)
+        total.backward()
+        optim.step()
+        nxt = out["next"]
+        agent.scaler.update(nxt["pooled_activity"])
+
+        acc["reward"].append(nxt["reward"].mean())
+        acc["err"].append(nxt["reconstruction_error"].mean(0))
+        acc["ent"].append(losses["entropy"])
+        acc["td"].append(losses["td_error"])
+        acc["act"].append(out["action"].reshape(-1))
+        acc["ret"].append(nxt["retinal_disparity"].reshape(-1).abs())
+        acc["mask"].append(nxt["iteration"].reshape(-1) == ame_it)
+
+        if step % int(cfg.train.log_every) == 0 or step == steps:
+            ret, mask = torch.cat(acc["ret"]), torch.cat(acc["mask"])
+            trials.extend(ret[mask].tolist())
+            ame = sum(trials) / len(trials) if trials else float("nan")
+            now = time.perf_counter()
+            sps = len(acc["reward"]) * B / (now - t_log)
+            t_log = now
+            errs = torch.stack(acc["err"]).mean(0)
+            writer.add_scalar("train/reward", torch.stack(acc["reward"]).mean().item(), step)
+            for name, e in zip(coder.scales, errs.tolist()):
+                writer.add_scalar(f"train/reconstruction_error_{name}", e, step)
+            writer.add_scalar("train/ame_px", ame, step)
+            writer.add_scalar("train/policy_entropy", torch.stack(acc["ent"]).mean().item(), step)
+            writer.add_scalar("losses/td_error", torch.stack(acc["td"]).mean().item(), step)
+            writer.add_scalar("losses/avg_reward", losses["avg_reward"].item(), step)
+            writer.add_scalar("losses/natural_gradient_norm", losses["natural_gradient_norm"].item(), step)
+            writer.add_histogram("train/actions", torch.cat(acc["act"]).float(), step, bins=n_actions)
+            writer.add_scalar("time/steps_per_second", sps, step)
+            history.append([step, ame])
+            bar.set_postfix(ame_px=f"{ame:.2f}", sps=f"{sps:.0f}")
+            bar.update(step - bar.n)
+            acc = {k: [] for k in acc}
+        if step % int(cfg.train.atoms_every) == 0 or step == steps:
+            for name in coder.scales:
+                writer.add_image(f"coder/atoms_{name}", atoms_image(coder.coders[name].dictionary, retina.patch), step)
+        if step % int(cfg.train.checkpoint_every) == 0 and step != steps:
+            save_checkpoint(ck_dir / f"step_{step:08d}.pt", payload(step))
+            save_checkpoint(ck_dir / "last.pt", payload(step))
+    bar.close()
+    save_checkpoint(ck_dir / "last.pt", payload(steps))
+    wall = time.perf_counter() - t0
+    summary = {"steps": steps, "num_envs": B, "train_ame_px": history[-1][1] if history else None,
+               "wall_time_s": wall, "agent_steps_per_s": steps * B / wall, "checkpoint": str(ck_dir / "last.pt")}
+    atomic_write_bytes(out_dir / "train_summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
+    writer.add_scalar("time/wall_s", wall, steps)
+    writer.close()
+    return summary
+
+
+@hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> float | None:
+    out = HydraConfig.get().runtime.output_dir
+    summary = run_training(cfg, out)
+    print(json.dumps(summary, indent=2))
+    return summary["train_ame_px"]
+
+
+if __name__ == "__main__":
+    main()
