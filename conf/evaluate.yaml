@@ -1,0 +1,21 @@
+# Evaluation app: `python -m motionparallax.evaluate checkpoint=PATH [data.images=DIR]`.
+checkpoint: ???        # a .pt file or a training run directory (uses checkpoints/last.pt)
+trials: 100            # stimuli, run greedily in one batch, no learning (eq. 2.16)
+seed: 12345            # draws the images and window positions of the trials
+device: cpu
+threads: 1
+data:                  # null = as in the checkpoint's training config
+  images: null         # a folder of images the agent never saw
+  random_center: null
+  max_disparity: null
+tracking:              # fig. 2.13/2.14: input disparity steps, vergence follows
+  steps_per_disparity: 20
+  disparities: [0, 6, -4, 9, -8, 2, -10, 5, 0]
+hydra:
+  run:
+    dir: outputs/evaluate/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: multirun/evaluate/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

@@ -1,0 +1,121 @@
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from motionparallax.checkpoint import CheckpointError, load_checkpoint
+from motionparallax.evaluate import run_evaluation
+from motionparallax.inference import VergenceAgent
+from motionparallax.train import run_training
+
+
+def test_config_composes_with_groups(compose):
+    cfg = compose(["seed=3", "train.num_envs=4", "coder.k=5", "agent.actions=[-1,0,1]"])
+    assert cfg.task.name == "vergence" and cfg.data.source == "shift"
+    assert cfg.coder.n_atoms == 288 and cfg.coder.k == 5 and cfg.seed == 3
+    assert cfg.coder.scales.coarse.window == 128 and cfg.coder.scales.fine.stride == 4
+    assert list(cfg.agent.actions) == [-1, 0, 1]
+    assert cfg.agent.alpha == 0.1 and cfg.agent.beta == 0.01 and cfg.agent.xi == 0.01
+    ev = compose(["checkpoint=x.pt", "data.images=/tmp"], name="evaluate")
+    assert ev.trials == 100 and ev.data.images == "/tmp"
+
+
+def test_unknown_key_is_rejected(compose):
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException, match="agent.alfa"):
+        compose(["agent.alfa=0.2"])
+
+
+def _train(tmp_path, compose, *over):
+    cfg = compose(["train.steps=40", "train.log_every=10", "train.checkpoint_every=20", "train.atoms_every=20",
+                   "train.progress=false", "data.builtin_count=3", "data.builtin_size=200", *over])
+    return cfg, run_training(cfg, tmp_path)
+
+
+def test_training_is_reproducible_and_checkpoint_loads_safely(tmp_path, compose):
+    cfg, s1 = _train(tmp_path / "a", compose, "seed=4")
+    _, s2 = _train(tmp_path / "b", compose, "seed=4")
+    a = load_checkpoint(tmp_path / "a")
+    b = load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")
+    assert a["step"] == 40 and (tmp_path / "a" / "checkpoints" / "step_00000020.pt").exists()
+    for k in a["coder"]:
+        torch.testing.assert_close(a["coder"][k], b["coder"][k], rtol=0, atol=0)
+    for k, v in a["agent"]["loss"].items():
+        torch.testing.assert_close(v, b["agent"]["loss"][k], rtol=0, atol=0)
+    assert a["history"] == b["history"]
+    _, s3 = _train(tmp_path / "c", compose, "seed=5")
+    c = load_checkpoint(tmp_path / "c")
+    assert not torch.equal(a["coder"]["coders.fine.dictionary"], c["coder"]["coders.fine.dictionary"])
+
+
+def test_not_a_checkpoint_fails_clearly(tmp_path):
+    bad = tmp_path / "x.pt"
+    bad.write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match="not a motionparallax checkpoint"):
+        load_checkpoint(bad)
+    torch.save({"weights": torch.zeros(2)}, bad)
+    with pytest.raises(CheckpointError, match="marker"):
+        load_checkpoint(bad)
+    with pytest.raises(CheckpointError, match="no such file"):
+        load_checkpoint(tmp_path / "missing")
+
+
+def test_cli_train_then_evaluate(tmp_path, subprocess_env):
+    run = tmp_path / "run"
+    exe = shutil.which("mp-train") or None
+    cmd = [exe] if exe else [sys.executable, "-m", "motionparallax.train"]
+    subprocess.run(cmd + ["train.steps=30", "train.log_every=10", "train.progress=false", "data.builtin_count=3",
+                          "data.builtin_size=200", f"hydra.run.dir={run}"], check=True, env=subprocess_env,
+                   capture_output=True, timeout=300)
+    assert (run / "checkpoints" / "last.pt").is_file()
+    events = list((run / "tb").glob("events.out.tfevents.*"))
+    assert events
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run / "tb"))
+    acc.Reload()
+    tags = acc.Tags()["scalars"]
+    for t in ("train/ame_px", "train/reward", "train/reconstruction_error_coarse", "train/policy_entropy",
+              "time/steps_per_second"):
+        assert t in tags
+    ev = tmp_path / "ev"
+    subprocess.run([sys.executable, "-m", "motionparallax.evaluate", f"checkpoint={run}", "trials=21",
+                    "tracking.steps_per_disparity=12", f"hydra.run.dir={ev}"], check=True, env=subprocess_env,
+                   capture_output=True, timeout=300)
+    m = json.loads((ev / "metrics.json").read_text())
+    assert m["n_trials"] == 21 and 0 <= m["ame_px"] < 30
+    assert len(m["mae_per_disparity_px"]) == 21
+    assert (ev / "ame_curve.png").is_file() and (ev / "tracking.png").is_file()
+
+
+def test_evaluation_on_user_folder_and_inference(tmp_path, compose, small_images):
+    _train(tmp_path / "run", compose)
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for i, im in enumerate(small_images):
+        cv2.imwrite(str(folder / f"{i}.png"), (im * 255).astype(np.uint8))
+    from omegaconf import OmegaConf
+
+    ev = OmegaConf.create({"checkpoint": str(tmp_path / "run"), "trials": 21, "seed": 0, "device": "cpu",
+                           "threads": 1, "data": {"images": str(folder), "random_center": False, "max_disparity": None},
+                           "tracking": {"steps_per_disparity": 11, "disparities": [0, 3]}})
+    m = run_evaluation(ev, tmp_path / "ev")
+    assert m["images"] == str(folder) and m["n_trials"] == 21
+
+    agent = VergenceAgent.from_checkpoint(tmp_path / "run")
+    img = (small_images[0] * 255).astype(np.uint8)
+    res = agent.converge(img, np.roll(img, -3, axis=1), steps=5)
+    assert len(res.trace) == 6 and res.trace[0] == 0 and abs(res.vergence) <= 16
+    rgb = np.repeat(img[..., None], 3, -1)
+    assert agent.converge(rgb, rgb, steps=2).vergence == agent.converge(img, img, steps=2).vergence
+    with pytest.raises(ValueError, match="same size"):
+        agent.converge(img, img[:, :-1])
+    with pytest.raises(ValueError, match="does not fit"):
+        agent.converge(img, img, center=(10, 10))

@@ -1,0 +1,69 @@
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from motionparallax.build import build_coder, build_retina, build_vergence_env
+
+
+def make_env(compose, small_images, batch=1, **over):
+    cfg = compose([f"{k}={v}" for k, v in over.items()])
+    retina = build_retina(cfg.coder)
+    coder = build_coder(cfg.coder, retina, torch.Generator().manual_seed(0))
+    return build_vergence_env(cfg, retina, coder, batch=batch, seed=0, images=small_images)
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_check_env_specs(compose, small_images, batch):
+    env = make_env(compose, small_images, batch)
+    check_env_specs(env)
+    td = env.reset()
+    assert td["pooled_activity"].shape == (batch, 2 * 288)
+    assert td["reconstruction_error"].shape == (batch, 2)
+
+
+def test_retinal_disparity_is_input_minus_vergence_and_stimuli_last_ten_steps(compose, small_images):
+    env = make_env(compose, small_images, batch=2)
+    td = env.reset()
+    actions = torch.tensor([4, 0])  # +2 px and −2 px
+    d0 = td["disparity"].clone()
+    for i in range(1, 11):
+        td["action"] = actions
+        out = env.step(td)
+        nxt = out["next"]
+        torch.testing.assert_close(nxt["vergence"][:, 0], torch.tensor([2.0 * i, -2.0 * i]).clamp(-16, 16))
+        torch.testing.assert_close(nxt["retinal_disparity"], nxt["disparity"] - nxt["vergence"])
+        torch.testing.assert_close(nxt["disparity"], d0)
+        assert nxt["truncated"].all() == (i == 10)
+        assert (nxt["reward"] == -nxt["reconstruction_error"].sum(-1, keepdim=True)).all()
+        td = nxt
+    assert ((d0 >= -10) & (d0 <= 10)).all() and (d0 == d0.round()).all()
+
+
+def test_zero_retinal_disparity_codes_better(compose, small_images):
+    # Once the coder has learned from fixated views, identical views are coded better than disparate
+    # ones: the reward carries the fixation signal.
+    env = make_env(compose, small_images, batch=8)
+    env.override_disparity = torch.zeros(8)
+    for _ in range(30):
+        env.reset()
+        td = env.reset()
+        td["action"] = torch.full((8,), 2)
+        env.step(td)  # learns from the fixated views
+    env.learn_coder = False
+    e0 = env.reset()["reconstruction_error"].sum(-1).mean()
+    env.override_disparity = torch.full((8,), 6.0)
+    e6 = env.reset()["reconstruction_error"].sum(-1).mean()
+    assert e0 < e6
+
+
+def test_seeded_envs_repeat(compose, small_images):
+    a = make_env(compose, small_images, batch=4)
+    b = make_env(compose, small_images, batch=4)
+    torch.testing.assert_close(a.reset()["disparity"], b.reset()["disparity"])
+    a.set_seed(5)
+    b.set_seed(5)
+    torch.manual_seed(0)  # random actions come from the global RNG
+    ra = a.rollout(12)
+    torch.manual_seed(0)
+    rb = b.rollout(12)
+    torch.testing.assert_close(ra["next", "reward"], rb["next", "reward"])

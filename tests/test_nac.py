@@ -1,0 +1,79 @@
+"""The NAC loss stepped with plain SGD (lr = 1) must reproduce algorithm 3's recurrences exactly."""
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from motionparallax.agent import make_agent
+from motionparallax.nac import NaturalActorCriticLoss
+
+
+def direct_algorithm3(f, f_next, a, r, theta, v, w, J, alpha, beta, xi, lam):
+    """Table 2.1, one step, written out in NumPy (float64), batch averaged."""
+    logits = f @ theta.T
+    pi = np.exp(logits - logits.max(-1, keepdims=True))
+    pi /= pi.sum(-1, keepdims=True)
+    J_new = (1 - xi) * J + xi * r.mean()
+    delta = r - J_new + f_next @ v - f @ v
+    v_new = v + alpha * (delta[:, None] * f).mean(0)
+    psi = (np.eye(theta.shape[0])[a] - pi)[:, :, None] * f[:, None, :]  # (B, A, F)
+    psi_w = (psi * w).sum((1, 2))
+    w_new = w - alpha * (psi * psi_w[:, None, None]).mean(0) + alpha * (psi * delta[:, None, None]).mean(0)
+    theta_new = theta * (1 - beta * lam) + beta * w_new
+    return theta_new, v_new, w_new, J_new
+
+
+@pytest.mark.parametrize("batch,lam", [(1, 0.0), (4, 0.01)])
+def test_sgd_steps_reproduce_algorithm_3(batch, lam):
+    torch.manual_seed(0)
+    n_feat, n_act = 6, 3
+    scaler, gibbs, policy, critic = make_agent(n_feat, n_act, feature_scaling="none", init_std=0.3)
+    loss = NaturalActorCriticLoss(scaler, gibbs, critic, alpha=0.1, beta=0.01, xi=0.01, weight_decay=lam).double()
+    with torch.no_grad():
+        loss.natural_gradient.normal_()
+        loss.avg_reward.fill_(-0.3)
+    opt = torch.optim.SGD(loss.parameters(), lr=1.0)
+    theta = gibbs.weight.detach().numpy().copy()
+    v = critic.module.weight.detach().numpy()[0].copy()
+    w = loss.natural_gradient.detach().numpy().copy()
+    J = loss.avg_reward.item()
+    rng = np.random.default_rng(1)
+    for _ in range(25):
+        f, f_next = rng.normal(size=(batch, n_feat)), rng.normal(size=(batch, n_feat))
+        a, r = rng.integers(n_act, size=batch), -rng.random(batch)
+        td = TensorDict({"pooled_activity": torch.from_numpy(f), "action": torch.from_numpy(a),
+                         "next": {"pooled_activity": torch.from_numpy(f_next),
+                                  "reward": torch.from_numpy(r).unsqueeze(-1)}}, batch_size=[batch])
+        out = loss(td)
+        total = sum(v_ for k, v_ in out.items() if k.startswith("loss_"))
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        theta, v, w, J = direct_algorithm3(f, f_next, a, r, theta, v, w, J, 0.1, 0.01, 0.01, lam)
+        np.testing.assert_allclose(gibbs.weight.detach().numpy(), theta, atol=1e-6)
+        np.testing.assert_allclose(critic.module.weight.detach().numpy()[0], v, atol=1e-6)
+        np.testing.assert_allclose(loss.natural_gradient.detach().numpy(), w, atol=1e-6)
+        assert abs(loss.avg_reward.item() - J) < 1e-6
+    assert set(out.keys()) >= {"loss_actor", "loss_critic", "loss_natural", "loss_avg_reward", "td_error", "entropy"}
+    assert not out["td_error"].requires_grad and not out["entropy"].requires_grad
+
+
+def test_compatible_features_are_grad_log_pi():
+    torch.manual_seed(3)
+    scaler, gibbs, policy, critic = make_agent(5, 4, feature_scaling="none", init_std=0.5)
+    loss = NaturalActorCriticLoss(scaler, gibbs, critic)
+    f = torch.randn(1, 5)
+    a = torch.tensor([2])
+    psi, _ = loss.compatible_features(f, a)
+    logp = torch.log_softmax(gibbs(f), -1)[0, 2]
+    (g,) = torch.autograd.grad(logp, gibbs.weight)
+    torch.testing.assert_close(psi[0], g)
+
+
+def test_bad_coefficients_fail_clearly():
+    scaler, gibbs, policy, critic = make_agent(3, 2)
+    with pytest.raises(ValueError, match="agent.alpha=0"):
+        NaturalActorCriticLoss(scaler, gibbs, critic, alpha=0.0)
+    with pytest.raises(ValueError, match="weight_decay"):
+        NaturalActorCriticLoss(scaler, gibbs, critic, weight_decay=-1.0)
