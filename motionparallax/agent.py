@@ -1,7 +1,7 @@
 """The agent's networks: a linear Gibbs (softmax) policy (eq. 2.10) and a linear critic ``V(s) = vᵀf``,
 wrapped as TorchRL modules that read the pooled activity from a tensordict.
 
-``make_agent`` returns ``(scaler, policy, critic)``: ``policy`` is a ``ProbabilisticActor`` that turns
+``make_agent`` returns ``(scaler, gibbs, policy, critic)``: ``policy`` is a ``ProbabilisticActor`` that turns
 ``"pooled_activity"`` into ``"features"``, ``"logits"``, a sampled ``"action"`` (an index into the
 action set) and its log-probability; ``critic`` is a ``ValueOperator`` writing ``"state_value"``.
 """
@@ -43,9 +43,10 @@ class LinearCritic(nn.Module):
 
 
 def make_agent(n_features: int, n_actions: int, *, feature_transform: str = "none",
-               feature_scaling: str = "standardize", feature_rate: float = 1e-3, feature_gain: float = 1.0, init_std: float = 0.01,
+               feature_scaling: str = "standardize_l2", feature_rate: float = 1e-3, feature_gain: float = 1.0, init_std: float = 0.01,
                generator: torch.Generator | None = None):
-    """Build ``(scaler, policy, critic)`` TorchRL modules; see the module docstring."""
+    """Build ``(scaler, gibbs, policy, critic)``: the :class:`FeatureScaler`, the :class:`GibbsPolicy`
+    (θ), and the TorchRL policy and critic modules that use them; see the module docstring."""
     scaler = FeatureScaler(n_features, transform=feature_transform, scaling=feature_scaling, rate=feature_rate, gain=feature_gain)
     gibbs = GibbsPolicy(n_features, n_actions, init_std=init_std, generator=generator)
     scale_td = TensorDictModule(scaler, in_keys=["pooled_activity"], out_keys=["features"])

@@ -1,11 +1,17 @@
 """Feature scaling of the pooled activity before it reaches the actor and the critic.
 
-Raw pooled activity (eq. 2.2) spans orders of magnitude between atoms, and with the thesis' fixed step
-sizes (α = 0.1, β = 0.01) a linear actor-critic on it wanders instead of converging.  The default is
-online standardisation: every feature is shifted by a running mean and divided by a running standard
-deviation, the statistics kept as an exponential moving average (rate 1e-3 by default; a plain running
-average for the first 1/rate samples, so early estimates are not biased toward the initial values).
-The statistics are buffers, so they live in ``state_dict`` and in every checkpoint.
+Why it matters: the natural-gradient recurrence ``w ← (I − αψψᵀ)w + αδψ`` of algorithm 3 is a
+contraction only while ``α‖ψ‖² < 2``, and ``‖ψ‖ ≤ √2‖f‖``.  Raw pooled activity (eq. 2.2) is large and
+all-positive, so at the thesis' α = 0.1 the recurrence explodes; normalising it to unit length keeps it
+stable but leaves a tiny, mostly common-mode signal.  Standardising every feature (running mean and
+variance) exposes the signal but is unbounded: once the eye fixates well, large disparities become rare,
+their features' variance shrinks, their z-scores grow, ``α‖ψ‖²`` passes 2 and the learned policy falls
+apart again.
+
+The default, ``standardize_l2``, does both: z-scores against running statistics, then each feature
+vector scaled to length ``gain``.  The statistics are an exponential moving average (rate 1e-3 by
+default; a plain running average for the first 1/rate samples), kept as buffers, so they live in
+``state_dict`` and in every checkpoint.
 """
 
 from __future__ import annotations
@@ -14,7 +20,7 @@ import torch
 from torch import nn
 
 TRANSFORMS = ("none", "sqrt")
-SCALINGS = ("standardize", "l2", "none")
+SCALINGS = ("standardize_l2", "standardize", "l2", "none")
 
 
 class FeatureScaler(nn.Module):
@@ -23,13 +29,15 @@ class FeatureScaler(nn.Module):
     Args:
         n_features: ``F``.
         transform: ``"none"`` or ``"sqrt"`` (element-wise square root of the pooled activity first).
-        scaling: ``"standardize"`` (running mean/variance), ``"l2"`` (unit norm per sample) or ``"none"``.
+        scaling: ``"standardize_l2"`` (z-scores, then length ``gain``), ``"standardize"`` (z-scores times
+            ``gain/√F``, so ``‖f‖ ≈ gain`` on average only), ``"l2"`` (length ``gain``) or ``"none"``.
         rate: EMA rate of the running statistics.
-        eps: added to the variance.
+        gain: the features' length.
+        eps: added to variances and norms.
     """
 
-    def __init__(self, n_features: int, *, transform: str = "none", scaling: str = "standardize",
-                 rate: float = 1e-3, eps: float = 1e-6, gain: float = 1.0) -> None:
+    def __init__(self, n_features: int, *, transform: str = "none", scaling: str = "standardize_l2",
+                 rate: float = 1e-3, gain: float = 1.0, eps: float = 1e-6) -> None:
         super().__init__()
         if transform not in TRANSFORMS:
             raise ValueError(f"agent.feature_transform={transform!r}: choose one of {TRANSFORMS}")
@@ -37,10 +45,10 @@ class FeatureScaler(nn.Module):
             raise ValueError(f"agent.feature_scaling={scaling!r}: choose one of {SCALINGS}")
         if not 0.0 < rate <= 1.0:
             raise ValueError(f"agent.feature_rate={rate} must lie in (0, 1]")
-        self.transform, self.scaling, self.rate, self.eps = transform, scaling, float(rate), float(eps)
-        # z-scores of F features have squared norm ≈ F; dividing by √F keeps ‖f‖ ≈ 1 so that the
-        # natural-gradient recurrence w ← (I − αψψᵀ)w stays a contraction (α‖ψ‖² < 2) at α = 0.1.
-        self.gain = float(gain) / float(n_features) ** 0.5
+        if not gain > 0:
+            raise ValueError(f"agent.feature_gain={gain} must be > 0")
+        self.transform, self.scaling, self.rate, self.gain, self.eps = transform, scaling, float(rate), float(gain), float(eps)
+        self.standardizes = scaling.startswith("standardize")
         self.register_buffer("mean", torch.zeros(n_features))
         self.register_buffer("var", torch.ones(n_features))
         self.register_buffer("count", torch.zeros((), dtype=torch.long))
@@ -50,24 +58,25 @@ class FeatureScaler(nn.Module):
 
     def forward(self, pooled: torch.Tensor) -> torch.Tensor:
         x = self._pre(pooled)
+        if self.standardizes:
+            x = (x - self.mean) * torch.rsqrt(self.var + self.eps)
+        if self.scaling in ("standardize_l2", "l2"):
+            return x * (self.gain / (x.norm(dim=-1, keepdim=True) + self.eps))
         if self.scaling == "standardize":
-            return (x - self.mean) * torch.rsqrt(self.var + self.eps) * self.gain
-        if self.scaling == "l2":
-            return x / (x.norm(dim=-1, keepdim=True) + self.eps)
+            return x * (self.gain / x.shape[-1] ** 0.5)
         return x
 
     @torch.no_grad()
     def update(self, pooled: torch.Tensor) -> None:
         """Fold a batch ``(*B, F)`` of new pooled activity into the running statistics."""
-        if self.scaling != "standardize":
+        if not self.standardizes:
             return
         x = self._pre(pooled).reshape(-1, self.mean.shape[0])
         self.count += 1
         rho = torch.clamp(1.0 / self.count.to(x.dtype), min=self.rate)
-        if self.count == 1:
-            self.mean.copy_(x.mean(0))
-            self.var.copy_(x.var(0, unbiased=False) if x.shape[0] > 1 else torch.ones_like(self.var))
-            return
         delta = x.mean(0) - self.mean
         self.mean.add_(rho * delta)
-        self.var.mul_(1 - rho).add_(rho * ((x - self.mean) ** 2).mean(0))
+        # Variance about the updated mean; the first batch (rho = 1) replaces the initial ones, unless
+        # it is a single sample (no spread to measure yet: keep the unit variances).
+        rho_var = rho * 0 if (x.shape[0] == 1 and self.count.item() == 1) else rho
+        self.var.mul_(1 - rho_var).add_(rho_var * ((x - self.mean) ** 2).mean(0))

@@ -75,8 +75,15 @@ class NaturalActorCriticLoss(LossModule):
             raise ValueError(f"agent.weight_decay={weight_decay} must be ≥ 0")
         self.scaler, self.actor, self.critic = scaler, actor, critic
         self.alpha, self.beta, self.xi, self.weight_decay = float(alpha), float(beta), float(xi), float(weight_decay)
+        self.step_scale = 1.0  # multiplies α, β and ξ: a step-size schedule sets it (see set_step_scale)
         self.natural_gradient = nn.Parameter(torch.zeros_like(actor.weight))  # w
         self.avg_reward = nn.Parameter(torch.zeros(()))  # Ĵ
+
+    def set_step_scale(self, scale: float) -> None:
+        """Scale α, β and ξ together, for diminishing step sizes ``α_t = α·c_t`` (as algorithm 3 allows)."""
+        if not scale > 0:
+            raise ValueError(f"step scale must be > 0, got {scale}")
+        self.step_scale = float(scale)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:  # no value estimator: nothing to refresh
         pass
@@ -103,6 +110,7 @@ class NaturalActorCriticLoss(LossModule):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         k = self.tensor_keys
+        alpha, beta, xi = (c * self.step_scale for c in (self.alpha, self.beta, self.xi))
         with torch.no_grad():
             f = self.scaler(tensordict.get(k.pooled_activity))
             f_next = self.scaler(tensordict.get(("next", k.pooled_activity)))
@@ -110,7 +118,7 @@ class NaturalActorCriticLoss(LossModule):
             f_next = f_next.reshape(-1, f_next.shape[-1])
             action = tensordict.get(k.action).reshape(-1)
             r = tensordict.get(("next", k.reward)).reshape(-1).to(f.dtype)
-            j_new = (1 - self.xi) * self.avg_reward + self.xi * r.mean()
+            j_new = (1 - xi) * self.avg_reward + xi * r.mean()
             v_next = self._value(f_next)
         v_t = self._value(f)
         delta = (r - j_new + v_next - v_t).detach()
@@ -118,14 +126,14 @@ class NaturalActorCriticLoss(LossModule):
         w = self.natural_gradient
         w_psi = (psi * w).sum((-2, -1))  # (B,)
         with torch.no_grad():
-            w_new = w - self.alpha * (psi * w_psi.view(-1, 1, 1)).mean(0) + self.alpha * (psi * delta.view(-1, 1, 1)).mean(0)
+            w_new = w - alpha * (psi * w_psi.view(-1, 1, 1)).mean(0) + alpha * (psi * delta.view(-1, 1, 1)).mean(0)
         theta = self.actor.weight
         out = TensorDict(
             {
-                "loss_avg_reward": 0.5 * self.xi * (self.avg_reward - r.mean()).pow(2),
-                "loss_critic": -self.alpha * (delta * v_t).mean(),
-                "loss_natural": self.alpha * (0.5 * w_psi.pow(2) - delta * w_psi).mean(),
-                "loss_actor": -self.beta * (theta * w_new).sum() + 0.5 * self.beta * self.weight_decay * theta.pow(2).sum(),
+                "loss_avg_reward": 0.5 * xi * (self.avg_reward - r.mean()).pow(2),
+                "loss_critic": -alpha * (delta * v_t).mean(),
+                "loss_natural": alpha * (0.5 * w_psi.pow(2) - delta * w_psi).mean(),
+                "loss_actor": -beta * (theta * w_new).sum() + 0.5 * beta * self.weight_decay * theta.pow(2).sum(),
                 "td_error": delta.mean().detach(),
                 "avg_reward": j_new.detach(),
                 "entropy": -(pi * torch.log(pi.clamp_min(1e-12))).sum(-1).mean(),

@@ -44,6 +44,11 @@ def atoms_image(dictionary: torch.Tensor, patch: int) -> torch.Tensor:
     return grid.unsqueeze(0)
 
 
+def step_size_scale(step: int, anneal_steps) -> float:
+    """Diminishing step sizes ``c_t = 1 / (1 + t/τ)`` (``τ = anneal_steps``; none: constant, the thesis)."""
+    return 1.0 if not anneal_steps else 1.0 / (1.0 + step / float(anneal_steps))
+
+
 def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     """Train as configured, writing TensorBoard events and checkpoints under ``out_dir``; returns a summary."""
     out_dir = Path(out_dir)
@@ -79,12 +84,21 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
         return {"step": step, "config": cfg_yaml, "coder": coder.state_dict(), "agent": agent.state_dict(),
                 "optimizer": optim.state_dict(), "history": history}
 
+    coder_lr = {name: c.lr for name, c in coder.coders.items()}
+    anneal_agent, anneal_coder = cfg.agent.anneal_steps, cfg.coder.anneal_steps
+
     td = env.reset()
     agent.scaler.update(td["pooled_activity"])
     acc = {"reward": [], "err": [], "ent": [], "act": [], "ret": [], "mask": [], "td": []}
     t0 = t_log = time.perf_counter()
     bar = tqdm(total=steps, disable=not cfg.train.progress, unit="step", dynamic_ncols=True)
     for step in range(1, steps + 1):
+        if anneal_agent:
+            agent.loss.set_step_scale(step_size_scale(step - 1, anneal_agent))
+        if anneal_coder:
+            c = step_size_scale(step - 1, anneal_coder)
+            for name, coder_s in coder.coders.items():
+                coder_s.lr = coder_lr[name] * c
         with torch.no_grad():
             agent.policy(td)
         out, td = env.step_and_maybe_reset(td)

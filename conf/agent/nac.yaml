@@ -8,4 +8,5 @@ feature_transform: none     # none | sqrt of the pooled activity
 feature_scaling: standardize # standardize (running mean/var) | l2 | none
 feature_rate: 0.001         # EMA rate of the running statistics
 feature_gain: 1.0           # standardised features are scaled by gain/sqrt(F)
+anneal_steps: null          # τ: α, β, ξ scaled by 1/(1 + t/τ); null = constant (the thesis)
 init_std: 0.01              # initial random weights of v and θ
