@@ -43,12 +43,13 @@ class LinearCritic(nn.Module):
 
 
 def make_agent(n_features: int, n_actions: int, *, feature_transform: str = "none",
-               feature_scaling: str = "standardize_l2", feature_rate: float = 1e-3, feature_gain: float = 1.0, init_std: float = 0.01,
+               feature_scaling: str = "standardize_l2", feature_rate: float = 1e-3, feature_gain: float = 1.0, feature_bias: float = 0.0, init_std: float = 0.01,
                generator: torch.Generator | None = None):
     """Build ``(scaler, gibbs, policy, critic)``: the :class:`FeatureScaler`, the :class:`GibbsPolicy`
     (θ), and the TorchRL policy and critic modules that use them; see the module docstring."""
-    scaler = FeatureScaler(n_features, transform=feature_transform, scaling=feature_scaling, rate=feature_rate, gain=feature_gain)
-    gibbs = GibbsPolicy(n_features, n_actions, init_std=init_std, generator=generator)
+    scaler = FeatureScaler(n_features, transform=feature_transform, scaling=feature_scaling, rate=feature_rate, gain=feature_gain,
+                            bias=feature_bias)
+    gibbs = GibbsPolicy(scaler.out_features, n_actions, init_std=init_std, generator=generator)
     scale_td = TensorDictModule(scaler, in_keys=["pooled_activity"], out_keys=["features"])
     logits_td = TensorDictModule(gibbs, in_keys=["features"], out_keys=["logits"])
     policy = ProbabilisticActor(
@@ -58,5 +59,5 @@ def make_agent(n_features: int, n_actions: int, *, feature_transform: str = "non
         distribution_class=torch.distributions.Categorical,
         return_log_prob=True,
     )
-    critic = ValueOperator(LinearCritic(n_features, init_std=init_std, generator=generator), in_keys=["features"])
+    critic = ValueOperator(LinearCritic(scaler.out_features, init_std=init_std, generator=generator), in_keys=["features"])
     return scaler, gibbs, policy, critic

@@ -85,11 +85,18 @@ class Agent:
         self.loss.load_state_dict(sd["loss"])
 
 
+def n_features(cfg: DictConfig, coder: MultiScaleCoder) -> int:
+    """Length of the pooled-activity vector: N atoms per scale, concatenated or summed over scales."""
+    n = coder.coders[coder.scales[0]].n_atoms
+    return n * len(coder.scales) if cfg.task.combine == "concat" else n
+
+
 def build_agent(agent_cfg, n_features: int, device, generator: torch.Generator | None = None) -> Agent:
     scaler, gibbs, policy, critic = make_agent(
         n_features, len(agent_cfg.actions), feature_transform=agent_cfg.feature_transform,
         feature_scaling=agent_cfg.feature_scaling, feature_rate=float(agent_cfg.feature_rate),
-        feature_gain=float(agent_cfg.feature_gain), init_std=float(agent_cfg.init_std), generator=generator)
+        feature_gain=float(agent_cfg.feature_gain),
+        feature_bias=float(agent_cfg.feature_bias), init_std=float(agent_cfg.init_std), generator=generator)
     loss = NaturalActorCriticLoss(scaler, gibbs, critic, alpha=float(agent_cfg.alpha), beta=float(agent_cfg.beta),
                                   xi=float(agent_cfg.xi), weight_decay=float(agent_cfg.weight_decay))
     loss.to(device)

@@ -23,7 +23,7 @@ from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig, OmegaConf, open_dict  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  # noqa: E402
 
-from .build import build_agent, build_coder, build_retina, build_vergence_env, seed_everything  # noqa: E402
+from .build import build_agent, build_coder, build_retina, build_vergence_env, n_features, seed_everything  # noqa: E402
 from .checkpoint import atomic_write_bytes, checkpoint_config, load_checkpoint  # noqa: E402
 from .train import CONF_DIR  # noqa: E402
 
@@ -39,8 +39,7 @@ def load_trained(ck: dict, device="cpu", data_overrides: dict | None = None):
     retina = build_retina(cfg.coder).to(device)
     coder = build_coder(cfg.coder, retina).to(device)
     coder.load_state_dict(ck["coder"])
-    n_feat = coder.coders[coder.scales[0]].n_atoms * (len(coder.scales) if cfg.task.combine == "concat" else 1)
-    agent = build_agent(cfg.agent, n_feat, device)
+    agent = build_agent(cfg.agent, n_features(cfg, coder), device)
     agent.load_state_dict(ck["agent"])
     return cfg, retina, coder, agent
 

@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 TRANSFORMS = ("none", "sqrt")
-SCALINGS = ("standardize_l2", "standardize", "l2", "none")
+SCALINGS = ("standardize_l2", "standardize", "rms_l2", "l2", "none")
 
 
 class FeatureScaler(nn.Module):
@@ -33,11 +33,14 @@ class FeatureScaler(nn.Module):
             ``gain/√F``, so ``‖f‖ ≈ gain`` on average only), ``"l2"`` (length ``gain``) or ``"none"``.
         rate: EMA rate of the running statistics.
         gain: the features' length.
+        bias: if non-zero, a constant feature of this value is appended (``F + 1`` outputs), so that the
+            linear actor has a per-action bias and the critic a constant term.  Standardised features
+            are ≈ 0 in the most frequent state — fixation — where without it every action's logit is ≈ 0.
         eps: added to variances and norms.
     """
 
     def __init__(self, n_features: int, *, transform: str = "none", scaling: str = "standardize_l2",
-                 rate: float = 1e-3, gain: float = 1.0, eps: float = 1e-6) -> None:
+                 rate: float = 1e-3, gain: float = 1.0, bias: float = 0.0, eps: float = 1e-6) -> None:
         super().__init__()
         if transform not in TRANSFORMS:
             raise ValueError(f"agent.feature_transform={transform!r}: choose one of {TRANSFORMS}")
@@ -49,6 +52,9 @@ class FeatureScaler(nn.Module):
             raise ValueError(f"agent.feature_gain={gain} must be > 0")
         self.transform, self.scaling, self.rate, self.gain, self.eps = transform, scaling, float(rate), float(gain), float(eps)
         self.standardizes = scaling.startswith("standardize")
+        self.tracks_stats = self.standardizes or scaling == "rms_l2"
+        self.bias = float(bias)
+        self.out_features = n_features + (1 if self.bias else 0)
         self.register_buffer("mean", torch.zeros(n_features))
         self.register_buffer("var", torch.ones(n_features))
         self.register_buffer("count", torch.zeros((), dtype=torch.long))
@@ -57,10 +63,17 @@ class FeatureScaler(nn.Module):
         return x.clamp_min(0).sqrt() if self.transform == "sqrt" else x
 
     def forward(self, pooled: torch.Tensor) -> torch.Tensor:
-        x = self._pre(pooled)
+        f = self._scale(self._pre(pooled))
+        if self.bias:
+            f = torch.cat([f, f.new_full((*f.shape[:-1], 1), self.bias)], -1)
+        return f
+
+    def _scale(self, x: torch.Tensor) -> torch.Tensor:
         if self.standardizes:
             x = (x - self.mean) * torch.rsqrt(self.var + self.eps)
-        if self.scaling in ("standardize_l2", "l2"):
+        elif self.scaling == "rms_l2":  # per-feature running RMS: scales equalised, no centring
+            x = x * torch.rsqrt(self.var + self.mean**2 + self.eps)
+        if self.scaling in ("standardize_l2", "rms_l2", "l2"):
             return x * (self.gain / (x.norm(dim=-1, keepdim=True) + self.eps))
         if self.scaling == "standardize":
             return x * (self.gain / x.shape[-1] ** 0.5)
@@ -69,7 +82,7 @@ class FeatureScaler(nn.Module):
     @torch.no_grad()
     def update(self, pooled: torch.Tensor) -> None:
         """Fold a batch ``(*B, F)`` of new pooled activity into the running statistics."""
-        if not self.standardizes:
+        if not self.tracks_stats:
             return
         x = self._pre(pooled).reshape(-1, self.mean.shape[0])
         self.count += 1

@@ -21,7 +21,8 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from .build import build_agent, build_coder, build_retina, build_vergence_env, check_common, seed_everything
+from .build import (build_agent, build_coder, build_retina, build_vergence_env, check_common, n_features,
+                    seed_everything)
 from .checkpoint import atomic_write_bytes, save_checkpoint
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
@@ -65,7 +66,7 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     retina = build_retina(cfg.coder).to(device)
     coder = build_coder(cfg.coder, retina, gen).to(device)
     env = build_vergence_env(cfg, retina, coder, batch=B, seed=int(cfg.seed))
-    agent = build_agent(cfg.agent, env._n_features(), device, gen)
+    agent = build_agent(cfg.agent, n_features(cfg, coder), device, gen)
     optim = torch.optim.SGD(agent.loss.parameters(), lr=1.0)
 
     ck_dir = out_dir / "checkpoints"
@@ -87,6 +88,9 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     coder_lr = {name: c.lr for name, c in coder.coders.items()}
     anneal_agent, anneal_coder = cfg.agent.anneal_steps, cfg.coder.anneal_steps
 
+    stats_at_onset = cfg.agent.feature_stats == "onset"
+    if cfg.agent.feature_stats not in ("onset", "all"):
+        raise ValueError(f"agent.feature_stats={cfg.agent.feature_stats!r}: choose onset or all")
     td = env.reset()
     agent.scaler.update(td["pooled_activity"])
     acc = {"reward": [], "err": [], "ent": [], "act": [], "ret": [], "mask": [], "td": []}
@@ -108,7 +112,12 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
         total.backward()
         optim.step()
         nxt = out["next"]
-        agent.scaler.update(nxt["pooled_activity"])
+        if stats_at_onset:  # statistics of the stimulus-onset views only: a policy-independent distribution
+            onset = td["iteration"].reshape(-1) == 0
+            if onset.any():
+                agent.scaler.update(td["pooled_activity"][onset])
+        else:
+            agent.scaler.update(nxt["pooled_activity"])
 
         acc["reward"].append(nxt["reward"].mean())
         acc["err"].append(nxt["reconstruction_error"].mean(0))

@@ -119,3 +119,14 @@ def test_evaluation_on_user_folder_and_inference(tmp_path, compose, small_images
         agent.converge(img, img[:, :-1])
     with pytest.raises(ValueError, match="does not fit"):
         agent.converge(img, img, center=(10, 10))
+
+
+def test_multirun_sweep_over_seeds(tmp_path, subprocess_env):
+    sweep = tmp_path / "sweep"
+    subprocess.run([sys.executable, "-m", "motionparallax.train", "-m", "seed=0,1", "train.steps=12",
+                    "train.log_every=6", "train.progress=false", "data.builtin_count=2", "data.builtin_size=200",
+                    f"hydra.sweep.dir={sweep}"], check=True, env=subprocess_env, capture_output=True, timeout=300)
+    a = load_checkpoint(sweep / "0")
+    b = load_checkpoint(sweep / "1")
+    assert a["step"] == b["step"] == 12
+    assert "seed: 0" in a["config"] and "seed: 1" in b["config"]

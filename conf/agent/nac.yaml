@@ -7,6 +7,8 @@ weight_decay: 0.01          # λ in θ ← θ(1 − βλ) + βw; 0 = the thesis'
 feature_transform: none     # none | sqrt of the pooled activity
 feature_scaling: standardize # standardize (running mean/var) | l2 | none
 feature_rate: 0.001         # EMA rate of the running statistics
-feature_gain: 1.0           # standardised features are scaled by gain/sqrt(F)
+feature_stats: all          # all: every view; onset: only each stimulus' first view (policy-independent)
+feature_gain: 0.5           # standardised features are scaled by gain/sqrt(F), so ‖f‖ ≈ gain
+feature_bias: 0.0           # a constant feature of this value (0 = none): per-action biases for the actor
 anneal_steps: null          # τ: α, β, ξ scaled by 1/(1 + t/τ); null = constant (the thesis)
 init_std: 0.01              # initial random weights of v and θ
