@@ -84,7 +84,7 @@ def tracking_test(cfg, retina, coder, agent, *, disparities, steps_per_disparity
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset()
         for d in disparities:
-            env._disparity[:] = float(d)
+            env.set_disparity(float(d))
             for _ in range(steps_per_disparity):
                 agent.policy(td)
                 td = step_mdp(env.step(td))

@@ -130,6 +130,11 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         self.rng = torch.Generator(device=self.device)
         self._set_seed(seed)
 
+    def set_disparity(self, disparity: float | torch.Tensor) -> None:
+        """Change the input disparity of the current stimuli in place (the tracking test of fig. 2.13);
+        the vergence carries on from where it is."""
+        self._disparity = torch.as_tensor(disparity, dtype=torch.float32, device=self.device).expand(self.batch_size).clone()
+
     # --- TorchRL hooks -------------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
