@@ -10,6 +10,7 @@ data:                  # null = as in the checkpoint's training config
   max_disparity: null
 tracking:              # fig. 2.13/2.14: input disparity steps, vergence follows
   steps_per_disparity: 20
+  settle_after: 10     # the settled error counts the steps from this one on within each disparity
   disparities: [0, 6, -4, 9, -8, 2, -10, 5, 0]
 hydra:
   run:

@@ -9,7 +9,7 @@ action set) and its log-probability; ``critic`` is a ``ValueOperator`` writing `
 from __future__ import annotations
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import InteractionType, TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import ProbabilisticActor, ValueOperator
 
@@ -43,7 +43,7 @@ class LinearCritic(nn.Module):
 
 
 def make_agent(n_features: int, n_actions: int, *, feature_transform: str = "none",
-               feature_scaling: str = "standardize_l2", feature_rate: float = 1e-3, feature_gain: float = 1.0, feature_bias: float = 0.0, init_std: float = 0.01,
+               feature_scaling: str = "standardize", feature_rate: float = 1e-3, feature_gain: float = 1.0, feature_bias: float = 0.0, init_std: float = 0.01,
                generator: torch.Generator | None = None):
     """Build ``(scaler, gibbs, policy, critic)``: the :class:`FeatureScaler`, the :class:`GibbsPolicy`
     (θ), and the TorchRL policy and critic modules that use them; see the module docstring."""
@@ -58,6 +58,9 @@ def make_agent(n_features: int, n_actions: int, *, feature_transform: str = "non
         out_keys=["action"],
         distribution_class=torch.distributions.Categorical,
         return_log_prob=True,
+        # Sample from π by default (training); evaluation asks for the mode explicitly. Without this the
+        # installed tensordict defaults to the deterministic (argmax) action and the agent never explores.
+        default_interaction_type=InteractionType.RANDOM,
     )
     critic = ValueOperator(LinearCritic(scaler.out_features, init_std=init_std, generator=generator), in_keys=["features"])
     return scaler, gibbs, policy, critic

@@ -7,11 +7,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, open_dict
 
 from .agent import GibbsPolicy, make_agent
+from .checkpoint import checkpoint_config
 from .coder import MultiScaleCoder
-from .envs.vergence import VergenceEnv
+from .envs.vergence import VergenceEnv, feature_count
 from .image_bank import ImageBank
 from .images import builtin_images, load_folder
 from .nac import NaturalActorCriticLoss
@@ -86,9 +87,7 @@ class Agent:
 
 
 def n_features(cfg: DictConfig, coder: MultiScaleCoder) -> int:
-    """Length of the pooled-activity vector: N atoms per scale, concatenated or summed over scales."""
-    n = coder.coders[coder.scales[0]].n_atoms
-    return n * len(coder.scales) if cfg.task.combine == "concat" else n
+    return feature_count(coder, cfg.task.combine)
 
 
 def build_agent(agent_cfg, n_features: int, device, generator: torch.Generator | None = None) -> Agent:
@@ -101,6 +100,23 @@ def build_agent(agent_cfg, n_features: int, device, generator: torch.Generator |
                                   xi=float(agent_cfg.xi), weight_decay=float(agent_cfg.weight_decay))
     loss.to(device)
     return Agent(scaler, gibbs, policy.to(device), critic, loss)
+
+
+def load_trained(ck: dict, device="cpu", data_overrides: dict | None = None):
+    """Rebuild ``(cfg, retina, coder, agent)`` from a loaded checkpoint, with optional ``data`` overrides
+    (``None`` values keep the trained setting)."""
+    cfg = checkpoint_config(ck)
+    with open_dict(cfg):
+        cfg.device = str(device)
+        for k, v in (data_overrides or {}).items():
+            if v is not None:
+                cfg.data[k] = v
+    retina = build_retina(cfg.coder).to(device)
+    coder = build_coder(cfg.coder, retina).to(device)
+    coder.load_state_dict(ck["coder"])
+    agent = build_agent(cfg.agent, n_features(cfg, coder), device)
+    agent.load_state_dict(ck["agent"])
+    return cfg, retina, coder, agent
 
 
 def build_vergence_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int,

@@ -20,28 +20,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
-from omegaconf import DictConfig, OmegaConf, open_dict  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  # noqa: E402
 
-from .build import build_agent, build_coder, build_retina, build_vergence_env, n_features, seed_everything  # noqa: E402
-from .checkpoint import atomic_write_bytes, checkpoint_config, load_checkpoint  # noqa: E402
+from .build import build_vergence_env, load_trained, seed_everything  # noqa: E402
+from .checkpoint import atomic_write_bytes, load_checkpoint  # noqa: E402
 from .train import CONF_DIR  # noqa: E402
-
-
-def load_trained(ck: dict, device="cpu", data_overrides: dict | None = None):
-    """Rebuild ``(cfg, retina, coder, agent)`` from a checkpoint, with optional ``data`` overrides."""
-    cfg = checkpoint_config(ck)
-    with open_dict(cfg):
-        cfg.device = str(device)
-        for k, v in (data_overrides or {}).items():
-            if v is not None:
-                cfg.data[k] = v
-    retina = build_retina(cfg.coder).to(device)
-    coder = build_coder(cfg.coder, retina).to(device)
-    coder.load_state_dict(ck["coder"])
-    agent = build_agent(cfg.agent, n_features(cfg, coder), device)
-    agent.load_state_dict(ck["agent"])
-    return cfg, retina, coder, agent
 
 
 def trial_disparities(n: int, max_disparity: float, integer: bool) -> torch.Tensor:
@@ -80,11 +64,12 @@ def greedy_trials(cfg, retina, coder, agent, *, trials: int, seed: int) -> dict:
 def tracking_test(cfg, retina, coder, agent, *, disparities, steps_per_disparity: int, seed: int) -> dict:
     """One eye on one image; the input disparity steps through ``disparities`` and the vergence follows."""
     env = build_vergence_env(cfg, retina, coder, batch=1, seed=seed, learn_coder=False, stimulus_period=10**9)
+    env.override_disparity = torch.tensor([float(disparities[0])])
     dis, ver = [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.reset()
+        env.reset()
         for d in disparities:
-            env.set_disparity(float(d))
+            td = env.set_disparity(float(d))
             for _ in range(steps_per_disparity):
                 agent.policy(td)
                 td = step_mdp(env.step(td))
@@ -135,12 +120,13 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
     metrics = greedy_trials(tcfg, retina, coder, agent, trials=int(cfg.trials), seed=int(cfg.seed))
     tr = tracking_test(tcfg, retina, coder, agent, disparities=list(cfg.tracking.disparities),
                        steps_per_disparity=int(cfg.tracking.steps_per_disparity), seed=int(cfg.seed))
+    after = int(cfg.tracking.settle_after)
     settle = [abs(v - d) for i, (v, d) in enumerate(zip(tr["vergence"], tr["disparity"]))
-              if i % int(cfg.tracking.steps_per_disparity) >= 10]
+              if i % int(cfg.tracking.steps_per_disparity) >= after]
     metrics.update({
         "checkpoint": str(cfg.checkpoint), "trained_steps": ck["step"],
         "images": str(tcfg.data.images) if tcfg.data.images else "built-in",
-        "tracking_settled_mae_px": sum(settle) / max(len(settle), 1),
+        "tracking_settled_mae_px": sum(settle) / len(settle) if settle else None,
         "tracking_settled_max_px": max(settle) if settle else None,
     })
     plot_ame_curve(ck.get("history", []), out_dir / "ame_curve.png", "Training AME (fig. 2.11)")

@@ -2,16 +2,14 @@
 
 Why it matters: the natural-gradient recurrence ``w ← (I − αψψᵀ)w + αδψ`` of algorithm 3 is a
 contraction only while ``α‖ψ‖² < 2``, and ``‖ψ‖ ≤ √2‖f‖``.  Raw pooled activity (eq. 2.2) is large and
-all-positive, so at the thesis' α = 0.1 the recurrence explodes; normalising it to unit length keeps it
-stable but leaves a tiny, mostly common-mode signal.  Standardising every feature (running mean and
-variance) exposes the signal but is unbounded: once the eye fixates well, large disparities become rare,
-their features' variance shrinks, their z-scores grow, ``α‖ψ‖²`` passes 2 and the learned policy falls
-apart again.
+all-positive, so at the thesis' α = 0.1 the recurrence explodes; plain z-scores have ``‖f‖² ≈ F``
+(576) and explode too.  The default, ``standardize``, z-scores every feature against running
+statistics and multiplies by ``gain/√F``, so ``‖f‖ ≈ gain`` on average.  ``standardize_l2`` (z-scores
+scaled to exactly length ``gain``), ``rms_l2`` (no centring), ``l2`` and ``none`` are kept to compare.
 
-The default, ``standardize_l2``, does both: z-scores against running statistics, then each feature
-vector scaled to length ``gain``.  The statistics are an exponential moving average (rate 1e-3 by
-default; a plain running average for the first 1/rate samples), kept as buffers, so they live in
-``state_dict`` and in every checkpoint.
+The statistics are an exponential moving average (rate 1e-3 by default; a plain running average for the
+first 1/rate updates, so early estimates are not biased toward the initial values), kept as buffers, so
+they live in ``state_dict`` and in every checkpoint.
 """
 
 from __future__ import annotations
@@ -39,7 +37,7 @@ class FeatureScaler(nn.Module):
         eps: added to variances and norms.
     """
 
-    def __init__(self, n_features: int, *, transform: str = "none", scaling: str = "standardize_l2",
+    def __init__(self, n_features: int, *, transform: str = "none", scaling: str = "standardize",
                  rate: float = 1e-3, gain: float = 1.0, bias: float = 0.0, eps: float = 1e-6) -> None:
         super().__init__()
         if transform not in TRANSFORMS:

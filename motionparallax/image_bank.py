@@ -41,10 +41,6 @@ class ImageBank:
     def __len__(self) -> int:
         return self.images.shape[0]
 
-    def to(self, device) -> "ImageBank":
-        self.images, self.heights, self.widths = (t.to(device) for t in (self.images, self.heights, self.widths))
-        return self
-
     def sample_origins(self, index: torch.Tensor, random: bool, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Top-left corner ``(x0, y0)`` of the unshifted view for each image index: centred, or uniform
         over the positions that leave room for ``margin`` on both sides."""

@@ -7,9 +7,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .build import load_trained
 from .checkpoint import load_checkpoint
-from .coder import pooled_activity
-from .envs.vergence import combine_pooled
+from .envs.vergence import encode_views
 from .images import ImageError, to_grey_float
 from .retina import crop_views
 
@@ -33,8 +33,6 @@ class VergenceAgent:
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu") -> "VergenceAgent":
-        from .evaluate import load_trained
-
         ck = load_checkpoint(path, map_location=device)
         cfg, retina, coder, agent = load_trained(ck, device)
         if cfg.task.name != "vergence":
@@ -56,7 +54,7 @@ class VergenceAgent:
         cx, cy = (w / 2.0, h / 2.0) if center is None else (float(center[0]), float(center[1]))
         x0, y0 = int(round(cx - s / 2)), int(round(cy - s / 2))
         m = int(np.ceil(self.max_vergence))
-        if y0 < 0 or y0 + s > h or x0 < 0 or x0 + s + 1 > w or x0 - m < 0 or x0 + s + m + 1 > w:
+        if y0 < 0 or y0 + s > h or x0 - m < 0 or x0 + s + m + 1 > w:
             raise ImageError(f"a {s} px window at centre ({cx:.0f}, {cy:.0f}) with ±{m} px of vergence does not fit "
                              f"in a {w}×{h} px image: move center away from the border or use a larger image")
         bank = torch.from_numpy(np.stack([lg, rg])).to(self.device)
@@ -68,8 +66,7 @@ class VergenceAgent:
         for _ in range(steps):
             # The right window sits at x_left − v: vergence v = d brings a point of disparity d into register.
             rview = crop_views(bank, zero + 1, torch.tensor([x0 - v], device=self.device), y, s)
-            codes = self.coder(self.retina(lview, rview))
-            pooled = combine_pooled([pooled_activity(codes[n].coefficients) for n in self.coder.scales], self.cfg.task.combine)
+            pooled, _ = encode_views(self.retina, self.coder, self.cfg.task.combine, lview, rview)
             a = self.agent.gibbs(self.agent.scaler(pooled)).argmax(-1)
             v = float(np.clip(v + self.actions[a].item(), -self.max_vergence, self.max_vergence))
             trace.append(v)

@@ -2,7 +2,7 @@
 
 For each scale a centred sub-window of the eye's view is reduced by a Gaussian pyramid (the 5-tap
 ``[1 4 6 4 1]/16`` kernel with reflect-101 borders, the same arithmetic as OpenCV's ``pyrDown``,
-written as a torch convolution so that it is batched and runs on any device), cut into patches with
+applied as two small matmuls per scale so that it is batched and runs on any device), cut into patches with
 ``torch.nn.functional.unfold``, and each monocular patch is shifted to zero mean and scaled to unit
 norm.  The two eyes' patches are concatenated into ``2·patch²``-dimensional vectors (left first).
 """

@@ -15,6 +15,7 @@ from collections import deque
 from pathlib import Path
 
 import hydra
+import numpy as np
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
@@ -60,12 +61,14 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
         torch.set_num_threads(int(cfg.train.threads))
     seed_everything(int(cfg.seed))
     device = torch.device(cfg.device)
-    gen = torch.Generator().manual_seed(int(cfg.seed))
+    # Independent streams from the one seed: initial weights (dictionary, θ, v) and the env's stimuli.
+    init_seed, env_seed = (int(x) for x in np.random.SeedSequence(int(cfg.seed)).generate_state(2))
+    gen = torch.Generator().manual_seed(init_seed)
     B = int(cfg.train.num_envs)
 
     retina = build_retina(cfg.coder).to(device)
     coder = build_coder(cfg.coder, retina, gen).to(device)
-    env = build_vergence_env(cfg, retina, coder, batch=B, seed=int(cfg.seed))
+    env = build_vergence_env(cfg, retina, coder, batch=B, seed=env_seed)
     agent = build_agent(cfg.agent, n_features(cfg, coder), device, gen)
     optim = torch.optim.SGD(agent.loss.parameters(), lr=1.0)
 
@@ -116,8 +119,8 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
             onset = td["iteration"].reshape(-1) == 0
             if onset.any():
                 agent.scaler.update(td["pooled_activity"][onset])
-        else:
-            agent.scaler.update(nxt["pooled_activity"])
+        else:  # every view the policy acts on (the next state, or a new stimulus' first view)
+            agent.scaler.update(td["pooled_activity"])
 
         acc["reward"].append(nxt["reward"].mean())
         acc["err"].append(nxt["reconstruction_error"].mean(0))

@@ -105,7 +105,7 @@ def test_evaluation_on_user_folder_and_inference(tmp_path, compose, small_images
 
     ev = OmegaConf.create({"checkpoint": str(tmp_path / "run"), "trials": 21, "seed": 0, "device": "cpu",
                            "threads": 1, "data": {"images": str(folder), "random_center": False, "max_disparity": None},
-                           "tracking": {"steps_per_disparity": 11, "disparities": [0, 3]}})
+                           "tracking": {"steps_per_disparity": 11, "settle_after": 10, "disparities": [0, 3]}})
     m = run_evaluation(ev, tmp_path / "ev")
     assert m["images"] == str(folder) and m["n_trials"] == 21
 

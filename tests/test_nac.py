@@ -77,3 +77,17 @@ def test_bad_coefficients_fail_clearly():
         NaturalActorCriticLoss(scaler, gibbs, critic, alpha=0.0)
     with pytest.raises(ValueError, match="weight_decay"):
         NaturalActorCriticLoss(scaler, gibbs, critic, weight_decay=-1.0)
+
+
+def test_policy_samples_by_default_and_is_greedy_only_when_asked():
+    # Training calls the policy with no exploration context: it must sample from π (the NAC's compatible
+    # features assume it), while evaluation asks for the mode.
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    torch.manual_seed(0)
+    scaler, gibbs, policy, critic = make_agent(4, 5, feature_scaling="none", init_std=0.0)
+    td = TensorDict({"pooled_activity": torch.zeros(2000, 4)}, batch_size=[2000])
+    counts = torch.bincount(policy(td)["action"], minlength=5)
+    assert (counts > 300).all(), counts  # uniform π: about 400 each
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        assert policy(td)["action"].unique().numel() == 1

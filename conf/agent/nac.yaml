@@ -5,9 +5,9 @@ beta: 0.01                  # actor step
 xi: 0.01                    # average-reward step
 weight_decay: 0.01          # λ in θ ← θ(1 − βλ) + βw; 0 = the thesis' plain update
 feature_transform: none     # none | sqrt of the pooled activity
-feature_scaling: standardize # standardize (running mean/var) | l2 | none
+feature_scaling: standardize # standardize (running mean/var) | standardize_l2 | rms_l2 | l2 | none
 feature_rate: 0.001         # EMA rate of the running statistics
-feature_stats: all          # all: every view; onset: only each stimulus' first view (policy-independent)
+feature_stats: all          # all: every view the policy acts on; onset: only each stimulus' first view
 feature_gain: 0.5           # standardised features are scaled by gain/sqrt(F), so ‖f‖ ≈ gain
 feature_bias: 0.0           # a constant feature of this value (0 = none): per-action biases for the actor
 anneal_steps: null          # τ: α, β, ξ scaled by 1/(1 + t/τ); null = constant (the thesis)

@@ -31,27 +31,37 @@ def combine_pooled(pooled: list[torch.Tensor], how: str) -> torch.Tensor:
     return torch.cat(pooled, -1) if how == "concat" else torch.stack(pooled, 0).sum(0)
 
 
+def feature_count(coder: MultiScaleCoder, combine: str) -> int:
+    """Length of the pooled-activity vector: N atoms per scale, concatenated or summed over scales."""
+    n = coder.coders[coder.scales[0]].n_atoms
+    return n * len(coder.scales) if combine == "concat" else n
+
+
+def encode_views(retina: Retina, coder: MultiScaleCoder, combine: str, left: torch.Tensor, right: torch.Tensor,
+                 learn: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(B, S, S)`` views → pooled activity ``(B, F)`` and reconstruction error per scale ``(B, n_scales)``;
+    with ``learn`` the coder takes one learning step on these views."""
+    patches = retina(left, right)
+    codes = coder(patches)
+    if learn:
+        coder.learn(patches, codes)
+    pooled = combine_pooled([pooled_activity(codes[s].coefficients) for s in coder.scales], combine)
+    errors = torch.stack([codes[s].error for s in coder.scales], -1)
+    return pooled, errors
+
+
 class ActiveCodingMixin:
     """Shared by the vergence and parallax envs: views → patches → codes → observation and reward."""
 
     retina: Retina
     coder: MultiScaleCoder
     combine: str
-    learn_coder: bool
 
     def _n_features(self) -> int:
-        n = self.coder.coders[self.coder.scales[0]].n_atoms
-        return n * len(self.coder.scales) if self.combine == "concat" else n
+        return feature_count(self.coder, self.combine)
 
     def encode(self, left: torch.Tensor, right: torch.Tensor, learn: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(B, S, S)`` views → pooled activity ``(B, F)`` and reconstruction error per scale ``(B, n_scales)``."""
-        patches = self.retina(left, right)
-        codes = self.coder(patches)
-        if learn:
-            self.coder.learn(patches, codes)
-        pooled = combine_pooled([pooled_activity(codes[s].coefficients) for s in self.coder.scales], self.combine)
-        errors = torch.stack([codes[s].error for s in self.coder.scales], -1)
-        return pooled, errors
+        return encode_views(self.retina, self.coder, self.combine, left, right, learn)
 
 
 class VergenceEnv(ActiveCodingMixin, EnvBase):
@@ -130,10 +140,11 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         self.rng = torch.Generator(device=self.device)
         self._set_seed(seed)
 
-    def set_disparity(self, disparity: float | torch.Tensor) -> None:
+    def set_disparity(self, disparity: float | torch.Tensor) -> TensorDict:
         """Change the input disparity of the current stimuli in place (the tracking test of fig. 2.13);
-        the vergence carries on from where it is."""
+        the vergence carries on from where it is.  Returns the new observation (no learning)."""
         self._disparity = torch.as_tensor(disparity, dtype=torch.float32, device=self.device).expand(self.batch_size).clone()
+        return self._observe(learn=False)
 
     # --- TorchRL hooks -------------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
