@@ -90,26 +90,33 @@ def check_size(img: np.ndarray, min_height: int, min_width: int, name: str) -> N
 
 
 def _dead_leaves(rng: np.random.Generator, size: int, rmin: float, rmax: float) -> np.ndarray:
-    img = np.full((size, size), rng.uniform(0.2, 0.8), np.float32)
-    # Radii with density ∝ r⁻³ (scale invariance), drawn by inverse CDF; paint until covered ~many times.
+    """Occluding leaves with radii ∝ r⁻³ (scale invariance); each leaf gets its own grey level, a shading
+    gradient and a texture amplitude, so regions range from flat to gently shaded to textured."""
+    labels = np.zeros((size, size), np.float32)
     n = int(6 * size * size / (np.pi * rmin * rmax))
     u = rng.uniform(size=n)
-    radii = 1.0 / np.sqrt(u / rmin**2 + (1 - u) / rmax**2)
-    for r in radii:
+    radii = 1.0 / np.sqrt(u / rmin**2 + (1 - u) / rmax**2)  # inverse CDF of the r⁻³ density
+    for i, r in enumerate(radii, start=1):
         cx, cy = rng.uniform(-r, size + r, 2)
-        grey = float(rng.beta(1.2, 1.2))
         kind = rng.integers(3)
         if kind == 0:
-            cv2.circle(img, (int(cx), int(cy)), int(r), grey, -1, cv2.LINE_AA)
+            cv2.circle(labels, (int(cx), int(cy)), int(r), float(i), -1, cv2.LINE_8)
         elif kind == 1:
             axes = (int(r), max(1, int(r * rng.uniform(0.3, 1.0))))
-            cv2.ellipse(img, (int(cx), int(cy)), axes, float(rng.uniform(0, 180)), 0, 360, grey, -1, cv2.LINE_AA)
+            cv2.ellipse(labels, (int(cx), int(cy)), axes, float(rng.uniform(0, 180)), 0, 360, float(i), -1, cv2.LINE_8)
         else:
             w, h = r * rng.uniform(0.5, 1.5, 2)
             box = ((float(cx), float(cy)), (float(2 * w), float(2 * h)), float(rng.uniform(0, 90)))
-            pts = cv2.boxPoints(box).astype(np.int32)
-            cv2.fillConvexPoly(img, pts, grey, cv2.LINE_AA)
-    return img
+            cv2.fillConvexPoly(labels, cv2.boxPoints(box).astype(np.int32), float(i), cv2.LINE_8)
+    lab = labels.astype(np.int64)
+    m = n + 1
+    grey = rng.beta(1.2, 1.2, m).astype(np.float32)
+    grad = (rng.normal(0, 0.6, (m, 2)) * (rng.uniform(size=(m, 1)) < 0.5)).astype(np.float32)
+    tex = (rng.uniform(0, 0.15, m) * (rng.uniform(size=m) < 0.4)).astype(np.float32)
+    yy, xx = (np.mgrid[0:size, 0:size].astype(np.float32) / size) - 0.5
+    noise = _pink_noise(rng, size, exponent=1.0)
+    img = grey[lab] + grad[lab, 0] * xx + grad[lab, 1] * yy + tex[lab] * noise
+    return cv2.GaussianBlur(img, (0, 0), 0.5)
 
 
 def _pink_noise(rng: np.random.Generator, size: int, exponent: float) -> np.ndarray:
@@ -136,7 +143,7 @@ def builtin_images(count: int = 32, size: int = 320, seed: int = BUILTIN_SEED) -
         img = img * shade
         img += float(rng.uniform(0.0, 0.08)) * _pink_noise(rng, size, exponent=float(rng.uniform(1.0, 2.0)))
         img += float(rng.uniform(0.0, 0.03)) * rng.normal(size=img.shape).astype(np.float32)
-        sigma = float(rng.choice([0.0, 0.6, 1.2]))
+        sigma = float(rng.choice([0.0, 0.0, 0.7, 1.4, 2.5]))
         if sigma:
             img = cv2.GaussianBlur(img, (0, 0), sigma)
         lo, hi = np.percentile(img, [0.5, 99.5])
