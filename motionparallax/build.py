@@ -13,7 +13,7 @@ from .agent import GibbsPolicy, make_agent
 from .checkpoint import checkpoint_config
 from .coder import MultiScaleCoder
 from .envs.vergence import VergenceEnv, feature_count
-from .image_bank import ImageBank
+from .image_bank import ImageBank, min_width
 from .images import builtin_images, load_folder
 from .nac import NaturalActorCriticLoss
 from .retina import Retina, ScaleSpec
@@ -41,8 +41,6 @@ def build_retina(coder_cfg) -> Retina:
 
 
 def build_coder(coder_cfg, retina: Retina, generator: torch.Generator | None = None) -> MultiScaleCoder:
-    if coder_cfg.k > coder_cfg.n_atoms or coder_cfg.k < 1:
-        raise ConfigError(f"coder.k={coder_cfg.k} must lie in [1, coder.n_atoms={coder_cfg.n_atoms}]")
     return MultiScaleCoder(list(retina.scales), n_atoms=int(coder_cfg.n_atoms), atom_dim=retina.vector_dim,
                            k=int(coder_cfg.k), lr=float(coder_cfg.lr), generator=generator)
 
@@ -54,7 +52,7 @@ def shift_margin(data_cfg) -> float:
 def load_images(data_cfg, view: int) -> list[np.ndarray]:
     margin = shift_margin(data_cfg)
     if data_cfg.get("images"):
-        return load_folder(data_cfg.images, view, view + 2 * int(np.ceil(margin)) + 2)
+        return load_folder(data_cfg.images, view, min_width(view, margin))
     return builtin_images(int(data_cfg.builtin_count), int(data_cfg.builtin_size))
 
 

@@ -14,6 +14,12 @@ from .images import ImageError, check_size
 from .retina import crop_views
 
 
+def min_width(view: int, margin: float) -> int:
+    """Narrowest image that fits a ``view`` px window shifted by up to ``margin`` px either way (plus the
+    extra column of sub-pixel interpolation)."""
+    return int(view) + 2 * int(np.ceil(margin)) + 2
+
+
 class ImageBank:
     """Args:
         images: grey float32 ``(H, W)`` arrays in [0, 1].
@@ -26,7 +32,7 @@ class ImageBank:
         if not images:
             raise ImageError("no images given")
         self.view, self.margin = int(view), float(margin)
-        need_w = self.view + 2 * int(np.ceil(self.margin)) + 2
+        need_w = min_width(self.view, self.margin)
         for i, img in enumerate(images):
             check_size(img, self.view, need_w, f"image {i}")
         h = max(im.shape[0] for im in images)
