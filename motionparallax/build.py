@@ -59,6 +59,8 @@ def load_images(data_cfg, view: int) -> list[np.ndarray]:
 def check_common(cfg: DictConfig) -> None:
     if not cfg.agent.actions:
         raise ConfigError("agent.actions is empty: give the vergence changes in px, e.g. [-2,-1,0,1,2]")
+    if cfg.agent.feature_stats not in ("onset", "all"):
+        raise ConfigError(f"agent.feature_stats={cfg.agent.feature_stats!r}: choose onset or all")
     if cfg.train.num_envs < 1:
         raise ConfigError(f"train.num_envs={cfg.train.num_envs} must be ≥ 1")
     if cfg.task.ame_iteration > cfg.task.stimulus_period:
@@ -82,10 +84,6 @@ class Agent:
 
     def load_state_dict(self, sd: dict) -> None:
         self.loss.load_state_dict(sd["loss"])
-
-
-def n_features(cfg: DictConfig, coder: MultiScaleCoder) -> int:
-    return feature_count(coder, cfg.task.combine)
 
 
 def build_agent(agent_cfg, n_features: int, device, generator: torch.Generator | None = None) -> Agent:
@@ -112,7 +110,7 @@ def load_trained(ck: dict, device="cpu", data_overrides: dict | None = None):
     retina = build_retina(cfg.coder).to(device)
     coder = build_coder(cfg.coder, retina).to(device)
     coder.load_state_dict(ck["coder"])
-    agent = build_agent(cfg.agent, n_features(cfg, coder), device)
+    agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), device)
     agent.load_state_dict(ck["agent"])
     return cfg, retina, coder, agent
 

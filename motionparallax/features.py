@@ -27,8 +27,9 @@ class FeatureScaler(nn.Module):
     Args:
         n_features: ``F``.
         transform: ``"none"`` or ``"sqrt"`` (element-wise square root of the pooled activity first).
-        scaling: ``"standardize_l2"`` (z-scores, then length ``gain``), ``"standardize"`` (z-scores times
-            ``gain/√F``, so ``‖f‖ ≈ gain`` on average only), ``"l2"`` (length ``gain``) or ``"none"``.
+        scaling: ``"standardize"`` (z-scores times ``gain/√F``, so ``‖f‖ ≈ gain`` on average; the default),
+            ``"standardize_l2"`` (z-scores, then length ``gain``), ``"rms_l2"`` (divided by the running RMS,
+            no centring, then length ``gain``), ``"l2"`` (length ``gain``) or ``"none"``.
         rate: EMA rate of the running statistics.
         gain: the features' length.
         bias: if non-zero, a constant feature of this value is appended (``F + 1`` outputs), so that the

@@ -22,9 +22,9 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from .build import (build_agent, build_coder, build_retina, build_vergence_env, check_common, n_features,
-                    seed_everything)
+from .build import build_agent, build_coder, build_retina, build_vergence_env, check_common, seed_everything
 from .checkpoint import atomic_write_bytes, save_checkpoint
+from .envs.vergence import feature_count
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 
@@ -69,7 +69,7 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     retina = build_retina(cfg.coder).to(device)
     coder = build_coder(cfg.coder, retina, gen).to(device)
     env = build_vergence_env(cfg, retina, coder, batch=B, seed=env_seed)
-    agent = build_agent(cfg.agent, n_features(cfg, coder), device, gen)
+    agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), device, gen)
     optim = torch.optim.SGD(agent.loss.parameters(), lr=1.0)
 
     ck_dir = out_dir / "checkpoints"
@@ -92,8 +92,6 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     anneal_agent, anneal_coder = cfg.agent.anneal_steps, cfg.coder.anneal_steps
 
     stats_at_onset = cfg.agent.feature_stats == "onset"
-    if cfg.agent.feature_stats not in ("onset", "all"):
-        raise ValueError(f"agent.feature_stats={cfg.agent.feature_stats!r}: choose onset or all")
     td = env.reset()
     agent.scaler.update(td["pooled_activity"])
     acc = {"reward": [], "err": [], "ent": [], "act": [], "ret": [], "mask": [], "td": []}
