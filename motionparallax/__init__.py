@@ -4,6 +4,9 @@ Sparse coding (matching pursuit over a learnable dictionary) and a natural actor
 from one cost, the coder's reconstruction error, to move the eye so that the object stays fixated.
 """
 
+from .depth import DepthEstimator, DepthResult
+from .depth_head import DepthHead
+from .envs.parallax import ParallaxEnv
 from .coder import MultiScaleCoder, SparseCode, SparseCoder, matching_pursuit, pooled_activity, reconstruction_error
 from .envs.vergence import VergenceEnv
 from .features import FeatureScaler
@@ -12,7 +15,7 @@ from .nac import NaturalActorCriticLoss
 from .retina import Retina, ScaleSpec
 
 __all__ = [
-    "FeatureScaler", "MultiScaleCoder", "NaturalActorCriticLoss", "Retina", "ScaleSpec", "SparseCode",
+    "DepthEstimator", "DepthHead", "DepthResult", "FeatureScaler", "ParallaxEnv", "MultiScaleCoder", "NaturalActorCriticLoss", "Retina", "ScaleSpec", "SparseCode",
     "SparseCoder", "VergenceAgent", "VergenceEnv", "VergenceResult", "matching_pursuit", "pooled_activity",
     "reconstruction_error",
 ]

@@ -12,9 +12,11 @@ from omegaconf import DictConfig, open_dict
 from .agent import GibbsPolicy, make_agent
 from .checkpoint import checkpoint_config
 from .coder import MultiScaleCoder
+from .envs.parallax import ParallaxEnv, depth_schedule
 from .envs.vergence import VergenceEnv, feature_count
 from .image_bank import ImageBank, min_width
 from .images import builtin_images, load_folder
+from .projection import Camera, SweepGeometry
 from .nac import NaturalActorCriticLoss
 from .retina import Retina, ScaleSpec
 
@@ -56,15 +58,35 @@ def load_images(data_cfg, view: int) -> list[np.ndarray]:
     return builtin_images(int(data_cfg.builtin_count), int(data_cfg.builtin_size))
 
 
+TASKS = ("vergence", "parallax")
+MIN_TEXTURE = 64  # px: the smallest image that may texture a parallax plane
+
+
 def check_common(cfg: DictConfig) -> None:
+    if cfg.task.name not in TASKS:
+        raise ConfigError(f"task.name={cfg.task.name!r}: choose task=vergence, task=parallax or task=parallax_thesis")
     if not cfg.agent.actions:
-        raise ConfigError("agent.actions is empty: give the vergence changes in px, e.g. [-2,-1,0,1,2]")
+        raise ConfigError("task.actions is empty: give the eye's moves in px, e.g. [-2,-1,0,1,2]")
     if cfg.agent.feature_stats not in ("onset", "all"):
         raise ConfigError(f"agent.feature_stats={cfg.agent.feature_stats!r}: choose onset or all")
     if cfg.train.num_envs < 1:
         raise ConfigError(f"train.num_envs={cfg.train.num_envs} must be ≥ 1")
-    if cfg.task.ame_iteration > cfg.task.stimulus_period:
-        raise ConfigError(f"task.ame_iteration={cfg.task.ame_iteration} exceeds task.stimulus_period={cfg.task.stimulus_period}")
+    period_key = "stimulus_period" if cfg.task.name == "vergence" else "pair_period"
+    if not 1 <= cfg.task.ame_iteration <= cfg.task[period_key]:
+        raise ConfigError(f"task.ame_iteration={cfg.task.ame_iteration} must lie in [1, task.{period_key}={cfg.task[period_key]}]")
+    if cfg.task.name == "parallax":
+        if cfg.task.depth.pairs not in ("all", "one"):
+            raise ConfigError(f"task.depth.pairs={cfg.task.depth.pairs!r}: choose all or one")
+        if not 1 <= cfg.task.depth.average_from <= cfg.task.ame_iteration:
+            raise ConfigError(f"task.depth.average_from={cfg.task.depth.average_from} must lie in "
+                              f"[1, task.ame_iteration={cfg.task.ame_iteration}]")
+        try:
+            geom = build_geometry(cfg.task)
+            depth_schedule(float(cfg.task.depth_min), float(cfg.task.depth_max), float(cfg.task.depth_step))
+        except ValueError as e:
+            raise ConfigError(str(e)) from e
+        if not cfg.task.depth_max < geom.background_depth:
+            raise ConfigError(f"task.depth_max={cfg.task.depth_max} must be nearer than task.background_depth={geom.background_depth}")
     if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"device={cfg.device} but no CUDA device is available: use device=cpu")
 
@@ -127,3 +149,59 @@ def build_vergence_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, 
         integer_disparity=bool(d.integer_disparity), max_vergence=float(d.max_vergence),
         stimulus_period=int(stimulus_period or cfg.task.stimulus_period), random_center=bool(d.random_center),
         combine=cfg.task.combine, learn_coder=learn_coder, batch_size=[batch], device=cfg.device, seed=seed)
+
+
+# --- parallax -------------------------------------------------------------------------------------
+def build_geometry(task_cfg) -> SweepGeometry:
+    """The camera and sweep of ``task=parallax``: ``task.camera`` (width, height, focal_px or hfov_deg), frames,
+    baseline, object size and background depth."""
+    c = task_cfg.camera
+    cam = Camera(int(c.width), int(c.height), float(c.focal_px)) if c.get("focal_px") else \
+        Camera.from_fov(int(c.width), int(c.height), float(c.hfov_deg))
+    return SweepGeometry(cam, frames=int(task_cfg.frames), baseline=float(task_cfg.baseline),
+                         object_size=tuple(float(x) for x in task_cfg.object_size),
+                         background_depth=float(task_cfg.background_depth))
+
+
+def parallax_shifts(task_cfg, geom: SweepGeometry) -> tuple[float, float]:
+    """``(start_shift, max_shift)`` in px: from the config, or (null) the middle of the range of ``f·b/d`` over the
+    training depths and ``f·b/depth_min + 8``."""
+    near = geom.camera.shift_px(geom.baseline, float(task_cfg.depth_min))
+    far = geom.camera.shift_px(geom.baseline, float(task_cfg.depth_max))
+    start = float(task_cfg.start_shift) if task_cfg.start_shift is not None else (near + far) / 2.0
+    max_shift = float(task_cfg.max_shift) if task_cfg.max_shift is not None else near + 8.0
+    if not 0 <= start <= max_shift:
+        raise ConfigError(f"task.start_shift={start:.1f} px must lie in [0, task.max_shift={max_shift:.1f}]")
+    if max_shift < near:
+        raise ConfigError(f"task.max_shift={max_shift:.1f} px cannot reach f·b/depth_min = {near:.1f} px: raise it")
+    return start, max_shift
+
+
+def load_textures(data_cfg) -> list[np.ndarray]:
+    """Images for the parallax planes: a folder (each at least 64 px a side) or the built-in set."""
+    if data_cfg.get("images"):
+        return load_folder(data_cfg.images, MIN_TEXTURE, MIN_TEXTURE)
+    return builtin_images(int(data_cfg.builtin_count), int(data_cfg.builtin_size))
+
+
+def build_parallax_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int,
+                       learn_coder: bool = True, images: list[np.ndarray] | None = None) -> ParallaxEnv:
+    t = cfg.task
+    geom = build_geometry(t)
+    start, max_shift = parallax_shifts(t, geom)
+    if images is None:
+        images = load_textures(cfg.data)
+    return ParallaxEnv(
+        images, geom, retina, coder, actions=list(cfg.agent.actions),
+        depths=depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)),
+        pairs_per_depth=int(t.pairs_per_depth), pair_period=int(t.pair_period), start_shift=start,
+        start_jitter=float(t.start_jitter), max_shift=max_shift, combine=t.combine, learn_coder=learn_coder,
+        batch_size=[batch], device=cfg.device, seed=seed)
+
+
+def build_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int,
+              learn_coder: bool = True):
+    """The training env of ``cfg.task``."""
+    if cfg.task.name == "parallax":
+        return build_parallax_env(cfg, retina, coder, batch=batch, seed=seed, learn_coder=learn_coder)
+    return build_vergence_env(cfg, retina, coder, batch=batch, seed=seed, learn_coder=learn_coder)

@@ -18,13 +18,15 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  # noqa: E402
 
 from .build import build_vergence_env, load_trained, seed_everything  # noqa: E402
-from .checkpoint import atomic_write_bytes, load_checkpoint  # noqa: E402
+from .checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint  # noqa: E402
+from .plots import plot_ame_curve  # noqa: E402
 from .train import CONF_DIR  # noqa: E402
 
 
@@ -78,20 +80,6 @@ def tracking_test(cfg, retina, coder, agent, *, disparities, steps_per_disparity
     return {"disparity": dis, "vergence": ver}
 
 
-def plot_ame_curve(history, path: Path, title: str) -> None:
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    if history:
-        s, a = zip(*history)
-        ax.plot(s, a)
-    ax.set_xlabel("training step")
-    ax.set_ylabel("AME (px)")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
 def plot_tracking(tr: dict, path: Path) -> None:
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     a1.step(range(len(tr["disparity"])), tr["disparity"], where="post", label="input disparity")
@@ -108,6 +96,67 @@ def plot_tracking(tr: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def depth_rows(depths: torch.Tensor, estimates: torch.Tensor) -> list[dict]:
+    """One row per distinct depth (tables 3.1/3.2): the mean estimate, its error, and the spread over sweeps."""
+    rows = []
+    for d in torch.unique(depths).tolist():
+        e = estimates[depths == d]
+        err = e - d
+        rows.append({"depth_m": round(d, 4), "estimate_m": e.mean().item(), "error_m": e.mean().item() - d,
+                     "mae_m": err.abs().mean().item(), "max_abs_m": err.abs().max().item(), "n_sweeps": int(e.numel())})
+    return rows
+
+
+@torch.no_grad()
+def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out_dir: Path) -> dict:
+    """Fixation AME and depth errors of a parallax checkpoint on fresh sweeps (tables 3.1, 3.2; figs. 3.8, 3.9)."""
+    from .build import build_geometry, load_textures
+    from .calibration import read_depths
+    from .depth_head import DepthHead
+    from .envs.parallax import depth_schedule
+    from .plots import plot_depth_table, plot_error_histogram
+
+    if "depth_head" not in ck:
+        raise CheckpointError(f"{cfg.checkpoint}: parallax checkpoint without a depth head; use a finished run's last.pt")
+    t = tcfg.task
+    head = DepthHead(int(t.depth.hidden))
+    head.load_state_dict(ck["depth_head"])
+    images = load_textures(tcfg.data)
+    rng = np.random.default_rng(int(cfg.seed))
+    p = cfg.parallax
+    train_depths = depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)) * int(p.sweeps_per_depth)
+    rand = [float(x) for x in p.random_depths] + rng.uniform(float(t.depth_min), float(t.depth_max),
+                                                             int(p.random_uniform)).round(3).tolist()
+    rand_depths = rand * int(p.sweeps_per_depth)
+    cam = build_geometry(t).camera
+    out = {}
+    for name, depths in (("training", train_depths), ("random", rand_depths)):
+        d, reading = read_depths(tcfg, retina, coder, agent, images, depths, rng)
+        est = head(reading.shift.unsqueeze(-1)).squeeze(-1)
+        target = torch.tensor([cam.shift_px(float(t.baseline), x) for x in d.tolist()])
+        out[name] = {"d": d, "est": est, "first_pair": (reading.trace[:, 0, -1] - target).abs(),
+                     "all_pairs": (reading.trace[..., -1] - target.unsqueeze(-1)).abs()}
+    tr, rd = out["training"], out["random"]
+    err_tr, err_rd = tr["est"] - tr["d"], rd["est"] - rd["d"]
+    table, table_rand = depth_rows(tr["d"], tr["est"]), depth_rows(rd["d"], rd["est"])
+    metrics = {
+        "task": "parallax", "depth_pairs": str(t.depth.pairs), "actions": list(tcfg.agent.actions),
+        "fixation_ame_px": torch.cat([tr["first_pair"], rd["first_pair"]]).mean().item(),
+        "fixation_ame_all_pairs_px": torch.cat([tr["all_pairs"].reshape(-1), rd["all_pairs"].reshape(-1)]).mean().item(),
+        "depth_mae_m": err_tr.abs().mean().item(),
+        "depth_random_mae_m": err_rd.abs().mean().item(),
+        "depth_max_abs_m": torch.cat([err_tr, err_rd]).abs().max().item(),
+        "depth_rmse_m": err_tr.pow(2).mean().sqrt().item(),
+        "n_sweeps": {"training": len(train_depths), "random": len(rand_depths)},
+        "depth_table": table, "depth_table_random": table_rand,
+    }
+    plot_depth_table(table, out_dir / "depth_table.png", "Training depths (table 3.1)")
+    plot_depth_table(table_rand, out_dir / "depth_table_random.png", "Random depths (table 3.2)")
+    plot_error_histogram(err_tr.tolist() + err_rd.tolist(), out_dir / "depth_error_histogram.png")
+    plot_ame_curve(ck.get("history", []), out_dir / "ame_curve.png", "Training fixation AME (fig. 3.8)")
+    return metrics
+
+
 def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -117,6 +166,14 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
     ck = load_checkpoint(cfg.checkpoint, map_location=cfg.device)
     overrides = OmegaConf.to_container(cfg.data, resolve=True)
     tcfg, retina, coder, agent = load_trained(ck, cfg.device, overrides)
+    if cfg.get("task") and cfg.task.name != tcfg.task.name:
+        raise CheckpointError(f"{cfg.checkpoint}: a {tcfg.task.name!r} checkpoint, but task={cfg.task.name} was asked for")
+    if tcfg.task.name == "parallax":
+        metrics = evaluate_parallax(cfg, ck, tcfg, retina, coder, agent, out_dir)
+        metrics.update({"checkpoint": str(cfg.checkpoint), "trained_steps": ck["step"],
+                        "images": str(tcfg.data.images) if tcfg.data.images else "built-in"})
+        atomic_write_bytes(out_dir / "metrics.json", lambda f: f.write(json.dumps(metrics, indent=2).encode()))
+        return metrics
     metrics = greedy_trials(tcfg, retina, coder, agent, trials=int(cfg.trials), seed=int(cfg.seed))
     tr = tracking_test(tcfg, retina, coder, agent, disparities=list(cfg.tracking.disparities),
                        steps_per_disparity=int(cfg.tracking.steps_per_disparity), seed=int(cfg.seed))
@@ -139,7 +196,7 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
 def main(cfg: DictConfig) -> float:
     m = run_evaluation(cfg, HydraConfig.get().runtime.output_dir)
     print(json.dumps({k: v for k, v in m.items() if k != "mean_abs_error_by_iteration_px"}, indent=2))
-    return m["ame_px"]
+    return m["ame_px"] if "ame_px" in m else m["depth_mae_m"]
 
 
 if __name__ == "__main__":

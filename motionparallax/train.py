@@ -22,8 +22,10 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from .build import build_agent, build_coder, build_retina, build_vergence_env, check_common, seed_everything
+from .build import build_agent, build_coder, build_env, build_retina, check_common, seed_everything
+from .calibration import calibrate_depth
 from .checkpoint import atomic_write_bytes, save_checkpoint
+from .plots import error_histogram_figure, plot_error_histogram
 from .envs.vergence import feature_count
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
@@ -55,20 +57,18 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     """Train as configured, writing TensorBoard events and checkpoints under ``out_dir``; returns a summary."""
     out_dir = Path(out_dir)
     check_common(cfg)
-    if cfg.task.name != "vergence":
-        raise ValueError(f"task={cfg.task.name} is not available yet; use task=vergence")
     if cfg.train.threads:
         torch.set_num_threads(int(cfg.train.threads))
     seed_everything(int(cfg.seed))
     device = torch.device(cfg.device)
     # Independent streams from the one seed: initial weights (dictionary, θ, v) and the env's stimuli.
-    init_seed, env_seed = (int(x) for x in np.random.SeedSequence(int(cfg.seed)).generate_state(2))
+    init_seed, env_seed, calib_seed = (int(x) for x in np.random.SeedSequence(int(cfg.seed)).generate_state(3))
     gen = torch.Generator().manual_seed(init_seed)
     B = int(cfg.train.num_envs)
 
     retina = build_retina(cfg.coder).to(device)
     coder = build_coder(cfg.coder, retina, gen).to(device)
-    env = build_vergence_env(cfg, retina, coder, batch=B, seed=env_seed)
+    env = build_env(cfg, retina, coder, batch=B, seed=env_seed)
     agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), device, gen)
     optim = torch.optim.SGD(agent.loss.parameters(), lr=1.0)
 
@@ -84,9 +84,11 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     ame_it = int(cfg.task.ame_iteration)
     n_actions = len(cfg.agent.actions)
 
+    extra: dict = {}  # the depth head and its data, once calibrated (parallax)
+
     def payload(step: int) -> dict:
         return {"step": step, "config": cfg_yaml, "coder": coder.state_dict(), "agent": agent.state_dict(),
-                "optimizer": optim.state_dict(), "history": history}
+                "optimizer": optim.state_dict(), "history": history, **extra}
 
     coder_lr = {name: c.lr for name, c in coder.coders.items()}
     anneal_agent, anneal_coder = cfg.agent.anneal_steps, cfg.coder.anneal_steps
@@ -157,10 +159,23 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
             save_checkpoint(ck_dir / f"step_{step:08d}.pt", payload(step))
             save_checkpoint(ck_dir / "last.pt", payload(step))
     bar.close()
-    save_checkpoint(ck_dir / "last.pt", payload(steps))
     wall = time.perf_counter() - t0
     summary = {"steps": steps, "num_envs": B, "train_ame_px": history[-1][1] if history else None,
                "wall_time_s": wall, "agent_steps_per_s": steps * B / wall, "checkpoint": str(ck_dir / "last.pt")}
+    if cfg.task.name == "parallax":
+        save_checkpoint(ck_dir / "last.pt", payload(steps))  # the agent is safe before calibration starts
+        t_cal = time.perf_counter()
+        head, data, fit = calibrate_depth(cfg, retina, coder, agent, env.images, calib_seed)
+        extra.update({"depth_head": head.state_dict(), "depth_data": data})
+        summary.update({"depth_fit": {k: v for k, v in fit.items() if k != "test_errors_m"},
+                        "calibration_s": time.perf_counter() - t_cal})
+        writer.add_histogram("depth/test_error_m", torch.tensor(fit["test_errors_m"]), steps)
+        for split, v in fit["mae_m"].items():
+            writer.add_scalar(f"depth/mae_{split}_m", v, steps)
+        writer.add_scalar("depth/calibration_fixation_ame_px", fit["calibration_fixation_ame_px"], steps)
+        writer.add_figure("depth/error_histogram", error_histogram_figure(fit["test_errors_m"]), steps)
+        plot_error_histogram(fit["test_errors_m"], out_dir / "depth_error_histogram.png")
+    save_checkpoint(ck_dir / "last.pt", payload(steps))
     atomic_write_bytes(out_dir / "train_summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
     writer.add_scalar("time/wall_s", wall, steps)
     writer.close()

@@ -1,5 +1,5 @@
 # Natural actor-critic, Bhatnagar et al. 2009 algorithm 3 (thesis table 2.1).
-actions: [-2, -1, 0, 1, 2]  # vergence changes in px
+actions: ${task.actions}   # the task's action set (px): vergence or eye-rotation changes
 alpha: 0.1                  # critic and natural-gradient step
 beta: 0.01                  # actor step
 xi: 0.01                    # average-reward step

@@ -1,0 +1,27 @@
+# Motion parallax (thesis chapter 3): one camera sweeps sideways, the eye keeps the object fixated across
+# successive frames, and the depth head reads the depth from how far the eye turned.  This is the
+# beyond-the-thesis setting (sub-pixel eye steps, every pair of a sweep); task=parallax_thesis is the thesis'.
+name: parallax
+combine: concat            # pooled activity of the scales: concat (2N features) or sum (eq. 2.14)
+actions: [-2, -1, -0.5, -0.25, 0, 0.25, 0.5, 1, 2]   # eye-rotation changes in px (sub-pixel: interpolated)
+camera: {width: 640, height: 480, hfov_deg: 60, focal_px: null}   # focal_px null: from hfov → f = 554.3 px
+frames: 5                  # K frames per sweep
+baseline: 0.10             # b: metres between successive frames
+object_size: [1.0, 0.75]   # the textured object plane (w, h) in metres, centred on the sweep
+background_depth: 4.0      # the textured background plane, metres
+depth_min: 1.0             # training depths depth_min, +depth_step, ..., depth_max, then back to depth_min
+depth_max: 2.0
+depth_step: 0.1
+pairs_per_depth: 5         # random pairs of successive frames per depth (thesis: 5)
+pair_period: 15            # actions per pair (thesis: 15)
+ame_iteration: 14          # (q, d) recorded and the AME read after this many actions of a pair (thesis: 14)
+start_shift: null          # q at the start of a pair, px; null = middle of f·b/d over the depth range
+start_jitter: 2.0          # ± uniform px added to start_shift in training
+max_shift: null            # q is clipped to [0, max_shift]; null = f·b/depth_min + 8
+depth:
+  pairs: all               # all: track through the whole sweep, average q over its K−1 pairs; one: first pair only (thesis)
+  average_from: 10         # q averaged over actions average_from..ame_iteration of a pair (= ame_iteration: one reading, thesis)
+  hidden: 10               # sigmoid units of the depth head (fig. 3.6)
+  calibration_sweeps: 20   # greedy sweeps per training depth that make the depth data D (eq. 3.1)
+  max_epochs: 1000         # Levenberg–Marquardt epochs at most
+  max_fail: 6              # early stop after this many epochs without a better validation error

@@ -1,0 +1,10 @@
+# The thesis' motion-parallax setting (section 3.3): whole-pixel eye steps, depth from one pair of frames,
+# q read once at the 14th iteration.  Compare with task=parallax (sub-pixel steps, whole sweeps).
+defaults:
+  - parallax
+  - _self_
+
+actions: [-2, -1, 0, 1, 2]
+depth:
+  pairs: one
+  average_from: 14
