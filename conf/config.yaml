@@ -10,7 +10,7 @@ seed: 0          # drives Python, NumPy, torch and every env
 device: cpu      # or cuda
 
 train:
-  steps: 40000           # agent steps (each of the num_envs eyes moves once per step)
+  steps: 60000           # agent steps (each of the num_envs eyes moves once per step)
   num_envs: 1            # B agents' eyes in one env batch, sharing one dictionary and policy
   log_every: 250         # TensorBoard scalars every so many steps
   atoms_every: 5000      # dictionary atoms as images

@@ -10,6 +10,7 @@ device: cpu
 threads: 1
 data:                  # null = as in the checkpoint's training config
   images: null         # a folder of images the agent never saw
+  builtin_seed: null   # or a fresh built-in set: a seed other than training's (20150101)
   random_center: null
   max_disparity: null
 parallax:              # task=parallax checkpoints: fresh sweeps of the (test) images, greedy

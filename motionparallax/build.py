@@ -51,11 +51,18 @@ def shift_margin(data_cfg) -> float:
     return float(data_cfg.max_disparity) + float(data_cfg.max_vergence)
 
 
+def builtin_set(data_cfg) -> list[np.ndarray]:
+    """The built-in images, from their own seed (``data.builtin_seed``; another value gives a fresh set)."""
+    seed = data_cfg.get("builtin_seed")
+    return builtin_images(int(data_cfg.builtin_count), int(data_cfg.builtin_size),
+                          **({} if seed is None else {"seed": int(seed)}))
+
+
 def load_images(data_cfg, view: int) -> list[np.ndarray]:
     margin = shift_margin(data_cfg)
     if data_cfg.get("images"):
         return load_folder(data_cfg.images, view, min_width(view, margin))
-    return builtin_images(int(data_cfg.builtin_count), int(data_cfg.builtin_size))
+    return builtin_set(data_cfg)
 
 
 TASKS = ("vergence", "parallax")
@@ -181,7 +188,7 @@ def load_textures(data_cfg) -> list[np.ndarray]:
     """Images for the parallax planes: a folder (each at least 64 px a side) or the built-in set."""
     if data_cfg.get("images"):
         return load_folder(data_cfg.images, MIN_TEXTURE, MIN_TEXTURE)
-    return builtin_images(int(data_cfg.builtin_count), int(data_cfg.builtin_size))
+    return builtin_set(data_cfg)
 
 
 def build_parallax_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int,

@@ -76,7 +76,7 @@ def test_schedule_target_and_shift(compose, small_images):
             assert bool(nxt["truncated"].all()) == (i == 15)
             td = nxt
         start = td["shift"][:, 0] - torch.tensor([0.0, 15.0])
-        assert (start - env.start_shift).abs().max() <= 2.0 + 1e-5  # started at start_shift ± jitter
+        assert (start - env.start_shift).abs().max() <= env.start_jitter + 1e-5  # started at start_shift ± jitter
         td = env.reset(td.set("_reset", td["done"]))
         depths.append(td["depth"][:, 0].clone())
     d = torch.stack(depths)  # (12, 2): 5 pairs per depth, then 10 cm farther, wrapping 2.0 → 1.0

@@ -10,5 +10,5 @@ feature_rate: 0.001         # EMA rate of the running statistics
 feature_stats: all          # all: every view the policy acts on; onset: only each stimulus' first view
 feature_gain: 0.5           # standardised features are scaled by gain/sqrt(F), so ‖f‖ ≈ gain
 feature_bias: 0.0           # a constant feature of this value (0 = none): per-action biases for the actor
-anneal_steps: null          # τ: α, β, ξ scaled by 1/(1 + t/τ); null = constant (the thesis)
+anneal_steps: 10000         # τ: α, β, ξ scaled by 1/(1 + t/τ) — converge, then stay converged; null = constant (the thesis)
 init_std: 0.01              # initial random weights of v and θ

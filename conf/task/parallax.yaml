@@ -16,8 +16,9 @@ pairs_per_depth: 5         # random pairs of successive frames per depth (thesis
 pair_period: 15            # actions per pair (thesis: 15)
 ame_iteration: 14          # (q, d) recorded and the AME read after this many actions of a pair (thesis: 14)
 start_shift: null          # q at the start of a pair, px; null = middle of f·b/d over the depth range
-start_jitter: 2.0          # ± uniform px added to start_shift in training
+start_jitter: 6.0          # ± uniform px added to start_shift in training (larger corrections generalise better)
 max_shift: null            # q is clipped to [0, max_shift]; null = f·b/depth_min + 8
+builtin_size: 640          # built-in textures (px): ~1:1 on the object at 1.15 m, so they stay sharp when near
 depth:
   pairs: all               # all: track through the whole sweep, average q over its K−1 pairs; one: first pair only (thesis)
   average_from: 10         # q averaged over actions average_from..ame_iteration of a pair (= ame_iteration: one reading, thesis)
