@@ -5,7 +5,8 @@
 
 Runs `mp-train task=parallax` (or the task given among the overrides) once per seed, as many at once as
 ``--jobs``, one torch thread each, then `python -m motionparallax.evaluate` on the scikit-image
-photographs (written by `make_photo_testset.py`) and on the built-in set, and prints a table of wall time,
+photographs (written by `make_photo_testset.py`) and on a fresh built-in set (``data.builtin_seed=1``:
+procedural images of the training kind that training never saw), and prints a table of wall time,
 fixation AME and depth errors; everything also goes to `<out>/summary.json`.
 """
 
@@ -40,7 +41,7 @@ def one_seed(seed: int, out: Path, photos: Path, extra: list[str]) -> dict:
     summary = json.loads((run_dir / "train_summary.json").read_text())
     res = {"seed": seed, "wall_s": wall, "steps": summary["steps"], "agent_steps_per_s": summary["agent_steps_per_s"],
            "calibration_s": summary["calibration_s"]}
-    for name, over in (("photos", [f"data.images={photos}"]), ("builtin", [])):
+    for name, over in (("photos", [f"data.images={photos}"]), ("fresh", ["data.builtin_seed=1"])):
         ev = run_dir / f"eval_{name}"
         run([sys.executable, "-m", "motionparallax.evaluate", f"checkpoint={run_dir}", f"hydra.run.dir={ev}", *over],
             out / f"eval_{name}_{seed}.log")
@@ -62,12 +63,13 @@ def main() -> None:
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         rows = list(pool.map(lambda s: one_seed(s, args.out, photos, args.overrides), args.seeds))
     print(f"{'seed':>4} {'wall s':>7} | {'photos: AME px':>14} {'MAE cm':>7} {'rand cm':>8} {'max cm':>7} | "
-          f"{'built-in: AME px':>16} {'MAE cm':>7} {'rand cm':>8}")
+          f"{'fresh: AME px':>13} {'MAE cm':>7} {'rand cm':>8} {'max cm':>7}")
     for r in rows:
-        p, b = r["photos"], r["builtin"]
+        p, b = r["photos"], r["fresh"]
         print(f"{r['seed']:>4} {r['wall_s']:>7.0f} | {p['fixation_ame_px']:>14.2f} {100 * p['depth_mae_m']:>7.1f} "
               f"{100 * p['depth_random_mae_m']:>8.1f} {100 * p['depth_max_abs_m']:>7.1f} | "
-              f"{b['fixation_ame_px']:>16.2f} {100 * b['depth_mae_m']:>7.1f} {100 * b['depth_random_mae_m']:>8.1f}")
+              f"{b['fixation_ame_px']:>13.2f} {100 * b['depth_mae_m']:>7.1f} {100 * b['depth_random_mae_m']:>8.1f} "
+              f"{100 * b['depth_max_abs_m']:>7.1f}")
     tmp = args.out / ".summary.json.tmp"
     tmp.write_text(json.dumps({"overrides": args.overrides, "runs": rows}, indent=2))
     os.replace(tmp, args.out / "summary.json")
