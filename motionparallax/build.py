@@ -16,7 +16,7 @@ from .envs.parallax import ParallaxEnv, depth_schedule
 from .envs.vergence import VergenceEnv, feature_count
 from .image_bank import ImageBank, min_width
 from .images import builtin_images, load_folder
-from .projection import Camera, SweepGeometry
+from .projection import Camera, ShiftSweeps, SweepGeometry
 from .nac import NaturalActorCriticLoss
 from .retina import Retina, ScaleSpec
 
@@ -76,6 +76,11 @@ def check_common(cfg: DictConfig) -> None:
         raise ConfigError("task.actions is empty: give the eye's moves in px, e.g. [-2,-1,0,1,2]")
     if cfg.agent.feature_stats not in ("onset", "all"):
         raise ConfigError(f"agent.feature_stats={cfg.agent.feature_stats!r}: choose onset or all")
+    if cfg.task.name == "vergence" and cfg.data.source != "shift":
+        raise ConfigError(f"task=vergence needs data=shift (data.source={cfg.data.source!r} renders parallax sweeps): "
+                          "use task=parallax with it")
+    if cfg.data.source not in ("shift", "pybullet"):
+        raise ConfigError(f"data.source={cfg.data.source!r}: choose data=shift or data=pybullet")
     if cfg.train.num_envs < 1:
         raise ConfigError(f"train.num_envs={cfg.train.num_envs} must be ≥ 1")
     period_key = "stimulus_period" if cfg.task.name == "vergence" else "pair_period"
@@ -191,15 +196,27 @@ def load_textures(data_cfg) -> list[np.ndarray]:
     return builtin_set(data_cfg)
 
 
+def build_sweep_source(cfg: DictConfig, images: list[np.ndarray] | None = None):
+    """The parallax sweep source of ``cfg.data.source``: ``shift`` (exact projection of image planes) or
+    ``pybullet`` (a rendered 3-D scene)."""
+    geom = build_geometry(cfg.task)
+    if cfg.data.source == "pybullet":
+        from .scene import build_pybullet_source
+
+        return build_pybullet_source(cfg, geom)
+    if cfg.data.source != "shift":
+        raise ConfigError(f"data.source={cfg.data.source!r} has no parallax sweeps: use data=shift or data=pybullet")
+    return ShiftSweeps(load_textures(cfg.data) if images is None else images, geom)
+
+
 def build_parallax_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int,
-                       learn_coder: bool = True, images: list[np.ndarray] | None = None) -> ParallaxEnv:
+                       learn_coder: bool = True, images: list[np.ndarray] | None = None, source=None) -> ParallaxEnv:
     t = cfg.task
-    geom = build_geometry(t)
-    start, max_shift = parallax_shifts(t, geom)
-    if images is None:
-        images = load_textures(cfg.data)
+    if source is None:
+        source = build_sweep_source(cfg, images)
+    start, max_shift = parallax_shifts(t, source.geometry)
     return ParallaxEnv(
-        images, geom, retina, coder, actions=list(cfg.agent.actions),
+        source, retina, coder, actions=list(cfg.agent.actions),
         depths=depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)),
         pairs_per_depth=int(t.pairs_per_depth), pair_period=int(t.pair_period), start_shift=start,
         start_jitter=float(t.start_jitter), max_shift=max_shift, combine=t.combine, learn_coder=learn_coder,

@@ -1,7 +1,7 @@
 """Depth calibration after parallax training: the depth data ``D`` (eq. 3.1) and the fitted depth head.
 
 The trained agent runs greedily (no learning) through ``task.depth.calibration_sweeps`` fresh sweeps at
-each training depth, rendered from the training images; each sweep's reading ``q`` (see
+each training depth, rendered by the training sweep source; each sweep's reading ``q`` (see
 :mod:`motionparallax.sweep`) and its true depth ``d`` make one column of ``D``.  The depth head is then
 fitted on ``D`` by Levenberg–Marquardt with a 70/15/15 split (:func:`~motionparallax.depth_head.fit_depth_head`).
 """
@@ -28,28 +28,28 @@ def sweep_settings(cfg, geom) -> dict:
 
 
 @torch.no_grad()
-def read_depths(cfg, retina, coder, agent, images: list[np.ndarray], depths, rng: np.random.Generator,
+def read_depths(cfg, retina, coder, agent, source, depths, rng: np.random.Generator,
                 chunk: int = 32) -> tuple[torch.Tensor, SweepReading]:
-    """Render one fresh sweep per entry of ``depths`` and read it greedily; returns ``(depths, readings)``."""
-    geom = build_geometry(cfg.task)
-    kw = sweep_settings(cfg, geom)
+    """Render one fresh sweep of ``source`` per entry of ``depths`` and read it greedily; returns
+    ``(depths, readings)``."""
+    kw = sweep_settings(cfg, source.geometry)
     parts = []
     depths = [float(d) for d in depths]
     for i in range(0, len(depths), chunk):
-        frames, centers = render_sweeps(geom, images, depths[i : i + chunk], retina.view_size, kw["max_shift"], rng)
+        frames, centers = render_sweeps(source, depths[i : i + chunk], retina.view_size, kw["max_shift"], rng)
         parts.append(track_sweeps(frames.to(cfg.device), centers, retina, coder, agent, **kw))
     reading = SweepReading(*(torch.cat([getattr(p, f) for p in parts]).cpu() for f in ("shift", "pair_shift", "trace")))
     return torch.tensor(depths), reading
 
 
-def calibrate_depth(cfg, retina, coder, agent, images: list[np.ndarray], seed: int):
+def calibrate_depth(cfg, retina, coder, agent, source, seed: int):
     """Collect ``D`` with the trained agent and fit a :class:`DepthHead`; returns ``(head, D, fit)`` with
     ``D`` a ``(2, n)`` tensor (row 0: q in px, row 1: depth in m) and ``fit`` a dict of the fit's errors."""
     t = cfg.task
     rng = np.random.default_rng(seed)
     depths = depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)) * int(t.depth.calibration_sweeps)
     rng.shuffle(depths)
-    d, reading = read_depths(cfg, retina, coder, agent, images, depths, rng)
+    d, reading = read_depths(cfg, retina, coder, agent, source, depths, rng)
     gen = torch.Generator().manual_seed(int(seed))
     head = DepthHead(int(t.depth.hidden), generator=gen)
     fit = fit_depth_head(head, reading.shift, d, max_epochs=int(t.depth.max_epochs), max_fail=int(t.depth.max_fail),

@@ -110,7 +110,7 @@ def depth_rows(depths: torch.Tensor, estimates: torch.Tensor) -> list[dict]:
 @torch.no_grad()
 def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out_dir: Path) -> dict:
     """Fixation AME and depth errors of a parallax checkpoint on fresh sweeps (tables 3.1, 3.2; figs. 3.8, 3.9)."""
-    from .build import build_geometry, load_textures
+    from .build import build_geometry, build_sweep_source
     from .calibration import read_depths
     from .depth_head import DepthHead
     from .envs.parallax import depth_schedule
@@ -121,7 +121,7 @@ def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out
     t = tcfg.task
     head = DepthHead(int(t.depth.hidden))
     head.load_state_dict(ck["depth_head"])
-    images = load_textures(tcfg.data)
+    source = build_sweep_source(tcfg)
     rng = np.random.default_rng(int(cfg.seed))
     p = cfg.parallax
     train_depths = depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)) * int(p.sweeps_per_depth)
@@ -131,7 +131,7 @@ def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out
     cam = build_geometry(t).camera
     out = {}
     for name, depths in (("training", train_depths), ("random", rand_depths)):
-        d, reading = read_depths(tcfg, retina, coder, agent, images, depths, rng)
+        d, reading = read_depths(tcfg, retina, coder, agent, source, depths, rng)
         est = head(reading.shift.unsqueeze(-1)).squeeze(-1)
         target = torch.tensor([cam.shift_px(float(t.baseline), x) for x in d.tolist()])
         out[name] = {"d": d, "est": est, "first_pair": (reading.trace[:, 0, -1] - target).abs(),

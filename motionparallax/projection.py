@@ -159,3 +159,26 @@ class SweepGeometry:
     def object_span_y(self, depth: float) -> tuple[float, float]:
         ppm = self.camera.focal_px / depth
         return self.camera.cy - ppm * self.object_size[1] / 2.0, self.camera.cy + ppm * self.object_size[1] / 2.0
+
+
+class ShiftSweeps:
+    """The shift source of the parallax task: every scene takes a random image for the object (a random crop
+    of the object's aspect) and another for the background, rendered by exact projection.
+
+    A sweep source has ``geometry`` (a :class:`SweepGeometry`) and ``new_scene(depth, rng) -> (K, H, W)``
+    float32 frames in [0, 1]; :mod:`motionparallax.scene` has the PyBullet one.
+    """
+
+    def __init__(self, images: list[np.ndarray], geometry: SweepGeometry) -> None:
+        if not images:
+            raise ValueError("no images for the object and background planes")
+        self.images, self.geometry = images, geometry
+
+    def new_scene(self, depth: float, rng: np.random.Generator) -> np.ndarray:
+        n = len(self.images)
+        oi = int(rng.integers(n))
+        bi = int(rng.integers(n - 1)) if n > 1 else 0
+        bi = bi + 1 if n > 1 and bi >= oi else bi
+        w, h = self.geometry.object_size
+        obj = crop_to_aspect(self.images[oi], w / h, rng)
+        return self.geometry.render_sweep(obj, self.images[bi], float(depth))

@@ -21,7 +21,7 @@ import torch
 from .coder import MultiScaleCoder
 from .envs.parallax import window_range
 from .envs.vergence import encode_views
-from .projection import SweepGeometry, crop_to_aspect
+from .projection import SweepGeometry
 from .retina import Retina, crop_views
 
 PAIRS = ("all", "one")
@@ -95,18 +95,13 @@ def sweep_center_range(geom: SweepGeometry, depth: float, view: int, max_shift: 
     return (int(np.ceil(u_lo)), int(np.floor(u_hi))), (vl, vh)
 
 
-def render_sweeps(geom: SweepGeometry, images: list[np.ndarray], depths, view: int, max_shift: float,
+def render_sweeps(source, depths, view: int, max_shift: float,
                   rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """One sweep per depth, each of a new random scene: frames ``(B, K, H, W)`` and frame-0 window centres
+    """One sweep per depth, each a new scene of ``source``: frames ``(B, K, H, W)`` and frame-0 window centres
     ``(B, 2)`` drawn where the whole sweep stays on the object."""
     frames, centers = [], []
-    w, h = geom.object_size
     for d in depths:
-        oi = int(rng.integers(len(images)))
-        bi = int(rng.integers(len(images) - 1)) if len(images) > 1 else 0
-        bi = bi + 1 if len(images) > 1 and bi >= oi else bi
-        obj = crop_to_aspect(images[oi], w / h, rng)
-        frames.append(torch.from_numpy(geom.render_sweep(obj, images[bi], float(d))))
-        (ul, uh), (vl, vh) = sweep_center_range(geom, float(d), view, max_shift)
+        frames.append(torch.from_numpy(np.ascontiguousarray(source.new_scene(float(d), rng))))
+        (ul, uh), (vl, vh) = sweep_center_range(source.geometry, float(d), view, max_shift)
         centers.append([int(rng.integers(ul, uh + 1)), int(rng.integers(vl, vh + 1))])
     return torch.stack(frames), torch.tensor(centers, dtype=torch.float32)

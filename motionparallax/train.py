@@ -162,10 +162,14 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     wall = time.perf_counter() - t0
     summary = {"steps": steps, "num_envs": B, "train_ame_px": history[-1][1] if history else None,
                "wall_time_s": wall, "agent_steps_per_s": steps * B / wall, "checkpoint": str(ck_dir / "last.pt")}
+    source = getattr(env, "source", None)
+    if getattr(source, "renders", 0):  # a rendered scene: how much of the wall time rendering took
+        summary.update({"renders": source.renders, "render_s": source.render_seconds,
+                        "renders_per_s": source.renders / max(source.render_seconds, 1e-9)})
     if cfg.task.name == "parallax":
         save_checkpoint(ck_dir / "last.pt", payload(steps))  # the agent is safe before calibration starts
         t_cal = time.perf_counter()
-        head, data, fit = calibrate_depth(cfg, retina, coder, agent, env.images, calib_seed)
+        head, data, fit = calibrate_depth(cfg, retina, coder, agent, env.source, calib_seed)
         extra.update({"depth_head": head.state_dict(), "depth_data": data})
         summary.update({"depth_fit": {k: v for k, v in fit.items() if k != "test_errors_m"},
                         "calibration_s": time.perf_counter() - t_cal})

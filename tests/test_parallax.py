@@ -15,6 +15,7 @@ from motionparallax import DepthEstimator
 from motionparallax.build import ConfigError, build_coder, build_geometry, build_parallax_env, build_retina, check_common
 from motionparallax.checkpoint import CheckpointError
 from motionparallax.images import ImageError
+from motionparallax.projection import ShiftSweeps
 from motionparallax.train import run_training
 
 SMALL = ["data.builtin_count=3", "data.builtin_size=200"]
@@ -133,7 +134,7 @@ def test_depth_estimator_round_trip_and_errors(parallax_run, small_images):
 
     run, _ = parallax_run
     est = DepthEstimator.from_checkpoint(run)
-    frames, centers = render_sweeps(est.geometry, small_images, [1.4], 128, est.settings["max_shift"],
+    frames, centers = render_sweeps(ShiftSweeps(small_images, est.geometry), [1.4], 128, est.settings["max_shift"],
                                     np.random.default_rng(0))
     sweep = [(f.numpy() * 255).round().astype(np.uint8) for f in frames[0]]
     res = est.estimate_detail(sweep, center=centers[0].tolist())
@@ -165,7 +166,7 @@ def test_infer_and_evaluate_clis(parallax_run, small_images, tmp_path, subproces
 
     run, _ = parallax_run
     est = DepthEstimator.from_checkpoint(run)
-    frames, _ = render_sweeps(est.geometry, small_images, [1.6], 128, est.settings["max_shift"], np.random.default_rng(1))
+    frames, _ = render_sweeps(ShiftSweeps(small_images, est.geometry), [1.6], 128, est.settings["max_shift"], np.random.default_rng(1))
     for k, f in enumerate(frames[0]):
         cv2.imwrite(str(tmp_path / f"frame_{k}.png"), (f.numpy() * 255).round().astype(np.uint8))
     out = subprocess.run([sys.executable, "-m", "motionparallax.infer", f"checkpoint={run}",

@@ -26,7 +26,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from ..coder import MultiScaleCoder
-from ..projection import SweepGeometry, crop_to_aspect
+from ..projection import SweepGeometry
 from ..retina import Retina, crop_views
 from .vergence import COMBINE, ActiveCodingMixin
 
@@ -59,8 +59,9 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
     """Batched motion-parallax fixation on rendered sweeps.
 
     Args:
-        images: grey float32 textures for the object and background planes.
-        geometry: the :class:`~motionparallax.projection.SweepGeometry` (camera, frames, baseline, planes).
+        source: a sweep source — :class:`~motionparallax.projection.ShiftSweeps` or
+            :class:`~motionparallax.scene.PyBulletSweeps` — with its ``geometry`` (camera, frames, baseline,
+            object) and ``new_scene(depth, rng)``.
         retina: the :class:`Retina`.
         coder: the :class:`MultiScaleCoder`.
 
@@ -75,7 +76,7 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
         combine, learn_coder, batch_size, device, seed: as :class:`~motionparallax.envs.vergence.VergenceEnv`.
     """
 
-    def __init__(self, images: list[np.ndarray], geometry: SweepGeometry, retina: Retina, coder: MultiScaleCoder, *,
+    def __init__(self, source, retina: Retina, coder: MultiScaleCoder, *,
                  actions=(-2, -1, 0, 1, 2), depths=(1.0, 1.5, 2.0), pairs_per_depth: int = 5, pair_period: int = 15,
                  start_shift: float = 40.0, start_jitter: float = 2.0, max_shift: float = 64.0,
                  combine: str = "concat", learn_coder: bool = True, batch_size=(1,), device="cpu",
@@ -87,13 +88,12 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
             raise ValueError(f"task.combine={combine!r}: choose one of {COMBINE}")
         if not actions:
             raise ValueError("task.actions is empty: give the eye-rotation changes in px, e.g. [-2,-1,0,1,2]")
-        if not images:
-            raise ValueError("no images for the object and background planes")
         if pairs_per_depth < 1 or pair_period < 1:
             raise ValueError(f"task.pairs_per_depth={pairs_per_depth} and task.pair_period={pair_period} must be ≥ 1")
         if set(coder.scales) != set(retina.scales):
             raise ValueError(f"coder scales {coder.scales} differ from retina scales {list(retina.scales)}")
-        self.images, self.geometry, self.retina, self.coder = images, geometry, retina, coder
+        geometry = source.geometry
+        self.source, self.geometry, self.retina, self.coder = source, geometry, retina, coder
         self.actions = torch.as_tensor(list(actions), dtype=torch.float32, device=self.device)
         self.depths = [float(d) for d in depths]
         self.pairs_per_depth, self.pair_period = int(pairs_per_depth), int(pair_period)
@@ -154,15 +154,9 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
         return int(torch.randint(lo, hi + 1, (1,), generator=self.rng).item())
 
     def _new_scene(self, i: int) -> None:
-        """Render the sweep of env ``i`` at its current depth with a new object and background texture."""
-        n = len(self.images)
-        oi = self._randint(0, n - 1)
-        bi = self._randint(0, n - 2) if n > 1 else 0
-        bi = bi + 1 if n > 1 and bi >= oi else bi
-        crop_rng = np.random.default_rng(self._randint(0, 2**31 - 1))
-        w, h = self.geometry.object_size
-        obj = crop_to_aspect(self.images[oi], w / h, crop_rng)
-        sweep = self.geometry.render_sweep(obj, self.images[bi], float(self._depth[i]))
+        """A new scene (textures) for env ``i`` at its current depth: its whole sweep, from the source."""
+        rng = np.random.default_rng(self._randint(0, 2**31 - 1))
+        sweep = self.source.new_scene(float(self._depth[i]), rng)
         self._frames[i] = torch.from_numpy(sweep).to(self.device)
 
     def _new_pairs(self, mask: torch.Tensor) -> None:
