@@ -10,6 +10,7 @@ written under the run's output dir: TensorBoard events in ``tb/``, checkpoints i
 from __future__ import annotations
 
 import json
+import sys
 import time
 from collections import deque
 from pathlib import Path
@@ -22,11 +23,13 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from .build import build_agent, build_coder, build_env, build_retina, check_common, seed_everything
+from .build import ConfigError, build_agent, build_coder, build_env, build_retina, check_common, seed_everything
 from .calibration import calibrate_depth
-from .checkpoint import atomic_write_bytes, save_checkpoint
-from .plots import error_histogram_figure, plot_error_histogram
+from .checkpoint import atomic_write_bytes, checkpoint_config, load_checkpoint, save_checkpoint
 from .envs.vergence import feature_count
+from .guard import NumericalFault, StopSignals, fault_message, find_fault
+from .plots import error_histogram_figure, plot_error_histogram
+from .resume import RESUME_FREE, config_differences, restore_run_state, run_state
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 
@@ -72,9 +75,20 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), device, gen)
     optim = torch.optim.SGD(agent.loss.parameters(), lr=1.0)
 
+    resume = None
+    if cfg.train.get("resume"):
+        resume = load_checkpoint(cfg.train.resume, map_location=device)
+        if "run_state" not in resume:
+            raise ConfigError(f"train.resume={cfg.train.resume}: this checkpoint holds no run state (written by an "
+                              "older version); it can be evaluated but not resumed")
+        diffs = config_differences(checkpoint_config(resume), cfg)
+        if diffs:
+            raise ConfigError(f"train.resume={cfg.train.resume}: the checkpoint was trained with another config; "
+                              "only " + ", ".join(RESUME_FREE) + " may change. Differences: " + "; ".join(diffs))
+
     ck_dir = out_dir / "checkpoints"
     ck_dir.mkdir(parents=True, exist_ok=True)
-    writer = SummaryWriter(str(out_dir / "tb"))
+    writer = SummaryWriter(str(out_dir / "tb"), purge_step=resume["step"] + 1 if resume else None)
     cfg_yaml = OmegaConf.to_yaml(cfg, resolve=True)
     writer.add_text("hyperparameters", "```\n" + cfg_yaml + "\n```", 0)
 
@@ -86,88 +100,137 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
 
     extra: dict = {}  # the depth head and its data, once calibrated (parallax)
 
-    def payload(step: int) -> dict:
-        return {"step": step, "config": cfg_yaml, "coder": coder.state_dict(), "agent": agent.state_dict(),
-                "optimizer": optim.state_dict(), "history": history, **extra}
+    def payload(step: int, resumable: bool = True) -> dict:
+        p = {"step": step, "config": cfg_yaml, "coder": coder.state_dict(), "agent": agent.state_dict(),
+             "optimizer": optim.state_dict(), "history": history, **extra}
+        if resumable:
+            p["run_state"] = run_state(env, td, acc, trials, history)
+        return p
 
     coder_lr = {name: c.lr for name, c in coder.coders.items()}
     anneal_agent, anneal_coder = cfg.agent.anneal_steps, cfg.coder.anneal_steps
 
     stats_at_onset = cfg.agent.feature_stats == "onset"
-    td = env.reset()
-    agent.scaler.update(td["pooled_activity"])
-    acc = {"reward": [], "err": [], "ent": [], "act": [], "ret": [], "mask": [], "td": []}
+    start = 1
+    if resume is None:
+        td = env.reset()
+        agent.scaler.update(td["pooled_activity"])
+        acc = {"reward": [], "err": [], "ent": [], "act": [], "ret": [], "mask": [], "td": []}
+    else:  # everything as it was after step resume["step"], so the run goes on as if never stopped
+        coder.load_state_dict(resume["coder"])
+        agent.load_state_dict(resume["agent"])
+        optim.load_state_dict(resume["optimizer"])
+        history.extend(resume["history"])
+        td, acc, past_trials = restore_run_state(resume["run_state"], env)
+        trials.extend(past_trials)
+        start = int(resume["step"]) + 1
+    last_good: list[str | None] = [None]
+
+    def checkpoint(step: int, *names: str, resumable: bool = True) -> None:
+        """Write checkpoints of the current state, never of a faulty one."""
+        what = find_fault(None, agent, coder)
+        if what:
+            raise NumericalFault(fault_message(step, what, last_good[0]))
+        for name in names:
+            save_checkpoint(ck_dir / name, payload(step, resumable))
+        last_good[0] = str(ck_dir / names[-1])
+
     t0 = t_log = time.perf_counter()
-    bar = tqdm(total=steps, disable=not cfg.train.progress, unit="step", dynamic_ncols=True)
-    for step in range(1, steps + 1):
-        if anneal_agent:
-            agent.loss.set_step_scale(step_size_scale(step - 1, anneal_agent))
-        if anneal_coder:
-            c = step_size_scale(step - 1, anneal_coder)
-            for name, coder_s in coder.coders.items():
-                coder_s.lr = coder_lr[name] * c
-        with torch.no_grad():
-            agent.policy(td)
-        out, td = env.step_and_maybe_reset(td)
-        losses = agent.loss(out)
-        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
-        optim.zero_grad(set_to_none=True)
-        total.backward()
-        optim.step()
-        nxt = out["next"]
-        if stats_at_onset:  # statistics of the stimulus-onset views only: a policy-independent distribution
-            onset = td["iteration"].reshape(-1) == 0
-            if onset.any():
-                agent.scaler.update(td["pooled_activity"][onset])
-        else:  # every view the policy acts on (the next state, or a new stimulus' first view)
-            agent.scaler.update(td["pooled_activity"])
+    bar = tqdm(total=steps, initial=start - 1, disable=not cfg.train.progress, unit="step", dynamic_ncols=True)
+    step_done, interrupted = start - 1, None
+    with StopSignals() as signals:
+        for step in range(start, steps + 1):
+            if anneal_agent:
+                agent.loss.set_step_scale(step_size_scale(step - 1, anneal_agent))
+            if anneal_coder:
+                c = step_size_scale(step - 1, anneal_coder)
+                for name, coder_s in coder.coders.items():
+                    coder_s.lr = coder_lr[name] * c
+            try:
+                with torch.no_grad():
+                    agent.policy(td)
+                out, td = env.step_and_maybe_reset(td)
+                losses = agent.loss(out)
+                total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+                optim.zero_grad(set_to_none=True)
+                total.backward()
+                optim.step()
+            except (ValueError, RuntimeError) as e:  # e.g. a Categorical refusing NaN logits
+                what = find_fault(td, agent, coder)
+                if what:
+                    raise NumericalFault(fault_message(step, what, last_good[0])) from e
+                raise
+            nxt = out["next"]
+            if not bool(torch.isfinite(nxt["reward"]).all()):
+                raise NumericalFault(fault_message(step, find_fault(out, agent, coder) or "the reward", last_good[0]))
+            if stats_at_onset:  # statistics of the stimulus-onset views only: a policy-independent distribution
+                onset = td["iteration"].reshape(-1) == 0
+                if onset.any():
+                    agent.scaler.update(td["pooled_activity"][onset])
+            else:  # every view the policy acts on (the next state, or a new stimulus' first view)
+                agent.scaler.update(td["pooled_activity"])
 
-        acc["reward"].append(nxt["reward"].mean())
-        acc["err"].append(nxt["reconstruction_error"].mean(0))
-        acc["ent"].append(losses["entropy"])
-        acc["td"].append(losses["td_error"])
-        acc["act"].append(out["action"].reshape(-1))
-        acc["ret"].append(nxt["retinal_disparity"].reshape(-1).abs())
-        acc["mask"].append(nxt["iteration"].reshape(-1) == ame_it)
+            acc["reward"].append(nxt["reward"].mean())
+            acc["err"].append(nxt["reconstruction_error"].mean(0))
+            acc["ent"].append(losses["entropy"])
+            acc["td"].append(losses["td_error"])
+            acc["act"].append(out["action"].reshape(-1))
+            acc["ret"].append(nxt["retinal_disparity"].reshape(-1).abs())
+            acc["mask"].append(nxt["iteration"].reshape(-1) == ame_it)
 
-        if step % int(cfg.train.log_every) == 0 or step == steps:
-            ret, mask = torch.cat(acc["ret"]), torch.cat(acc["mask"])
-            trials.extend(ret[mask].tolist())
-            ame = sum(trials) / len(trials) if trials else float("nan")
-            now = time.perf_counter()
-            sps = len(acc["reward"]) * B / (now - t_log)
-            t_log = now
-            errs = torch.stack(acc["err"]).mean(0)
-            writer.add_scalar("train/reward", torch.stack(acc["reward"]).mean().item(), step)
-            for name, e in zip(coder.scales, errs.tolist()):
-                writer.add_scalar(f"train/reconstruction_error_{name}", e, step)
-            writer.add_scalar("train/ame_px", ame, step)
-            writer.add_scalar("train/policy_entropy", torch.stack(acc["ent"]).mean().item(), step)
-            writer.add_scalar("losses/td_error", torch.stack(acc["td"]).mean().item(), step)
-            writer.add_scalar("losses/avg_reward", losses["avg_reward"].item(), step)
-            writer.add_scalar("losses/natural_gradient_norm", losses["natural_gradient_norm"].item(), step)
-            writer.add_histogram("train/actions", torch.cat(acc["act"]).float(), step, bins=n_actions)
-            writer.add_scalar("time/steps_per_second", sps, step)
-            history.append([step, ame])
-            bar.set_postfix(ame_px=f"{ame:.2f}", sps=f"{sps:.0f}")
-            bar.update(step - bar.n)
-            acc = {k: [] for k in acc}
-        if step % int(cfg.train.atoms_every) == 0 or step == steps:
-            for name in coder.scales:
-                writer.add_image(f"coder/atoms_{name}", atoms_image(coder.coders[name].dictionary, retina.patch), step)
-        if step % int(cfg.train.checkpoint_every) == 0 and step != steps:
-            save_checkpoint(ck_dir / f"step_{step:08d}.pt", payload(step))
-            save_checkpoint(ck_dir / "last.pt", payload(step))
+            if step % int(cfg.train.log_every) == 0 or step == steps:
+                what = find_fault(td, agent, coder)
+                if what:
+                    raise NumericalFault(fault_message(step, what, last_good[0]))
+                ret, mask = torch.cat(acc["ret"]), torch.cat(acc["mask"])
+                trials.extend(ret[mask].tolist())
+                ame = sum(trials) / len(trials) if trials else float("nan")
+                now = time.perf_counter()
+                sps = len(acc["reward"]) * B / (now - t_log)
+                t_log = now
+                errs = torch.stack(acc["err"]).mean(0)
+                writer.add_scalar("train/reward", torch.stack(acc["reward"]).mean().item(), step)
+                for name, e in zip(coder.scales, errs.tolist()):
+                    writer.add_scalar(f"train/reconstruction_error_{name}", e, step)
+                writer.add_scalar("train/ame_px", ame, step)
+                writer.add_scalar("train/policy_entropy", torch.stack(acc["ent"]).mean().item(), step)
+                writer.add_scalar("losses/td_error", torch.stack(acc["td"]).mean().item(), step)
+                writer.add_scalar("losses/avg_reward", losses["avg_reward"].item(), step)
+                writer.add_scalar("losses/natural_gradient_norm", losses["natural_gradient_norm"].item(), step)
+                writer.add_histogram("train/actions", torch.cat(acc["act"]).float(), step, bins=n_actions)
+                writer.add_scalar("time/steps_per_second", sps, step)
+                history.append([step, ame])
+                bar.set_postfix(ame_px=f"{ame:.2f}", sps=f"{sps:.0f}")
+                bar.update(step - bar.n)
+                acc = {k: [] for k in acc}
+            if step % int(cfg.train.atoms_every) == 0 or step == steps:
+                for name in coder.scales:
+                    writer.add_image(f"coder/atoms_{name}", atoms_image(coder.coders[name].dictionary, retina.patch), step)
+            step_done = step
+            if signals.received:  # SIGINT/SIGTERM: the step is finished; write a checkpoint and stop
+                interrupted = signals.received
+                break
+            if step % int(cfg.train.checkpoint_every) == 0 and step != steps:
+                checkpoint(step, f"step_{step:08d}.pt", "last.pt")
     bar.close()
     wall = time.perf_counter() - t0
-    summary = {"steps": steps, "num_envs": B, "train_ame_px": history[-1][1] if history else None,
-               "wall_time_s": wall, "agent_steps_per_s": steps * B / wall, "checkpoint": str(ck_dir / "last.pt")}
+    summary = {"steps": step_done, "num_envs": B, "train_ame_px": history[-1][1] if history else None,
+               "wall_time_s": wall, "agent_steps_per_s": (step_done - start + 1) * B / wall,
+               "checkpoint": str(ck_dir / "last.pt")}
+    if resume is not None:
+        summary["resumed_from"] = {"checkpoint": str(cfg.train.resume), "step": int(resume["step"])}
+    if interrupted:  # no calibration: a partly trained eye would give a meaningless depth head
+        checkpoint(step_done, "last.pt")
+        summary.update({"interrupted": interrupted, "planned_steps": steps})
+        atomic_write_bytes(out_dir / "train_summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
+        writer.close()
+        return summary
     source = getattr(env, "source", None)
     if getattr(source, "renders", 0):  # a rendered scene: how much of the wall time rendering took
         summary.update({"renders": source.renders, "render_s": source.render_seconds,
                         "renders_per_s": source.renders / max(source.render_seconds, 1e-9)})
     if cfg.task.name == "parallax":
-        save_checkpoint(ck_dir / "last.pt", payload(steps))  # the agent is safe before calibration starts
+        checkpoint(steps, "last.pt")  # the agent is safe before calibration starts
         t_cal = time.perf_counter()
         head, data, fit = calibrate_depth(cfg, retina, coder, agent, env.source, calib_seed)
         extra.update({"depth_head": head.state_dict(), "depth_data": data})
@@ -179,7 +242,7 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
         writer.add_scalar("depth/calibration_fixation_ame_px", fit["calibration_fixation_ame_px"], steps)
         writer.add_figure("depth/error_histogram", error_histogram_figure(fit["test_errors_m"]), steps)
         plot_error_histogram(fit["test_errors_m"], out_dir / "depth_error_histogram.png")
-    save_checkpoint(ck_dir / "last.pt", payload(steps))
+    checkpoint(steps, "last.pt")
     atomic_write_bytes(out_dir / "train_summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
     writer.add_scalar("time/wall_s", wall, steps)
     writer.close()
@@ -189,7 +252,11 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
 @hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float | None:
     out = HydraConfig.get().runtime.output_dir
-    summary = run_training(cfg, out)
+    try:
+        summary = run_training(cfg, out)
+    except NumericalFault as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(3)
     print(json.dumps(summary, indent=2))
     return summary["train_ame_px"]
 

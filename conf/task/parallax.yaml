@@ -18,6 +18,8 @@ ame_iteration: 14          # (q, d) recorded and the AME read after this many ac
 start_shift: null          # q at the start of a pair, px; null = middle of f·b/d over the depth range
 start_jitter: 6.0          # ± uniform px added to start_shift in training (larger corrections generalise better)
 max_shift: null            # q is clipped to [0, max_shift]; null = f·b/depth_min + 8
+train_steps: 60000         # default train.steps for this task
+num_envs: 1                # default train.num_envs (the thesis' single eye)
 builtin_size: 640          # built-in textures (px): ~1:1 on the object at 1.15 m, so they stay sharp when near
 depth:
   pairs: all               # all: track through the whole sweep, average q over its K−1 pairs; one: first pair only (thesis)

@@ -3,5 +3,7 @@ name: vergence
 actions: [-2, -1, 0, 1, 2]  # vergence changes in px (thesis)
 combine: concat     # pooled activity of the scales: concat (2N features) or sum (eq. 2.14, N features)
 stimulus_period: 10 # actions per stimulus (image, window, disparity)
+train_steps: 40000  # default train.steps for this task
+num_envs: 4         # default train.num_envs: 4 eyes average each update (B = 1 is the thesis' single eye)
 builtin_size: 320   # side of the built-in images (px): 128 px windows at random places
 ame_iteration: 9    # AME (eq. 2.16) is read after this many actions of a stimulus

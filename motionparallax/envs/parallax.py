@@ -184,6 +184,19 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
             self._iteration[i] = 0
         self._started = True
 
+    _STATE = ("_frames", "_depth_index", "_pair_count", "_pair", "_u", "_v", "_depth", "_target", "_shift", "_iteration")
+
+    def get_state(self) -> dict:
+        """The current scenes (their rendered sweeps), pairs and eye rotations, and the generator's state."""
+        return {**{k: getattr(self, k).clone() for k in self._STATE}, "started": self._started,
+                "rng": self.rng.get_state()}
+
+    def set_state(self, state: dict) -> None:
+        for k in self._STATE:
+            setattr(self, k, state[k].clone().to(self.device))
+        self._started = bool(state["started"])
+        self.rng.set_state(state["rng"])
+
     def views(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The current ``(B, S, S)`` windows of frame ``t`` (centred at ``u``) and frame ``t+1`` (at ``u − q``)."""
         k = self.geometry.frames

@@ -146,6 +146,17 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         self._disparity = torch.as_tensor(disparity, dtype=torch.float32, device=self.device).expand(self.batch_size).clone()
         return self._observe(learn=False)
 
+    _STATE = ("_index", "_x0", "_y0", "_disparity", "_vergence", "_iteration")
+
+    def get_state(self) -> dict:
+        """The current stimuli and the generator's state (for bit-exact resume)."""
+        return {**{k: getattr(self, k).clone() for k in self._STATE}, "rng": self.rng.get_state()}
+
+    def set_state(self, state: dict) -> None:
+        for k in self._STATE:
+            setattr(self, k, state[k].clone().to(self.device))
+        self.rng.set_state(state["rng"])
+
     # --- TorchRL hooks -------------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:

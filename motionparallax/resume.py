@@ -1,0 +1,74 @@
+"""Resuming a run bit for bit: everything a checkpoint needs beyond the weights.
+
+``run_state`` gathers the env's state (its stimuli and its ``torch.Generator``), the observation the
+policy acts on next, the loop's accumulators and every RNG (Python, NumPy, torch); ``restore_run_state``
+puts them back.  ``check_resumable`` compares the checkpoint's config with the new one: only the
+run-length and bookkeeping keys in ``RESUME_FREE`` may differ.
+"""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+
+# Keys a resumed run may change: how long it runs, how often it logs/saves, where it resumes from.
+RESUME_FREE = ("train.steps", "train.resume", "train.progress", "train.checkpoint_every", "train.atoms_every")
+
+
+def rng_state() -> dict:
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    py_version, py_state, py_gauss = random.getstate()
+    return {"torch": torch.get_rng_state(), "numpy": {"keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+            "has_gauss": int(has_gauss), "cached": float(cached)},
+            "python": {"version": py_version, "state": list(py_state), "gauss": py_gauss}}
+
+
+def set_rng_state(s: dict) -> None:
+    torch.set_rng_state(s["torch"])
+    n = s["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
+    p = s["python"]
+    random.setstate((p["version"], tuple(p["state"]), p["gauss"]))
+
+
+def run_state(env, td: TensorDict, acc: dict, trials, history) -> dict:
+    return {"env": env.get_state(), "td": td.to_dict(), "acc": {k: list(v) for k, v in acc.items()},
+            "trials": list(trials), "rng": rng_state()}
+
+
+def restore_run_state(state: dict, env) -> tuple[TensorDict, dict, list]:
+    """Put the env and RNGs back; returns ``(td, acc, trials)``."""
+    env.set_state(state["env"])
+    set_rng_state(state["rng"])
+    td = TensorDict(state["td"], batch_size=env.batch_size, device=env.device)
+    return td, {k: list(v) for k, v in state["acc"].items()}, list(state["trials"])
+
+
+def _flat(cfg) -> dict:
+    out = {}
+
+    def walk(prefix, node):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), v)
+        else:
+            out[prefix] = node
+
+    walk("", OmegaConf.to_container(cfg, resolve=True))
+    return out
+
+
+def config_differences(old, new) -> list[str]:
+    """``key: old → new`` for every key that differs, except :data:`RESUME_FREE`."""
+    a, b = _flat(old), _flat(new)
+    diffs = []
+    for k in sorted(set(a) | set(b)):
+        if k in RESUME_FREE:
+            continue
+        if a.get(k, "<absent>") != b.get(k, "<absent>"):
+            diffs.append(f"{k}: {a.get(k, '<absent>')!r} → {b.get(k, '<absent>')!r}")
+    return diffs

@@ -1,0 +1,128 @@
+"""Interruption and numerical faults: nothing lost, one clear message."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from motionparallax.checkpoint import load_checkpoint
+from motionparallax.envs.vergence import VergenceEnv
+from motionparallax.guard import NumericalFault
+from motionparallax.train import run_training
+
+SMALL = ["train.progress=false", "data.builtin_count=3", "data.builtin_size=200", "train.num_envs=1"]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_finishes_the_step_writes_a_checkpoint_and_exits_cleanly(tmp_path, subprocess_env, sig):
+    run = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "motionparallax.train", "train.steps=1000000", "train.log_every=20",
+                             *SMALL, f"hydra.run.dir={run}"], env=subprocess_env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not list((run / "tb").glob("events.*")) and time.time() < deadline:  # training has started
+        time.sleep(0.2)
+    time.sleep(1.5)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    ck = load_checkpoint(run)
+    summary = json.loads((run / "train_summary.json").read_text())
+    assert summary["interrupted"] == sig.name and 0 < ck["step"] == summary["steps"] < 1000000
+
+
+def test_nan_features_stop_with_the_step_and_quantity(tmp_path, compose):
+    cfg = compose(["train.steps=20", "agent.feature_gain=inf", *SMALL])
+    with pytest.raises(NumericalFault, match=r"step 1: the policy's features .* NaN or inf.*no checkpoint"):
+        run_training(cfg, tmp_path)
+
+
+def test_fault_mid_run_keeps_the_last_good_checkpoint(tmp_path, compose, monkeypatch):
+    real_step = VergenceEnv._step
+    calls = {"n": 0}
+
+    def poisoned(self, td):
+        out = real_step(self, td)
+        calls["n"] += 1
+        if calls["n"] == 12:
+            out["reward"] = torch.full_like(out["reward"], float("nan"))
+        return out
+
+    monkeypatch.setattr(VergenceEnv, "_step", poisoned)
+    cfg = compose(["train.steps=30", "train.checkpoint_every=5", "train.log_every=5", *SMALL])
+    with pytest.raises(NumericalFault, match=r"step 12: the reward became NaN or inf.*last\.pt") as e:
+        run_training(cfg, tmp_path)
+    assert str(tmp_path / "checkpoints" / "last.pt") in str(e.value)
+    ck = load_checkpoint(tmp_path)
+    assert ck["step"] == 10  # the last good state, intact
+
+
+def test_cli_reports_a_numerical_fault(tmp_path, subprocess_env):
+    res = subprocess.run([sys.executable, "-m", "motionparallax.train", "train.steps=5", "agent.feature_gain=inf",
+                          *SMALL, f"hydra.run.dir={tmp_path}"], env=subprocess_env, capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 3 and "error: step 1: the policy's features" in res.stderr
+
+
+def _same_state(a: dict, b: dict) -> None:
+    for k in a["coder"]:
+        assert torch.equal(a["coder"][k], b["coder"][k]), k
+    for k in a["agent"]["loss"]:
+        assert torch.equal(a["agent"]["loss"][k], b["agent"]["loss"][k]), k
+    assert str(a["history"]) == str(b["history"])  # NaN-safe: the AME is NaN before the first trial
+
+
+@pytest.mark.parametrize("task", ["vergence", "parallax"])
+def test_resume_is_bit_exact(tmp_path, compose, task):
+    base = [f"task={task}", "train.steps=40", "train.log_every=7", "train.checkpoint_every=10", "train.num_envs=2",
+            "task.depth.calibration_sweeps=1" if task == "parallax" else "seed=3", *SMALL[:3]]
+    run_training(compose(base), tmp_path / "full")
+    run_training(compose([*base, f"train.resume={tmp_path / 'full' / 'checkpoints' / 'step_00000020.pt'}"]),
+                 tmp_path / "resumed")
+    a, b = load_checkpoint(tmp_path / "full"), load_checkpoint(tmp_path / "resumed")
+    _same_state(a, b)
+    if task == "parallax":
+        for k in a["depth_head"]:
+            assert torch.equal(a["depth_head"][k], b["depth_head"][k])
+
+
+def test_resume_refuses_another_config(tmp_path, compose):
+    from motionparallax.build import ConfigError
+
+    run_training(compose(["train.steps=10", "train.checkpoint_every=5", *SMALL]), tmp_path / "a")
+    with pytest.raises(ConfigError, match=r"another config.*coder.k: 10 → 5"):
+        run_training(compose(["train.steps=20", "coder.k=5", f"train.resume={tmp_path / 'a'}", *SMALL]), tmp_path / "b")
+
+
+def test_sigkill_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_path, subprocess_env):
+    import random
+
+    args = ["train.steps=500", "train.log_every=25", "train.checkpoint_every=20", "seed=7", *SMALL]
+    train = [sys.executable, "-m", "motionparallax.train"]
+    subprocess.run([*train, *args, f"hydra.run.dir={tmp_path / 'full'}"], check=True, env=subprocess_env,
+                   capture_output=True, timeout=600)
+    rng = random.Random(0)
+    latest, kills = None, 0
+    for attempt in range(12):
+        run = tmp_path / f"part{attempt}"
+        resume = [f"train.resume={latest}"] if latest else []
+        proc = subprocess.Popen([*train, *args, *resume, f"hydra.run.dir={run}"], env=subprocess_env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        if kills < 4:
+            time.sleep(rng.uniform(3.0, 6.0))
+            proc.kill()  # SIGKILL: no handler runs
+            kills += proc.wait() == -signal.SIGKILL
+        else:
+            assert proc.wait(timeout=600) == 0
+        if (run / "checkpoints" / "last.pt").exists():
+            load_checkpoint(run)  # every checkpoint left behind loads
+            latest = run
+        if proc.returncode == 0:
+            break
+    assert kills >= 2
+    _same_state(load_checkpoint(tmp_path / "full"), load_checkpoint(latest))
+    assert load_checkpoint(latest)["step"] == 500
