@@ -2,7 +2,7 @@ import json
 import shutil
 import subprocess
 import sys
-from pathlib import Path
+
 
 import cv2
 import numpy as np

@@ -21,14 +21,13 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Categorical, Composite, Unbounded
+from tensordict import TensorDict
 from torchrl.envs import EnvBase
 
 from ..coder import MultiScaleCoder
 from ..projection import SweepGeometry
 from ..retina import Retina, crop_views
-from .vergence import COMBINE, ActiveCodingMixin
+from .vergence import ActiveCodingMixin
 
 
 def depth_schedule(depth_min: float, depth_max: float, depth_step: float) -> list[float]:
@@ -82,16 +81,9 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
                  combine: str = "concat", learn_coder: bool = True, batch_size=(1,), device="cpu",
                  seed: int | None = None) -> None:
         super().__init__(device=device, batch_size=torch.Size(batch_size))
-        if len(self.batch_size) != 1:
-            raise ValueError(f"batch_size must be one dim [B], got {list(self.batch_size)}")
-        if combine not in COMBINE:
-            raise ValueError(f"task.combine={combine!r}: choose one of {COMBINE}")
-        if not actions:
-            raise ValueError("task.actions is empty: give the eye-rotation changes in px, e.g. [-2,-1,0,1,2]")
+        self._check_common(retina, coder, actions, combine)
         if pairs_per_depth < 1 or pair_period < 1:
             raise ValueError(f"task.pairs_per_depth={pairs_per_depth} and task.pair_period={pair_period} must be ≥ 1")
-        if set(coder.scales) != set(retina.scales):
-            raise ValueError(f"coder scales {coder.scales} differ from retina scales {list(retina.scales)}")
         geometry = source.geometry
         self.source, self.geometry, self.retina, self.coder = source, geometry, retina, coder
         self.actions = torch.as_tensor(list(actions), dtype=torch.float32, device=self.device)
@@ -111,28 +103,9 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
                         f"{geometry.camera.height} px frame; enlarge task.object_size or the camera, or narrow the depths")
                 self._ranges[(d, t)] = ((ul, uh), (vl, vh))
 
+        self._make_specs(depth=torch.float32, target_shift=torch.float32, shift=torch.float32,
+                         retinal_disparity=torch.float32, iteration=torch.int64)
         b = self.batch_size
-        nf = self._n_features()
-        self.observation_spec = Composite(
-            pooled_activity=Unbounded((*b, nf), device=self.device),
-            reconstruction_error=Unbounded((*b, len(coder.scales)), device=self.device),
-            depth=Unbounded((*b, 1), device=self.device),
-            target_shift=Unbounded((*b, 1), device=self.device),
-            shift=Unbounded((*b, 1), device=self.device),
-            retinal_disparity=Unbounded((*b, 1), device=self.device),
-            iteration=Unbounded((*b, 1), dtype=torch.int64, device=self.device),
-            shape=b,
-            device=self.device,
-        )
-        self.action_spec = Categorical(len(self.actions), shape=b, device=self.device)
-        self.reward_spec = Unbounded((*b, 1), device=self.device)
-        self.full_done_spec = Composite(
-            done=Categorical(2, (*b, 1), dtype=torch.bool, device=self.device),
-            terminated=Categorical(2, (*b, 1), dtype=torch.bool, device=self.device),
-            truncated=Categorical(2, (*b, 1), dtype=torch.bool, device=self.device),
-            shape=b,
-            device=self.device,
-        )
         n, cam = b[0], geometry.camera
         self._frames = torch.zeros(n, geometry.frames, cam.height, cam.width, device=self.device)
         z = lambda dtype=torch.float32: torch.zeros(n, dtype=dtype, device=self.device)  # noqa: E731
@@ -144,10 +117,12 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
         self._set_seed(seed)
 
     # --- scene and pair sampling -----------------------------------------------------------------
-    def _set_seed(self, seed: int | None) -> None:
-        if seed is None:
-            seed = int(torch.empty((), dtype=torch.int64).random_().item())
-        self.rng.manual_seed(int(seed))
+    @property
+    def _period(self) -> int:
+        return self.pair_period
+
+    def _move(self, delta: torch.Tensor) -> None:
+        self._shift = (self._shift + delta).clamp(0.0, self.max_shift)
 
     def _randint(self, lo: int, hi: int) -> int:
         """Uniform integer in ``[lo, hi]`` from the env's generator."""
@@ -159,7 +134,8 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
         sweep = self.source.new_scene(float(self._depth[i]), rng)
         self._frames[i] = torch.from_numpy(sweep).to(self.device)
 
-    def _new_pairs(self, mask: torch.Tensor) -> None:
+    def _begin(self, mask: torch.Tensor) -> None:
+        """The next pair of successive frames (and, every ``pairs_per_depth`` pairs, the next depth and scene)."""
         for i in mask.nonzero().squeeze(-1).tolist():
             if not self._started:
                 self._depth_index[i] = self._randint(0, len(self.depths) - 1)
@@ -187,15 +163,11 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
     _STATE = ("_frames", "_depth_index", "_pair_count", "_pair", "_u", "_v", "_depth", "_target", "_shift", "_iteration")
 
     def get_state(self) -> dict:
-        """The current scenes (their rendered sweeps), pairs and eye rotations, and the generator's state."""
-        return {**{k: getattr(self, k).clone() for k in self._STATE}, "started": self._started,
-                "rng": self.rng.get_state()}
+        return {**super().get_state(), "started": self._started}
 
     def set_state(self, state: dict) -> None:
-        for k in self._STATE:
-            setattr(self, k, state[k].clone().to(self.device))
+        super().set_state(state)
         self._started = bool(state["started"])
-        self.rng.set_state(state["rng"])
 
     def views(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The current ``(B, S, S)`` windows of frame ``t`` (centred at ``u``) and frame ``t+1`` (at ``u − q``)."""
@@ -225,25 +197,3 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
             batch_size=self.batch_size,
             device=self.device,
         )
-
-    # --- TorchRL hooks -------------------------------------------------------------------------
-    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDict:
-        if tensordict is not None and "_reset" in tensordict.keys():
-            mask = tensordict.get("_reset").reshape(self.batch_size)
-        else:
-            mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
-        self._new_pairs(mask)
-        out = self._observe(learn=False)
-        f = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
-        out.update({"done": f, "terminated": f.clone(), "truncated": f.clone()})
-        return out
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDict:
-        a = tensordict.get("action").reshape(self.batch_size).long()
-        self._shift = (self._shift + self.actions[a]).clamp(0.0, self.max_shift)
-        self._iteration = self._iteration + 1
-        out = self._observe(learn=self.learn_coder)
-        out.set("reward", -out.get("reconstruction_error").sum(-1, keepdim=True))
-        trunc = (self._iteration >= self.pair_period).unsqueeze(-1)
-        out.update({"done": trunc, "terminated": torch.zeros_like(trunc), "truncated": trunc.clone()})
-        return out

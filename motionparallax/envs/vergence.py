@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from ..coder import MultiScaleCoder, pooled_activity
@@ -51,17 +51,82 @@ def encode_views(retina: Retina, coder: MultiScaleCoder, combine: str, left: tor
 
 
 class ActiveCodingMixin:
-    """Shared by the vergence and parallax envs: views → patches → codes → observation and reward."""
+    """Shared by the vergence and parallax envs: views → patches → codes → observation and reward.
+
+    An env using it defines ``_begin(mask)`` (new stimuli for the masked eyes), ``_move(delta_px)`` (turn
+    the eyes), ``_observe(learn)``, ``_period`` (actions per stimulus) and ``_STATE`` (its state tensors).
+    """
 
     retina: Retina
     coder: MultiScaleCoder
     combine: str
+    _STATE: tuple[str, ...] = ()
 
     def _n_features(self) -> int:
         return feature_count(self.coder, self.combine)
 
     def encode(self, left: torch.Tensor, right: torch.Tensor, learn: bool) -> tuple[torch.Tensor, torch.Tensor]:
         return encode_views(self.retina, self.coder, self.combine, left, right, learn)
+
+    def _check_common(self, retina: Retina, coder: MultiScaleCoder, actions, combine: str) -> None:
+        """The checks every active-coding env makes of its arguments."""
+        if len(self.batch_size) != 1:
+            raise ValueError(f"batch_size must be one dim [B], got {list(self.batch_size)}")
+        if combine not in COMBINE:
+            raise ValueError(f"task.combine={combine!r}: choose one of {COMBINE}")
+        if not actions:
+            raise ValueError("task.actions is empty: give the eye's moves in px, e.g. [-2,-1,0,1,2]")
+        if set(coder.scales) != set(retina.scales):
+            raise ValueError(f"coder scales {coder.scales} differ from retina scales {list(retina.scales)}")
+
+    def _make_specs(self, **obs) -> None:
+        """Observation (pooled activity, reconstruction error per scale, plus ``obs``: name → dtype), discrete
+        action, reward and done specs, all with the leading batch dims."""
+        b, dev = self.batch_size, self.device
+        self.observation_spec = Composite(
+            pooled_activity=Unbounded((*b, self._n_features()), device=dev),
+            reconstruction_error=Unbounded((*b, len(self.coder.scales)), device=dev),
+            **{k: Unbounded((*b, 1), dtype=dt, device=dev) for k, dt in obs.items()},
+            shape=b, device=dev)
+        self.action_spec = Categorical(len(self.actions), shape=b, device=dev)
+        self.reward_spec = Unbounded((*b, 1), device=dev)
+        flag = lambda: Categorical(2, (*b, 1), dtype=torch.bool, device=dev)  # noqa: E731
+        self.full_done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=b, device=dev)
+
+    def get_state(self) -> dict:
+        """The current stimuli and eyes and the generator's state (for bit-exact resume)."""
+        return {**{k: getattr(self, k).clone() for k in self._STATE}, "rng": self.rng.get_state()}
+
+    def set_state(self, state: dict) -> None:
+        for k in self._STATE:
+            setattr(self, k, state[k].clone().to(self.device))
+        self.rng.set_state(state["rng"])
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            seed = int(torch.empty((), dtype=torch.int64).random_().item())
+        self.rng.manual_seed(int(seed))
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDict:
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(self.batch_size)
+        else:
+            mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
+        self._begin(mask)
+        out = self._observe(learn=False)
+        f = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
+        out.update({"done": f, "terminated": f.clone(), "truncated": f.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDict:
+        a = tensordict.get("action").reshape(self.batch_size).long()
+        self._move(self.actions[a])
+        self._iteration = self._iteration + 1
+        out = self._observe(learn=self.learn_coder)
+        out.set("reward", -out.get("reconstruction_error").sum(-1, keepdim=True))  # eq. 2.15
+        trunc = (self._iteration >= self._period).unsqueeze(-1)
+        out.update({"done": trunc, "terminated": torch.zeros_like(trunc), "truncated": trunc.clone()})
+        return out
 
 
 class VergenceEnv(ActiveCodingMixin, EnvBase):
@@ -91,20 +156,13 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
                  stimulus_period: int = 10, random_center: bool = True, combine: str = "concat",
                  learn_coder: bool = True, batch_size=(1,), device="cpu", seed: int | None = None) -> None:
         super().__init__(device=device, batch_size=torch.Size(batch_size))
-        if len(self.batch_size) != 1:
-            raise ValueError(f"batch_size must be one dim [B], got {list(self.batch_size)}")
-        if combine not in COMBINE:
-            raise ValueError(f"task.combine={combine!r}: choose one of {COMBINE}")
-        if not actions:
-            raise ValueError("agent.actions is empty: give at least one vergence change, e.g. [-2,-1,0,1,2]")
+        self._check_common(retina, coder, actions, combine)
         if stimulus_period < 1:
-            raise ValueError(f"data.stimulus_period={stimulus_period} must be ≥ 1")
+            raise ValueError(f"task.stimulus_period={stimulus_period} must be ≥ 1")
         if bank.view != retina.view_size:
             raise ValueError(f"image bank crops {bank.view} px views, the retina needs {retina.view_size}")
         if bank.margin < max_disparity + max_vergence:
             raise ValueError("image bank margin must cover max_disparity + max_vergence")
-        if set(coder.scales) != set(retina.scales):
-            raise ValueError(f"coder scales {coder.scales} differ from retina scales {list(retina.scales)}")
         self.bank, self.retina, self.coder = bank, retina, coder
         self.actions = torch.as_tensor(list(actions), dtype=torch.float32, device=self.device)
         self.max_disparity, self.integer_disparity = float(max_disparity), bool(integer_disparity)
@@ -112,27 +170,9 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         self.random_center, self.combine, self.learn_coder = bool(random_center), combine, bool(learn_coder)
         self.override_disparity: torch.Tensor | None = None  # evaluation can set the next disparities
 
+        self._make_specs(disparity=torch.float32, vergence=torch.float32, retinal_disparity=torch.float32,
+                         iteration=torch.int64)
         b = self.batch_size
-        nf = self._n_features()
-        self.observation_spec = Composite(
-            pooled_activity=Unbounded((*b, nf), device=self.device),
-            reconstruction_error=Unbounded((*b, len(coder.scales)), device=self.device),
-            disparity=Unbounded((*b, 1), device=self.device),
-            vergence=Bounded(-self.max_vergence, self.max_vergence, (*b, 1), device=self.device),
-            retinal_disparity=Unbounded((*b, 1), device=self.device),
-            iteration=Unbounded((*b, 1), dtype=torch.int64, device=self.device),
-            shape=b,
-            device=self.device,
-        )
-        self.action_spec = Categorical(len(self.actions), shape=b, device=self.device)
-        self.reward_spec = Unbounded((*b, 1), device=self.device)
-        self.full_done_spec = Composite(
-            done=Categorical(2, (*b, 1), dtype=torch.bool, device=self.device),
-            terminated=Categorical(2, (*b, 1), dtype=torch.bool, device=self.device),
-            truncated=Categorical(2, (*b, 1), dtype=torch.bool, device=self.device),
-            shape=b,
-            device=self.device,
-        )
         n = b[0]
         z = lambda dtype=torch.float32: torch.zeros(n, dtype=dtype, device=self.device)  # noqa: E731
         self._index, self._x0, self._y0 = z(torch.long), z(torch.long), z(torch.long)
@@ -148,22 +188,15 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
 
     _STATE = ("_index", "_x0", "_y0", "_disparity", "_vergence", "_iteration")
 
-    def get_state(self) -> dict:
-        """The current stimuli and the generator's state (for bit-exact resume)."""
-        return {**{k: getattr(self, k).clone() for k in self._STATE}, "rng": self.rng.get_state()}
+    @property
+    def _period(self) -> int:
+        return self.stimulus_period
 
-    def set_state(self, state: dict) -> None:
-        for k in self._STATE:
-            setattr(self, k, state[k].clone().to(self.device))
-        self.rng.set_state(state["rng"])
+    def _move(self, delta: torch.Tensor) -> None:
+        self._vergence = (self._vergence + delta).clamp(-self.max_vergence, self.max_vergence)
 
-    # --- TorchRL hooks -------------------------------------------------------------------------
-    def _set_seed(self, seed: int | None) -> None:
-        if seed is None:
-            seed = int(torch.empty((), dtype=torch.int64).random_().item())
-        self.rng.manual_seed(int(seed))
-
-    def _new_stimuli(self, mask: torch.Tensor) -> None:
+    def _begin(self, mask: torch.Tensor) -> None:
+        """New stimuli (image, window, disparity) for the masked eyes; the vergence starts at 0."""
         idx = mask.nonzero().squeeze(-1)
         m = idx.numel()
         if m == 0:
@@ -200,24 +233,3 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
             batch_size=self.batch_size,
             device=self.device,
         )
-
-    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDict:
-        if tensordict is not None and "_reset" in tensordict.keys():
-            mask = tensordict.get("_reset").reshape(self.batch_size)
-        else:
-            mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
-        self._new_stimuli(mask)
-        out = self._observe(learn=False)
-        f = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
-        out.update({"done": f, "terminated": f.clone(), "truncated": f.clone()})
-        return out
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDict:
-        a = tensordict.get("action").reshape(self.batch_size).long()
-        self._vergence = (self._vergence + self.actions[a]).clamp(-self.max_vergence, self.max_vergence)
-        self._iteration = self._iteration + 1
-        out = self._observe(learn=self.learn_coder)
-        out.set("reward", -out.get("reconstruction_error").sum(-1, keepdim=True))
-        trunc = (self._iteration >= self.stimulus_period).unsqueeze(-1)
-        out.update({"done": trunc, "terminated": torch.zeros_like(trunc), "truncated": trunc.clone()})
-        return out
