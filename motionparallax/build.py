@@ -19,10 +19,7 @@ from .images import builtin_images, load_folder
 from .projection import Camera, ShiftSweeps, SweepGeometry
 from .nac import NaturalActorCriticLoss
 from .retina import Retina, ScaleSpec
-
-
-class ConfigError(ValueError):
-    """A configuration value that cannot work; the message names the key and the fix."""
+from .schema import ConfigError, validate_config
 
 
 def seed_everything(seed: int) -> None:
@@ -70,25 +67,21 @@ MIN_TEXTURE = 64  # px: the smallest image that may texture a parallax plane
 
 
 def check_common(cfg: DictConfig) -> None:
+    """Every check of a config that can be made before any work starts; raises one :class:`ConfigError`."""
     if cfg.task.name not in TASKS:
         raise ConfigError(f"task.name={cfg.task.name!r}: choose task=vergence, task=parallax or task=parallax_thesis")
     if not cfg.agent.actions:
         raise ConfigError("task.actions is empty: give the eye's moves in px, e.g. [-2,-1,0,1,2]")
-    if cfg.agent.feature_stats not in ("onset", "all"):
-        raise ConfigError(f"agent.feature_stats={cfg.agent.feature_stats!r}: choose onset or all")
+    validate_config(cfg)  # types and ranges of every key; what follows relates keys to each other
     if cfg.task.name == "vergence" and cfg.data.source != "shift":
         raise ConfigError(f"task=vergence needs data=shift (data.source={cfg.data.source!r} renders parallax sweeps): "
                           "use task=parallax with it")
     if cfg.data.source not in ("shift", "pybullet"):
         raise ConfigError(f"data.source={cfg.data.source!r}: choose data=shift or data=pybullet")
-    if cfg.train.num_envs < 1:
-        raise ConfigError(f"train.num_envs={cfg.train.num_envs} must be ≥ 1")
     period_key = "stimulus_period" if cfg.task.name == "vergence" else "pair_period"
     if not 1 <= cfg.task.ame_iteration <= cfg.task[period_key]:
         raise ConfigError(f"task.ame_iteration={cfg.task.ame_iteration} must lie in [1, task.{period_key}={cfg.task[period_key]}]")
     if cfg.task.name == "parallax":
-        if cfg.task.depth.pairs not in ("all", "one"):
-            raise ConfigError(f"task.depth.pairs={cfg.task.depth.pairs!r}: choose all or one")
         if not 1 <= cfg.task.depth.average_from <= cfg.task.ame_iteration:
             raise ConfigError(f"task.depth.average_from={cfg.task.depth.average_from} must lie in "
                               f"[1, task.ame_iteration={cfg.task.ame_iteration}]")

@@ -11,6 +11,7 @@ Writes ``metrics.json``, ``ame_curve.png`` (the training AME, fig. 2.11) and ``t
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import hydra
@@ -26,6 +27,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  
 
 from .build import build_vergence_env, load_trained, seed_everything  # noqa: E402
 from .checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint  # noqa: E402
+from .images import ImageError  # noqa: E402
+from .schema import ConfigError  # noqa: E402
 from .plots import plot_ame_curve  # noqa: E402
 from .train import CONF_DIR  # noqa: E402
 
@@ -194,7 +197,11 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
 
 @hydra.main(config_path=CONF_DIR, config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> float:
-    m = run_evaluation(cfg, HydraConfig.get().runtime.output_dir)
+    try:
+        m = run_evaluation(cfg, HydraConfig.get().runtime.output_dir)
+    except (ConfigError, ImageError, CheckpointError) as e:  # bad input: one message, no traceback
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
     print(json.dumps({k: v for k, v in m.items() if k != "mean_abs_error_by_iteration_px"}, indent=2))
     return m["ame_px"] if "ame_px" in m else m["depth_mae_m"]
 

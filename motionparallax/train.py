@@ -25,8 +25,9 @@ from tqdm import tqdm
 
 from .build import ConfigError, build_agent, build_coder, build_env, build_retina, check_common, seed_everything
 from .calibration import calibrate_depth
-from .checkpoint import atomic_write_bytes, checkpoint_config, load_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, atomic_write_bytes, checkpoint_config, load_checkpoint, save_checkpoint
 from .envs.vergence import feature_count
+from .images import ImageError
 from .guard import NumericalFault, StopSignals, fault_message, find_fault
 from .plots import error_histogram_figure, plot_error_histogram
 from .resume import RESUME_FREE, config_differences, restore_run_state, run_state
@@ -257,6 +258,9 @@ def main(cfg: DictConfig) -> float | None:
     except NumericalFault as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(3)
+    except (ConfigError, ImageError, CheckpointError) as e:  # bad input: one message, no traceback
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
     print(json.dumps(summary, indent=2))
     return summary["train_ame_px"]
 

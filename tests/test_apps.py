@@ -130,3 +130,29 @@ def test_multirun_sweep_over_seeds(tmp_path, subprocess_env):
     b = load_checkpoint(sweep / "1")
     assert a["step"] == b["step"] == 12
     assert "seed: 0" in a["config"] and "seed: 1" in b["config"]
+
+
+@pytest.mark.parametrize("over, match", [
+    (["coder.k=ten"], r"coder.k='ten': expected a whole number"),
+    (["coder.k=400"], r"coder.k=400 picks more atoms than the dictionary has \(coder.n_atoms=288\)"),
+    (["agent.alpha=-0.1"], r"agent.alpha=-0.1: must be > 0"),
+    (["agent.feature_scaling=zscore"], r"agent.feature_scaling='zscore': expected one of standardize"),
+    (["train.num_envs=0"], r"train.num_envs=0: must be ≥ 1"),
+    (["train.progress=maybe"], r"train.progress='maybe': expected true or false"),
+    (["agent.actions=[-1,x,1]"], r"agent.actions=.*expected a list of finite numbers"),
+    (["task=parallax", "task.object_size=[1.0]"], r"task.object_size=.*must be \[width, height\]"),
+    (["data.max_disparity=null"], r"data.max_disparity is missing or null"),
+])
+def test_bad_config_is_one_clear_error_before_any_work(tmp_path, compose, over, match):
+    from motionparallax.build import ConfigError
+
+    with pytest.raises(ConfigError, match=match):
+        run_training(compose(over), tmp_path)
+    assert not (tmp_path / "checkpoints").exists()  # refused before anything was written
+
+
+def test_cli_bad_config_prints_one_line(tmp_path, subprocess_env):
+    res = subprocess.run([sys.executable, "-m", "motionparallax.train", "coder.k=ten", f"hydra.run.dir={tmp_path}"],
+                         env=subprocess_env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2
+    assert res.stderr.strip() == "error: coder.k='ten': expected a whole number"

@@ -45,7 +45,7 @@ def test_thesis_and_subpixel_settings_compose(compose):
     (["task.depth.pairs=some"], "task.depth.pairs"),
     (["task.depth.average_from=20"], "average_from"),
     (["task.depth_max=5.0"], "background"),
-    (["task.frames=1"], "at least 2 frames"),
+    (["task.frames=1"], r"task.frames=1: must be ≥ 2"),
     (["task.actions=[]"], "actions is empty"),
 ])
 def test_bad_parallax_config(compose, over, match):
