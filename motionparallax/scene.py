@@ -16,6 +16,7 @@ cached as uint8; the eye's rotation stays a window shift, as in the thesis.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import tempfile
 from pathlib import Path
@@ -23,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .checkpoint import atomic_write_bytes
 from .projection import SweepGeometry, crop_to_aspect
 
 
@@ -48,11 +50,15 @@ class PyBulletSweeps:
             origin at the object's centre on the front plane; an OBJ with UVs gets the scene's texture.
         object_scale: scale of ``object_model``.
         light_ambient, light_diffuse: TinyRenderer lighting (light from behind the camera, no shadows).
+        cache_dir: also keep rendered sweeps on disk there (one ``.npy`` per sweep, written atomically, named
+            by a hash of everything that determines the image), so that later runs and evaluations of the
+            same scene do not render again.
     """
 
     def __init__(self, textures: list[np.ndarray], geometry: SweepGeometry, *, eye_height: float = 0.6,
                  near: float = 0.05, far: float = 20.0, object_thickness: float = 0.3, object_model: str | None = None,
-                 object_scale: float = 1.0, light_ambient: float = 0.6, light_diffuse: float = 0.4) -> None:
+                 object_scale: float = 1.0, light_ambient: float = 0.6, light_diffuse: float = 0.4,
+                 cache_dir: str | None = None) -> None:
         import pybullet as pb
         import pybullet_data
 
@@ -70,6 +76,7 @@ class PyBulletSweeps:
         self.cache: dict[tuple[int, float], np.ndarray] = {}
         self.renders = 0
         self.render_seconds = 0.0
+        self.disk_hits = 0
         cam = geometry.camera
         self._proj = pb.computeProjectionMatrixFOV(math.degrees(2 * math.atan(cam.height / 2.0 / cam.focal_px)),
                                                    cam.width / cam.height, self.near, self.far)
@@ -102,6 +109,9 @@ class PyBulletSweeps:
                                           physicsClientId=self.client)
                 self.object = pb.createMultiBody(baseMass=0, baseVisualShapeIndex=vs, physicsClientId=self.client)
             self.body = None
+        self.cache_dir = Path(cache_dir).expanduser() if cache_dir else None
+        self._scene_hash = [self._hash_scene(i, textures, object_thickness, object_model, object_scale)
+                            for i in range(len(textures))]
         self.textures = []
         for i, tex in enumerate(textures):
             f = Path(self._tmp.name) / f"texture_{i}.png"
@@ -113,6 +123,21 @@ class PyBulletSweeps:
             crop = crop_to_aspect(tex, w / h, np.random.default_rng(i))
             cv2.imwrite(str(f), (np.clip(crop, 0, 1) * 255).round().astype(np.uint8))
             self._object_textures.append(pb.loadTexture(str(f), physicsClientId=self.client))
+
+    def _hash_scene(self, i: int, textures, thickness, model, scale) -> str:
+        g, cam = self.geometry, self.geometry.camera
+        h = hashlib.sha1()
+        h.update(repr(("v1", cam.width, cam.height, round(cam.focal_px, 6), g.frames, g.baseline, tuple(g.object_size),
+                       g.background_depth, self.eye_height, self.near, self.far, self.light, thickness,
+                       str(model), scale)).encode())
+        for tex in (textures[i], textures[(i + 1) % len(textures)]):
+            h.update(np.ascontiguousarray(tex, np.float32).tobytes())
+        if model:
+            h.update(Path(model).expanduser().read_bytes())
+        return h.hexdigest()[:20]
+
+    def _disk_path(self, scene: int, depth: float) -> Path | None:
+        return None if self.cache_dir is None else self.cache_dir / f"{self._scene_hash[scene]}_{depth:.6f}.npy"
 
     @property
     def n_scenes(self) -> int:
@@ -153,9 +178,16 @@ class PyBulletSweeps:
         if key not in self.cache:
             if not depth < self.geometry.background_depth:
                 raise ValueError(f"object depth {depth} m must be nearer than the wall at {self.geometry.background_depth} m")
-            self._set_scene(*key)
-            frames = np.stack([self.render(self.geometry.cam_x(k)) for k in range(self.geometry.frames)])
-            self.cache[key] = (frames * 255).round().astype(np.uint8)
+            disk = self._disk_path(*key)
+            if disk is not None and disk.is_file():
+                self.cache[key] = np.load(disk)
+                self.disk_hits += 1
+            else:
+                self._set_scene(*key)
+                frames = np.stack([self.render(self.geometry.cam_x(k)) for k in range(self.geometry.frames)])
+                self.cache[key] = (frames * 255).round().astype(np.uint8)
+                if disk is not None:
+                    atomic_write_bytes(disk, lambda f: np.save(f, self.cache[key]))
         return self.cache[key].astype(np.float32) / 255.0
 
     def new_scene(self, depth: float, rng: np.random.Generator) -> np.ndarray:
@@ -181,4 +213,5 @@ def build_pybullet_source(cfg, geometry: SweepGeometry) -> PyBulletSweeps:
     return PyBulletSweeps(load_textures(d), geometry, eye_height=float(d.eye_height), near=float(d.near),
                           far=float(d.far), object_thickness=float(d.object_thickness),
                           object_model=d.object_model, object_scale=float(d.object_scale),
-                          light_ambient=float(d.light_ambient), light_diffuse=float(d.light_diffuse))
+                          light_ambient=float(d.light_ambient), light_diffuse=float(d.light_diffuse),
+                          cache_dir=d.get("cache_dir"))

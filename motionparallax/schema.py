@@ -78,7 +78,7 @@ PARALLAX = {
 PYBULLET = {
     "data.eye_height": POS_FLOAT, "data.near": POS_FLOAT, "data.far": POS_FLOAT, "data.object_thickness": NONNEG_FLOAT,
     "data.object_model": Rule("str", nullable=True), "data.object_scale": POS_FLOAT,
-    "data.light_ambient": NONNEG_FLOAT, "data.light_diffuse": NONNEG_FLOAT,
+    "data.light_ambient": NONNEG_FLOAT, "data.light_diffuse": NONNEG_FLOAT, "data.cache_dir": Rule("str", nullable=True),
 }
 
 

@@ -112,3 +112,16 @@ def test_parallax_pipeline_on_pybullet(tmp_path, compose, subprocess_env):
     frames = build_sweep_source(cfg).sweep(1, 1.5)
     depth = est.estimate([(f * 255).round().astype(np.uint8) for f in frames])
     assert np.isfinite(depth)
+
+
+def test_disk_cache_is_shared_between_sources(compose, tmp_path):
+    cfg = compose([*FAST, f"data.cache_dir={tmp_path / 'cache'}"])
+    first = build_sweep_source(cfg)
+    a = first.sweep(1, 1.3)
+    assert first.renders == 5 and len(list((tmp_path / "cache").glob("*.npy"))) == 1
+    second = build_sweep_source(cfg)  # a later run: same textures and scene, nothing rendered
+    np.testing.assert_array_equal(second.sweep(1, 1.3), a)
+    assert second.renders == 0 and second.disk_hits == 1
+    other = build_sweep_source(compose([*FAST, f"data.cache_dir={tmp_path / 'cache'}", "data.eye_height=0.7"]))
+    other.sweep(1, 1.3)
+    assert other.renders == 5  # another scene setting: another file

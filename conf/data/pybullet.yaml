@@ -14,3 +14,4 @@ object_model: null      # your own object: a .urdf or .obj file (origin = centre
 object_scale: 1.0
 light_ambient: 0.6      # TinyRenderer lighting, light from behind the camera, no shadows
 light_diffuse: 0.4
+cache_dir: null         # a folder to keep rendered sweeps in, shared by later runs and evaluations (null: memory only)
