@@ -72,10 +72,10 @@ def check_common(cfg: DictConfig) -> None:
         raise ConfigError(f"task.name={cfg.task.name!r}: choose task=vergence, task=parallax or task=parallax_thesis")
     if not cfg.agent.actions:
         raise ConfigError("task.actions is empty: give the eye's moves in px, e.g. [-2,-1,0,1,2]")
-    validate_config(cfg)  # types and ranges of every key; what follows relates keys to each other
     if cfg.task.name == "vergence" and cfg.data.source != "shift":
         raise ConfigError(f"task=vergence needs data=shift (data.source={cfg.data.source!r} renders parallax sweeps): "
                           "use task=parallax with it")
+    validate_config(cfg)  # types and ranges of every key; what follows relates keys to each other
     if cfg.data.source not in ("shift", "pybullet"):
         raise ConfigError(f"data.source={cfg.data.source!r}: choose data=shift or data=pybullet")
     period_key = "stimulus_period" if cfg.task.name == "vergence" else "pair_period"

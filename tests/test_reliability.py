@@ -35,9 +35,12 @@ def test_signal_finishes_the_step_writes_a_checkpoint_and_exits_cleanly(tmp_path
     assert summary["interrupted"] == sig.name and 0 < ck["step"] == summary["steps"] < 1000000
 
 
-def test_nan_features_stop_with_the_step_and_quantity(tmp_path, compose):
-    cfg = compose(["train.steps=20", "agent.feature_gain=inf", *SMALL])
-    with pytest.raises(NumericalFault, match=r"step 1: the policy's features .* NaN or inf.*no checkpoint"):
+EXPLODE = ["agent.alpha=1e30", "agent.beta=1e30", "agent.anneal_steps=null"]  # step sizes far too large
+
+
+def test_exploding_weights_stop_with_the_step_and_quantity(tmp_path, compose):
+    cfg = compose(["train.steps=20", *EXPLODE, *SMALL])
+    with pytest.raises(NumericalFault, match=r"step 3: the agent's actor.weight became NaN or inf.*no checkpoint"):
         run_training(cfg, tmp_path)
 
 
@@ -62,10 +65,10 @@ def test_fault_mid_run_keeps_the_last_good_checkpoint(tmp_path, compose, monkeyp
 
 
 def test_cli_reports_a_numerical_fault(tmp_path, subprocess_env):
-    res = subprocess.run([sys.executable, "-m", "motionparallax.train", "train.steps=5", "agent.feature_gain=inf",
+    res = subprocess.run([sys.executable, "-m", "motionparallax.train", "train.steps=20", *EXPLODE,
                           *SMALL, f"hydra.run.dir={tmp_path}"], env=subprocess_env, capture_output=True, text=True,
                          timeout=300)
-    assert res.returncode == 3 and "error: step 1: the policy's features" in res.stderr
+    assert res.returncode == 3 and "error: step 3: the agent's actor.weight became NaN or inf" in res.stderr
 
 
 def _same_state(a: dict, b: dict) -> None:
