@@ -76,8 +76,8 @@ def check_common(cfg: DictConfig) -> None:
         raise ConfigError(f"task=vergence needs data=shift (data.source={cfg.data.source!r} renders parallax sweeps): "
                           "use task=parallax with it")
     validate_config(cfg)  # types and ranges of every key; what follows relates keys to each other
-    if cfg.data.source not in ("shift", "pybullet"):
-        raise ConfigError(f"data.source={cfg.data.source!r}: choose data=shift or data=pybullet")
+    if cfg.data.source not in ("shift", "pybullet", "recorded"):
+        raise ConfigError(f"data.source={cfg.data.source!r}: choose data=shift, data=pybullet or data=recorded")
     period_key = "stimulus_period" if cfg.task.name == "vergence" else "pair_period"
     if not 1 <= cfg.task.ame_iteration <= cfg.task[period_key]:
         raise ConfigError(f"task.ame_iteration={cfg.task.ame_iteration} must lie in [1, task.{period_key}={cfg.task[period_key]}]")
@@ -197,6 +197,14 @@ def build_sweep_source(cfg: DictConfig, images: list[np.ndarray] | None = None):
         from .scene import build_pybullet_source
 
         return build_pybullet_source(cfg, geom)
+    if cfg.data.source == "recorded":
+        from .rig.dataset import RecordedSweeps, SweepDataset
+
+        data = SweepDataset(cfg.data.path)
+        if abs(data.manifest["lateral_step_m"] - geom.baseline) > 1e-9:
+            raise ConfigError(f"data.path={cfg.data.path}: captured with {data.manifest['lateral_step_m'] * 100:g} cm steps "
+                              f"but task.baseline={geom.baseline}: use task=parallax_rig or set task.baseline")
+        return RecordedSweeps(data, geom)
     if cfg.data.source != "shift":
         raise ConfigError(f"data.source={cfg.data.source!r} has no parallax sweeps: use data=shift or data=pybullet")
     return ShiftSweeps(load_textures(cfg.data) if images is None else images, geom)

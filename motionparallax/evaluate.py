@@ -99,6 +99,13 @@ def plot_tracking(tr: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def data_description(data) -> str:
+    """What the evaluation ran on: the recorded dataset, the image folder or the built-in set."""
+    if data.get("source") == "recorded":
+        return f"recorded:{data.path}"
+    return str(data.images) if data.get("images") else "built-in"
+
+
 def depth_rows(depths: torch.Tensor, estimates: torch.Tensor) -> list[dict]:
     """One row per distinct depth (tables 3.1/3.2): the mean estimate, its error, and the spread over sweeps."""
     rows = []
@@ -174,7 +181,7 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
     if tcfg.task.name == "parallax":
         metrics = evaluate_parallax(cfg, ck, tcfg, retina, coder, agent, out_dir)
         metrics.update({"checkpoint": str(cfg.checkpoint), "trained_steps": ck["step"],
-                        "images": str(tcfg.data.images) if tcfg.data.images else "built-in"})
+                        "images": data_description(tcfg.data)})
         atomic_write_bytes(out_dir / "metrics.json", lambda f: f.write(json.dumps(metrics, indent=2).encode()))
         return metrics
     metrics = greedy_trials(tcfg, retina, coder, agent, trials=int(cfg.trials), seed=int(cfg.seed))
@@ -185,7 +192,7 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
               if i % int(cfg.tracking.steps_per_disparity) >= after]
     metrics.update({
         "checkpoint": str(cfg.checkpoint), "trained_steps": ck["step"],
-        "images": str(tcfg.data.images) if tcfg.data.images else "built-in",
+        "images": data_description(tcfg.data),
         "tracking_settled_mae_px": sum(settle) / len(settle) if settle else None,
         "tracking_settled_max_px": max(settle) if settle else None,
     })

@@ -56,6 +56,8 @@ COMMON = {
     "agent.feature_gain": POS_FLOAT, "agent.feature_bias": Rule("float"), "agent.anneal_steps": ANNEAL,
     "agent.init_std": NONNEG_FLOAT,
     "task.combine": Rule("choice", choices=("concat", "sum")), "task.ame_iteration": POS_INT,
+}
+IMAGES = {  # the sources that draw on an image set
     "data.builtin_count": POS_INT, "data.builtin_size": Rule("int", lambda x: x >= 64, "≥ 64"),
     "data.builtin_seed": Rule("int", nullable=True),
     "data.images": Rule("str", nullable=True),
@@ -117,8 +119,13 @@ def validate_config(cfg: DictConfig) -> None:
     rules = dict(COMMON)
     task = OmegaConf.select(cfg, "task.name")
     rules.update(VERGENCE if task == "vergence" else PARALLAX if task == "parallax" else {})
-    if OmegaConf.select(cfg, "data.source") == "pybullet":
+    source = OmegaConf.select(cfg, "data.source")
+    if source in ("shift", "pybullet"):
+        rules.update(IMAGES)
+    if source == "pybullet":
         rules.update(PYBULLET)
+    if source == "recorded":
+        rules["data.path"] = Rule("str")
     for key, rule in rules.items():
         try:
             value = OmegaConf.select(cfg, key, throw_on_missing=True)
