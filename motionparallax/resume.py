@@ -35,7 +35,7 @@ def set_rng_state(s: dict) -> None:
     random.setstate((p["version"], tuple(p["state"]), p["gauss"]))
 
 
-def run_state(env, td: TensorDict, acc: dict, trials, history) -> dict:
+def run_state(env, td: TensorDict, acc: dict, trials) -> dict:
     return {"env": env.get_state(), "td": td.to_dict(), "acc": {k: list(v) for k, v in acc.items()},
             "trials": list(trials), "rng": rng_state()}
 

@@ -105,7 +105,7 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
         p = {"step": step, "config": cfg_yaml, "coder": coder.state_dict(), "agent": agent.state_dict(),
              "optimizer": optim.state_dict(), "history": history, **extra}
         if resumable:
-            p["run_state"] = run_state(env, td, acc, trials, history)
+            p["run_state"] = run_state(env, td, acc, trials)
         return p
 
     coder_lr = {name: c.lr for name, c in coder.coders.items()}

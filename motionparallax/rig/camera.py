@@ -12,7 +12,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..images import ImageError, to_grey_float
+from ..images import ImageError
 from ..projection import SweepGeometry, crop_to_aspect
 
 
@@ -73,7 +73,3 @@ class VirtualCamera:
 
     def close(self) -> None:
         pass
-
-
-def grey01(frame: np.ndarray) -> np.ndarray:
-    return to_grey_float(frame, "frame")
