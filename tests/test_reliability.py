@@ -104,20 +104,25 @@ def test_resume_refuses_another_config(tmp_path, compose):
 def test_sigkill_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_path, subprocess_env):
     import random
 
-    args = ["train.steps=500", "train.log_every=25", "train.checkpoint_every=20", "seed=7", *SMALL]
+    args = ["train.steps=1500", "train.log_every=25", "train.checkpoint_every=20", "seed=7", *SMALL]
     train = [sys.executable, "-m", "motionparallax.train"]
     subprocess.run([*train, *args, f"hydra.run.dir={tmp_path / 'full'}"], check=True, env=subprocess_env,
                    capture_output=True, timeout=600)
     rng = random.Random(0)
     latest, kills = None, 0
-    for attempt in range(12):
+    for attempt in range(8):
         run = tmp_path / f"part{attempt}"
         resume = [f"train.resume={latest}"] if latest else []
         proc = subprocess.Popen([*train, *args, *resume, f"hydra.run.dir={run}"], env=subprocess_env,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        if kills < 4:
-            time.sleep(rng.uniform(3.0, 6.0))
-            proc.kill()  # SIGKILL: no handler runs
+        if kills < 3:
+            # Once this run has written a checkpoint of its own, SIGKILL it at a random moment soon after
+            # (mid-step, mid-write or between): no handler runs.
+            deadline = time.time() + 120
+            while not (run / "checkpoints" / "last.pt").exists() and proc.poll() is None and time.time() < deadline:
+                time.sleep(0.05)
+            time.sleep(rng.uniform(0.0, 0.6))
+            proc.kill()
             kills += proc.wait() == -signal.SIGKILL
         else:
             assert proc.wait(timeout=600) == 0
@@ -126,6 +131,6 @@ def test_sigkill_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_p
             latest = run
         if proc.returncode == 0:
             break
-    assert kills >= 2
+    assert kills == 3
     _same_state(load_checkpoint(tmp_path / "full"), load_checkpoint(latest))
-    assert load_checkpoint(latest)["step"] == 500
+    assert load_checkpoint(latest)["step"] == 1500
