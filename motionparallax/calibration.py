@@ -13,10 +13,10 @@ from dataclasses import asdict
 import numpy as np
 import torch
 
-from .build import build_geometry, parallax_shifts
+from .build import parallax_shifts
 from .depth_head import DepthHead, fit_depth_head
 from .envs.parallax import depth_schedule
-from .sweep import SweepReading, render_sweeps, track_sweeps
+from .sweep import SweepReading, fixation_errors, render_sweeps, track_sweeps
 
 
 def sweep_settings(cfg, geom) -> dict:
@@ -54,7 +54,5 @@ def calibrate_depth(cfg, retina, coder, agent, source, seed: int):
     head = DepthHead(int(t.depth.hidden), generator=gen)
     fit = fit_depth_head(head, reading.shift, d, max_epochs=int(t.depth.max_epochs), max_fail=int(t.depth.max_fail),
                          generator=gen)
-    cam = build_geometry(t).camera
-    target = torch.tensor([cam.shift_px(float(t.baseline), x) for x in d.tolist()]).unsqueeze(-1)
-    ame = (reading.trace[..., -1] - target).abs().mean()  # eq. 2.16 on the last action of every pair
+    ame = fixation_errors(reading, d, source.geometry).mean()
     return head, torch.stack([reading.shift, d]), {**asdict(fit), "calibration_fixation_ame_px": float(ame)}

@@ -8,14 +8,14 @@ from the first missing frame without redoing or losing any.
 
 from __future__ import annotations
 
-import sys
 import time
 
 import hydra
 import numpy as np
 from omegaconf import DictConfig
 
-from .images import ImageError, builtin_images
+from .cli import run_app
+from .images import builtin_images
 from .projection import Camera, SweepGeometry
 from .rig import RigEmulator, RigError, XYTable
 from .rig.camera import RigCamera, VirtualCamera
@@ -90,11 +90,7 @@ class _OffsetCamera:
 
 @hydra.main(config_path=CONF_DIR, config_name="capture", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    try:
-        data = capture(cfg)
-    except (RigError, ImageError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    data = run_app(capture, cfg)
     print(f"{data.folder}: {len(data.depths())} complete sweeps at {data.depths()} m")
 
 

@@ -11,7 +11,6 @@ Writes ``metrics.json``, ``ame_curve.png`` (the training AME, fig. 2.11) and ``t
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import hydra
@@ -27,8 +26,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  
 
 from .build import build_vergence_env, load_trained, seed_everything  # noqa: E402
 from .checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint  # noqa: E402
-from .images import ImageError  # noqa: E402
-from .schema import ConfigError  # noqa: E402
+from .cli import run_app  # noqa: E402
 from .plots import plot_ame_curve  # noqa: E402
 from .train import CONF_DIR  # noqa: E402
 
@@ -120,8 +118,9 @@ def depth_rows(depths: torch.Tensor, estimates: torch.Tensor) -> list[dict]:
 @torch.no_grad()
 def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out_dir: Path) -> dict:
     """Fixation AME and depth errors of a parallax checkpoint on fresh sweeps (tables 3.1, 3.2; figs. 3.8, 3.9)."""
-    from .build import build_geometry, build_sweep_source
+    from .build import build_sweep_source
     from .calibration import read_depths
+    from .sweep import fixation_errors
     from .depth_head import DepthHead
     from .envs.parallax import depth_schedule
     from .plots import plot_depth_table, plot_error_histogram
@@ -138,14 +137,12 @@ def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out
     rand = [float(x) for x in p.random_depths] + rng.uniform(float(t.depth_min), float(t.depth_max),
                                                              int(p.random_uniform)).round(3).tolist()
     rand_depths = rand * int(p.sweeps_per_depth)
-    cam = build_geometry(t).camera
     out = {}
     for name, depths in (("training", train_depths), ("random", rand_depths)):
         d, reading = read_depths(tcfg, retina, coder, agent, source, depths, rng)
         est = head(reading.shift.unsqueeze(-1)).squeeze(-1)
-        target = torch.tensor([cam.shift_px(float(t.baseline), x) for x in d.tolist()])
-        out[name] = {"d": d, "est": est, "first_pair": (reading.trace[:, 0, -1] - target).abs(),
-                     "all_pairs": (reading.trace[..., -1] - target.unsqueeze(-1)).abs()}
+        errors = fixation_errors(reading, d, source.geometry)
+        out[name] = {"d": d, "est": est, "first_pair": errors[:, 0], "all_pairs": errors}
     tr, rd = out["training"], out["random"]
     err_tr, err_rd = tr["est"] - tr["d"], rd["est"] - rd["d"]
     table, table_rand = depth_rows(tr["d"], tr["est"]), depth_rows(rd["d"], rd["est"])
@@ -204,11 +201,7 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
 
 @hydra.main(config_path=CONF_DIR, config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> float:
-    try:
-        m = run_evaluation(cfg, HydraConfig.get().runtime.output_dir)
-    except (ConfigError, ImageError, CheckpointError) as e:  # bad input: one message, no traceback
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    m = run_app(run_evaluation, cfg, HydraConfig.get().runtime.output_dir)
     print(json.dumps({k: v for k, v in m.items() if k != "mean_abs_error_by_iteration_px"}, indent=2))
     return m["ame_px"] if "ame_px" in m else m["depth_mae_m"]
 

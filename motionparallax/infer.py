@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import glob
 import json
-import sys
 from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig
 
-from .checkpoint import CheckpointError
+from .cli import run_app
 from .depth import DepthEstimator
 from .images import ImageError, read_image
 from .train import CONF_DIR
@@ -32,11 +31,7 @@ def run_inference(cfg: DictConfig) -> dict:
 
 @hydra.main(config_path=CONF_DIR, config_name="infer", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    try:
-        out = run_inference(cfg)
-    except (ImageError, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    out = run_app(run_inference, cfg)
     print(json.dumps(out, indent=2))
 
 

@@ -81,6 +81,12 @@ def track_sweeps(frames: torch.Tensor, centers: torch.Tensor, retina: Retina, co
     return SweepReading(pair_shift.mean(1), pair_shift, torch.stack(traces, 1))
 
 
+def fixation_errors(reading: SweepReading, depths: torch.Tensor, geom: SweepGeometry) -> torch.Tensor:
+    """``|q − f·b/d|`` after the last action of every pair (eq. 2.16), ``(B, n_pairs)``."""
+    target = torch.tensor([geom.camera.shift_px(geom.baseline, float(d)) for d in depths.tolist()])
+    return (reading.trace[..., -1] - target.unsqueeze(-1)).abs()
+
+
 def sweep_center_range(geom: SweepGeometry, depth: float, view: int, max_shift: float) -> tuple[tuple[int, int], tuple[int, int]]:
     """Ranges of frame 0's window centre from which ideal tracking (``c_t = c_0 − t·f·b/d``) keeps every
     window of the sweep on the object and inside the frames."""

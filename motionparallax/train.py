@@ -10,7 +10,6 @@ written under the run's output dir: TensorBoard events in ``tb/``, checkpoints i
 from __future__ import annotations
 
 import json
-import sys
 import time
 from collections import deque
 from pathlib import Path
@@ -25,9 +24,9 @@ from tqdm import tqdm
 
 from .build import ConfigError, build_agent, build_coder, build_env, build_retina, check_common, seed_everything
 from .calibration import calibrate_depth
-from .checkpoint import CheckpointError, atomic_write_bytes, checkpoint_config, load_checkpoint, save_checkpoint
+from .cli import run_app
+from .checkpoint import atomic_write_bytes, checkpoint_config, load_checkpoint, save_checkpoint
 from .envs.vergence import feature_count
-from .images import ImageError
 from .guard import NumericalFault, StopSignals, fault_message, find_fault
 from .plots import error_histogram_figure, plot_error_histogram
 from .resume import RESUME_FREE, config_differences, restore_run_state, run_state
@@ -253,14 +252,7 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
 @hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float | None:
     out = HydraConfig.get().runtime.output_dir
-    try:
-        summary = run_training(cfg, out)
-    except NumericalFault as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(3)
-    except (ConfigError, ImageError, CheckpointError) as e:  # bad input: one message, no traceback
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    summary = run_app(run_training, cfg, out)
     print(json.dumps(summary, indent=2))
     return summary["train_ame_px"]
 
