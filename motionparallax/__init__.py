@@ -4,6 +4,16 @@ Sparse coding (matching pursuit over a learnable dictionary) and a natural actor
 from one cost, the coder's reconstruction error, to move the eye so that the object stays fixated.
 """
 
+import os as _os
+import sys as _sys
+
+if "torch" not in _sys.modules:
+    # torch's OpenMP workers spin ~300k iterations after every parallel region (GEMMs), taking the cores
+    # that the native matching-pursuit kernel's threads need right after; a short spin keeps them free
+    # (measured with 2 threads, B = 256: the kernel 22 → 13 ms a scale).  Read by libgomp when torch loads,
+    # so it only takes effect if motionparallax is imported first; an explicit setting wins.
+    _os.environ.setdefault("GOMP_SPINCOUNT", "10000")
+
 from .depth import DepthEstimator, DepthResult
 from .depth_head import DepthHead
 from .envs.parallax import ParallaxEnv

@@ -34,14 +34,16 @@ def build_retina(coder_cfg) -> Retina:
     if not scales:
         raise ConfigError("coder.scales is empty: give at least one scale, e.g. coarse: {window: 128, downsample: 8, stride: 1}")
     try:
-        return Retina({name: ScaleSpec(**dict(spec)) for name, spec in scales.items()})
+        return Retina({name: ScaleSpec(**dict(spec)) for name, spec in scales.items()},
+                      backend=str(coder_cfg.get("backend", "auto")))
     except (TypeError, ValueError) as e:
         raise ConfigError(f"coder.scales: {e}") from e
 
 
 def build_coder(coder_cfg, retina: Retina, generator: torch.Generator | None = None) -> MultiScaleCoder:
     return MultiScaleCoder(list(retina.scales), n_atoms=int(coder_cfg.n_atoms), atom_dim=retina.vector_dim,
-                           k=int(coder_cfg.k), lr=float(coder_cfg.lr), generator=generator)
+                           k=int(coder_cfg.k), lr=float(coder_cfg.lr), backend=str(coder_cfg.get("backend", "auto")),
+                           generator=generator)
 
 
 def shift_margin(data_cfg) -> float:

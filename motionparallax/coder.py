@@ -11,30 +11,58 @@ renormalised to unit length.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import torch
 from torch import nn
 
+from . import native
+
 _EPS = 1e-8
+BACKENDS = ("auto", "native", "torch")
 
 
-class SparseCode(NamedTuple):
+class SparseCode:
     """Result of :meth:`SparseCoder.forward`.
 
     Shapes (``*B`` any leading batch dims, ``P`` patches, ``N`` atoms, ``D`` patch dimension):
         coefficients: ``(*B, P, N)``, at most ``k`` non-zeros per patch.
         residual: ``(*B, P, D)``, ``x − coefficients @ Φ``.
         error: ``(*B,)``, eq. 2.3: mean over patches of ``‖residual‖² / ‖x‖²``.
+        pooled: ``(*B, N)``, eq. 2.2: the pooled activity ``Σ_p a_pn²``.
+
+    The native backend returns the picks in sparse form (``kernel``); the dense ``coefficients`` and
+    ``residual`` are then built on first access (training reads only ``error`` and ``pooled``).
     """
 
-    coefficients: torch.Tensor
-    residual: torch.Tensor
-    error: torch.Tensor
+    __slots__ = ("_coefficients", "_residual", "error", "_pooled", "kernel", "_shape")
+
+    def __init__(self, coefficients: torch.Tensor | None, residual: torch.Tensor | None, error: torch.Tensor,
+                 pooled: torch.Tensor | None = None, kernel: "native.NativeCode | None" = None,
+                 shape: tuple[int, ...] | None = None) -> None:
+        self._coefficients, self._residual, self.error, self._pooled, self.kernel = coefficients, residual, error, pooled, kernel
+        self._shape = shape  # (*B, P, D) of the input, to shape the lazily built tensors
+
+    @property
+    def coefficients(self) -> torch.Tensor:
+        if self._coefficients is None:
+            *lead, d = self._shape
+            self._coefficients = self.kernel.coefficients().reshape(*lead, -1)
+        return self._coefficients
+
+    @property
+    def residual(self) -> torch.Tensor:
+        if self._residual is None:
+            self._residual = self.kernel.residual().reshape(self._shape)
+        return self._residual
+
+    @property
+    def pooled(self) -> torch.Tensor:
+        if self._pooled is None:
+            self._pooled = pooled_activity(self.coefficients)
+        return self._pooled
 
 
 def matching_pursuit(
-    x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor | None = None
+    x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor | None = None, backend: str = "auto"
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Matching pursuit with ``k`` picks, batched over every leading dim of ``x``.
 
@@ -43,14 +71,22 @@ def matching_pursuit(
         dictionary: ``(N, D)`` unit-norm atoms.
         k: number of picks.
         gram: ``(N, N)`` ``ΦΦᵀ``; computed when not given.
+        backend: ``"native"`` (the C kernel of :mod:`motionparallax.native`; float32 on the CPU),
+            ``"torch"`` (whole-tensor ops; any device), or ``"auto"``: native where it can run, else torch.
+            Both make the same picks; coefficients and residuals agree to float rounding.
 
     Returns:
         ``(coefficients (..., N), residual (..., D))``.
     """
+    if backend not in BACKENDS:
+        raise ValueError(f"coder.backend={backend!r}: choose one of {BACKENDS}")
     if gram is None:
         gram = dictionary @ dictionary.T
     lead = x.shape[:-1]
     flat = x.reshape(-1, x.shape[-1])
+    if _use_native(flat, dictionary, backend):
+        code = native.encode(flat, dictionary, k, gram, group=1)
+        return code.coefficients().reshape(*lead, -1), code.residual().reshape(*lead, -1)
     corr = flat @ dictionary.T  # (M, N)
     coef = torch.zeros_like(corr)
     mag = torch.empty_like(corr)
@@ -66,6 +102,20 @@ def matching_pursuit(
     return coef.reshape(*lead, -1), residual.reshape(*lead, -1)
 
 
+def _use_native(x: torch.Tensor, dictionary: torch.Tensor, backend: str) -> bool:
+    """Whether ``backend`` means the C kernel for these tensors (raises when ``native`` cannot run)."""
+    if backend == "torch":
+        return False
+    if native.supports(x, dictionary) and native.load() is not None:
+        return True
+    if backend == "native":
+        why = native.unavailable_reason() or "it takes float32 tensors on the CPU"
+        raise RuntimeError(f"coder.backend=native cannot run here: {why}; use coder.backend=auto or torch")
+    if native.unavailable_reason() and x.device.type == "cpu":
+        native.warn_fallback_once()
+    return False
+
+
 class SparseCoder(nn.Module):
     """Matching-pursuit sparse coder with a learnable unit-norm dictionary.
 
@@ -74,6 +124,7 @@ class SparseCoder(nn.Module):
         atom_dim: dimension ``D`` of an atom (thesis: 128, two 8×8 patches).
         k: non-zero picks per patch (thesis: 10).
         lr: learning rate ``η`` of the dictionary's gradient step.
+        backend: matching-pursuit implementation, see :func:`matching_pursuit`.
         generator: optional RNG for the random initial dictionary.
 
     Shape:
@@ -87,12 +138,15 @@ class SparseCoder(nn.Module):
         k: int = 10,
         lr: float = 0.5,
         *,
+        backend: str = "auto",
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
         if not 1 <= k <= n_atoms:
             raise ValueError(f"coder.k={k} must lie in [1, n_atoms={n_atoms}]: lower k or raise n_atoms")
-        self.n_atoms, self.atom_dim, self.k, self.lr = n_atoms, atom_dim, k, float(lr)
+        if backend not in BACKENDS:
+            raise ValueError(f"coder.backend={backend!r}: choose one of {BACKENDS}")
+        self.n_atoms, self.atom_dim, self.k, self.lr, self.backend = n_atoms, atom_dim, k, float(lr), backend
         phi = torch.randn(n_atoms, atom_dim, generator=generator)
         self.register_buffer("dictionary", phi / phi.norm(dim=1, keepdim=True))
         self.register_buffer("gram", self.dictionary @ self.dictionary.T, persistent=False)
@@ -109,7 +163,12 @@ class SparseCoder(nn.Module):
     def forward(self, x: torch.Tensor) -> SparseCode:
         if x.shape[-1] != self.atom_dim:
             raise ValueError(f"patch vectors have dimension {x.shape[-1]}, the coder expects {self.atom_dim}")
-        coef, residual = matching_pursuit(x, self.dictionary, self.k, self.gram)
+        if _use_native(x, self.dictionary, self.backend):
+            lead, p = x.shape[:-2], x.shape[-2]
+            nc = native.encode(x.reshape(-1, self.atom_dim), self.dictionary, self.k, self.gram, group=p)
+            error = (nc.residual_energy / (nc.signal_energy + _EPS)).reshape(*lead, p).mean(-1)
+            return SparseCode(None, None, error, nc.pooled.reshape(*lead, self.n_atoms), nc, tuple(x.shape))
+        coef, residual = matching_pursuit(x, self.dictionary, self.k, self.gram, "torch")
         return SparseCode(coef, residual, reconstruction_error(x, residual))
 
     @torch.no_grad()
@@ -119,10 +178,14 @@ class SparseCoder(nn.Module):
         The gradient of ``e = 1/P Σ_i ‖x_i − a_iΦ‖² / ‖x_i‖²`` with respect to ``Φ`` is
         ``−2/P Σ_i a_iᵀ r_i / ‖x_i‖²``; it is averaged over every leading batch dim.
         """
-        scale = 1.0 / (x.pow(2).sum(-1, keepdim=True) + _EPS)  # (*B, P, 1)
-        a = code.coefficients.reshape(-1, self.n_atoms)
-        r = (code.residual * scale).reshape(-1, self.atom_dim)
-        grad = -2.0 * (a.T @ r) / a.shape[0]
+        if code.kernel is not None:  # the same sum over the k picks of each patch only
+            rows = code.kernel.x.shape[0]
+            grad = -2.0 * native.gradient_sum(code.kernel, _EPS) / rows
+        else:
+            scale = 1.0 / (x.pow(2).sum(-1, keepdim=True) + _EPS)  # (*B, P, 1)
+            a = code.coefficients.reshape(-1, self.n_atoms)
+            r = (code.residual * scale).reshape(-1, self.atom_dim)
+            grad = -2.0 * (a.T @ r) / a.shape[0]
         self.dictionary.sub_(self.lr * grad)
         self.normalize_atoms()
 

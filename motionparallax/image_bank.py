@@ -60,7 +60,9 @@ class ImageBank:
         y0 = (u[:, 1] * (y_hi + 1).to(u.dtype)).long().clamp_max(y_hi)
         return x0, y0
 
-    def crop(self, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, shift: torch.Tensor | None = None) -> torch.Tensor:
-        """``(B, view, view)`` views at ``x0 + shift`` (shift may be fractional), ``y0``."""
+    def crop(self, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, shift: torch.Tensor | None = None,
+             out: torch.Tensor | None = None) -> torch.Tensor:
+        """``(B, view, view)`` views at ``x0 + shift`` (shift may be fractional), ``y0`` (``out``: see
+        :func:`crop_views`)."""
         x = x0.to(self.images.dtype) if shift is None else x0.to(self.images.dtype) + shift.to(self.images.dtype)
-        return crop_views(self.images, index, x, y0, self.view)
+        return crop_views(self.images, index, x, y0, self.view, out)

@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import native
+
 _EPS = 1e-8
 
 
@@ -118,14 +120,17 @@ class Retina(nn.Module):
 
     Args:
         scales: ``name -> ScaleSpec``; the order is kept.
+        backend: ``"auto"``/``"native"``: cut and normalise patches with the native kernel where it runs
+            (float32 on the CPU), ``"torch"``: always with ``unfold`` (the same numbers to float rounding).
 
     Shape:
         ``forward(left, right)``: two ``(B, S, S)`` grey views, ``S = max window`` (each scale takes
         its centred sub-window) → ``{name: (B, P_name, 2·patch²)}``.
     """
 
-    def __init__(self, scales: dict[str, ScaleSpec] | None = None) -> None:
+    def __init__(self, scales: dict[str, ScaleSpec] | None = None, backend: str = "auto") -> None:
         super().__init__()
+        self.backend = backend  # "torch": whole-tensor ops only; else the native patch pass on CPU float32
         self.scales = dict(scales or {"coarse": COARSE, "fine": FINE})
         if not self.scales:
             raise ValueError("the retina needs at least one scale")
@@ -151,24 +156,38 @@ class Retina(nn.Module):
         cols = F.unfold(x.unsqueeze(1), kernel_size=spec.patch, stride=spec.stride)  # (B, patch², P)
         return normalize_patches(cols.transpose(1, 2))
 
-    def forward(self, left: torch.Tensor, right: torch.Tensor) -> dict[str, torch.Tensor]:
-        if left.shape != right.shape or left.shape[-1] != self.view_size or left.shape[-2] != self.view_size:
-            raise ValueError(
-                f"views must both be (B, {self.view_size}, {self.view_size}); got {tuple(left.shape)} "
-                f"and {tuple(right.shape)}"
-            )
-        # Both eyes go through the pyramid in one batch.
-        both = torch.cat([left, right], 0)
+    def forward(self, left: torch.Tensor, right: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """``left``, ``right``: ``(B, S, S)`` views; or ``left`` alone, ``(2B, S, S)``: the B left views
+        then the B right views stacked (as :func:`crop_views` makes them in one call, saving a copy)."""
+        if right is None:
+            both = left
+            if both.dim() != 3 or both.shape[0] % 2 or both.shape[-2:] != (self.view_size, self.view_size):
+                raise ValueError(f"stacked views must be (2B, {self.view_size}, {self.view_size}); got {tuple(both.shape)}")
+        else:
+            if left.shape != right.shape or left.shape[-1] != self.view_size or left.shape[-2] != self.view_size:
+                raise ValueError(
+                    f"views must both be (B, {self.view_size}, {self.view_size}); got {tuple(left.shape)} "
+                    f"and {tuple(right.shape)}"
+                )
+            both = torch.cat([left, right], 0)  # both eyes go through the pyramid in one batch
+        fast = self.backend != "torch" and native.supports(both, both) and native.load() is not None
         out = {}
-        for name in self.scales:
-            p = self.monocular(both, name)
-            lp, rp = p.chunk(2, 0)
-            out[name] = torch.cat([lp, rp], -1)
+        for name, spec in self.scales.items():
+            if fast:  # pyramid as two GEMMs, then cut + normalise + left|right in one native pass
+                off = (both.shape[-1] - spec.window) // 2
+                a = getattr(self, f"pyramid_{name}")
+                x = a @ both[..., off : off + spec.window, off : off + spec.window] @ a.T
+                out[name] = native.binocular_patches(x, spec.patch, spec.stride, _EPS)
+            else:
+                p = self.monocular(both, name)
+                lp, rp = p.chunk(2, 0)
+                out[name] = torch.cat([lp, rp], -1)
         return out
 
 
 def crop_views(
-    images: torch.Tensor, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, size: int
+    images: torch.Tensor, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, size: int,
+    out: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Crop ``(B, size, size)`` views from a bank of grey images, sub-pixel in x.
 
@@ -178,11 +197,16 @@ def crop_views(
         x0: ``(B,)`` float left edge of each view; fractional parts are linearly interpolated.
         y0: ``(B,)`` long top edge.
         size: side of the view.
+        out: a buffer the native path may write into (reused across steps by the envs); the torch path
+            ignores it.
     """
     xf = torch.floor(x0)
+    if native.supports(images, images) and native.load() is not None:
+        return native.crop(images, index, xf.long(), y0.long(), x0 - xf, size, out)
     frac = (x0 - xf).to(images.dtype).view(-1, 1, 1)
-    ar = torch.arange(size + 1, device=images.device)
-    cols = xf.long().view(-1, 1) + ar  # (B, size+1)
-    rows = y0.long().view(-1, 1) + ar[:size]  # (B, size)
-    block = images[index.view(-1, 1, 1), rows.unsqueeze(-1), cols.unsqueeze(1)]  # (B, size, size+1)
-    return block[..., :size] * (1 - frac) + block[..., 1:] * frac
+    # Every (size+1)-wide row segment of the bank is a strided view (no copy); indexing it with one
+    # (image, row, column) triple per output row copies whole contiguous segments.
+    segments = images.unfold(2, size + 1, 1)  # (n, H, W − size, size + 1)
+    rows = y0.long().view(-1, 1) + torch.arange(size, device=images.device)  # (B, size)
+    block = segments[index.view(-1, 1), rows, xf.long().view(-1, 1)]  # (B, size, size + 1)
+    return torch.lerp(block[..., :size], block[..., 1:], frac)

@@ -47,6 +47,7 @@ COMMON = {
     "train.steps": NONNEG_INT, "train.num_envs": POS_INT, "train.log_every": POS_INT, "train.atoms_every": POS_INT,
     "train.checkpoint_every": POS_INT, "train.threads": NONNEG_INT, "train.progress": Rule("bool"),
     "coder.n_atoms": POS_INT, "coder.k": POS_INT, "coder.lr": NONNEG_FLOAT, "coder.anneal_steps": ANNEAL,
+    "coder.backend": Rule("choice", choices=("auto", "native", "torch")),
     "agent.actions": Rule("floats", lambda a: len(a) > 0, "a non-empty list of px moves, e.g. [-2,-1,0,1,2]"),
     "agent.alpha": POS_FLOAT, "agent.beta": POS_FLOAT, "agent.xi": POS_FLOAT, "agent.weight_decay": NONNEG_FLOAT,
     "agent.feature_transform": Rule("choice", choices=("none", "sqrt")),

@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from .build import ConfigError, build_agent, build_coder, build_env, build_retina, check_common, seed_everything
 from .calibration import calibrate_depth
+from . import native
 from .cli import run_app
 from .checkpoint import atomic_write_bytes, checkpoint_config, load_checkpoint, save_checkpoint
 from .envs.vergence import feature_count
@@ -62,6 +63,7 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     check_common(cfg)
     if cfg.train.threads:
         torch.set_num_threads(int(cfg.train.threads))
+    native.tune_allocator()
     seed_everything(int(cfg.seed))
     device = torch.device(cfg.device)
     # Independent streams from the one seed: initial weights (dictionary, θ, v) and the env's stimuli.

@@ -19,7 +19,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from ..coder import MultiScaleCoder, pooled_activity
+from ..coder import MultiScaleCoder
 from ..image_bank import ImageBank
 from ..retina import Retina
 
@@ -37,15 +37,15 @@ def feature_count(coder: MultiScaleCoder, combine: str) -> int:
     return n * len(coder.scales) if combine == "concat" else n
 
 
-def encode_views(retina: Retina, coder: MultiScaleCoder, combine: str, left: torch.Tensor, right: torch.Tensor,
+def encode_views(retina: Retina, coder: MultiScaleCoder, combine: str, left: torch.Tensor, right: torch.Tensor | None,
                  learn: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(B, S, S)`` views → pooled activity ``(B, F)`` and reconstruction error per scale ``(B, n_scales)``;
-    with ``learn`` the coder takes one learning step on these views."""
+    """``(B, S, S)`` views (or ``left`` alone: ``(2B, S, S)``, both eyes stacked) → pooled activity ``(B, F)``
+    and reconstruction error per scale ``(B, n_scales)``; with ``learn`` the coder takes one learning step."""
     patches = retina(left, right)
     codes = coder(patches)
     if learn:
         coder.learn(patches, codes)
-    pooled = combine_pooled([pooled_activity(codes[s].coefficients) for s in coder.scales], combine)
+    pooled = combine_pooled([codes[s].pooled for s in coder.scales], combine)
     errors = torch.stack([codes[s].error for s in coder.scales], -1)
     return pooled, errors
 
@@ -65,7 +65,7 @@ class ActiveCodingMixin:
     def _n_features(self) -> int:
         return feature_count(self.coder, self.combine)
 
-    def encode(self, left: torch.Tensor, right: torch.Tensor, learn: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    def encode(self, left: torch.Tensor, right: torch.Tensor | None, learn: bool) -> tuple[torch.Tensor, torch.Tensor]:
         return encode_views(self.retina, self.coder, self.combine, left, right, learn)
 
     def _check_common(self, retina: Retina, coder: MultiScaleCoder, actions, combine: str) -> None:
@@ -169,6 +169,7 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         self.max_vergence, self.stimulus_period = float(max_vergence), int(stimulus_period)
         self.random_center, self.combine, self.learn_coder = bool(random_center), combine, bool(learn_coder)
         self.override_disparity: torch.Tensor | None = None  # evaluation can set the next disparities
+        self._views: torch.Tensor | None = None  # the crop buffer
 
         self._make_specs(disparity=torch.float32, vergence=torch.float32, retinal_disparity=torch.float32,
                          iteration=torch.int64)
@@ -218,9 +219,11 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
 
     def _observe(self, learn: bool) -> TensorDict:
         retinal = self._disparity - self._vergence
-        left = self.bank.crop(self._index, self._x0, self._y0)
-        right = self.bank.crop(self._index, self._x0, self._y0, retinal)
-        pooled, errors = self.encode(left, right, learn)
+        two = lambda t: torch.cat([t, t])  # noqa: E731  the left views, then the right ones, in one crop
+        views = self.bank.crop(two(self._index), two(self._x0), two(self._y0), torch.cat([torch.zeros_like(retinal), retinal]),
+                               out=self._views)
+        self._views = views  # reused next step: the views live only inside this call
+        pooled, errors = self.encode(views, None, learn)
         return TensorDict(
             {
                 "pooled_activity": pooled,

@@ -1,0 +1,319 @@
+/* Matching pursuit on precomputed correlations, one fused pass per pick (motionparallax, MIT licence).
+ *
+ * For each signal row m (its correlations c = x·Φᵀ already computed by a GEMM):
+ *   j = argmax_n |c_n|   (the first of equal maxima)
+ *   k times: a = c_j;  coef[j] += a;  r -= a·Φ[j, :]  (the residual, starting from x);
+ *            c -= a·G[j, :]  (G = ΦΦᵀ), and in the same pass the next j.
+ * A row's N correlations stay in L1 for all k picks, where the same loop written with whole-tensor
+ * torch ops streams the (M, N) correlations through memory about six times per pick.  The argmax is
+ * vectorised by hand (GCC/Clang vector extensions, 8 lanes, each keeping its best value and index);
+ * compiled with -march=native.  Rows are split over POSIX threads.  float32, row-major, contiguous.
+ *
+ * The outputs are sparse, so no dense (M, N) coefficient array is written or re-read: each row's support
+ * (its distinct picked atoms) and their summed coefficients, ‖x‖² and ‖r‖², and the pooled activity
+ * Σ_p a_pn² of every group of P rows (one image's patches).  mp_gradient forms the dictionary's gradient
+ * Σ_m a_mᵀ r_m / ‖x_m‖² from the supports alone: k·D multiply-adds a row instead of the GEMM's N·D.
+ */
+#include <math.h>
+#include <pthread.h>
+#include <stdint.h>
+#include <string.h>
+
+typedef float vf __attribute__((vector_size(32)));
+typedef int32_t vi __attribute__((vector_size(32)));
+#define W 8
+
+static inline vf loadf(const float *p) { vf v; memcpy(&v, p, sizeof v); return v; }
+static inline void storef(float *p, vf v) { memcpy(p, &v, sizeof v); }
+
+#define LANES 4 /* independent accumulators, so the max's dependency chain is a quarter as long */
+
+static inline void lane_step(float *c, const float *g, float v, int i0, vf *bv, vi *bi, vi idx) {
+    const vi absmask = {0x7fffffff, 0x7fffffff, 0x7fffffff, 0x7fffffff,
+                        0x7fffffff, 0x7fffffff, 0x7fffffff, 0x7fffffff};
+    vf x = loadf(c + i0);
+    if (g) {
+        x = x - v * loadf(g + i0);
+        storef(c + i0, x);
+    }
+    vf a = (vf)((vi)x & absmask);
+    vi better = a > *bv; /* strictly greater: each lane keeps its first maximum */
+    *bv = (vf)(((vi)a & better) | ((vi)*bv & ~better));
+    *bi = (idx & better) | (*bi & ~better);
+}
+
+/* c -= v·g (g may be NULL: no update), then the first index of max |c|; -1 when every entry is NaN. */
+static inline int update_argmax(float *c, const float *g, float v, int n) {
+    const vi base = {0, 1, 2, 3, 4, 5, 6, 7};
+    vf bv[LANES];
+    vi bi[LANES];
+    for (int l = 0; l < LANES; ++l) {
+        bv[l] = (vf){-1, -1, -1, -1, -1, -1, -1, -1};
+        bi[l] = (vi){0, 0, 0, 0, 0, 0, 0, 0};
+    }
+    int i0 = 0;
+    for (; i0 + LANES * W <= n; i0 += LANES * W)
+        for (int l = 0; l < LANES; ++l) lane_step(c, g, v, i0 + l * W, &bv[l], &bi[l], base + (i0 + l * W));
+    for (; i0 + W <= n; i0 += W) lane_step(c, g, v, i0, &bv[0], &bi[0], base + i0);
+    for (int l = 1; l < LANES; ++l) { /* merge the accumulators lane-wise: larger value, then lower index */
+        vi take = (bv[l] > bv[0]) | ((bv[l] == bv[0]) & (bi[l] < bi[0]));
+        bv[0] = (vf)(((vi)bv[l] & take) | ((vi)bv[0] & ~take));
+        bi[0] = (bi[l] & take) | (bi[0] & ~take);
+    }
+    /* across the W lanes without branches (data-dependent branches here mispredict at every pick) */
+    float best = bv[0][0];
+    for (int e = 1; e < W; ++e) best = bv[0][e] > best ? bv[0][e] : best;
+    int j = 0x7fffffff;
+    for (int e = 0; e < W; ++e) {
+        int cand = bv[0][e] == best ? bi[0][e] : 0x7fffffff;
+        j = cand < j ? cand : j;
+    }
+    if (best < 0.0f) j = -1; /* nothing but NaN */
+    for (int i = i0; i < n; ++i) {
+        if (g) c[i] -= v * g[i];
+        float a = fabsf(c[i]);
+        if (a > best) { best = a; j = i; }
+    }
+    return j;
+}
+
+typedef struct {
+    float *corr;
+    const float *gram, *dict, *x;
+    int32_t *support;
+    float *value, *xsq, *rsq, *pooled;
+    long row0, row1, group;
+    int n, d, k;
+} job_t;
+
+static float sumsq(const float *v, int n) {
+    float s = 0.0f;
+    for (int i = 0; i < n; ++i) s += v[i] * v[i];
+    return s;
+}
+
+#define MAX_N 4096
+#define MAX_D 4096
+
+static void *run_rows(void *arg) {
+    const job_t *J = (const job_t *)arg;
+    const int N = J->n, D = J->d, K = J->k;
+    float a[MAX_N], r[MAX_D]; /* this row's dense coefficients and residual, in L1 */
+    for (long m = J->row0; m < J->row1; ++m) {
+        float *c = J->corr + m * N;
+        int32_t *sup = J->support + m * K;
+        int n_sup = 0;
+        memset(a, 0, sizeof(float) * (size_t)N);
+        memcpy(r, J->x + m * D, sizeof(float) * (size_t)D);
+        int j = update_argmax(c, 0, 0.0f, N);
+        for (int t = 0; t < K && j >= 0; ++t) {
+            const float v = c[j];
+            const float *phi = J->dict + (long)j * D;
+            int seen = 0;
+            for (int q = 0; q < n_sup; ++q) seen |= sup[q] == j;
+            if (!seen) sup[n_sup++] = j;
+            a[j] += v;
+            for (int i = 0; i < D; ++i) r[i] -= v * phi[i];
+            j = update_argmax(c, J->gram + (long)j * N, v, N);
+        }
+        float *val = J->value + m * K;
+        float *pool = J->pooled + (m / J->group) * N;
+        if (m % J->group == 0) memset(pool, 0, sizeof(float) * (size_t)N);
+        for (int q = 0; q < n_sup; ++q) {
+            val[q] = a[sup[q]];
+            pool[sup[q]] += val[q] * val[q];
+        }
+        for (int q = n_sup; q < K; ++q) { sup[q] = -1; val[q] = 0.0f; }
+        J->xsq[m] = sumsq(J->x + m * D, D);
+        J->rsq[m] = sumsq(r, D);
+    }
+    return 0;
+}
+
+#define MAX_THREADS 64
+
+/* Runs fn on jobs[0..threads-1], jobs 1.. on their own threads (the caller runs any that failed to start). */
+static void run_jobs(void *(*fn)(void *), void *jobs, size_t size, int threads) {
+    pthread_t tid[MAX_THREADS];
+    int started = 0;
+    while (started + 1 < threads &&
+           pthread_create(&tid[started + 1], 0, fn, (char *)jobs + (size_t)(started + 1) * size) == 0)
+        ++started;
+    fn(jobs);
+    for (int t = started + 1; t < threads; ++t) fn((char *)jobs + (size_t)t * size);
+    for (int t = 1; t <= started; ++t) pthread_join(tid[t], 0);
+}
+
+static int clamp_threads(int threads, long units, long min_units) {
+    if (threads > MAX_THREADS) threads = MAX_THREADS;
+    if (threads > units / min_units) threads = (int)(units / min_units);
+    return threads < 1 ? 1 : threads;
+}
+
+/* corr: (M, N) scratch, overwritten; gram (N, N); dict (N, D); x (M, D).  Out: support (M, K) int32 (each
+ * row's distinct picked atoms, −1 padded) with value (M, K) (their summed coefficients, 0 padded), xsq and
+ * rsq (M) (‖x‖², ‖r‖²), pooled (M/P, N) for groups of P rows (M a multiple of P).  N, D ≤ 4096.
+ * Threads split on group boundaries.  Returns the threads used, or −1 when N or D is too large. */
+int mp_encode(float *corr, const float *gram, const float *dict, const float *x, int32_t *support, float *value,
+              float *xsq, float *rsq, float *pooled, long M, long P, int N, int D, int K, int threads) {
+    if (N > MAX_N || D > MAX_D) return -1;
+    const long groups = M / P;
+    threads = clamp_threads(threads, M, 32); /* a thread per at least 32 rows */
+    if (threads > groups) threads = (int)groups;
+    if (threads < 1) threads = 1;
+    job_t jobs[MAX_THREADS];
+    const long per = (groups + threads - 1) / threads * P;
+    for (int t = 0; t < threads; ++t) {
+        long r0 = t * per < M ? t * per : M, r1 = r0 + per < M ? r0 + per : M;
+        jobs[t] = (job_t){corr, gram, dict, x, support, value, xsq, rsq, pooled, r0, r1, P, N, D, K};
+    }
+    run_jobs(run_rows, jobs, sizeof(job_t), threads);
+    return threads;
+}
+
+typedef struct {
+    const float *dict, *x, *value, *xsq;
+    const int32_t *support;
+    float *grad; /* (N, D), this job's own partial sum */
+    long row0, row1;
+    int n, d, k;
+    float eps;
+} grad_job_t;
+
+static void *grad_rows(void *arg) {
+    const grad_job_t *J = (const grad_job_t *)arg;
+    const int N = J->n, D = J->d, K = J->k;
+    float r[MAX_D];
+    memset(J->grad, 0, sizeof(float) * (size_t)N * (size_t)D);
+    for (long m = J->row0; m < J->row1; ++m) {
+        const int32_t *sup = J->support + m * K;
+        const float *val = J->value + m * K;
+        memcpy(r, J->x + m * D, sizeof(float) * (size_t)D); /* the residual again, from the support */
+        for (int q = 0; q < K && sup[q] >= 0; ++q) {
+            const float *phi = J->dict + (long)sup[q] * D;
+            for (int i = 0; i < D; ++i) r[i] -= val[q] * phi[i];
+        }
+        const float s = 1.0f / (J->xsq[m] + J->eps);
+        for (int q = 0; q < K && sup[q] >= 0; ++q) {
+            const float w = val[q] * s;
+            float *g = J->grad + (long)sup[q] * D;
+            for (int i = 0; i < D; ++i) g[i] += w * r[i];
+        }
+    }
+    return 0;
+}
+
+/* grad (N, D) = Σ_m Σ_q value[m, q] · r_m / (xsq[m] + eps) over each row's support, r_m = x_m − Σ_q value·Φ;
+ * scratch holds (threads − 1)·N·D floats for the other threads' partial sums.  Returns the threads used. */
+int mp_gradient(const float *dict, const float *x, const int32_t *support, const float *value, const float *xsq,
+                float *grad, float *scratch, long M, int N, int D, int K, float eps, int threads) {
+    if (D > MAX_D) return -1;
+    threads = clamp_threads(threads, M, 256);
+    grad_job_t jobs[MAX_THREADS];
+    const long per = (M + threads - 1) / threads;
+    for (int t = 0; t < threads; ++t) {
+        long r0 = t * per < M ? t * per : M, r1 = r0 + per < M ? r0 + per : M;
+        float *g = t == 0 ? grad : scratch + (size_t)(t - 1) * (size_t)N * (size_t)D;
+        jobs[t] = (grad_job_t){dict, x, value, xsq, support, g, r0, r1, N, D, K, eps};
+    }
+    run_jobs(grad_rows, jobs, sizeof(grad_job_t), threads);
+    for (int t = 1; t < threads; ++t) {
+        const float *g = jobs[t].grad;
+        for (long i = 0; i < (long)N * D; ++i) grad[i] += g[i];
+    }
+    return threads;
+}
+
+/* ---- retina: patches of the reduced views, zero mean and unit norm, left|right side by side ---- */
+
+typedef struct {
+    const float *img; /* (2B, R, R): B left views, then B right views */
+    float *out;       /* (B, P, 2·p²) */
+    long b0, b1, nb;
+    int r, p, stride, per_side;
+    float eps;
+} patch_job_t;
+
+static void normalise_into(float *dst, const float *img, int r, int p, float eps) {
+    const int n = p * p;
+    float mean = 0.0f;
+    for (int y = 0; y < p; ++y)
+        for (int x = 0; x < p; ++x) mean += dst[y * p + x] = img[(long)y * r + x];
+    mean /= (float)n;
+    float ss = 0.0f;
+    for (int i = 0; i < n; ++i) {
+        dst[i] -= mean;
+        ss += dst[i] * dst[i];
+    }
+    const float inv = 1.0f / (sqrtf(ss) + eps);
+    for (int i = 0; i < n; ++i) dst[i] *= inv;
+}
+
+static void *patch_views(void *arg) {
+    const patch_job_t *J = (const patch_job_t *)arg;
+    const int n = J->p * J->p, P = J->per_side * J->per_side;
+    const long view = (long)J->r * J->r;
+    for (long b = J->b0; b < J->b1; ++b) {
+        const float *left = J->img + b * view, *right = J->img + (b + J->nb) * view;
+        for (int py = 0; py < J->per_side; ++py)
+            for (int px = 0; px < J->per_side; ++px) {
+                float *dst = J->out + (b * P + py * J->per_side + px) * 2L * n;
+                const long off = (long)py * J->stride * J->r + (long)px * J->stride;
+                normalise_into(dst, left + off, J->r, J->p, J->eps);
+                normalise_into(dst + n, right + off, J->r, J->p, J->eps);
+            }
+    }
+    return 0;
+}
+
+/* img (2B, R, R) → out (B, P, 2·p²), P = per_side², per_side = (R − p)/stride + 1. */
+int mp_patches(const float *img, float *out, long B, int R, int p, int stride, float eps, int threads) {
+    threads = clamp_threads(threads, B, 4);
+    patch_job_t jobs[MAX_THREADS];
+    const long per = (B + threads - 1) / threads;
+    const int per_side = (R - p) / stride + 1;
+    for (int t = 0; t < threads; ++t) {
+        long b0 = t * per < B ? t * per : B, b1 = b0 + per < B ? b0 + per : B;
+        jobs[t] = (patch_job_t){img, out, b0, b1, B, R, p, stride, per_side, eps};
+    }
+    run_jobs(patch_views, jobs, sizeof(patch_job_t), threads);
+    return threads;
+}
+
+/* ---- views: (size × size) windows of an image bank, linearly interpolated in x ---- */
+
+typedef struct {
+    const float *bank; /* (n, H, W) */
+    const int64_t *index, *col, *row; /* (V,) image, whole-pixel left column, top row of each view */
+    const float *frac;                /* (V,) fractional part of the left edge */
+    float *out;                       /* (V, size, size) */
+    long v0, v1, h, w;
+    int size;
+} crop_job_t;
+
+static void *crop_rows(void *arg) {
+    const crop_job_t *J = (const crop_job_t *)arg;
+    const int S = J->size;
+    for (long v = J->v0; v < J->v1; ++v) {
+        const float f = J->frac[v];
+        const float *src = J->bank + (J->index[v] * J->h + J->row[v]) * J->w + J->col[v];
+        float *dst = J->out + v * (long)S * S;
+        for (int y = 0; y < S; ++y, src += J->w, dst += S)
+            for (int x = 0; x < S; ++x) dst[x] = src[x] + f * (src[x + 1] - src[x]);
+    }
+    return 0;
+}
+
+/* The caller checks the bounds: 0 ≤ col, col + size + 1 ≤ W, 0 ≤ row, row + size ≤ H, 0 ≤ index < n. */
+int mp_crop(const float *bank, const int64_t *index, const int64_t *col, const int64_t *row, const float *frac,
+            float *out, long V, long H, long Wd, int size, int threads) {
+    threads = clamp_threads(threads, V, 8);
+    crop_job_t jobs[MAX_THREADS];
+    const long per = (V + threads - 1) / threads;
+    for (int t = 0; t < threads; ++t) {
+        long v0 = t * per < V ? t * per : V, v1 = v0 + per < V ? v0 + per : V;
+        jobs[t] = (crop_job_t){bank, index, col, row, frac, out, v0, v1, H, Wd, size};
+    }
+    run_jobs(crop_rows, jobs, sizeof(crop_job_t), threads);
+    return threads;
+}

@@ -1,0 +1,308 @@
+#!/usr/bin/env python
+"""Training speed: agent-steps/s of the real training loop for B eyes in one batch, next to a plain
+single-agent NumPy implementation of the same step and the machine's own fp32 GEMM rate.
+
+    python scripts/bench.py                         # B in 1 16 64 256 1024 on the CPU, all cores
+    python scripts/bench.py --device cuda --B 1 1024 16384 65536
+    python scripts/bench.py --B 256 --threads 1 --out bench.json
+
+"Ours" is ``motionparallax.train.run_training`` itself on the vergence task (``train.num_envs=B``, the
+default config otherwise), timed by its own loop clock (policy, env step with the coder's learning,
+natural actor-critic step, feature statistics, TensorBoard logging every 250 steps; set-up and the final
+checkpoint excluded).  The NumPy loop below is one agent stepping exactly the same algorithm, written the
+way a MATLAB-style implementation would be (whole-array ops over a view's patches, one agent, one step
+at a time).  FLOPs per agent-step are counted from the algorithm (see ``flops_per_agent_step``), so the
+achieved GFLOP/s can be set against the GEMM rate.  Writes a JSON file and prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import motionparallax  # noqa: F401  (first: it tunes OpenMP's spinning before torch loads)
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import torch
+from hydra import compose, initialize_config_dir
+
+from motionparallax import native
+from motionparallax.images import builtin_images
+from motionparallax.retina import pyramid_matrix
+from motionparallax.train import CONF_DIR, run_training
+
+SCALES = ((128, 8, 1), (80, 2, 4))  # window, downsample, stride: the default coarse and fine scales
+N_ATOMS, K, PATCH = 288, 10, 8
+
+
+def gemm_rate(threads: int, device: str, n: int = 2048, reps: int = 10) -> float:
+    """Best-of-3 fp32 GEMM rate (GFLOP/s) of an n×n product with torch on ``device``."""
+    torch.set_num_threads(threads)
+    a = torch.randn(n, n, device=device)
+    b = torch.randn(n, n, device=device)
+    best = 0.0
+    for _ in range(3):
+        a @ b
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        t = time.perf_counter()
+        for _ in range(reps):
+            a @ b
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        best = max(best, 2 * n**3 * reps / (time.perf_counter() - t) / 1e9)
+    return best
+
+
+def flops_per_agent_step(batch: int = 1, stimulus_period: int = 10) -> dict:
+    """Floating-point operations per agent-step of the algorithm with ``batch`` eyes (a multiply-add is 2).
+
+    Per eye and scale, with ``P`` patches of ``D = 2·8²`` and ``N`` atoms: the Gaussian pyramid of both
+    views (two matmuls each), the correlations ``XΦᵀ`` (``2PDN``), ``k`` picks that each update ``N``
+    correlations and ``D`` residual entries (``2kP(N + D)``) and the dictionary's gradient over the picks
+    (``4kPD``); the first view of each stimulus is encoded once more (``1/stimulus_period``).  Once per
+    step, shared by the batch: the Gram matrix of the updated atoms (``2N²D`` a scale).  The agent's few
+    thousand operations per eye are counted too.
+    """
+    enc = grad = gram = 0.0
+    d = 2 * PATCH * PATCH
+    for window, down, stride in SCALES:
+        r = window // down
+        per_side = (r - PATCH) // stride + 1
+        p = per_side**2
+        enc += 2 * (2 * r * window * window + 2 * r * window * r) + 2 * p * d * N_ATOMS + 2 * K * p * (N_ATOMS + d)
+        grad += 4 * K * p * d
+        gram += 2 * N_ATOMS * N_ATOMS * d
+    f, a = 2 * N_ATOMS, 5
+    agent = 2 * a * f * 4 + 10 * f
+    per_eye = enc * (1 + 1 / stimulus_period) + grad + agent
+    return {"per_eye": per_eye, "per_step_shared": gram, "total": per_eye + gram / batch}
+
+
+# ----------------------------------------------------------------------------------------------------
+# The reference: one agent, one step at a time, in NumPy.
+# ----------------------------------------------------------------------------------------------------
+
+class NumpyVergenceAgent:
+    """The whole training step of the vergence task for a single eye, in NumPy (float32).
+
+    Same algorithm as the package: views cropped with sub-pixel interpolation, a Gaussian pyramid per
+    scale, 8×8 patches normalised per eye, matching pursuit in the Gram form, one gradient step on the
+    dictionary and renormalisation, z-scored features, a Gibbs policy and the natural actor-critic's
+    recurrences, with the same step-size annealing.
+    """
+
+    def __init__(self, images: list[np.ndarray], seed: int = 0) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.images = [im.astype(np.float32) for im in images]
+        self.pyr = [pyramid_matrix(w, int(np.log2(dn))).numpy() for w, dn, _ in SCALES]
+        self.dicts, self.grams = [], []
+        for _ in SCALES:
+            phi = self.rng.standard_normal((N_ATOMS, 2 * PATCH * PATCH)).astype(np.float32)
+            phi /= np.linalg.norm(phi, axis=1, keepdims=True)
+            self.dicts.append(phi)
+            self.grams.append(phi @ phi.T)
+        f = N_ATOMS * len(SCALES)
+        self.actions = np.array([-2, -1, 0, 1, 2], np.float32)
+        self.theta = (0.01 * self.rng.standard_normal((5, f))).astype(np.float32)
+        self.v = (0.01 * self.rng.standard_normal(f)).astype(np.float32)
+        self.w = np.zeros((5, f), np.float32)
+        self.j = 0.0
+        self.mean, self.var, self.count = np.zeros(f, np.float32), np.ones(f, np.float32), 0
+        self.t = 0
+        self._new_stimulus()
+        self.pooled, _ = self._observe(learn=False)
+        self._update_stats(self.pooled)
+
+    def _new_stimulus(self) -> None:
+        self.img = self.images[self.rng.integers(len(self.images))]
+        h, w = self.img.shape
+        self.x0 = int(self.rng.integers(27, w - 128 - 27))
+        self.y0 = int(self.rng.integers(0, h - 128 + 1))
+        self.disparity = float(self.rng.integers(-10, 11))
+        self.vergence, self.iteration = 0.0, 0
+
+    def _views(self) -> tuple[np.ndarray, np.ndarray]:
+        y, x = self.y0, self.x0
+        left = self.img[y : y + 128, x : x + 128]
+        xr = x + self.disparity - self.vergence
+        xi = int(np.floor(xr))
+        fr = np.float32(xr - xi)
+        block = self.img[y : y + 128, xi : xi + 129]
+        right = block[:, :128] + fr * (block[:, 1:] - block[:, :128])
+        return left, right
+
+    @staticmethod
+    def _patches(reduced: np.ndarray, stride: int) -> np.ndarray:
+        win = np.lib.stride_tricks.sliding_window_view(reduced, (PATCH, PATCH))[::stride, ::stride]
+        p = win.reshape(-1, PATCH * PATCH)
+        p = p - p.mean(1, keepdims=True)
+        return p / (np.linalg.norm(p, axis=1, keepdims=True) + 1e-8)
+
+    def _observe(self, learn: bool) -> tuple[np.ndarray, float]:
+        left, right = self._views()
+        pooled, err = [], 0.0
+        eta = 0.5 / (1.0 + self.t / 300.0)
+        for s, (window, _, stride) in enumerate(SCALES):
+            off = (128 - window) // 2
+            a = self.pyr[s]
+            vecs = [self._patches(a @ v[off : off + window, off : off + window] @ a.T, stride) for v in (left, right)]
+            x = np.concatenate(vecs, 1)
+            phi, gram = self.dicts[s], self.grams[s]
+            corr = x @ phi.T
+            coef = np.zeros_like(corr)
+            rows = np.arange(x.shape[0])
+            for _ in range(K):
+                idx = np.abs(corr).argmax(1)
+                c = corr[rows, idx]
+                coef[rows, idx] += c
+                corr -= c[:, None] * gram[idx]
+            resid = x - coef @ phi
+            xsq = (x * x).sum(1) + 1e-8
+            err += float(((resid * resid).sum(1) / xsq).mean())
+            pooled.append((coef * coef).sum(0))
+            if learn:
+                grad = -2.0 * (coef.T @ (resid / xsq[:, None])) / x.shape[0]
+                phi -= eta * grad
+                phi /= np.maximum(np.linalg.norm(phi, axis=1, keepdims=True), 1e-8)
+                self.grams[s] = phi @ phi.T
+        return np.concatenate(pooled), err
+
+    def _features(self, pooled: np.ndarray) -> np.ndarray:
+        return (pooled - self.mean) / np.sqrt(self.var + 1e-6) * (0.5 / np.sqrt(pooled.shape[0]))
+
+    def _update_stats(self, pooled: np.ndarray) -> None:
+        self.count += 1
+        rho = max(1.0 / self.count, 1e-3)
+        self.mean += rho * (pooled - self.mean)
+        if self.count > 1:
+            self.var = (1 - rho) * self.var + rho * (pooled - self.mean) ** 2
+
+    def step(self) -> None:
+        c = 1.0 / (1.0 + self.t / 10000.0)
+        alpha, beta, xi = 0.1 * c, 0.01 * c, 0.01 * c
+        f = self._features(self.pooled)
+        logits = self.theta @ f
+        pi = np.exp(logits - logits.max())
+        pi /= pi.sum()
+        act = int(self.rng.choice(5, p=pi))
+        self.vergence = float(np.clip(self.vergence + self.actions[act], -16, 16))
+        self.iteration += 1
+        pooled_next, err = self._observe(learn=True)
+        r = -err
+        f_next = self._features(pooled_next)
+        self.j = (1 - xi) * self.j + xi * r
+        delta = r - self.j + self.v @ f_next - self.v @ f
+        self.v += alpha * delta * f
+        psi = (np.eye(5, dtype=np.float32)[act] - pi)[:, None] * f[None, :]
+        self.w += -alpha * psi * (psi * self.w).sum() + alpha * delta * psi
+        self.theta = self.theta * (1 - beta * 0.01) + beta * self.w
+        if self.iteration >= 10:
+            self._new_stimulus()
+            pooled_next, _ = self._observe(learn=False)
+        self.pooled = pooled_next
+        self._update_stats(self.pooled)
+        self.t += 1
+
+
+def bench_numpy(steps: int, threads: int) -> dict:
+    os.environ["OMP_NUM_THREADS"] = str(threads)  # NumPy's BLAS; only effective in a fresh process
+    agent = NumpyVergenceAgent(builtin_images(32, 320), seed=0)
+    for _ in range(20):
+        agent.step()
+    t = time.perf_counter()
+    for _ in range(steps):
+        agent.step()
+    wall = time.perf_counter() - t
+    return {"steps": steps, "wall_s": wall, "agent_steps_per_s": steps / wall}
+
+
+def bench_ours(batch: int, steps: int, threads: int, device: str, backend: str) -> dict:
+    overrides = [f"train.num_envs={batch}", f"train.steps={steps}", "train.progress=false", f"train.threads={threads}",
+                 "train.checkpoint_every=1000000000", "train.atoms_every=1000000000", f"device={device}",
+                 f"coder.backend={backend}"]
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    with tempfile.TemporaryDirectory() as out:
+        summary = run_training(cfg, out)
+    return {"B": batch, "steps": steps, "wall_s": summary["wall_time_s"],
+            "agent_steps_per_s": summary["agent_steps_per_s"], "steps_per_s": summary["agent_steps_per_s"] / batch}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--B", type=int, nargs="+", default=[1, 16, 64, 256, 1024], help="batch sizes (eyes per env batch)")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda[:N] for ours (the NumPy loop is always CPU)")
+    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch intra-op threads")
+    ap.add_argument("--agent-steps", type=int, default=12000, help="agent-steps to time per B (≥ --min-steps steps)")
+    ap.add_argument("--min-steps", type=int, default=30)
+    ap.add_argument("--max-steps", type=int, default=2000)
+    ap.add_argument("--numpy-steps", type=int, default=1000, help="steps of the NumPy loop (0 skips it)")
+    ap.add_argument("--backend", default="auto", choices=("auto", "native", "torch"), help="coder.backend for ours")
+    ap.add_argument("--out", default=None, help="JSON file (default outputs/bench/bench-<time>.json)")
+    args = ap.parse_args(argv)
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        print("error: --device cuda but torch sees no CUDA device", file=sys.stderr)
+        return 2
+
+    hw = {"machine": platform.machine(), "processor": platform.processor() or platform.machine(),
+          "cpu_count": os.cpu_count(), "threads": args.threads, "torch": torch.__version__,
+          "native_kernel": native.load() is not None, "native_unavailable": native.unavailable_reason()}
+    if args.device.startswith("cuda"):
+        hw["gpu"] = torch.cuda.get_device_name(args.device)
+    gemm = {"cpu": gemm_rate(args.threads, "cpu")}
+    if args.device.startswith("cuda"):
+        gemm["cuda"] = gemm_rate(args.threads, args.device, n=8192, reps=20)
+    rows = []
+    for b in args.B:
+        steps = int(min(args.max_steps, max(args.min_steps, args.agent_steps // b)))
+        r = bench_ours(b, steps, args.threads, args.device, args.backend)
+        r["flops_per_agent_step"] = flops_per_agent_step(b)["total"]
+        r["gflops"] = r["agent_steps_per_s"] * r["flops_per_agent_step"] / 1e9
+        rows.append(r)
+        print(f"B={b:6d}: {r['agent_steps_per_s']:10.0f} agent-steps/s ({steps} steps, {r['wall_s']:.1f} s)", flush=True)
+    ref = None
+    if args.numpy_steps:
+        ref = bench_numpy(args.numpy_steps, args.threads)
+        ref["gflops"] = ref["agent_steps_per_s"] * flops_per_agent_step(1)["total"] / 1e9
+        print(f"NumPy single agent: {ref['agent_steps_per_s']:.0f} agent-steps/s", flush=True)
+
+    peak = gemm.get("cuda", gemm["cpu"]) if args.device.startswith("cuda") else gemm["cpu"]
+    result = {"time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "device": args.device,
+              "hardware": hw, "gemm_gflops": gemm, "ours": rows, "numpy": ref,
+              "command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])])}
+    best = max(rows, key=lambda r: r["agent_steps_per_s"])
+    result["best"] = {"B": best["B"], "agent_steps_per_s": best["agent_steps_per_s"]}
+    b1 = next((r for r in rows if r["B"] == 1), None)
+    if ref and b1:
+        result["speedup_B1_vs_numpy"] = b1["agent_steps_per_s"] / ref["agent_steps_per_s"]
+    out = Path(args.out or f"outputs/bench/bench-{datetime.now():%Y%m%d-%H%M%S}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, out)
+
+    print(f"\n{args.device}, {args.threads} threads; fp32 GEMM {peak:.0f} GFLOP/s\n")
+    print("| B | agent-steps/s | steps/s | MFLOP/agent-step | GFLOP/s | % of GEMM rate |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['B']} | {r['agent_steps_per_s']:.0f} | {r['steps_per_s']:.1f} | {r['flops_per_agent_step'] / 1e6:.1f} | "
+              f"{r['gflops']:.1f} | {100 * r['gflops'] / peak:.1f} % |")
+    if ref:
+        print(f"| NumPy, 1 agent | {ref['agent_steps_per_s']:.0f} | {ref['agent_steps_per_s']:.1f} | "
+              f"{flops_per_agent_step(1)['total'] / 1e6:.1f} | {ref['gflops']:.1f} | {100 * ref['gflops'] / gemm['cpu']:.1f} % |")
+    if "speedup_B1_vs_numpy" in result:
+        print(f"\nB = 1 vs the NumPy loop: {result['speedup_B1_vs_numpy']:.2f}×")
+    print(f"best: B = {best['B']}, {best['agent_steps_per_s']:.0f} agent-steps/s; JSON: {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
