@@ -13,6 +13,9 @@ data:                  # null = as in the checkpoint's training config
   builtin_seed: null   # or a fresh built-in set: a seed other than training's (20150101)
   random_center: null
   max_disparity: null
+  url: null            # data=serial checkpoints: the rig's port (null: training's), the camera,
+  camera: null         # and interactive=false for an unattended evaluation
+  interactive: null
 parallax:              # task=parallax checkpoints: fresh sweeps of the (test) images, greedy
   sweeps_per_depth: 10 # sweeps (new scene each) per depth
   random_depths: [1.25, 1.53, 1.77, 1.92]  # table 3.2's depths ...

@@ -63,6 +63,7 @@ def load_images(data_cfg, view: int) -> list[np.ndarray]:
 
 
 TASKS = ("vergence", "parallax")
+SOURCES = ("shift", "pybullet", "recorded", "serial")
 MIN_TEXTURE = 64  # px: the smallest image that may texture a parallax plane
 
 
@@ -76,8 +77,15 @@ def check_common(cfg: DictConfig) -> None:
         raise ConfigError(f"task=vergence needs data=shift (data.source={cfg.data.source!r} renders parallax sweeps): "
                           "use task=parallax with it")
     validate_config(cfg)  # types and ranges of every key; what follows relates keys to each other
-    if cfg.data.source not in ("shift", "pybullet", "recorded"):
-        raise ConfigError(f"data.source={cfg.data.source!r}: choose data=shift, data=pybullet or data=recorded")
+    if cfg.data.source not in SOURCES:
+        raise ConfigError(f"data.source={cfg.data.source!r}: choose data=shift, data=pybullet, data=recorded or data=serial")
+    if cfg.data.source == "serial":
+        if not cfg.data.emulate and not cfg.data.url:
+            raise ConfigError("data.url is missing: give the XY table's port, data.url=/dev/ttyACM0 (or a pyserial URL "
+                              "such as socket://host:port), or data.emulate=true to train on the emulator")
+        if int(cfg.train.num_envs) != 1:
+            raise ConfigError(f"train.num_envs={cfg.train.num_envs}: data=serial has one table and one object, so one "
+                              "eye; set train.num_envs=1")
     period_key = "stimulus_period" if cfg.task.name == "vergence" else "pair_period"
     if not 1 <= cfg.task.ame_iteration <= cfg.task[period_key]:
         raise ConfigError(f"task.ame_iteration={cfg.task.ame_iteration} must lie in [1, task.{period_key}={cfg.task[period_key]}]")
@@ -190,9 +198,14 @@ def load_textures(data_cfg) -> list[np.ndarray]:
 
 
 def build_sweep_source(cfg: DictConfig, images: list[np.ndarray] | None = None):
-    """The parallax sweep source of ``cfg.data.source``: ``shift`` (exact projection of image planes) or
-    ``pybullet`` (a rendered 3-D scene)."""
+    """The parallax sweep source of ``cfg.data.source``: ``shift`` (exact projection of image planes),
+    ``pybullet`` (a rendered 3-D scene), ``recorded`` (a captured dataset) or ``serial`` (the rig, live: the
+    table moves; give it back with :func:`close_source`)."""
     geom = build_geometry(cfg.task)
+    if cfg.data.source == "serial":
+        from .rig.online import open_serial_source
+
+        return open_serial_source(cfg, geom)
     if cfg.data.source == "pybullet":
         from .scene import build_pybullet_source
 
@@ -206,22 +219,36 @@ def build_sweep_source(cfg: DictConfig, images: list[np.ndarray] | None = None):
                               f"but task.baseline={geom.baseline}: use task=parallax_rig or set task.baseline")
         return RecordedSweeps(data, geom)
     if cfg.data.source != "shift":
-        raise ConfigError(f"data.source={cfg.data.source!r} has no parallax sweeps: use data=shift or data=pybullet")
+        raise ConfigError(f"data.source={cfg.data.source!r} has no parallax sweeps: use data=shift, pybullet, recorded or serial")
     return ShiftSweeps(load_textures(cfg.data) if images is None else images, geom)
 
 
 def build_parallax_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int,
                        learn_coder: bool = True, images: list[np.ndarray] | None = None, source=None) -> ParallaxEnv:
     t = cfg.task
-    if source is None:
+    own = source is None
+    if own:
         source = build_sweep_source(cfg, images)
-    start, max_shift = parallax_shifts(t, source.geometry)
-    return ParallaxEnv(
-        source, retina, coder, actions=list(cfg.agent.actions),
-        depths=depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)),
-        pairs_per_depth=int(t.pairs_per_depth), pair_period=int(t.pair_period), start_shift=start,
-        start_jitter=float(t.start_jitter), max_shift=max_shift, combine=t.combine, learn_coder=learn_coder,
-        batch_size=[batch], device=cfg.device, seed=seed)
+    try:
+        start, max_shift = parallax_shifts(t, source.geometry)
+        return ParallaxEnv(
+            source, retina, coder, actions=list(cfg.agent.actions),
+            depths=depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)),
+            pairs_per_depth=int(t.pairs_per_depth), pair_period=int(t.pair_period), start_shift=start,
+            start_jitter=float(t.start_jitter), max_shift=max_shift, combine=t.combine, learn_coder=learn_coder,
+            batch_size=[batch], device=cfg.device, seed=seed)
+    except BaseException:
+        if own:  # the env never came to be: give back what its source holds (the rig's port and table)
+            close_source(source)
+        raise
+
+
+def close_source(source) -> None:
+    """Give back what a sweep source holds — the rig's table (stopped) and port, PyBullet's client; a no-op for
+    the sources that hold nothing."""
+    close = getattr(source, "close", None)
+    if close is not None:
+        close()
 
 
 def build_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int,

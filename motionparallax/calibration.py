@@ -4,6 +4,9 @@ The trained agent runs greedily (no learning) through ``task.depth.calibration_s
 each training depth, rendered by the training sweep source; each sweep's reading ``q`` (see
 :mod:`motionparallax.sweep`) and its true depth ``d`` make one column of ``D``.  The depth head is then
 fitted on ``D`` by Levenberg–Marquardt with a 70/15/15 split (:func:`~motionparallax.depth_head.fit_depth_head`).
+On the rig, live (``data=serial``), the sweeps are read depth by depth and those at one depth share one
+capture (the object stays where it was put; only their windows differ), so calibrating moves the object
+once and the table ``K + 1`` times (HOME, K MOVEs) per training depth.
 """
 
 from __future__ import annotations
@@ -31,10 +34,13 @@ def sweep_settings(cfg, geom) -> dict:
 def read_depths(cfg, retina, coder, agent, source, depths, rng: np.random.Generator,
                 chunk: int = 32) -> tuple[torch.Tensor, SweepReading]:
     """Render one fresh sweep of ``source`` per entry of ``depths`` and read it greedily; returns
-    ``(depths, readings)``."""
+    ``(depths, readings)`` (a physical source, the rig, reads them sorted by depth: the object is moved once per
+    depth, not once per sweep)."""
     kw = sweep_settings(cfg, source.geometry)
     parts = []
     depths = [float(d) for d in depths]
+    if getattr(source, "physical", False):
+        depths.sort()
     for i in range(0, len(depths), chunk):
         frames, centers = render_sweeps(source, depths[i : i + chunk], retina.view_size, kw["max_shift"], rng)
         parts.append(track_sweeps(frames.to(cfg.device), centers, retina, coder, agent, **kw))

@@ -11,7 +11,6 @@ from __future__ import annotations
 import time
 
 import hydra
-import numpy as np
 from omegaconf import DictConfig
 
 from .cli import run_app
@@ -38,8 +37,8 @@ def capture(cfg: DictConfig, ask=input, log=print) -> SweepDataset:
                     else Camera.from_fov(int(v.camera.width), int(v.camera.height), float(v.camera.hfov_deg))
                 geom = SweepGeometry(cam, frames=frames, baseline=step_m, object_size=tuple(v.object_size),
                                      background_depth=float(v.background_depth))
-                camera = _OffsetCamera(VirtualCamera(geom, builtin_images(4, 640, seed=int(cfg.seed) + 1), table),
-                                       float(cfg.start_mm))
+                camera = VirtualCamera(geom, builtin_images(4, 640, seed=int(cfg.seed) + 1), table,
+                                       origin_mm=float(cfg.start_mm))
             else:
                 camera = RigCamera(cfg.camera, width=cfg.width, height=cfg.height, exposure=cfg.exposure)
             data = SweepDataset(cfg.out, lateral_step_m=step_m, frames_per_sweep=frames, camera=camera.settings)
@@ -67,25 +66,6 @@ def capture(cfg: DictConfig, ask=input, log=print) -> SweepDataset:
     finally:
         if emulator:
             emulator.close()
-
-
-class _OffsetCamera:
-    """The virtual camera sees the sweep's lateral position relative to the first frame's table position."""
-
-    def __init__(self, cam: VirtualCamera, start_mm: float) -> None:
-        self.cam, self.start_mm = cam, start_mm
-        self.settings = cam.settings
-        table = cam.table
-        self.cam.table = type("Offset", (), {"position": lambda _self: table.position() - start_mm})()
-
-    def set_depth(self, d: float) -> None:
-        self.cam.set_depth(d)
-
-    def grab(self) -> np.ndarray:
-        return self.cam.grab()
-
-    def close(self) -> None:
-        self.cam.close()
 
 
 @hydra.main(config_path=CONF_DIR, config_name="capture", version_base="1.3")

@@ -101,6 +101,8 @@ def data_description(data) -> str:
     """What the evaluation ran on: the recorded dataset, the image folder or the built-in set."""
     if data.get("source") == "recorded":
         return f"recorded:{data.path}"
+    if data.get("source") == "serial":
+        return "serial:emulator" if data.emulate else f"serial:{data.url}"
     return str(data.images) if data.get("images") else "built-in"
 
 
@@ -118,12 +120,8 @@ def depth_rows(depths: torch.Tensor, estimates: torch.Tensor) -> list[dict]:
 @torch.no_grad()
 def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out_dir: Path) -> dict:
     """Fixation AME and depth errors of a parallax checkpoint on fresh sweeps (tables 3.1, 3.2; figs. 3.8, 3.9)."""
-    from .build import build_sweep_source
-    from .calibration import read_depths
-    from .sweep import fixation_errors
+    from .build import build_sweep_source, close_source
     from .depth_head import DepthHead
-    from .envs.parallax import depth_schedule
-    from .plots import plot_depth_table, plot_error_histogram
 
     if "depth_head" not in ck:
         raise CheckpointError(f"{cfg.checkpoint}: parallax checkpoint without a depth head; use a finished run's last.pt")
@@ -131,6 +129,20 @@ def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out
     head = DepthHead(int(t.depth.hidden))
     head.load_state_dict(ck["depth_head"])
     source = build_sweep_source(tcfg)
+    try:
+        return _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir)
+    finally:  # the rig (data=serial): table stopped, port closed
+        close_source(source)
+
+
+def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir: Path) -> dict:
+    """:func:`evaluate_parallax` on an open sweep source: the greedy readings, the depth tables and the PNGs."""
+    from .calibration import read_depths
+    from .envs.parallax import depth_schedule
+    from .plots import plot_depth_table, plot_error_histogram
+    from .sweep import fixation_errors
+
+    t = tcfg.task
     rng = np.random.default_rng(int(cfg.seed))
     p = cfg.parallax
     train_depths = depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)) * int(p.sweeps_per_depth)

@@ -13,6 +13,8 @@ from typing import Any, Callable
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from .rig.emulator import FAULTS
+
 
 class ConfigError(ValueError):
     """A configuration value that cannot work; the message names the key and the fix."""
@@ -20,7 +22,7 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class Rule:
-    kind: str                                   # int | float | bool | str | floats (a list of numbers) | choice
+    kind: str                                   # int | float | bool | str | floats (a list of numbers) | choice | device
     check: Callable[[Any], bool] | None = None  # extra condition on the value
     need: str = ""                              # what the condition asks, for the message
     nullable: bool = False
@@ -77,6 +79,17 @@ PARALLAX = {
     "task.depth.hidden": POS_INT, "task.depth.calibration_sweeps": POS_INT, "task.depth.max_epochs": POS_INT,
     "task.depth.max_fail": POS_INT,
 }
+SERIAL = {  # data=serial: the rig, online
+    "data.url": Rule("str", nullable=True), "data.baudrate": POS_INT, "data.timeout": POS_FLOAT,
+    "data.retries": NONNEG_INT, "data.camera": Rule("device"), "data.width": Rule("int", _pos, "≥ 1", nullable=True),
+    "data.height": Rule("int", _pos, "≥ 1", nullable=True), "data.exposure": Rule("float", nullable=True),
+    "data.start_mm": NONNEG_FLOAT, "data.home": Rule("choice", choices=("sweep", "start")),
+    "data.settle_s": NONNEG_FLOAT, "data.discard_frames": NONNEG_INT, "data.interactive": Rule("bool"),
+    "data.emulate": Rule("bool"),
+    "data.emulator.fault": Rule("choice", choices=FAULTS, nullable=True),
+    "data.emulator.fault_after": POS_INT, "data.emulator.limit_mm": POS_FLOAT, "data.emulator.time_scale": NONNEG_FLOAT,
+    "data.emulator.textures_seed": Rule("int"), "task.builtin_size": Rule("int", lambda x: x >= 64, "≥ 64"),
+}
 PYBULLET = {
     "data.eye_height": POS_FLOAT, "data.near": POS_FLOAT, "data.far": POS_FLOAT, "data.object_thickness": NONNEG_FLOAT,
     "data.object_model": Rule("str", nullable=True), "data.object_scale": POS_FLOAT,
@@ -102,6 +115,10 @@ def _typed(value, rule: Rule):
         if not isinstance(value, str):
             raise TypeError("a string")
         return value
+    if rule.kind == "device":  # a camera: a device index, or a video file / image-sequence pattern
+        if (isinstance(value, int) and not isinstance(value, bool) and value >= 0) or (isinstance(value, str) and value):
+            return value
+        raise TypeError("a device index (0, 1, ...), a video file or an image pattern like img_%03d.png")
     if rule.kind == "choice":
         if value not in rule.choices:
             raise TypeError("one of " + ", ".join(map(str, rule.choices)))
@@ -126,6 +143,8 @@ def validate_config(cfg: DictConfig) -> None:
         rules.update(PYBULLET)
     if source == "recorded":
         rules["data.path"] = Rule("str")
+    if source == "serial":
+        rules.update(SERIAL)
     for key, rule in rules.items():
         try:
             value = OmegaConf.select(cfg, key, throw_on_missing=True)

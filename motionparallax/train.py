@@ -22,7 +22,8 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from .build import ConfigError, build_agent, build_coder, build_env, build_retina, check_common, seed_everything
+from .build import (ConfigError, build_agent, build_coder, build_env, build_retina, check_common, close_source,
+                    seed_everything)
 from .calibration import calibrate_depth
 from .cli import run_app
 from .checkpoint import atomic_write_bytes, checkpoint_config, load_checkpoint, save_checkpoint
@@ -72,7 +73,17 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     retina = build_retina(cfg.coder).to(device)
     coder = build_coder(cfg.coder, retina, gen).to(device)
     env = build_env(cfg, retina, coder, batch=B, seed=env_seed)
-    agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), device, gen)
+    try:
+        agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), device, gen)
+        return _train(cfg, out_dir, retina, coder, env, agent, calib_seed)
+    finally:  # however training ends (done, interrupted, failed): the rig's table stopped, its port closed
+        close_source(getattr(env, "source", None))
+
+
+def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed: int) -> dict:
+    """The training loop and, for parallax, the depth calibration after it (see :func:`run_training`)."""
+    device = torch.device(cfg.device)
+    B = int(cfg.train.num_envs)
     optim = torch.optim.SGD(agent.loss.parameters(), lr=1.0)
 
     resume = None
@@ -219,13 +230,16 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
                "checkpoint": str(ck_dir / "last.pt")}
     if resume is not None:
         summary["resumed_from"] = {"checkpoint": str(cfg.train.resume), "step": int(resume["step"])}
+    source = getattr(env, "source", None)
+    rig = source.stats() if hasattr(source, "stats") else None  # the rig, online: what the table did while learning
+    if rig is not None:
+        summary["rig"] = {"training": rig, "moves_per_step": rig["moves"] / max(step_done - start + 1, 1)}
     if interrupted:  # no calibration: a partly trained eye would give a meaningless depth head
         checkpoint(step_done, "last.pt")
         summary.update({"interrupted": interrupted, "planned_steps": steps})
         atomic_write_bytes(out_dir / "train_summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
         writer.close()
         return summary
-    source = getattr(env, "source", None)
     if getattr(source, "renders", 0):  # a rendered scene: how much of the wall time rendering took
         summary.update({"renders": source.renders, "render_s": source.render_seconds,
                         "renders_per_s": source.renders / max(source.render_seconds, 1e-9)})
@@ -242,6 +256,9 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
         writer.add_scalar("depth/calibration_fixation_ame_px", fit["calibration_fixation_ame_px"], steps)
         writer.add_figure("depth/error_histogram", error_histogram_figure(fit["test_errors_m"]), steps)
         plot_error_histogram(fit["test_errors_m"], out_dir / "depth_error_histogram.png")
+        if rig is not None:
+            total = source.stats()
+            summary["rig"]["calibration"] = {k: v - rig[k] for k, v in total.items() if k != "positions_mm"}
     checkpoint(steps, "last.pt")
     atomic_write_bytes(out_dir / "train_summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
     writer.add_scalar("time/wall_s", wall, steps)

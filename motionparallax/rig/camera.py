@@ -47,10 +47,12 @@ class RigCamera:
 
 class VirtualCamera:
     """A camera on the table: ``grab()`` renders the scene from ``table.position()`` (mm) with the object at
-    the depth last given to ``set_depth`` — the emulated counterpart of moving the object by hand."""
+    the depth last given to ``set_depth`` — the emulated counterpart of moving the object by hand.
+    ``origin_mm`` is the table position of the sweep's first frame (lateral position 0 of ``geometry``)."""
 
-    def __init__(self, geometry: SweepGeometry, textures: list[np.ndarray], table, *, scene: int = 0) -> None:
-        self.geometry, self.table = geometry, table
+    def __init__(self, geometry: SweepGeometry, textures: list[np.ndarray], table, *, scene: int = 0,
+                 origin_mm: float = 0.0) -> None:
+        self.geometry, self.table, self.origin_mm = geometry, table, float(origin_mm)
         w, h = geometry.object_size
         rng = np.random.default_rng(scene)
         self.obj = crop_to_aspect(textures[scene % len(textures)], w / h, rng)
@@ -68,7 +70,7 @@ class VirtualCamera:
         if self.depth is None:
             raise RuntimeError("VirtualCamera: place the object first (set_depth)")
         planes = self.geometry.scene(self.obj, self.bg, self.depth)
-        frame = render(self.geometry.camera, planes, self.table.position() / 1000.0)
+        frame = render(self.geometry.camera, planes, (self.table.position() - self.origin_mm) / 1000.0)
         return (np.clip(frame, 0, 1) * 255).round().astype(np.uint8)
 
     def close(self) -> None:
