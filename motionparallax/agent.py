@@ -57,6 +57,7 @@ def make_agent(n_features: int, n_actions: int, *, feature_transform: str = "non
         in_keys=["logits"],
         out_keys=["action"],
         distribution_class=torch.distributions.Categorical,
+        distribution_kwargs={"validate_args": False},  # the logits are finite by construction (guard.py checks)
         return_log_prob=True,
         # Sample from π by default (training); evaluation asks for the mode explicitly. Without this the
         # installed tensordict defaults to the deterministic (argmax) action and the agent never explores.

@@ -34,25 +34,32 @@ _error: str | None = None
 
 
 def _cpu_signature() -> bytes:
-    """What ``-march=native`` depends on: the machine and its CPU's feature flags."""
+    """What ``-march=native`` depends on: the machine, its CPU model and feature flags."""
     sig = platform.machine().encode()
     try:
+        seen = set()
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features", "model name")):
+            key = line.split(":", 1)[0].strip()
+            if key in ("flags", "Features", "model name", "CPU part") and key not in seen:
+                seen.add(key)
                 sig += line.encode()
-                break
     except OSError:
         pass
     return sig
 
 
 def _compile(cc: str) -> Path:
+    """Build the kernel (cached by source, compiler and CPU); ``-march=native`` first, plain ``-O3`` if refused."""
     digest = hashlib.sha1(SOURCE.read_bytes() + " ".join([cc, *FLAGS]).encode() + _cpu_signature()).hexdigest()[:16]
     lib = Path(os.environ.get("MOTIONPARALLAX_CACHE", tempfile.gettempdir())) / f"motionparallax-mp-{digest}.so"
     if not lib.is_file():
         lib.parent.mkdir(parents=True, exist_ok=True)
         tmp = lib.with_name(f"{lib.name}.{os.getpid()}.tmp")
-        res = subprocess.run([cc, *FLAGS, "-o", str(tmp), str(SOURCE), "-lpthread", "-lm"], capture_output=True, text=True)
+        for flags in (FLAGS, [f for f in FLAGS if f != "-march=native"]):
+            res = subprocess.run([cc, *flags, "-o", str(tmp), str(SOURCE), "-lpthread", "-lm"],
+                                 capture_output=True, text=True)
+            if res.returncode == 0:
+                break
         if res.returncode:
             tmp.unlink(missing_ok=True)
             raise RuntimeError(f"compiling {SOURCE.name} with {cc} failed:\n{res.stderr.strip()}")

@@ -110,6 +110,7 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
     steps = int(cfg.train.steps)
     ame_it = int(cfg.task.ame_iteration)
     n_actions = len(cfg.agent.actions)
+    log_every = int(cfg.train.log_every)
 
     extra: dict = {}  # the depth head and its data, once calibrated (parallax)
 
@@ -174,7 +175,8 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
                     raise NumericalFault(fault_message(step, what, last_good[0])) from e
                 raise
             nxt = out["next"]
-            if not bool(torch.isfinite(nxt["reward"]).all()):
+            # Every step on the CPU; on a GPU only at the log steps below (each check is a host-device sync).
+            if (device.type == "cpu" or step % log_every == 0) and not bool(torch.isfinite(nxt["reward"]).all()):
                 raise NumericalFault(fault_message(step, find_fault(out, agent, coder) or "the reward", last_good[0]))
             if stats_at_onset:  # statistics of the stimulus-onset views only: a policy-independent distribution
                 onset = td["iteration"].reshape(-1) == 0
@@ -191,7 +193,7 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
             acc["ret"].append(nxt["retinal_disparity"].reshape(-1).abs())
             acc["mask"].append(nxt["iteration"].reshape(-1) == ame_it)
 
-            if step % int(cfg.train.log_every) == 0 or step == steps:
+            if step % log_every == 0 or step == steps:
                 what = find_fault(td, agent, coder)
                 if what:
                     raise NumericalFault(fault_message(step, what, last_good[0]))

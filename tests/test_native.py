@@ -1,0 +1,125 @@
+"""The native kernel (matching pursuit, patches, crops) against the torch implementation, and what a batch shares."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from motionparallax import native
+from motionparallax.coder import MultiScaleCoder, SparseCoder, matching_pursuit
+from motionparallax.retina import Retina, crop_views, normalize_patches
+
+pytestmark = pytest.mark.skipif(native.load() is None, reason=f"native kernel unavailable: {native.unavailable_reason()}")
+
+
+def patches(*shape, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(*shape, generator=g)
+    return torch.cat([normalize_patches(x[..., :64]), normalize_patches(x[..., 64:])], -1)
+
+
+def coder_pair(seed=1, **kw):
+    return (SparseCoder(backend="torch", generator=torch.Generator().manual_seed(seed), **kw),
+            SparseCoder(backend="native", generator=torch.Generator().manual_seed(seed), **kw))
+
+
+@pytest.mark.parametrize("k", [1, 10, 40])
+def test_native_matching_pursuit_makes_the_same_picks(k):
+    x = patches(3, 81, 128)
+    ref, nat = coder_pair(k=k)
+    a, b = ref(x), nat(x)
+    assert torch.equal(a.coefficients != 0, b.coefficients != 0)  # the same atoms picked
+    torch.testing.assert_close(b.coefficients, a.coefficients, atol=1e-5, rtol=0)
+    torch.testing.assert_close(b.residual, a.residual, atol=1e-5, rtol=0)
+    torch.testing.assert_close(b.error, a.error, atol=1e-6, rtol=0)
+    torch.testing.assert_close(b.pooled, a.coefficients.pow(2).sum(-2), atol=1e-5, rtol=0)
+    assert ((b.coefficients != 0).sum(-1) <= k).all()
+    if k == 40:  # with many picks some atoms are picked again: their coefficients accumulate
+        assert (b.kernel.support >= 0).sum(-1).lt(k).any()
+
+
+def test_native_learning_step_equals_dense_gradient():
+    x = patches(4, 81, 128, seed=3)
+    ref, nat = coder_pair(seed=2)
+    ref.learn(x, ref(x))
+    nat.learn(x, nat(x))
+    torch.testing.assert_close(nat.dictionary, ref.dictionary, atol=1e-6, rtol=0)
+    torch.testing.assert_close(nat.dictionary.norm(dim=1), torch.ones(288))
+
+
+def test_results_do_not_depend_on_the_thread_count():
+    x = patches(8, 81, 128, seed=4)
+    _, nat = coder_pair()
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = nat(x)
+        torch.set_num_threads(2)
+        two = nat(x)
+    finally:
+        torch.set_num_threads(old)
+    assert torch.equal(one.coefficients, two.coefficients) and torch.equal(one.pooled, two.pooled)
+
+
+def test_native_retina_and_crop_match_torch():
+    g = torch.Generator().manual_seed(5)
+    left, right = torch.rand(3, 128, 128, generator=g), torch.rand(3, 128, 128, generator=g)
+    right[0, 40:88, 40:88] = 0.5  # a flat region: its patches stay all zeros on both paths
+    a, b = Retina(backend="torch")(left, right), Retina(backend="native")(torch.cat([left, right]))
+    for name in a:
+        torch.testing.assert_close(b[name], a[name], atol=1e-5, rtol=0)
+    bank = torch.rand(2, 60, 70, generator=g)
+    idx, y0 = torch.tensor([1, 0, 1]), torch.tensor([3, 0, 10])
+    x0 = torch.tensor([2.25, 0.0, 30.5])
+    segs = bank.unfold(2, 33, 1)[idx.view(-1, 1), y0.view(-1, 1) + torch.arange(32), x0.floor().long().view(-1, 1)]
+    want = torch.lerp(segs[..., :32], segs[..., 1:], (x0 - x0.floor()).view(-1, 1, 1))
+    torch.testing.assert_close(crop_views(bank, idx, x0, y0, 32), want, atol=1e-6, rtol=0)
+    with pytest.raises(IndexError, match="leaves"):
+        crop_views(bank, idx, torch.tensor([2.0, 0.0, 38.0]), y0, 32)  # 38 + 33 > 70
+
+
+def test_backend_native_refuses_what_it_cannot_run_and_auto_falls_back():
+    x = patches(2, 9, 128).double()
+    _, nat = coder_pair()
+    with pytest.raises(RuntimeError, match="coder.backend=native cannot run here"):
+        nat.double()(x)
+    auto = SparseCoder(generator=torch.Generator().manual_seed(1)).double()
+    ref = SparseCoder(backend="torch", generator=torch.Generator().manual_seed(1)).double()
+    torch.testing.assert_close(auto(x).coefficients, ref(x).coefficients)
+    with pytest.raises(ValueError, match="coder.backend='fast'"):
+        matching_pursuit(x, ref.dictionary, 3, backend="fast")
+
+
+def test_native_can_be_turned_off_for_the_process():
+    code = ("import motionparallax.native as n, torch; from motionparallax.coder import SparseCoder;"
+            "c = SparseCoder(); x = torch.randn(2, 5, 128); print(n.load() is None, n.unavailable_reason());"
+            "print(c(x).kernel is None)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env=dict(os.environ, MOTIONPARALLAX_NATIVE="0")).stdout.split("\n")
+    assert out[0].startswith("True") and "MOTIONPARALLAX_NATIVE=0" in out[0] and out[1] == "True"
+
+
+def test_a_batch_shares_one_dictionary_learning_from_the_averaged_update():
+    """B eyes showing the same views move the shared dictionary exactly as one eye does (B = 1 is the thesis)."""
+    x = patches(1, 81, 128, seed=6)
+    one = MultiScaleCoder(["fine"], generator=torch.Generator().manual_seed(7))
+    many = MultiScaleCoder(["fine"], generator=torch.Generator().manual_seed(7))
+    one.learn({"fine": x}, one({"fine": x}))
+    xb = x.expand(16, -1, -1).contiguous()
+    many.learn({"fine": xb}, many({"fine": xb}))
+    torch.testing.assert_close(many.coders["fine"].dictionary, one.coders["fine"].dictionary, atol=1e-6, rtol=0)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_training_and_evaluation(tmp_path, compose):
+    from motionparallax.evaluate import run_evaluation
+    from motionparallax.train import run_training
+
+    cfg = compose(["device=cuda", "train.steps=40", "train.num_envs=64", "train.progress=false", "train.log_every=20"])
+    summary = run_training(cfg, tmp_path / "run")
+    assert summary["steps"] == 40 and summary["train_ame_px"] == summary["train_ame_px"]
+    ev = compose(["device=cuda", f"checkpoint={tmp_path / 'run'}", "trials=20"], name="evaluate")
+    metrics = run_evaluation(ev, tmp_path / "eval")
+    assert metrics["ame_px"] == metrics["ame_px"]
