@@ -168,6 +168,7 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
         "depth_rmse_m": err_tr.pow(2).mean().sqrt().item(),
         "n_sweeps": {"training": len(train_depths), "random": len(rand_depths)},
         "depth_table": table, "depth_table_random": table_rand,
+        "depth_errors_m": {"training": err_tr.tolist(), "random": err_rd.tolist()},  # per sweep, estimate − truth
     }
     plot_depth_table(table, out_dir / "depth_table.png", "Training depths (table 3.1)")
     plot_depth_table(table_rand, out_dir / "depth_table_random.png", "Random depths (table 3.2)")
@@ -204,6 +205,7 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
         "images": data_description(tcfg.data),
         "tracking_settled_mae_px": sum(settle) / len(settle) if settle else None,
         "tracking_settled_max_px": max(settle) if settle else None,
+        "tracking": tr,  # the input disparity and the vergence after every step (figs. 2.13/2.14)
     })
     plot_ame_curve(ck.get("history", []), out_dir / "ame_curve.png", "Training AME (fig. 2.11)")
     plot_tracking(tr, out_dir / "tracking.png")
@@ -214,7 +216,8 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
 @hydra.main(config_path=CONF_DIR, config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> float:
     m = run_app(run_evaluation, cfg, HydraConfig.get().runtime.output_dir)
-    print(json.dumps({k: v for k, v in m.items() if k != "mean_abs_error_by_iteration_px"}, indent=2))
+    long = ("mean_abs_error_by_iteration_px", "tracking", "depth_errors_m")  # in metrics.json, not on the terminal
+    print(json.dumps({k: v for k, v in m.items() if k not in long}, indent=2))
     return m["ame_px"] if "ame_px" in m else m["depth_mae_m"]
 
 

@@ -19,6 +19,9 @@ import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the checkout's package, without installing
+from motionparallax.reproduce import EVALUATE, RIG_DEPTHS  # noqa: E402  (the protocol, shared with reproduce.py)
+
 
 def run(cmd: list[str], log: Path) -> None:
     env = dict(os.environ, OMP_NUM_THREADS="1")
@@ -36,14 +39,13 @@ def main() -> None:
     ds, run_dir, ev = args.out / "dataset", args.out / f"seed_{args.seed}", args.out / f"eval_{args.seed}"
     t0 = time.perf_counter()
     run([sys.executable, "-m", "motionparallax.capture", f"out={ds}", "emulate=true", "interactive=false",
-         "depths=[0.4,0.45,0.5,0.6,0.65,0.7,0.8,0.85,0.9,1.0]"], args.out / "capture.log")
+         "depths=[" + ",".join(f"{d:g}" for d in RIG_DEPTHS) + "]"], args.out / "capture.log")
     t1 = time.perf_counter()
     run([sys.executable, "-m", "motionparallax.train", "task=parallax_rig", "data=recorded", f"data.path={ds}",
          f"seed={args.seed}", "train.progress=false", f"hydra.run.dir={run_dir}", *args.overrides],
         args.out / f"train_{args.seed}.log")
     t2 = time.perf_counter()
-    run([sys.executable, "-m", "motionparallax.evaluate", "task=parallax", f"checkpoint={run_dir}",
-         "parallax.sweeps_per_depth=1", "parallax.random_depths=[0.45,0.65,0.85]", "parallax.random_uniform=0",
+    run([sys.executable, "-m", "motionparallax.evaluate", *EVALUATE["rig"], f"checkpoint={run_dir}",
          f"hydra.run.dir={ev}"], args.out / f"eval_{args.seed}.log")
     m = json.loads((ev / "metrics.json").read_text())
     for name, rows in (("training depths (table 3.3)", m["depth_table"]), ("other depths (table 3.4)", m["depth_table_random"])):
