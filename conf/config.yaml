@@ -16,8 +16,12 @@ train:
   atoms_every: 5000      # dictionary atoms as images
   checkpoint_every: 10000
   resume: null           # a checkpoint or run dir to continue from, bit for bit (same config but train.steps etc.)
-  threads: 1             # torch intra-op threads (1 is fastest for B = 1 on a small CPU)
+  threads: 1             # torch intra-op threads (1 is fastest for B = 1 on a small CPU, and one core per parallel job)
   progress: true         # tqdm progress bar
+  objective: final       # what the app returns to a sweeper (Optuna minimises it), from the logged training AME:
+                         # final: the last value (train_ame_px); mean: the mean over the run (train_ame_mean_px),
+                         # low when it falls early and stays low; tail: the mean over the last objective_tail of it
+  objective_tail: 0.5    # the fraction of the logged points that `tail` averages
 
 hydra:
   run:

@@ -16,7 +16,8 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 # Keys a resumed run may change: how long it runs, how often it logs/saves, where it resumes from.
-RESUME_FREE = ("train.steps", "train.resume", "train.progress", "train.checkpoint_every", "train.atoms_every")
+RESUME_FREE = ("train.steps", "train.resume", "train.progress", "train.checkpoint_every", "train.atoms_every",
+               "train.objective", "train.objective_tail")
 
 
 def rng_state() -> dict:

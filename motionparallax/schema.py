@@ -48,6 +48,8 @@ COMMON = {
     "device": Rule("str", lambda s: s == "cpu" or s.startswith("cuda"), "cpu or cuda[:N]"),
     "train.steps": NONNEG_INT, "train.num_envs": POS_INT, "train.log_every": POS_INT, "train.atoms_every": POS_INT,
     "train.checkpoint_every": POS_INT, "train.threads": NONNEG_INT, "train.progress": Rule("bool"),
+    "train.objective": Rule("choice", choices=("final", "mean", "tail")),
+    "train.objective_tail": Rule("float", lambda x: 0 < x <= 1, "in (0, 1]"),
     "coder.n_atoms": POS_INT, "coder.k": POS_INT, "coder.lr": NONNEG_FLOAT, "coder.anneal_steps": ANNEAL,
     "coder.backend": Rule("choice", choices=("auto", "native", "torch")),
     "agent.actions": Rule("floats", lambda a: len(a) > 0, "a non-empty list of px moves, e.g. [-2,-1,0,1,2]"),

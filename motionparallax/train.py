@@ -10,6 +10,9 @@ written under the run's output dir: TensorBoard events in ``tb/``, checkpoints i
 from __future__ import annotations
 
 import json
+import math
+import os
+import socket
 import time
 from collections import deque
 from pathlib import Path
@@ -18,6 +21,7 @@ import hydra
 import numpy as np
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
@@ -56,6 +60,29 @@ def atoms_image(dictionary: torch.Tensor, patch: int) -> torch.Tensor:
 def step_size_scale(step: int, anneal_steps) -> float:
     """Diminishing step sizes ``c_t = 1 / (1 + t/τ)`` (``τ = anneal_steps``; none: constant, the thesis)."""
     return 1.0 if not anneal_steps else 1.0 / (1.0 + step / float(anneal_steps))
+
+
+OBJECTIVES = {"final": "train_ame_px", "mean": "train_ame_mean_px", "tail": "train_ame_tail_px"}
+
+
+def learning_curve_summary(history: list, tail: float = 0.5) -> dict:
+    """The logged training AME (``history``: ``[step, ame]`` rows) as the three objectives of ``train.objective``.
+
+    ``train_ame_px``: the last value (the AME over the last 100 trials at the end; ``None`` without a log).
+    ``train_ame_mean_px``: the mean over every logged value — the area under the learning curve per log point,
+    so low only for a run that converges early *and* stays converged.  ``train_ame_tail_px``: the mean over
+    the last ``tail`` of the logged values — the level it settled at.  The means skip the NaN values logged
+    before the first trial ended (NaN if there is no other)."""
+    if not history:
+        return {"train_ame_px": None, "train_ame_mean_px": None, "train_ame_tail_px": None}
+
+    def mean(rows) -> float:
+        vals = [float(a) for _, a in rows if math.isfinite(a)]
+        return sum(vals) / len(vals) if vals else float("nan")
+
+    n_tail = max(1, math.ceil(tail * len(history)))
+    return {"train_ame_px": history[-1][1], "train_ame_mean_px": mean(history),
+            "train_ame_tail_px": mean(history[-n_tail:])}
 
 
 def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
@@ -148,6 +175,7 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
             save_checkpoint(ck_dir / name, payload(step, resumable))
         last_good[0] = str(ck_dir / names[-1])
 
+    started_at = time.time()  # wall clock (epoch s): when jobs of a sweep ran, next to pid and host
     t0 = t_log = time.perf_counter()
     bar = tqdm(total=steps, initial=start - 1, disable=not cfg.train.progress, unit="step", dynamic_ncols=True)
     step_done, interrupted = start - 1, None
@@ -227,9 +255,11 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
                 checkpoint(step, f"step_{step:08d}.pt", "last.pt")
     bar.close()
     wall = time.perf_counter() - t0
-    summary = {"steps": step_done, "num_envs": B, "train_ame_px": history[-1][1] if history else None,
+    curve = learning_curve_summary(history, float(cfg.train.objective_tail))
+    summary = {"steps": step_done, "num_envs": B, **curve, "objective": OBJECTIVES[cfg.train.objective],
                "wall_time_s": wall, "agent_steps_per_s": (step_done - start + 1) * B / wall,
-               "checkpoint": str(ck_dir / "last.pt")}
+               "checkpoint": str(ck_dir / "last.pt"), "pid": os.getpid(), "host": socket.gethostname(),
+               "started_at": started_at}
     if resume is not None:
         summary["resumed_from"] = {"checkpoint": str(cfg.train.resume), "step": int(resume["step"])}
     source = getattr(env, "source", None)
@@ -239,6 +269,7 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
     if interrupted:  # no calibration: a partly trained eye would give a meaningless depth head
         checkpoint(step_done, "last.pt")
         summary.update({"interrupted": interrupted, "planned_steps": steps})
+        summary["finished_at"] = time.time()
         atomic_write_bytes(out_dir / "train_summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
         writer.close()
         return summary
@@ -262,6 +293,7 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
             total = source.stats()
             summary["rig"]["calibration"] = {k: v - rig[k] for k, v in total.items() if k != "positions_mm"}
     checkpoint(steps, "last.pt")
+    summary["finished_at"] = time.time()
     atomic_write_bytes(out_dir / "train_summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
     writer.add_scalar("time/wall_s", wall, steps)
     writer.close()
@@ -270,10 +302,15 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
 
 @hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> float | None:
-    out = HydraConfig.get().runtime.output_dir
-    summary = run_app(run_training, cfg, out)
+    """Train; return the objective ``train.objective`` names (default ``final``: ``train_ame_px``, as always).
+
+    In a multirun (``-m``: a seed sweep, an Optuna study) a run that diverges does not end the sweep: its
+    one-line error is printed and the job is recorded as failed (Optuna: a failed trial) while the other
+    jobs go on; a config mistake still stops everything at once (exit 2)."""
+    hc = HydraConfig.get()
+    summary = run_app(run_training, cfg, hc.runtime.output_dir, raise_faults=hc.mode == RunMode.MULTIRUN)
     print(json.dumps(summary, indent=2))
-    return summary["train_ame_px"]
+    return summary[summary["objective"]]
 
 
 if __name__ == "__main__":

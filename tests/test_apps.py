@@ -139,6 +139,8 @@ def test_multirun_sweep_over_seeds(tmp_path, subprocess_env):
     (["agent.feature_scaling=zscore"], r"agent.feature_scaling='zscore': expected one of standardize"),
     (["train.num_envs=0"], r"train.num_envs=0: must be ≥ 1"),
     (["train.progress=maybe"], r"train.progress='maybe': expected true or false"),
+    (["train.objective=best"], r"train.objective='best': expected one of final, mean, tail"),
+    (["train.objective_tail=0"], r"train.objective_tail=0: must be in \(0, 1\]"),
     (["agent.actions=[-1,x,1]"], r"agent.actions=.*expected a list of finite numbers"),
     (["task=parallax", "task.object_size=[1.0]"], r"task.object_size=.*must be \[width, height\]"),
     (["data.max_disparity=null"], r"data.max_disparity is missing or null"),
