@@ -1,9 +1,9 @@
 # motionparallax training config. Compose with e.g. `mp-train data=shift task=vergence seed=1`.
 defaults:
+  - coder: mp       # before task: a task may choose another coder (task=parallax: coder=mp_parallax)
+  - agent: nac
   - task: vergence
   - data: shift
-  - coder: mp
-  - agent: nac
   - _self_
 
 seed: 0          # drives Python, NumPy, torch and every env

@@ -1,5 +1,6 @@
 # Evaluation app: `python -m motionparallax.evaluate checkpoint=PATH [data.images=DIR]`.
 defaults:
+  - coder: null        # (only so that a task's choice of coder composes; the checkpoint's coder is used)
   - task: null         # optional task=vergence|parallax: checked against the checkpoint's task
   - _self_
 

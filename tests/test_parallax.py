@@ -53,12 +53,22 @@ def test_bad_parallax_config(compose, over, match):
         check_common(compose(["task=parallax", *over]))
 
 
+def cfg_scales(compose):
+    return list(compose(["task=parallax"]).coder.scales)
+
+
+def test_parallax_task_adds_a_full_resolution_scale_and_the_thesis_setting_keeps_two(compose):
+    assert cfg_scales(compose) == ["coarse", "fine", "finest"]
+    assert list(compose(["task=parallax_thesis"]).coder.scales) == ["coarse", "fine"]
+    assert list(compose(["task=parallax", "coder=mp"]).coder.scales) == ["coarse", "fine"]
+
+
 @pytest.mark.parametrize("batch", [1, 3])
 def test_check_env_specs(compose, small_images, batch):
     _, env = make_env(compose, small_images, batch)
     check_env_specs(env)
     td = env.reset()
-    assert td["pooled_activity"].shape == (batch, 2 * 288)
+    assert td["pooled_activity"].shape == (batch, len(cfg_scales(compose)) * 288)
 
 
 def test_schedule_target_and_shift(compose, small_images):

@@ -1,6 +1,11 @@
 # Motion parallax (thesis chapter 3): one camera sweeps sideways, the eye keeps the object fixated across
 # successive frames, and the depth head reads the depth from how far the eye turned.  This is the
-# beyond-the-thesis setting (sub-pixel eye steps, every pair of a sweep); task=parallax_thesis is the thesis'.
+# beyond-the-thesis setting (sub-pixel eye steps, every pair of a sweep, a third, full-resolution coder scale);
+# task=parallax_thesis is the thesis'.
+defaults:
+  - override /coder@_global_.coder: mp_parallax
+  - _self_
+
 name: parallax
 combine: concat            # pooled activity of the scales: concat (2N features) or sum (eq. 2.14)
 actions: [-2, -1, -0.5, -0.25, 0, 0.25, 0.5, 1, 2]   # eye-rotation changes in px (sub-pixel: interpolated)

@@ -2,6 +2,7 @@
 # q read once at the 14th iteration.  Compare with task=parallax (sub-pixel steps, whole sweeps).
 defaults:
   - parallax
+  - override /coder@_global_.coder: mp   # the thesis' two scales
   - _self_
 
 actions: [-2, -1, 0, 1, 2]
