@@ -106,13 +106,16 @@ def _use_native(x: torch.Tensor, dictionary: torch.Tensor, backend: str) -> bool
     """Whether ``backend`` means the C kernel for these tensors (raises when ``native`` cannot run)."""
     if backend == "torch":
         return False
-    if native.supports(x, dictionary) and native.load() is not None:
-        return True
+    if native.supports(x, dictionary):
+        if native.load() is not None:
+            return True
+        if backend == "auto":
+            native.warn_fallback_once()
+            return False
     if backend == "native":
-        why = native.unavailable_reason() or "it takes float32 tensors on the CPU"
+        why = native.unavailable_reason() if native.supports(x, dictionary) else \
+            f"it takes float32 CPU tensors of at most {native.MAX_DIM} dimensions"
         raise RuntimeError(f"coder.backend=native cannot run here: {why}; use coder.backend=auto or torch")
-    if native.unavailable_reason() and x.device.type == "cpu":
-        native.warn_fallback_once()
     return False
 
 

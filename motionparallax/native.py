@@ -4,7 +4,7 @@ The pick loop of matching pursuit is the training's hot path.  Written with whol
 streams the ``(M, N)`` correlations through memory about six times per pick; the C kernel keeps each
 row in L1 for all ``k`` picks and fuses the Gram update with the next argmax (``scripts/bench.py``
 measures both).  It is compiled once per source version, compiler and CPU with the system's C compiler
-(``cc``/``gcc``/``clang``, ``-O3 -march=native``) into the temp dir, written atomically.  Where no compiler
+(``cc``/``gcc``/``clang``, ``-O3 -march=native``) into a private per-user cache (:mod:`.buildcache`).  Where no compiler
 is found or the build fails, :func:`load` says why and the coder falls back to the torch loop.
 ``MOTIONPARALLAX_NATIVE=0`` in the environment turns the kernel off for the whole process (crops included);
 ``coder.backend=torch`` for the coder and retina only.
@@ -14,17 +14,16 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
-import hashlib
 import os
 import platform
 import shutil
-import subprocess
-import tempfile
 import warnings
 from pathlib import Path
 from typing import NamedTuple
 
 import torch
+
+from .buildcache import BuildError, cached_build
 
 SOURCE = Path(__file__).resolve().parent / "csrc" / "matching_pursuit.c"
 FLAGS = ["-O3", "-march=native", "-shared", "-fPIC", "-Wno-psabi"]
@@ -50,21 +49,12 @@ def _cpu_signature() -> bytes:
 
 def _compile(cc: str) -> Path:
     """Build the kernel (cached by source, compiler and CPU); ``-march=native`` first, plain ``-O3`` if refused."""
-    digest = hashlib.sha1(SOURCE.read_bytes() + " ".join([cc, *FLAGS]).encode() + _cpu_signature()).hexdigest()[:16]
-    lib = Path(os.environ.get("MOTIONPARALLAX_CACHE", tempfile.gettempdir())) / f"motionparallax-mp-{digest}.so"
-    if not lib.is_file():
-        lib.parent.mkdir(parents=True, exist_ok=True)
-        tmp = lib.with_name(f"{lib.name}.{os.getpid()}.tmp")
-        for flags in (FLAGS, [f for f in FLAGS if f != "-march=native"]):
-            res = subprocess.run([cc, *flags, "-o", str(tmp), str(SOURCE), "-lpthread", "-lm"],
-                                 capture_output=True, text=True)
-            if res.returncode == 0:
-                break
-        if res.returncode:
-            tmp.unlink(missing_ok=True)
-            raise RuntimeError(f"compiling {SOURCE.name} with {cc} failed:\n{res.stderr.strip()}")
-        os.replace(tmp, lib)  # atomic: a concurrent build writes the same bytes
-    return lib
+    key = SOURCE.read_bytes() + " ".join([cc, *FLAGS]).encode() + _cpu_signature()
+    try:
+        return cached_build("mp-kernel.so", key, [cc, *FLAGS, str(SOURCE), "-lpthread", "-lm"])
+    except BuildError:
+        portable = [f for f in FLAGS if f != "-march=native"]
+        return cached_build("mp-kernel-portable.so", key, [cc, *portable, str(SOURCE), "-lpthread", "-lm"])
 
 
 def load() -> ctypes.CDLL | None:
@@ -81,7 +71,7 @@ def load() -> ctypes.CDLL | None:
         return None
     try:
         lib = ctypes.CDLL(str(_compile(cc)))
-    except (OSError, RuntimeError) as e:
+    except (OSError, BuildError) as e:
         _error = str(e)
         return None
     p, i, L = ctypes.c_void_p, ctypes.c_int, ctypes.c_long
@@ -102,10 +92,14 @@ def unavailable_reason() -> str | None:
     return _error
 
 
+MAX_DIM = 4096  # the kernel keeps a row's residual (D floats) on its stack
+
+
 def supports(x: torch.Tensor, dictionary: torch.Tensor) -> bool:
-    """Whether the kernel can take these tensors: float32 on the CPU (anything else uses the torch loop)."""
+    """Whether the kernel can take these tensors: float32 on the CPU, rows of at most :data:`MAX_DIM`
+    (anything else uses the torch loop)."""
     return (x.device.type == "cpu" and dictionary.device.type == "cpu" and x.dtype == torch.float32
-            and dictionary.dtype == torch.float32 and not x.requires_grad)
+            and dictionary.dtype == torch.float32 and not x.requires_grad and x.shape[-1] <= MAX_DIM)
 
 
 class NativeCode(NamedTuple):
@@ -149,6 +143,10 @@ def encode(x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor
     x, dictionary, gram = x.contiguous(), dictionary.contiguous(), gram.contiguous()
     m, d = x.shape
     n = dictionary.shape[0]
+    if not (supports(x, dictionary) and dictionary.shape[1] == d and gram.shape == (n, n)
+            and gram.dtype == torch.float32 and gram.device.type == "cpu"):
+        raise ValueError(f"native.encode takes float32 CPU tensors x (M, D ≤ {MAX_DIM}), atoms (N, D) and their "
+                         f"Gram matrix (N, N); got {tuple(x.shape)}, {tuple(dictionary.shape)}, {tuple(gram.shape)}")
     if group < 1 or m % group:
         raise ValueError(f"{m} rows do not split into groups of {group}")
     support = torch.empty(m, k, dtype=torch.int32)
@@ -166,8 +164,7 @@ def encode(x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor
                             support[r0].data_ptr(), value[r0].data_ptr(), xsq[r0:].data_ptr(), rsq[r0:].data_ptr(),
                             pooled[r0 // group].data_ptr(), r1 - r0, group, n, d, int(k), threads)
         if got < 0:
-            raise ValueError(f"the native kernel takes at most 4096 atoms and dimensions, got N={n}, D={d}: "
-                             "use coder.backend=torch")
+            raise ValueError(f"the native kernel refused N={n}, D={d}, k={k}, group={group}: use coder.backend=torch")
     return NativeCode(x, dictionary.clone(), support, value, xsq, rsq, pooled)
 
 
@@ -178,11 +175,14 @@ def gradient_sum(code: NativeCode, eps: float) -> torch.Tensor:
     m, d = code.x.shape
     dictionary = code.dictionary
     n, k = dictionary.shape[0], code.support.shape[1]
-    threads = max(1, torch.get_num_threads())
+    threads = max(1, min(torch.get_num_threads(), m // 256))  # as the kernel clamps it: 256 rows a thread at least
     grad = code.x.new_empty(n, d)
-    scratch = code.x.new_empty(max(threads - 1, 0), n, d)
-    lib.mp_gradient(dictionary.data_ptr(), code.x.data_ptr(), code.support.data_ptr(), code.value.data_ptr(),
-                    code.signal_energy.data_ptr(), grad.data_ptr(), scratch.data_ptr(), m, n, d, k, float(eps), threads)
+    scratch = code.x.new_empty(threads - 1, n, d)
+    got = lib.mp_gradient(dictionary.data_ptr(), code.x.data_ptr(), code.support.data_ptr(), code.value.data_ptr(),
+                          code.signal_energy.data_ptr(), grad.data_ptr(), scratch.data_ptr(), m, n, d, k, float(eps),
+                          threads)
+    if got < 0:
+        raise ValueError(f"the native kernel refused D={d}: use coder.backend=torch")
     return grad
 
 
@@ -192,6 +192,8 @@ def binocular_patches(reduced: torch.Tensor, patch: int, stride: int, eps: float
     lib = _lib_or_raise()
     reduced = reduced.contiguous()
     v, r, _ = reduced.shape
+    if r < patch or stride < 1 or v % 2:
+        raise ValueError(f"cannot cut {patch} px patches at stride {stride} from {tuple(reduced.shape)} views")
     per_side = (r - patch) // stride + 1
     out = reduced.new_empty(v // 2, per_side * per_side, 2 * patch * patch)
     lib.mp_patches(reduced.data_ptr(), out.data_ptr(), v // 2, r, patch, stride, float(eps), torch.get_num_threads())
@@ -232,7 +234,7 @@ def tune_allocator() -> bool:
 
 def warn_fallback_once() -> None:
     global _warned
-    if not _warned:
+    if not _warned and os.environ.get("MOTIONPARALLAX_NATIVE", "1") != "0":  # no warning when turned off on purpose
         _warned = True
         warnings.warn(f"coder.backend=auto: using the torch matching-pursuit loop ({_error}); "
                       "install a C compiler for the faster native kernel", RuntimeWarning, stacklevel=3)

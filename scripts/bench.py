@@ -62,7 +62,9 @@ def gemm_rate(threads: int, device: str, n: int = 2048, reps: int = 10) -> float
 
 
 def flops_per_agent_step(batch: int = 1, stimulus_period: int = 10) -> dict:
-    """Floating-point operations per agent-step of the algorithm with ``batch`` eyes (a multiply-add is 2).
+    """Floating-point operations per agent-step of the algorithm with ``batch`` eyes (a multiply-add is 2),
+    counted as the native path does the work: the NumPy loop and ``coder.backend=torch`` form the
+    residual and the gradient as dense GEMMs, ~24 MFLOP more per eye-step, which this count leaves out.
 
     Per eye and scale, with ``P`` patches of ``D = 2·8²`` and ``N`` atoms: the Gaussian pyramid of both
     views (two matmuls each), the correlations ``XΦᵀ`` (``2PDN``), ``k`` picks that each update ``N``
@@ -212,8 +214,8 @@ class NumpyVergenceAgent:
         self.t += 1
 
 
-def bench_numpy(steps: int, threads: int) -> dict:
-    os.environ["OMP_NUM_THREADS"] = str(threads)  # NumPy's BLAS; only effective in a fresh process
+def bench_numpy(steps: int) -> dict:
+    """The NumPy loop's agent-steps/s (its BLAS uses the threads it starts with, normally all cores)."""
     agent = NumpyVergenceAgent(builtin_images(32, 320), seed=0)
     for _ in range(20):
         agent.step()
@@ -270,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"B={b:6d}: {r['agent_steps_per_s']:10.0f} agent-steps/s ({steps} steps, {r['wall_s']:.1f} s)", flush=True)
     ref = None
     if args.numpy_steps:
-        ref = bench_numpy(args.numpy_steps, args.threads)
+        ref = bench_numpy(args.numpy_steps)
         ref["gflops"] = ref["agent_steps_per_s"] * flops_per_agent_step(1)["total"] / 1e9
         print(f"NumPy single agent: {ref['agent_steps_per_s']:.0f} agent-steps/s", flush=True)
 

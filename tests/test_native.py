@@ -40,6 +40,43 @@ def test_native_matching_pursuit_makes_the_same_picks(k):
         assert (b.kernel.support >= 0).sum(-1).lt(k).any()
 
 
+def test_nan_propagates_to_the_error_as_in_torch():
+    x = patches(2, 9, 128, seed=8)
+    ref, nat = coder_pair()
+    for c in (ref, nat):
+        c.dictionary[5] = float("nan")
+        c.gram = c.dictionary @ c.dictionary.T
+    assert torch.isnan(ref(x).error).all() and torch.isnan(nat(x).error).all()
+
+
+def test_sizes_the_kernel_cannot_take_fall_back_or_fail_clearly():
+    x = patches(1, 4, 128)
+    big = SparseCoder(n_atoms=5000, k=3, generator=torch.Generator().manual_seed(0))  # N above any old stack limit
+    ref = SparseCoder(n_atoms=5000, k=3, backend="torch", generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(big(x).coefficients, ref(x).coefficients, atol=1e-5, rtol=0)
+    wide = torch.randn(2, 3, native.MAX_DIM + 2)
+    auto = SparseCoder(n_atoms=8, atom_dim=native.MAX_DIM + 2, k=2, generator=torch.Generator().manual_seed(0))
+    assert auto(wide).kernel is None  # auto: the torch loop
+    with pytest.raises(RuntimeError, match="at most 4096 dimensions"):
+        SparseCoder(n_atoms=8, atom_dim=native.MAX_DIM + 2, k=2, backend="native")(wide)
+
+
+def test_build_cache_is_private(tmp_path, monkeypatch):
+    from motionparallax.buildcache import BuildError, cached_build
+
+    monkeypatch.setenv("MOTIONPARALLAX_CACHE", str(tmp_path / "cache"))
+    src = tmp_path / "t.c"
+    src.write_text("int f(void) { return 3; }\n")
+    lib = cached_build("t.so", b"v1", ["cc", "-shared", "-fPIC", str(src)])
+    assert lib.parent == tmp_path / "cache" and (lib.parent.stat().st_mode & 0o777) == 0o700
+    assert cached_build("t.so", b"v1", ["false"]) == lib  # cached: not rebuilt
+    lib.chmod(0o722)
+    with pytest.raises(BuildError, match="writable by others"):
+        cached_build("t.so", b"v1", ["false"])
+    with pytest.raises(BuildError, match="compiling bad.so failed"):
+        cached_build("bad.so", b"v1", ["cc", "-shared", str(tmp_path / "missing.c")])
+
+
 def test_native_learning_step_equals_dense_gradient():
     x = patches(4, 81, 128, seed=3)
     ref, nat = coder_pair(seed=2)

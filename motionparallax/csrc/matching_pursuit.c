@@ -28,7 +28,7 @@ static inline void storef(float *p, vf v) { memcpy(p, &v, sizeof v); }
 
 #define LANES 4 /* independent accumulators, so the max's dependency chain is a quarter as long */
 
-static inline void lane_step(float *c, const float *g, float v, int i0, vf *bv, vi *bi, vi idx) {
+static inline void lane_step(float *c, const float *g, float v, int i0, vf *bv, vi *bi, vi idx, vi *nan) {
     const vi absmask = {0x7fffffff, 0x7fffffff, 0x7fffffff, 0x7fffffff,
                         0x7fffffff, 0x7fffffff, 0x7fffffff, 0x7fffffff};
     vf x = loadf(c + i0);
@@ -36,15 +36,17 @@ static inline void lane_step(float *c, const float *g, float v, int i0, vf *bv, 
         x = x - v * loadf(g + i0);
         storef(c + i0, x);
     }
+    *nan |= x != x;
     vf a = (vf)((vi)x & absmask);
     vi better = a > *bv; /* strictly greater: each lane keeps its first maximum */
     *bv = (vf)(((vi)a & better) | ((vi)*bv & ~better));
     *bi = (idx & better) | (*bi & ~better);
 }
 
-/* c -= v·g (g may be NULL: no update), then the first index of max |c|; -1 when every entry is NaN. */
+/* c -= v·g (g may be NULL: no update), then the first index of max |c|; −1 when any entry is NaN. */
 static inline int update_argmax(float *c, const float *g, float v, int n) {
     const vi base = {0, 1, 2, 3, 4, 5, 6, 7};
+    vi nan = {0, 0, 0, 0, 0, 0, 0, 0};
     vf bv[LANES];
     vi bi[LANES];
     for (int l = 0; l < LANES; ++l) {
@@ -53,8 +55,8 @@ static inline int update_argmax(float *c, const float *g, float v, int n) {
     }
     int i0 = 0;
     for (; i0 + LANES * W <= n; i0 += LANES * W)
-        for (int l = 0; l < LANES; ++l) lane_step(c, g, v, i0 + l * W, &bv[l], &bi[l], base + (i0 + l * W));
-    for (; i0 + W <= n; i0 += W) lane_step(c, g, v, i0, &bv[0], &bi[0], base + i0);
+        for (int l = 0; l < LANES; ++l) lane_step(c, g, v, i0 + l * W, &bv[l], &bi[l], base + (i0 + l * W), &nan);
+    for (; i0 + W <= n; i0 += W) lane_step(c, g, v, i0, &bv[0], &bi[0], base + i0, &nan);
     for (int l = 1; l < LANES; ++l) { /* merge the accumulators lane-wise: larger value, then lower index */
         vi take = (bv[l] > bv[0]) | ((bv[l] == bv[0]) & (bi[l] < bi[0]));
         bv[0] = (vf)(((vi)bv[l] & take) | ((vi)bv[0] & ~take));
@@ -68,13 +70,15 @@ static inline int update_argmax(float *c, const float *g, float v, int n) {
         int cand = bv[0][e] == best ? bi[0][e] : 0x7fffffff;
         j = cand < j ? cand : j;
     }
-    if (best < 0.0f) j = -1; /* nothing but NaN */
+    int any_nan = 0;
+    for (int e = 0; e < W; ++e) any_nan |= nan[e];
     for (int i = i0; i < n; ++i) {
         if (g) c[i] -= v * g[i];
         float a = fabsf(c[i]);
+        any_nan |= a != a;
         if (a > best) { best = a; j = i; }
     }
-    return j;
+    return any_nan ? -1 : j;
 }
 
 typedef struct {
@@ -92,40 +96,37 @@ static float sumsq(const float *v, int n) {
     return s;
 }
 
-#define MAX_N 4096
 #define MAX_D 4096
 
 static void *run_rows(void *arg) {
     const job_t *J = (const job_t *)arg;
     const int N = J->n, D = J->d, K = J->k;
-    float a[MAX_N], r[MAX_D]; /* this row's dense coefficients and residual, in L1 */
+    float r[MAX_D]; /* this row's residual, in L1 */
     for (long m = J->row0; m < J->row1; ++m) {
         float *c = J->corr + m * N;
         int32_t *sup = J->support + m * K;
-        int n_sup = 0;
-        memset(a, 0, sizeof(float) * (size_t)N);
+        float *val = J->value + m * K;
+        int n_sup = 0, bad = 0;
         memcpy(r, J->x + m * D, sizeof(float) * (size_t)D);
         int j = update_argmax(c, 0, 0.0f, N);
-        for (int t = 0; t < K && j >= 0; ++t) {
+        for (int t = 0; t < K; ++t) {
+            if (j < 0) { bad = 1; break; } /* NaN correlations: the row's error becomes NaN, as in torch */
             const float v = c[j];
+            if (v == 0.0f) break; /* nothing left to explain (e.g. a flat patch): later picks add nothing */
+            int q = 0;
+            while (q < n_sup && sup[q] != j) ++q;
+            if (q == n_sup) { sup[n_sup] = j; val[n_sup++] = 0.0f; } /* an atom picked again accumulates */
+            val[q] += v;
             const float *phi = J->dict + (long)j * D;
-            int seen = 0;
-            for (int q = 0; q < n_sup; ++q) seen |= sup[q] == j;
-            if (!seen) sup[n_sup++] = j;
-            a[j] += v;
             for (int i = 0; i < D; ++i) r[i] -= v * phi[i];
-            j = update_argmax(c, J->gram + (long)j * N, v, N);
+            if (t + 1 < K) j = update_argmax(c, J->gram + (long)j * N, v, N); /* no update after the last pick */
         }
-        float *val = J->value + m * K;
         float *pool = J->pooled + (m / J->group) * N;
         if (m % J->group == 0) memset(pool, 0, sizeof(float) * (size_t)N);
-        for (int q = 0; q < n_sup; ++q) {
-            val[q] = a[sup[q]];
-            pool[sup[q]] += val[q] * val[q];
-        }
+        for (int q = 0; q < n_sup; ++q) pool[sup[q]] += val[q] * val[q];
         for (int q = n_sup; q < K; ++q) { sup[q] = -1; val[q] = 0.0f; }
         J->xsq[m] = sumsq(J->x + m * D, D);
-        J->rsq[m] = sumsq(r, D);
+        J->rsq[m] = bad ? NAN : sumsq(r, D);
     }
     return 0;
 }
@@ -152,11 +153,12 @@ static int clamp_threads(int threads, long units, long min_units) {
 
 /* corr: (M, N) scratch, overwritten; gram (N, N); dict (N, D); x (M, D).  Out: support (M, K) int32 (each
  * row's distinct picked atoms, −1 padded) with value (M, K) (their summed coefficients, 0 padded), xsq and
- * rsq (M) (‖x‖², ‖r‖²), pooled (M/P, N) for groups of P rows (M a multiple of P).  N, D ≤ 4096.
- * Threads split on group boundaries.  Returns the threads used, or −1 when N or D is too large. */
+ * rsq (M) (‖x‖², ‖r‖²; ‖r‖² is NaN for a row with NaN correlations), pooled (M/P, N) for groups of P
+ * rows (M a multiple of P).  D ≤ 4096.  Threads split on group boundaries.  Returns the threads used, or
+ * −1 when D is too large or the sizes are impossible. */
 int mp_encode(float *corr, const float *gram, const float *dict, const float *x, int32_t *support, float *value,
               float *xsq, float *rsq, float *pooled, long M, long P, int N, int D, int K, int threads) {
-    if (N > MAX_N || D > MAX_D) return -1;
+    if (D > MAX_D || D < 1 || N < 1 || K < 1 || P < 1 || M % P) return -1;
     const long groups = M / P;
     threads = clamp_threads(threads, M, 32); /* a thread per at least 32 rows */
     if (threads > groups) threads = (int)groups;
@@ -268,6 +270,7 @@ static void *patch_views(void *arg) {
 
 /* img (2B, R, R) → out (B, P, 2·p²), P = per_side², per_side = (R − p)/stride + 1. */
 int mp_patches(const float *img, float *out, long B, int R, int p, int stride, float eps, int threads) {
+    if (R < p || p < 1 || stride < 1) return -1;
     threads = clamp_threads(threads, B, 4);
     patch_job_t jobs[MAX_THREADS];
     const long per = (B + threads - 1) / threads;

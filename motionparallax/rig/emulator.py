@@ -2,21 +2,20 @@
 
 :func:`build_host_firmware` compiles ``firmware/xytable/host_main.cpp`` (which includes the sketch's
 ``controller.h`` against a simulated axis) with the system's ``g++``, once per source version, into the
-temp dir.  :class:`RigEmulator` runs it as a subprocess and bridges it to a local TCP port, so a driver
+package's private build cache (:mod:`motionparallax.buildcache`).  :class:`RigEmulator` runs it as a subprocess and bridges it to a local TCP port, so a driver
 opens it as ``socket://127.0.0.1:PORT`` with ``serial.serial_for_url`` exactly as it would a device.
 Faults can be injected on the reply path (see :data:`FAULTS`).
 """
 
 from __future__ import annotations
 
-import hashlib
-import os
 import shutil
 import socket
 import subprocess
-import tempfile
 import threading
 from pathlib import Path
+
+from ..buildcache import BuildError, cached_build
 
 FIRMWARE = Path(__file__).resolve().parent / "firmware" / "xytable"
 
@@ -32,16 +31,11 @@ def build_host_firmware() -> Path:
     if cxx is None:
         raise RuntimeError("the XY-table emulator compiles the firmware with g++: install it (apt-get install g++)")
     sources = sorted(FIRMWARE.glob("*.h")) + [FIRMWARE / "host_main.cpp"]
-    digest = hashlib.sha1(b"".join(p.read_bytes() for p in sources)).hexdigest()[:12]
-    exe = Path(tempfile.gettempdir()) / f"motionparallax-xytable-{digest}"
-    if not exe.is_file():
-        tmp = exe.with_name(exe.name + f".{os.getpid()}.tmp")
-        res = subprocess.run([cxx, "-O2", "-Wall", "-o", str(tmp), str(FIRMWARE / "host_main.cpp")],
-                             capture_output=True, text=True)
-        if res.returncode:
-            raise RuntimeError(f"compiling the firmware for the host failed:\n{res.stderr}")
-        os.replace(tmp, exe)
-    return exe
+    key = b"".join(p.read_bytes() for p in sources) + cxx.encode()
+    try:
+        return cached_build("xytable-host", key, [cxx, "-O2", "-Wall", str(FIRMWARE / "host_main.cpp")])
+    except BuildError as e:
+        raise RuntimeError(f"compiling the firmware for the host failed: {e}") from e
 
 
 class RigEmulator:
