@@ -201,7 +201,6 @@ def plan_jobs(parts, seeds, quick: bool, root: Path, cache_dir: Path, rig_datase
 
 def run_job(job: dict) -> dict:
     """Train, then evaluate, one (part, seed) in this process (one torch thread); never raises."""
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     res = {"part": job["part"], "seed": job["seed"], "run_dir": job["run_dir"], "eval_dir": job["eval_dir"],
            "pid": os.getpid(), "start": time.time()}
     Path(job["log"]).parent.mkdir(parents=True, exist_ok=True)
@@ -630,7 +629,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     root.mkdir(parents=True, exist_ok=True)
     os.environ["OMP_NUM_THREADS"] = "1"  # inherited by the workers
-    reference = load_thesis_reference()
+    load_thesis_reference()  # a broken reference file fails now, not after the runs
     hw = hardware()
     started, t0 = _dt.datetime.now().isoformat(timespec="seconds"), time.perf_counter()
     results, capture_s = [], None

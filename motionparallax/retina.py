@@ -130,6 +130,8 @@ class Retina(nn.Module):
 
     def __init__(self, scales: dict[str, ScaleSpec] | None = None, backend: str = "auto") -> None:
         super().__init__()
+        if backend not in ("auto", "native", "torch"):
+            raise ValueError(f"coder.backend={backend!r}: choose one of ('auto', 'native', 'torch')")
         self.backend = backend  # "torch": whole-tensor ops only; else the native patch pass on CPU float32
         self.scales = dict(scales or {"coarse": COARSE, "fine": FINE})
         if not self.scales:
@@ -146,14 +148,17 @@ class Retina(nn.Module):
     def vector_dim(self) -> int:
         return 2 * self.patch**2
 
+    def reduce(self, view: torch.Tensor, name: str) -> torch.Tensor:
+        """``(B, S, S)`` views → ``(B, R, R)``: each one's centred window of scale ``name`` through its pyramid."""
+        spec = self.scales[name]
+        off = (view.shape[-1] - spec.window) // 2
+        a = getattr(self, f"pyramid_{name}")
+        return a @ view[..., off : off + spec.window, off : off + spec.window] @ a.T  # the whole pyramid
+
     def monocular(self, view: torch.Tensor, name: str) -> torch.Tensor:
         """``(B, S, S)`` view → ``(B, P, patch²)`` normalised patches of one eye at one scale."""
         spec = self.scales[name]
-        off = (view.shape[-1] - spec.window) // 2
-        x = view[..., off : off + spec.window, off : off + spec.window]
-        a = getattr(self, f"pyramid_{name}")
-        x = a @ x @ a.T  # the whole Gaussian pyramid of this scale
-        cols = F.unfold(x.unsqueeze(1), kernel_size=spec.patch, stride=spec.stride)  # (B, patch², P)
+        cols = F.unfold(self.reduce(view, name).unsqueeze(1), kernel_size=spec.patch, stride=spec.stride)  # (B, patch², P)
         return normalize_patches(cols.transpose(1, 2))
 
     def forward(self, left: torch.Tensor, right: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
@@ -174,10 +179,7 @@ class Retina(nn.Module):
         out = {}
         for name, spec in self.scales.items():
             if fast:  # pyramid as two GEMMs, then cut + normalise + left|right in one native pass
-                off = (both.shape[-1] - spec.window) // 2
-                a = getattr(self, f"pyramid_{name}")
-                x = a @ both[..., off : off + spec.window, off : off + spec.window] @ a.T
-                out[name] = native.binocular_patches(x, spec.patch, spec.stride, _EPS)
+                out[name] = native.binocular_patches(self.reduce(both, name), spec.patch, spec.stride, _EPS)
             else:
                 p = self.monocular(both, name)
                 lp, rp = p.chunk(2, 0)
