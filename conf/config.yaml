@@ -16,6 +16,7 @@ train:
   atoms_every: 5000      # dictionary atoms as images
   checkpoint_every: 10000
   resume: null           # a checkpoint or run dir to continue from, bit for bit (same config but train.steps etc.)
+  fused: true           # the step on plain tensors (motionparallax/fused.py); false: TorchRL's env.step/loss/backward
   threads: 1             # torch intra-op threads (1 is fastest for B = 1 on a small CPU, and one core per parallel job)
   progress: true         # tqdm progress bar
   objective: final       # what the app returns to a sweeper (Optuna minimises it), from the logged training AME:

@@ -237,7 +237,8 @@ def build_parallax_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, 
             source, retina, coder, actions=list(cfg.agent.actions),
             depths=depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)),
             pairs_per_depth=int(t.pairs_per_depth), pair_period=int(t.pair_period), start_shift=start,
-            start_jitter=float(t.start_jitter), max_shift=max_shift, combine=t.combine, learn_coder=learn_coder,
+            start_jitter=float(t.start_jitter), max_shift=max_shift,
+            start_at_random_depth=bool(t.get("start_at_random_depth", False)), combine=t.combine, learn_coder=learn_coder,
             batch_size=[batch], device=cfg.device, seed=seed)
     except BaseException:
         if own:  # the env never came to be: give back what its source holds (the rig's port and table)

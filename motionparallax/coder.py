@@ -181,21 +181,31 @@ class SparseCoder(nn.Module):
         The gradient of ``e = 1/P Σ_i ‖x_i − a_iΦ‖² / ‖x_i‖²`` with respect to ``Φ`` is
         ``−2/P Σ_i a_iᵀ r_i / ‖x_i‖²``; it is averaged over every leading batch dim.
         """
-        if code.kernel is not None:  # the same sum over the k picks of each patch only
+        if code.kernel is not None:  # the same sum over the k picks of each patch only, then one native pass
             rows = code.kernel.x.shape[0]
-            grad = -2.0 * native.gradient_sum(code.kernel, _EPS) / rows
+            gsum = native.gradient_sum(code.kernel, _EPS)  # −grad · rows / 2
+            native.step_atoms(self.dictionary, gsum, 2.0 * self.lr / rows, _EPS)
         else:
             scale = 1.0 / (x.pow(2).sum(-1, keepdim=True) + _EPS)  # (*B, P, 1)
             a = code.coefficients.reshape(-1, self.n_atoms)
             r = (code.residual * scale).reshape(-1, self.atom_dim)
             grad = -2.0 * (a.T @ r) / a.shape[0]
-        self.dictionary.sub_(self.lr * grad)
-        self.normalize_atoms()
+            self.dictionary.sub_(self.lr * grad)
+            self.dictionary.div_(self.dictionary.norm(dim=1, keepdim=True).clamp_min(_EPS))
+        self._refresh_gram()
 
     @torch.no_grad()
     def normalize_atoms(self) -> None:
         self.dictionary.div_(self.dictionary.norm(dim=1, keepdim=True).clamp_min(_EPS))
-        self.gram = self.dictionary @ self.dictionary.T
+        self._refresh_gram()
+
+    def _refresh_gram(self) -> None:
+        """``G = ΦΦᵀ`` of the current atoms, into the existing buffer where it fits."""
+        if self.gram.shape == (self.n_atoms, self.n_atoms) and self.gram.dtype == self.dictionary.dtype \
+                and self.gram.device == self.dictionary.device:
+            torch.mm(self.dictionary, self.dictionary.T, out=self.gram)
+        else:
+            self.gram = self.dictionary @ self.dictionary.T
 
 
 def reconstruction_error(x: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:

@@ -24,15 +24,27 @@ def _bad(x: torch.Tensor) -> bool:
     return not bool(torch.isfinite(x).all())
 
 
+def _lookup(td, key):
+    """``td[key]`` for a (nested) key of a TensorDict or a dict, or ``None`` when it is absent."""
+    for part in key if isinstance(key, tuple) else (key,):
+        if td is None or part not in td.keys():
+            return None
+        td = td[part]
+    return td
+
+
 def find_fault(td, agent, coder) -> str | None:
-    """The name of the first non-finite quantity, or ``None`` when everything is finite."""
+    """The name of the first non-finite quantity, or ``None`` when everything is finite; ``td`` is the
+    observation or a step's output, a TensorDict or a dict of tensors (the fused step's)."""
     if td is not None:
         for key in ("pooled_activity", "reward", ("next", "reward"), ("next", "pooled_activity")):
-            if key in td.keys(include_nested=True) and _bad(td.get(key)):
+            val = _lookup(td, key)
+            if val is not None and _bad(val):
                 return "the reward" if "reward" in key else "the pooled activity (features before scaling)"
-        if "pooled_activity" in td.keys():
+        pooled = _lookup(td, "pooled_activity")
+        if pooled is not None:
             with torch.no_grad():
-                if _bad(agent.scaler(td.get("pooled_activity"))):
+                if _bad(agent.scaler(pooled)):
                     return "the policy's features (running statistics or agent.feature_gain)"
     for name, c in coder.coders.items():
         if _bad(c.dictionary):

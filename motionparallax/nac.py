@@ -142,3 +142,36 @@ class NaturalActorCriticLoss(LossModule):
             batch_size=[],
         )
         return out
+
+    @torch.no_grad()
+    def update(self, pooled: torch.Tensor, action: torch.Tensor, next_pooled: torch.Tensor,
+               reward: torch.Tensor, features: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Apply the recurrences of one step directly, without autograd: the same update as one
+        ``SGD(lr=1)`` step on ``sum(loss_*)`` of :meth:`forward` (equal to float rounding; the fused
+        training step uses it).  Arguments as :attr:`in_keys` (``(B, F)``, ``(B,)``, ``(B, F)``,
+        ``(B, 1)``; ``features``: ``scaler(pooled)`` if the caller has it already); returns the detached diagnostics ``td_error``, ``avg_reward``, ``entropy`` and
+        ``natural_gradient_norm``.
+
+        Without forming ``ψ`` (``B × A × F``): ``ψ·w = Σ_a (e_a − π)_a (w_a·f)`` and
+        ``mean_b(ψ s_b) = ((e_a − π) s)ᵀ f / B``."""
+        alpha, beta, xi = (c * self.step_scale for c in (self.alpha, self.beta, self.xi))
+        f = self.scaler(pooled) if features is None else features
+        f = f.reshape(-1, f.shape[-1])
+        f_next = self.scaler(next_pooled).reshape(-1, f.shape[-1])
+        r = reward.reshape(-1).to(f.dtype)
+        b = f.shape[0]
+        v = self.critic.module.weight  # (1, F)
+        j_new = (1 - xi) * self.avg_reward + xi * r.mean()
+        delta = r - j_new + f_next @ v[0] - f @ v[0]
+        theta, w = self.actor.weight, self.natural_gradient  # (A, F)
+        pi = torch.softmax(f @ theta.T, -1)
+        e = torch.nn.functional.one_hot(action.reshape(-1).long(), pi.shape[-1]).to(f.dtype) - pi  # (B, A)
+        w_psi = (e * (f @ w.T)).sum(-1)  # (B,)
+        w_new = w + (alpha / b) * ((e * (delta - w_psi).unsqueeze(-1)).T @ f)
+        self.avg_reward.copy_(j_new)
+        v.add_((alpha / b) * (delta @ f).unsqueeze(0))
+        w.copy_(w_new)
+        theta.mul_(1 - beta * self.weight_decay).add_(beta * w_new)
+        return {"td_error": delta.mean(), "avg_reward": j_new.clone(),
+                "entropy": -(pi * torch.log(pi.clamp_min(1e-12))).sum(-1).mean(), "natural_gradient_norm": w_new.norm()}
+

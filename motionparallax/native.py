@@ -79,9 +79,11 @@ def load() -> ctypes.CDLL | None:
     lib.mp_encode.restype = i
     lib.mp_gradient.argtypes = [p] * 7 + [L, i, i, i, ctypes.c_float, i]
     lib.mp_gradient.restype = i
+    lib.mp_step_atoms.argtypes = [p, p, i, i, ctypes.c_float, ctypes.c_float]
+    lib.mp_step_atoms.restype = None
     lib.mp_patches.argtypes = [p, p, L, i, i, i, ctypes.c_float, i]
     lib.mp_patches.restype = i
-    lib.mp_crop.argtypes = [p] * 6 + [L, L, L, i, i]
+    lib.mp_crop.argtypes = [p] * 6 + [L, L, L, L, i, i]
     lib.mp_crop.restype = i
     _lib = lib
     return _lib
@@ -106,12 +108,18 @@ class NativeCode(NamedTuple):
     """What :func:`encode` returns for ``M`` rows of ``x`` in groups of ``P`` (``G = M / P`` groups, ``N`` atoms)."""
 
     x: torch.Tensor  # (M, D) the signals (kept: the gradient recomputes residuals from them)
-    dictionary: torch.Tensor  # (N, D) a copy of the atoms the code was made with
+    dictionary: torch.Tensor  # (N, D) the atoms the code was made with (the coder's own tensor, not a copy)
+    version: int  # the dictionary's in-place version counter when it coded: :meth:`check` refuses a changed one
     support: torch.Tensor  # (M, k) int32: each row's distinct picked atoms, −1 padded
     value: torch.Tensor  # (M, k) their summed coefficients, 0 padded
     signal_energy: torch.Tensor  # (M,) ‖x‖²
     residual_energy: torch.Tensor  # (M,) ‖r‖²
     pooled: torch.Tensor  # (G, N): Σ over each group's rows of the squared coefficients
+
+    def check(self) -> None:
+        """Raise if the atoms changed in place since they made this code (its residuals would be wrong)."""
+        if self.dictionary._version != self.version:
+            raise RuntimeError("the dictionary changed since it made this code; encode again before using it")
 
     def coefficients(self) -> torch.Tensor:
         """The ``(M, N)`` coefficient matrix (built on demand; training never needs it)."""
@@ -120,6 +128,7 @@ class NativeCode(NamedTuple):
 
     def residual(self) -> torch.Tensor:
         """The ``(M, D)`` residual ``x − coefficients @ Φ`` (built on demand)."""
+        self.check()
         return self.x - self.coefficients() @ self.dictionary
 
 
@@ -165,13 +174,14 @@ def encode(x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor
                             pooled[r0 // group].data_ptr(), r1 - r0, group, n, d, int(k), threads)
         if got < 0:
             raise ValueError(f"the native kernel refused N={n}, D={d}, k={k}, group={group}: use coder.backend=torch")
-    return NativeCode(x, dictionary.clone(), support, value, xsq, rsq, pooled)
+    return NativeCode(x, dictionary, dictionary._version, support, value, xsq, rsq, pooled)
 
 
 def gradient_sum(code: NativeCode, eps: float) -> torch.Tensor:
     """``Σ_m a_mᵀ r_m / (‖x_m‖² + eps)`` as an ``(N, D)`` tensor, from the supports (``k·D`` work a row;
     the residuals are recomputed with the atoms the code was made with)."""
     lib = _lib_or_raise()
+    code.check()
     m, d = code.x.shape
     dictionary = code.dictionary
     n, k = dictionary.shape[0], code.support.shape[1]
@@ -184,6 +194,18 @@ def gradient_sum(code: NativeCode, eps: float) -> torch.Tensor:
     if got < 0:
         raise ValueError(f"the native kernel refused D={d}: use coder.backend=torch")
     return grad
+
+
+def step_atoms(dictionary: torch.Tensor, grad: torch.Tensor, scale: float, eps: float) -> None:
+    """In place: ``Φ ← Φ + scale·grad``, then every atom divided by ``max(‖atom‖, eps)`` (one pass)."""
+    lib = _lib_or_raise()
+    if not (dictionary.is_contiguous() and grad.is_contiguous() and dictionary.shape == grad.shape
+            and dictionary.dtype == grad.dtype == torch.float32 and dictionary.device.type == "cpu"):
+        raise ValueError(f"native.step_atoms takes contiguous float32 CPU tensors of one shape, got "
+                         f"{tuple(dictionary.shape)} and {tuple(grad.shape)}")
+    n, d = dictionary.shape
+    lib.mp_step_atoms(dictionary.data_ptr(), grad.data_ptr(), n, d, float(scale), float(eps))
+    torch.autograd.graph.increment_version(dictionary)  # the C write is in place: codes made before see it
 
 
 def binocular_patches(reduced: torch.Tensor, patch: int, stride: int, eps: float) -> torch.Tensor:
@@ -210,14 +232,12 @@ def crop(images: torch.Tensor, index: torch.Tensor, col: torch.Tensor, row: torc
     index, col, row = (t.reshape(-1).to(torch.int64).contiguous() for t in (index, col, row))
     frac = frac.reshape(-1).to(torch.float32).contiguous()
     v = index.numel()
-    if v and (int(index.min()) < 0 or int(index.max()) >= n or int(col.min()) < 0 or int(col.max()) + size + 1 > w
-              or int(row.min()) < 0 or int(row.max()) + size > h):
-        raise IndexError(f"a {size} px view leaves the {n} × {h} × {w} image bank")
     images = images.contiguous()
     if out is None or out.shape != (v, size, size) or out.dtype != torch.float32 or not out.is_contiguous():
         out = images.new_empty(v, size, size)
-    lib.mp_crop(images.data_ptr(), index.data_ptr(), col.data_ptr(), row.data_ptr(), frac.data_ptr(), out.data_ptr(),
-                v, h, w, int(size), torch.get_num_threads())
+    if lib.mp_crop(images.data_ptr(), index.data_ptr(), col.data_ptr(), row.data_ptr(), frac.data_ptr(), out.data_ptr(),
+                   v, n, h, w, int(size), torch.get_num_threads()) < 0:
+        raise IndexError(f"a {size} px view leaves the {n} × {h} × {w} image bank")
     return out
 
 

@@ -37,7 +37,8 @@ def set_rng_state(s: dict) -> None:
 
 
 def run_state(env, td: TensorDict, acc: dict, trials) -> dict:
-    return {"env": env.get_state(), "td": td.to_dict(), "acc": {k: list(v) for k, v in acc.items()},
+    obs = td.to_dict() if hasattr(td, "to_dict") else dict(td)  # a TensorDict, or the fused step's dict
+    return {"env": env.get_state(), "td": obs, "acc": {k: list(v) for k, v in acc.items()},
             "trials": list(trials), "rng": rng_state()}
 
 

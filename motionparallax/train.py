@@ -29,6 +29,7 @@ from tqdm import tqdm
 from .build import (ConfigError, build_agent, build_coder, build_env, build_retina, check_common, close_source,
                     seed_everything)
 from .calibration import calibrate_depth
+from . import fused as fused_step
 from . import native
 from .cli import run_app
 from .checkpoint import atomic_write_bytes, checkpoint_config, load_checkpoint, save_checkpoint
@@ -152,6 +153,12 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
     anneal_agent, anneal_coder = cfg.agent.anneal_steps, cfg.coder.anneal_steps
 
     stats_at_onset = cfg.agent.feature_stats == "onset"
+    fused = None
+    if cfg.train.fused:
+        if not fused_step.supports(env):
+            raise ConfigError(f"train.fused=true: the {type(env).__name__} env has no plain-tensor step "
+                              "(step_arrays/reset_arrays); use train.fused=false")
+        fused = fused_step.FusedStep(env, agent)
     start = 1
     if resume is None:
         td = env.reset()
@@ -189,14 +196,17 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
                 for name, coder_s in coder.coders.items():
                     coder_s.lr = coder_lr[name] * c
             try:
-                with torch.no_grad():
-                    agent.policy(td)
-                out, td = env.step_and_maybe_reset(td)
-                losses = agent.loss(out)
-                total = sum(v for k, v in losses.items() if k.startswith("loss_"))
-                optim.zero_grad(set_to_none=True)
-                total.backward()
-                optim.step()
+                if fused is not None:  # the same step on plain tensors (motionparallax/fused.py)
+                    out, td, losses = fused.step(td)
+                else:
+                    with torch.no_grad():
+                        agent.policy(td)
+                    out, td = env.step_and_maybe_reset(td)
+                    losses = agent.loss(out)
+                    total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+                    optim.zero_grad(set_to_none=True)
+                    total.backward()
+                    optim.step()
             except (ValueError, RuntimeError) as e:  # e.g. a Categorical refusing NaN logits
                 what = find_fault(td, agent, coder)
                 if what:

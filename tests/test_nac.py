@@ -24,8 +24,11 @@ def direct_algorithm3(f, f_next, a, r, theta, v, w, J, alpha, beta, xi, lam):
     return theta_new, v_new, w_new, J_new
 
 
+@pytest.mark.parametrize("how", ["sgd", "update"])
 @pytest.mark.parametrize("batch,lam", [(1, 0.0), (4, 0.01)])
-def test_sgd_steps_reproduce_algorithm_3(batch, lam):
+def test_sgd_steps_reproduce_algorithm_3(batch, lam, how):
+    """Both ways of stepping the loss — SGD on forward's loss terms, and the closed-form ``update`` the
+    fused training step uses — give table 2.1's recurrences."""
     torch.manual_seed(0)
     n_feat, n_act = 6, 3
     scaler, gibbs, policy, critic = make_agent(n_feat, n_act, feature_scaling="none", init_std=0.3)
@@ -45,16 +48,23 @@ def test_sgd_steps_reproduce_algorithm_3(batch, lam):
         td = TensorDict({"pooled_activity": torch.from_numpy(f), "action": torch.from_numpy(a),
                          "next": {"pooled_activity": torch.from_numpy(f_next),
                                   "reward": torch.from_numpy(r).unsqueeze(-1)}}, batch_size=[batch])
-        out = loss(td)
-        total = sum(v_ for k, v_ in out.items() if k.startswith("loss_"))
-        opt.zero_grad()
-        total.backward()
-        opt.step()
+        if how == "sgd":
+            out = loss(td)
+            total = sum(v_ for k, v_ in out.items() if k.startswith("loss_"))
+            opt.zero_grad()
+            total.backward()
+            opt.step()
+        else:
+            diag = loss.update(td["pooled_activity"], td["action"], td["next", "pooled_activity"], td["next", "reward"])
         theta, v, w, J = direct_algorithm3(f, f_next, a, r, theta, v, w, J, 0.1, 0.01, 0.01, lam)
         np.testing.assert_allclose(gibbs.weight.detach().numpy(), theta, atol=1e-6)
         np.testing.assert_allclose(critic.module.weight.detach().numpy()[0], v, atol=1e-6)
         np.testing.assert_allclose(loss.natural_gradient.detach().numpy(), w, atol=1e-6)
         assert abs(loss.avg_reward.item() - J) < 1e-6
+    if how == "update":
+        assert set(diag) == {"td_error", "avg_reward", "entropy", "natural_gradient_norm"}
+        assert abs(diag["avg_reward"].item() - J) < 1e-6
+        return
     assert set(out.keys()) >= {"loss_actor", "loss_critic", "loss_natural", "loss_avg_reward", "td_error", "entropy"}
     assert not out["td_error"].requires_grad and not out["entropy"].requires_grad
 

@@ -21,6 +21,7 @@ pairs_per_depth: 5         # random pairs of successive frames per depth (thesis
 pair_period: 15            # actions per pair (thesis: 15)
 ame_iteration: 14          # (q, d) recorded and the AME read after this many actions of a pair (thesis: 14)
 start_shift: null          # q at the start of a pair, px; null = middle of f·b/d over the depth range
+start_at_random_depth: false  # true: training pairs start at f·b/d' of a random training depth d' (a symmetric starting error)
 start_jitter: 6.0          # ± uniform px added to start_shift in training (larger corrections generalise better)
 max_shift: null            # q is clipped to [0, max_shift]; null = f·b/depth_min + 8
 train_steps: 60000         # default train.steps for this task

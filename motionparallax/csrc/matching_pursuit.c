@@ -226,6 +226,23 @@ int mp_gradient(const float *dict, const float *x, const int32_t *support, const
     return threads;
 }
 
+/* The dictionary's gradient step and renormalisation in one pass: each row of dict (N, D) += scale · grad,
+ * then divided by max(its norm, eps). */
+void mp_step_atoms(float *dict, const float *grad, int N, int D, float scale, float eps) {
+    for (long n = 0; n < N; ++n) {
+        float *row = dict + n * D;
+        const float *g = grad + n * D;
+        float ss = 0.0f;
+        for (int i = 0; i < D; ++i) {
+            row[i] += scale * g[i];
+            ss += row[i] * row[i];
+        }
+        float norm = sqrtf(ss);
+        const float inv = 1.0f / (norm > eps ? norm : eps);
+        for (int i = 0; i < D; ++i) row[i] *= inv;
+    }
+}
+
 /* ---- retina: patches of the reduced views, zero mean and unit norm, left|right side by side ---- */
 
 typedef struct {
@@ -309,7 +326,10 @@ static void *crop_rows(void *arg) {
 
 /* The caller checks the bounds: 0 ≤ col, col + size + 1 ≤ W, 0 ≤ row, row + size ≤ H, 0 ≤ index < n. */
 int mp_crop(const float *bank, const int64_t *index, const int64_t *col, const int64_t *row, const float *frac,
-            float *out, long V, long H, long Wd, int size, int threads) {
+            float *out, long V, long n, long H, long Wd, int size, int threads) {
+    for (long v = 0; v < V; ++v) /* every window inside the bank (one column more for the interpolation) */
+        if (index[v] < 0 || index[v] >= n || col[v] < 0 || col[v] + size + 1 > Wd || row[v] < 0 || row[v] + size > H)
+            return -1;
     threads = clamp_threads(threads, V, 8);
     crop_job_t jobs[MAX_THREADS];
     const long per = (V + threads - 1) / threads;

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 from torchrl.envs import EnvBase
 
 from ..coder import MultiScaleCoder
@@ -71,6 +70,9 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
         pair_period: actions per pair (thesis: 15).
         start_shift: ``q`` at the start of each pair (px).
         start_jitter: plus a uniform offset in ``[−jitter, jitter]`` px.
+        start_at_random_depth: start each pair at ``f·b/d′`` of a random training depth ``d′`` instead of at
+            ``start_shift`` (plus the jitter): the starting error ``q − q*`` is then distributed symmetrically
+            about zero, so the coder, learning from it, is not taught a preferred sign of disparity.
         max_shift: ``q`` is clipped to ``[0, max_shift]``.
         combine, learn_coder, batch_size, device, seed: as :class:`~motionparallax.envs.vergence.VergenceEnv`.
     """
@@ -78,6 +80,7 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
     def __init__(self, source, retina: Retina, coder: MultiScaleCoder, *,
                  actions=(-2, -1, 0, 1, 2), depths=(1.0, 1.5, 2.0), pairs_per_depth: int = 5, pair_period: int = 15,
                  start_shift: float = 40.0, start_jitter: float = 2.0, max_shift: float = 64.0,
+                 start_at_random_depth: bool = False,
                  combine: str = "concat", learn_coder: bool = True, batch_size=(1,), device="cpu",
                  seed: int | None = None) -> None:
         super().__init__(device=device, batch_size=torch.Size(batch_size))
@@ -90,6 +93,7 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
         self.depths = [float(d) for d in depths]
         self.pairs_per_depth, self.pair_period = int(pairs_per_depth), int(pair_period)
         self.start_shift, self.start_jitter, self.max_shift = float(start_shift), float(start_jitter), float(max_shift)
+        self.start_at_random_depth = bool(start_at_random_depth)
         self.combine, self.learn_coder = combine, bool(learn_coder)
         self.view = retina.view_size
         self._ranges = {}
@@ -155,8 +159,12 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
             (ul, uh), (vl, vh) = self._ranges[(d, t)]
             self._pair[i], self._u[i], self._v[i] = t, self._randint(ul, uh), self._randint(vl, vh)
             self._target[i] = self.geometry.camera.shift_px(self.geometry.baseline, d)
+            start = self.start_shift
+            if self.start_at_random_depth:
+                other = self.depths[self._randint(0, len(self.depths) - 1)]
+                start = self.geometry.camera.shift_px(self.geometry.baseline, other)
             jitter = (2 * torch.rand((), generator=self.rng).item() - 1) * self.start_jitter
-            self._shift[i] = min(max(self.start_shift + jitter, 0.0), self.max_shift)
+            self._shift[i] = min(max(start + jitter, 0.0), self.max_shift)
             self._iteration[i] = 0
         self._started = True
 
@@ -181,19 +189,15 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
         second = crop_views(flat, idx + 1, x0 - self._shift, y0, self.view)
         return first, second
 
-    def _observe(self, learn: bool) -> TensorDict:
+    def observe_arrays(self, learn: bool) -> dict[str, torch.Tensor]:
         first, second = self.views()
         pooled, errors = self.encode(first, second, learn)
-        return TensorDict(
-            {
-                "pooled_activity": pooled,
-                "reconstruction_error": errors,
-                "depth": self._depth.unsqueeze(-1).clone(),
-                "target_shift": self._target.unsqueeze(-1).clone(),
-                "shift": self._shift.unsqueeze(-1).clone(),
-                "retinal_disparity": (self._target - self._shift).unsqueeze(-1),
-                "iteration": self._iteration.unsqueeze(-1).clone(),
-            },
-            batch_size=self.batch_size,
-            device=self.device,
-        )
+        return {
+            "pooled_activity": pooled,
+            "reconstruction_error": errors,
+            "depth": self._depth.unsqueeze(-1).clone(),
+            "target_shift": self._target.unsqueeze(-1).clone(),
+            "shift": self._shift.unsqueeze(-1).clone(),
+            "retinal_disparity": (self._target - self._shift).unsqueeze(-1),
+            "iteration": self._iteration.unsqueeze(-1).clone(),
+        }

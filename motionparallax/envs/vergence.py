@@ -54,7 +54,7 @@ class ActiveCodingMixin:
     """Shared by the vergence and parallax envs: views → patches → codes → observation and reward.
 
     An env using it defines ``_begin(mask)`` (new stimuli for the masked eyes), ``_move(delta_px)`` (turn
-    the eyes), ``_observe(learn)``, ``_period`` (actions per stimulus) and ``_STATE`` (its state tensors).
+    the eyes), ``observe_arrays(learn)`` (the observation as a dict of tensors), ``_period`` (actions per stimulus) and ``_STATE`` (its state tensors).
     """
 
     retina: Retina
@@ -107,26 +107,38 @@ class ActiveCodingMixin:
             seed = int(torch.empty((), dtype=torch.int64).random_().item())
         self.rng.manual_seed(int(seed))
 
+    def _observe(self, learn: bool) -> TensorDict:
+        return TensorDict(self.observe_arrays(learn), batch_size=self.batch_size, device=self.device)
+
+    def reset_arrays(self, mask: torch.Tensor) -> dict[str, torch.Tensor]:
+        """New stimuli for the eyes in ``mask`` (``(B,)`` bool); returns every eye's observation with the
+        done flags cleared (the plain-tensor core of ``_reset``)."""
+        self._begin(mask)
+        out = self.observe_arrays(learn=False)
+        f = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
+        out.update({"done": f, "terminated": f.clone(), "truncated": f.clone()})
+        return out
+
+    def step_arrays(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Turn the eyes by the actions' moves (``(B,)`` indices), code the new views (the coder learns) and
+        return the next observation, the reward (eq. 2.15) and the done flags (the core of ``_step``)."""
+        self._move(self.actions[action.reshape(self.batch_size).long()])
+        self._iteration = self._iteration + 1
+        out = self.observe_arrays(learn=self.learn_coder)
+        out["reward"] = -out["reconstruction_error"].sum(-1, keepdim=True)  # eq. 2.15
+        trunc = (self._iteration >= self._period).unsqueeze(-1)
+        out.update({"done": trunc, "terminated": torch.zeros_like(trunc), "truncated": trunc.clone()})
+        return out
+
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDict:
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(self.batch_size)
         else:
             mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
-        self._begin(mask)
-        out = self._observe(learn=False)
-        f = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
-        out.update({"done": f, "terminated": f.clone(), "truncated": f.clone()})
-        return out
+        return TensorDict(self.reset_arrays(mask), batch_size=self.batch_size, device=self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
-        a = tensordict.get("action").reshape(self.batch_size).long()
-        self._move(self.actions[a])
-        self._iteration = self._iteration + 1
-        out = self._observe(learn=self.learn_coder)
-        out.set("reward", -out.get("reconstruction_error").sum(-1, keepdim=True))  # eq. 2.15
-        trunc = (self._iteration >= self._period).unsqueeze(-1)
-        out.update({"done": trunc, "terminated": torch.zeros_like(trunc), "truncated": trunc.clone()})
-        return out
+        return TensorDict(self.step_arrays(tensordict.get("action")), batch_size=self.batch_size, device=self.device)
 
 
 class VergenceEnv(ActiveCodingMixin, EnvBase):
@@ -217,22 +229,18 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         self._vergence[idx] = 0.0
         self._iteration[idx] = 0
 
-    def _observe(self, learn: bool) -> TensorDict:
+    def observe_arrays(self, learn: bool) -> dict[str, torch.Tensor]:
         retinal = self._disparity - self._vergence
         two = lambda t: torch.cat([t, t])  # noqa: E731  the left views, then the right ones, in one crop
         views = self.bank.crop(two(self._index), two(self._x0), two(self._y0), torch.cat([torch.zeros_like(retinal), retinal]),
                                out=self._views)
         self._views = views  # reused next step: the views live only inside this call
         pooled, errors = self.encode(views, None, learn)
-        return TensorDict(
-            {
-                "pooled_activity": pooled,
-                "reconstruction_error": errors,
-                "disparity": self._disparity.unsqueeze(-1).clone(),
-                "vergence": self._vergence.unsqueeze(-1).clone(),
-                "retinal_disparity": retinal.unsqueeze(-1),
-                "iteration": self._iteration.unsqueeze(-1).clone(),
-            },
-            batch_size=self.batch_size,
-            device=self.device,
-        )
+        return {
+            "pooled_activity": pooled,
+            "reconstruction_error": errors,
+            "disparity": self._disparity.unsqueeze(-1).clone(),
+            "vergence": self._vergence.unsqueeze(-1).clone(),
+            "retinal_disparity": retinal.unsqueeze(-1),
+            "iteration": self._iteration.unsqueeze(-1).clone(),
+        }
