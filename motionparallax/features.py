@@ -84,11 +84,14 @@ class FeatureScaler(nn.Module):
         if not self.tracks_stats:
             return
         x = self._pre(pooled).reshape(-1, self.mean.shape[0])
-        self.count += 1
-        rho = torch.clamp(1.0 / self.count.to(x.dtype), min=self.rate)
-        delta = x.mean(0) - self.mean
-        self.mean.add_(rho * delta)
+        n = int(self.count.add_(1))
+        rho = max(1.0 / n, self.rate)
+        self.mean.add_(x.mean(0) - self.mean, alpha=rho)
         # Variance about the updated mean; the first batch (rho = 1) replaces the initial ones, unless
         # it is a single sample (no spread to measure yet: keep the unit variances).
-        rho_var = rho * 0 if (x.shape[0] == 1 and self.count.item() == 1) else rho
-        self.var.mul_(1 - rho_var).add_(rho_var * ((x - self.mean) ** 2).mean(0))
+        if x.shape[0] == 1:
+            if n > 1:
+                d = x[0] - self.mean
+                self.var.mul_(1 - rho).addcmul_(d, d, value=rho)
+        else:
+            self.var.mul_(1 - rho).add_(((x - self.mean) ** 2).mean(0), alpha=rho)

@@ -160,18 +160,15 @@ class NaturalActorCriticLoss(LossModule):
         f_next = self.scaler(next_pooled).reshape(-1, f.shape[-1])
         r = reward.reshape(-1).to(f.dtype)
         b = f.shape[0]
-        v = self.critic.module.weight  # (1, F)
-        j_new = (1 - xi) * self.avg_reward + xi * r.mean()
-        delta = r - j_new + f_next @ v[0] - f @ v[0]
+        v = self.critic.module.weight[0]  # (F,), a view: updated in place
         theta, w = self.actor.weight, self.natural_gradient  # (A, F)
+        j = self.avg_reward.mul_(1 - xi).add_(r.mean(), alpha=xi)  # Ĵ_{t+1}
+        delta = r - j + (f_next @ v - f @ v)
         pi = torch.softmax(f @ theta.T, -1)
         e = torch.nn.functional.one_hot(action.reshape(-1).long(), pi.shape[-1]).to(f.dtype) - pi  # (B, A)
-        w_psi = (e * (f @ w.T)).sum(-1)  # (B,)
-        w_new = w + (alpha / b) * ((e * (delta - w_psi).unsqueeze(-1)).T @ f)
-        self.avg_reward.copy_(j_new)
-        v.add_((alpha / b) * (delta @ f).unsqueeze(0))
-        w.copy_(w_new)
-        theta.mul_(1 - beta * self.weight_decay).add_(beta * w_new)
-        return {"td_error": delta.mean(), "avg_reward": j_new.clone(),
-                "entropy": -(pi * torch.log(pi.clamp_min(1e-12))).sum(-1).mean(), "natural_gradient_norm": w_new.norm()}
-
+        w_psi = (e * (f @ w.T)).sum(-1)  # ψ·w, (B,)
+        w.addmm_((e * (delta - w_psi).unsqueeze(-1)).T, f, alpha=alpha / b)  # w_{t+1}
+        v.addmv_(f.T, delta, alpha=alpha / b)
+        theta.mul_(1 - beta * self.weight_decay).add_(w, alpha=beta)
+        return {"td_error": delta.mean(), "avg_reward": j.clone(),
+                "entropy": -(pi * pi.clamp_min(1e-12).log()).sum(-1).mean(), "natural_gradient_norm": w.norm()}

@@ -72,7 +72,7 @@ def test_check_env_specs(compose, small_images, batch):
 
 
 def test_schedule_target_and_shift(compose, small_images):
-    cfg, env = make_env(compose, small_images, 2)
+    cfg, env = make_env(compose, small_images, 2, "task.start_at_random_depth=false")
     cam = env.geometry.camera
     td = env.reset()
     depths = [td["depth"][:, 0].clone()]
@@ -97,6 +97,26 @@ def test_schedule_target_and_shift(compose, small_images):
         assert changes.nonzero().squeeze(-1).tolist() == [4, 9]
         for s in steps[changes].tolist():
             assert s == pytest.approx(0.1, abs=1e-4) or s == pytest.approx(-1.0, abs=1e-4)
+
+
+def test_start_at_random_depth_makes_the_starting_error_symmetric(compose, small_images):
+    """task.start_at_random_depth=true: each training pair starts at f·b/d′ of a random training depth d′ (here
+    without jitter), so the starting error q − q* takes each value and its negative equally often."""
+    cfg, env = make_env(compose, small_images, 64, "task.start_at_random_depth=true", "task.start_jitter=0")
+    cam = env.geometry.camera
+    allowed = torch.tensor([cam.shift_px(0.1, d) for d in env.depths])
+    errors = []
+    td = env.reset()
+    for _ in range(6):
+        q, target = td["shift"][:, 0], td["target_shift"][:, 0]
+        assert (q.unsqueeze(-1) - allowed).abs().min(-1).values.max() < 1e-4  # one of the training depths' f·b/d
+        errors.append(q - target)
+        td = env.reset(td.set("_reset", torch.ones_like(td["done"])))
+    err = torch.cat(errors)
+    assert len(set(err.round(decimals=3).tolist())) > 20
+    assert abs(err.mean().item()) < 2.0 and abs(err.median().item()) < 2.0  # about zero (a fixed start: +2.8 px)
+    _, fixed = make_env(compose, small_images, 2, "task.start_jitter=0", "task.start_at_random_depth=false")
+    assert fixed.reset()["shift"][:, 0].tolist() == pytest.approx([fixed.start_shift] * 2)
 
 
 def test_fixating_makes_both_windows_see_the_same_content(compose, small_images):

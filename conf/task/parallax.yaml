@@ -20,9 +20,11 @@ depth_step: 0.1
 pairs_per_depth: 5         # random pairs of successive frames per depth (thesis: 5)
 pair_period: 15            # actions per pair (thesis: 15)
 ame_iteration: 14          # (q, d) recorded and the AME read after this many actions of a pair (thesis: 14)
-start_shift: null          # q at the start of a pair, px; null = middle of f·b/d over the depth range
-start_at_random_depth: false  # true: training pairs start at f·b/d' of a random training depth d' (a symmetric starting error)
-start_jitter: 6.0          # ± uniform px added to start_shift in training (larger corrections generalise better)
+start_shift: null          # q at the start of a greedy sweep (calibration, evaluation, inference), px; null = middle of
+                           # f·b/d over the depth range; also of each training pair when start_at_random_depth is false
+start_at_random_depth: true   # training pairs start at f·b/d′ of a random training depth d′: the starting error q − q* is
+                             # symmetric about 0 (false: at start_shift, +2.8 px on average, which the coder learns as a bias)
+start_jitter: 6.0          # ± uniform px added to each training pair's start (larger corrections generalise better)
 max_shift: null            # q is clipped to [0, max_shift]; null = f·b/depth_min + 8
 train_steps: 60000         # default train.steps for this task
 num_envs: 1                # default train.num_envs (the thesis' single eye)

@@ -160,7 +160,7 @@ int mp_encode(float *corr, const float *gram, const float *dict, const float *x,
               float *xsq, float *rsq, float *pooled, long M, long P, int N, int D, int K, int threads) {
     if (D > MAX_D || D < 1 || N < 1 || K < 1 || P < 1 || M % P) return -1;
     const long groups = M / P;
-    threads = clamp_threads(threads, M, 32); /* a thread per at least 32 rows */
+    threads = clamp_threads(threads, M, 160); /* a thread per at least 160 rows: below, starting one costs more */
     if (threads > groups) threads = (int)groups;
     if (threads < 1) threads = 1;
     job_t jobs[MAX_THREADS];
