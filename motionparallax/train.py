@@ -153,12 +153,10 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
     anneal_agent, anneal_coder = cfg.agent.anneal_steps, cfg.coder.anneal_steps
 
     stats_at_onset = cfg.agent.feature_stats == "onset"
-    fused = None
-    if cfg.train.fused:
-        if not fused_step.supports(env):
-            raise ConfigError(f"train.fused=true: the {type(env).__name__} env has no plain-tensor step "
-                              "(step_arrays/reset_arrays); use train.fused=false")
-        fused = fused_step.FusedStep(env, agent)
+    try:
+        fused = fused_step.FusedStep(env, agent) if cfg.train.fused else None
+    except TypeError as e:  # an env without the plain-tensor step
+        raise ConfigError(f"train.fused=true: {e}") from None
     start = 1
     if resume is None:
         td = env.reset()

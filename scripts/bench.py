@@ -2,9 +2,12 @@
 """Training speed: agent-steps/s of the real training loop for B eyes in one batch, next to a plain
 single-agent NumPy implementation of the same step and the machine's own fp32 GEMM rate.
 
-    python scripts/bench.py                         # B in 1 16 64 256 1024 on the CPU, all cores
+    python scripts/bench.py                         # B in 1 16 64 256 1024 on the CPU
     python scripts/bench.py --device cuda --B 1 1024 16384 65536
     python scripts/bench.py --B 256 --threads 1 --out bench.json
+
+Threads (``--threads auto``, the default): one torch thread for B ≤ 4 (``train.threads=1``, the training
+default: a single eye's small GEMMs run faster on one core than split over two) and every core above.
 
 "Ours" is ``motionparallax.train.run_training`` itself on the vergence task (``train.num_envs=B``, the
 default config otherwise), timed by its own loop clock (policy, env step with the coder's learning,
@@ -226,15 +229,49 @@ def bench_numpy(steps: int) -> dict:
     return {"steps": steps, "wall_s": wall, "agent_steps_per_s": steps / wall}
 
 
-def bench_ours(batch: int, steps: int, threads: int, device: str, backend: str) -> dict:
+def compute_floor_us(steps: int = 2000) -> float | None:
+    """µs per B = 1 step of the coder's compute alone, on one thread: the view crop and, per scale, the
+    pyramid GEMMs, the patch pass, the correlation GEMM and pick kernel, the gradient, the atom step and the
+    Gram GEMM, called back to back in a tight loop (no agent, env, TensorDicts or logging).  It bounds what
+    any B = 1 training step here can cost.  None without the native kernel."""
+    if native.load() is None:
+        return None
+    torch.set_num_threads(1)
+    bank = torch.rand(32, 320, 320)
+    pyr = [pyramid_matrix(w, int(np.log2(dn))) for w, dn, _ in SCALES]
+    g = torch.Generator().manual_seed(0)
+    dicts = [torch.nn.functional.normalize(torch.randn(N_ATOMS, 2 * PATCH * PATCH, generator=g), dim=1) for _ in SCALES]
+    grams = [d @ d.T for d in dicts]
+    idx, col, row = torch.tensor([3, 3]), torch.tensor([50, 52]), torch.tensor([40, 40])
+    frac, out = torch.tensor([0.0, 0.5]), torch.empty(2, 128, 128)
+
+    def step() -> None:
+        views = native.crop(bank, idx, col, row, frac, 128, out)
+        for s, ((window, _, stride), a) in enumerate(zip(SCALES, pyr)):
+            off = (128 - window) // 2
+            reduced = a @ views[:, off: off + window, off: off + window] @ a.T
+            x = native.binocular_patches(reduced, PATCH, stride, 1e-8)
+            code = native.encode(x.reshape(-1, x.shape[-1]), dicts[s], K, grams[s], group=x.shape[1])
+            native.step_atoms(dicts[s], native.gradient_sum(code, 1e-8), 1e-4, 1e-8)
+            torch.mm(dicts[s], dicts[s].T, out=grams[s])
+
+    for _ in range(100):
+        step()
+    t = time.perf_counter()
+    for _ in range(steps):
+        step()
+    return (time.perf_counter() - t) / steps * 1e6
+
+
+def bench_ours(batch: int, steps: int, threads: int, device: str, backend: str, fused: bool = True) -> dict:
     overrides = [f"train.num_envs={batch}", f"train.steps={steps}", "train.progress=false", f"train.threads={threads}",
                  "train.checkpoint_every=1000000000", "train.atoms_every=1000000000", f"device={device}",
-                 f"coder.backend={backend}"]
+                 f"coder.backend={backend}", f"train.fused={str(fused).lower()}"]
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose("config", overrides=overrides)
     with tempfile.TemporaryDirectory() as out:
         summary = run_training(cfg, out)
-    return {"B": batch, "steps": steps, "wall_s": summary["wall_time_s"],
+    return {"B": batch, "fused": fused, "steps": steps, "wall_s": summary["wall_time_s"],
             "agent_steps_per_s": summary["agent_steps_per_s"], "steps_per_s": summary["agent_steps_per_s"] / batch}
 
 
@@ -242,11 +279,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--B", type=int, nargs="+", default=[1, 16, 64, 256, 1024], help="batch sizes (eyes per env batch)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:N] for ours (the NumPy loop is always CPU)")
-    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch intra-op threads")
+    ap.add_argument("--threads", default="auto",
+                    help="torch intra-op threads for ours: a number, or auto (1 for B ≤ 4, else every core)")
     ap.add_argument("--agent-steps", type=int, default=12000, help="agent-steps to time per B (≥ --min-steps steps)")
     ap.add_argument("--min-steps", type=int, default=30)
     ap.add_argument("--max-steps", type=int, default=2000)
     ap.add_argument("--numpy-steps", type=int, default=1000, help="steps of the NumPy loop (0 skips it)")
+    ap.add_argument("--torchrl-B", type=int, nargs="*", default=[1],
+                    help="also time these B with train.fused=false (TorchRL's env.step, the loss and backward)")
     ap.add_argument("--backend", default="auto", choices=("auto", "native", "torch"), help="coder.backend for ours")
     ap.add_argument("--out", default=None, help="JSON file (default outputs/bench/bench-<time>.json)")
     args = ap.parse_args(argv)
@@ -254,31 +294,51 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --device cuda but torch sees no CUDA device", file=sys.stderr)
         return 2
 
+    cores = os.cpu_count() or 1
+    if args.threads != "auto" and not args.threads.isdigit():
+        print(f"error: --threads {args.threads}: give a number or auto", file=sys.stderr)
+        return 2
+
+    def threads_for(b: int) -> int:
+        return (1 if b <= 4 else cores) if args.threads == "auto" else max(1, int(args.threads))
+
     hw = {"machine": platform.machine(), "processor": platform.processor() or platform.machine(),
-          "cpu_count": os.cpu_count(), "threads": args.threads, "torch": torch.__version__,
+          "cpu_count": cores, "threads": args.threads, "torch": torch.__version__,
           "native_kernel": native.load() is not None, "native_unavailable": native.unavailable_reason()}
     if args.device.startswith("cuda"):
         hw["gpu"] = torch.cuda.get_device_name(args.device)
-    gemm = {"cpu": gemm_rate(args.threads, "cpu")}
+    gemm = {"cpu": gemm_rate(cores, "cpu")}
     if args.device.startswith("cuda"):
-        gemm["cuda"] = gemm_rate(args.threads, args.device, n=8192, reps=20)
+        gemm["cuda"] = gemm_rate(cores, args.device, n=8192, reps=20)
     rows = []
     for b in args.B:
         steps = int(min(args.max_steps, max(args.min_steps, args.agent_steps // b)))
-        r = bench_ours(b, steps, args.threads, args.device, args.backend)
+        r = bench_ours(b, steps, threads_for(b), args.device, args.backend)
+        r["threads"] = threads_for(b)
         r["flops_per_agent_step"] = flops_per_agent_step(b)["total"]
         r["gflops"] = r["agent_steps_per_s"] * r["flops_per_agent_step"] / 1e9
         rows.append(r)
         print(f"B={b:6d}: {r['agent_steps_per_s']:10.0f} agent-steps/s ({steps} steps, {r['wall_s']:.1f} s)", flush=True)
+    torchrl_rows = []
+    for b in args.torchrl_B:
+        steps = int(min(args.max_steps, max(args.min_steps, args.agent_steps // b)))
+        r = bench_ours(b, steps, threads_for(b), args.device, args.backend, fused=False)
+        r["threads"] = threads_for(b)
+        torchrl_rows.append(r)
+        print(f"B={b:6d}, train.fused=false: {r['agent_steps_per_s']:10.0f} agent-steps/s", flush=True)
     ref = None
     if args.numpy_steps:
         ref = bench_numpy(args.numpy_steps)
         ref["gflops"] = ref["agent_steps_per_s"] * flops_per_agent_step(1)["total"] / 1e9
         print(f"NumPy single agent: {ref['agent_steps_per_s']:.0f} agent-steps/s", flush=True)
 
+    floor = compute_floor_us() if args.device == "cpu" and args.numpy_steps else None
+    if floor:
+        print(f"B = 1 compute floor (one thread, the coder's kernels and GEMMs alone): {floor:.0f} µs a step", flush=True)
     peak = gemm.get("cuda", gemm["cpu"]) if args.device.startswith("cuda") else gemm["cpu"]
     result = {"time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "device": args.device,
-              "hardware": hw, "gemm_gflops": gemm, "ours": rows, "numpy": ref,
+              "hardware": hw, "gemm_gflops": gemm, "ours": rows, "ours_torchrl_step": torchrl_rows, "numpy": ref,
+              "b1_compute_floor_us": floor,
               "command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])])}
     best = max(rows, key=lambda r: r["agent_steps_per_s"])
     result["best"] = {"B": best["B"], "agent_steps_per_s": best["agent_steps_per_s"]}
@@ -291,17 +351,22 @@ def main(argv: list[str] | None = None) -> int:
     tmp.write_text(json.dumps(result, indent=2))
     os.replace(tmp, out)
 
-    print(f"\n{args.device}, {args.threads} threads; fp32 GEMM {peak:.0f} GFLOP/s\n")
-    print("| B | agent-steps/s | steps/s | MFLOP/agent-step | GFLOP/s | % of GEMM rate |")
-    print("|---|---|---|---|---|---|")
+    print(f"\n{args.device}, {cores} cores; fp32 GEMM {peak:.0f} GFLOP/s on all of them\n")
+    print("| B | threads | agent-steps/s | steps/s | MFLOP/agent-step | GFLOP/s | % of GEMM rate |")
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['B']} | {r['agent_steps_per_s']:.0f} | {r['steps_per_s']:.1f} | {r['flops_per_agent_step'] / 1e6:.1f} | "
-              f"{r['gflops']:.1f} | {100 * r['gflops'] / peak:.1f} % |")
+        print(f"| {r['B']} | {r['threads']} | {r['agent_steps_per_s']:.0f} | {r['steps_per_s']:.1f} | "
+              f"{r['flops_per_agent_step'] / 1e6:.1f} | {r['gflops']:.1f} | {100 * r['gflops'] / peak:.1f} % |")
+    for r in torchrl_rows:
+        print(f"| {r['B']}, `train.fused=false` | {r['threads']} | {r['agent_steps_per_s']:.0f} | {r['steps_per_s']:.1f} | | | |")
     if ref:
-        print(f"| NumPy, 1 agent | {ref['agent_steps_per_s']:.0f} | {ref['agent_steps_per_s']:.1f} | "
+        print(f"| NumPy, 1 agent | its BLAS's | {ref['agent_steps_per_s']:.0f} | {ref['agent_steps_per_s']:.1f} | "
               f"{flops_per_agent_step(1)['total'] / 1e6:.1f} | {ref['gflops']:.1f} | {100 * ref['gflops'] / gemm['cpu']:.1f} % |")
     if "speedup_B1_vs_numpy" in result:
         print(f"\nB = 1 vs the NumPy loop: {result['speedup_B1_vs_numpy']:.2f}×")
+    if floor and ref:
+        print(f"B = 1 compute floor {floor:.0f} µs a step = at most {1e6 / floor:.0f} steps/s, "
+              f"{1e6 / floor / ref['agent_steps_per_s']:.2f}× the NumPy loop")
     print(f"best: B = {best['B']}, {best['agent_steps_per_s']:.0f} agent-steps/s; JSON: {out}")
     return 0
 

@@ -98,3 +98,26 @@ def test_fused_step_merges_a_partial_reset_as_torchrl_does(compose, small_images
 def test_fused_refuses_an_env_without_the_array_step():
     with pytest.raises(TypeError, match="train.fused=false"):
         FusedStep(object(), None)
+
+
+def test_bench_script_runs_and_writes_its_table(tmp_path, subprocess_env):
+    """scripts/bench.py end to end on a tiny budget: the real loop per B, the NumPy loop, the JSON."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = tmp_path / "bench.json"
+    script = Path(__file__).resolve().parent.parent / "scripts" / "bench.py"
+    res = subprocess.run([sys.executable, str(script), "--B", "1", "8", "--agent-steps", "16", "--min-steps", "8",
+                          "--numpy-steps", "5", "--torchrl-B", "1", "--out", str(out)], env=subprocess_env, capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    data = json.loads(out.read_text())
+    assert [r["B"] for r in data["ours"]] == [1, 8]
+    assert [r["threads"] for r in data["ours"]] == [1, data["hardware"]["cpu_count"]]  # --threads auto
+    assert all(r["agent_steps_per_s"] > 0 and r["gflops"] > 0 for r in data["ours"])
+    assert data["numpy"]["agent_steps_per_s"] > 0 and data["speedup_B1_vs_numpy"] > 0
+    assert data["b1_compute_floor_us"] is None or data["b1_compute_floor_us"] > 0
+    assert [r["fused"] for r in data["ours"]] == [True, True] and data["ours_torchrl_step"][0]["fused"] is False
+    assert "| NumPy, 1 agent |" in res.stdout and "`train.fused=false`" in res.stdout

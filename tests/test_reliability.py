@@ -44,19 +44,20 @@ def test_exploding_weights_stop_with_the_step_and_quantity(tmp_path, compose):
         run_training(cfg, tmp_path)
 
 
-def test_fault_mid_run_keeps_the_last_good_checkpoint(tmp_path, compose, monkeypatch):
-    real_step = VergenceEnv._step
+@pytest.mark.parametrize("fused", ["true", "false"])
+def test_fault_mid_run_keeps_the_last_good_checkpoint(tmp_path, compose, monkeypatch, fused):
+    real_step = VergenceEnv.step_arrays  # what both loops step (the TorchRL path through _step)
     calls = {"n": 0}
 
-    def poisoned(self, td):
-        out = real_step(self, td)
+    def poisoned(self, action):
+        out = real_step(self, action)
         calls["n"] += 1
         if calls["n"] == 12:
             out["reward"] = torch.full_like(out["reward"], float("nan"))
         return out
 
-    monkeypatch.setattr(VergenceEnv, "_step", poisoned)
-    cfg = compose(["train.steps=30", "train.checkpoint_every=5", "train.log_every=5", *SMALL])
+    monkeypatch.setattr(VergenceEnv, "step_arrays", poisoned)
+    cfg = compose(["train.steps=30", "train.checkpoint_every=5", "train.log_every=5", f"train.fused={fused}", *SMALL])
     with pytest.raises(NumericalFault, match=r"step 12: the reward became NaN or inf.*last\.pt") as e:
         run_training(cfg, tmp_path)
     assert str(tmp_path / "checkpoints" / "last.pt") in str(e.value)
