@@ -72,11 +72,12 @@ QUICK_EVALUATE = {
     "rig": [],
 }
 COMMON_TRAIN = ["train.progress=false", "train.threads=1"]
-# Minutes per job (train, evaluate) on this 2-core machine with two jobs at once, from the measured runs
-# (README "Measured" sections: vergence 4 eyes × 40k steps, parallax 60k steps on PyBullet incl. rendering and
-# calibration, the rig 60k steps on recorded sweeps), rounded up; quick: from a measured --quick run.
+# Minutes per job (train, evaluate) on this 2-core machine with two jobs at once, from the measured full run
+# of 2026-12-14 (docs/reproduce/report.md: vergence 4 eyes × 40k steps 2.6 min, parallax 60k steps on PyBullet
+# incl. rendering and calibration 2.5-3.4 min, its first evaluation rendering the fresh textures 2.5 min, the
+# rig 60k steps on recorded sweeps 3.1 min), rounded up; quick: from a measured --quick run.
 COST_MIN = {
-    "full": {"vergence": (5.0, 1.0), "parallax_thesis": (8.0, 1.5), "parallax": (8.0, 1.5), "rig": (6.5, 0.5)},
+    "full": {"vergence": (3.0, 0.2), "parallax_thesis": (3.5, 1.8), "parallax": (3.5, 0.5), "rig": (3.5, 0.2)},
     "quick": {"vergence": (0.3, 0.2), "parallax_thesis": (0.6, 0.4), "parallax": (0.7, 0.4), "rig": (0.4, 0.2)},
 }
 ORDER = ("parallax_thesis", "parallax", "rig", "vergence")  # longest first: a shorter makespan in the pool
