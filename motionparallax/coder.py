@@ -185,14 +185,14 @@ class SparseCoder(nn.Module):
             rows = code.kernel.x.shape[0]
             gsum = native.gradient_sum(code.kernel, _EPS)  # −grad · rows / 2
             native.step_atoms(self.dictionary, gsum, 2.0 * self.lr / rows, _EPS)
-        else:
-            scale = 1.0 / (x.pow(2).sum(-1, keepdim=True) + _EPS)  # (*B, P, 1)
-            a = code.coefficients.reshape(-1, self.n_atoms)
-            r = (code.residual * scale).reshape(-1, self.atom_dim)
-            grad = -2.0 * (a.T @ r) / a.shape[0]
-            self.dictionary.sub_(self.lr * grad)
-            self.dictionary.div_(self.dictionary.norm(dim=1, keepdim=True).clamp_min(_EPS))
-        self._refresh_gram()
+            self._refresh_gram()
+            return
+        scale = 1.0 / (x.pow(2).sum(-1, keepdim=True) + _EPS)  # (*B, P, 1)
+        a = code.coefficients.reshape(-1, self.n_atoms)
+        r = (code.residual * scale).reshape(-1, self.atom_dim)
+        grad = -2.0 * (a.T @ r) / a.shape[0]
+        self.dictionary.sub_(self.lr * grad)
+        self.normalize_atoms()
 
     @torch.no_grad()
     def normalize_atoms(self) -> None:

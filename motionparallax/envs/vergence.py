@@ -54,7 +54,8 @@ class ActiveCodingMixin:
     """Shared by the vergence and parallax envs: views → patches → codes → observation and reward.
 
     An env using it defines ``_begin(mask)`` (new stimuli for the masked eyes), ``_move(delta_px)`` (turn
-    the eyes), ``observe_arrays(learn)`` (the observation as a dict of tensors), ``_period`` (actions per stimulus) and ``_STATE`` (its state tensors).
+    the eyes), ``observe_arrays(learn)`` (the observation as a dict of tensors), ``_period`` (actions per
+    stimulus) and ``_STATE`` (its state tensors).
     """
 
     retina: Retina
