@@ -89,7 +89,7 @@ class FeatureScaler(nn.Module):
         self.mean.add_(x.mean(0) - self.mean, alpha=rho)
         # Variance about the updated mean; the first batch (rho = 1) replaces the initial ones, unless
         # it is a single sample (no spread to measure yet: keep the unit variances).
-        if x.shape[0] == 1:
+        if x.shape[0] == 1:  # one eye, the hot case: no batch mean (fewer ops, the same update)
             if n > 1:
                 d = x[0] - self.mean
                 self.var.mul_(1 - rho).addcmul_(d, d, value=rho)

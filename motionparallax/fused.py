@@ -63,7 +63,7 @@ class FusedStep:
                 new = fresh
             else:  # as TorchRL's maybe_reset: the reset eyes' new views, the others' next ones
                 keep = done.view(-1, 1)
-                new = {k: torch.where(keep, v, nxt[k]) if k in nxt else v for k, v in fresh.items()}
+                new = {k: torch.where(keep, v, nxt[k]) for k, v in fresh.items()}
         else:
             new = {k: v for k, v in nxt.items() if k != "reward"}
         return {"action": action, "next": nxt}, new, diag

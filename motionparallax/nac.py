@@ -149,8 +149,8 @@ class NaturalActorCriticLoss(LossModule):
         """Apply the recurrences of one step directly, without autograd: the same update as one
         ``SGD(lr=1)`` step on ``sum(loss_*)`` of :meth:`forward` (equal to float rounding; the fused
         training step uses it).  Arguments as :attr:`in_keys` (``(B, F)``, ``(B,)``, ``(B, F)``,
-        ``(B, 1)``; ``features``: ``scaler(pooled)`` if the caller has it already); returns the detached diagnostics ``td_error``, ``avg_reward``, ``entropy`` and
-        ``natural_gradient_norm``.
+        ``(B, 1)``; ``features``: ``scaler(pooled)`` if the caller has it already); returns the detached
+        diagnostics ``td_error``, ``avg_reward``, ``entropy`` and ``natural_gradient_norm``.
 
         Without forming ``ψ`` (``B × A × F``): ``ψ·w = Σ_a (e_a − π)_a (w_a·f)`` and
         ``mean_b(ψ s_b) = ((e_a − π) s)ᵀ f / B``."""
