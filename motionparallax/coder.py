@@ -184,8 +184,11 @@ class SparseCoder(nn.Module):
         if code.kernel is not None:  # the same sum over the k picks of each patch only, then one native pass
             rows = code.kernel.x.shape[0]
             gsum = native.gradient_sum(code.kernel, _EPS)  # −grad · rows / 2
-            native.step_atoms(self.dictionary, gsum, 2.0 * self.lr / rows, _EPS)
-            self._refresh_gram()
+            moved = native.step_atoms(self.dictionary, gsum, 2.0 * self.lr / rows, _EPS)
+            if self._gram_fits():
+                native.refresh_gram(self.dictionary, self.gram, moved)  # the moved atoms' rows and columns
+            else:
+                self._refresh_gram()
             return
         scale = 1.0 / (x.pow(2).sum(-1, keepdim=True) + _EPS)  # (*B, P, 1)
         a = code.coefficients.reshape(-1, self.n_atoms)
@@ -199,10 +202,13 @@ class SparseCoder(nn.Module):
         self.dictionary.div_(self.dictionary.norm(dim=1, keepdim=True).clamp_min(_EPS))
         self._refresh_gram()
 
+    def _gram_fits(self) -> bool:
+        return self.gram.shape == (self.n_atoms, self.n_atoms) and self.gram.dtype == self.dictionary.dtype \
+            and self.gram.device == self.dictionary.device and self.gram.is_contiguous()
+
     def _refresh_gram(self) -> None:
         """``G = ΦΦᵀ`` of the current atoms, into the existing buffer where it fits."""
-        if self.gram.shape == (self.n_atoms, self.n_atoms) and self.gram.dtype == self.dictionary.dtype \
-                and self.gram.device == self.dictionary.device:
+        if self._gram_fits():
             torch.mm(self.dictionary, self.dictionary.T, out=self.gram)
         else:
             self.gram = self.dictionary @ self.dictionary.T

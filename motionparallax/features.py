@@ -17,6 +17,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from . import native_step
+
 TRANSFORMS = ("none", "sqrt")
 SCALINGS = ("standardize_l2", "standardize", "rms_l2", "l2", "none")
 
@@ -82,6 +84,9 @@ class FeatureScaler(nn.Module):
     def update(self, pooled: torch.Tensor) -> None:
         """Fold a batch ``(*B, F)`` of new pooled activity into the running statistics."""
         if not self.tracks_stats:
+            return
+        if pooled.dim() == 2 and pooled.dtype == torch.float32 and native_step.can_act(self, self.mean):
+            native_step.stats_update(self, pooled)  # the same update in one native call
             return
         x = self._pre(pooled).reshape(-1, self.mean.shape[0])
         n = int(self.count.add_(1))

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import torch
 
+from . import native_step
+
 
 def supports(env) -> bool:
     """Whether ``env`` offers the plain-tensor step (``step_arrays``/``reset_arrays``, as our envs do)."""
@@ -46,6 +48,8 @@ class FusedStep:
         """``(B, F)`` pooled activity → ``(B,)`` action indices drawn from the Gibbs policy (eq. 2.10), by
         the same sampler and draws as the TorchRL policy (``torch.distributions.Categorical``), and the
         features they were drawn from."""
+        if pooled.dim() == 2 and native_step.can_act(self.agent.scaler, self.agent.gibbs.weight):
+            return native_step.policy_sample(self.agent.scaler, self.agent.gibbs.weight, pooled)
         features = self.agent.scaler(pooled)
         logits = self.agent.gibbs(features)
         return torch.distributions.Categorical(logits=logits, validate_args=False).sample(), features

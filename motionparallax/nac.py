@@ -25,6 +25,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.objectives import LossModule
 
+from . import native_step
 from .agent import GibbsPolicy
 from .features import FeatureScaler
 
@@ -155,13 +156,19 @@ class NaturalActorCriticLoss(LossModule):
         Without forming ``ψ`` (``B × A × F``): ``ψ·w = Σ_a (e_a − π)_a (w_a·f)`` and
         ``mean_b(ψ s_b) = ((e_a − π) s)ᵀ f / B``."""
         alpha, beta, xi = (c * self.step_scale for c in (self.alpha, self.beta, self.xi))
+        theta, w = self.actor.weight, self.natural_gradient  # (A, F)
+        if pooled.dim() == 2 and native_step.can_act(self.scaler, theta):  # the same recurrences in native loops
+            f = native_step.features(self.scaler, pooled) if features is None else features
+            d = native_step.nac_update(f, action, native_step.features(self.scaler, next_pooled), reward, theta, w,
+                                       self.critic.module.weight[0], self.avg_reward, alpha, beta, xi,
+                                       self.weight_decay)
+            return {"td_error": d[0], "avg_reward": d[1], "entropy": d[2], "natural_gradient_norm": d[3]}
         f = self.scaler(pooled) if features is None else features
         f = f.reshape(-1, f.shape[-1])
         f_next = self.scaler(next_pooled).reshape(-1, f.shape[-1])
         r = reward.reshape(-1).to(f.dtype)
         b = f.shape[0]
         v = self.critic.module.weight[0]  # (F,), a view: updated in place
-        theta, w = self.actor.weight, self.natural_gradient  # (A, F)
         j = self.avg_reward.mul_(1 - xi).add_(r.mean(), alpha=xi)  # Ĵ_{t+1}
         delta = r - j + (f_next @ v - f @ v)
         pi = torch.softmax(f @ theta.T, -1)

@@ -79,8 +79,10 @@ def load() -> ctypes.CDLL | None:
     lib.mp_encode.restype = i
     lib.mp_gradient.argtypes = [p] * 7 + [L, i, i, i, ctypes.c_float, i]
     lib.mp_gradient.restype = i
-    lib.mp_step_atoms.argtypes = [p, p, i, i, ctypes.c_float, ctypes.c_float]
-    lib.mp_step_atoms.restype = None
+    lib.mp_step_atoms.argtypes = [p, p, i, i, ctypes.c_float, ctypes.c_float, p]
+    lib.mp_step_atoms.restype = i
+    lib.mp_gram_rows.argtypes = [p, p, p, i, i]
+    lib.mp_gram_rows.restype = None
     lib.mp_patches.argtypes = [p, p, L, i, i, i, ctypes.c_float, i]
     lib.mp_patches.restype = i
     lib.mp_crop.argtypes = [p] * 6 + [L, L, L, L, i, i]
@@ -196,16 +198,36 @@ def gradient_sum(code: NativeCode, eps: float) -> torch.Tensor:
     return grad
 
 
-def step_atoms(dictionary: torch.Tensor, grad: torch.Tensor, scale: float, eps: float) -> None:
-    """In place: ``Φ ← Φ + scale·grad``, then every atom divided by ``max(‖atom‖, eps)`` (one pass)."""
+def step_atoms(dictionary: torch.Tensor, grad: torch.Tensor, scale: float, eps: float) -> torch.Tensor:
+    """In place: ``Φ ← Φ + scale·grad``, then every atom divided by ``max(‖atom‖, eps)`` (one pass); atoms
+    whose gradient row is all zero (picked by no code) are left exactly as they are.  Returns the indices
+    of the atoms that moved (int32), for :func:`refresh_gram`."""
     lib = _lib_or_raise()
     if not (dictionary.is_contiguous() and grad.is_contiguous() and dictionary.shape == grad.shape
             and dictionary.dtype == grad.dtype == torch.float32 and dictionary.device.type == "cpu"):
         raise ValueError(f"native.step_atoms takes contiguous float32 CPU tensors of one shape, got "
                          f"{tuple(dictionary.shape)} and {tuple(grad.shape)}")
     n, d = dictionary.shape
-    lib.mp_step_atoms(dictionary.data_ptr(), grad.data_ptr(), n, d, float(scale), float(eps))
+    changed = torch.empty(n, dtype=torch.int32)
+    moved = lib.mp_step_atoms(dictionary.data_ptr(), grad.data_ptr(), n, d, float(scale), float(eps), changed.data_ptr())
     torch.autograd.graph.increment_version(dictionary)  # the C write is in place: codes made before see it
+    return changed[:moved]
+
+
+def refresh_gram(dictionary: torch.Tensor, gram: torch.Tensor, changed: torch.Tensor) -> None:
+    """``gram ← ΦΦᵀ`` in place after the atoms ``changed`` moved: their rows and columns only when they are
+    fewer than 3/4 of the atoms (the other entries are still exact), else one GEMM."""
+    n = dictionary.shape[0]
+    c = changed.numel()
+    if c == 0:
+        return
+    if 4 * c >= 3 * n:
+        torch.mm(dictionary, dictionary.T, out=gram)
+        return
+    if not (gram.is_contiguous() and gram.shape == (n, n) and gram.dtype == torch.float32 and changed.dtype == torch.int32):
+        raise ValueError("native.refresh_gram takes a contiguous float32 (N, N) Gram matrix and int32 indices")
+    rows = dictionary.index_select(0, changed) @ dictionary.T
+    _lib_or_raise().mp_gram_rows(gram.data_ptr(), rows.data_ptr(), changed.data_ptr(), c, n)
 
 
 def binocular_patches(reduced: torch.Tensor, patch: int, stride: int, eps: float) -> torch.Tensor:

@@ -19,9 +19,9 @@
 #include <stdint.h>
 #include <string.h>
 
-typedef float vf __attribute__((vector_size(32)));
-typedef int32_t vi __attribute__((vector_size(32)));
-#define W 8
+#define W 8 /* lanes of one vector (a ymm register; 16-lane zmm vectors measured slower here) */
+typedef float vf __attribute__((vector_size(4 * W)));
+typedef int32_t vi __attribute__((vector_size(4 * W)));
 
 static inline vf loadf(const float *p) { vf v; memcpy(&v, p, sizeof v); return v; }
 static inline void storef(float *p, vf v) { memcpy(p, &v, sizeof v); }
@@ -29,8 +29,7 @@ static inline void storef(float *p, vf v) { memcpy(p, &v, sizeof v); }
 #define LANES 4 /* independent accumulators, so the max's dependency chain is a quarter as long */
 
 static inline void lane_step(float *c, const float *g, float v, int i0, vf *bv, vi *bi, vi idx, vi *nan) {
-    const vi absmask = {0x7fffffff, 0x7fffffff, 0x7fffffff, 0x7fffffff,
-                        0x7fffffff, 0x7fffffff, 0x7fffffff, 0x7fffffff};
+    const vi absmask = (vi){} + 0x7fffffff;
     vf x = loadf(c + i0);
     if (g) {
         x = x - v * loadf(g + i0);
@@ -45,13 +44,13 @@ static inline void lane_step(float *c, const float *g, float v, int i0, vf *bv, 
 
 /* c -= v·g (g may be NULL: no update), then the first index of max |c|; −1 when any entry is NaN. */
 static inline int update_argmax(float *c, const float *g, float v, int n) {
-    const vi base = {0, 1, 2, 3, 4, 5, 6, 7};
-    vi nan = {0, 0, 0, 0, 0, 0, 0, 0};
+    vi base, nan = (vi){};
+    for (int e = 0; e < W; ++e) base[e] = e;
     vf bv[LANES];
     vi bi[LANES];
     for (int l = 0; l < LANES; ++l) {
-        bv[l] = (vf){-1, -1, -1, -1, -1, -1, -1, -1};
-        bi[l] = (vi){0, 0, 0, 0, 0, 0, 0, 0};
+        bv[l] = (vf){} - 1.0f;
+        bi[l] = (vi){};
     }
     int i0 = 0;
     for (; i0 + LANES * W <= n; i0 += LANES * W)
@@ -226,12 +225,18 @@ int mp_gradient(const float *dict, const float *x, const int32_t *support, const
     return threads;
 }
 
-/* The dictionary's gradient step and renormalisation in one pass: each row of dict (N, D) += scale · grad,
- * then divided by max(its norm, eps). */
-void mp_step_atoms(float *dict, const float *grad, int N, int D, float scale, float eps) {
+/* The dictionary's gradient step and renormalisation in one pass: each row of dict (N, D) whose gradient
+ * row is not all zero += scale · grad, then divided by max(its norm, eps); rows with a zero gradient (atoms
+ * no code picked) are left exactly as they are.  The indices of the rows that moved go to changed (N int32,
+ * may be NULL); returns their count, so that the Gram matrix can be refreshed for those rows only. */
+int mp_step_atoms(float *dict, const float *grad, int N, int D, float scale, float eps, int32_t *changed) {
+    int n_changed = 0;
     for (long n = 0; n < N; ++n) {
         float *row = dict + n * D;
         const float *g = grad + n * D;
+        int any = 0;
+        for (int i = 0; i < D; ++i) any |= g[i] != 0.0f;
+        if (!any) continue;
         float ss = 0.0f;
         for (int i = 0; i < D; ++i) {
             row[i] += scale * g[i];
@@ -240,6 +245,20 @@ void mp_step_atoms(float *dict, const float *grad, int N, int D, float scale, fl
         float norm = sqrtf(ss);
         const float inv = 1.0f / (norm > eps ? norm : eps);
         for (int i = 0; i < D; ++i) row[i] *= inv;
+        if (changed) changed[n_changed] = (int32_t)n;
+        ++n_changed;
+    }
+    return n_changed;
+}
+
+/* Refresh the Gram matrix gram (N, N) for the C rows listed in idx: rows (C, N) holds Φ[idx]·Φᵀ; it is
+ * written into the rows idx and, transposed, into the columns idx (entries between two unchanged atoms
+ * keep their values, which are still exact). */
+void mp_gram_rows(float *gram, const float *rows, const int32_t *idx, int C, int N) {
+    for (int q = 0; q < C; ++q) memcpy(gram + (long)idx[q] * N, rows + (long)q * N, sizeof(float) * (size_t)N);
+    for (int i = 0; i < N; ++i) {
+        float *g = gram + (long)i * N;
+        for (int q = 0; q < C; ++q) g[idx[q]] = rows[(long)q * N + i];
     }
 }
 

@@ -19,6 +19,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from .. import native_step
 from ..coder import MultiScaleCoder
 from ..image_bank import ImageBank
 from ..retina import Retina
@@ -38,9 +39,17 @@ def feature_count(coder: MultiScaleCoder, combine: str) -> int:
 
 
 def encode_views(retina: Retina, coder: MultiScaleCoder, combine: str, left: torch.Tensor, right: torch.Tensor | None,
-                 learn: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+                 learn: bool = False, native: bool | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``(B, S, S)`` views (or ``left`` alone: ``(2B, S, S)``, both eyes stacked) → pooled activity ``(B, F)``
-    and reconstruction error per scale ``(B, n_scales)``; with ``learn`` the coder takes one learning step."""
+    and reconstruction error per scale ``(B, n_scales)``; with ``learn`` the coder takes one learning step.
+
+    Where the native step runs (CPU float32, :mod:`motionparallax.native_step`; ``native``: the caller knows
+    whether it does) all of it is one call."""
+    if native_step.can_code(retina, coder) if native is None else native:
+        views = left if right is None else torch.cat([left, right], 0)
+        if views.dim() == 3 and views.shape[0] % 2 == 0 and views.shape[-1] == views.shape[-2] == retina.view_size \
+                and views.dtype == torch.float32 and views.is_contiguous():
+            return native_step.code_views(retina, coder, views, learn, combine)
     patches = retina(left, right)
     codes = coder(patches)
     if learn:
@@ -67,7 +76,18 @@ class ActiveCodingMixin:
         return feature_count(self.coder, self.combine)
 
     def encode(self, left: torch.Tensor, right: torch.Tensor | None, learn: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        return encode_views(self.retina, self.coder, self.combine, left, right, learn)
+        return encode_views(self.retina, self.coder, self.combine, left, right, learn, self._native_coding())
+
+    _native_key: tuple | None = None
+    _native_ok = False
+
+    def _native_coding(self) -> bool:
+        """:func:`native_step.can_code` for this env's retina and coder, asked again only when the coder's
+        atoms or Gram matrices are other tensors than last time (a load, a move to another device)."""
+        key = tuple(id(t) for c in self.coder.coders.values() for t in (c.dictionary, c.gram))
+        if key != self._native_key:
+            self._native_key, self._native_ok = key, native_step.can_code(self.retina, self.coder)
+        return self._native_ok
 
     def _check_common(self, retina: Retina, coder: MultiScaleCoder, actions, combine: str) -> None:
         """The checks every active-coding env makes of its arguments."""
@@ -232,11 +252,15 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
 
     def observe_arrays(self, learn: bool) -> dict[str, torch.Tensor]:
         retinal = self._disparity - self._vergence
-        two = lambda t: torch.cat([t, t])  # noqa: E731  the left views, then the right ones, in one crop
-        views = self.bank.crop(two(self._index), two(self._x0), two(self._y0), torch.cat([torch.zeros_like(retinal), retinal]),
-                               out=self._views)
-        self._views = views  # reused next step: the views live only inside this call
-        pooled, errors = self.encode(views, None, learn)
+        if self._native_coding() and self.bank.images.device.type == "cpu":  # crop and code in one native call
+            pooled, errors = native_step.code_shifted_pairs(self.retina, self.coder, self.bank, self._index, self._x0,
+                                                            self._y0, retinal, learn, self.combine)
+        else:
+            two = lambda t: torch.cat([t, t])  # noqa: E731  the left views, then the right ones, in one crop
+            views = self.bank.crop(two(self._index), two(self._x0), two(self._y0),
+                                   torch.cat([torch.zeros_like(retinal), retinal]), out=self._views)
+            self._views = views  # reused next step: the views live only inside this call
+            pooled, errors = self.encode(views, None, learn)
         return {
             "pooled_activity": pooled,
             "reconstruction_error": errors,

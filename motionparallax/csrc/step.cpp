@@ -1,0 +1,437 @@
+// The training step's hot path as torch operators (motionparallax, MIT licence): one call codes a batch of
+// views at every scale (retina → matching pursuit → the dictionary's learning step), one call samples the
+// Gibbs policy, one applies the natural actor-critic recurrences, one folds pooled activity into the
+// feature statistics.  The same arithmetic as the Python modules (coder.py, retina.py, features.py,
+// nac.py), which stay the reference: tests/test_native_step.py compares the two.  The GEMMs and the
+// policy's random draw are ATen's (torch's own BLAS and default generator, so the draws are the ones
+// torch.distributions.Categorical makes); the rest is the C kernel of matching_pursuit.c (linked into this
+// library) or plain loops over a few hundred floats, which cost less than dispatching a tensor op.
+// Registered as torch.ops.motionparallax.*; motionparallax/native_step.py builds, loads and calls it.
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+extern "C" {
+int mp_encode(float *corr, const float *gram, const float *dict, const float *x, int32_t *support, float *value,
+              float *xsq, float *rsq, float *pooled, long M, long P, int N, int D, int K, int threads);
+int mp_gradient(const float *dict, const float *x, const int32_t *support, const float *value, const float *xsq,
+                float *grad, float *scratch, long M, int N, int D, int K, float eps, int threads);
+int mp_step_atoms(float *dict, const float *grad, int N, int D, float scale, float eps, int32_t *changed);
+void mp_gram_rows(float *gram, const float *rows, const int32_t *idx, int C, int N);
+int mp_patches(const float *img, float *out, long B, int R, int p, int stride, float eps, int threads);
+int mp_crop(const float *bank, const int64_t *index, const int64_t *col, const int64_t *row, const float *frac,
+            float *out, long V, long n, long H, long Wd, int size, int threads);
+}
+
+namespace {
+
+constexpr double kEps = 1e-8;  // coder.py / retina.py _EPS
+
+void check_f32(const at::Tensor &t, const char *what) {
+    TORCH_CHECK(t.device().is_cpu() && t.scalar_type() == at::kFloat && t.is_contiguous(), what,
+                " must be a contiguous float32 CPU tensor");
+}
+
+// reduced[v] = A · window[v] · Aᵀ for the (w × w) windows at (off, off) of the (S × S) views, A (r × w): the
+// whole Gaussian pyramid of retina.py (pyramid_matrix).  A is banded (each row's taps span a few dozen
+// columns at most), so only each row's non-zero span is visited; tmp holds one view's A · window (r × w).
+void pyramid(const float *views, const float *A, float *reduced, int64_t V, int64_t S, int64_t off, int64_t w,
+             int64_t r, float *tmp) {
+    std::vector<int64_t> lo(r), hi(r);
+    for (int64_t i = 0; i < r; ++i) {
+        int64_t a = 0, b = w;
+        while (a < w && A[i * w + a] == 0.0f) ++a;
+        while (b > a && A[i * w + b - 1] == 0.0f) --b;
+        lo[i] = a;
+        hi[i] = b;
+    }
+    for (int64_t v = 0; v < V; ++v) {
+        const float *win = views + v * S * S + off * S + off;
+        for (int64_t i = 0; i < r; ++i) {  // tmp = A · window, a row of window at a time (contiguous)
+            float *t = tmp + i * w;
+            for (int64_t x = 0; x < w; ++x) t[x] = 0.0f;
+            for (int64_t y = lo[i]; y < hi[i]; ++y) {
+                const float a = A[i * w + y];
+                const float *src = win + y * S;
+                for (int64_t x = 0; x < w; ++x) t[x] += a * src[x];
+            }
+        }
+        float *out = reduced + v * r * r;
+        for (int64_t i = 0; i < r; ++i)  // reduced = tmp · Aᵀ
+            for (int64_t j = 0; j < r; ++j) {
+                float acc = 0.0f;
+                for (int64_t x = lo[j]; x < hi[j]; ++x) acc += tmp[i * w + x] * A[j * w + x];
+                out[i * r + j] = acc;
+            }
+    }
+}
+
+// Scratch tensors kept from call to call (the step's working set stays where the caches have it).
+struct Workspace {
+    std::vector<at::Tensor> slots;
+    at::Tensor get(size_t i, at::IntArrayRef shape, const at::TensorOptions &opts) {
+        if (slots.size() <= i) slots.resize(i + 1);
+        at::Tensor &t = slots[i];
+        if (!t.defined() || t.sizes() != shape || t.dtype() != opts.dtype()) t = at::empty(shape, opts);
+        return t;
+    }
+};
+
+// Refresh G = ΦΦᵀ after the atoms in changed[0..n) moved: only their rows and columns when they are few.
+void refresh_gram(const at::Tensor &dict, const at::Tensor &gram, const at::Tensor &changed, int n, Workspace &ws) {
+    const int64_t N = dict.size(0);
+    if (n == 0) return;
+    if (n * 4 >= N * 3) {  // most atoms moved: one GEMM of all of them is cheaper than gathering
+        at::mm_out(const_cast<at::Tensor &>(gram), dict, dict.t());
+        return;
+    }
+    at::Tensor idx = changed.narrow(0, 0, n);
+    at::Tensor picked = ws.get(12, {N, dict.size(1)}, dict.options()).narrow(0, 0, n);
+    at::index_select_out(picked, dict, 0, idx);
+    at::Tensor rows = ws.get(13, {N, N}, dict.options()).narrow(0, 0, n);
+    at::mm_out(rows, picked, dict.t());  // (n, N)
+    mp_gram_rows(gram.data_ptr<float>(), rows.data_ptr<float>(), idx.data_ptr<int32_t>(), n, static_cast<int>(N));
+}
+
+// views (2B, S, S): B left views then B right views.  Per scale s: window windows[s] (centred), pyramid
+// pyramids[s] (r × window), patches of `patch` px at strides[s]; atoms dicts[s] (N, D) with Gram grams[s].
+// With learn, every scale's dictionary takes one step of size lrs[s] (coder.lr) on eq. 2.3 and its Gram
+// rows are refreshed.  Returns pooled activity (B, N·scales) concatenated (or (B, N) summed) and the
+// reconstruction error per scale (B, scales).
+std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::TensorList pyramids, at::TensorList dicts,
+                                              at::TensorList grams, at::IntArrayRef windows, at::IntArrayRef strides,
+                                              int64_t patch, int64_t k, at::ArrayRef<double> lrs, bool learn,
+                                              bool concat) {
+    check_f32(views, "views");
+    TORCH_CHECK(views.dim() == 3 && views.size(0) % 2 == 0 && views.size(1) == views.size(2),
+                "views must be (2B, S, S)");
+    const int64_t n_scales = static_cast<int64_t>(dicts.size());
+    TORCH_CHECK(n_scales >= 1 && static_cast<int64_t>(pyramids.size()) == n_scales &&
+                    static_cast<int64_t>(grams.size()) == n_scales && static_cast<int64_t>(windows.size()) == n_scales &&
+                    static_cast<int64_t>(strides.size()) == n_scales && static_cast<int64_t>(lrs.size()) == n_scales,
+                "one pyramid, dictionary, Gram matrix, window, stride and lr per scale");
+    const int64_t B = views.size(0) / 2, S = views.size(1);
+    const int64_t N = dicts[0].size(0);
+    const int threads = at::get_num_threads();
+    at::Tensor pooled = at::zeros({B, concat ? N * n_scales : N}, views.options());
+    at::Tensor errors = at::empty({B, n_scales}, views.options());
+    float *pool_out = pooled.data_ptr<float>(), *err_out = errors.data_ptr<float>();
+    static thread_local std::vector<Workspace> spaces;
+    if (static_cast<int64_t>(spaces.size()) < n_scales) spaces.resize(n_scales);
+    for (int64_t s = 0; s < n_scales; ++s) {
+        Workspace &ws = spaces[s];
+        const at::Tensor &A = pyramids[s], &dict = dicts[s], &gram = grams[s];
+        check_f32(A, "pyramid");
+        check_f32(dict, "dictionary");
+        check_f32(gram, "gram");
+        const int64_t w = windows[s], r = A.size(0), D = dict.size(1);
+        TORCH_CHECK(dict.size(0) == N && gram.size(0) == N && gram.size(1) == N && A.size(1) == w && w <= S &&
+                        r >= patch && strides[s] >= 1 && D == 2 * patch * patch,
+                    "scale sizes do not fit together");
+        const int64_t off = (S - w) / 2;
+        at::Tensor reduced = ws.get(0, {2 * B, r, r}, views.options());
+        pyramid(views.data_ptr<float>(), A.data_ptr<float>(), reduced.data_ptr<float>(), 2 * B, S, off, w, r,
+                ws.get(1, {r, w}, views.options()).data_ptr<float>());
+        const int64_t per_side = (r - patch) / strides[s] + 1, P = per_side * per_side, M = B * P;
+        at::Tensor x = ws.get(2, {M, D}, views.options());
+        mp_patches(reduced.data_ptr<float>(), x.data_ptr<float>(), B, static_cast<int>(r), static_cast<int>(patch),
+                   static_cast<int>(strides[s]), static_cast<float>(kEps), threads);
+        at::Tensor corr = ws.get(3, {M, N}, views.options());
+        at::mm_out(corr, x, dict.t());
+        at::Tensor support = ws.get(4, {M, k}, views.options().dtype(at::kInt));
+        at::Tensor value = ws.get(5, {M, k}, views.options());
+        at::Tensor xsq = ws.get(6, {M}, views.options()), rsq = ws.get(7, {M}, views.options());
+        at::Tensor pool = ws.get(8, {B, N}, views.options());
+        const int got = mp_encode(corr.data_ptr<float>(), gram.data_ptr<float>(), dict.data_ptr<float>(),
+                                  x.data_ptr<float>(), support.data_ptr<int32_t>(), value.data_ptr<float>(),
+                                  xsq.data_ptr<float>(), rsq.data_ptr<float>(), pool.data_ptr<float>(), M, P,
+                                  static_cast<int>(N), static_cast<int>(D), static_cast<int>(k), threads);
+        TORCH_CHECK(got > 0, "the native kernel refused N=", N, ", D=", D, ", k=", k);
+        const float *xs = xsq.data_ptr<float>(), *rs = rsq.data_ptr<float>(), *pl = pool.data_ptr<float>();
+        for (int64_t b = 0; b < B; ++b) {  // eq. 2.3 per eye; the pooled activity into its place
+            double e = 0.0;
+            for (int64_t p = 0; p < P; ++p) e += rs[b * P + p] / (xs[b * P + p] + static_cast<float>(kEps));
+            err_out[b * n_scales + s] = static_cast<float>(e / static_cast<double>(P));
+            float *dst = pool_out + b * pooled.size(1) + (concat ? s * N : 0);
+            for (int64_t n = 0; n < N; ++n) dst[n] += pl[b * N + n];
+        }
+        if (learn) {
+            const int gt = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, M / 256)));
+            at::Tensor grad = ws.get(9, {N, D}, views.options());
+            at::Tensor scratch = ws.get(10, {gt - 1, N, D}, views.options());
+            mp_gradient(dict.data_ptr<float>(), x.data_ptr<float>(), support.data_ptr<int32_t>(),
+                        value.data_ptr<float>(), xs, grad.data_ptr<float>(), scratch.data_ptr<float>(), M,
+                        static_cast<int>(N), static_cast<int>(D), static_cast<int>(k), static_cast<float>(kEps), gt);
+            at::Tensor changed = ws.get(11, {N}, views.options().dtype(at::kInt));
+            const int n = mp_step_atoms(dict.data_ptr<float>(), grad.data_ptr<float>(), static_cast<int>(N),
+                                        static_cast<int>(D), static_cast<float>(2.0 * lrs[s] / static_cast<double>(M)),
+                                        static_cast<float>(kEps), changed.data_ptr<int32_t>());
+            dict.unsafeGetTensorImpl()->bump_version();  // written in place: codes made before can tell
+            refresh_gram(dict, gram, changed, n, ws);
+        }
+    }
+    return {pooled, errors};
+}
+
+// The binocular pair of the shift source (envs/vergence.py): for each of the B eyes the left view at
+// (x0, y0) of image index and the right view at x0 + shift (sub-pixel in x, linearly interpolated),
+// cropped from the (n, H, W) bank, then coded as code_views does.
+std::tuple<at::Tensor, at::Tensor> code_shifted_pairs(const at::Tensor &images, const at::Tensor &index,
+                                                      const at::Tensor &x0, const at::Tensor &y0, const at::Tensor &shift,
+                                                      int64_t view, at::TensorList pyramids, at::TensorList dicts,
+                                                      at::TensorList grams, at::IntArrayRef windows,
+                                                      at::IntArrayRef strides, int64_t patch, int64_t k,
+                                                      at::ArrayRef<double> lrs, bool learn, bool concat) {
+    check_f32(images, "image bank");
+    check_f32(shift, "shift");
+    TORCH_CHECK(images.dim() == 3, "the image bank must be (n, H, W)");
+    for (auto *t : {&index, &x0, &y0})
+        TORCH_CHECK(t->device().is_cpu() && t->scalar_type() == at::kLong && t->is_contiguous(),
+                    "index, x0 and y0 must be contiguous int64 CPU tensors");
+    const int64_t B = index.numel();
+    TORCH_CHECK(x0.numel() == B && y0.numel() == B && shift.numel() == B, "one index, x0, y0 and shift per eye");
+    static thread_local std::vector<int64_t> idx, col, row;
+    static thread_local std::vector<float> frac;
+    idx.resize(2 * B); col.resize(2 * B); row.resize(2 * B); frac.resize(2 * B);
+    const int64_t *ip = index.data_ptr<int64_t>(), *xp = x0.data_ptr<int64_t>(), *yp = y0.data_ptr<int64_t>();
+    const float *sp = shift.data_ptr<float>();
+    for (int64_t v = 0; v < 2 * B; ++v) {  // as image_bank.crop: x = float(x0) + shift, split at its floor
+        const int64_t b = v % B;
+        const float x = static_cast<float>(xp[b]) + (v < B ? 0.0f : sp[b]);
+        const float xf = std::floor(x);
+        idx[v] = ip[b];
+        col[v] = static_cast<int64_t>(xf);
+        row[v] = yp[b];
+        frac[v] = x - xf;
+    }
+    static thread_local Workspace ws;
+    at::Tensor views = ws.get(0, {2 * B, view, view}, images.options());
+    const int got = mp_crop(images.data_ptr<float>(), idx.data(), col.data(), row.data(), frac.data(),
+                            views.data_ptr<float>(), 2 * B, images.size(0), images.size(1), images.size(2),
+                            static_cast<int>(view), at::get_num_threads());
+    TORCH_CHECK_INDEX(got > 0, "a ", view, " px view leaves the ", images.size(0), " × ", images.size(1), " × ",
+                      images.size(2), " image bank");
+    return code_views(views, pyramids, dicts, grams, windows, strides, patch, k, lrs, learn, concat);
+}
+
+
+// ---- the agent (features.py, agent.py, nac.py): vectors of a few hundred floats, plain loops ----
+
+// FeatureScaler.scaling / .transform, in the order of features.SCALINGS / TRANSFORMS.
+enum Scaling { kStandardizeL2 = 0, kStandardize = 1, kRmsL2 = 2, kL2 = 3, kNone = 4 };
+
+// pooled (B, F) → features (B, F + [bias ≠ 0]) as FeatureScaler.forward.
+at::Tensor scale_features(const at::Tensor &pooled, const at::Tensor &mean, const at::Tensor &var, int64_t scaling,
+                          bool sqrt_transform, double gain, double bias, double eps) {
+    check_f32(pooled, "pooled activity");
+    check_f32(mean, "feature mean");
+    check_f32(var, "feature variance");
+    TORCH_CHECK(pooled.dim() == 2 && pooled.size(1) == mean.numel() && var.numel() == mean.numel(),
+                "pooled activity must be (B, F) with F the scaler's features");
+    TORCH_CHECK(scaling >= 0 && scaling <= kNone, "unknown feature scaling");
+    const int64_t B = pooled.size(0), F = pooled.size(1), Fo = F + (bias != 0.0 ? 1 : 0);
+    at::Tensor out = at::empty({B, Fo}, pooled.options());
+    const float *x = pooled.data_ptr<float>(), *mu = mean.data_ptr<float>(), *va = var.data_ptr<float>();
+    float *f = out.data_ptr<float>();
+    const float e = static_cast<float>(eps);
+    for (int64_t b = 0; b < B; ++b) {
+        const float *xb = x + b * F;
+        float *fb = f + b * Fo;
+        for (int64_t i = 0; i < F; ++i) {
+            float v = sqrt_transform ? std::sqrt(std::max(xb[i], 0.0f)) : xb[i];
+            if (scaling == kStandardizeL2 || scaling == kStandardize) v = (v - mu[i]) * (1.0f / std::sqrt(va[i] + e));
+            else if (scaling == kRmsL2) v = v * (1.0f / std::sqrt(va[i] + mu[i] * mu[i] + e));
+            fb[i] = v;
+        }
+        if (scaling == kStandardizeL2 || scaling == kRmsL2 || scaling == kL2) {
+            double ss = 0.0;
+            for (int64_t i = 0; i < F; ++i) ss += static_cast<double>(fb[i]) * fb[i];
+            const float k = static_cast<float>(gain) / (static_cast<float>(std::sqrt(ss)) + e);
+            for (int64_t i = 0; i < F; ++i) fb[i] *= k;
+        } else if (scaling == kStandardize) {
+            const float k = static_cast<float>(gain / std::sqrt(static_cast<double>(F)));
+            for (int64_t i = 0; i < F; ++i) fb[i] *= k;
+        }
+        if (Fo > F) fb[F] = static_cast<float>(bias);
+    }
+    return out;
+}
+
+// pi (B, A) = softmax(f θᵀ); f (B, F), theta (A, F).
+void softmax_policy(const float *f, const float *theta, float *pi, int64_t B, int64_t A, int64_t F) {
+    for (int64_t b = 0; b < B; ++b) {
+        float *p = pi + b * A;
+        float hi = -INFINITY;
+        for (int64_t a = 0; a < A; ++a) {
+            float z = 0.0f;
+            for (int64_t i = 0; i < F; ++i) z += f[b * F + i] * theta[a * F + i];
+            p[a] = z;
+            hi = std::max(hi, z);
+        }
+        float sum = 0.0f;
+        for (int64_t a = 0; a < A; ++a) sum += p[a] = std::exp(p[a] - hi);
+        for (int64_t a = 0; a < A; ++a) p[a] /= sum;
+    }
+}
+
+// pooled (B, F) → (action (B,) int64 drawn from the Gibbs policy with torch's default generator, as
+// torch.distributions.Categorical.sample does; the features (B, F') it was drawn from).
+std::tuple<at::Tensor, at::Tensor> policy_sample(const at::Tensor &pooled, const at::Tensor &mean, const at::Tensor &var,
+                                                 const at::Tensor &theta, int64_t scaling, bool sqrt_transform,
+                                                 double gain, double bias, double eps) {
+    at::Tensor f = scale_features(pooled, mean, var, scaling, sqrt_transform, gain, bias, eps);
+    check_f32(theta, "theta");
+    TORCH_CHECK(theta.dim() == 2 && theta.size(1) == f.size(1), "theta must be (A, F)");
+    const int64_t B = f.size(0), A = theta.size(0), F = f.size(1);
+    at::Tensor pi = at::empty({B, A}, f.options());
+    float *p = pi.data_ptr<float>();
+    softmax_policy(f.data_ptr<float>(), theta.data_ptr<float>(), p, B, A, F);
+    // torch.multinomial(π, 1)'s own draw (its one-sample path): argmax_a π_a / q_a with q ~ Exp(1) from the
+    // default generator, the first of equal maxima; NaN probabilities are refused as multinomial does.
+    at::Tensor q = at::empty({B, A}, f.options()).exponential_(1.0);
+    const float *qp = q.data_ptr<float>();
+    at::Tensor action = at::empty({B}, f.options().dtype(at::kLong));
+    int64_t *act = action.data_ptr<int64_t>();
+    for (int64_t b = 0; b < B; ++b) {
+        int64_t best = 0;
+        float hi = -1.0f;
+        for (int64_t a = 0; a < A; ++a) {
+            const float pa = p[b * A + a];
+            TORCH_CHECK(pa >= 0.0f && pa < INFINITY, "probability tensor contains either `inf`, `nan` or element < 0");
+            const float z = pa / qp[b * A + a];
+            if (z > hi) { hi = z; best = a; }
+        }
+        act[b] = best;
+    }
+    return {action, f};
+}
+
+// The recurrences of table 2.1 for a batch of B transitions, averaged over the batch, in place on theta
+// (A, F), w (A, F), v (F,) and javg (0-d), as NaturalActorCriticLoss.update.  Returns (td_error,
+// avg_reward, entropy, natural_gradient_norm).
+at::Tensor nac_update(const at::Tensor &f_t, const at::Tensor &action, const at::Tensor &f_next, const at::Tensor &reward,
+                      const at::Tensor &theta, const at::Tensor &w, const at::Tensor &v, const at::Tensor &javg,
+                      double alpha, double beta, double xi, double weight_decay) {
+    for (auto *t : {&f_t, &f_next, &reward, &theta, &w, &v, &javg}) check_f32(*t, "NAC tensors");
+    TORCH_CHECK(action.device().is_cpu() && action.scalar_type() == at::kLong && action.is_contiguous(),
+                "action must be contiguous int64");
+    const int64_t B = f_t.size(0), F = f_t.size(1), A = theta.size(0);
+    TORCH_CHECK(f_next.sizes() == f_t.sizes() && reward.numel() == B && action.numel() == B && theta.size(1) == F &&
+                    w.sizes() == theta.sizes() && v.numel() == F && javg.numel() == 1,
+                "NAC tensors do not fit together");
+    const float *f = f_t.data_ptr<float>(), *fn = f_next.data_ptr<float>(), *r = reward.data_ptr<float>();
+    const int64_t *act = action.data_ptr<int64_t>();
+    float *th = theta.data_ptr<float>(), *wp = w.data_ptr<float>(), *vp = v.data_ptr<float>(), *j = javg.data_ptr<float>();
+    float rmean = 0.0f;
+    for (int64_t b = 0; b < B; ++b) rmean += r[b];
+    rmean /= static_cast<float>(B);
+    *j = *j * static_cast<float>(1.0 - xi) + static_cast<float>(xi) * rmean;  // Ĵ_{t+1}
+    std::vector<float> pi(B * A), delta(B), coef(B * A);
+    softmax_policy(f, th, pi.data(), B, A, F);
+    double td = 0.0, entropy = 0.0;
+    for (int64_t b = 0; b < B; ++b) {
+        float vf = 0.0f, vfn = 0.0f;
+        for (int64_t i = 0; i < F; ++i) {
+            vf += vp[i] * f[b * F + i];
+            vfn += vp[i] * fn[b * F + i];
+        }
+        delta[b] = r[b] - *j + (vfn - vf);
+        td += delta[b];
+        float wpsi = 0.0f;  // ψ·w = Σ_a (e_a − π)_a (w_a·f)
+        for (int64_t a = 0; a < A; ++a) {
+            const float e = (a == act[b] ? 1.0f : 0.0f) - pi[b * A + a];
+            float wf = 0.0f;
+            for (int64_t i = 0; i < F; ++i) wf += wp[a * F + i] * f[b * F + i];
+            wpsi += e * wf;
+            coef[b * A + a] = e;
+            const float p = pi[b * A + a];
+            entropy -= p * std::log(std::max(p, 1e-12f));
+        }
+        for (int64_t a = 0; a < A; ++a) coef[b * A + a] *= delta[b] - wpsi;
+    }
+    const float ab = static_cast<float>(alpha / static_cast<double>(B));
+    for (int64_t a = 0; a < A; ++a)  // w_{t+1} = w + α/B Σ_b (e_b (δ_b − ψ_b·w)) ⊗ f_b
+        for (int64_t b = 0; b < B; ++b) {
+            const float c = ab * coef[b * A + a];
+            for (int64_t i = 0; i < F; ++i) wp[a * F + i] += c * f[b * F + i];
+        }
+    for (int64_t b = 0; b < B; ++b) {  // v_{t+1} = v + α/B Σ_b δ_b f_b
+        const float c = ab * delta[b];
+        for (int64_t i = 0; i < F; ++i) vp[i] += c * f[b * F + i];
+    }
+    const float decay = static_cast<float>(1.0 - beta * weight_decay), bt = static_cast<float>(beta);
+    double wsq = 0.0;
+    for (int64_t i = 0; i < A * F; ++i) {
+        th[i] = th[i] * decay + bt * wp[i];
+        wsq += static_cast<double>(wp[i]) * wp[i];
+    }
+    for (auto *t : {&theta, &w, &v, &javg}) t->unsafeGetTensorImpl()->bump_version();
+    at::Tensor diag = at::empty({4}, f_t.options());
+    float *d = diag.data_ptr<float>();
+    d[0] = static_cast<float>(td / static_cast<double>(B));
+    d[1] = *j;
+    d[2] = static_cast<float>(entropy / static_cast<double>(B));
+    d[3] = static_cast<float>(std::sqrt(wsq));
+    return diag;
+}
+
+// FeatureScaler.update: fold pooled (B, F) into the running mean and variance (count += 1, rate ρ =
+// max(1/count, rate)); returns nothing, in place.
+void stats_update(const at::Tensor &pooled, const at::Tensor &mean, const at::Tensor &var, const at::Tensor &count,
+                  bool sqrt_transform, double rate) {
+    check_f32(pooled, "pooled activity");
+    check_f32(mean, "feature mean");
+    check_f32(var, "feature variance");
+    TORCH_CHECK(count.device().is_cpu() && count.scalar_type() == at::kLong && count.numel() == 1, "count must be int64");
+    const int64_t B = pooled.size(0), F = mean.numel();
+    TORCH_CHECK(pooled.dim() == 2 && pooled.size(1) == F && var.numel() == F, "pooled activity must be (B, F)");
+    int64_t *n = count.data_ptr<int64_t>();
+    *n += 1;
+    const float rho = static_cast<float>(std::max(1.0 / static_cast<double>(*n), rate));
+    const float *x = pooled.data_ptr<float>();
+    float *mu = mean.data_ptr<float>(), *va = var.data_ptr<float>();
+    auto pre = [&](int64_t b, int64_t i) { return sqrt_transform ? std::sqrt(std::max(x[b * F + i], 0.0f)) : x[b * F + i]; };
+    for (int64_t i = 0; i < F; ++i) {
+        float m = 0.0f;
+        for (int64_t b = 0; b < B; ++b) m += pre(b, i);
+        mu[i] += rho * (m / static_cast<float>(B) - mu[i]);
+        if (B == 1) {  // one sample: no spread to measure on the first update
+            if (*n > 1) {
+                const float d = pre(0, i) - mu[i];
+                va[i] = va[i] * (1.0f - rho) + rho * d * d;
+            }
+        } else {
+            float s = 0.0f;
+            for (int64_t b = 0; b < B; ++b) {
+                const float d = pre(b, i) - mu[i];
+                s += d * d;
+            }
+            va[i] = va[i] * (1.0f - rho) + rho * (s / static_cast<float>(B));
+        }
+    }
+    for (auto *t : {&mean, &var, &count}) t->unsafeGetTensorImpl()->bump_version();
+}
+
+}  // namespace
+
+TORCH_LIBRARY(motionparallax, m) {
+    m.def("code_views(Tensor views, Tensor[] pyramids, Tensor[] dicts, Tensor[] grams, int[] windows, int[] strides, "
+          "int patch, int k, float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)");
+    m.impl("code_views", c10::DispatchKey::CPU, TORCH_FN(code_views));
+    m.def("code_shifted_pairs(Tensor images, Tensor index, Tensor x0, Tensor y0, Tensor shift, int view, "
+          "Tensor[] pyramids, Tensor[] dicts, Tensor[] grams, int[] windows, int[] strides, int patch, int k, "
+          "float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)", TORCH_FN(code_shifted_pairs));
+    m.def("scale_features(Tensor pooled, Tensor mean, Tensor var, int scaling, bool sqrt_transform, float gain, "
+          "float bias, float eps) -> Tensor", TORCH_FN(scale_features));
+    m.def("policy_sample(Tensor pooled, Tensor mean, Tensor var, Tensor theta, int scaling, bool sqrt_transform, "
+          "float gain, float bias, float eps) -> (Tensor, Tensor)", TORCH_FN(policy_sample));
+    m.def("nac_update(Tensor features, Tensor action, Tensor next_features, Tensor reward, Tensor(a!) theta, "
+          "Tensor(b!) w, Tensor(c!) v, Tensor(d!) avg_reward, float alpha, float beta, float xi, float weight_decay) "
+          "-> Tensor", TORCH_FN(nac_update));
+    m.def("stats_update(Tensor pooled, Tensor(a!) mean, Tensor(b!) var, Tensor(c!) count, bool sqrt_transform, "
+          "float rate) -> ()", TORCH_FN(stats_update));
+}
