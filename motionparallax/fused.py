@@ -43,6 +43,7 @@ class FusedStep:
         if not supports(env):
             raise TypeError(f"{type(env).__name__} has no step_arrays/reset_arrays; use train.fused=false")
         self.env, self.agent = env, agent
+        self._agent_cache: dict = {}
 
     def sample(self, pooled: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B, F)`` pooled activity → ``(B,)`` action indices drawn from the Gibbs policy (eq. 2.10), by
@@ -54,14 +55,31 @@ class FusedStep:
         logits = self.agent.gibbs(features)
         return torch.distributions.Categorical(logits=logits, validate_args=False).sample(), features
 
+    def _native_args(self, pooled: torch.Tensor) -> list | None:
+        """The env's arguments of the one-call native step, where the env, the agent and ``pooled`` allow it."""
+        args = getattr(self.env, "native_step_args", None)
+        if args is None or pooled.dim() != 2 or not native_step.can_act(self.agent.scaler, self.agent.gibbs.weight):
+            return None
+        return args()
+
     @torch.no_grad()
     def step(self, obs) -> tuple[dict, dict, dict]:
         pooled = obs["pooled_activity"]
-        action, features = self.sample(pooled)
-        nxt = self.env.step_arrays(action)
-        diag = self.agent.loss.update(pooled, action, nxt["pooled_activity"], nxt["reward"], features)
+        env_args = self._native_args(pooled)
+        if env_args is not None:  # policy, move, crop, code, learn and the NAC update in one native call
+            action, p, err, reward, disp, verg, ret, it, done_, d = torch.ops.motionparallax.vergence_step(
+                pooled.contiguous(), *native_step.agent_args(self.agent, self._agent_cache), *env_args)
+            nxt = {"pooled_activity": p, "reconstruction_error": err, "disparity": disp, "vergence": verg,
+                   "retinal_disparity": ret, "iteration": it, "reward": reward, "done": done_,
+                   "terminated": torch.zeros_like(done_), "truncated": done_.clone()}
+            d = d.unbind()
+            diag = {"td_error": d[0], "avg_reward": d[1], "entropy": d[2], "natural_gradient_norm": d[3]}
+        else:
+            action, features = self.sample(pooled)
+            nxt = self.env.step_arrays(action)
+            diag = self.agent.loss.update(pooled, action, nxt["pooled_activity"], nxt["reward"], features)
         done = nxt["done"].reshape(-1)
-        if bool(done.any()):
+        if bool(done) if done.numel() == 1 else bool(done.any()):
             fresh = self.env.reset_arrays(done)
             if bool(done.all()):
                 new = fresh

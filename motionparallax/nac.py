@@ -159,9 +159,8 @@ class NaturalActorCriticLoss(LossModule):
         theta, w = self.actor.weight, self.natural_gradient  # (A, F)
         if pooled.dim() == 2 and native_step.can_act(self.scaler, theta):  # the same recurrences in native loops
             f = native_step.features(self.scaler, pooled) if features is None else features
-            d = native_step.nac_update(f, action, native_step.features(self.scaler, next_pooled), reward, theta, w,
-                                       self.critic.module.weight[0], self.avg_reward, alpha, beta, xi,
-                                       self.weight_decay)
+            d = native_step.nac_update(self.scaler, f, action, next_pooled, reward, theta, w, self.critic.module.weight,
+                                       self.avg_reward, alpha, beta, xi, self.weight_decay).unbind()
             return {"td_error": d[0], "avg_reward": d[1], "entropy": d[2], "natural_gradient_norm": d[3]}
         f = self.scaler(pooled) if features is None else features
         f = f.reshape(-1, f.shape[-1])

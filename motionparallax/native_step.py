@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import os
 import shutil
+from pathlib import Path
 
 import torch
 
@@ -35,10 +36,9 @@ _error: str | None = None
 
 
 def _compile(cxx: str) -> str:
-    from torch.utils import cpp_extension  # imported only to build: it pulls in setuptools
-
-    includes = [f"-I{p}" for p in cpp_extension.include_paths()]
-    libdir = cpp_extension.library_paths()[0]
+    root = Path(torch.__file__).resolve().parent  # what torch.utils.cpp_extension.include_paths() names, without
+    includes = [f"-I{root / 'include'}", f"-I{root / 'include' / 'torch' / 'csrc' / 'api' / 'include'}"]  # setuptools
+    libdir = str(root / "lib")
     abi = f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}"
     command = [cxx, *FLAGS, abi, *includes, str(SOURCE), "-x", "c", str(native.SOURCE), "-x", "none",
                f"-L{libdir}", "-lc10", "-ltorch_cpu", f"-Wl,-rpath,{libdir}", "-lpthread", "-lm"]
@@ -91,7 +91,9 @@ def can_code(retina, coder) -> bool:
     return load()
 
 
-def _coding_args(retina, coder, learn: bool, combine: str) -> list:
+def coding_args(retina, coder, learn: bool, combine: str) -> list:
+    """The coder's part of the arguments of the coding operators (pyramids, atoms, Gram matrices, windows,
+    strides, patch, k, the scales' learning rates, ``learn``, concatenated pooling)."""
     names = list(retina.scales)
     coders = [coder.coders[s] for s in names]
     specs = [retina.scales[s] for s in names]
@@ -106,29 +108,28 @@ def code_shifted_pairs(retina, coder, bank, index: torch.Tensor, x0: torch.Tenso
     views at ``(x0, y0)`` of ``bank`` image ``index``, the right ones at ``x0 + shift`` (``(B,)`` each; the
     crop of :meth:`ImageBank.crop`).  Raises IndexError when a view leaves the bank."""
     return torch.ops.motionparallax.code_shifted_pairs(bank.images, index, x0, y0, shift.to(torch.float32), bank.view,
-                                                       *_coding_args(retina, coder, learn, combine))
+                                                       *coding_args(retina, coder, learn, combine))
 
 
 def code_views(retina, coder, views: torch.Tensor, learn: bool, combine: str) -> tuple[torch.Tensor, torch.Tensor]:
     """``(2B, S, S)`` views (B left, then B right) → pooled activity ``(B, F)`` and reconstruction error
     per scale ``(B, n_scales)``, with one learning step of every scale's dictionary when ``learn`` — what
     ``retina`` → ``coder`` → ``coder.learn`` do (see :func:`motionparallax.envs.vergence.encode_views`)."""
-    return torch.ops.motionparallax.code_views(views, *_coding_args(retina, coder, learn, combine))
-
-
-def _agent_ok(*tensors: torch.Tensor) -> bool:
-    return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors) and load()
+    return torch.ops.motionparallax.code_views(views, *coding_args(retina, coder, learn, combine))
 
 
 def can_act(scaler, theta: torch.Tensor) -> bool:
     """Whether :func:`policy_sample` and :func:`nac_update` can run for this scaler and actor (CPU float32)."""
-    return _agent_ok(scaler.mean, scaler.var, theta)
+    mean = scaler.mean
+    return mean.device.type == "cpu" and mean.dtype == torch.float32 and theta.device.type == "cpu" \
+        and theta.dtype == torch.float32 and load()
 
 
 def _scaling(scaler) -> tuple:
-    from .features import SCALINGS
+    return _SCALINGS.index(scaler.scaling), scaler.transform == "sqrt", scaler.gain, scaler.bias, scaler.eps
 
-    return SCALINGS.index(scaler.scaling), scaler.transform == "sqrt", scaler.gain, scaler.bias, scaler.eps
+
+_SCALINGS = ("standardize_l2", "standardize", "rms_l2", "l2", "none")  # features.SCALINGS, in the C++ enum's order
 
 
 def features(scaler, pooled: torch.Tensor) -> torch.Tensor:
@@ -144,14 +145,15 @@ def policy_sample(scaler, theta: torch.Tensor, pooled: torch.Tensor) -> tuple[to
                                                   *_scaling(scaler))
 
 
-def nac_update(features: torch.Tensor, action: torch.Tensor, next_features: torch.Tensor, reward: torch.Tensor,
+def nac_update(scaler, features: torch.Tensor, action: torch.Tensor, next_pooled: torch.Tensor, reward: torch.Tensor,
                theta: torch.Tensor, w: torch.Tensor, v: torch.Tensor, avg_reward: torch.Tensor,
                alpha: float, beta: float, xi: float, weight_decay: float) -> torch.Tensor:
-    """The recurrences of table 2.1 in place on θ, w, v and Ĵ; returns (td_error, avg_reward, entropy,
-    natural_gradient_norm) as one ``(4,)`` tensor (see :meth:`NaturalActorCriticLoss.update`)."""
+    """The recurrences of table 2.1 in place on θ, w, v and Ĵ, for features ``(B, F')``, actions ``(B,)``, the
+    next pooled activity ``(B, F)`` (scaled here as ``scaler`` does) and rewards ``(B, 1)``; returns
+    (td_error, avg_reward, entropy, natural_gradient_norm) as one ``(4,)`` tensor (see
+    :meth:`NaturalActorCriticLoss.update`)."""
     return torch.ops.motionparallax.nac_update(
-        features.contiguous(), action.reshape(-1).long().contiguous(), next_features.contiguous(),
-        reward.reshape(-1).to(features.dtype).contiguous(), theta.detach(), w.detach(), v.detach(), avg_reward.detach(),
+        features, action, next_pooled, reward, scaler.mean, scaler.var, *_scaling(scaler), theta, w, v, avg_reward,
         alpha, beta, xi, weight_decay)
 
 
@@ -159,3 +161,20 @@ def stats_update(scaler, pooled: torch.Tensor) -> None:
     """``scaler.update(pooled)`` for ``(B, F)`` pooled activity, in place."""
     torch.ops.motionparallax.stats_update(pooled.contiguous(), scaler.mean, scaler.var, scaler.count,
                                           scaler.transform == "sqrt", scaler.rate)
+
+
+def agent_args(agent, cache: dict | None = None) -> list:
+    """The agent's part of the arguments of ``vergence_step``: the feature scaler's statistics and settings,
+    θ, w, v and Ĵ, and the step sizes α, β, ξ (with the schedule's scale) and the weight decay.  With a
+    ``cache`` (a dict the caller keeps), the tensors are looked up again only when θ or the statistics are
+    other tensors than last time."""
+    loss = agent.loss
+    key = (id(agent.scaler.mean), id(loss.actor.weight))
+    if cache is None or cache.get("key") != key:
+        tensors = [agent.scaler.mean, agent.scaler.var, *_scaling(agent.scaler), loss.actor.weight,
+                   loss.natural_gradient, loss.critic.module.weight, loss.avg_reward]
+        if cache is None:
+            cache = {}
+        cache.update(key=key, tensors=tensors)
+    c = loss.step_scale
+    return [*cache["tensors"], loss.alpha * c, loss.beta * c, loss.xi * c, loss.weight_decay]

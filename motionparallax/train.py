@@ -184,6 +184,8 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
     started_at = time.time()  # wall clock (epoch s): when jobs of a sweep ran, next to pid and host
     t0 = t_log = time.perf_counter()
     bar = tqdm(total=steps, initial=start - 1, disable=not cfg.train.progress, unit="step", dynamic_ncols=True)
+    atoms_every, checkpoint_every = int(cfg.train.atoms_every), int(cfg.train.checkpoint_every)  # not read per step
+    one_eye = B == 1
     step_done, interrupted = start - 1, None
     with StopSignals() as signals:
         for step in range(start, steps + 1):
@@ -212,7 +214,9 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
                 raise
             nxt = out["next"]
             # Every step on the CPU; on a GPU only at the log steps below (each check is a host-device sync).
-            if (device.type == "cpu" or step % log_every == 0) and not bool(torch.isfinite(nxt["reward"]).all()):
+            reward = nxt["reward"]
+            if (device.type == "cpu" or step % log_every == 0) and not (
+                    math.isfinite(reward.item()) if one_eye else bool(torch.isfinite(reward).all())):
                 raise NumericalFault(fault_message(step, find_fault(out, agent, coder) or "the reward", last_good[0]))
             if stats_at_onset:  # statistics of the stimulus-onset views only: a policy-independent distribution
                 onset = td["iteration"].reshape(-1) == 0
@@ -221,8 +225,12 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
             else:  # every view the policy acts on (the next state, or a new stimulus' first view)
                 agent.scaler.update(td["pooled_activity"])
 
-            acc["reward"].append(nxt["reward"].mean())
-            acc["err"].append(nxt["reconstruction_error"].mean(0))
+            if one_eye:  # the batch means of one eye are its values (views: no arithmetic)
+                acc["reward"].append(reward.view(()))
+                acc["err"].append(nxt["reconstruction_error"][0])
+            else:
+                acc["reward"].append(reward.mean())
+                acc["err"].append(nxt["reconstruction_error"].mean(0))
             acc["ent"].append(losses["entropy"])
             acc["td"].append(losses["td_error"])
             acc["act"].append(out["action"].reshape(-1))
@@ -254,14 +262,14 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
                 bar.set_postfix(ame_px=f"{ame:.2f}", sps=f"{sps:.0f}")
                 bar.update(step - bar.n)
                 acc = {k: [] for k in acc}
-            if step % int(cfg.train.atoms_every) == 0 or step == steps:
+            if step % atoms_every == 0 or step == steps:
                 for name in coder.scales:
                     writer.add_image(f"coder/atoms_{name}", atoms_image(coder.coders[name].dictionary, retina.patch), step)
             step_done = step
             if signals.received:  # SIGINT/SIGTERM: the step is finished; write a checkpoint and stop
                 interrupted = signals.received
                 break
-            if step % int(cfg.train.checkpoint_every) == 0 and step != steps:
+            if step % checkpoint_every == 0 and step != steps:
                 checkpoint(step, f"step_{step:08d}.pt", "last.pt")
     bar.close()
     wall = time.perf_counter() - t0

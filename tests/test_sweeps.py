@@ -44,13 +44,13 @@ def _summaries(sweep, n):
 @needs_joblib
 def test_joblib_launcher_runs_the_jobs_in_parallel(tmp_path, subprocess_env):
     sweep = tmp_path / "sweep"
-    proc = subprocess.Popen(TRAIN + ["seed=0,1", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "train.steps=300",
+    proc = subprocess.Popen(TRAIN + ["seed=0,1", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "train.steps=1500",
                                      "train.log_every=50", "train.num_envs=2", *TINY, f"hydra.sweep.dir={sweep}"],
                             env=subprocess_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
     s = _summaries(sweep, 2)
-    assert [x["steps"] for x in s] == [300, 300]
+    assert [x["steps"] for x in s] == [1500, 1500]  # long enough that the jobs overlap however fast a step is
     assert [OmegaConf.load(sweep / str(i) / ".hydra" / "config.yaml").seed for i in (0, 1)] == [0, 1]
     pids = {x["pid"] for x in s}
     assert len(pids) == 2 and proc.pid not in pids  # two worker processes, neither of them the launcher

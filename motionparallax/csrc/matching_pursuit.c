@@ -225,6 +225,49 @@ int mp_gradient(const float *dict, const float *x, const int32_t *support, const
     return threads;
 }
 
+int mp_step_atoms(float *dict, const float *grad, int N, int D, float scale, float eps, int32_t *changed);
+
+/* mp_gradient then mp_step_atoms on one thread, visiting only the atoms the codes picked: the gradient rows
+ * of those atoms are zeroed and accumulated (the same sums, in the same order, as mp_gradient) and those
+ * atoms stepped and renormalised as mp_step_atoms does; the other rows of grad are neither written nor read.
+ * mark holds N bytes of scratch.  Writes the moved atoms (ascending) to changed; returns their count. */
+int mp_learn_picked(float *dict, const float *x, const int32_t *support, const float *value, const float *xsq,
+                    float *grad, uint8_t *mark, long M, int N, int D, int K, float eps, float scale, int32_t *changed) {
+    if (D > MAX_D) return -1;
+    memset(mark, 0, (size_t)N);
+    for (long i = 0; i < M * K; ++i)
+        if (support[i] >= 0) mark[support[i]] = 1;
+    for (int n = 0; n < N; ++n)
+        if (mark[n]) memset(grad + (long)n * D, 0, sizeof(float) * (size_t)D);
+    grad_job_t job = {dict, x, value, xsq, support, grad, 0, M, N, D, K, eps};
+    float r[MAX_D];
+    for (long m = job.row0; m < job.row1; ++m) { /* as grad_rows, without its memset of all N rows */
+        const int32_t *sup = support + m * K;
+        const float *val = value + m * K;
+        memcpy(r, x + m * D, sizeof(float) * (size_t)D);
+        for (int q = 0; q < K && sup[q] >= 0; ++q) {
+            const float *phi = dict + (long)sup[q] * D;
+            for (int i = 0; i < D; ++i) r[i] -= val[q] * phi[i];
+        }
+        const float s = 1.0f / (xsq[m] + eps);
+        for (int q = 0; q < K && sup[q] >= 0; ++q) {
+            const float w = val[q] * s;
+            float *g = grad + (long)sup[q] * D;
+            for (int i = 0; i < D; ++i) g[i] += w * r[i];
+        }
+    }
+    int moved = 0;
+    for (int n = 0; n < N; ++n) {
+        if (!mark[n]) continue;
+        int32_t one;
+        if (mp_step_atoms(dict + (long)n * D, grad + (long)n * D, 1, D, scale, eps, &one)) {
+            if (changed) changed[moved] = n;
+            ++moved;
+        }
+    }
+    return moved;
+}
+
 /* The dictionary's gradient step and renormalisation in one pass: each row of dict (N, D) whose gradient
  * row is not all zero += scale · grad, then divided by max(its norm, eps); rows with a zero gradient (atoms
  * no code picked) are left exactly as they are.  The indices of the rows that moved go to changed (N int32,

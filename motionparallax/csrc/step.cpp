@@ -11,8 +11,17 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <pthread.h>
+
+#include <atomic>
+#include <chrono>
 #include <cmath>
+#include <condition_variable>
 #include <cstdint>
+#include <exception>
+#include <functional>
+#include <mutex>
+#include <thread>
 #include <vector>
 
 extern "C" {
@@ -21,13 +30,75 @@ int mp_encode(float *corr, const float *gram, const float *dict, const float *x,
 int mp_gradient(const float *dict, const float *x, const int32_t *support, const float *value, const float *xsq,
                 float *grad, float *scratch, long M, int N, int D, int K, float eps, int threads);
 int mp_step_atoms(float *dict, const float *grad, int N, int D, float scale, float eps, int32_t *changed);
+int mp_learn_picked(float *dict, const float *x, const int32_t *support, const float *value, const float *xsq,
+                    float *grad, uint8_t *mark, long M, int N, int D, int K, float eps, float scale, int32_t *changed);
 void mp_gram_rows(float *gram, const float *rows, const int32_t *idx, int C, int N);
 int mp_patches(const float *img, float *out, long B, int R, int p, int stride, float eps, int threads);
 int mp_crop(const float *bank, const int64_t *index, const int64_t *col, const int64_t *row, const float *frac,
             float *out, long V, long n, long H, long Wd, int size, int threads);
 }
 
+extern "C" int MKL_Set_Num_Threads_Local(int) __attribute__((weak));  // MKL's C entry, where torch has it
+extern "C" void omp_set_num_threads(int) __attribute__((weak));
+
 namespace {
+
+// One helper thread for the scales that run beside the caller's (code_views with two threads and few
+// eyes).  It spins for a while after each job, so that the next step's job starts without a wake-up (a
+// sleeping thread takes tens of µs to wake, a tenth of a step), then sleeps until there is work.  Its
+// GEMMs run on one thread (MKL's thread-local setting), as the scale's kernels do.
+class Helper {
+  public:
+    static Helper *get() {
+        static std::once_flag once;
+        std::call_once(once, [] { pthread_atfork(nullptr, nullptr, [] { instance_ = nullptr; }); });
+        if (!instance_) instance_ = new Helper();  // never destroyed: it lives as long as the process
+        return instance_;
+    }
+    std::mutex busy;  // held by the caller that is using the helper
+    void post(std::function<void()> fn) {
+        fn_ = std::move(fn);
+        err_ = nullptr;
+        {
+            std::lock_guard<std::mutex> lock(m_);
+            state_.store(1, std::memory_order_release);
+        }
+        cv_.notify_one();
+    }
+    void wait() {
+        while (state_.load(std::memory_order_acquire) != 2) std::this_thread::yield();
+        state_.store(0, std::memory_order_relaxed);
+        if (err_) std::rethrow_exception(err_);
+    }
+
+  private:
+    Helper() { std::thread([this] { loop(); }).detach(); }
+    void loop() {
+        if (MKL_Set_Num_Threads_Local) MKL_Set_Num_Threads_Local(1);
+        if (omp_set_num_threads) omp_set_num_threads(1);
+        for (;;) {
+            const auto t0 = std::chrono::steady_clock::now();
+            while (state_.load(std::memory_order_acquire) != 1) {
+                if (std::chrono::steady_clock::now() - t0 > std::chrono::milliseconds(3)) {
+                    std::unique_lock<std::mutex> lock(m_);
+                    cv_.wait(lock, [this] { return state_.load(std::memory_order_acquire) == 1; });
+                }
+            }
+            try {
+                fn_();
+            } catch (...) {
+                err_ = std::current_exception();
+            }
+            state_.store(2, std::memory_order_release);
+        }
+    }
+    static inline Helper *instance_ = nullptr;
+    std::atomic<int> state_{0};  // 0 idle, 1 a job posted, 2 done
+    std::function<void()> fn_;
+    std::exception_ptr err_;
+    std::mutex m_;
+    std::condition_variable cv_;
+};
 
 constexpr double kEps = 1e-8;  // coder.py / retina.py _EPS
 
@@ -120,9 +191,15 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
     at::Tensor pooled = at::zeros({B, concat ? N * n_scales : N}, views.options());
     at::Tensor errors = at::empty({B, n_scales}, views.options());
     float *pool_out = pooled.data_ptr<float>(), *err_out = errors.data_ptr<float>();
-    static thread_local std::vector<Workspace> spaces;
+    static thread_local std::vector<Workspace> caller_spaces;  // the calling thread's (not a worker's)
+    std::vector<Workspace> &spaces = caller_spaces;
     if (static_cast<int64_t>(spaces.size()) < n_scales) spaces.resize(n_scales);
-    for (int64_t s = 0; s < n_scales; ++s) {
+    // Two or more threads and few rows: scale 0 runs here and the others beside it on the helper thread
+    // (each in its own core's cache); otherwise one after the other, each with every thread.
+    const bool side_by_side = threads >= 2 && n_scales >= 2 && B <= 4;
+    const int threads_in = side_by_side ? 1 : threads;
+    auto code_scale = [&](int64_t s) {
+        const int threads = threads_in;
         Workspace &ws = spaces[s];
         const at::Tensor &A = pyramids[s], &dict = dicts[s], &gram = grams[s];
         check_f32(A, "pyramid");
@@ -151,27 +228,59 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
                                   xsq.data_ptr<float>(), rsq.data_ptr<float>(), pool.data_ptr<float>(), M, P,
                                   static_cast<int>(N), static_cast<int>(D), static_cast<int>(k), threads);
         TORCH_CHECK(got > 0, "the native kernel refused N=", N, ", D=", D, ", k=", k);
-        const float *xs = xsq.data_ptr<float>(), *rs = rsq.data_ptr<float>(), *pl = pool.data_ptr<float>();
-        for (int64_t b = 0; b < B; ++b) {  // eq. 2.3 per eye; the pooled activity into its place
+        const float *xs = xsq.data_ptr<float>(), *rs = rsq.data_ptr<float>();
+        for (int64_t b = 0; b < B; ++b) {  // eq. 2.3 per eye
             double e = 0.0;
             for (int64_t p = 0; p < P; ++p) e += rs[b * P + p] / (xs[b * P + p] + static_cast<float>(kEps));
             err_out[b * n_scales + s] = static_cast<float>(e / static_cast<double>(P));
-            float *dst = pool_out + b * pooled.size(1) + (concat ? s * N : 0);
-            for (int64_t n = 0; n < N; ++n) dst[n] += pl[b * N + n];
         }
         if (learn) {
             const int gt = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, M / 256)));
+            const float step = static_cast<float>(2.0 * lrs[s] / static_cast<double>(M));
             at::Tensor grad = ws.get(9, {N, D}, views.options());
-            at::Tensor scratch = ws.get(10, {gt - 1, N, D}, views.options());
-            mp_gradient(dict.data_ptr<float>(), x.data_ptr<float>(), support.data_ptr<int32_t>(),
-                        value.data_ptr<float>(), xs, grad.data_ptr<float>(), scratch.data_ptr<float>(), M,
-                        static_cast<int>(N), static_cast<int>(D), static_cast<int>(k), static_cast<float>(kEps), gt);
             at::Tensor changed = ws.get(11, {N}, views.options().dtype(at::kInt));
-            const int n = mp_step_atoms(dict.data_ptr<float>(), grad.data_ptr<float>(), static_cast<int>(N),
-                                        static_cast<int>(D), static_cast<float>(2.0 * lrs[s] / static_cast<double>(M)),
-                                        static_cast<float>(kEps), changed.data_ptr<int32_t>());
-            dict.unsafeGetTensorImpl()->bump_version();  // written in place: codes made before can tell
+            int n;
+            if (gt == 1) {  // one thread: only the picked atoms' rows of the gradient are touched
+                at::Tensor mark = ws.get(10, {N}, views.options().dtype(at::kByte));
+                n = mp_learn_picked(dict.data_ptr<float>(), x.data_ptr<float>(), support.data_ptr<int32_t>(),
+                                    value.data_ptr<float>(), xs, grad.data_ptr<float>(), mark.data_ptr<uint8_t>(), M,
+                                    static_cast<int>(N), static_cast<int>(D), static_cast<int>(k),
+                                    static_cast<float>(kEps), step, changed.data_ptr<int32_t>());
+            } else {
+                at::Tensor scratch = ws.get(14, {gt - 1, N, D}, views.options());
+                mp_gradient(dict.data_ptr<float>(), x.data_ptr<float>(), support.data_ptr<int32_t>(),
+                            value.data_ptr<float>(), xs, grad.data_ptr<float>(), scratch.data_ptr<float>(), M,
+                            static_cast<int>(N), static_cast<int>(D), static_cast<int>(k), static_cast<float>(kEps), gt);
+                n = mp_step_atoms(dict.data_ptr<float>(), grad.data_ptr<float>(), static_cast<int>(N),
+                                  static_cast<int>(D), step, static_cast<float>(kEps), changed.data_ptr<int32_t>());
+            }
             refresh_gram(dict, gram, changed, n, ws);
+        }
+    };
+    Helper *helper = side_by_side ? Helper::get() : nullptr;
+    std::unique_lock<std::mutex> using_helper;
+    if (helper) using_helper = std::unique_lock<std::mutex>(helper->busy, std::try_to_lock);
+    if (helper && using_helper.owns_lock()) {  // scale 0 here, the others on the helper
+        helper->post([&] {
+            for (int64_t s = 1; s < n_scales; ++s) code_scale(s);
+        });
+        std::exception_ptr mine;
+        try {
+            code_scale(0);
+        } catch (...) {
+            mine = std::current_exception();
+        }
+        helper->wait();  // rethrows the helper's error
+        if (mine) std::rethrow_exception(mine);
+    } else {
+        for (int64_t s = 0; s < n_scales; ++s) code_scale(s);
+    }
+    for (int64_t s = 0; s < n_scales; ++s) {  // each scale's pooled activity into its place
+        if (learn) dicts[s].unsafeGetTensorImpl()->bump_version();  // written in place: codes made before can tell
+        const float *pl = spaces[s].slots[8].data_ptr<float>();
+        for (int64_t b = 0; b < B; ++b) {
+            float *dst = pool_out + b * pooled.size(1) + (concat ? s * N : 0);
+            for (int64_t n = 0; n < N; ++n) dst[n] += pl[b * N + n];
         }
     }
     return {pooled, errors};
@@ -310,13 +419,27 @@ std::tuple<at::Tensor, at::Tensor> policy_sample(const at::Tensor &pooled, const
     return {action, f};
 }
 
-// The recurrences of table 2.1 for a batch of B transitions, averaged over the batch, in place on theta
+at::Tensor nac_core(const at::Tensor &f_t, const at::Tensor &action, const at::Tensor &f_next, const at::Tensor &reward,
+                    const at::Tensor &theta, const at::Tensor &w, const at::Tensor &v, const at::Tensor &javg,
+                    double alpha, double beta, double xi, double weight_decay);
+
+// The recurrences of table 2.1 for a batch of B transitions (the next pooled activity scaled here as
+// scale_features does), averaged over the batch, in place on theta
 // (A, F), w (A, F), v (F,) and javg (0-d), as NaturalActorCriticLoss.update.  Returns (td_error,
 // avg_reward, entropy, natural_gradient_norm).
-at::Tensor nac_update(const at::Tensor &f_t, const at::Tensor &action, const at::Tensor &f_next, const at::Tensor &reward,
-                      const at::Tensor &theta, const at::Tensor &w, const at::Tensor &v, const at::Tensor &javg,
-                      double alpha, double beta, double xi, double weight_decay) {
-    for (auto *t : {&f_t, &f_next, &reward, &theta, &w, &v, &javg}) check_f32(*t, "NAC tensors");
+at::Tensor nac_update(const at::Tensor &f_t, const at::Tensor &action, const at::Tensor &next_pooled,
+                      const at::Tensor &reward, const at::Tensor &mean, const at::Tensor &var, int64_t scaling,
+                      bool sqrt_transform, double gain, double bias, double eps, const at::Tensor &theta,
+                      const at::Tensor &w, const at::Tensor &v, const at::Tensor &javg, double alpha, double beta,
+                      double xi, double weight_decay) {
+    const at::Tensor f_next = scale_features(next_pooled, mean, var, scaling, sqrt_transform, gain, bias, eps);
+    return nac_core(f_t, action, f_next, reward, theta, w, v, javg, alpha, beta, xi, weight_decay);
+}
+
+at::Tensor nac_core(const at::Tensor &f_t, const at::Tensor &action, const at::Tensor &f_next, const at::Tensor &reward,
+                    const at::Tensor &theta, const at::Tensor &w, const at::Tensor &v, const at::Tensor &javg,
+                    double alpha, double beta, double xi, double weight_decay) {
+    for (auto *t : {&f_t, &reward, &theta, &w, &v, &javg}) check_f32(*t, "NAC tensors");
     TORCH_CHECK(action.device().is_cpu() && action.scalar_type() == at::kLong && action.is_contiguous(),
                 "action must be contiguous int64");
     const int64_t B = f_t.size(0), F = f_t.size(1), A = theta.size(0);
@@ -416,22 +539,89 @@ void stats_update(const at::Tensor &pooled, const at::Tensor &mean, const at::Te
     for (auto *t : {&mean, &var, &count}) t->unsafeGetTensorImpl()->bump_version();
 }
 
+
+// One whole training step of the vergence task on the shift source (fused.py; envs/vergence.py): draw each
+// eye's action from the Gibbs policy at its pooled activity, turn the eyes (vergence += actions[a], clipped
+// to ±max_vergence; iteration += 1, both in place), crop, code and learn from the new views
+// (code_shifted_pairs at shift = disparity − vergence), reward −Σ_scales e (eq. 2.15), the truncation flag
+// (iteration ≥ period) and the natural actor-critic's update.  Returns (action (B,), next pooled activity
+// (B, F), reconstruction errors (B, scales), reward (B, 1), disparity, vergence, retinal disparity and
+// iteration after the move (B, 1) each, done (B, 1) bool, the NAC diagnostics (4,)).
+std::vector<at::Tensor> vergence_step(
+    const at::Tensor &pooled, const at::Tensor &mean, const at::Tensor &var, int64_t scaling, bool sqrt_transform,
+    double gain, double bias, double eps, const at::Tensor &theta, const at::Tensor &w, const at::Tensor &v,
+    const at::Tensor &javg, double alpha, double beta, double xi, double weight_decay, const at::Tensor &images,
+    const at::Tensor &index, const at::Tensor &x0, const at::Tensor &y0, const at::Tensor &disparity,
+    const at::Tensor &vergence, const at::Tensor &iteration, const at::Tensor &actions, double max_vergence,
+    int64_t period, int64_t view, at::TensorList pyramids, at::TensorList dicts, at::TensorList grams,
+    at::IntArrayRef windows, at::IntArrayRef strides, int64_t patch, int64_t k, at::ArrayRef<double> lrs, bool learn,
+    bool concat) {
+    auto [action, f] = policy_sample(pooled, mean, var, theta, scaling, sqrt_transform, gain, bias, eps);
+    check_f32(disparity, "disparity");
+    check_f32(vergence, "vergence");
+    check_f32(actions, "actions");
+    TORCH_CHECK(iteration.scalar_type() == at::kLong && iteration.is_contiguous(), "iteration must be contiguous int64");
+    const int64_t B = action.size(0), A = actions.numel();
+    TORCH_CHECK(disparity.numel() == B && vergence.numel() == B && iteration.numel() == B, "one state per eye");
+    const int64_t *act = action.data_ptr<int64_t>();
+    float *verg = vergence.data_ptr<float>();
+    int64_t *it = iteration.data_ptr<int64_t>();
+    const float *acts = actions.data_ptr<float>(), *disp = disparity.data_ptr<float>();
+    const float lo = static_cast<float>(-max_vergence), hi = static_cast<float>(max_vergence);
+    at::Tensor retinal = at::empty({B, 1}, pooled.options());
+    float *ret = retinal.data_ptr<float>();
+    for (int64_t b = 0; b < B; ++b) {
+        TORCH_CHECK(act[b] >= 0 && act[b] < A, "action index out of range");
+        verg[b] = std::min(std::max(verg[b] + acts[act[b]], lo), hi);
+        it[b] += 1;
+        ret[b] = disp[b] - verg[b];
+    }
+    vergence.unsafeGetTensorImpl()->bump_version();
+    iteration.unsafeGetTensorImpl()->bump_version();
+    auto [next_pooled, errors] = code_shifted_pairs(images, index, x0, y0, retinal, view, pyramids, dicts, grams,
+                                                    windows, strides, patch, k, lrs, learn, concat);
+    const int64_t n_scales = errors.size(1);
+    at::Tensor reward = at::empty({B, 1}, pooled.options());
+    at::Tensor done = at::empty({B, 1}, pooled.options().dtype(at::kBool));
+    const float *e = errors.data_ptr<float>();
+    float *r = reward.data_ptr<float>();
+    bool *dn = done.data_ptr<bool>();
+    for (int64_t b = 0; b < B; ++b) {
+        float sum = 0.0f;
+        for (int64_t s = 0; s < n_scales; ++s) sum += e[b * n_scales + s];
+        r[b] = -sum;  // eq. 2.15
+        dn[b] = it[b] >= period;
+    }
+    const at::Tensor f_next = scale_features(next_pooled, mean, var, scaling, sqrt_transform, gain, bias, eps);
+    at::Tensor diag = nac_core(f, action, f_next, reward, theta, w, v, javg, alpha, beta, xi, weight_decay);
+    return {action, next_pooled, errors, reward, disparity.view({B, 1}).clone(), vergence.view({B, 1}).clone(),
+            retinal, iteration.view({B, 1}).clone(), done, diag};
+}
+
 }  // namespace
 
 TORCH_LIBRARY(motionparallax, m) {
-    m.def("code_views(Tensor views, Tensor[] pyramids, Tensor[] dicts, Tensor[] grams, int[] windows, int[] strides, "
+    m.def("code_views(Tensor views, Tensor[] pyramids, Tensor(a!)[] dicts, Tensor(b!)[] grams, int[] windows, int[] strides, "
           "int patch, int k, float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)");
     m.impl("code_views", c10::DispatchKey::CPU, TORCH_FN(code_views));
     m.def("code_shifted_pairs(Tensor images, Tensor index, Tensor x0, Tensor y0, Tensor shift, int view, "
-          "Tensor[] pyramids, Tensor[] dicts, Tensor[] grams, int[] windows, int[] strides, int patch, int k, "
+          "Tensor[] pyramids, Tensor(a!)[] dicts, Tensor(b!)[] grams, int[] windows, int[] strides, int patch, int k, "
           "float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)", TORCH_FN(code_shifted_pairs));
+    m.def("vergence_step(Tensor pooled, Tensor mean, Tensor var, int scaling, bool sqrt_transform, float gain, "
+          "float bias, float eps, Tensor(a!) theta, Tensor(b!) w, Tensor(c!) v, Tensor(d!) avg_reward, float alpha, "
+          "float beta, float xi, float weight_decay, Tensor images, Tensor index, Tensor x0, Tensor y0, "
+          "Tensor disparity, Tensor(e!) vergence, Tensor(f!) iteration, Tensor actions, float max_vergence, "
+          "int period, int view, Tensor[] pyramids, Tensor(g!)[] dicts, Tensor(h!)[] grams, int[] windows, "
+          "int[] strides, int patch, int k, float[] lrs, bool learn, bool concat) -> Tensor[]",
+          TORCH_FN(vergence_step));
     m.def("scale_features(Tensor pooled, Tensor mean, Tensor var, int scaling, bool sqrt_transform, float gain, "
           "float bias, float eps) -> Tensor", TORCH_FN(scale_features));
     m.def("policy_sample(Tensor pooled, Tensor mean, Tensor var, Tensor theta, int scaling, bool sqrt_transform, "
           "float gain, float bias, float eps) -> (Tensor, Tensor)", TORCH_FN(policy_sample));
-    m.def("nac_update(Tensor features, Tensor action, Tensor next_features, Tensor reward, Tensor(a!) theta, "
-          "Tensor(b!) w, Tensor(c!) v, Tensor(d!) avg_reward, float alpha, float beta, float xi, float weight_decay) "
-          "-> Tensor", TORCH_FN(nac_update));
+    m.def("nac_update(Tensor features, Tensor action, Tensor next_pooled, Tensor reward, Tensor mean, Tensor var, "
+          "int scaling, bool sqrt_transform, float gain, float bias, float eps, Tensor(a!) theta, Tensor(b!) w, "
+          "Tensor(c!) v, Tensor(d!) avg_reward, float alpha, float beta, float xi, float weight_decay) -> Tensor",
+          TORCH_FN(nac_update));
     m.def("stats_update(Tensor pooled, Tensor(a!) mean, Tensor(b!) var, Tensor(c!) count, bool sqrt_transform, "
           "float rate) -> ()", TORCH_FN(stats_update));
 }

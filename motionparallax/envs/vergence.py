@@ -80,6 +80,7 @@ class ActiveCodingMixin:
 
     _native_key: tuple | None = None
     _native_ok = False
+    _coding_cache: tuple | None = None
 
     def _native_coding(self) -> bool:
         """:func:`native_step.can_code` for this env's retina and coder, asked again only when the coder's
@@ -250,11 +251,29 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         self._vergence[idx] = 0.0
         self._iteration[idx] = 0
 
+    def native_step_args(self) -> list | None:
+        """The env's part of the arguments of ``torch.ops.motionparallax.vergence_step`` (the whole training
+        step in one native call, :mod:`motionparallax.fused`), or None where it cannot run (then the fused
+        step calls :meth:`step_arrays`)."""
+        if not (self._native_coding() and self.bank.images.device.type == "cpu"):
+            return None
+        return [self.bank.images, self._index, self._x0, self._y0, self._disparity, self._vergence, self._iteration,
+                self.actions, self.max_vergence, self._period, self.bank.view, *self._coding_args(self.learn_coder)]
+
+    def _coding_args(self, learn: bool) -> list:
+        """:func:`native_step.coding_args`, its tensors and sizes kept while :meth:`_native_coding`'s key holds
+        (only the learning rates, which a schedule changes, are read every step)."""
+        cached = self._coding_cache
+        if cached is None or cached[0] != self._native_key:
+            args = native_step.coding_args(self.retina, self.coder, learn, self.combine)
+            cached = self._coding_cache = (self._native_key, args[:7], list(self.coder.coders.values()))
+        return [*cached[1], [c.lr for c in cached[2]], learn, self.combine == "concat"]
+
     def observe_arrays(self, learn: bool) -> dict[str, torch.Tensor]:
         retinal = self._disparity - self._vergence
         if self._native_coding() and self.bank.images.device.type == "cpu":  # crop and code in one native call
-            pooled, errors = native_step.code_shifted_pairs(self.retina, self.coder, self.bank, self._index, self._x0,
-                                                            self._y0, retinal, learn, self.combine)
+            pooled, errors = torch.ops.motionparallax.code_shifted_pairs(
+                self.bank.images, self._index, self._x0, self._y0, retinal, self.bank.view, *self._coding_args(learn))
         else:
             two = lambda t: torch.cat([t, t])  # noqa: E731  the left views, then the right ones, in one crop
             views = self.bank.crop(two(self._index), two(self._x0), two(self._y0),
