@@ -63,18 +63,24 @@ class FusedStep:
         return args()
 
     @torch.no_grad()
-    def step(self, obs) -> tuple[dict, dict, dict]:
+    def step(self, obs, update_stats: bool = False) -> tuple[dict, dict, dict]:
+        """One step from ``obs``; with ``update_stats`` the feature statistics also take the next state's pooled
+        activity (``agent.scaler.update(next_obs["pooled_activity"])``, which the caller then leaves out)."""
         pooled = obs["pooled_activity"]
         env_args = self._native_args(pooled)
         if env_args is not None:  # policy, move, crop, code, learn and the NAC update in one native call
-            action, p, err, reward, disp, verg, ret, it, done_, d = torch.ops.motionparallax.vergence_step(
-                pooled.contiguous(), *native_step.agent_args(self.agent, self._agent_cache), *env_args)
+            scaler = self.agent.scaler
+            update_stats_here = update_stats and scaler.tracks_stats
+            (action, p, err, reward, disp, verg, ret, it, done_, term, trunc, td_error, avg_reward, entropy,
+             ng_norm) = torch.ops.motionparallax.vergence_step(
+                pooled.contiguous(), *native_step.agent_args(self.agent, self._agent_cache), *env_args, scaler.count,
+                scaler.rate, update_stats_here)
             nxt = {"pooled_activity": p, "reconstruction_error": err, "disparity": disp, "vergence": verg,
-                   "retinal_disparity": ret, "iteration": it, "reward": reward, "done": done_,
-                   "terminated": torch.zeros_like(done_), "truncated": done_.clone()}
-            d = d.unbind()
-            diag = {"td_error": d[0], "avg_reward": d[1], "entropy": d[2], "natural_gradient_norm": d[3]}
+                   "retinal_disparity": ret, "iteration": it, "reward": reward, "done": done_, "terminated": term,
+                   "truncated": trunc}
+            diag = {"td_error": td_error, "avg_reward": avg_reward, "entropy": entropy, "natural_gradient_norm": ng_norm}
         else:
+            update_stats_here = False
             action, features = self.sample(pooled)
             nxt = self.env.step_arrays(action)
             diag = self.agent.loss.update(pooled, action, nxt["pooled_activity"], nxt["reward"], features)
@@ -86,6 +92,9 @@ class FusedStep:
             else:  # as TorchRL's maybe_reset: the reset eyes' new views, the others' next ones
                 keep = done.view(-1, 1)
                 new = {k: torch.where(keep, v, nxt[k]) for k, v in fresh.items()}
+            update_stats_here = False  # the native step left them for the new stimuli's views
         else:
             new = {k: v for k, v in nxt.items() if k != "reward"}
+        if update_stats and not update_stats_here:
+            self.agent.scaler.update(new["pooled_activity"])
         return {"action": action, "next": nxt}, new, diag

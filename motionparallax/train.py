@@ -197,7 +197,7 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
                     coder_s.lr = coder_lr[name] * c
             try:
                 if fused is not None:  # the same step on plain tensors (motionparallax/fused.py)
-                    out, td, losses = fused.step(td)
+                    out, td, losses = fused.step(td, update_stats=not stats_at_onset)
                 else:
                     with torch.no_grad():
                         agent.policy(td)
@@ -222,8 +222,8 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
                 onset = td["iteration"].reshape(-1) == 0
                 if onset.any():
                     agent.scaler.update(td["pooled_activity"][onset])
-            else:  # every view the policy acts on (the next state, or a new stimulus' first view)
-                agent.scaler.update(td["pooled_activity"])
+            elif fused is None:  # every view the policy acts on (the next state, or a new stimulus' first view);
+                agent.scaler.update(td["pooled_activity"])  # the fused step has folded it in already
 
             if one_eye:  # the batch means of one eye are its values (views: no arithmetic)
                 acc["reward"].append(reward.view(()))

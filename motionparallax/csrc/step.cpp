@@ -546,7 +546,9 @@ void stats_update(const at::Tensor &pooled, const at::Tensor &mean, const at::Te
 // (code_shifted_pairs at shift = disparity − vergence), reward −Σ_scales e (eq. 2.15), the truncation flag
 // (iteration ≥ period) and the natural actor-critic's update.  Returns (action (B,), next pooled activity
 // (B, F), reconstruction errors (B, scales), reward (B, 1), disparity, vergence, retinal disparity and
-// iteration after the move (B, 1) each, done (B, 1) bool, the NAC diagnostics (4,)).
+// iteration after the move (B, 1) each, done, terminated and truncated (B, 1) bool, the NAC diagnostics
+// td_error, avg_reward, entropy, natural_gradient_norm (0-d)).  With update_stats, and no stimulus ended,
+// the feature statistics also take the next pooled activity (FeatureScaler.update).
 std::vector<at::Tensor> vergence_step(
     const at::Tensor &pooled, const at::Tensor &mean, const at::Tensor &var, int64_t scaling, bool sqrt_transform,
     double gain, double bias, double eps, const at::Tensor &theta, const at::Tensor &w, const at::Tensor &v,
@@ -555,7 +557,7 @@ std::vector<at::Tensor> vergence_step(
     const at::Tensor &vergence, const at::Tensor &iteration, const at::Tensor &actions, double max_vergence,
     int64_t period, int64_t view, at::TensorList pyramids, at::TensorList dicts, at::TensorList grams,
     at::IntArrayRef windows, at::IntArrayRef strides, int64_t patch, int64_t k, at::ArrayRef<double> lrs, bool learn,
-    bool concat) {
+    bool concat, const at::Tensor &count, double stats_rate, bool update_stats) {
     auto [action, f] = policy_sample(pooled, mean, var, theta, scaling, sqrt_transform, gain, bias, eps);
     check_f32(disparity, "disparity");
     check_f32(vergence, "vergence");
@@ -594,8 +596,16 @@ std::vector<at::Tensor> vergence_step(
     }
     const at::Tensor f_next = scale_features(next_pooled, mean, var, scaling, sqrt_transform, gain, bias, eps);
     at::Tensor diag = nac_core(f, action, f_next, reward, theta, w, v, javg, alpha, beta, xi, weight_decay);
+    bool any_done = false;
+    for (int64_t b = 0; b < B; ++b) any_done |= dn[b];
+    // The next state is the next view where no stimulus ended: its statistics now (the caller folds in
+    // the new stimuli's first views itself where one did).
+    if (update_stats && !any_done) stats_update(next_pooled, mean, var, count, sqrt_transform, stats_rate);
+    const float *dg = diag.data_ptr<float>();
+    auto scalar = [&](int i) { return at::scalar_tensor(dg[i], pooled.options()); };
     return {action, next_pooled, errors, reward, disparity.view({B, 1}).clone(), vergence.view({B, 1}).clone(),
-            retinal, iteration.view({B, 1}).clone(), done, diag};
+            retinal, iteration.view({B, 1}).clone(), done, at::zeros_like(done), done.clone(),
+            scalar(0), scalar(1), scalar(2), scalar(3)};
 }
 
 }  // namespace
@@ -612,8 +622,8 @@ TORCH_LIBRARY(motionparallax, m) {
           "float beta, float xi, float weight_decay, Tensor images, Tensor index, Tensor x0, Tensor y0, "
           "Tensor disparity, Tensor(e!) vergence, Tensor(f!) iteration, Tensor actions, float max_vergence, "
           "int period, int view, Tensor[] pyramids, Tensor(g!)[] dicts, Tensor(h!)[] grams, int[] windows, "
-          "int[] strides, int patch, int k, float[] lrs, bool learn, bool concat) -> Tensor[]",
-          TORCH_FN(vergence_step));
+          "int[] strides, int patch, int k, float[] lrs, bool learn, bool concat, Tensor(i!) count, float stats_rate, "
+          "bool update_stats) -> Tensor[]", TORCH_FN(vergence_step));
     m.def("scale_features(Tensor pooled, Tensor mean, Tensor var, int scaling, bool sqrt_transform, float gain, "
           "float bias, float eps) -> Tensor", TORCH_FN(scale_features));
     m.def("policy_sample(Tensor pooled, Tensor mean, Tensor var, Tensor theta, int scaling, bool sqrt_transform, "
