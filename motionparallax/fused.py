@@ -72,7 +72,7 @@ class FusedStep:
             scaler = self.agent.scaler
             update_stats_here = update_stats and scaler.tracks_stats
             (action, p, err, reward, disp, verg, ret, it, done_, term, trunc, td_error, avg_reward, entropy,
-             ng_norm) = torch.ops.motionparallax.vergence_step(
+             ng_norm) = native_step.vergence_step(
                 pooled.contiguous(), *native_step.agent_args(self.agent, self._agent_cache), *env_args, scaler.count,
                 scaler.rate, update_stats_here)
             nxt = {"pooled_activity": p, "reconstruction_error": err, "disparity": disp, "vergence": verg,

@@ -178,3 +178,9 @@ def agent_args(agent, cache: dict | None = None) -> list:
         cache.update(key=key, tensors=tensors)
     c = loss.step_scale
     return [*cache["tensors"], loss.alpha * c, loss.beta * c, loss.xi * c, loss.weight_decay]
+
+
+def vergence_step(*args) -> list[torch.Tensor]:
+    """``torch.ops.motionparallax.vergence_step``: one whole training step of the vergence task (see
+    ``csrc/step.cpp`` and :meth:`motionparallax.fused.FusedStep.step`, which builds the arguments)."""
+    return torch.ops.motionparallax.vergence_step(*args)

@@ -36,7 +36,9 @@ import numpy as np
 import torch
 from hydra import compose, initialize_config_dir
 
-from motionparallax import native
+from motionparallax import native, native_step
+from motionparallax.build import build_coder, build_retina
+from motionparallax.image_bank import ImageBank
 from motionparallax.images import builtin_images
 from motionparallax.retina import pyramid_matrix
 from motionparallax.train import CONF_DIR, run_training
@@ -230,30 +232,25 @@ def bench_numpy(steps: int) -> dict:
 
 
 def compute_floor_us(steps: int = 2000) -> float | None:
-    """µs per B = 1 step of the coder's compute alone, on one thread: the view crop and, per scale, the
-    pyramid GEMMs, the patch pass, the correlation GEMM and pick kernel, the gradient, the atom step and the
-    Gram GEMM, called back to back in a tight loop (no agent, env, TensorDicts or logging).  It bounds what
-    any B = 1 training step here can cost.  None without the native kernel."""
-    if native.load() is None:
+    """µs per B = 1 step of the coder's compute alone, on one thread: the native operator that crops the two
+    views and, per scale, runs the pyramid, the patch pass, the correlation GEMM, matching pursuit, the
+    learning step and the Gram rows of the moved atoms (``torch.ops.motionparallax.code_shifted_pairs``),
+    called back to back (no policy, NAC, env bookkeeping or logging).  It bounds what a B = 1 training step
+    on one thread can cost.  None without the native step."""
+    if not native_step.load():
         return None
     torch.set_num_threads(1)
-    bank = torch.rand(32, 320, 320)
-    pyr = [pyramid_matrix(w, int(np.log2(dn))) for w, dn, _ in SCALES]
-    g = torch.Generator().manual_seed(0)
-    dicts = [torch.nn.functional.normalize(torch.randn(N_ATOMS, 2 * PATCH * PATCH, generator=g), dim=1) for _ in SCALES]
-    grams = [d @ d.T for d in dicts]
-    idx, col, row = torch.tensor([3, 3]), torch.tensor([50, 52]), torch.tensor([40, 40])
-    frac, out = torch.tensor([0.0, 0.5]), torch.empty(2, 128, 128)
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=["train.num_envs=1"])
+    retina = build_retina(cfg.coder)
+    coder = build_coder(cfg.coder, retina, torch.Generator().manual_seed(0))
+    bank = ImageBank(builtin_images(32, 320), retina.view_size, margin=26.0)
+    index, x0, y0 = torch.tensor([3]), torch.tensor([60]), torch.tensor([40])
+    shift = torch.tensor([2.5])
+    args = native_step.coding_args(retina, coder, True, "concat")
 
     def step() -> None:
-        views = native.crop(bank, idx, col, row, frac, 128, out)
-        for s, ((window, _, stride), a) in enumerate(zip(SCALES, pyr)):
-            off = (128 - window) // 2
-            reduced = a @ views[:, off: off + window, off: off + window] @ a.T
-            x = native.binocular_patches(reduced, PATCH, stride, 1e-8)
-            code = native.encode(x.reshape(-1, x.shape[-1]), dicts[s], K, grams[s], group=x.shape[1])
-            native.step_atoms(dicts[s], native.gradient_sum(code, 1e-8), 1e-4, 1e-8)
-            torch.mm(dicts[s], dicts[s].T, out=grams[s])
+        torch.ops.motionparallax.code_shifted_pairs(bank.images, index, x0, y0, shift, bank.view, *args)
 
     for _ in range(100):
         step()

@@ -9,6 +9,7 @@ import time
 import pytest
 import torch
 
+from motionparallax import native_step
 from motionparallax.checkpoint import load_checkpoint
 from motionparallax.envs.vergence import VergenceEnv
 from motionparallax.guard import NumericalFault
@@ -46,7 +47,8 @@ def test_exploding_weights_stop_with_the_step_and_quantity(tmp_path, compose):
 
 @pytest.mark.parametrize("fused", ["true", "false"])
 def test_fault_mid_run_keeps_the_last_good_checkpoint(tmp_path, compose, monkeypatch, fused):
-    real_step = VergenceEnv.step_arrays  # what both loops step (the TorchRL path through _step)
+    real_step = VergenceEnv.step_arrays  # what the loops step (the TorchRL path through _step) ...
+    real_native = native_step.vergence_step  # ... or, the fused one where it can, the native operator
     calls = {"n": 0}
 
     def poisoned(self, action):
@@ -56,7 +58,15 @@ def test_fault_mid_run_keeps_the_last_good_checkpoint(tmp_path, compose, monkeyp
             out["reward"] = torch.full_like(out["reward"], float("nan"))
         return out
 
+    def poisoned_native(*args):
+        out = real_native(*args)
+        calls["n"] += 1
+        if calls["n"] == 12:
+            out[3] = torch.full_like(out[3], float("nan"))  # the reward
+        return out
+
     monkeypatch.setattr(VergenceEnv, "step_arrays", poisoned)
+    monkeypatch.setattr(native_step, "vergence_step", poisoned_native)
     cfg = compose(["train.steps=30", "train.checkpoint_every=5", "train.log_every=5", f"train.fused={fused}", *SMALL])
     with pytest.raises(NumericalFault, match=r"step 12: the reward became NaN or inf.*last\.pt") as e:
         run_training(cfg, tmp_path)

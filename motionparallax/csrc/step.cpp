@@ -210,9 +210,15 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
                         r >= patch && strides[s] >= 1 && D == 2 * patch * patch,
                     "scale sizes do not fit together");
         const int64_t off = (S - w) / 2;
-        at::Tensor reduced = ws.get(0, {2 * B, r, r}, views.options());
-        pyramid(views.data_ptr<float>(), A.data_ptr<float>(), reduced.data_ptr<float>(), 2 * B, S, off, w, r,
-                ws.get(1, {r, w}, views.options()).data_ptr<float>());
+        at::Tensor reduced;
+        if (B <= 4) {  // few views: the banded pass (a fifth of the dense products' work, one thread)
+            reduced = ws.get(0, {2 * B, r, r}, views.options());
+            pyramid(views.data_ptr<float>(), A.data_ptr<float>(), reduced.data_ptr<float>(), 2 * B, S, off, w, r,
+                    ws.get(1, {r, w}, views.options()).data_ptr<float>());
+        } else {  // many: two batched GEMMs on every thread, as retina.reduce
+            at::Tensor win = views.narrow(1, off, w).narrow(2, off, w);
+            reduced = at::matmul(at::matmul(A, win), A.t()).contiguous();
+        }
         const int64_t per_side = (r - patch) / strides[s] + 1, P = per_side * per_side, M = B * P;
         at::Tensor x = ws.get(2, {M, D}, views.options());
         mp_patches(reduced.data_ptr<float>(), x.data_ptr<float>(), B, static_cast<int>(r), static_cast<int>(patch),

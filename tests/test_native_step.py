@@ -1,0 +1,207 @@
+"""The native training step (csrc/step.cpp, motionparallax/native_step.py) against the Python modules it
+stands in for: retina → coder → learning step, the policy's draw, the NAC recurrences, the feature
+statistics, and one whole vergence step."""
+
+import numpy as np
+import pytest
+import torch
+
+from motionparallax import features, native_step
+from motionparallax.agent import make_agent
+from motionparallax.build import build_agent, build_coder, build_env, build_retina
+from motionparallax.coder import MultiScaleCoder
+from motionparallax.envs.vergence import feature_count
+from motionparallax.fused import FusedStep
+from motionparallax.image_bank import ImageBank
+from motionparallax.nac import NaturalActorCriticLoss
+from motionparallax.retina import Retina
+
+pytestmark = pytest.mark.skipif(not native_step.load(), reason=f"native step unavailable: {native_step.unavailable_reason()}")
+
+
+def _models(seed=0):
+    retina = Retina(backend="torch")
+    gen = torch.Generator().manual_seed(seed)
+    torch_coder = MultiScaleCoder(list(retina.scales), backend="torch", generator=gen)
+    native_coder = MultiScaleCoder(list(retina.scales))
+    native_coder.load_state_dict(torch_coder.state_dict())
+    return retina, torch_coder, native_coder
+
+
+def _views(b, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(2 * b, 128, 128, generator=g)
+
+
+@pytest.mark.parametrize("combine", ["concat", "sum"])
+@pytest.mark.parametrize("b", [1, 3])
+def test_code_views_equals_retina_coder_and_learning_step(b, combine):
+    """Pooled activity, errors, the learnt atoms and their Gram matrix as the Python modules make them,
+    over several learning steps; atoms no code picked stay exactly as they were."""
+    from motionparallax.envs.vergence import combine_pooled
+
+    retina, ref, nat = _models()
+    for step in range(4):
+        views = _views(b, seed=step)
+        before = {s: nat.coders[s].dictionary.clone() for s in nat.scales}
+        pooled, errors = native_step.code_views(retina, nat, views, True, combine)
+        patches = retina(views)
+        codes = ref(patches)
+        ref.learn(patches, codes)
+        want_pooled = combine_pooled([codes[s].pooled for s in ref.scales], combine)
+        want_errors = torch.stack([codes[s].error for s in ref.scales], -1)
+        torch.testing.assert_close(pooled, want_pooled, atol=2e-4, rtol=1e-4)
+        torch.testing.assert_close(errors, want_errors, atol=1e-5, rtol=1e-5)
+        for s in nat.scales:
+            phi = nat.coders[s].dictionary
+            torch.testing.assert_close(phi, ref.coders[s].dictionary, atol=1e-5, rtol=0)
+            torch.testing.assert_close(nat.coders[s].gram, phi @ phi.T, atol=1e-5, rtol=0)
+            picked = (codes[s].coefficients.reshape(-1, phi.shape[0]) != 0).any(0)
+            assert torch.equal(phi[~picked], before[s][~picked])  # unpicked atoms: not renormalised either
+            assert (phi[picked] != before[s][picked]).any(1).all()
+
+
+def test_code_views_on_two_threads_equals_one():
+    """With two threads the scales run side by side (B ≤ 4); the numbers are the same bits."""
+    retina, _, a = _models()
+    b = MultiScaleCoder(list(retina.scales))
+    b.load_state_dict(a.state_dict())
+    before = torch.get_num_threads()
+    try:
+        for step in range(3):
+            views = _views(2, seed=step)
+            torch.set_num_threads(1)
+            one = native_step.code_views(retina, a, views, True, "concat")
+            torch.set_num_threads(2)
+            two = native_step.code_views(retina, b, views, True, "concat")
+            assert all(torch.equal(x, y) for x, y in zip(one, two))
+            for s in a.scales:
+                assert torch.equal(a.coders[s].dictionary, b.coders[s].dictionary)
+                assert torch.equal(a.coders[s].gram, b.coders[s].gram)
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_code_shifted_pairs_crops_as_the_image_bank_and_refuses_views_outside(small_images):
+    retina, _, a = _models()
+    b = MultiScaleCoder(list(retina.scales))
+    b.load_state_dict(a.state_dict())
+    bank = ImageBank(small_images, 128, margin=26.0)
+    index, x0, y0 = torch.tensor([0, 2]), torch.tensor([40, 30]), torch.tensor([10, 50])
+    shift = torch.tensor([3.25, -7.5])
+    views = bank.crop(torch.cat([index, index]), torch.cat([x0, x0]), torch.cat([y0, y0]),
+                      torch.cat([torch.zeros(2), shift]))
+    got = native_step.code_shifted_pairs(retina, a, bank, index, x0, y0, shift, True, "concat")
+    want = native_step.code_views(retina, b, views.contiguous(), True, "concat")
+    assert all(torch.equal(x, y) for x, y in zip(got, want))
+    with pytest.raises(IndexError, match="leaves the"):
+        native_step.code_shifted_pairs(retina, a, bank, index, torch.tensor([40, 190]), y0, shift, False, "concat")
+
+
+def test_scalings_are_listed_in_the_kernels_order():
+    assert native_step._SCALINGS == features.SCALINGS
+
+
+@pytest.mark.parametrize("scaling", features.SCALINGS)
+@pytest.mark.parametrize("transform,bias", [("none", 0.0), ("sqrt", 0.5)])
+def test_features_and_policy_draw_equal_the_torch_modules(scaling, transform, bias):
+    """Features as FeatureScaler makes them, and the very actions torch.distributions.Categorical draws
+    from the same generator state (its one-sample draw: argmax π/q, q ~ Exp(1))."""
+    torch.manual_seed(0)
+    scaler, gibbs, _, _ = make_agent(12, 5, feature_transform=transform, feature_scaling=scaling, feature_bias=bias,
+                                     init_std=1.0)
+    pooled = torch.rand(64, 12) * 3
+    scaler.update(pooled[:32])
+    scaler.update(pooled[32:])
+    torch.testing.assert_close(native_step.features(scaler, pooled), scaler(pooled), atol=1e-5, rtol=1e-5)
+    for seed in range(10):
+        torch.manual_seed(seed)
+        want = torch.distributions.Categorical(logits=gibbs(scaler(pooled))).sample()
+        torch.manual_seed(seed)
+        action, f = native_step.policy_sample(scaler, gibbs.weight, pooled)
+        assert torch.equal(action, want)
+        torch.testing.assert_close(f, scaler(pooled), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("b,lam", [(1, 0.0), (4, 0.01)])
+def test_nac_update_equals_the_torch_recurrences(b, lam, monkeypatch):
+    torch.manual_seed(0)
+    losses = []
+    for _ in range(2):
+        scaler, gibbs, _, critic = make_agent(10, 5, init_std=0.3)
+        losses.append(NaturalActorCriticLoss(scaler, gibbs, critic, alpha=0.1, beta=0.01, xi=0.01, weight_decay=lam))
+    losses[1].load_state_dict(losses[0].state_dict())
+    g = torch.Generator().manual_seed(1)
+    for _ in range(20):
+        pooled, nxt = torch.rand(b, 10, generator=g), torch.rand(b, 10, generator=g)
+        action, reward = torch.randint(5, (b,), generator=g), -torch.rand(b, 1, generator=g)
+        for loss in losses:
+            loss.scaler.update(pooled)
+        got = losses[0].update(pooled, action, nxt, reward)  # native
+        with monkeypatch.context() as m:
+            m.setattr(native_step, "can_act", lambda *a: False)
+            want = losses[1].update(pooled, action, nxt, reward)  # torch ops
+        for k in want:
+            torch.testing.assert_close(got[k], want[k], atol=1e-5, rtol=1e-5)
+        for (name, x), (_, y) in zip(losses[0].state_dict().items(), losses[1].state_dict().items()):
+            torch.testing.assert_close(x, y, atol=1e-5, rtol=1e-5, msg=name)
+
+
+@pytest.mark.parametrize("scaling,transform", [("standardize", "none"), ("rms_l2", "sqrt")])
+@pytest.mark.parametrize("b", [1, 3])
+def test_stats_update_equals_the_torch_update(scaling, transform, b, monkeypatch):
+    a = features.FeatureScaler(7, scaling=scaling, transform=transform, rate=0.1)
+    t = features.FeatureScaler(7, scaling=scaling, transform=transform, rate=0.1)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(15):
+        x = torch.rand(b, 7, generator=g)
+        a.update(x)
+        with monkeypatch.context() as m:
+            m.setattr(native_step, "can_act", lambda *args: False)
+            t.update(x)
+        assert int(a.count) == int(t.count)
+        torch.testing.assert_close(a.mean, t.mean, atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(a.var, t.var, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("envs", [1, 3])
+def test_one_native_vergence_step_equals_the_python_fused_step(compose, envs):
+    """From one state, the one-call native step and the fused step on the Python modules take the same
+    actions, reach the same env state, observation and weights — over steps where stimuli end too."""
+    cfg = compose([f"train.num_envs={envs}", "data.builtin_count=3", "data.builtin_size=200"])
+    runs = []
+    for native in (True, False):
+        gen = torch.Generator().manual_seed(0)
+        retina = build_retina(cfg.coder)
+        coder = build_coder(cfg.coder, retina, gen)
+        env = build_env(cfg, retina, coder, batch=envs, seed=1)
+        agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), "cpu", gen)
+        if not native:
+            env.native_step_args = lambda: None
+        torch.manual_seed(3)
+        obs = env.reset_arrays(torch.ones(envs, dtype=torch.bool))
+        agent.scaler.update(obs["pooled_activity"])
+        step = FusedStep(env, agent)
+        assert (step._native_args(obs["pooled_activity"]) is not None) == native  # which path each run takes
+        actions, rewards = [], []
+        for t in range(23):  # two stimulus ends (period 10)
+            agent.loss.set_step_scale(1.0 / (1.0 + t / 10.0))
+            out, obs, diag = step.step(obs, update_stats=True)
+            actions.append(out["action"].clone())
+            rewards.append(out["next"]["reward"].clone())
+        runs.append((torch.stack(actions), torch.stack(rewards), obs, env.get_state(), coder.state_dict(),
+                     agent.state_dict(), diag))
+    (a0, r0, o0, e0, c0, g0, d0), (a1, r1, o1, e1, c1, g1, d1) = runs
+    assert torch.equal(a0, a1)
+    torch.testing.assert_close(r0, r1, atol=1e-5, rtol=0)
+    assert o0.keys() == o1.keys()
+    for k in o0:
+        torch.testing.assert_close(o0[k], o1[k], atol=5e-4, rtol=1e-4, msg=k)
+    for k in ("_index", "_x0", "_y0", "_disparity", "_vergence", "_iteration"):
+        assert torch.equal(e0[k], e1[k]), k
+    for sd0, sd1 in ((c0, c1), (g0, g1)):
+        for k in sd0:
+            torch.testing.assert_close(sd0[k], sd1[k], atol=1e-4, rtol=1e-4, msg=k)
+    for k in d0:
+        torch.testing.assert_close(d0[k], d1[k], atol=1e-4, rtol=1e-4, msg=k)
+    assert np.isfinite(r0.numpy()).all()
