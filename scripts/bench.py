@@ -6,8 +6,10 @@ single-agent NumPy implementation of the same step and the machine's own fp32 GE
     python scripts/bench.py --device cuda --B 1 1024 16384 65536
     python scripts/bench.py --B 256 --threads 1 --out bench.json
 
-Threads (``--threads auto``, the default): one torch thread for B ≤ 4 (``train.threads=1``, the training
-default: a single eye's small GEMMs run faster on one core than split over two) and every core above.
+Threads (``--threads auto``, the default): every core, for every B — at B ≤ 4 the native step runs the
+coarse and the fine scale side by side on two threads (``train.threads=2``), above that every thread
+works on each scale in turn.  The training default, ``train.threads=1``, leaves the other core to a
+parallel sweep's next job (README "Sweeps").
 
 "Ours" is ``motionparallax.train.run_training`` itself on the vergence task (``train.num_envs=B``, the
 default config otherwise), timed by its own loop clock (policy, env step with the coder's learning,
@@ -76,7 +78,9 @@ def flops_per_agent_step(batch: int = 1, stimulus_period: int = 10) -> dict:
     correlations and ``D`` residual entries (``2kP(N + D)``) and the dictionary's gradient over the picks
     (``4kPD``); the first view of each stimulus is encoded once more (``1/stimulus_period``).  Once per
     step, shared by the batch: the Gram matrix of the updated atoms (``2N²D`` a scale).  The agent's few
-    thousand operations per eye are counted too.
+    thousand operations per eye are counted too.  These are the algorithm's FLOPs: at B ≤ 4 the native step
+    does less than this — the pyramids as banded passes (~1/5 of the dense products) and only the Gram rows
+    of the atoms that moved (~60 % at B = 1) — so there "GFLOP/s" is the algorithm's rate, not the GEMMs'.
     """
     enc = grad = gram = 0.0
     d = 2 * PATCH * PATCH
@@ -231,15 +235,15 @@ def bench_numpy(steps: int) -> dict:
     return {"steps": steps, "wall_s": wall, "agent_steps_per_s": steps / wall}
 
 
-def compute_floor_us(steps: int = 2000) -> float | None:
-    """µs per B = 1 step of the coder's compute alone, on one thread: the native operator that crops the two
+def compute_floor_us(threads: int, steps: int = 2000) -> float | None:
+    """µs per B = 1 step of the coder's compute alone, on ``threads`` threads: the native operator that crops the two
     views and, per scale, runs the pyramid, the patch pass, the correlation GEMM, matching pursuit, the
     learning step and the Gram rows of the moved atoms (``torch.ops.motionparallax.code_shifted_pairs``),
     called back to back (no policy, NAC, env bookkeeping or logging).  It bounds what a B = 1 training step
-    on one thread can cost.  None without the native step."""
+    on as many threads can cost.  None without the native step."""
     if not native_step.load():
         return None
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose("config", overrides=["train.num_envs=1"])
     retina = build_retina(cfg.coder)
@@ -277,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--B", type=int, nargs="+", default=[1, 16, 64, 256, 1024], help="batch sizes (eyes per env batch)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:N] for ours (the NumPy loop is always CPU)")
     ap.add_argument("--threads", default="auto",
-                    help="torch intra-op threads for ours: a number, or auto (1 for B ≤ 4, else every core)")
+                    help="torch intra-op threads for ours: a number, or auto (every core)")
     ap.add_argument("--agent-steps", type=int, default=12000, help="agent-steps to time per B (≥ --min-steps steps)")
     ap.add_argument("--min-steps", type=int, default=30)
     ap.add_argument("--max-steps", type=int, default=2000)
@@ -297,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     def threads_for(b: int) -> int:
-        return (1 if b <= 4 else cores) if args.threads == "auto" else max(1, int(args.threads))
+        return cores if args.threads == "auto" else max(1, int(args.threads))
 
     hw = {"machine": platform.machine(), "processor": platform.processor() or platform.machine(),
           "cpu_count": cores, "threads": args.threads, "torch": torch.__version__,
@@ -329,13 +333,14 @@ def main(argv: list[str] | None = None) -> int:
         ref["gflops"] = ref["agent_steps_per_s"] * flops_per_agent_step(1)["total"] / 1e9
         print(f"NumPy single agent: {ref['agent_steps_per_s']:.0f} agent-steps/s", flush=True)
 
-    floor = compute_floor_us() if args.device == "cpu" and args.numpy_steps else None
+    floor = compute_floor_us(threads_for(1)) if args.device == "cpu" and args.numpy_steps else None
     if floor:
-        print(f"B = 1 compute floor (one thread, the coder's kernels and GEMMs alone): {floor:.0f} µs a step", flush=True)
+        print(f"B = 1 compute floor ({threads_for(1)} thread(s), the coder's operator alone): {floor:.0f} µs a step",
+              flush=True)
     peak = gemm.get("cuda", gemm["cpu"]) if args.device.startswith("cuda") else gemm["cpu"]
     result = {"time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "device": args.device,
               "hardware": hw, "gemm_gflops": gemm, "ours": rows, "ours_torchrl_step": torchrl_rows, "numpy": ref,
-              "b1_compute_floor_us": floor,
+              "b1_compute_floor_us": floor, "b1_compute_floor_threads": threads_for(1),
               "command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])])}
     best = max(rows, key=lambda r: r["agent_steps_per_s"])
     result["best"] = {"B": best["B"], "agent_steps_per_s": best["agent_steps_per_s"]}

@@ -115,9 +115,10 @@ def test_bench_script_runs_and_writes_its_table(tmp_path, subprocess_env):
     assert res.returncode == 0, res.stderr[-2000:]
     data = json.loads(out.read_text())
     assert [r["B"] for r in data["ours"]] == [1, 8]
-    assert [r["threads"] for r in data["ours"]] == [1, data["hardware"]["cpu_count"]]  # --threads auto
+    assert [r["threads"] for r in data["ours"]] == [data["hardware"]["cpu_count"]] * 2  # --threads auto: every core
     assert all(r["agent_steps_per_s"] > 0 and r["gflops"] > 0 for r in data["ours"])
     assert data["numpy"]["agent_steps_per_s"] > 0 and data["speedup_B1_vs_numpy"] > 0
     assert data["b1_compute_floor_us"] is None or data["b1_compute_floor_us"] > 0
+    assert data["b1_compute_floor_threads"] == data["hardware"]["cpu_count"]
     assert [r["fused"] for r in data["ours"]] == [True, True] and data["ours_torchrl_step"][0]["fused"] is False
     assert "| NumPy, 1 agent |" in res.stdout and "`train.fused=false`" in res.stdout
