@@ -17,7 +17,8 @@ train:
   checkpoint_every: 10000
   resume: null           # a checkpoint or run dir to continue from, bit for bit (same config but train.steps etc.)
   fused: true           # the step on plain tensors (motionparallax/fused.py); false: TorchRL's env.step/loss/backward
-  threads: 1             # torch intra-op threads (1 is fastest for B = 1 on a small CPU, and one core per parallel job)
+  threads: 1             # torch intra-op threads: 1 = one core per job of a parallel sweep; for a single run use every
+                         # core (train.threads=2 here: at B ≤ 4 the two scales then run side by side, 1.4× faster)
   progress: true         # tqdm progress bar
   objective: final       # what the app returns to a sweeper (Optuna minimises it), from the logged training AME:
                          # final: the last value (train_ame_px); mean: the mean over the run (train_ame_mean_px),

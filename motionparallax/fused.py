@@ -12,6 +12,11 @@ loss's ``forward`` and a backward pass) computes the same thing; ``tests/test_fu
 one seed and compares every weight.  At B = 1 the plumbing costs more than the step's arithmetic
 (README "Speed"), so the fused step is what makes a single eye fast; ``train.fused=false`` runs the
 TorchRL path, e.g. for an env of your own that has only ``_step``/``_reset``.
+
+Where the env offers ``native_step_args`` (the vergence env on the CPU, float32) and the agent is on the
+CPU too, the first four lines are one call of the native operator ``vergence_step``
+(:mod:`motionparallax.native_step`): the same draws and arithmetic as the modules, to float rounding
+(``tests/test_native_step.py``), without a Python call per part.
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ def _compile(cxx: str) -> str:
     libdir = str(root / "lib")
     abi = f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}"
     command = [cxx, *FLAGS, abi, *includes, str(SOURCE), "-x", "c", str(native.SOURCE), "-x", "none",
-               f"-L{libdir}", "-lc10", "-ltorch_cpu", f"-Wl,-rpath,{libdir}", "-lpthread", "-lm"]
+               f"-L{libdir}", "-lc10", "-ltorch_cpu", f"-Wl,-rpath,{libdir}", "-Wl,-Bsymbolic", "-lpthread", "-lm"]
     key = (SOURCE.read_bytes() + native.SOURCE.read_bytes() + " ".join(command).encode() + torch.__version__.encode()
            + native._cpu_signature())
     try:
