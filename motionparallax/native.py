@@ -57,15 +57,25 @@ def _compile(cc: str) -> Path:
         return cached_build("mp-kernel-portable.so", key, [cc, *portable, str(SOURCE), "-lpthread", "-lm"])
 
 
+def find_compiler(env_var: str, names: tuple[str, ...]) -> str | None:
+    """The compiler ``$env_var`` names, else the first of ``names`` on the PATH (None if none)."""
+    return os.environ.get(env_var) or next((p for p in map(shutil.which, names) if p), None)
+
+
+def turned_off() -> bool:
+    """``MOTIONPARALLAX_NATIVE=0``: the kernel and the native step are off for the whole process."""
+    return os.environ.get("MOTIONPARALLAX_NATIVE", "1") == "0"
+
+
 def load() -> ctypes.CDLL | None:
     """The compiled kernel, or None (then :func:`unavailable_reason` says why); built at most once a process."""
     global _lib, _error
     if _lib is not None or _error is not None:
         return _lib
-    if os.environ.get("MOTIONPARALLAX_NATIVE", "1") == "0":
+    if turned_off():
         _error = "MOTIONPARALLAX_NATIVE=0 turns it off"
         return None
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    cc = find_compiler("CC", ("cc", "gcc", "clang"))
     if cc is None:
         _error = "no C compiler found (install gcc, or set CC)"
         return None

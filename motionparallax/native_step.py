@@ -19,8 +19,6 @@ says why and everything runs in Python.  ``MOTIONPARALLAX_NATIVE=0`` turns it of
 
 from __future__ import annotations
 
-import os
-import shutil
 from pathlib import Path
 
 import torch
@@ -56,10 +54,10 @@ def load() -> bool:
     global _loaded, _error
     if _loaded or _error is not None:
         return _loaded
-    if os.environ.get("MOTIONPARALLAX_NATIVE", "1") == "0":
+    if native.turned_off():
         _error = "MOTIONPARALLAX_NATIVE=0 turns it off"
         return False
-    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
+    cxx = native.find_compiler("CXX", ("c++", "g++", "clang++"))
     if cxx is None:
         _error = "no C++ compiler found (install g++, or set CXX)"
         return False
