@@ -82,11 +82,21 @@ def can_code(retina, coder) -> bool:
         return False
     if list(coder.scales) != list(retina.scales):
         return False
-    for c in coder.coders.values():
+    coders = list(coder.coders.values())
+    if len({c.k for c in coders}) != 1 or len({c.n_atoms for c in coders}) != 1:
+        return False  # the operator takes one k and one N for every scale
+    for c in coders:
         if not native.supports(c.dictionary, c.dictionary) or c.gram.shape != (c.n_atoms, c.n_atoms) \
                 or not c.gram.is_contiguous() or not c.dictionary.is_contiguous():
             return False
     return load()
+
+
+def _ops():
+    """``torch.ops.motionparallax``, built and loaded first; raises with the reason where it cannot be."""
+    if not load():
+        raise RuntimeError(f"the native step is unavailable: {_error}")
+    return torch.ops.motionparallax
 
 
 def coding_args(retina, coder, learn: bool, combine: str) -> list:
@@ -105,7 +115,7 @@ def code_shifted_pairs(retina, coder, bank, index: torch.Tensor, x0: torch.Tenso
     """:func:`code_views` of the B binocular pairs of the shift source, cropped in the same call: the left
     views at ``(x0, y0)`` of ``bank`` image ``index``, the right ones at ``x0 + shift`` (``(B,)`` each; the
     crop of :meth:`ImageBank.crop`).  Raises IndexError when a view leaves the bank."""
-    return torch.ops.motionparallax.code_shifted_pairs(bank.images, index, x0, y0, shift.to(torch.float32), bank.view,
+    return _ops().code_shifted_pairs(bank.images, index, x0, y0, shift.to(torch.float32), bank.view,
                                                        *coding_args(retina, coder, learn, combine))
 
 
@@ -113,7 +123,7 @@ def code_views(retina, coder, views: torch.Tensor, learn: bool, combine: str) ->
     """``(2B, S, S)`` views (B left, then B right) → pooled activity ``(B, F)`` and reconstruction error
     per scale ``(B, n_scales)``, with one learning step of every scale's dictionary when ``learn`` — what
     ``retina`` → ``coder`` → ``coder.learn`` do (see :func:`motionparallax.envs.vergence.encode_views`)."""
-    return torch.ops.motionparallax.code_views(views, *coding_args(retina, coder, learn, combine))
+    return _ops().code_views(views, *coding_args(retina, coder, learn, combine))
 
 
 def can_act(scaler, theta: torch.Tensor) -> bool:
@@ -132,14 +142,14 @@ _SCALINGS = ("standardize_l2", "standardize", "rms_l2", "l2", "none")  # feature
 
 def features(scaler, pooled: torch.Tensor) -> torch.Tensor:
     """``scaler(pooled)`` (:class:`~motionparallax.features.FeatureScaler`) for ``(B, F)`` pooled activity."""
-    return torch.ops.motionparallax.scale_features(pooled.contiguous(), scaler.mean, scaler.var, *_scaling(scaler))
+    return _ops().scale_features(pooled.contiguous(), scaler.mean, scaler.var, *_scaling(scaler))
 
 
 def policy_sample(scaler, theta: torch.Tensor, pooled: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``(B, F)`` pooled activity → ``(B,)`` actions drawn from the Gibbs policy with torch's default generator
     (the draw ``torch.distributions.Categorical(logits=θf).sample()`` makes: ``argmax π/q``, ``q ~ Exp(1)``)
     and the features ``(B, F')`` they were drawn from."""
-    return torch.ops.motionparallax.policy_sample(pooled.contiguous(), scaler.mean, scaler.var, theta.detach(),
+    return _ops().policy_sample(pooled.contiguous(), scaler.mean, scaler.var, theta.detach(),
                                                   *_scaling(scaler))
 
 
@@ -150,14 +160,16 @@ def nac_update(scaler, features: torch.Tensor, action: torch.Tensor, next_pooled
     next pooled activity ``(B, F)`` (scaled here as ``scaler`` does) and rewards ``(B, 1)``; returns
     (td_error, avg_reward, entropy, natural_gradient_norm) as one ``(4,)`` tensor (see
     :meth:`NaturalActorCriticLoss.update`)."""
-    return torch.ops.motionparallax.nac_update(
-        features, action, next_pooled, reward, scaler.mean, scaler.var, *_scaling(scaler), theta, w, v, avg_reward,
-        alpha, beta, xi, weight_decay)
+    f = features.to(torch.float32).contiguous()
+    return _ops().nac_update(
+        f, action.reshape(-1).long().contiguous(), next_pooled.to(torch.float32).contiguous(),
+        reward.reshape(-1, 1).to(torch.float32).contiguous(), scaler.mean, scaler.var, *_scaling(scaler), theta, w,
+        v, avg_reward, alpha, beta, xi, weight_decay)
 
 
 def stats_update(scaler, pooled: torch.Tensor) -> None:
     """``scaler.update(pooled)`` for ``(B, F)`` pooled activity, in place."""
-    torch.ops.motionparallax.stats_update(pooled.contiguous(), scaler.mean, scaler.var, scaler.count,
+    _ops().stats_update(pooled.contiguous(), scaler.mean, scaler.var, scaler.count,
                                           scaler.transform == "sqrt", scaler.rate)
 
 
@@ -181,4 +193,4 @@ def agent_args(agent, cache: dict | None = None) -> list:
 def vergence_step(*args) -> list[torch.Tensor]:
     """``torch.ops.motionparallax.vergence_step``: one whole training step of the vergence task (see
     ``csrc/step.cpp`` and :meth:`motionparallax.fused.FusedStep.step`, which builds the arguments)."""
-    return torch.ops.motionparallax.vergence_step(*args)
+    return _ops().vergence_step(*args)

@@ -34,14 +34,14 @@ def _views(b, seed=0):
 
 
 @pytest.mark.parametrize("combine", ["concat", "sum"])
-@pytest.mark.parametrize("b", [1, 3])
+@pytest.mark.parametrize("b", [1, 3, 30])  # 30 eyes: batched pyramids, correlations in two chunks
 def test_code_views_equals_retina_coder_and_learning_step(b, combine):
     """Pooled activity, errors, the learnt atoms and their Gram matrix as the Python modules make them,
     over several learning steps; atoms no code picked stay exactly as they were."""
     from motionparallax.envs.vergence import combine_pooled
 
     retina, ref, nat = _models()
-    for step in range(4):
+    for step in range(4 if b < 10 else 2):
         views = _views(b, seed=step)
         before = {s: nat.coders[s].dictionary.clone() for s in nat.scales}
         pooled, errors = native_step.code_views(retina, nat, views, True, combine)
@@ -165,19 +165,21 @@ def test_stats_update_equals_the_torch_update(scaling, transform, b, monkeypatch
 
 
 @pytest.mark.parametrize("envs", [1, 3])
-def test_one_native_vergence_step_equals_the_python_fused_step(compose, envs):
-    """From one state, the one-call native step and the fused step on the Python modules take the same
-    actions, reach the same env state, observation and weights — over steps where stimuli end too."""
+def test_one_native_vergence_step_equals_the_python_fused_step(compose, envs, monkeypatch):
+    """From one state, the one-call native step and the fused step on the Python modules alone (no native
+    operator at all) take the same actions, reach the same env state, observation and weights — over steps
+    where stimuli end too."""
     cfg = compose([f"train.num_envs={envs}", "data.builtin_count=3", "data.builtin_size=200"])
     runs = []
     for native in (True, False):
+        if not native:  # the torch modules throughout: retina, coder, policy, NAC, statistics
+            monkeypatch.setattr(native_step, "can_code", lambda *a: False)
+            monkeypatch.setattr(native_step, "can_act", lambda *a: False)
         gen = torch.Generator().manual_seed(0)
         retina = build_retina(cfg.coder)
         coder = build_coder(cfg.coder, retina, gen)
         env = build_env(cfg, retina, coder, batch=envs, seed=1)
         agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), "cpu", gen)
-        if not native:
-            env.native_step_args = lambda: None
         torch.manual_seed(3)
         obs = env.reset_arrays(torch.ones(envs, dtype=torch.bool))
         agent.scaler.update(obs["pooled_activity"])

@@ -45,31 +45,39 @@ def test_exploding_weights_stop_with_the_step_and_quantity(tmp_path, compose):
         run_training(cfg, tmp_path)
 
 
-@pytest.mark.parametrize("fused", ["true", "false"])
-def test_fault_mid_run_keeps_the_last_good_checkpoint(tmp_path, compose, monkeypatch, fused):
-    real_step = VergenceEnv.step_arrays  # what the loops step (the TorchRL path through _step) ...
-    real_native = native_step.vergence_step  # ... or, the fused one where it can, the native operator
+@pytest.mark.parametrize("path", ["native", "fused", "torchrl"])
+def test_fault_mid_run_keeps_the_last_good_checkpoint(tmp_path, compose, monkeypatch, path):
+    """A NaN reward at step 12 stops the run with the last good checkpoint named and intact, whichever step
+    ran: the native operator, the fused step on the Python modules, or TorchRL's."""
     calls = {"n": 0}
 
-    def poisoned(self, action):
-        out = real_step(self, action)
+    def poison(reward):
         calls["n"] += 1
-        if calls["n"] == 12:
-            out["reward"] = torch.full_like(out["reward"], float("nan"))
-        return out
+        return torch.full_like(reward, float("nan")) if calls["n"] == 12 else reward
 
-    def poisoned_native(*args):
-        out = real_native(*args)
-        calls["n"] += 1
-        if calls["n"] == 12:
-            out[3] = torch.full_like(out[3], float("nan"))  # the reward
-        return out
+    if path == "native":
+        real_native = native_step.vergence_step
 
-    monkeypatch.setattr(VergenceEnv, "step_arrays", poisoned)
-    monkeypatch.setattr(native_step, "vergence_step", poisoned_native)
+        def poisoned_native(*args):
+            out = real_native(*args)
+            out[3] = poison(out[3])  # the reward
+            return out
+
+        monkeypatch.setattr(native_step, "vergence_step", poisoned_native)
+    else:  # a subclass or patch of step_arrays takes the Python step (the native one would not call it)
+        real_step = VergenceEnv.step_arrays
+
+        def poisoned(self, action):
+            out = real_step(self, action)
+            out["reward"] = poison(out["reward"])
+            return out
+
+        monkeypatch.setattr(VergenceEnv, "step_arrays", poisoned)
+    fused = "false" if path == "torchrl" else "true"
     cfg = compose(["train.steps=30", "train.checkpoint_every=5", "train.log_every=5", f"train.fused={fused}", *SMALL])
     with pytest.raises(NumericalFault, match=r"step 12: the reward became NaN or inf.*last\.pt") as e:
         run_training(cfg, tmp_path)
+    assert calls["n"] == 12  # the poisoned step is the one that ran
     assert str(tmp_path / "checkpoints" / "last.pt") in str(e.value)
     ck = load_checkpoint(tmp_path)
     assert ck["step"] == 10  # the last good state, intact

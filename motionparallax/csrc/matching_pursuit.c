@@ -181,11 +181,10 @@ typedef struct {
     float eps;
 } grad_job_t;
 
-static void *grad_rows(void *arg) {
-    const grad_job_t *J = (const grad_job_t *)arg;
-    const int N = J->n, D = J->d, K = J->k;
+/* Adds rows [row0, row1)'s terms a_mᵀ r_m / (‖x_m‖² + eps) to the gradient rows of their supports. */
+static void accumulate_gradient(const grad_job_t *J) {
+    const int D = J->d, K = J->k;
     float r[MAX_D];
-    memset(J->grad, 0, sizeof(float) * (size_t)N * (size_t)D);
     for (long m = J->row0; m < J->row1; ++m) {
         const int32_t *sup = J->support + m * K;
         const float *val = J->value + m * K;
@@ -201,6 +200,12 @@ static void *grad_rows(void *arg) {
             for (int i = 0; i < D; ++i) g[i] += w * r[i];
         }
     }
+}
+
+static void *grad_rows(void *arg) {
+    const grad_job_t *J = (const grad_job_t *)arg;
+    memset(J->grad, 0, sizeof(float) * (size_t)J->n * (size_t)J->d);
+    accumulate_gradient(J);
     return 0;
 }
 
@@ -239,23 +244,8 @@ int mp_learn_picked(float *dict, const float *x, const int32_t *support, const f
         if (support[i] >= 0) mark[support[i]] = 1;
     for (int n = 0; n < N; ++n)
         if (mark[n]) memset(grad + (long)n * D, 0, sizeof(float) * (size_t)D);
-    grad_job_t job = {dict, x, value, xsq, support, grad, 0, M, N, D, K, eps};
-    float r[MAX_D];
-    for (long m = job.row0; m < job.row1; ++m) { /* as grad_rows, without its memset of all N rows */
-        const int32_t *sup = support + m * K;
-        const float *val = value + m * K;
-        memcpy(r, x + m * D, sizeof(float) * (size_t)D);
-        for (int q = 0; q < K && sup[q] >= 0; ++q) {
-            const float *phi = dict + (long)sup[q] * D;
-            for (int i = 0; i < D; ++i) r[i] -= val[q] * phi[i];
-        }
-        const float s = 1.0f / (xsq[m] + eps);
-        for (int q = 0; q < K && sup[q] >= 0; ++q) {
-            const float w = val[q] * s;
-            float *g = grad + (long)sup[q] * D;
-            for (int i = 0; i < D; ++i) g[i] += w * r[i];
-        }
-    }
+    const grad_job_t job = {dict, x, value, xsq, support, grad, 0, M, N, D, K, eps};
+    accumulate_gradient(&job); /* as grad_rows, without its memset of all N rows */
     int moved = 0;
     for (int n = 0; n < N; ++n) {
         if (!mark[n]) continue;

@@ -52,6 +52,8 @@ class Helper {
     static Helper *get() {
         static std::once_flag once;
         std::call_once(once, [] { pthread_atfork(nullptr, nullptr, [] { instance_ = nullptr; }); });
+        static std::mutex making;
+        std::lock_guard<std::mutex> lock(making);
         if (!instance_) instance_ = new Helper();  // never destroyed: it lives as long as the process
         return instance_;
     }
@@ -73,6 +75,11 @@ class Helper {
 
   private:
     Helper() { std::thread([this] { loop(); }).detach(); }
+    static void pause() {
+#if defined(__x86_64__) || defined(__i386__)
+        __builtin_ia32_pause();  // a spinning core's hint: gentler on a sibling hyperthread and on power
+#endif
+    }
     void loop() {
         if (MKL_Set_Num_Threads_Local) MKL_Set_Num_Threads_Local(1);
         if (omp_set_num_threads) omp_set_num_threads(1);
@@ -83,12 +90,15 @@ class Helper {
                     std::unique_lock<std::mutex> lock(m_);
                     cv_.wait(lock, [this] { return state_.load(std::memory_order_acquire) == 1; });
                 }
+                pause();
             }
+            if (MKL_Set_Num_Threads_Local) MKL_Set_Num_Threads_Local(1);  // again: ATen's lazy init may reset it
             try {
                 fn_();
             } catch (...) {
                 err_ = std::current_exception();
             }
+            fn_ = nullptr;  // it refers to the caller's frame
             state_.store(2, std::memory_order_release);
         }
     }
@@ -101,6 +111,7 @@ class Helper {
 };
 
 constexpr double kEps = 1e-8;  // coder.py / retina.py _EPS
+constexpr int64_t kChunkRows = 2048;  // native.CHUNK_ROWS
 
 void check_f32(const at::Tensor &t, const char *what) {
     TORCH_CHECK(t.device().is_cpu() && t.scalar_type() == at::kFloat && t.is_contiguous(), what,
@@ -223,16 +234,24 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
         at::Tensor x = ws.get(2, {M, D}, views.options());
         mp_patches(reduced.data_ptr<float>(), x.data_ptr<float>(), B, static_cast<int>(r), static_cast<int>(patch),
                    static_cast<int>(strides[s]), static_cast<float>(kEps), threads);
-        at::Tensor corr = ws.get(3, {M, N}, views.options());
-        at::mm_out(corr, x, dict.t());
+        // The correlations a chunk of whole eyes (≥ 2048 rows) at a time, into one buffer that stays in cache.
+        const int64_t chunk = std::min(M, std::max<int64_t>(P, kChunkRows / P * P));
+        at::Tensor corr = ws.get(3, {chunk, N}, views.options());
         at::Tensor support = ws.get(4, {M, k}, views.options().dtype(at::kInt));
         at::Tensor value = ws.get(5, {M, k}, views.options());
         at::Tensor xsq = ws.get(6, {M}, views.options()), rsq = ws.get(7, {M}, views.options());
         at::Tensor pool = ws.get(8, {B, N}, views.options());
-        const int got = mp_encode(corr.data_ptr<float>(), gram.data_ptr<float>(), dict.data_ptr<float>(),
-                                  x.data_ptr<float>(), support.data_ptr<int32_t>(), value.data_ptr<float>(),
-                                  xsq.data_ptr<float>(), rsq.data_ptr<float>(), pool.data_ptr<float>(), M, P,
-                                  static_cast<int>(N), static_cast<int>(D), static_cast<int>(k), threads);
+        int got = 1;
+        for (int64_t r0 = 0; r0 < M && got > 0; r0 += chunk) {
+            const int64_t rows = std::min(chunk, M - r0);
+            at::Tensor c = corr.narrow(0, 0, rows);
+            at::mm_out(c, x.narrow(0, r0, rows), dict.t());
+            got = mp_encode(c.data_ptr<float>(), gram.data_ptr<float>(), dict.data_ptr<float>(),
+                            x.data_ptr<float>() + r0 * D, support.data_ptr<int32_t>() + r0 * k,
+                            value.data_ptr<float>() + r0 * k, xsq.data_ptr<float>() + r0, rsq.data_ptr<float>() + r0,
+                            pool.data_ptr<float>() + (r0 / P) * N, rows, P, static_cast<int>(N), static_cast<int>(D),
+                            static_cast<int>(k), threads);
+        }
         TORCH_CHECK(got > 0, "the native kernel refused N=", N, ", D=", D, ", k=", k);
         const float *xs = xsq.data_ptr<float>(), *rs = rsq.data_ptr<float>();
         for (int64_t b = 0; b < B; ++b) {  // eq. 2.3 per eye
@@ -267,6 +286,8 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
     std::unique_lock<std::mutex> using_helper;
     if (helper) using_helper = std::unique_lock<std::mutex>(helper->busy, std::try_to_lock);
     if (helper && using_helper.owns_lock()) {  // scale 0 here, the others on the helper
+        // this thread's GEMMs on one thread too while the helper works (restored below)
+        const int mkl_before = MKL_Set_Num_Threads_Local ? MKL_Set_Num_Threads_Local(1) : 0;
         helper->post([&] {
             for (int64_t s = 1; s < n_scales; ++s) code_scale(s);
         });
@@ -276,6 +297,7 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
         } catch (...) {
             mine = std::current_exception();
         }
+        if (MKL_Set_Num_Threads_Local) MKL_Set_Num_Threads_Local(mkl_before);
         helper->wait();  // rethrows the helper's error
         if (mine) std::rethrow_exception(mine);
     } else {
@@ -623,7 +645,7 @@ TORCH_LIBRARY(motionparallax, m) {
     m.def("code_shifted_pairs(Tensor images, Tensor index, Tensor x0, Tensor y0, Tensor shift, int view, "
           "Tensor[] pyramids, Tensor(a!)[] dicts, Tensor(b!)[] grams, int[] windows, int[] strides, int patch, int k, "
           "float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)", TORCH_FN(code_shifted_pairs));
-    m.def("vergence_step(Tensor pooled, Tensor mean, Tensor var, int scaling, bool sqrt_transform, float gain, "
+    m.def("vergence_step(Tensor pooled, Tensor(j!) mean, Tensor(k!) var, int scaling, bool sqrt_transform, float gain, "
           "float bias, float eps, Tensor(a!) theta, Tensor(b!) w, Tensor(c!) v, Tensor(d!) avg_reward, float alpha, "
           "float beta, float xi, float weight_decay, Tensor images, Tensor index, Tensor x0, Tensor y0, "
           "Tensor disparity, Tensor(e!) vergence, Tensor(f!) iteration, Tensor actions, float max_vergence, "

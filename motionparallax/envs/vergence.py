@@ -83,10 +83,13 @@ class ActiveCodingMixin:
     _coding_cache: tuple | None = None
 
     def _native_coding(self) -> bool:
-        """:func:`native_step.can_code` for this env's retina and coder, asked again only when the coder's
-        atoms or Gram matrices are other tensors than last time (a load, a move to another device)."""
-        key = tuple(id(t) for c in self.coder.coders.values() for t in (c.dictionary, c.gram))
-        if key != self._native_key:
+        """:func:`native_step.can_code` for this env's retina and coder, asked again only when they, their
+        backends or the coder's atoms or Gram matrices are other objects than last time (a load, a move to
+        another device).  The key holds the objects themselves, so no id is reused while it is kept."""
+        key = (self.retina, self.retina.backend,
+               *(x for c in self.coder.coders.values() for x in (c, c.backend, c.k, c.dictionary, c.gram)))
+        old = self._native_key
+        if old is None or len(old) != len(key) or any(a is not b for a, b in zip(old, key)):
             self._native_key, self._native_ok = key, native_step.can_code(self.retina, self.coder)
         return self._native_ok
 
@@ -255,6 +258,10 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         """The env's part of the arguments of ``torch.ops.motionparallax.vergence_step`` (the whole training
         step in one native call, :mod:`motionparallax.fused`), or None where it cannot run (then the fused
         step calls :meth:`step_arrays`)."""
+        cls = type(self)  # a subclass that moves, observes or steps otherwise keeps its own Python methods
+        if cls._move is not VergenceEnv._move or cls.observe_arrays is not VergenceEnv.observe_arrays \
+                or cls.step_arrays is not ActiveCodingMixin.step_arrays:
+            return None
         if not (self._native_coding() and self.bank.images.device.type == "cpu"):
             return None
         return [self.bank.images, self._index, self._x0, self._y0, self._disparity, self._vergence, self._iteration,
@@ -264,7 +271,7 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         """:func:`native_step.coding_args`, its tensors and sizes kept while :meth:`_native_coding`'s key holds
         (only the learning rates, which a schedule changes, are read every step)."""
         cached = self._coding_cache
-        if cached is None or cached[0] != self._native_key:
+        if cached is None or cached[0] is not self._native_key:
             args = native_step.coding_args(self.retina, self.coder, learn, self.combine)
             cached = self._coding_cache = (self._native_key, args[:7], list(self.coder.coders.values()))
         return [*cached[1], [c.lr for c in cached[2]], learn, self.combine == "concat"]
