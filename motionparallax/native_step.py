@@ -148,7 +148,8 @@ def features(scaler, pooled: torch.Tensor) -> torch.Tensor:
 def policy_sample(scaler, theta: torch.Tensor, pooled: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``(B, F)`` pooled activity → ``(B,)`` actions drawn from the Gibbs policy with torch's default generator
     (the draw ``torch.distributions.Categorical(logits=θf).sample()`` makes: ``argmax π/q``, ``q ~ Exp(1)``)
-    and the features ``(B, F')`` they were drawn from."""
+    and the features ``(B, F')`` they were drawn from.  π is computed here, not by torch's softmax, so where
+    two of the ``π_a/q_a`` lie within float rounding of each other the pick may differ from torch's."""
     return _ops().policy_sample(pooled.contiguous(), scaler.mean, scaler.var, theta.detach(),
                                                   *_scaling(scaler))
 
