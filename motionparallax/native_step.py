@@ -110,13 +110,13 @@ def coding_args(retina, coder, learn: bool, combine: str) -> list:
             learn, combine == "concat"]
 
 
-def code_shifted_pairs(retina, coder, bank, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor,
-                       shift: torch.Tensor, learn: bool, combine: str) -> tuple[torch.Tensor, torch.Tensor]:
+def code_shifted_pairs(bank, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, shift: torch.Tensor,
+                       args: list) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`code_views` of the B binocular pairs of the shift source, cropped in the same call: the left
     views at ``(x0, y0)`` of ``bank`` image ``index``, the right ones at ``x0 + shift`` (``(B,)`` each; the
-    crop of :meth:`ImageBank.crop`).  Raises IndexError when a view leaves the bank."""
-    return _ops().code_shifted_pairs(bank.images, index, x0, y0, shift.to(torch.float32), bank.view,
-                                                       *coding_args(retina, coder, learn, combine))
+    crop of :meth:`ImageBank.crop`); ``args``: :func:`coding_args`.  Raises IndexError when a view leaves
+    the bank."""
+    return _ops().code_shifted_pairs(bank.images, index, x0, y0, shift.to(torch.float32), bank.view, *args)
 
 
 def code_views(retina, coder, views: torch.Tensor, learn: bool, combine: str) -> tuple[torch.Tensor, torch.Tensor]:

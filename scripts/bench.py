@@ -238,7 +238,7 @@ def bench_numpy(steps: int) -> dict:
 def compute_floor_us(threads: int, steps: int = 2000) -> float | None:
     """µs per B = 1 step of the coder's compute alone, on ``threads`` threads: the native operator that crops the two
     views and, per scale, runs the pyramid, the patch pass, the correlation GEMM, matching pursuit, the
-    learning step and the Gram rows of the moved atoms (``torch.ops.motionparallax.code_shifted_pairs``),
+    learning step and the Gram rows of the moved atoms (``native_step.code_shifted_pairs``),
     called back to back (no policy, NAC, env bookkeeping or logging).  It bounds what a B = 1 training step
     on as many threads can cost.  None without the native step."""
     if not native_step.load():
@@ -254,7 +254,7 @@ def compute_floor_us(threads: int, steps: int = 2000) -> float | None:
     args = native_step.coding_args(retina, coder, True, "concat")
 
     def step() -> None:
-        torch.ops.motionparallax.code_shifted_pairs(bank.images, index, x0, y0, shift, bank.view, *args)
+        native_step.code_shifted_pairs(bank, index, x0, y0, shift, args)
 
     for _ in range(100):
         step()

@@ -91,11 +91,12 @@ def test_code_shifted_pairs_crops_as_the_image_bank_and_refuses_views_outside(sm
     shift = torch.tensor([3.25, -7.5])
     views = bank.crop(torch.cat([index, index]), torch.cat([x0, x0]), torch.cat([y0, y0]),
                       torch.cat([torch.zeros(2), shift]))
-    got = native_step.code_shifted_pairs(retina, a, bank, index, x0, y0, shift, True, "concat")
+    got = native_step.code_shifted_pairs(bank, index, x0, y0, shift, native_step.coding_args(retina, a, True, "concat"))
     want = native_step.code_views(retina, b, views.contiguous(), True, "concat")
     assert all(torch.equal(x, y) for x, y in zip(got, want))
     with pytest.raises(IndexError, match="leaves the"):
-        native_step.code_shifted_pairs(retina, a, bank, index, torch.tensor([40, 190]), y0, shift, False, "concat")
+        native_step.code_shifted_pairs(bank, index, torch.tensor([40, 190]), y0, shift,
+                                       native_step.coding_args(retina, a, False, "concat"))
 
 
 def test_scalings_are_listed_in_the_kernels_order():

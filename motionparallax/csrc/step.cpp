@@ -13,6 +13,7 @@
 
 #include <pthread.h>
 
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <cmath>
@@ -416,10 +417,11 @@ void softmax_policy(const float *f, const float *theta, float *pi, int64_t B, in
 }
 
 // pooled (B, F) → (action (B,) int64 drawn from the Gibbs policy with torch's default generator, as
-// torch.distributions.Categorical.sample does; the features (B, F') it was drawn from).
-std::tuple<at::Tensor, at::Tensor> policy_sample(const at::Tensor &pooled, const at::Tensor &mean, const at::Tensor &var,
-                                                 const at::Tensor &theta, int64_t scaling, bool sqrt_transform,
-                                                 double gain, double bias, double eps) {
+// torch.distributions.Categorical.sample does; the features (B, F') it was drawn from; π (B, A)).
+std::tuple<at::Tensor, at::Tensor, at::Tensor> draw_policy(const at::Tensor &pooled, const at::Tensor &mean,
+                                                           const at::Tensor &var, const at::Tensor &theta,
+                                                           int64_t scaling, bool sqrt_transform, double gain,
+                                                           double bias, double eps) {
     at::Tensor f = scale_features(pooled, mean, var, scaling, sqrt_transform, gain, bias, eps);
     check_f32(theta, "theta");
     TORCH_CHECK(theta.dim() == 2 && theta.size(1) == f.size(1), "theta must be (A, F)");
@@ -444,12 +446,20 @@ std::tuple<at::Tensor, at::Tensor> policy_sample(const at::Tensor &pooled, const
         }
         act[b] = best;
     }
+    return {action, f, pi};
+}
+
+// The operator: draw_policy without π.
+std::tuple<at::Tensor, at::Tensor> policy_sample(const at::Tensor &pooled, const at::Tensor &mean, const at::Tensor &var,
+                                                 const at::Tensor &theta, int64_t scaling, bool sqrt_transform,
+                                                 double gain, double bias, double eps) {
+    auto [action, f, pi] = draw_policy(pooled, mean, var, theta, scaling, sqrt_transform, gain, bias, eps);
     return {action, f};
 }
 
 at::Tensor nac_core(const at::Tensor &f_t, const at::Tensor &action, const at::Tensor &f_next, const at::Tensor &reward,
                     const at::Tensor &theta, const at::Tensor &w, const at::Tensor &v, const at::Tensor &javg,
-                    double alpha, double beta, double xi, double weight_decay);
+                    double alpha, double beta, double xi, double weight_decay, const float *policy = nullptr);
 
 // The recurrences of table 2.1 for a batch of B transitions (the next pooled activity scaled here as
 // scale_features does), averaged over the batch, in place on theta
@@ -466,7 +476,7 @@ at::Tensor nac_update(const at::Tensor &f_t, const at::Tensor &action, const at:
 
 at::Tensor nac_core(const at::Tensor &f_t, const at::Tensor &action, const at::Tensor &f_next, const at::Tensor &reward,
                     const at::Tensor &theta, const at::Tensor &w, const at::Tensor &v, const at::Tensor &javg,
-                    double alpha, double beta, double xi, double weight_decay) {
+                    double alpha, double beta, double xi, double weight_decay, const float *policy) {
     for (auto *t : {&f_t, &reward, &theta, &w, &v, &javg}) check_f32(*t, "NAC tensors");
     TORCH_CHECK(action.device().is_cpu() && action.scalar_type() == at::kLong && action.is_contiguous(),
                 "action must be contiguous int64");
@@ -482,7 +492,10 @@ at::Tensor nac_core(const at::Tensor &f_t, const at::Tensor &action, const at::T
     rmean /= static_cast<float>(B);
     *j = *j * static_cast<float>(1.0 - xi) + static_cast<float>(xi) * rmean;  // Ĵ_{t+1}
     std::vector<float> pi(B * A), delta(B), coef(B * A);
-    softmax_policy(f, th, pi.data(), B, A, F);
+    if (policy)  // π(·|s_t) as the draw computed it (θ has not changed since)
+        std::copy(policy, policy + B * A, pi.begin());
+    else
+        softmax_policy(f, th, pi.data(), B, A, F);
     double td = 0.0, entropy = 0.0;
     for (int64_t b = 0; b < B; ++b) {
         float vf = 0.0f, vfn = 0.0f;
@@ -586,7 +599,7 @@ std::vector<at::Tensor> vergence_step(
     int64_t period, int64_t view, at::TensorList pyramids, at::TensorList dicts, at::TensorList grams,
     at::IntArrayRef windows, at::IntArrayRef strides, int64_t patch, int64_t k, at::ArrayRef<double> lrs, bool learn,
     bool concat, const at::Tensor &count, double stats_rate, bool update_stats) {
-    auto [action, f] = policy_sample(pooled, mean, var, theta, scaling, sqrt_transform, gain, bias, eps);
+    auto [action, f, pi] = draw_policy(pooled, mean, var, theta, scaling, sqrt_transform, gain, bias, eps);
     check_f32(disparity, "disparity");
     check_f32(vergence, "vergence");
     check_f32(actions, "actions");
@@ -623,7 +636,8 @@ std::vector<at::Tensor> vergence_step(
         dn[b] = it[b] >= period;
     }
     const at::Tensor f_next = scale_features(next_pooled, mean, var, scaling, sqrt_transform, gain, bias, eps);
-    at::Tensor diag = nac_core(f, action, f_next, reward, theta, w, v, javg, alpha, beta, xi, weight_decay);
+    at::Tensor diag = nac_core(f, action, f_next, reward, theta, w, v, javg, alpha, beta, xi, weight_decay,
+                               pi.data_ptr<float>());
     bool any_done = false;
     for (int64_t b = 0; b < B; ++b) any_done |= dn[b];
     // The next state is the next view where no stimulus ended: its statistics now (the caller folds in

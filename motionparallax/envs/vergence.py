@@ -279,8 +279,8 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
     def observe_arrays(self, learn: bool) -> dict[str, torch.Tensor]:
         retinal = self._disparity - self._vergence
         if self._native_coding() and self.bank.images.device.type == "cpu":  # crop and code in one native call
-            pooled, errors = torch.ops.motionparallax.code_shifted_pairs(
-                self.bank.images, self._index, self._x0, self._y0, retinal, self.bank.view, *self._coding_args(learn))
+            pooled, errors = native_step.code_shifted_pairs(self.bank, self._index, self._x0, self._y0, retinal,
+                                                            self._coding_args(learn))
         else:
             two = lambda t: torch.cat([t, t])  # noqa: E731  the left views, then the right ones, in one crop
             views = self.bank.crop(two(self._index), two(self._x0), two(self._y0),
