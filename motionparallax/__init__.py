@@ -14,15 +14,15 @@ if "torch" not in _sys.modules:
     # so it only takes effect if motionparallax is imported first; an explicit setting wins.
     _os.environ.setdefault("GOMP_SPINCOUNT", "10000")
 
-from .depth import DepthEstimator, DepthResult
-from .depth_head import DepthHead
-from .envs.parallax import ParallaxEnv
-from .coder import MultiScaleCoder, SparseCode, SparseCoder, matching_pursuit, pooled_activity, reconstruction_error
-from .envs.vergence import VergenceEnv
-from .features import FeatureScaler
-from .inference import VergenceAgent, VergenceResult
-from .nac import NaturalActorCriticLoss
-from .retina import Retina, ScaleSpec
+from motionparallax.depth.estimator import DepthEstimator, DepthResult
+from motionparallax.depth.head import DepthHead
+from motionparallax.envs.parallax import ParallaxEnv
+from motionparallax.coding.coder import MultiScaleCoder, SparseCode, SparseCoder, matching_pursuit, pooled_activity, reconstruction_error
+from motionparallax.envs.vergence import VergenceEnv
+from motionparallax.agent.features import FeatureScaler
+from motionparallax.depth.disparity import VergenceAgent, VergenceResult
+from motionparallax.agent.nac import NaturalActorCriticLoss
+from motionparallax.coding.retina import Retina, ScaleSpec
 
 __all__ = [
     "DepthEstimator", "DepthHead", "DepthResult", "FeatureScaler", "ParallaxEnv", "MultiScaleCoder", "NaturalActorCriticLoss", "Retina", "ScaleSpec", "SparseCode",

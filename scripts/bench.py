@@ -11,7 +11,7 @@ coarse and the fine scale side by side on two threads (``train.threads=2``), abo
 works on each scale in turn.  The training default, ``train.threads=1``, leaves the other core to a
 parallel sweep's next job (README "Sweeps").
 
-"Ours" is ``motionparallax.train.run_training`` itself on the vergence task (``train.num_envs=B``, the
+"Ours" is ``motionparallax.apps.train.run_training`` itself on the vergence task (``train.num_envs=B``, the
 default config otherwise), timed by its own loop clock (policy, env step with the coder's learning,
 natural actor-critic step, feature statistics, TensorBoard logging every 250 steps; set-up and the final
 checkpoint excluded).  The NumPy loop below is one agent stepping exactly the same algorithm, written the
@@ -38,12 +38,14 @@ import numpy as np
 import torch
 from hydra import compose, initialize_config_dir
 
-from motionparallax import native, native_step
-from motionparallax.build import build_coder, build_retina
-from motionparallax.image_bank import ImageBank
-from motionparallax.images import builtin_images
-from motionparallax.retina import pyramid_matrix
-from motionparallax.train import CONF_DIR, run_training
+from motionparallax.accel import kernel as native
+from motionparallax.accel import operators as native_step
+from motionparallax.runtime.factory import build_coder, build_retina
+from motionparallax.sources.image_bank import ImageBank
+from motionparallax.sources.images import builtin_images
+from motionparallax.coding.retina import pyramid_matrix
+from motionparallax.apps.train import run_training
+from motionparallax.runtime.cli import CONF_DIR
 
 SCALES = ((128, 8, 1), (80, 2, 4))  # window, downsample, stride: the default coarse and fine scales
 N_ATOMS, K, PATCH = 288, 10, 8

@@ -4,7 +4,7 @@
     python scripts/check_parallax.py --seeds 0 1 2 --out outputs/check_parallax [task=parallax_thesis ...]
 
 Runs `mp-train task=parallax` (or the task given among the overrides) once per seed, as many at once as
-``--jobs``, one torch thread each, then `python -m motionparallax.evaluate` on the scikit-image
+``--jobs``, one torch thread each, then `python -m motionparallax.apps.evaluate` on the scikit-image
 photographs (written by `make_photo_testset.py`) and on a fresh built-in set (``data.builtin_seed=1``:
 procedural images of the training kind that training never saw), and prints a table of wall time,
 fixation AME and depth errors; everything also goes to `<out>/summary.json`.
@@ -35,7 +35,7 @@ def one_seed(seed: int, out: Path, photos: Path, extra: list[str]) -> dict:
     run_dir = out / f"seed_{seed}"
     task = [] if any(o.startswith("task=") for o in extra) else ["task=parallax"]
     t0 = time.perf_counter()
-    run([sys.executable, "-m", "motionparallax.train", *task, f"seed={seed}", "train.progress=false",
+    run([sys.executable, "-m", "motionparallax.apps.train", *task, f"seed={seed}", "train.progress=false",
          f"hydra.run.dir={run_dir}", *extra], out / f"train_{seed}.log")
     wall = time.perf_counter() - t0
     summary = json.loads((run_dir / "train_summary.json").read_text())
@@ -43,7 +43,7 @@ def one_seed(seed: int, out: Path, photos: Path, extra: list[str]) -> dict:
            "calibration_s": summary["calibration_s"]}
     for name, over in (("photos", [f"data.images={photos}"]), ("fresh", ["data.builtin_seed=1"])):
         ev = run_dir / f"eval_{name}"
-        run([sys.executable, "-m", "motionparallax.evaluate", f"checkpoint={run_dir}", f"hydra.run.dir={ev}", *over],
+        run([sys.executable, "-m", "motionparallax.apps.evaluate", f"checkpoint={run_dir}", f"hydra.run.dir={ev}", *over],
             out / f"eval_{name}_{seed}.log")
         m = json.loads((ev / "metrics.json").read_text())
         res[name] = {k: m[k] for k in KEYS}

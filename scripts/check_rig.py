@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the checkout's package, without installing
-from motionparallax.reproduce import EVALUATE, RIG_DEPTHS  # noqa: E402  (the protocol, shared with reproduce.py)
+from motionparallax.apps.reproduce import EVALUATE, RIG_DEPTHS  # noqa: E402  (the protocol, shared with reproduce.py)
 
 
 def run(cmd: list[str], log: Path) -> None:
@@ -38,14 +38,14 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     ds, run_dir, ev = args.out / "dataset", args.out / f"seed_{args.seed}", args.out / f"eval_{args.seed}"
     t0 = time.perf_counter()
-    run([sys.executable, "-m", "motionparallax.capture", f"out={ds}", "emulate=true", "interactive=false",
+    run([sys.executable, "-m", "motionparallax.apps.capture", f"out={ds}", "emulate=true", "interactive=false",
          "depths=[" + ",".join(f"{d:g}" for d in RIG_DEPTHS) + "]"], args.out / "capture.log")
     t1 = time.perf_counter()
-    run([sys.executable, "-m", "motionparallax.train", "task=parallax_rig", "data=recorded", f"data.path={ds}",
+    run([sys.executable, "-m", "motionparallax.apps.train", "task=parallax_rig", "data=recorded", f"data.path={ds}",
          f"seed={args.seed}", "train.progress=false", f"hydra.run.dir={run_dir}", *args.overrides],
         args.out / f"train_{args.seed}.log")
     t2 = time.perf_counter()
-    run([sys.executable, "-m", "motionparallax.evaluate", *EVALUATE["rig"], f"checkpoint={run_dir}",
+    run([sys.executable, "-m", "motionparallax.apps.evaluate", *EVALUATE["rig"], f"checkpoint={run_dir}",
          f"hydra.run.dir={ev}"], args.out / f"eval_{args.seed}.log")
     m = json.loads((ev / "metrics.json").read_text())
     for name, rows in (("training depths (table 3.3)", m["depth_table"]), ("other depths (table 3.4)", m["depth_table_random"])):

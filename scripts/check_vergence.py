@@ -4,7 +4,7 @@
     python scripts/check_vergence.py --seeds 0 1 2 --out outputs/check [-- extra mp-train overrides]
 
 Runs `mp-train` once per seed (as many at once as there are CPU cores, one torch thread each), then
-`python -m motionparallax.evaluate` on the scikit-image photographs (written by
+`python -m motionparallax.apps.evaluate` on the scikit-image photographs (written by
 `make_photo_testset.py`) and on the built-in set, and prints a table of wall time, agent-steps/s and
 AME; everything also goes to `<out>/summary.json`.
 """
@@ -32,13 +32,13 @@ def run(cmd: list[str], log: Path) -> None:
 def one_seed(seed: int, out: Path, photos: Path, trials: int, extra: list[str]) -> dict:
     run_dir = out / f"seed_{seed}"
     t0 = time.perf_counter()
-    run([sys.executable, "-m", "motionparallax.train", f"seed={seed}", "train.progress=false",
+    run([sys.executable, "-m", "motionparallax.apps.train", f"seed={seed}", "train.progress=false",
          f"hydra.run.dir={run_dir}", *extra], out / f"train_{seed}.log")
     wall = time.perf_counter() - t0
     res = {"seed": seed, "wall_s": wall, **json.loads((run_dir / "train_summary.json").read_text())}
     for name, over in (("photos", [f"data.images={photos}"]), ("builtin", [])):
         ev = run_dir / f"eval_{name}"
-        run([sys.executable, "-m", "motionparallax.evaluate", f"checkpoint={run_dir}", f"trials={trials}",
+        run([sys.executable, "-m", "motionparallax.apps.evaluate", f"checkpoint={run_dir}", f"trials={trials}",
              f"hydra.run.dir={ev}", *over], out / f"eval_{name}_{seed}.log")
         res[f"ame_{name}_px"] = json.loads((ev / "metrics.json").read_text())["ame_px"]
     return res

@@ -7,7 +7,7 @@
     python scripts/reproduce.py --parts vergence parallax --seeds 0 1 2 3 --jobs 2 --out outputs/my_report
 
 Writes ``report.md``, ``report.json`` and ``figures/`` under ``outputs/reproduce/<time>/`` (see
-:mod:`motionparallax.reproduce`).  Exit status 1 if a section is missing or has a number that is not finite.
+:mod:`motionparallax.apps.reproduce`).  Exit status 1 if a section is missing or has a number that is not finite.
 """
 
 import sys
@@ -15,7 +15,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the checkout's package, without installing
 
-from motionparallax.reproduce import main  # noqa: E402
+from motionparallax.apps.reproduce import main  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,11 +1,13 @@
 import os
 from pathlib import Path
 
+from motionparallax.runtime.cli import CONF_DIR
+
 import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parent.parent
-CONF = ROOT / "conf"
+CONF = Path(CONF_DIR)
 
 torch.set_num_threads(1)
 
@@ -13,7 +15,7 @@ torch.set_num_threads(1)
 @pytest.fixture
 def small_images():
     """A few procedural textures, large enough for the default windows and ±26 px of shift."""
-    from motionparallax.images import builtin_images
+    from motionparallax.sources.images import builtin_images
 
     return builtin_images(count=3, size=200, seed=7)
 

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from motionparallax.checkpoint import CheckpointError, load_checkpoint
-from motionparallax.evaluate import run_evaluation
-from motionparallax.inference import VergenceAgent
-from motionparallax.train import run_training
+from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint
+from motionparallax.apps.evaluate import run_evaluation
+from motionparallax.depth.disparity import VergenceAgent
+from motionparallax.apps.train import run_training
 
 
 def test_config_composes_with_groups(compose):
@@ -70,7 +70,7 @@ def test_not_a_checkpoint_fails_clearly(tmp_path):
 def test_cli_train_then_evaluate(tmp_path, subprocess_env):
     run = tmp_path / "run"
     exe = shutil.which("mp-train") or None
-    cmd = [exe] if exe else [sys.executable, "-m", "motionparallax.train"]
+    cmd = [exe] if exe else [sys.executable, "-m", "motionparallax.apps.train"]
     subprocess.run(cmd + ["train.steps=30", "train.log_every=10", "train.progress=false", "data.builtin_count=3",
                           "data.builtin_size=200", f"hydra.run.dir={run}"], check=True, env=subprocess_env,
                    capture_output=True, timeout=300)
@@ -86,7 +86,7 @@ def test_cli_train_then_evaluate(tmp_path, subprocess_env):
               "time/steps_per_second"):
         assert t in tags
     ev = tmp_path / "ev"
-    subprocess.run([sys.executable, "-m", "motionparallax.evaluate", f"checkpoint={run}", "trials=21",
+    subprocess.run([sys.executable, "-m", "motionparallax.apps.evaluate", f"checkpoint={run}", "trials=21",
                     "tracking.steps_per_disparity=12", f"hydra.run.dir={ev}"], check=True, env=subprocess_env,
                    capture_output=True, timeout=300)
     m = json.loads((ev / "metrics.json").read_text())
@@ -123,7 +123,7 @@ def test_evaluation_on_user_folder_and_inference(tmp_path, compose, small_images
 
 def test_multirun_sweep_over_seeds(tmp_path, subprocess_env):
     sweep = tmp_path / "sweep"
-    subprocess.run([sys.executable, "-m", "motionparallax.train", "-m", "seed=0,1", "train.steps=12",
+    subprocess.run([sys.executable, "-m", "motionparallax.apps.train", "-m", "seed=0,1", "train.steps=12",
                     "train.log_every=6", "train.progress=false", "data.builtin_count=2", "data.builtin_size=200",
                     f"hydra.sweep.dir={sweep}"], check=True, env=subprocess_env, capture_output=True, timeout=300)
     a = load_checkpoint(sweep / "0")
@@ -146,7 +146,7 @@ def test_multirun_sweep_over_seeds(tmp_path, subprocess_env):
     (["data.max_disparity=null"], r"data.max_disparity is missing or null"),
 ])
 def test_bad_config_is_one_clear_error_before_any_work(tmp_path, compose, over, match):
-    from motionparallax.build import ConfigError
+    from motionparallax.runtime.factory import ConfigError
 
     with pytest.raises(ConfigError, match=match):
         run_training(compose(over), tmp_path)
@@ -154,7 +154,7 @@ def test_bad_config_is_one_clear_error_before_any_work(tmp_path, compose, over, 
 
 
 def test_cli_bad_config_prints_one_line(tmp_path, subprocess_env):
-    res = subprocess.run([sys.executable, "-m", "motionparallax.train", "coder.k=ten", f"hydra.run.dir={tmp_path}"],
+    res = subprocess.run([sys.executable, "-m", "motionparallax.apps.train", "coder.k=ten", f"hydra.run.dir={tmp_path}"],
                          env=subprocess_env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 2
     assert res.stderr.strip() == "error: coder.k='ten': expected a whole number"

@@ -5,19 +5,21 @@ import shutil
 import sys
 from pathlib import Path
 
+from motionparallax.runtime.cli import CONF_DIR
+
 import numpy as np
 import pytest
 from hydra import compose as hcompose
 from hydra import initialize_config_dir
 
-from motionparallax.capture import capture
-from motionparallax.rig import RigError
-from motionparallax.rig.dataset import SweepDataset
+from motionparallax.apps.capture import capture
+from motionparallax.sources.rig import RigError
+from motionparallax.sources.rig.dataset import SweepDataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_projection import measure_shift  # noqa: E402
 
-CONF = Path(__file__).resolve().parent.parent / "conf"
+CONF = Path(CONF_DIR)
 pytestmark = pytest.mark.skipif(shutil.which("g++") is None, reason="the emulator compiles the firmware with g++")
 
 
@@ -55,7 +57,7 @@ def test_interrupted_capture_resumes_without_redoing_or_losing_frames(tmp_path):
 def test_train_and_evaluate_from_a_recorded_dataset(tmp_path, subprocess_env):
     import subprocess
 
-    from motionparallax.train import run_training
+    from motionparallax.apps.train import run_training
 
     capture(capture_cfg(tmp_path / "ds", "depths=[0.4,0.5,0.6,0.7,0.8,0.9,1.0]"), log=lambda *_: None)
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
@@ -64,7 +66,7 @@ def test_train_and_evaluate_from_a_recorded_dataset(tmp_path, subprocess_env):
     summary = run_training(cfg, tmp_path / "run")
     assert summary["depth_fit"]["split_sizes"]["train"] >= 1
     ev = tmp_path / "ev"
-    subprocess.run([sys.executable, "-m", "motionparallax.evaluate", "task=parallax", f"checkpoint={tmp_path / 'run'}",
+    subprocess.run([sys.executable, "-m", "motionparallax.apps.evaluate", "task=parallax", f"checkpoint={tmp_path / 'run'}",
                     "parallax.sweeps_per_depth=1", "parallax.random_uniform=0", "parallax.random_depths=[0.5]",
                     f"hydra.run.dir={ev}"], check=True, env=subprocess_env, capture_output=True, timeout=300)
     m = json.loads((ev / "metrics.json").read_text())

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from motionparallax.depth_head import DepthHead, _forward_flat, fit_depth_head, flat_parameters, jacobian
+from motionparallax.depth.head import DepthHead, _forward_flat, fit_depth_head, flat_parameters, jacobian
 
 F_B = 554.256 * 0.10  # f·b in px·m: q = f·b/d
 

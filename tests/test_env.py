@@ -2,7 +2,7 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from motionparallax.build import build_coder, build_retina, build_vergence_env
+from motionparallax.runtime.factory import build_coder, build_retina, build_vergence_env
 
 
 def make_env(compose, small_images, batch=1, **over):

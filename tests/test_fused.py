@@ -3,11 +3,11 @@
 import pytest
 import torch
 
-from motionparallax.build import build_agent, build_coder, build_env, build_retina
-from motionparallax.checkpoint import load_checkpoint
+from motionparallax.runtime.factory import build_agent, build_coder, build_env, build_retina
+from motionparallax.runtime.checkpoint import load_checkpoint
 from motionparallax.envs.vergence import feature_count
-from motionparallax.fused import FusedStep
-from motionparallax.train import run_training
+from motionparallax.accel.fused import FusedStep
+from motionparallax.apps.train import run_training
 
 SMALL = ["train.progress=false", "data.builtin_count=3", "data.builtin_size=200", "train.log_every=20",
          "train.checkpoint_every=1000", "train.atoms_every=1000"]

@@ -2,8 +2,8 @@ import cv2
 import numpy as np
 import pytest
 
-from motionparallax.build import load_images
-from motionparallax.images import ImageError, builtin_images, load_folder, read_image, to_grey_float
+from motionparallax.runtime.factory import load_images
+from motionparallax.sources.images import ImageError, builtin_images, load_folder, read_image, to_grey_float
 
 
 def test_builtin_set_is_fixed_diverse_and_in_range():

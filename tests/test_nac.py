@@ -5,8 +5,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from motionparallax.agent import make_agent
-from motionparallax.nac import NaturalActorCriticLoss
+from motionparallax.agent.policy import make_agent
+from motionparallax.agent.nac import NaturalActorCriticLoss
 
 
 def direct_algorithm3(f, f_next, a, r, theta, v, w, J, alpha, beta, xi, lam):

@@ -7,9 +7,10 @@ import sys
 import pytest
 import torch
 
-from motionparallax import native
-from motionparallax.coder import MultiScaleCoder, SparseCoder, matching_pursuit
-from motionparallax.retina import Retina, crop_views, normalize_patches
+from motionparallax.accel import kernel as native
+from motionparallax.coding.coder import MultiScaleCoder, SparseCoder, matching_pursuit
+from motionparallax.coding.retina import Retina, normalize_patches
+from motionparallax.sources.image_bank import crop_views
 
 pytestmark = pytest.mark.skipif(native.load() is None, reason=f"native kernel unavailable: {native.unavailable_reason()}")
 
@@ -62,7 +63,7 @@ def test_sizes_the_kernel_cannot_take_fall_back_or_fail_clearly():
 
 
 def test_build_cache_is_private(tmp_path, monkeypatch):
-    from motionparallax.buildcache import BuildError, cached_build
+    from motionparallax.accel.build_cache import BuildError, cached_build
 
     monkeypatch.setenv("MOTIONPARALLAX_CACHE", str(tmp_path / "cache"))
     src = tmp_path / "t.c"
@@ -130,7 +131,7 @@ def test_backend_native_refuses_what_it_cannot_run_and_auto_falls_back():
 
 
 def test_native_can_be_turned_off_for_the_process():
-    code = ("import motionparallax.native as n, torch; from motionparallax.coder import SparseCoder;"
+    code = ("import motionparallax.accel.kernel as n, torch; from motionparallax.coding.coder import SparseCoder;"
             "c = SparseCoder(); x = torch.randn(2, 5, 128); print(n.load() is None, n.unavailable_reason());"
             "print(c(x).kernel is None)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
@@ -151,8 +152,8 @@ def test_a_batch_shares_one_dictionary_learning_from_the_averaged_update():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_cuda_training_and_evaluation(tmp_path, compose):
-    from motionparallax.evaluate import run_evaluation
-    from motionparallax.train import run_training
+    from motionparallax.apps.evaluate import run_evaluation
+    from motionparallax.apps.train import run_training
 
     cfg = compose(["device=cuda", "train.steps=40", "train.num_envs=64", "train.progress=false", "train.log_every=20"])
     summary = run_training(cfg, tmp_path / "run")

@@ -6,15 +6,16 @@ import numpy as np
 import pytest
 import torch
 
-from motionparallax import features, native_step
-from motionparallax.agent import make_agent
-from motionparallax.build import build_agent, build_coder, build_env, build_retina
-from motionparallax.coder import MultiScaleCoder
+from motionparallax.agent import features
+from motionparallax.accel import operators as native_step
+from motionparallax.agent.policy import make_agent
+from motionparallax.runtime.factory import build_agent, build_coder, build_env, build_retina
+from motionparallax.coding.coder import MultiScaleCoder
 from motionparallax.envs.vergence import feature_count
-from motionparallax.fused import FusedStep
-from motionparallax.image_bank import ImageBank
-from motionparallax.nac import NaturalActorCriticLoss
-from motionparallax.retina import Retina
+from motionparallax.accel.fused import FusedStep
+from motionparallax.sources.image_bank import ImageBank
+from motionparallax.agent.nac import NaturalActorCriticLoss
+from motionparallax.coding.retina import Retina
 
 pytestmark = pytest.mark.skipif(not native_step.load(), reason=f"native step unavailable: {native_step.unavailable_reason()}")
 

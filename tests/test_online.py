@@ -10,25 +10,27 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from motionparallax.runtime.cli import CONF_DIR
+
 import cv2
 import numpy as np
 import pytest
 from hydra import compose as hcompose
 from hydra import initialize_config_dir
 
-from motionparallax.build import build_geometry, build_sweep_source, check_common
-from motionparallax.checkpoint import load_checkpoint
-from motionparallax.evaluate import run_evaluation
-from motionparallax.images import ImageError
-from motionparallax.rig import RigEmulator, RigError
-from motionparallax.rig.online import open_serial_source
-from motionparallax.schema import ConfigError
-from motionparallax.train import run_training
+from motionparallax.runtime.factory import build_geometry, build_sweep_source, check_common
+from motionparallax.runtime.checkpoint import load_checkpoint
+from motionparallax.apps.evaluate import run_evaluation
+from motionparallax.sources.images import ImageError
+from motionparallax.sources.rig import RigEmulator, RigError
+from motionparallax.sources.rig.online import open_serial_source
+from motionparallax.runtime.schema import ConfigError
+from motionparallax.apps.train import run_training
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_projection import measure_shift  # noqa: E402
 
-CONF = Path(__file__).resolve().parent.parent / "conf"
+CONF = Path(CONF_DIR)
 pytestmark = pytest.mark.skipif(shutil.which("g++") is None, reason="the emulator compiles the firmware with g++")
 
 # Replies per sweep on the emulator: HOME, then per stop POS? and MOVE (the driver's move) and POS? (the virtual
@@ -151,7 +153,7 @@ def test_lost_reply_mid_training_is_one_clear_error_within_the_timeout(tmp_path)
 
 def test_disconnect_mid_training_ends_the_app_with_one_line(tmp_path, subprocess_env):
     t0 = time.monotonic()
-    res = subprocess.run([sys.executable, "-m", "motionparallax.train", "task=parallax_rig", "data=serial",
+    res = subprocess.run([sys.executable, "-m", "motionparallax.apps.train", "task=parallax_rig", "data=serial",
                           "data.emulate=true", "data.emulator.fault=disconnect", "data.emulator.fault_after=30",
                           "data.timeout=0.5", "train.steps=300", "train.progress=false", f"hydra.run.dir={tmp_path}"],
                          capture_output=True, text=True, env=subprocess_env, timeout=90)
@@ -162,7 +164,7 @@ def test_disconnect_mid_training_ends_the_app_with_one_line(tmp_path, subprocess
 
 
 def test_interrupted_training_stops_the_table_and_writes_its_checkpoint(tmp_path, subprocess_env):
-    proc = subprocess.Popen([sys.executable, "-m", "motionparallax.train", "task=parallax_rig", "data=serial",
+    proc = subprocess.Popen([sys.executable, "-m", "motionparallax.apps.train", "task=parallax_rig", "data=serial",
                              "data.emulate=true", "train.steps=100000", "train.checkpoint_every=50",
                              "train.progress=false", f"hydra.run.dir={tmp_path}"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=subprocess_env)

@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from motionparallax.runtime.cli import CONF_DIR
+
 import cv2
 import numpy as np
 import pytest
@@ -12,11 +14,11 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from motionparallax import DepthEstimator
-from motionparallax.build import ConfigError, build_coder, build_geometry, build_parallax_env, build_retina, check_common
-from motionparallax.checkpoint import CheckpointError
-from motionparallax.images import ImageError
-from motionparallax.projection import ShiftSweeps
-from motionparallax.train import run_training
+from motionparallax.runtime.factory import ConfigError, build_coder, build_geometry, build_parallax_env, build_retina, check_common
+from motionparallax.runtime.checkpoint import CheckpointError
+from motionparallax.sources.images import ImageError
+from motionparallax.sources.projection import ShiftSweeps
+from motionparallax.apps.train import run_training
 
 SMALL = ["data.builtin_count=3", "data.builtin_size=200"]
 
@@ -135,7 +137,7 @@ def parallax_run(tmp_path_factory):
     from hydra import compose as hcompose
     from hydra import initialize_config_dir
 
-    CONF = Path(__file__).resolve().parent.parent / "conf"
+    CONF = Path(CONF_DIR)
 
     out = tmp_path_factory.mktemp("px")
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
@@ -146,7 +148,7 @@ def parallax_run(tmp_path_factory):
 
 
 def test_training_calibrates_a_depth_head(parallax_run):
-    from motionparallax.checkpoint import load_checkpoint
+    from motionparallax.runtime.checkpoint import load_checkpoint
 
     run, summary = parallax_run
     ck = load_checkpoint(run)
@@ -158,9 +160,9 @@ def test_training_calibrates_a_depth_head(parallax_run):
 
 
 def test_depth_estimator_round_trip_and_errors(parallax_run, small_images):
-    from motionparallax.checkpoint import load_checkpoint
-    from motionparallax.depth_head import DepthHead
-    from motionparallax.sweep import render_sweeps
+    from motionparallax.runtime.checkpoint import load_checkpoint
+    from motionparallax.depth.head import DepthHead
+    from motionparallax.depth.readout import render_sweeps
 
     run, _ = parallax_run
     est = DepthEstimator.from_checkpoint(run)
@@ -192,25 +194,25 @@ def test_vergence_checkpoint_has_no_depth_head(tmp_path, compose):
 
 
 def test_infer_and_evaluate_clis(parallax_run, small_images, tmp_path, subprocess_env):
-    from motionparallax.sweep import render_sweeps
+    from motionparallax.depth.readout import render_sweeps
 
     run, _ = parallax_run
     est = DepthEstimator.from_checkpoint(run)
     frames, _ = render_sweeps(ShiftSweeps(small_images, est.geometry), [1.6], 128, est.settings["max_shift"], np.random.default_rng(1))
     for k, f in enumerate(frames[0]):
         cv2.imwrite(str(tmp_path / f"frame_{k}.png"), (f.numpy() * 255).round().astype(np.uint8))
-    out = subprocess.run([sys.executable, "-m", "motionparallax.infer", f"checkpoint={run}",
+    out = subprocess.run([sys.executable, "-m", "motionparallax.apps.infer", f"checkpoint={run}",
                           f"frames={tmp_path}/frame_*.png"], check=True, env=subprocess_env, capture_output=True,
                          text=True, timeout=300)
     res = json.loads(out.stdout)
     assert len(res["frames"]) == 5 and np.isfinite(res["depth_m"]) and len(res["pair_shifts_px"]) == 4
-    bad = subprocess.run([sys.executable, "-m", "motionparallax.infer", f"checkpoint={run}",
+    bad = subprocess.run([sys.executable, "-m", "motionparallax.apps.infer", f"checkpoint={run}",
                           f"frames={tmp_path}/nothing_*.png"], env=subprocess_env, capture_output=True, text=True,
                          timeout=300)
     assert bad.returncode == 2 and "no file matches" in bad.stderr
 
     ev = tmp_path / "ev"
-    subprocess.run([sys.executable, "-m", "motionparallax.evaluate", "task=parallax", f"checkpoint={run}",
+    subprocess.run([sys.executable, "-m", "motionparallax.apps.evaluate", "task=parallax", f"checkpoint={run}",
                     "parallax.sweeps_per_depth=1", "parallax.random_uniform=2", f"hydra.run.dir={ev}"], check=True,
                    env=subprocess_env, capture_output=True, timeout=300)
     m = json.loads((ev / "metrics.json").read_text())
@@ -220,7 +222,7 @@ def test_infer_and_evaluate_clis(parallax_run, small_images, tmp_path, subproces
     assert len(m["depth_table_random"]) == 6 and m["n_sweeps"] == {"training": 11, "random": 6}
     for png in ("ame_curve.png", "depth_table.png", "depth_table_random.png", "depth_error_histogram.png"):
         assert (ev / png).is_file()
-    wrong = subprocess.run([sys.executable, "-m", "motionparallax.evaluate", "task=vergence", f"checkpoint={run}",
+    wrong = subprocess.run([sys.executable, "-m", "motionparallax.apps.evaluate", "task=vergence", f"checkpoint={run}",
                             f"hydra.run.dir={tmp_path / 'ev2'}"], env=subprocess_env, capture_output=True, text=True,
                            timeout=300)
     assert wrong.returncode != 0 and "'parallax' checkpoint, but task=vergence" in wrong.stderr

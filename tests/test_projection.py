@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from motionparallax.images import builtin_images
-from motionparallax.projection import Camera, SweepGeometry, crop_to_aspect
+from motionparallax.sources.images import builtin_images
+from motionparallax.sources.projection import Camera, SweepGeometry, crop_to_aspect
 
 
 def _phase_slope(a: np.ndarray, b: np.ndarray, max_freq: float = 0.15) -> float:

@@ -9,11 +9,11 @@ import time
 import pytest
 import torch
 
-from motionparallax import native_step
-from motionparallax.checkpoint import load_checkpoint
+from motionparallax.accel import operators as native_step
+from motionparallax.runtime.checkpoint import load_checkpoint
 from motionparallax.envs.vergence import VergenceEnv
-from motionparallax.guard import NumericalFault
-from motionparallax.train import run_training
+from motionparallax.runtime.guard import NumericalFault
+from motionparallax.apps.train import run_training
 
 SMALL = ["train.progress=false", "data.builtin_count=3", "data.builtin_size=200", "train.num_envs=1"]
 
@@ -21,7 +21,7 @@ SMALL = ["train.progress=false", "data.builtin_count=3", "data.builtin_size=200"
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_signal_finishes_the_step_writes_a_checkpoint_and_exits_cleanly(tmp_path, subprocess_env, sig):
     run = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "motionparallax.train", "train.steps=1000000", "train.log_every=20",
+    proc = subprocess.Popen([sys.executable, "-m", "motionparallax.apps.train", "train.steps=1000000", "train.log_every=20",
                              *SMALL, f"hydra.run.dir={run}"], env=subprocess_env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
@@ -84,7 +84,7 @@ def test_fault_mid_run_keeps_the_last_good_checkpoint(tmp_path, compose, monkeyp
 
 
 def test_cli_reports_a_numerical_fault(tmp_path, subprocess_env):
-    res = subprocess.run([sys.executable, "-m", "motionparallax.train", "train.steps=20", *EXPLODE,
+    res = subprocess.run([sys.executable, "-m", "motionparallax.apps.train", "train.steps=20", *EXPLODE,
                           *SMALL, f"hydra.run.dir={tmp_path}"], env=subprocess_env, capture_output=True, text=True,
                          timeout=300)
     assert res.returncode == 3 and "error: step 3: the agent's actor.weight became NaN or inf" in res.stderr
@@ -113,7 +113,7 @@ def test_resume_is_bit_exact(tmp_path, compose, task):
 
 
 def test_resume_refuses_another_config(tmp_path, compose):
-    from motionparallax.build import ConfigError
+    from motionparallax.runtime.factory import ConfigError
 
     run_training(compose(["train.steps=10", "train.checkpoint_every=5", *SMALL]), tmp_path / "a")
     with pytest.raises(ConfigError, match=r"another config.*coder.k: 10 → 5"):
@@ -124,7 +124,7 @@ def test_sigkill_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_p
     import random
 
     args = ["train.steps=1500", "train.log_every=25", "train.checkpoint_every=20", "seed=7", *SMALL]
-    train = [sys.executable, "-m", "motionparallax.train"]
+    train = [sys.executable, "-m", "motionparallax.apps.train"]
     subprocess.run([*train, *args, f"hydra.run.dir={tmp_path / 'full'}"], check=True, env=subprocess_env,
                    capture_output=True, timeout=600)
     rng = random.Random(0)

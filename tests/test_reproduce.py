@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from motionparallax.reference import load_thesis_reference
-from motionparallax.reproduce import (PARTS, RIG_DEPTHS, all_finite, compare_depth_table, estimate_minutes, fmt_pm,
+from motionparallax.apps.reproduce import (PARTS, RIG_DEPTHS, all_finite, compare_depth_table, estimate_minutes, fmt_pm,
                                       format_depth_table, mean_std)
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from motionparallax.retina import COARSE, FINE, Retina, ScaleSpec, crop_views, pyr_down, pyramid_matrix
+from motionparallax.coding.retina import COARSE, FINE, Retina, ScaleSpec, pyr_down, pyramid_matrix
+from motionparallax.sources.image_bank import crop_views
 
 
 @pytest.mark.parametrize("n,levels", [(128, 3), (80, 1), (37, 2)])

@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from motionparallax.rig import RigEmulator, RigError, XYTable, build_host_firmware
+from motionparallax.sources.rig import RigEmulator, RigError, XYTable, build_host_firmware
 
 pytestmark = pytest.mark.skipif(shutil.which("g++") is None, reason="the emulator compiles the firmware with g++")
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from motionparallax.build import (ConfigError, build_coder, build_parallax_env, build_retina, build_sweep_source,
+from motionparallax.runtime.factory import (ConfigError, build_coder, build_parallax_env, build_retina, build_sweep_source,
                                   check_common)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -95,14 +95,14 @@ def test_parallax_pipeline_on_pybullet(tmp_path, compose, subprocess_env):
     import subprocess
 
     from motionparallax import DepthEstimator
-    from motionparallax.train import run_training
+    from motionparallax.apps.train import run_training
 
     cfg = compose([*FAST, "task.depth_min=1.4", "task.depth_max=1.6", "task.depth_step=0.2", "train.steps=30",
                    "train.log_every=10", "train.progress=false", "task.depth.calibration_sweeps=2"])
     summary = run_training(cfg, tmp_path / "run")
     assert summary["renders"] > 0 and summary["renders_per_s"] > 0
     ev = tmp_path / "ev"
-    subprocess.run([sys.executable, "-m", "motionparallax.evaluate", "task=parallax", f"checkpoint={tmp_path / 'run'}",
+    subprocess.run([sys.executable, "-m", "motionparallax.apps.evaluate", "task=parallax", f"checkpoint={tmp_path / 'run'}",
                     "parallax.sweeps_per_depth=1", "parallax.random_uniform=0", "parallax.random_depths=[1.5]",
                     f"hydra.run.dir={ev}"], check=True, env=subprocess_env, capture_output=True, timeout=600)
     m = json.loads((ev / "metrics.json").read_text())

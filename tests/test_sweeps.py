@@ -8,13 +8,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+from motionparallax.runtime.cli import CONF_DIR
+
 import pytest
 from omegaconf import OmegaConf
 
-CONF = Path(__file__).resolve().parent.parent / "conf"
+CONF = Path(CONF_DIR)
 
 TINY = ["train.progress=false", "train.threads=1", "data.builtin_count=2", "data.builtin_size=200"]
-TRAIN = [sys.executable, "-m", "motionparallax.train", "-m"]
+TRAIN = [sys.executable, "-m", "motionparallax.apps.train", "-m"]
 SEARCHED = {"agent.alpha", "agent.beta", "agent.xi", "agent.feature_gain", "agent.feature_scaling"}
 
 
@@ -106,7 +108,7 @@ def test_ray_cluster_config_fits_the_plugins_schema():
 @needs_optuna
 def test_optuna_sweeper_config_searches_values_the_app_accepts():
     from hydra.core.override_parser.overrides_parser import OverridesParser
-    from motionparallax.schema import validate_config
+    from motionparallax.runtime.schema import validate_config
 
     cfg = _hydra_compose(["hydra/sweeper=optuna_nac"])
     sweeper = cfg.hydra.sweeper
@@ -147,7 +149,7 @@ def test_optuna_study_runs_trials_and_keeps_the_best(tmp_path, subprocess_env):
 
 
 def test_learning_curve_objectives():
-    from motionparallax.train import OBJECTIVES, learning_curve_summary
+    from motionparallax.apps.train import OBJECTIVES, learning_curve_summary
 
     nan = float("nan")
     history = [[10, nan], [20, 6.0], [30, 4.0], [40, 2.0], [50, 1.0]]
@@ -165,7 +167,7 @@ def test_learning_curve_objectives():
 
 
 def test_objective_keys_default_and_resume(compose):
-    from motionparallax.resume import config_differences
+    from motionparallax.runtime.resume import config_differences
 
     cfg = compose()
     assert cfg.train.objective == "final" and cfg.train.objective_tail == 0.5

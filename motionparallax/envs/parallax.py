@@ -1,7 +1,7 @@
 """Motion parallax on the shift source (thesis chapter 3, section 3.3.1), as a batched TorchRL environment.
 
 One camera sweeps sideways: ``frames`` views ``baseline`` metres apart of a textured object plane at depth
-``d`` in front of a farther background (rendered by exact projection, :mod:`motionparallax.projection`).
+``d`` in front of a farther background (rendered by exact projection, :mod:`motionparallax.sources.projection`).
 Between successive frames the object moves ``q* = f·b/d`` px to the left.  The coder sees two successive
 frames — frame ``t`` in the first half of each vector, frame ``t+1`` in the second — and the eye's
 rotation is a horizontal shift ``q`` of frame ``t+1``'s window (the thesis rotates the eye virtually,
@@ -23,10 +23,11 @@ import numpy as np
 import torch
 from torchrl.envs import EnvBase
 
-from ..coder import MultiScaleCoder
-from ..projection import SweepGeometry
-from ..retina import Retina, crop_views
-from .vergence import ActiveCodingMixin
+from motionparallax.coding.coder import MultiScaleCoder
+from motionparallax.sources.projection import SweepGeometry
+from motionparallax.coding.retina import Retina
+from motionparallax.sources.image_bank import crop_views
+from motionparallax.envs.vergence import ActiveCodingMixin
 
 
 def depth_schedule(depth_min: float, depth_max: float, depth_step: float) -> list[float]:
@@ -57,8 +58,8 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
     """Batched motion-parallax fixation on rendered sweeps.
 
     Args:
-        source: a sweep source — :class:`~motionparallax.projection.ShiftSweeps` or
-            :class:`~motionparallax.scene.PyBulletSweeps` — with its ``geometry`` (camera, frames, baseline,
+        source: a sweep source — :class:`~motionparallax.sources.projection.ShiftSweeps` or
+            :class:`~motionparallax.sources.scene.PyBulletSweeps` — with its ``geometry`` (camera, frames, baseline,
             object) and ``new_scene(depth, rng)``.
         retina: the :class:`Retina`.
         coder: the :class:`MultiScaleCoder`.

@@ -19,10 +19,10 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from .. import native_step
-from ..coder import MultiScaleCoder
-from ..image_bank import ImageBank
-from ..retina import Retina
+from motionparallax.accel import operators as native_step
+from motionparallax.coding.coder import MultiScaleCoder
+from motionparallax.sources.image_bank import ImageBank
+from motionparallax.coding.retina import Retina
 
 COMBINE = ("concat", "sum")
 
@@ -43,7 +43,7 @@ def encode_views(retina: Retina, coder: MultiScaleCoder, combine: str, left: tor
     """``(B, S, S)`` views (or ``left`` alone: ``(2B, S, S)``, both eyes stacked) → pooled activity ``(B, F)``
     and reconstruction error per scale ``(B, n_scales)``; with ``learn`` the coder takes one learning step.
 
-    Where the native step runs (CPU float32, :mod:`motionparallax.native_step`; ``native``: the caller knows
+    Where the native step runs (CPU float32, :mod:`motionparallax.accel.operators`; ``native``: the caller knows
     whether it does) all of it is one call."""
     if native_step.can_code(retina, coder) if native is None else native:
         views = left if right is None else torch.cat([left, right], 0)
@@ -256,7 +256,7 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
 
     def native_step_args(self) -> list | None:
         """The env's part of the arguments of ``torch.ops.motionparallax.vergence_step`` (the whole training
-        step in one native call, :mod:`motionparallax.fused`), or None where it cannot run (then the fused
+        step in one native call, :mod:`motionparallax.accel.fused`), or None where it cannot run (then the fused
         step calls :meth:`step_arrays`)."""
         cls = type(self)  # a subclass that moves, observes or steps otherwise keeps its own Python methods
         if cls._move is not VergenceEnv._move or cls.observe_arrays is not VergenceEnv.observe_arrays \

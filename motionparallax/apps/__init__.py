@@ -1,0 +1,1 @@
+"""Thin Hydra entry points: train, evaluate, infer, capture, reproduce (and the figures they draw)."""

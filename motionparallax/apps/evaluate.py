@@ -1,0 +1,225 @@
+"""Evaluation app: ``python -m motionparallax.apps.evaluate checkpoint=PATH [data.images=DIR]``.
+
+Runs the learned policy greedily (the most probable action), with no learning of the coder, the policy
+or the feature statistics, over ``trials`` stimuli at once: each trial is one image, window and input
+disparity, the vergence starts at 0, and the error is read after ``task.ame_iteration`` actions
+(eq. 2.16).  Disparities cover the range evenly so that the error per disparity is meaningful.
+Writes ``metrics.json``, ``ame_curve.png`` (the training AME, fig. 2.11) and ``tracking.png``
+(fig. 2.13/2.14) to the run's output dir.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import hydra
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  # noqa: E402
+
+from motionparallax.runtime.factory import build_vergence_env, load_trained, seed_everything  # noqa: E402
+from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint  # noqa: E402
+from motionparallax.runtime.cli import run_app  # noqa: E402
+from motionparallax.apps.plots import plot_ame_curve  # noqa: E402
+from motionparallax.runtime.cli import CONF_DIR  # noqa: E402
+
+
+def trial_disparities(n: int, max_disparity: float, integer: bool) -> torch.Tensor:
+    if integer:
+        m = int(max_disparity)
+        return torch.tensor([(-m + i % (2 * m + 1)) for i in range(n)], dtype=torch.float32)
+    return torch.linspace(-max_disparity, max_disparity, n)
+
+
+@torch.no_grad()
+def greedy_trials(cfg, retina, coder, agent, *, trials: int, seed: int) -> dict:
+    """AME of the greedy policy over ``trials`` fresh stimuli; returns metrics."""
+    env = build_vergence_env(cfg, retina, coder, batch=trials, seed=seed, learn_coder=False)
+    disp = trial_disparities(trials, float(cfg.data.max_disparity), bool(cfg.data.integer_disparity))
+    env.override_disparity = disp
+    it = int(cfg.task.ame_iteration)
+    curve = []
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset()
+        curve.append(td["retinal_disparity"].abs().mean().item())
+        for _ in range(it):
+            agent.policy(td)
+            td = step_mdp(env.step(td))
+            curve.append(td["retinal_disparity"].abs().mean().item())
+    err = td["retinal_disparity"].reshape(-1).abs().cpu()
+    per = {}
+    for d in torch.unique(disp).tolist():
+        m = disp == d
+        per[f"{d:g}"] = err[m].mean().item()
+    return {"ame_px": err.mean().item(), "n_trials": trials, "ame_iteration": it,
+            "max_abs_error_px": err.max().item(), "fixated_fraction": (err <= 0.5).float().mean().item(),
+            "mae_per_disparity_px": per, "mean_abs_error_by_iteration_px": curve}
+
+
+@torch.no_grad()
+def tracking_test(cfg, retina, coder, agent, *, disparities, steps_per_disparity: int, seed: int) -> dict:
+    """One eye on one image; the input disparity steps through ``disparities`` and the vergence follows."""
+    env = build_vergence_env(cfg, retina, coder, batch=1, seed=seed, learn_coder=False, stimulus_period=10**9)
+    env.override_disparity = torch.tensor([float(disparities[0])])
+    dis, ver = [], []
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        env.reset()
+        for d in disparities:
+            td = env.set_disparity(float(d))
+            for _ in range(steps_per_disparity):
+                agent.policy(td)
+                td = step_mdp(env.step(td))
+                dis.append(float(d))
+                ver.append(td["vergence"].item())
+    return {"disparity": dis, "vergence": ver}
+
+
+def plot_tracking(tr: dict, path: Path) -> None:
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    a1.step(range(len(tr["disparity"])), tr["disparity"], where="post", label="input disparity")
+    a1.plot(tr["vergence"], label="vergence")
+    a1.set_ylabel("px")
+    a1.legend(loc="best")
+    a1.set_title("Vergence tracking (fig. 2.13)")
+    a2.plot([v - d for v, d in zip(tr["vergence"], tr["disparity"])], color="C3")
+    a2.set_ylabel("vergence error (px)")
+    a2.set_xlabel("iteration")
+    a2.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def data_description(data) -> str:
+    """What the evaluation ran on: the recorded dataset, the image folder or the built-in set."""
+    if data.get("source") == "recorded":
+        return f"recorded:{data.path}"
+    if data.get("source") == "serial":
+        return "serial:emulator" if data.emulate else f"serial:{data.url}"
+    return str(data.images) if data.get("images") else "built-in"
+
+
+def depth_rows(depths: torch.Tensor, estimates: torch.Tensor) -> list[dict]:
+    """One row per distinct depth (tables 3.1/3.2): the mean estimate, its error, and the spread over sweeps."""
+    rows = []
+    for d in torch.unique(depths).tolist():
+        e = estimates[depths == d]
+        err = e - d
+        rows.append({"depth_m": round(d, 4), "estimate_m": e.mean().item(), "error_m": e.mean().item() - d,
+                     "mae_m": err.abs().mean().item(), "max_abs_m": err.abs().max().item(), "n_sweeps": int(e.numel())})
+    return rows
+
+
+@torch.no_grad()
+def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out_dir: Path) -> dict:
+    """Fixation AME and depth errors of a parallax checkpoint on fresh sweeps (tables 3.1, 3.2; figs. 3.8, 3.9)."""
+    from motionparallax.runtime.factory import build_sweep_source, close_source
+    from motionparallax.depth.head import DepthHead
+
+    if "depth_head" not in ck:
+        raise CheckpointError(f"{cfg.checkpoint}: parallax checkpoint without a depth head; use a finished run's last.pt")
+    t = tcfg.task
+    head = DepthHead(int(t.depth.hidden))
+    head.load_state_dict(ck["depth_head"])
+    source = build_sweep_source(tcfg)
+    try:
+        return _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir)
+    finally:  # the rig (data=serial): table stopped, port closed
+        close_source(source)
+
+
+def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir: Path) -> dict:
+    """:func:`evaluate_parallax` on an open sweep source: the greedy readings, the depth tables and the PNGs."""
+    from motionparallax.depth.calibration import read_depths
+    from motionparallax.envs.parallax import depth_schedule
+    from motionparallax.apps.plots import plot_depth_table, plot_error_histogram
+    from motionparallax.depth.readout import fixation_errors
+
+    t = tcfg.task
+    rng = np.random.default_rng(int(cfg.seed))
+    p = cfg.parallax
+    train_depths = depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)) * int(p.sweeps_per_depth)
+    rand = [float(x) for x in p.random_depths] + rng.uniform(float(t.depth_min), float(t.depth_max),
+                                                             int(p.random_uniform)).round(3).tolist()
+    rand_depths = rand * int(p.sweeps_per_depth)
+    out = {}
+    for name, depths in (("training", train_depths), ("random", rand_depths)):
+        d, reading = read_depths(tcfg, retina, coder, agent, source, depths, rng)
+        est = head(reading.shift.unsqueeze(-1)).squeeze(-1)
+        errors = fixation_errors(reading, d, source.geometry)
+        out[name] = {"d": d, "est": est, "first_pair": errors[:, 0], "all_pairs": errors}
+    tr, rd = out["training"], out["random"]
+    err_tr, err_rd = tr["est"] - tr["d"], rd["est"] - rd["d"]
+    table, table_rand = depth_rows(tr["d"], tr["est"]), depth_rows(rd["d"], rd["est"])
+    metrics = {
+        "task": "parallax", "depth_pairs": str(t.depth.pairs), "actions": list(tcfg.agent.actions),
+        "fixation_ame_px": torch.cat([tr["first_pair"], rd["first_pair"]]).mean().item(),
+        "fixation_ame_all_pairs_px": torch.cat([tr["all_pairs"].reshape(-1), rd["all_pairs"].reshape(-1)]).mean().item(),
+        "depth_mae_m": err_tr.abs().mean().item(),
+        "depth_random_mae_m": err_rd.abs().mean().item(),
+        "depth_max_abs_m": torch.cat([err_tr, err_rd]).abs().max().item(),
+        "depth_rmse_m": err_tr.pow(2).mean().sqrt().item(),
+        "n_sweeps": {"training": len(train_depths), "random": len(rand_depths)},
+        "depth_table": table, "depth_table_random": table_rand,
+        "depth_errors_m": {"training": err_tr.tolist(), "random": err_rd.tolist()},  # per sweep, estimate − truth
+    }
+    plot_depth_table(table, out_dir / "depth_table.png", "Training depths (table 3.1)")
+    plot_depth_table(table_rand, out_dir / "depth_table_random.png", "Random depths (table 3.2)")
+    plot_error_histogram(err_tr.tolist() + err_rd.tolist(), out_dir / "depth_error_histogram.png")
+    plot_ame_curve(ck.get("history", []), out_dir / "ame_curve.png", "Training fixation AME (fig. 3.8)")
+    return metrics
+
+
+def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    seed_everything(int(cfg.seed))
+    ck = load_checkpoint(cfg.checkpoint, map_location=cfg.device)
+    overrides = OmegaConf.to_container(cfg.data, resolve=True)
+    tcfg, retina, coder, agent = load_trained(ck, cfg.device, overrides)
+    if cfg.get("task") and cfg.task.name != tcfg.task.name:
+        raise CheckpointError(f"{cfg.checkpoint}: a {tcfg.task.name!r} checkpoint, but task={cfg.task.name} was asked for")
+    if tcfg.task.name == "parallax":
+        metrics = evaluate_parallax(cfg, ck, tcfg, retina, coder, agent, out_dir)
+        metrics.update({"checkpoint": str(cfg.checkpoint), "trained_steps": ck["step"],
+                        "images": data_description(tcfg.data)})
+        atomic_write_bytes(out_dir / "metrics.json", lambda f: f.write(json.dumps(metrics, indent=2).encode()))
+        return metrics
+    metrics = greedy_trials(tcfg, retina, coder, agent, trials=int(cfg.trials), seed=int(cfg.seed))
+    tr = tracking_test(tcfg, retina, coder, agent, disparities=list(cfg.tracking.disparities),
+                       steps_per_disparity=int(cfg.tracking.steps_per_disparity), seed=int(cfg.seed))
+    after = int(cfg.tracking.settle_after)
+    settle = [abs(v - d) for i, (v, d) in enumerate(zip(tr["vergence"], tr["disparity"]))
+              if i % int(cfg.tracking.steps_per_disparity) >= after]
+    metrics.update({
+        "checkpoint": str(cfg.checkpoint), "trained_steps": ck["step"],
+        "images": data_description(tcfg.data),
+        "tracking_settled_mae_px": sum(settle) / len(settle) if settle else None,
+        "tracking_settled_max_px": max(settle) if settle else None,
+        "tracking": tr,  # the input disparity and the vergence after every step (figs. 2.13/2.14)
+    })
+    plot_ame_curve(ck.get("history", []), out_dir / "ame_curve.png", "Training AME (fig. 2.11)")
+    plot_tracking(tr, out_dir / "tracking.png")
+    atomic_write_bytes(out_dir / "metrics.json", lambda f: f.write(json.dumps(metrics, indent=2).encode()))
+    return metrics
+
+
+@hydra.main(config_path=CONF_DIR, config_name="evaluate", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    m = run_app(run_evaluation, cfg, HydraConfig.get().runtime.output_dir)
+    long = ("mean_abs_error_by_iteration_px", "tracking", "depth_errors_m")  # in metrics.json, not on the terminal
+    print(json.dumps({k: v for k, v in m.items() if k not in long}, indent=2))
+    return m["ame_px"] if "ame_px" in m else m["depth_mae_m"]
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,39 @@
+"""Inference app: ``python -m motionparallax.apps.infer checkpoint=PATH frames=GLOB`` prints the depth as JSON.
+
+``frames`` is a glob (quote it in the shell) of the ``K`` frames of one sweep, sorted by file name; the
+camera must be the one the checkpoint was trained with (``task.camera``, ``task.baseline``).
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig
+
+from motionparallax.runtime.cli import run_app
+from motionparallax.depth.estimator import DepthEstimator
+from motionparallax.sources.images import ImageError, read_image
+from motionparallax.runtime.cli import CONF_DIR
+
+
+def run_inference(cfg: DictConfig) -> dict:
+    paths = sorted(glob.glob(str(Path(str(cfg.frames)).expanduser())))
+    if not paths:
+        raise ImageError(f"frames={cfg.frames}: no file matches; give a glob of the sweep's frames, e.g. 'sweep/*.png'")
+    est = DepthEstimator.from_checkpoint(cfg.checkpoint, device=cfg.device)
+    res = est.estimate_detail([read_image(p) for p in paths], center=None if cfg.center is None else list(cfg.center))
+    return {"depth_m": res.depth_m, "shift_px": res.shift_px, "pair_shifts_px": res.pair_shifts_px, "frames": paths,
+            "checkpoint": str(cfg.checkpoint)}
+
+
+@hydra.main(config_path=CONF_DIR, config_name="infer", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    out = run_app(run_inference, cfg)
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,249 @@
+"""Sparse coder: matching pursuit over a learnable unit-norm dictionary (thesis section 2.2).
+
+The dictionary ``Φ`` holds ``N`` atoms of dimension ``D`` (default 288 atoms of 128 = two 8×8 patches,
+left|right).  Encoding is plain matching pursuit with ``k`` picks, written in the Gram-matrix form:
+the correlations ``c = XΦᵀ`` are computed once, then each pick takes the atom of largest ``|c|`` per
+patch, adds ``c_k`` to that atom's coefficient (an atom picked twice accumulates) and removes the
+pick from the correlations with one row of ``G = ΦΦᵀ``.  The residual ``X − AΦ`` is formed once at the
+end.  Learning is one gradient step on the reconstruction error of eq. 2.3, then the atoms are
+renormalised to unit length.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from motionparallax.accel import kernel as native
+
+_EPS = 1e-8
+BACKENDS = ("auto", "native", "torch")
+
+
+class SparseCode:
+    """Result of :meth:`SparseCoder.forward`.
+
+    Shapes (``*B`` any leading batch dims, ``P`` patches, ``N`` atoms, ``D`` patch dimension):
+        coefficients: ``(*B, P, N)``, at most ``k`` non-zeros per patch.
+        residual: ``(*B, P, D)``, ``x − coefficients @ Φ``.
+        error: ``(*B,)``, eq. 2.3: mean over patches of ``‖residual‖² / ‖x‖²``.
+        pooled: ``(*B, N)``, eq. 2.2: the pooled activity ``Σ_p a_pn²``.
+
+    The native backend returns the picks in sparse form (``kernel``); the dense ``coefficients`` and
+    ``residual`` are then built on first access (training reads only ``error`` and ``pooled``).
+    """
+
+    __slots__ = ("_coefficients", "_residual", "error", "_pooled", "kernel", "_shape")
+
+    def __init__(self, coefficients: torch.Tensor | None, residual: torch.Tensor | None, error: torch.Tensor,
+                 pooled: torch.Tensor | None = None, kernel: "native.NativeCode | None" = None,
+                 shape: tuple[int, ...] | None = None) -> None:
+        self._coefficients, self._residual, self.error, self._pooled, self.kernel = coefficients, residual, error, pooled, kernel
+        self._shape = shape  # (*B, P, D) of the input, to shape the lazily built tensors
+
+    @property
+    def coefficients(self) -> torch.Tensor:
+        if self._coefficients is None:
+            *lead, d = self._shape
+            self._coefficients = self.kernel.coefficients().reshape(*lead, -1)
+        return self._coefficients
+
+    @property
+    def residual(self) -> torch.Tensor:
+        if self._residual is None:
+            self._residual = self.kernel.residual().reshape(self._shape)
+        return self._residual
+
+    @property
+    def pooled(self) -> torch.Tensor:
+        if self._pooled is None:
+            self._pooled = pooled_activity(self.coefficients)
+        return self._pooled
+
+
+def matching_pursuit(
+    x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor | None = None, backend: str = "auto"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Matching pursuit with ``k`` picks, batched over every leading dim of ``x``.
+
+    Args:
+        x: ``(..., D)`` signals.
+        dictionary: ``(N, D)`` unit-norm atoms.
+        k: number of picks.
+        gram: ``(N, N)`` ``ΦΦᵀ``; computed when not given.
+        backend: ``"native"`` (the C kernel of :mod:`motionparallax.accel.kernel`; float32 on the CPU),
+            ``"torch"`` (whole-tensor ops; any device), or ``"auto"``: native where it can run, else torch.
+            Both make the same picks; coefficients and residuals agree to float rounding.
+
+    Returns:
+        ``(coefficients (..., N), residual (..., D))``.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"coder.backend={backend!r}: choose one of {BACKENDS}")
+    if gram is None:
+        gram = dictionary @ dictionary.T
+    lead = x.shape[:-1]
+    flat = x.reshape(-1, x.shape[-1])
+    if _use_native(flat, dictionary, backend):
+        code = native.encode(flat, dictionary, k, gram, group=1)
+        return code.coefficients().reshape(*lead, -1), code.residual().reshape(*lead, -1)
+    corr = flat @ dictionary.T  # (M, N)
+    coef = torch.zeros_like(corr)
+    mag = torch.empty_like(corr)
+    rows = torch.empty_like(corr)
+    for _ in range(k):
+        torch.abs(corr, out=mag)
+        idx = mag.max(dim=-1, keepdim=True).indices  # (M, 1) the best atom of each patch
+        c = corr.gather(-1, idx)  # (M, 1) its correlation = the coefficient to add
+        coef.scatter_add_(-1, idx, c)
+        torch.index_select(gram, 0, idx.view(-1), out=rows)
+        corr.addcmul_(c, rows, value=-1.0)  # correlations of the new residual
+    residual = flat - coef @ dictionary
+    return coef.reshape(*lead, -1), residual.reshape(*lead, -1)
+
+
+def _use_native(x: torch.Tensor, dictionary: torch.Tensor, backend: str) -> bool:
+    """Whether ``backend`` means the C kernel for these tensors (raises when ``native`` cannot run)."""
+    if backend == "torch":
+        return False
+    if native.supports(x, dictionary):
+        if native.load() is not None:
+            return True
+        if backend == "auto":
+            native.warn_fallback_once()
+            return False
+    if backend == "native":
+        why = native.unavailable_reason() if native.supports(x, dictionary) else \
+            f"it takes float32 CPU tensors of at most {native.MAX_DIM} dimensions"
+        raise RuntimeError(f"coder.backend=native cannot run here: {why}; use coder.backend=auto or torch")
+    return False
+
+
+class SparseCoder(nn.Module):
+    """Matching-pursuit sparse coder with a learnable unit-norm dictionary.
+
+    Args:
+        n_atoms: number of atoms ``N`` (thesis: 288).
+        atom_dim: dimension ``D`` of an atom (thesis: 128, two 8×8 patches).
+        k: non-zero picks per patch (thesis: 10).
+        lr: learning rate ``η`` of the dictionary's gradient step.
+        backend: matching-pursuit implementation, see :func:`matching_pursuit`.
+        generator: optional RNG for the random initial dictionary.
+
+    Shape:
+        input ``x``: ``(*B, P, D)``; output: :class:`SparseCode`.
+    """
+
+    def __init__(
+        self,
+        n_atoms: int = 288,
+        atom_dim: int = 128,
+        k: int = 10,
+        lr: float = 0.5,
+        *,
+        backend: str = "auto",
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        if not 1 <= k <= n_atoms:
+            raise ValueError(f"coder.k={k} must lie in [1, n_atoms={n_atoms}]: lower k or raise n_atoms")
+        if backend not in BACKENDS:
+            raise ValueError(f"coder.backend={backend!r}: choose one of {BACKENDS}")
+        self.n_atoms, self.atom_dim, self.k, self.lr, self.backend = n_atoms, atom_dim, k, float(lr), backend
+        phi = torch.randn(n_atoms, atom_dim, generator=generator)
+        self.register_buffer("dictionary", phi / phi.norm(dim=1, keepdim=True))
+        self.register_buffer("gram", self.dictionary @ self.dictionary.T, persistent=False)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self.gram = self.dictionary @ self.dictionary.T
+
+    def _apply(self, fn, recurse=True):  # keep the Gram matrix on the dictionary's device/dtype
+        out = super()._apply(fn, recurse)
+        self.gram = self.dictionary @ self.dictionary.T
+        return out
+
+    def forward(self, x: torch.Tensor) -> SparseCode:
+        if x.shape[-1] != self.atom_dim:
+            raise ValueError(f"patch vectors have dimension {x.shape[-1]}, the coder expects {self.atom_dim}")
+        if _use_native(x, self.dictionary, self.backend):
+            lead, p = x.shape[:-2], x.shape[-2]
+            nc = native.encode(x.reshape(-1, self.atom_dim), self.dictionary, self.k, self.gram, group=p)
+            error = (nc.residual_energy / (nc.signal_energy + _EPS)).reshape(*lead, p).mean(-1)
+            return SparseCode(None, None, error, nc.pooled.reshape(*lead, self.n_atoms), nc, tuple(x.shape))
+        coef, residual = matching_pursuit(x, self.dictionary, self.k, self.gram, "torch")
+        return SparseCode(coef, residual, reconstruction_error(x, residual))
+
+    @torch.no_grad()
+    def learn(self, x: torch.Tensor, code: SparseCode) -> None:
+        """One gradient-descent step on the mean reconstruction error (eq. 2.3), then renormalise.
+
+        The gradient of ``e = 1/P Σ_i ‖x_i − a_iΦ‖² / ‖x_i‖²`` with respect to ``Φ`` is
+        ``−2/P Σ_i a_iᵀ r_i / ‖x_i‖²``; it is averaged over every leading batch dim.
+        """
+        if code.kernel is not None:  # the same sum over the k picks of each patch only, then one native pass
+            rows = code.kernel.x.shape[0]
+            gsum = native.gradient_sum(code.kernel, _EPS)  # −grad · rows / 2
+            moved = native.step_atoms(self.dictionary, gsum, 2.0 * self.lr / rows, _EPS)
+            if self._gram_fits():
+                native.refresh_gram(self.dictionary, self.gram, moved)  # the moved atoms' rows and columns
+            else:
+                self._refresh_gram()
+            return
+        scale = 1.0 / (x.pow(2).sum(-1, keepdim=True) + _EPS)  # (*B, P, 1)
+        a = code.coefficients.reshape(-1, self.n_atoms)
+        r = (code.residual * scale).reshape(-1, self.atom_dim)
+        grad = -2.0 * (a.T @ r) / a.shape[0]
+        self.dictionary.sub_(self.lr * grad)
+        self.normalize_atoms()
+
+    @torch.no_grad()
+    def normalize_atoms(self) -> None:
+        self.dictionary.div_(self.dictionary.norm(dim=1, keepdim=True).clamp_min(_EPS))
+        self._refresh_gram()
+
+    def _gram_fits(self) -> bool:
+        return self.gram.shape == (self.n_atoms, self.n_atoms) and self.gram.dtype == self.dictionary.dtype \
+            and self.gram.device == self.dictionary.device and self.gram.is_contiguous()
+
+    def _refresh_gram(self) -> None:
+        """``G = ΦΦᵀ`` of the current atoms, into the existing buffer where it fits."""
+        if self._gram_fits():
+            torch.mm(self.dictionary, self.dictionary.T, out=self.gram)
+        else:
+            self.gram = self.dictionary @ self.dictionary.T
+
+
+def reconstruction_error(x: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
+    """Eq. 2.3: ``(*B, P, D)`` signals and residuals → ``(*B,)`` mean relative squared error."""
+    return (residual.pow(2).sum(-1) / (x.pow(2).sum(-1) + _EPS)).mean(-1)
+
+
+def pooled_activity(coefficients: torch.Tensor) -> torch.Tensor:
+    """Eq. 2.2: ``(*B, P, N)`` coefficients → ``(*B, N)`` summed squared activity per atom."""
+    return coefficients.pow(2).sum(-2)
+
+
+class MultiScaleCoder(nn.Module):
+    """One :class:`SparseCoder` per scale (thesis section 2.4.1), keyed by scale name.
+
+    ``forward`` takes a mapping ``scale -> (*B, P_s, D)`` and returns ``scale -> SparseCode``.
+    """
+
+    def __init__(self, scales: list[str], **coder_kwargs) -> None:
+        super().__init__()
+        if not scales:
+            raise ValueError("at least one scale is needed: set retina.scales")
+        self.coders = nn.ModuleDict({s: SparseCoder(**coder_kwargs) for s in scales})
+
+    @property
+    def scales(self) -> list[str]:
+        return list(self.coders.keys())
+
+    def forward(self, patches: dict[str, torch.Tensor]) -> dict[str, SparseCode]:
+        return {s: self.coders[s](patches[s]) for s in self.coders}
+
+    @torch.no_grad()
+    def learn(self, patches: dict[str, torch.Tensor], codes: dict[str, SparseCode]) -> None:
+        for s, coder in self.coders.items():
+            coder.learn(patches[s], codes[s])

@@ -1,0 +1,64 @@
+"""Depth calibration after parallax training: the depth data ``D`` (eq. 3.1) and the fitted depth head.
+
+The trained agent runs greedily (no learning) through ``task.depth.calibration_sweeps`` fresh sweeps at
+each training depth, rendered by the training sweep source; each sweep's reading ``q`` (see
+:mod:`motionparallax.depth.readout`) and its true depth ``d`` make one column of ``D``.  The depth head is then
+fitted on ``D`` by Levenberg–Marquardt with a 70/15/15 split (:func:`~motionparallax.depth.head.fit_depth_head`).
+On the rig, live (``data=serial``), the sweeps are read depth by depth and those at one depth share one
+capture (the object stays where it was put; only their windows differ), so calibrating moves the object
+once and the table ``K + 1`` times (HOME, K MOVEs) per training depth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+
+import numpy as np
+import torch
+
+from motionparallax.runtime.factory import parallax_shifts
+from motionparallax.depth.head import DepthHead, fit_depth_head
+from motionparallax.envs.parallax import depth_schedule
+from motionparallax.depth.readout import SweepReading, fixation_errors, render_sweeps, track_sweeps
+
+
+def sweep_settings(cfg, geom) -> dict:
+    """The keyword arguments of :func:`track_sweeps` that a parallax config implies."""
+    start, max_shift = parallax_shifts(cfg.task, geom)
+    return {"combine": cfg.task.combine, "actions": list(cfg.agent.actions), "start_shift": start,
+            "max_shift": max_shift, "iterations": int(cfg.task.ame_iteration),
+            "average_from": int(cfg.task.depth.average_from), "pairs": str(cfg.task.depth.pairs)}
+
+
+@torch.no_grad()
+def read_depths(cfg, retina, coder, agent, source, depths, rng: np.random.Generator,
+                chunk: int = 32) -> tuple[torch.Tensor, SweepReading]:
+    """Render one fresh sweep of ``source`` per entry of ``depths`` and read it greedily; returns
+    ``(depths, readings)`` (a physical source, the rig, reads them sorted by depth: the object is moved once per
+    depth, not once per sweep)."""
+    kw = sweep_settings(cfg, source.geometry)
+    parts = []
+    depths = [float(d) for d in depths]
+    if getattr(source, "physical", False):
+        depths.sort()
+    for i in range(0, len(depths), chunk):
+        frames, centers = render_sweeps(source, depths[i : i + chunk], retina.view_size, kw["max_shift"], rng)
+        parts.append(track_sweeps(frames.to(cfg.device), centers, retina, coder, agent, **kw))
+    reading = SweepReading(*(torch.cat([getattr(p, f) for p in parts]).cpu() for f in ("shift", "pair_shift", "trace")))
+    return torch.tensor(depths), reading
+
+
+def calibrate_depth(cfg, retina, coder, agent, source, seed: int):
+    """Collect ``D`` with the trained agent and fit a :class:`DepthHead`; returns ``(head, D, fit)`` with
+    ``D`` a ``(2, n)`` tensor (row 0: q in px, row 1: depth in m) and ``fit`` a dict of the fit's errors."""
+    t = cfg.task
+    rng = np.random.default_rng(seed)
+    depths = depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)) * int(t.depth.calibration_sweeps)
+    rng.shuffle(depths)
+    d, reading = read_depths(cfg, retina, coder, agent, source, depths, rng)
+    gen = torch.Generator().manual_seed(int(seed))
+    head = DepthHead(int(t.depth.hidden), generator=gen)
+    fit = fit_depth_head(head, reading.shift, d, max_epochs=int(t.depth.max_epochs), max_fail=int(t.depth.max_fail),
+                         generator=gen)
+    ame = fixation_errors(reading, d, source.geometry).mean()
+    return head, torch.stack([reading.shift, d]), {**asdict(fit), "calibration_fixation_ame_px": float(ame)}

@@ -1,0 +1,114 @@
+"""Greedy fixation through whole sweeps: the eye rotations ``q`` that a trained parallax agent settles on.
+
+Used alike by the calibration after training (the depth data ``D``, eq. 3.1), the evaluation app and
+:class:`~motionparallax.depth.estimator.DepthEstimator`, so that the depth head always reads ``q`` measured the
+same way.  For each pair of successive frames ``(t, t+1)`` the window of frame ``t`` is centred at
+``c_t`` and that of frame ``t+1`` at ``c_t − q``; the agent runs ``iterations`` greedy actions, and
+the pair's reading is the mean of ``q`` over actions ``average_from..iterations`` (``average_from =
+iterations`` is the thesis' single reading at the 14th iteration).  With ``pairs="all"`` the eye
+tracks the object through the sweep — pair ``t+1`` starts where pair ``t`` ended, ``c_{t+1} = c_t − q_t``
+— and the sweep's reading is the mean over its ``K − 1`` pairs; with ``pairs="one"`` only the first pair
+is used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from motionparallax.coding.coder import MultiScaleCoder
+from motionparallax.envs.parallax import window_range
+from motionparallax.envs.vergence import encode_views
+from motionparallax.sources.projection import SweepGeometry
+from motionparallax.coding.retina import Retina
+from motionparallax.sources.image_bank import crop_views
+
+PAIRS = ("all", "one")
+
+
+@dataclass
+class SweepReading:
+    """``shift``: ``(B,)`` the sweep's reading of ``q`` (px); ``pair_shift``: ``(B, n_pairs)`` each pair's
+    reading; ``trace``: ``(B, n_pairs, iterations + 1)`` q before and after each action."""
+
+    shift: torch.Tensor
+    pair_shift: torch.Tensor
+    trace: torch.Tensor
+
+
+@torch.no_grad()
+def track_sweeps(frames: torch.Tensor, centers: torch.Tensor, retina: Retina, coder: MultiScaleCoder, agent, *,
+                 combine: str, actions, start_shift: float, max_shift: float, iterations: int, average_from: int,
+                 pairs: str = "all") -> SweepReading:
+    """Run the greedy agent on ``frames`` ``(B, K, H, W)`` (grey float) with frame 0's windows centred at
+    ``centers`` ``(B, 2)`` = (x, y) px; returns a :class:`SweepReading`."""
+    if pairs not in PAIRS:
+        raise ValueError(f"task.depth.pairs={pairs!r}: choose one of {PAIRS}")
+    if not 1 <= average_from <= iterations:
+        raise ValueError(f"task.depth.average_from={average_from} must lie in [1, ame_iteration={iterations}]")
+    b, k, h, w = frames.shape
+    dev = frames.device
+    s = retina.view_size
+    half = s // 2
+    acts = torch.as_tensor(list(actions), dtype=torch.float32, device=dev)
+    flat = frames.reshape(b * k, h, w)
+    base = torch.arange(b, device=dev) * k
+    cx = centers[:, 0].to(dev, torch.float32).clone()
+    y0 = (centers[:, 1].to(dev, torch.float32).round() - half).long()
+    if (y0 < 0).any() or (y0 + s > h).any():
+        raise ValueError(f"window centre rows must leave {half} px above and below in a {h} px high frame")
+    n_pairs = k - 1 if pairs == "all" else 1
+    q = torch.full((b,), float(start_shift), device=dev)
+    readings, traces = [], []
+    for t in range(n_pairs):
+        # Keep both windows inside the frames (the reading of a window that left the frame is meaningless).
+        cx = cx.clamp(half + max_shift, w - half - 1)
+        x0 = cx - half
+        first = crop_views(flat, base + t, x0, y0, s)
+        tr = [q.clone()]
+        for _ in range(iterations):
+            second = crop_views(flat, base + t + 1, x0 - q, y0, s)
+            pooled, _ = encode_views(retina, coder, combine, first, second)
+            a = agent.gibbs(agent.scaler(pooled)).argmax(-1)
+            q = (q + acts[a]).clamp(0.0, max_shift)
+            tr.append(q.clone())
+        tr = torch.stack(tr, -1)
+        traces.append(tr)
+        readings.append(tr[:, average_from:].mean(-1))
+        cx = cx - q  # the eye carries its fixation into the next pair
+    pair_shift = torch.stack(readings, 1)
+    return SweepReading(pair_shift.mean(1), pair_shift, torch.stack(traces, 1))
+
+
+def fixation_errors(reading: SweepReading, depths: torch.Tensor, geom: SweepGeometry) -> torch.Tensor:
+    """``|q − f·b/d|`` after the last action of every pair (eq. 2.16), ``(B, n_pairs)``."""
+    target = torch.tensor([geom.camera.shift_px(geom.baseline, float(d)) for d in depths.tolist()])
+    return (reading.trace[..., -1] - target.unsqueeze(-1)).abs()
+
+
+def sweep_center_range(geom: SweepGeometry, depth: float, view: int, max_shift: float) -> tuple[tuple[int, int], tuple[int, int]]:
+    """Ranges of frame 0's window centre from which ideal tracking (``c_t = c_0 − t·f·b/d``) keeps every
+    window of the sweep on the object and inside the frames."""
+    q = geom.camera.shift_px(geom.baseline, depth)
+    u_lo, u_hi = -np.inf, np.inf
+    for t in range(geom.frames - 1):
+        (ul, uh), (vl, vh) = window_range(geom, depth, t, view, 0.0, max_shift)
+        u_lo, u_hi = max(u_lo, ul + t * q), min(u_hi, uh + t * q)
+    if u_lo > u_hi or vl > vh:
+        raise ValueError(f"at depth {depth} m no window position keeps the {view} px windows on the object through "
+                         f"the sweep: enlarge task.object_size or narrow the depths")
+    return (int(np.ceil(u_lo)), int(np.floor(u_hi))), (vl, vh)
+
+
+def render_sweeps(source, depths, view: int, max_shift: float,
+                  rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """One sweep per depth, each a new scene of ``source``: frames ``(B, K, H, W)`` and frame-0 window centres
+    ``(B, 2)`` drawn where the whole sweep stays on the object."""
+    frames, centers = [], []
+    for d in depths:
+        frames.append(torch.from_numpy(np.ascontiguousarray(source.new_scene(float(d), rng))))
+        (ul, uh), (vl, vh) = sweep_center_range(source.geometry, float(d), view, max_shift)
+        centers.append([int(rng.integers(ul, uh + 1)), int(rng.integers(vl, vh + 1))])
+    return torch.stack(frames), torch.tensor(centers, dtype=torch.float32)

@@ -1,0 +1,262 @@
+"""Builders: a composed config → the retina, coder, image bank, env and agent (used by every app)."""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, open_dict
+
+from motionparallax.agent.policy import GibbsPolicy, make_agent
+from motionparallax.runtime.checkpoint import checkpoint_config
+from motionparallax.coding.coder import MultiScaleCoder
+from motionparallax.envs.parallax import ParallaxEnv, depth_schedule
+from motionparallax.envs.vergence import VergenceEnv, feature_count
+from motionparallax.sources.image_bank import ImageBank, min_width
+from motionparallax.sources.images import builtin_images, load_folder
+from motionparallax.sources.projection import Camera, ShiftSweeps, SweepGeometry
+from motionparallax.agent.nac import NaturalActorCriticLoss
+from motionparallax.coding.retina import Retina, ScaleSpec
+from motionparallax.runtime.schema import ConfigError, validate_config
+
+
+def seed_everything(seed: int) -> None:
+    """One seed for Python, NumPy and torch (envs take it too, through their own generators)."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def build_retina(coder_cfg) -> Retina:
+    scales = coder_cfg.scales
+    if not scales:
+        raise ConfigError("coder.scales is empty: give at least one scale, e.g. coarse: {window: 128, downsample: 8, stride: 1}")
+    try:
+        return Retina({name: ScaleSpec(**dict(spec)) for name, spec in scales.items()},
+                      backend=str(coder_cfg.get("backend", "auto")))
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"coder.scales: {e}") from e
+
+
+def build_coder(coder_cfg, retina: Retina, generator: torch.Generator | None = None) -> MultiScaleCoder:
+    return MultiScaleCoder(list(retina.scales), n_atoms=int(coder_cfg.n_atoms), atom_dim=retina.vector_dim,
+                           k=int(coder_cfg.k), lr=float(coder_cfg.lr), backend=str(coder_cfg.get("backend", "auto")),
+                           generator=generator)
+
+
+def shift_margin(data_cfg) -> float:
+    return float(data_cfg.max_disparity) + float(data_cfg.max_vergence)
+
+
+def builtin_set(data_cfg) -> list[np.ndarray]:
+    """The built-in images, from their own seed (``data.builtin_seed``; another value gives a fresh set)."""
+    seed = data_cfg.get("builtin_seed")
+    return builtin_images(int(data_cfg.builtin_count), int(data_cfg.builtin_size),
+                          **({} if seed is None else {"seed": int(seed)}))
+
+
+def load_images(data_cfg, view: int) -> list[np.ndarray]:
+    margin = shift_margin(data_cfg)
+    if data_cfg.get("images"):
+        return load_folder(data_cfg.images, view, min_width(view, margin))
+    return builtin_set(data_cfg)
+
+
+TASKS = ("vergence", "parallax")
+SOURCES = ("shift", "pybullet", "recorded", "serial")
+MIN_TEXTURE = 64  # px: the smallest image that may texture a parallax plane
+
+
+def check_common(cfg: DictConfig) -> None:
+    """Every check of a config that can be made before any work starts; raises one :class:`ConfigError`."""
+    if cfg.task.name not in TASKS:
+        raise ConfigError(f"task.name={cfg.task.name!r}: choose task=vergence, task=parallax or task=parallax_thesis")
+    if not cfg.agent.actions:
+        raise ConfigError("task.actions is empty: give the eye's moves in px, e.g. [-2,-1,0,1,2]")
+    if cfg.task.name == "vergence" and cfg.data.source != "shift":
+        raise ConfigError(f"task=vergence needs data=shift (data.source={cfg.data.source!r} renders parallax sweeps): "
+                          "use task=parallax with it")
+    validate_config(cfg)  # types and ranges of every key; what follows relates keys to each other
+    if cfg.data.source not in SOURCES:
+        raise ConfigError(f"data.source={cfg.data.source!r}: choose data=shift, data=pybullet, data=recorded or data=serial")
+    if cfg.data.source == "serial":
+        if not cfg.data.emulate and not cfg.data.url:
+            raise ConfigError("data.url is missing: give the XY table's port, data.url=/dev/ttyACM0 (or a pyserial URL "
+                              "such as socket://host:port), or data.emulate=true to train on the emulator")
+        if int(cfg.train.num_envs) != 1:
+            raise ConfigError(f"train.num_envs={cfg.train.num_envs}: data=serial has one table and one object, so one "
+                              "eye; set train.num_envs=1")
+    period_key = "stimulus_period" if cfg.task.name == "vergence" else "pair_period"
+    if not 1 <= cfg.task.ame_iteration <= cfg.task[period_key]:
+        raise ConfigError(f"task.ame_iteration={cfg.task.ame_iteration} must lie in [1, task.{period_key}={cfg.task[period_key]}]")
+    if cfg.task.name == "parallax":
+        if not 1 <= cfg.task.depth.average_from <= cfg.task.ame_iteration:
+            raise ConfigError(f"task.depth.average_from={cfg.task.depth.average_from} must lie in "
+                              f"[1, task.ame_iteration={cfg.task.ame_iteration}]")
+        try:
+            geom = build_geometry(cfg.task)
+            depth_schedule(float(cfg.task.depth_min), float(cfg.task.depth_max), float(cfg.task.depth_step))
+        except ValueError as e:
+            raise ConfigError(str(e)) from e
+        if not cfg.task.depth_max < geom.background_depth:
+            raise ConfigError(f"task.depth_max={cfg.task.depth_max} must be nearer than task.background_depth={geom.background_depth}")
+    if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device={cfg.device} but no CUDA device is available: use device=cpu")
+
+
+@dataclass
+class Agent:
+    """The learning agent: feature scaler, Gibbs policy (θ), critic (v) and the NAC loss (w, Ĵ)."""
+
+    scaler: torch.nn.Module
+    gibbs: GibbsPolicy
+    policy: torch.nn.Module
+    critic: torch.nn.Module
+    loss: NaturalActorCriticLoss
+
+    def state_dict(self) -> dict:
+        return {"loss": self.loss.state_dict()}  # holds scaler, actor and critic as submodules
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.loss.load_state_dict(sd["loss"])
+
+
+def build_agent(agent_cfg, n_features: int, device, generator: torch.Generator | None = None) -> Agent:
+    scaler, gibbs, policy, critic = make_agent(
+        n_features, len(agent_cfg.actions), feature_transform=agent_cfg.feature_transform,
+        feature_scaling=agent_cfg.feature_scaling, feature_rate=float(agent_cfg.feature_rate),
+        feature_gain=float(agent_cfg.feature_gain),
+        feature_bias=float(agent_cfg.feature_bias), init_std=float(agent_cfg.init_std), generator=generator)
+    loss = NaturalActorCriticLoss(scaler, gibbs, critic, alpha=float(agent_cfg.alpha), beta=float(agent_cfg.beta),
+                                  xi=float(agent_cfg.xi), weight_decay=float(agent_cfg.weight_decay))
+    loss.to(device)
+    return Agent(scaler, gibbs, policy.to(device), critic, loss)
+
+
+def load_trained(ck: dict, device="cpu", data_overrides: dict | None = None):
+    """Rebuild ``(cfg, retina, coder, agent)`` from a loaded checkpoint, with optional ``data`` overrides
+    (``None`` values keep the trained setting)."""
+    cfg = checkpoint_config(ck)
+    with open_dict(cfg):
+        cfg.device = str(device)
+        for k, v in (data_overrides or {}).items():
+            if v is not None:
+                cfg.data[k] = v
+    retina = build_retina(cfg.coder).to(device)
+    coder = build_coder(cfg.coder, retina).to(device)
+    coder.load_state_dict(ck["coder"])
+    agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), device)
+    agent.load_state_dict(ck["agent"])
+    return cfg, retina, coder, agent
+
+
+def build_vergence_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int,
+                       learn_coder: bool = True, images: list[np.ndarray] | None = None,
+                       stimulus_period: int | None = None) -> VergenceEnv:
+    d = cfg.data
+    if images is None:
+        images = load_images(d, retina.view_size)
+    bank = ImageBank(images, retina.view_size, shift_margin(d), device=cfg.device)
+    return VergenceEnv(
+        bank, retina, coder, actions=list(cfg.agent.actions), max_disparity=float(d.max_disparity),
+        integer_disparity=bool(d.integer_disparity), max_vergence=float(d.max_vergence),
+        stimulus_period=int(stimulus_period or cfg.task.stimulus_period), random_center=bool(d.random_center),
+        combine=cfg.task.combine, learn_coder=learn_coder, batch_size=[batch], device=cfg.device, seed=seed)
+
+
+# --- parallax -------------------------------------------------------------------------------------
+def build_geometry(task_cfg) -> SweepGeometry:
+    """The camera and sweep of ``task=parallax``: ``task.camera`` (width, height, focal_px or hfov_deg), frames,
+    baseline, object size and background depth."""
+    c = task_cfg.camera
+    cam = Camera(int(c.width), int(c.height), float(c.focal_px)) if c.get("focal_px") else \
+        Camera.from_fov(int(c.width), int(c.height), float(c.hfov_deg))
+    return SweepGeometry(cam, frames=int(task_cfg.frames), baseline=float(task_cfg.baseline),
+                         object_size=tuple(float(x) for x in task_cfg.object_size),
+                         background_depth=float(task_cfg.background_depth))
+
+
+def parallax_shifts(task_cfg, geom: SweepGeometry) -> tuple[float, float]:
+    """``(start_shift, max_shift)`` in px: from the config, or (null) the middle of the range of ``f·b/d`` over the
+    training depths and ``f·b/depth_min + 8``."""
+    near = geom.camera.shift_px(geom.baseline, float(task_cfg.depth_min))
+    far = geom.camera.shift_px(geom.baseline, float(task_cfg.depth_max))
+    start = float(task_cfg.start_shift) if task_cfg.start_shift is not None else (near + far) / 2.0
+    max_shift = float(task_cfg.max_shift) if task_cfg.max_shift is not None else near + 8.0
+    if not 0 <= start <= max_shift:
+        raise ConfigError(f"task.start_shift={start:.1f} px must lie in [0, task.max_shift={max_shift:.1f}]")
+    if max_shift < near:
+        raise ConfigError(f"task.max_shift={max_shift:.1f} px cannot reach f·b/depth_min = {near:.1f} px: raise it")
+    return start, max_shift
+
+
+def load_textures(data_cfg) -> list[np.ndarray]:
+    """Images for the parallax planes: a folder (each at least 64 px a side) or the built-in set."""
+    if data_cfg.get("images"):
+        return load_folder(data_cfg.images, MIN_TEXTURE, MIN_TEXTURE)
+    return builtin_set(data_cfg)
+
+
+def build_sweep_source(cfg: DictConfig, images: list[np.ndarray] | None = None):
+    """The parallax sweep source of ``cfg.data.source``: ``shift`` (exact projection of image planes),
+    ``pybullet`` (a rendered 3-D scene), ``recorded`` (a captured dataset) or ``serial`` (the rig, live: the
+    table moves; give it back with :func:`close_source`)."""
+    geom = build_geometry(cfg.task)
+    if cfg.data.source == "serial":
+        from motionparallax.sources.rig.online import open_serial_source
+
+        return open_serial_source(cfg, geom)
+    if cfg.data.source == "pybullet":
+        from motionparallax.sources.scene import build_pybullet_source
+
+        return build_pybullet_source(cfg, geom, load_textures(cfg.data))
+    if cfg.data.source == "recorded":
+        from motionparallax.sources.rig.dataset import RecordedSweeps, SweepDataset
+
+        data = SweepDataset(cfg.data.path)
+        if abs(data.manifest["lateral_step_m"] - geom.baseline) > 1e-9:
+            raise ConfigError(f"data.path={cfg.data.path}: captured with {data.manifest['lateral_step_m'] * 100:g} cm steps "
+                              f"but task.baseline={geom.baseline}: use task=parallax_rig or set task.baseline")
+        return RecordedSweeps(data, geom)
+    if cfg.data.source != "shift":
+        raise ConfigError(f"data.source={cfg.data.source!r} has no parallax sweeps: use data=shift, pybullet, recorded or serial")
+    return ShiftSweeps(load_textures(cfg.data) if images is None else images, geom)
+
+
+def build_parallax_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int,
+                       learn_coder: bool = True, images: list[np.ndarray] | None = None, source=None) -> ParallaxEnv:
+    t = cfg.task
+    own = source is None
+    if own:
+        source = build_sweep_source(cfg, images)
+    try:
+        start, max_shift = parallax_shifts(t, source.geometry)
+        return ParallaxEnv(
+            source, retina, coder, actions=list(cfg.agent.actions),
+            depths=depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)),
+            pairs_per_depth=int(t.pairs_per_depth), pair_period=int(t.pair_period), start_shift=start,
+            start_jitter=float(t.start_jitter), max_shift=max_shift,
+            start_at_random_depth=bool(t.get("start_at_random_depth", False)), combine=t.combine, learn_coder=learn_coder,
+            batch_size=[batch], device=cfg.device, seed=seed)
+    except BaseException:
+        if own:  # the env never came to be: give back what its source holds (the rig's port and table)
+            close_source(source)
+        raise
+
+
+def close_source(source) -> None:
+    """Give back what a sweep source holds — the rig's table (stopped) and port, PyBullet's client; a no-op for
+    the sources that hold nothing."""
+    close = getattr(source, "close", None)
+    if close is not None:
+        close()
+
+
+def build_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int,
+              learn_coder: bool = True):
+    """The training env of ``cfg.task``."""
+    if cfg.task.name == "parallax":
+        return build_parallax_env(cfg, retina, coder, batch=batch, seed=seed, learn_coder=learn_coder)
+    return build_vergence_env(cfg, retina, coder, batch=batch, seed=seed, learn_coder=learn_coder)

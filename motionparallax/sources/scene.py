@@ -1,0 +1,215 @@
+"""The PyBullet scene: a simulated robot's left eye stepping sideways in front of a bookshelf-like object
+(thesis section 3.3, where V-REP and a HOAP3 robot were used), as a parallax sweep source.
+
+PyBullet runs in DIRECT mode with its TinyRenderer (no display, no GPU).  The scene has a floor, a
+textured background wall at ``task.background_depth`` and, in front of it, the object: by default a
+box of ``task.object_size`` (w × h) and ``data.object_thickness`` depth whose front face carries the
+texture (a quad with its own UVs, so the whole image is mapped onto it), or the user's URDF/OBJ model.
+The camera is at ``data.eye_height``, looks straight ahead (+y), and has the intrinsics of ``task.camera``
+(PyBullet's projection takes the vertical field of view, computed from the focal length).  It moves
+``task.baseline`` to the right per frame (+x).  The depth of the object is the distance from the camera
+plane to its front face.
+
+Rendering is slow (~0.1 s a 640×480 frame here), so every (scene, depth) sweep is rendered once and
+cached as uint8; the eye's rotation stays a window shift, as in the thesis.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from motionparallax.runtime.checkpoint import atomic_write_bytes
+from motionparallax.sources.projection import SweepGeometry, crop_to_aspect
+
+
+def _quad(pb, client: int, width: float, height: float) -> int:
+    """A visual quad in the x–z plane facing −y, with UVs spanning the whole texture (upright)."""
+    v = [[-width / 2, 0, -height / 2], [width / 2, 0, -height / 2], [width / 2, 0, height / 2], [-width / 2, 0, height / 2]]
+    return pb.createVisualShape(pb.GEOM_MESH, vertices=v, indices=[0, 1, 2, 0, 2, 3],
+                                uvs=[[0, 1], [1, 1], [1, 0], [0, 0]], normals=[[0, -1, 0]] * 4, physicsClientId=client)
+
+
+class PyBulletSweeps:
+    """Sweeps rendered by PyBullet; a sweep source like :class:`~motionparallax.sources.projection.ShiftSweeps`.
+
+    Args:
+        textures: grey float32 images; scene ``i`` puts texture ``i`` on the object and texture ``i+1`` on the wall.
+        geometry: camera, frames, baseline, object size and background depth.
+
+    Keyword Args:
+        eye_height: camera height above the floor (m); the object is centred at this height.
+        near, far: clipping planes (m).
+        object_thickness: depth of the default box behind its textured face (m).
+        object_model: a ``.urdf`` or ``.obj`` file used as the object instead of the box, placed with its
+            origin at the object's centre on the front plane; an OBJ with UVs gets the scene's texture.
+        object_scale: scale of ``object_model``.
+        light_ambient, light_diffuse: TinyRenderer lighting (light from behind the camera, no shadows).
+        cache_dir: also keep rendered sweeps on disk there (one ``.npy`` per sweep, written atomically, named
+            by a hash of everything that determines the image), so that later runs and evaluations of the
+            same scene do not render again.
+    """
+
+    def __init__(self, textures: list[np.ndarray], geometry: SweepGeometry, *, eye_height: float = 0.6,
+                 near: float = 0.05, far: float = 20.0, object_thickness: float = 0.3, object_model: str | None = None,
+                 object_scale: float = 1.0, light_ambient: float = 0.6, light_diffuse: float = 0.4,
+                 cache_dir: str | None = None) -> None:
+        import pybullet as pb
+        import pybullet_data
+
+        if not textures:
+            raise ValueError("no textures for the PyBullet scene")
+        if not 0 < near < geometry.background_depth < far:
+            raise ValueError(f"data.near={near}, data.far={far}: need 0 < near < background depth "
+                             f"({geometry.background_depth} m) < far")
+        self.pb, self.geometry = pb, geometry
+        self.eye_height, self.near, self.far = float(eye_height), float(near), float(far)
+        self.light = (float(light_ambient), float(light_diffuse))
+        self.client = pb.connect(pb.DIRECT)
+        pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self.client)
+        self._tmp = tempfile.TemporaryDirectory(prefix="mp_textures_")
+        self.cache: dict[tuple[int, float], np.ndarray] = {}
+        self.renders = 0
+        self.render_seconds = 0.0
+        self.disk_hits = 0
+        cam = geometry.camera
+        self._proj = pb.computeProjectionMatrixFOV(math.degrees(2 * math.atan(cam.height / 2.0 / cam.focal_px)),
+                                                   cam.width / cam.height, self.near, self.far)
+        pb.loadURDF("plane.urdf", physicsClientId=self.client)
+        # The wall covers the view from every camera position of the sweep.
+        zb = geometry.background_depth
+        wall_w = cam.width * zb / cam.focal_px + (geometry.frames - 1) * geometry.baseline + 1.0
+        wall_h = 2 * max(cam.height * zb / cam.focal_px, self.eye_height + 0.5)
+        self.wall = pb.createMultiBody(baseMass=0, baseVisualShapeIndex=_quad(pb, self.client, wall_w, wall_h),
+                                       basePosition=[geometry.object_x, zb, self.eye_height], physicsClientId=self.client)
+        w, h = geometry.object_size
+        self.object_model = object_model
+        if object_model is None:
+            self.object = pb.createMultiBody(baseMass=0, baseVisualShapeIndex=_quad(pb, self.client, w, h),
+                                             basePosition=[0, 1, self.eye_height], physicsClientId=self.client)
+            box = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[w / 2, object_thickness / 2, h / 2],
+                                       rgbaColor=[0.45, 0.35, 0.25, 1], physicsClientId=self.client)
+            self.body = pb.createMultiBody(baseMass=0, baseVisualShapeIndex=box, basePosition=[0, 1, self.eye_height],
+                                           physicsClientId=self.client)
+            self._body_offset = object_thickness / 2 + 1e-3  # the box sits just behind the textured face
+        else:
+            path = Path(object_model).expanduser()
+            if not path.is_file() or path.suffix.lower() not in (".urdf", ".obj"):
+                raise ValueError(f"data.object_model={object_model}: give an existing .urdf or .obj file")
+            if path.suffix.lower() == ".urdf":
+                self.object = pb.loadURDF(str(path), useFixedBase=True, globalScaling=float(object_scale),
+                                          physicsClientId=self.client)
+            else:
+                vs = pb.createVisualShape(pb.GEOM_MESH, fileName=str(path), meshScale=[float(object_scale)] * 3,
+                                          physicsClientId=self.client)
+                self.object = pb.createMultiBody(baseMass=0, baseVisualShapeIndex=vs, physicsClientId=self.client)
+            self.body = None
+        self.cache_dir = Path(cache_dir).expanduser() if cache_dir else None
+        self._scene_hash = [self._hash_scene(i, textures, object_thickness, object_model, object_scale)
+                            for i in range(len(textures))]
+        self.textures = []
+        for i, tex in enumerate(textures):
+            f = Path(self._tmp.name) / f"texture_{i}.png"
+            cv2.imwrite(str(f), (np.clip(tex, 0, 1) * 255).round().astype(np.uint8))
+            self.textures.append(pb.loadTexture(str(f), physicsClientId=self.client))
+        self._object_textures = []
+        for i, tex in enumerate(textures):  # the object's texture cropped to its face's aspect, once
+            f = Path(self._tmp.name) / f"object_{i}.png"
+            crop = crop_to_aspect(tex, w / h, np.random.default_rng(i))
+            cv2.imwrite(str(f), (np.clip(crop, 0, 1) * 255).round().astype(np.uint8))
+            self._object_textures.append(pb.loadTexture(str(f), physicsClientId=self.client))
+
+    def _hash_scene(self, i: int, textures, thickness, model, scale) -> str:
+        g, cam = self.geometry, self.geometry.camera
+        h = hashlib.sha1()
+        h.update(repr(("v1", cam.width, cam.height, round(cam.focal_px, 6), g.frames, g.baseline, tuple(g.object_size),
+                       g.background_depth, self.eye_height, self.near, self.far, self.light, thickness,
+                       str(model), scale)).encode())
+        for tex in (textures[i], textures[(i + 1) % len(textures)]):
+            h.update(np.ascontiguousarray(tex, np.float32).tobytes())
+        if model:
+            h.update(Path(model).expanduser().read_bytes())
+        return h.hexdigest()[:20]
+
+    def _disk_path(self, scene: int, depth: float) -> Path | None:
+        return None if self.cache_dir is None else self.cache_dir / f"{self._scene_hash[scene]}_{depth:.6f}.npy"
+
+    @property
+    def n_scenes(self) -> int:
+        return len(self.textures)
+
+    def _set_scene(self, scene: int, depth: float) -> None:
+        pb, c = self.pb, self.client
+        x = self.geometry.object_x
+        pb.resetBasePositionAndOrientation(self.object, [x, depth, self.eye_height], [0, 0, 0, 1], physicsClientId=c)
+        if self.body is not None:
+            pb.resetBasePositionAndOrientation(self.body, [x, depth + self._body_offset, self.eye_height], [0, 0, 0, 1],
+                                               physicsClientId=c)
+        if self.object_model is None or self.object_model.lower().endswith(".obj"):
+            pb.changeVisualShape(self.object, -1, textureUniqueId=self._object_textures[scene], rgbaColor=[1, 1, 1, 1],
+                                 physicsClientId=c)
+        pb.changeVisualShape(self.wall, -1, textureUniqueId=self.textures[(scene + 1) % self.n_scenes],
+                             rgbaColor=[1, 1, 1, 1], physicsClientId=c)
+
+    def render(self, cam_x: float) -> np.ndarray:
+        """One grey ``(H, W)`` float32 frame in [0, 1] from lateral position ``cam_x`` (the current scene)."""
+        import time
+
+        pb, cam, h = self.pb, self.geometry.camera, self.eye_height
+        view = pb.computeViewMatrix([cam_x, 0, h], [cam_x, 1, h], [0, 0, 1], physicsClientId=self.client)
+        t0 = time.perf_counter()
+        _, _, rgba, _, _ = pb.getCameraImage(cam.width, cam.height, view, self._proj, renderer=pb.ER_TINY_RENDERER,
+                                             lightDirection=[0, -1, 0.3], shadow=0, lightAmbientCoeff=self.light[0],
+                                             lightDiffuseCoeff=self.light[1], lightSpecularCoeff=0.0,
+                                             physicsClientId=self.client)
+        self.render_seconds += time.perf_counter() - t0
+        self.renders += 1
+        rgb = np.asarray(rgba, np.uint8).reshape(cam.height, cam.width, 4)[..., :3]
+        return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+
+    def sweep(self, scene: int, depth: float) -> np.ndarray:
+        """``(K, H, W)`` float32 frames of scene ``scene`` with the object at ``depth``, rendered once then cached."""
+        key = (int(scene), round(float(depth), 6))
+        if key not in self.cache:
+            if not depth < self.geometry.background_depth:
+                raise ValueError(f"object depth {depth} m must be nearer than the wall at {self.geometry.background_depth} m")
+            disk = self._disk_path(*key)
+            if disk is not None and disk.is_file():
+                self.cache[key] = np.load(disk)
+                self.disk_hits += 1
+            else:
+                self._set_scene(*key)
+                frames = np.stack([self.render(self.geometry.cam_x(k)) for k in range(self.geometry.frames)])
+                self.cache[key] = (frames * 255).round().astype(np.uint8)
+                if disk is not None:
+                    atomic_write_bytes(disk, lambda f: np.save(f, self.cache[key]))
+        return self.cache[key].astype(np.float32) / 255.0
+
+    def new_scene(self, depth: float, rng: np.random.Generator) -> np.ndarray:
+        return self.sweep(int(rng.integers(self.n_scenes)), depth)
+
+    def close(self) -> None:
+        try:
+            self.pb.disconnect(physicsClientId=self.client)
+        except Exception:  # already gone (interpreter shutdown)
+            pass
+        self._tmp.cleanup()
+
+    def __del__(self) -> None:
+        if getattr(self, "client", None) is not None and getattr(self, "pb", None) is not None:
+            self.close()
+
+
+def build_pybullet_source(cfg, geometry: SweepGeometry, textures: list[np.ndarray]) -> PyBulletSweeps:
+    """The PyBullet sweep source of a ``data=pybullet`` config, its planes textured with ``textures``."""
+    d = cfg.data
+    return PyBulletSweeps(textures, geometry, eye_height=float(d.eye_height), near=float(d.near),
+                          far=float(d.far), object_thickness=float(d.object_thickness),
+                          object_model=d.object_model, object_scale=float(d.object_scale),
+                          light_ambient=float(d.light_ambient), light_diffuse=float(d.light_diffuse),
+                          cache_dir=d.get("cache_dir"))
