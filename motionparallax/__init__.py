@@ -2,31 +2,38 @@
 
 Sparse coding (matching pursuit over a learnable dictionary) and a natural actor-critic learn together
 from one cost, the coder's reconstruction error, to move the eye so that the object stays fixated.
+
+Importing the package loads nothing heavy and changes no process-wide setting: each public name is
+imported from its module on first use (PEP 562), so ``import motionparallax.apps.train`` does not load
+torch before the training app's launcher (:mod:`motionparallax.apps.launch`) has set what it needs.
 """
 
-import os as _os
-import sys as _sys
+from importlib import import_module as _import_module
 
-if "torch" not in _sys.modules:
-    # torch's OpenMP workers spin ~300k iterations after every parallel region (GEMMs), taking the cores
-    # that the native matching-pursuit kernel's threads need right after; a short spin keeps them free
-    # (measured with 2 threads, B = 256: the kernel 22 → 13 ms a scale).  Read by libgomp when torch loads,
-    # so it only takes effect if motionparallax is imported first; an explicit setting wins.
-    _os.environ.setdefault("GOMP_SPINCOUNT", "10000")
-
-from motionparallax.depth.estimator import DepthEstimator, DepthResult
-from motionparallax.depth.head import DepthHead
-from motionparallax.envs.parallax import ParallaxEnv
-from motionparallax.coding.coder import MultiScaleCoder, SparseCode, SparseCoder, matching_pursuit, pooled_activity, reconstruction_error
-from motionparallax.envs.vergence import VergenceEnv
-from motionparallax.agent.features import FeatureScaler
-from motionparallax.depth.disparity import VergenceAgent, VergenceResult
-from motionparallax.agent.nac import NaturalActorCriticLoss
-from motionparallax.coding.retina import Retina, ScaleSpec
-
-__all__ = [
-    "DepthEstimator", "DepthHead", "DepthResult", "FeatureScaler", "ParallaxEnv", "MultiScaleCoder", "NaturalActorCriticLoss", "Retina", "ScaleSpec", "SparseCode",
-    "SparseCoder", "VergenceAgent", "VergenceEnv", "VergenceResult", "matching_pursuit", "pooled_activity",
-    "reconstruction_error",
-]
+_EXPORTS = {  # public name → the module that defines it
+    "DepthEstimator": "motionparallax.depth.estimator", "DepthResult": "motionparallax.depth.estimator",
+    "DepthHead": "motionparallax.depth.head",
+    "ParallaxEnv": "motionparallax.envs.parallax", "VergenceEnv": "motionparallax.envs.vergence",
+    "MultiScaleCoder": "motionparallax.coding.coder", "SparseCode": "motionparallax.coding.coder",
+    "SparseCoder": "motionparallax.coding.coder", "matching_pursuit": "motionparallax.coding.coder",
+    "pooled_activity": "motionparallax.coding.coder", "reconstruction_error": "motionparallax.coding.coder",
+    "FeatureScaler": "motionparallax.agent.features",
+    "VergenceAgent": "motionparallax.depth.disparity", "VergenceResult": "motionparallax.depth.disparity",
+    "NaturalActorCriticLoss": "motionparallax.agent.nac",
+    "Retina": "motionparallax.coding.retina", "ScaleSpec": "motionparallax.coding.retina",
+}
+__all__ = sorted(_EXPORTS)
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'motionparallax' has no attribute {name!r}")
+    value = getattr(_import_module(module), name)
+    globals()[name] = value  # once imported, a plain attribute
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -4,40 +4,53 @@ One readable loop: the policy picks a vergence change for each of the ``B`` eyes
 eyes, codes the new views (the coder learns from them) and returns the pooled activity and the reward
 ``−(e_C + e_F)``; the natural actor-critic loss steps θ, v, w and Ĵ with plain SGD at lr = 1 (see
 :mod:`motionparallax.agent.nac`), and the feature statistics absorb the new pooled activity.  Everything is
-written under the run's output dir: TensorBoard events in ``tb/``, checkpoints in ``checkpoints/``.
+written under the run's output dir: TensorBoard events in ``tb/`` (scalars against agent steps, step × B;
+the config as HParams with the final training AME as its metrics), checkpoints in ``checkpoints/``.
+
+:func:`_train` is the loop; the pieces it calls, top to bottom: :class:`StepSizes` (the annealing),
+:class:`Learner` (one step of every eye, and its checks), :class:`TrainLog` (TensorBoard and the AME
+history), :class:`Checkpoints`, :func:`calibrate` (the parallax depth head) and :func:`run_summary`.
 """
 
 from __future__ import annotations
 
-import json
-import math
 import os
-import socket
-import time
-from collections import deque
-from pathlib import Path
 
-import hydra
-import numpy as np
-import torch
-from hydra.core.hydra_config import HydraConfig
-from hydra.types import RunMode
-from omegaconf import DictConfig, OmegaConf
-from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
+if __name__ == "__main__":  # `python -m motionparallax.apps.train`: the entry point's settings, before torch loads
+    from motionparallax.apps.launch import before_torch_training
 
-from motionparallax.runtime.factory import (ConfigError, build_agent, build_coder, build_env, build_retina, check_common, close_source,
-                    seed_everything)
-from motionparallax.depth.calibration import calibrate_depth
-from motionparallax.accel import fused as fused_step
-from motionparallax.accel import kernel as native
-from motionparallax.runtime.cli import CONF_DIR, run_app
-from motionparallax.runtime.checkpoint import atomic_write_bytes, checkpoint_config, load_checkpoint, save_checkpoint
-from motionparallax.envs.vergence import feature_count
-from motionparallax.runtime.guard import NumericalFault, StopSignals, fault_message, find_fault
-from motionparallax.apps.plots import error_histogram_figure, plot_error_histogram
-from motionparallax.runtime.resume import RESUME_FREE, config_differences, restore_run_state, run_state
+    before_torch_training()
 
+import json  # noqa: E402
+import math  # noqa: E402
+import socket  # noqa: E402
+import time  # noqa: E402
+from collections import deque  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import hydra  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from hydra.types import RunMode  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from torch.utils.tensorboard import SummaryWriter  # noqa: E402
+from torch.utils.tensorboard.summary import hparams  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from motionparallax.runtime.factory import (ConfigError, build_agent, build_coder, build_env, build_retina,  # noqa: E402
+                                            check_common, close_source, seed_everything)
+from motionparallax.depth.calibration import calibrate_depth  # noqa: E402
+from motionparallax.accel import fused as fused_step  # noqa: E402
+from motionparallax.accel import kernel as native  # noqa: E402
+from motionparallax.runtime.cli import CONF_DIR, run_app  # noqa: E402
+from motionparallax.runtime.checkpoint import atomic_write_bytes, checkpoint_config, load_checkpoint, save_checkpoint  # noqa: E402
+from motionparallax.envs.vergence import feature_count  # noqa: E402
+from motionparallax.runtime.guard import NumericalFault, StopSignals, fault_message, find_fault  # noqa: E402
+from motionparallax.apps.plots import error_histogram_figure, plot_error_histogram  # noqa: E402
+from motionparallax.runtime.resume import (RESUME_FREE, config_differences, latest_checkpoint,  # noqa: E402
+                                           restore_run_state, run_state)
+from motionparallax.runtime.schema import check_overrides  # noqa: E402
 
 
 def atoms_image(dictionary: torch.Tensor, patch: int) -> torch.Tensor:
@@ -109,210 +122,356 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
         close_source(getattr(env, "source", None))
 
 
+# --- the pieces of the loop ----------------------------------------------------------------------------
+def load_resume(cfg: DictConfig, out_dir: Path, device) -> tuple[dict | None, Path | None]:
+    """The checkpoint ``train.resume`` names, checked (``auto``: this run's latest one, or none), and its path."""
+    asked = cfg.train.get("resume")
+    if not asked:
+        return None, None
+    path = latest_checkpoint(out_dir) if str(asked) == "auto" else Path(str(asked))
+    if path is None:  # auto, and nothing to resume: a fresh start
+        return None, None
+    ck = load_checkpoint(path, map_location=device)
+    if "run_state" not in ck:
+        raise ConfigError(f"train.resume={asked}: this checkpoint holds no run state (written by an "
+                          "older version); it can be evaluated but not resumed")
+    diffs = config_differences(checkpoint_config(ck), cfg)
+    if diffs:
+        raise ConfigError(f"train.resume={asked}: the checkpoint was trained with another config; "
+                          "only " + ", ".join(RESUME_FREE) + " may change. Differences: " + "; ".join(diffs))
+    return ck, path
+
+
+HPARAMS_SKIPPED = ("train.resume", "train.progress")  # bookkeeping, not a hyperparameter
+
+
+def hparam_values(cfg: DictConfig) -> dict:
+    """The resolved config, flat (``agent.alpha``: 0.1), as HParams values: lists as text, nulls left out."""
+    flat = {}
+
+    def walk(prefix: str, node) -> None:
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), v)
+        elif prefix not in HPARAMS_SKIPPED and node is not None:
+            flat[prefix] = node if isinstance(node, (bool, int, float, str)) else str(node)
+
+    walk("", OmegaConf.to_container(cfg, resolve=True))
+    return flat
+
+
+def hparam_metrics(cfg: DictConfig) -> list[str]:
+    """The scalar tags the HParams dashboard shows as each run's metrics (written by :func:`write_final_metrics`)."""
+    tags = [f"summary/{k}" for k in OBJECTIVES.values()]
+    if cfg.task.name == "parallax":
+        tags += ["depth/mae_test_m", "depth/calibration_fixation_ame_px"]
+    return tags
+
+
+def write_hparams(writer: SummaryWriter, cfg: DictConfig) -> None:
+    """The config as HParams in the run's own events file (not ``add_hparams``' sub-run), so that the
+    HParams dashboard lists a multirun's or an Optuna study's jobs side by side with their metrics."""
+    exp, ssi, sei = hparams(hparam_values(cfg), {tag: float("nan") for tag in hparam_metrics(cfg)})
+    for s in (exp, ssi, sei):
+        writer.file_writer.add_summary(s)
+
+
+def write_final_metrics(writer: SummaryWriter, summary: dict, agent_step: int) -> None:
+    """The training AME objectives at the end, under the tags :func:`hparam_metrics` names."""
+    for key in OBJECTIVES.values():
+        if summary.get(key) is not None:
+            writer.add_scalar(f"summary/{key}", summary[key], agent_step)
+
+
+class StepSizes:
+    """The annealed step sizes: the agent's scale ``c_t`` on α, β, ξ and each coder scale's ``η·c_t``."""
+
+    def __init__(self, cfg: DictConfig, agent, coder):
+        self.agent, self.coder = agent, coder
+        self.anneal_agent, self.anneal_coder = cfg.agent.anneal_steps, cfg.coder.anneal_steps
+        self.coder_lr = {name: c.lr for name, c in coder.coders.items()}  # η of each scale before annealing
+
+    def apply(self, step: int) -> None:
+        """The step sizes of training step ``step`` (1-based)."""
+        if self.anneal_agent:
+            self.agent.loss.set_step_scale(step_size_scale(step - 1, self.anneal_agent))
+        if self.anneal_coder:
+            c = step_size_scale(step - 1, self.anneal_coder)
+            for name, coder_s in self.coder.coders.items():
+                coder_s.lr = self.coder_lr[name] * c
+
+    def current(self) -> dict:
+        """What is in use now, for the log: the agent's step scale and each coder scale's η."""
+        return {"agent_step_scale": float(self.agent.loss.step_scale),
+                **{f"coder_lr_{name}": float(c.lr) for name, c in self.coder.coders.items()}}
+
+
+class Checkpoints:
+    """Checkpoints of the current state under ``checkpoints/``, never of a faulty one; remembers the last
+    good one for the fault message."""
+
+    def __init__(self, ck_dir: Path, cfg_yaml: str, env, coder, agent, optim, history: list, extra: dict):
+        self.dir, self.cfg_yaml, self.env, self.coder, self.agent, self.optim = ck_dir, cfg_yaml, env, coder, agent, optim
+        self.history, self.extra = history, extra  # extra: the depth head and its data, once calibrated
+        self.last_good: str | None = None
+        ck_dir.mkdir(parents=True, exist_ok=True)
+
+    def fault(self, step: int, what: str) -> NumericalFault:
+        return NumericalFault(fault_message(step, what, self.last_good))
+
+    def save(self, step: int, td, log: "TrainLog", *names: str) -> None:
+        what = find_fault(None, self.agent, self.coder)
+        if what:
+            raise self.fault(step, what)
+        payload = {"step": step, "config": self.cfg_yaml, "coder": self.coder.state_dict(),
+                   "agent": self.agent.state_dict(), "optimizer": self.optim.state_dict(), "history": self.history,
+                   **self.extra, "run_state": run_state(self.env, td, log.acc, log.trials)}
+        for name in names:
+            save_checkpoint(self.dir / name, payload)
+        self.last_good = str(self.dir / names[-1])
+
+
+class Learner:
+    """One step of every eye: the policy acts, the env moves and codes (the coder learns), the loss steps
+    the agent, the feature statistics absorb the views; a value that became NaN or inf stops it."""
+
+    def __init__(self, cfg: DictConfig, env, agent, coder, optim, fused, checkpoints: Checkpoints):
+        self.env, self.agent, self.coder, self.optim, self.fused, self.checkpoints = env, agent, coder, optim, fused, checkpoints
+        self.stats_at_onset = cfg.agent.feature_stats == "onset"
+        self.every_step = torch.device(cfg.device).type == "cpu"
+        self.log_every = int(cfg.train.log_every)
+        self.one_eye = int(cfg.train.num_envs) == 1
+
+    def step(self, step: int, td):
+        """``(out, next td, losses)`` of training step ``step``."""
+        agent = self.agent
+        try:
+            if self.fused is not None:  # the same step on plain tensors (motionparallax/accel/fused.py)
+                out, td, losses = self.fused.step(td, update_stats=not self.stats_at_onset)
+            else:
+                with torch.no_grad():
+                    agent.policy(td)
+                out, td = self.env.step_and_maybe_reset(td)
+                losses = agent.loss(out)
+                total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+                self.optim.zero_grad(set_to_none=True)
+                total.backward()
+                self.optim.step()
+        except (ValueError, RuntimeError) as e:  # e.g. a Categorical refusing NaN logits
+            what = find_fault(td, agent, self.coder)
+            if what:
+                raise self.checkpoints.fault(step, what) from e
+            raise
+        # Every step on the CPU; on a GPU only at the log steps (each check is a host-device sync).
+        reward = out["next"]["reward"]
+        if (self.every_step or step % self.log_every == 0) and not (
+                math.isfinite(reward.item()) if self.one_eye else bool(torch.isfinite(reward).all())):
+            raise self.checkpoints.fault(step, find_fault(out, agent, self.coder) or "the reward")
+        if self.stats_at_onset:  # statistics of the stimulus-onset views only: a policy-independent distribution
+            onset = td["iteration"].reshape(-1) == 0
+            if onset.any():
+                agent.scaler.update(td["pooled_activity"][onset])
+        elif self.fused is None:  # every view the policy acts on (the next state, or a new stimulus' first view);
+            agent.scaler.update(td["pooled_activity"])  # the fused step has folded it in already
+        return out, td, losses
+
+    def check(self, step: int, td) -> None:
+        """Every weight and the observation finite (at the log steps)."""
+        what = find_fault(td, self.agent, self.coder)
+        if what:
+            raise self.checkpoints.fault(step, what)
+
+
+class TrainLog:
+    """The step's numbers accumulated every step, written every ``train.log_every`` steps to TensorBoard
+    (against agent steps, step × B) and to the AME history; the AME over the last 100 trials (eq. 2.16)."""
+
+    KEYS = ("reward", "err", "ent", "act", "ret", "mask", "td")
+
+    def __init__(self, cfg: DictConfig, writer: SummaryWriter, retina, coder, history: list, bar: tqdm):
+        self.writer, self.retina, self.coder, self.history, self.bar = writer, retina, coder, history, bar
+        self.B = int(cfg.train.num_envs)
+        self.one_eye = self.B == 1
+        self.ame_it = int(cfg.task.ame_iteration)
+        self.n_actions = len(cfg.agent.actions)
+        self.trials: deque[float] = deque(maxlen=100)  # eq. 2.16: AME over the last 100 trials
+        self.acc: dict = {k: [] for k in self.KEYS}
+        self.t_log = time.perf_counter()
+
+    def record(self, out, losses) -> None:
+        nxt = out["next"]
+        acc = self.acc
+        if self.one_eye:  # the batch means of one eye are its values (views: no arithmetic)
+            acc["reward"].append(nxt["reward"].view(()))
+            acc["err"].append(nxt["reconstruction_error"][0])
+        else:
+            acc["reward"].append(nxt["reward"].mean())
+            acc["err"].append(nxt["reconstruction_error"].mean(0))
+        acc["ent"].append(losses["entropy"])
+        acc["td"].append(losses["td_error"])
+        acc["act"].append(out["action"].reshape(-1))
+        acc["ret"].append(nxt["retinal_disparity"].reshape(-1).abs())
+        acc["mask"].append(nxt["iteration"].reshape(-1) == self.ame_it)
+
+    def write(self, step: int, losses, step_sizes: dict) -> None:
+        acc, w, x = self.acc, self.writer, step * self.B
+        ret, mask = torch.cat(acc["ret"]), torch.cat(acc["mask"])
+        self.trials.extend(ret[mask].tolist())
+        ame = sum(self.trials) / len(self.trials) if self.trials else float("nan")
+        now = time.perf_counter()
+        sps = len(acc["reward"]) * self.B / (now - self.t_log)
+        self.t_log = now
+        errs = torch.stack(acc["err"]).mean(0)
+        w.add_scalar("train/reward", torch.stack(acc["reward"]).mean().item(), x)
+        for name, e in zip(self.coder.scales, errs.tolist()):
+            w.add_scalar(f"train/reconstruction_error_{name}", e, x)
+        w.add_scalar("train/ame_px", ame, x)
+        w.add_scalar("train/policy_entropy", torch.stack(acc["ent"]).mean().item(), x)
+        w.add_scalar("losses/td_error", torch.stack(acc["td"]).mean().item(), x)
+        w.add_scalar("losses/avg_reward", losses["avg_reward"].item(), x)
+        w.add_scalar("losses/natural_gradient_norm", losses["natural_gradient_norm"].item(), x)
+        w.add_histogram("train/actions", torch.cat(acc["act"]).float(), x, bins=self.n_actions)
+        w.add_scalar("time/steps_per_second", sps, x)
+        for name, v in step_sizes.items():
+            w.add_scalar(f"schedule/{name}", v, x)
+        self.history.append([step, ame])
+        self.bar.set_postfix(ame_px=f"{ame:.2f}", sps=f"{sps:.0f}")
+        self.bar.update(step - self.bar.n)
+        self.acc = {k: [] for k in self.acc}
+
+    def atoms(self, step: int) -> None:
+        for name in self.coder.scales:
+            self.writer.add_image(f"coder/atoms_{name}", atoms_image(self.coder.coders[name].dictionary,
+                                                                    self.retina.patch), step * self.B)
+
+
+def calibrate(cfg: DictConfig, out_dir: Path, retina, coder, agent, env, calib_seed: int, writer: SummaryWriter,
+              agent_step: int) -> tuple[dict, dict]:
+    """Parallax: the depth head fitted on greedy sweeps (eq. 3.1); returns the checkpoint's extra entries and
+    the summary's, and logs the fit."""
+    t_cal = time.perf_counter()
+    head, data, fit = calibrate_depth(cfg, retina, coder, agent, env.source, calib_seed)
+    writer.add_histogram("depth/test_error_m", torch.tensor(fit["test_errors_m"]), agent_step)
+    for split, v in fit["mae_m"].items():
+        writer.add_scalar(f"depth/mae_{split}_m", v, agent_step)
+    writer.add_scalar("depth/calibration_fixation_ame_px", fit["calibration_fixation_ame_px"], agent_step)
+    writer.add_figure("depth/error_histogram", error_histogram_figure(fit["test_errors_m"]), agent_step)
+    plot_error_histogram(fit["test_errors_m"], out_dir / "depth_error_histogram.png")
+    return ({"depth_head": head.state_dict(), "depth_data": data},
+            {"depth_fit": {k: v for k, v in fit.items() if k != "test_errors_m"},
+             "calibration_s": time.perf_counter() - t_cal})
+
+
+def run_summary(cfg: DictConfig, history: list, steps_run: int, steps_done: int, wall: float, ck_dir: Path,
+                started_at: float, resumed: tuple | None) -> dict:
+    """``train_summary.json``: the objectives, the speed, where the checkpoint is, when and where it ran."""
+    B = int(cfg.train.num_envs)
+    curve = learning_curve_summary(history, float(cfg.train.objective_tail))
+    summary = {"steps": steps_done, "num_envs": B, **curve, "objective": OBJECTIVES[cfg.train.objective],
+               "wall_time_s": wall, "agent_steps_per_s": steps_run * B / wall,
+               "checkpoint": str(ck_dir / "last.pt"), "pid": os.getpid(), "host": socket.gethostname(),
+               "started_at": started_at}
+    if resumed is not None:
+        summary["resumed_from"] = {"checkpoint": str(resumed[0]), "step": int(resumed[1])}
+    return summary
+
+
+def write_summary(out_dir: Path, summary: dict) -> None:
+    summary["finished_at"] = time.time()
+    atomic_write_bytes(out_dir / "train_summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
+
+
+# --- the loop ------------------------------------------------------------------------------------------
 def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed: int) -> dict:
     """The training loop and, for parallax, the depth calibration after it (see :func:`run_training`)."""
     device = torch.device(cfg.device)
     B = int(cfg.train.num_envs)
+    steps = int(cfg.train.steps)
     optim = torch.optim.SGD(agent.loss.parameters(), lr=1.0)
-
-    resume = None
-    if cfg.train.get("resume"):
-        resume = load_checkpoint(cfg.train.resume, map_location=device)
-        if "run_state" not in resume:
-            raise ConfigError(f"train.resume={cfg.train.resume}: this checkpoint holds no run state (written by an "
-                              "older version); it can be evaluated but not resumed")
-        diffs = config_differences(checkpoint_config(resume), cfg)
-        if diffs:
-            raise ConfigError(f"train.resume={cfg.train.resume}: the checkpoint was trained with another config; "
-                              "only " + ", ".join(RESUME_FREE) + " may change. Differences: " + "; ".join(diffs))
+    resume, resume_path = load_resume(cfg, out_dir, device)
 
     ck_dir = out_dir / "checkpoints"
-    ck_dir.mkdir(parents=True, exist_ok=True)
-    writer = SummaryWriter(str(out_dir / "tb"), purge_step=resume["step"] + 1 if resume else None)
+    writer = SummaryWriter(str(out_dir / "tb"), purge_step=int(resume["step"]) * B + 1 if resume else None)
     cfg_yaml = OmegaConf.to_yaml(cfg, resolve=True)
     writer.add_text("hyperparameters", "```\n" + cfg_yaml + "\n```", 0)
-
+    write_hparams(writer, cfg)
     history: list[list[float]] = []
-    trials: deque[float] = deque(maxlen=100)  # eq. 2.16: AME over the last 100 trials
-    steps = int(cfg.train.steps)
-    ame_it = int(cfg.task.ame_iteration)
-    n_actions = len(cfg.agent.actions)
-    log_every = int(cfg.train.log_every)
-
     extra: dict = {}  # the depth head and its data, once calibrated (parallax)
+    checkpoints = Checkpoints(ck_dir, cfg_yaml, env, coder, agent, optim, history, extra)
+    step_sizes = StepSizes(cfg, agent, coder)
 
-    def payload(step: int, resumable: bool = True) -> dict:
-        p = {"step": step, "config": cfg_yaml, "coder": coder.state_dict(), "agent": agent.state_dict(),
-             "optimizer": optim.state_dict(), "history": history, **extra}
-        if resumable:
-            p["run_state"] = run_state(env, td, acc, trials)
-        return p
-
-    coder_lr = {name: c.lr for name, c in coder.coders.items()}
-    anneal_agent, anneal_coder = cfg.agent.anneal_steps, cfg.coder.anneal_steps
-
-    stats_at_onset = cfg.agent.feature_stats == "onset"
     try:
         fused = fused_step.FusedStep(env, agent) if cfg.train.fused else None
     except TypeError as e:  # an env without the plain-tensor step
         raise ConfigError(f"train.fused=true: {e}") from None
     start = 1
+    bar = tqdm(total=steps, initial=int(resume["step"]) if resume else 0, disable=not cfg.train.progress, unit="step",
+               dynamic_ncols=True)
+    log = TrainLog(cfg, writer, retina, coder, history, bar)
     if resume is None:
         td = env.reset()
         agent.scaler.update(td["pooled_activity"])
-        acc = {"reward": [], "err": [], "ent": [], "act": [], "ret": [], "mask": [], "td": []}
     else:  # everything as it was after step resume["step"], so the run goes on as if never stopped
         coder.load_state_dict(resume["coder"])
         agent.load_state_dict(resume["agent"])
         optim.load_state_dict(resume["optimizer"])
         history.extend(resume["history"])
-        td, acc, past_trials = restore_run_state(resume["run_state"], env)
-        trials.extend(past_trials)
+        td, log.acc, past_trials = restore_run_state(resume["run_state"], env)
+        log.trials.extend(past_trials)
         start = int(resume["step"]) + 1
-    last_good: list[str | None] = [None]
-
-    def checkpoint(step: int, *names: str, resumable: bool = True) -> None:
-        """Write checkpoints of the current state, never of a faulty one."""
-        what = find_fault(None, agent, coder)
-        if what:
-            raise NumericalFault(fault_message(step, what, last_good[0]))
-        for name in names:
-            save_checkpoint(ck_dir / name, payload(step, resumable))
-        last_good[0] = str(ck_dir / names[-1])
+    learner = Learner(cfg, env, agent, coder, optim, fused, checkpoints)
 
     started_at = time.time()  # wall clock (epoch s): when jobs of a sweep ran, next to pid and host
-    t0 = t_log = time.perf_counter()
-    bar = tqdm(total=steps, initial=start - 1, disable=not cfg.train.progress, unit="step", dynamic_ncols=True)
-    atoms_every, checkpoint_every = int(cfg.train.atoms_every), int(cfg.train.checkpoint_every)  # not read per step
-    one_eye = B == 1
+    t0 = log.t_log = time.perf_counter()
+    log_every, atoms_every = int(cfg.train.log_every), int(cfg.train.atoms_every)  # not read per step
+    checkpoint_every = int(cfg.train.checkpoint_every)
     step_done, interrupted = start - 1, None
     with StopSignals() as signals:
         for step in range(start, steps + 1):
-            if anneal_agent:
-                agent.loss.set_step_scale(step_size_scale(step - 1, anneal_agent))
-            if anneal_coder:
-                c = step_size_scale(step - 1, anneal_coder)
-                for name, coder_s in coder.coders.items():
-                    coder_s.lr = coder_lr[name] * c
-            try:
-                if fused is not None:  # the same step on plain tensors (motionparallax/fused.py)
-                    out, td, losses = fused.step(td, update_stats=not stats_at_onset)
-                else:
-                    with torch.no_grad():
-                        agent.policy(td)
-                    out, td = env.step_and_maybe_reset(td)
-                    losses = agent.loss(out)
-                    total = sum(v for k, v in losses.items() if k.startswith("loss_"))
-                    optim.zero_grad(set_to_none=True)
-                    total.backward()
-                    optim.step()
-            except (ValueError, RuntimeError) as e:  # e.g. a Categorical refusing NaN logits
-                what = find_fault(td, agent, coder)
-                if what:
-                    raise NumericalFault(fault_message(step, what, last_good[0])) from e
-                raise
-            nxt = out["next"]
-            # Every step on the CPU; on a GPU only at the log steps below (each check is a host-device sync).
-            reward = nxt["reward"]
-            if (device.type == "cpu" or step % log_every == 0) and not (
-                    math.isfinite(reward.item()) if one_eye else bool(torch.isfinite(reward).all())):
-                raise NumericalFault(fault_message(step, find_fault(out, agent, coder) or "the reward", last_good[0]))
-            if stats_at_onset:  # statistics of the stimulus-onset views only: a policy-independent distribution
-                onset = td["iteration"].reshape(-1) == 0
-                if onset.any():
-                    agent.scaler.update(td["pooled_activity"][onset])
-            elif fused is None:  # every view the policy acts on (the next state, or a new stimulus' first view);
-                agent.scaler.update(td["pooled_activity"])  # the fused step has folded it in already
-
-            if one_eye:  # the batch means of one eye are its values (views: no arithmetic)
-                acc["reward"].append(reward.view(()))
-                acc["err"].append(nxt["reconstruction_error"][0])
-            else:
-                acc["reward"].append(reward.mean())
-                acc["err"].append(nxt["reconstruction_error"].mean(0))
-            acc["ent"].append(losses["entropy"])
-            acc["td"].append(losses["td_error"])
-            acc["act"].append(out["action"].reshape(-1))
-            acc["ret"].append(nxt["retinal_disparity"].reshape(-1).abs())
-            acc["mask"].append(nxt["iteration"].reshape(-1) == ame_it)
-
+            step_sizes.apply(step)
+            out, td, losses = learner.step(step, td)
+            log.record(out, losses)
             if step % log_every == 0 or step == steps:
-                what = find_fault(td, agent, coder)
-                if what:
-                    raise NumericalFault(fault_message(step, what, last_good[0]))
-                ret, mask = torch.cat(acc["ret"]), torch.cat(acc["mask"])
-                trials.extend(ret[mask].tolist())
-                ame = sum(trials) / len(trials) if trials else float("nan")
-                now = time.perf_counter()
-                sps = len(acc["reward"]) * B / (now - t_log)
-                t_log = now
-                errs = torch.stack(acc["err"]).mean(0)
-                writer.add_scalar("train/reward", torch.stack(acc["reward"]).mean().item(), step)
-                for name, e in zip(coder.scales, errs.tolist()):
-                    writer.add_scalar(f"train/reconstruction_error_{name}", e, step)
-                writer.add_scalar("train/ame_px", ame, step)
-                writer.add_scalar("train/policy_entropy", torch.stack(acc["ent"]).mean().item(), step)
-                writer.add_scalar("losses/td_error", torch.stack(acc["td"]).mean().item(), step)
-                writer.add_scalar("losses/avg_reward", losses["avg_reward"].item(), step)
-                writer.add_scalar("losses/natural_gradient_norm", losses["natural_gradient_norm"].item(), step)
-                writer.add_histogram("train/actions", torch.cat(acc["act"]).float(), step, bins=n_actions)
-                writer.add_scalar("time/steps_per_second", sps, step)
-                history.append([step, ame])
-                bar.set_postfix(ame_px=f"{ame:.2f}", sps=f"{sps:.0f}")
-                bar.update(step - bar.n)
-                acc = {k: [] for k in acc}
+                learner.check(step, td)
+                log.write(step, losses, step_sizes.current())
             if step % atoms_every == 0 or step == steps:
-                for name in coder.scales:
-                    writer.add_image(f"coder/atoms_{name}", atoms_image(coder.coders[name].dictionary, retina.patch), step)
+                log.atoms(step)
             step_done = step
             if signals.received:  # SIGINT/SIGTERM: the step is finished; write a checkpoint and stop
                 interrupted = signals.received
                 break
             if step % checkpoint_every == 0 and step != steps:
-                checkpoint(step, f"step_{step:08d}.pt", "last.pt")
+                checkpoints.save(step, td, log, f"step_{step:08d}.pt", "last.pt")
     bar.close()
     wall = time.perf_counter() - t0
-    curve = learning_curve_summary(history, float(cfg.train.objective_tail))
-    summary = {"steps": step_done, "num_envs": B, **curve, "objective": OBJECTIVES[cfg.train.objective],
-               "wall_time_s": wall, "agent_steps_per_s": (step_done - start + 1) * B / wall,
-               "checkpoint": str(ck_dir / "last.pt"), "pid": os.getpid(), "host": socket.gethostname(),
-               "started_at": started_at}
-    if resume is not None:
-        summary["resumed_from"] = {"checkpoint": str(cfg.train.resume), "step": int(resume["step"])}
+
+    summary = run_summary(cfg, history, step_done - start + 1, step_done, wall, ck_dir, started_at,
+                          (resume_path, resume["step"]) if resume is not None else None)
     source = getattr(env, "source", None)
     rig = source.stats() if hasattr(source, "stats") else None  # the rig, online: what the table did while learning
     if rig is not None:
         summary["rig"] = {"training": rig, "moves_per_step": rig["moves"] / max(step_done - start + 1, 1)}
     if interrupted:  # no calibration: a partly trained eye would give a meaningless depth head
-        checkpoint(step_done, "last.pt")
+        checkpoints.save(step_done, td, log, "last.pt")
         summary.update({"interrupted": interrupted, "planned_steps": steps})
-        summary["finished_at"] = time.time()
-        atomic_write_bytes(out_dir / "train_summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
+        write_summary(out_dir, summary)
         writer.close()
         return summary
     if getattr(source, "renders", 0):  # a rendered scene: how much of the wall time rendering took
         summary.update({"renders": source.renders, "render_s": source.render_seconds,
                         "renders_per_s": source.renders / max(source.render_seconds, 1e-9)})
     if cfg.task.name == "parallax":
-        checkpoint(steps, "last.pt")  # the agent is safe before calibration starts
-        t_cal = time.perf_counter()
-        head, data, fit = calibrate_depth(cfg, retina, coder, agent, env.source, calib_seed)
-        extra.update({"depth_head": head.state_dict(), "depth_data": data})
-        summary.update({"depth_fit": {k: v for k, v in fit.items() if k != "test_errors_m"},
-                        "calibration_s": time.perf_counter() - t_cal})
-        writer.add_histogram("depth/test_error_m", torch.tensor(fit["test_errors_m"]), steps)
-        for split, v in fit["mae_m"].items():
-            writer.add_scalar(f"depth/mae_{split}_m", v, steps)
-        writer.add_scalar("depth/calibration_fixation_ame_px", fit["calibration_fixation_ame_px"], steps)
-        writer.add_figure("depth/error_histogram", error_histogram_figure(fit["test_errors_m"]), steps)
-        plot_error_histogram(fit["test_errors_m"], out_dir / "depth_error_histogram.png")
+        checkpoints.save(steps, td, log, "last.pt")  # the agent is safe before calibration starts
+        ck_extra, fit_summary = calibrate(cfg, out_dir, retina, coder, agent, env, calib_seed, writer, steps * B)
+        extra.update(ck_extra)
+        summary.update(fit_summary)
         if rig is not None:
             total = source.stats()
             summary["rig"]["calibration"] = {k: v - rig[k] for k, v in total.items() if k != "positions_mm"}
-    checkpoint(steps, "last.pt")
-    summary["finished_at"] = time.time()
-    atomic_write_bytes(out_dir / "train_summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
-    writer.add_scalar("time/wall_s", wall, steps)
+    checkpoints.save(steps, td, log, "last.pt")
+    write_summary(out_dir, summary)
+    write_final_metrics(writer, summary, steps * B)
+    writer.add_scalar("time/wall_s", wall, steps * B)
     writer.close()
     return summary
 
@@ -325,10 +484,13 @@ def main(cfg: DictConfig) -> float | None:
     one-line error is printed and the job is recorded as failed (Optuna: a failed trial) while the other
     jobs go on; a config mistake still stops everything at once (exit 2)."""
     hc = HydraConfig.get()
+    run_app(check_overrides, list(hc.overrides.task), "config", "mp-train")  # a +key no setting has: exit 2
     summary = run_app(run_training, cfg, hc.runtime.output_dir, raise_faults=hc.mode == RunMode.MULTIRUN)
     print(json.dumps(summary, indent=2))
     return summary[summary["objective"]]
 
 
 if __name__ == "__main__":
-    main()
+    from motionparallax.apps.launch import run
+
+    run("config", main)

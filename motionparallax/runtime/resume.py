@@ -2,13 +2,15 @@
 
 ``run_state`` gathers the env's state (its stimuli and its ``torch.Generator``), the observation the
 policy acts on next, the loop's accumulators and every RNG (Python, NumPy, torch); ``restore_run_state``
-puts them back.  ``check_resumable`` compares the checkpoint's config with the new one: only the
-run-length and bookkeeping keys in ``RESUME_FREE`` may differ.
+puts them back; ``latest_checkpoint`` is what ``train.resume=auto`` resumes.  ``config_differences``
+compares the checkpoint's config with the new one: only the run-length and bookkeeping keys in
+``RESUME_FREE`` may differ.
 """
 
 from __future__ import annotations
 
 import random
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -48,6 +50,16 @@ def restore_run_state(state: dict, env) -> tuple[TensorDict, dict, list]:
     set_rng_state(state["rng"])
     td = TensorDict(state["td"], batch_size=env.batch_size, device=env.device)
     return td, {k: list(v) for k, v in state["acc"].items()}, list(state["trials"])
+
+
+def latest_checkpoint(run_dir) -> Path | None:
+    """``train.resume=auto``: the run directory's ``checkpoints/last.pt``, else its latest ``step_*.pt``, else none."""
+    ck_dir = Path(run_dir) / "checkpoints"
+    last = ck_dir / "last.pt"
+    if last.is_file():
+        return last
+    steps = sorted(ck_dir.glob("step_*.pt"))  # step_00001000.pt: the name sorts by step
+    return steps[-1] if steps else None
 
 
 def _flat(cfg) -> dict:

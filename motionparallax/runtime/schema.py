@@ -1,14 +1,18 @@
 """The config's types and ranges, checked before any work starts.
 
-Hydra already refuses unknown keys (the configs are in struct mode).  :func:`validate_config` checks
-that every known value has the right type and a possible value, and raises one :class:`ConfigError`
-naming the key, what it got, and what it needs.
+Hydra already refuses unknown keys (the configs are in struct mode), but takes a ``+key=value`` as a new key:
+:func:`check_overrides` refuses a command-line key that no config knows, ``+`` or not, in one line with the
+closest setting as the fix.  :func:`validate_config` checks that every known value has the right type and a
+possible value, and raises one :class:`ConfigError` naming the key, what it got, and what it needs.
 """
 
 from __future__ import annotations
 
+import difflib
+import functools
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -168,3 +172,103 @@ def validate_config(cfg: DictConfig) -> None:
     k, n = OmegaConf.select(cfg, "coder.k"), OmegaConf.select(cfg, "coder.n_atoms")
     if k > n:
         raise ConfigError(f"coder.k={k} picks more atoms than the dictionary has (coder.n_atoms={n}): lower coder.k")
+
+
+# --- the settings a command line may name ------------------------------------------------------------
+CONF = Path(__file__).resolve().parent.parent / "conf"  # = motionparallax.runtime.cli.CONF_DIR
+OPEN = ("coder.scales.*", "coder.scales.*.window", "coder.scales.*.downsample", "coder.scales.*.stride")  # any name
+
+
+def _keys(node, prefix: str = "") -> set[str]:
+    """Every dotted path of a config node: its dicts and their leaves (a list is a leaf)."""
+    if isinstance(node, DictConfig):
+        node = OmegaConf.to_container(node, resolve=False)
+    out = set()
+    for k, v in node.items():
+        if not prefix and k in ("defaults", "hydra"):
+            continue
+        path = f"{prefix}.{k}" if prefix else str(k)
+        out.add(path)
+        if isinstance(v, dict):
+            out |= _keys(v, path)
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def known_keys(config_name: str = "config") -> frozenset[str]:
+    """The settings an app's config can hold: the keys of its primary config, of every option of the groups
+    that its defaults list names (under the group's name: ``task.depth.hidden`` although ``task=vergence``
+    has none), and, for training, every key a rule checks; ``*`` stands for any one name (``coder.scales``)."""
+    primary = OmegaConf.load(CONF / f"{config_name}.yaml")
+    keys = _keys(primary)
+    groups = set()
+    for entry in OmegaConf.to_container(primary, resolve=False).get("defaults", []):
+        if isinstance(entry, dict):
+            groups |= {str(g) for g in entry if not str(g).startswith(("hydra/", "override "))}
+    for group in sorted(groups):
+        keys.add(group)
+        for option in sorted((CONF / group).glob("*.yaml")):
+            keys |= _keys(OmegaConf.load(option), group)
+    if config_name == "config":
+        for table in (COMMON, IMAGES, VERGENCE, PARALLAX, SERIAL, PYBULLET, {"data.path": None}):
+            for key in table:
+                parts = key.split(".")
+                keys |= {".".join(parts[:i]) for i in range(1, len(parts) + 1)}
+    if "coder" in groups:
+        keys |= set(OPEN)
+    return frozenset(keys)
+
+
+def is_known(key: str, known) -> bool:
+    if key in known:
+        return True
+    parts = key.split(".")
+    return any("*" in k and len(k.split(".")) == len(parts) and all(a in ("*", b) for a, b in zip(k.split("."), parts))
+               for k in known)
+
+
+def nearest_key(key: str, known) -> str | None:
+    """The setting a typo'd ``key`` most likely meant: a sibling of the same parent if the parent is known."""
+    parts = key.split(".")
+    cands = {".".join(b if a == "*" else a for a, b in zip(k.split("."), parts))
+             for k in known if len(k.split(".")) == len(parts)}
+    parent = ".".join(parts[:-1])
+    if parent and is_known(parent, known):
+        siblings = {c.rsplit(".", 1)[-1]: c for c in cands if c.rsplit(".", 1)[0] == parent}
+        near = difflib.get_close_matches(parts[-1], sorted(siblings), n=1, cutoff=0.6)
+        return siblings[near[0]] if near else None
+    near = difflib.get_close_matches(key, sorted(cands), n=1, cutoff=0.6)
+    return near[0] if near else None
+
+
+def check_overrides(overrides, config_name: str = "config", prog: str = "mp-train") -> None:
+    """Raise :class:`ConfigError` for a command-line override naming no setting of the app's config.
+
+    A typo'd ``key=value`` is what Hydra refuses too (in five lines); a ``+key=value`` Hydra takes as a new key,
+    which nothing would read: both are one error here, with the closest setting as the fix.  Config groups
+    (``task=parallax``), ``hydra.*``, deletions (``~key``) and lines Hydra cannot parse are left to Hydra."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.core.override_parser.types import OverrideType
+
+    try:
+        parsed = OverridesParser.create().parse_overrides([str(o) for o in overrides])
+    except Exception:  # noqa: BLE001 - Hydra reports its own syntax errors
+        return
+    known = known_keys(config_name)
+    for o in parsed:
+        key = o.key_or_group
+        if (o.type == OverrideType.DEL or o.package is not None or key.split(".")[0] == "hydra" or "/" in key
+                or (CONF / key).is_dir()):
+            continue
+        keys = [key]
+        if o.type != OverrideType.CHANGE and not o.is_sweep_override() and isinstance(o.value(), dict):
+            keys += [f"{key}.{k}" for k in _keys(o.value())]  # +a.b={c: 1}: a.b and a.b.c
+        for k in keys:
+            if is_known(k, known):
+                continue
+            plus = "" if o.type == OverrideType.CHANGE else "+" * (1 + (o.type == OverrideType.FORCE_ADD))
+            near = nearest_key(k, known)
+            fix = (f"did you mean {near}{o.input_line[len(plus) + len(key):] if k == key else ''}"
+                   f"{' (without the ' + plus + ')' if plus and k == key else ''}?" if near
+                   else f"`{prog} --cfg job` lists the settings")
+            raise ConfigError(f"{o.input_line}: {k} is not a setting; {fix}")

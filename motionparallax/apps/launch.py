@@ -1,0 +1,82 @@
+"""The apps' entry points: ``mp-train = "motionparallax.apps.launch:train"`` and so on, and ``python -m``.
+
+Importing :mod:`motionparallax` changes no process-wide setting; an app that wants one makes it here, in its
+entry point, before torch is imported (``GOMP_SPINCOUNT`` is read when torch loads libgomp).  Each entry
+point then checks the command line's overrides against its config's settings — a typo'd ``key=value`` or a
+``+key=value`` that no setting has is one line on stderr and exit 2 before Hydra starts — and runs the app.
+Hydra's own flags (``--help``, ``--cfg job``, ``-m`` ...) pass through unchanged.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+PROGS = {"config": "mp-train", "evaluate": "mp-evaluate", "infer": "mp-infer",
+         "capture": "python -m motionparallax.apps.capture"}
+
+
+def before_torch_training() -> None:
+    """Process-wide settings of the training app, made before torch loads; an explicit setting wins.
+
+    torch's OpenMP workers spin ~300k iterations after every parallel region (GEMMs), taking the cores that
+    the native matching-pursuit kernel's threads need right after; a short spin keeps them free (measured with
+    2 threads, B = 256: the kernel 22 → 13 ms a scale)."""
+    if "torch" not in sys.modules:  # read by libgomp when torch loads: later it would only mislead
+        os.environ.setdefault("GOMP_SPINCOUNT", "10000")
+
+
+def check_command_line(config_name: str, argv: list[str] | None = None) -> None:
+    """Exit 2 with one line if an override of ``argv`` (default ``sys.argv[1:]``) names no setting of the app.
+
+    Skipped where the user brings their own configs (``--config-dir``/``--config-name``/``--config-path``)."""
+    from hydra._internal.utils import get_args_parser
+
+    from motionparallax.runtime.schema import ConfigError, check_overrides
+
+    try:
+        args, _ = get_args_parser().parse_known_args(sys.argv[1:] if argv is None else argv)
+    except SystemExit:  # a malformed flag: Hydra's own parser says so when the app starts
+        return
+    if args.config_dir or args.config_name or args.config_path:
+        return
+    try:
+        check_overrides(args.overrides, config_name, PROGS[config_name])
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+def run(config_name: str, main) -> None:
+    """``python -m motionparallax.apps.<app>``: the command-line check, then the app's Hydra ``main``."""
+    check_command_line(config_name)
+    main()
+
+
+def train() -> None:
+    before_torch_training()
+    check_command_line("config")
+    from motionparallax.apps.train import main
+
+    main()
+
+
+def evaluate() -> None:
+    check_command_line("evaluate")
+    from motionparallax.apps.evaluate import main
+
+    main()
+
+
+def infer() -> None:
+    check_command_line("infer")
+    from motionparallax.apps.infer import main
+
+    main()
+
+
+def capture() -> None:
+    check_command_line("capture")
+    from motionparallax.apps.capture import main
+
+    main()
