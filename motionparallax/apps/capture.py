@@ -11,15 +11,16 @@ from __future__ import annotations
 import time
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from motionparallax.runtime.cli import run_app
 from motionparallax.sources.images import builtin_images
 from motionparallax.sources.projection import Camera, SweepGeometry
 from motionparallax.sources.rig import RigEmulator, RigError, XYTable
 from motionparallax.sources.rig.camera import RigCamera, VirtualCamera
 from motionparallax.sources.rig.dataset import SweepDataset
-from motionparallax.runtime.cli import CONF_DIR
+from motionparallax.runtime.cli import CONF_DIR, run_app
+from motionparallax.runtime.schema import check_overrides
 
 
 def capture(cfg: DictConfig, ask=input, log=print) -> SweepDataset:
@@ -70,9 +71,12 @@ def capture(cfg: DictConfig, ask=input, log=print) -> SweepDataset:
 
 @hydra.main(config_path=CONF_DIR, config_name="capture", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    run_app(check_overrides, list(HydraConfig.get().overrides.task), "capture", "python -m motionparallax.apps.capture")
     data = run_app(capture, cfg)
     print(f"{data.folder}: {len(data.depths())} complete sweeps at {data.depths()} m")
 
 
 if __name__ == "__main__":
-    main()
+    from motionparallax.apps.launch import run
+
+    run("capture", main)

@@ -14,21 +14,17 @@ import json
 from pathlib import Path
 
 import hydra
-import matplotlib
+import numpy as np
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from hydra.core.hydra_config import HydraConfig  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
-from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp  # noqa: E402
-
-from motionparallax.runtime.factory import build_vergence_env, load_trained, seed_everything  # noqa: E402
-from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint  # noqa: E402
-from motionparallax.runtime.cli import run_app  # noqa: E402
-from motionparallax.apps.plots import plot_ame_curve  # noqa: E402
-from motionparallax.runtime.cli import CONF_DIR  # noqa: E402
+from motionparallax.runtime.factory import build_vergence_env, load_trained, seed_everything
+from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint
+from motionparallax.runtime.cli import CONF_DIR, run_app
+from motionparallax.runtime.schema import check_overrides
+from motionparallax.apps.plots import plot_ame_curve, plot_tracking
 
 
 def trial_disparities(n: int, max_disparity: float, integer: bool) -> torch.Tensor:
@@ -79,22 +75,6 @@ def tracking_test(cfg, retina, coder, agent, *, disparities, steps_per_disparity
                 dis.append(float(d))
                 ver.append(td["vergence"].item())
     return {"disparity": dis, "vergence": ver}
-
-
-def plot_tracking(tr: dict, path: Path) -> None:
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
-    a1.step(range(len(tr["disparity"])), tr["disparity"], where="post", label="input disparity")
-    a1.plot(tr["vergence"], label="vergence")
-    a1.set_ylabel("px")
-    a1.legend(loc="best")
-    a1.set_title("Vergence tracking (fig. 2.13)")
-    a2.plot([v - d for v, d in zip(tr["vergence"], tr["disparity"])], color="C3")
-    a2.set_ylabel("vergence error (px)")
-    a2.set_xlabel("iteration")
-    a2.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def data_description(data) -> str:
@@ -215,6 +195,7 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
 
 @hydra.main(config_path=CONF_DIR, config_name="evaluate", version_base="1.3")
 def main(cfg: DictConfig) -> float:
+    run_app(check_overrides, list(HydraConfig.get().overrides.task), "evaluate", "mp-evaluate")
     m = run_app(run_evaluation, cfg, HydraConfig.get().runtime.output_dir)
     long = ("mean_abs_error_by_iteration_px", "tracking", "depth_errors_m")  # in metrics.json, not on the terminal
     print(json.dumps({k: v for k, v in m.items() if k not in long}, indent=2))
@@ -222,4 +203,6 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
-    main()
+    from motionparallax.apps.launch import run
+
+    run("evaluate", main)

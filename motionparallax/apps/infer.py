@@ -11,12 +11,13 @@ import json
 from pathlib import Path
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from motionparallax.runtime.cli import run_app
 from motionparallax.depth.estimator import DepthEstimator
 from motionparallax.sources.images import ImageError, read_image
-from motionparallax.runtime.cli import CONF_DIR
+from motionparallax.runtime.cli import CONF_DIR, run_app
+from motionparallax.runtime.schema import check_overrides
 
 
 def run_inference(cfg: DictConfig) -> dict:
@@ -31,9 +32,12 @@ def run_inference(cfg: DictConfig) -> dict:
 
 @hydra.main(config_path=CONF_DIR, config_name="infer", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    run_app(check_overrides, list(HydraConfig.get().overrides.task), "infer", "mp-infer")
     out = run_app(run_inference, cfg)
     print(json.dumps(out, indent=2))
 
 
 if __name__ == "__main__":
-    main()
+    from motionparallax.apps.launch import run
+
+    run("infer", main)

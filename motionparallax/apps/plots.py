@@ -1,24 +1,26 @@
-"""Figures written by the apps (PNG, headless): AME curves, tracking, depth-error histograms and depth tables."""
+"""Figures written by the apps (PNG, headless): AME curves, tracking, depth-error histograms and depth tables.
+
+Built with :class:`matplotlib.figure.Figure`, not pyplot: no global figure manager and no backend switch
+(``savefig`` renders a PNG with Agg whatever the process' backend is), so importing an app leaves the
+caller's matplotlib as it was.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.figure import Figure
 
 
-def _save(fig, path: Path) -> None:
+def _save(fig: Figure, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def plot_ame_curve(history, path: Path, title: str) -> None:
     """The training AME ``[[step, ame_px], ...]`` (figs. 2.11 and 3.8)."""
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig = Figure(figsize=(6, 3.5))
+    ax = fig.subplots()
     if history:
         s, a = zip(*history)
         ax.plot(s, a)
@@ -29,9 +31,10 @@ def plot_ame_curve(history, path: Path, title: str) -> None:
     _save(fig, path)
 
 
-def error_histogram_figure(errors_m, bins: int = 20):
+def error_histogram_figure(errors_m, bins: int = 20) -> Figure:
     """Histogram of depth errors (estimate − truth) in cm (fig. 3.9)."""
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig = Figure(figsize=(6, 3.5))
+    ax = fig.subplots()
     ax.hist([100.0 * e for e in errors_m], bins=bins, color="C0", edgecolor="white")
     ax.axvline(0.0, color="k", lw=0.8)
     ax.set_xlabel("depth error (cm)")
@@ -47,10 +50,27 @@ def plot_error_histogram(errors_m, path: Path) -> None:
 
 def plot_depth_table(rows: list[dict], path: Path, title: str) -> None:
     """Tables 3.1/3.2: input depth, estimated depth and error (cm), as a figure."""
-    fig, ax = plt.subplots(figsize=(5.5, 0.45 * len(rows) + 1.2))
+    fig = Figure(figsize=(5.5, 0.45 * len(rows) + 1.2))
+    ax = fig.subplots()
     ax.axis("off")
     cells = [[f"{r['depth_m']:.2f}", f"{r['estimate_m']:.3f}", f"{100 * r['error_m']:+.1f}"] for r in rows]
     table = ax.table(cellText=cells, colLabels=["input depth (m)", "estimate (m)", "error (cm)"], loc="center")
     table.scale(1.0, 1.3)
     ax.set_title(title)
+    _save(fig, path)
+
+
+def plot_tracking(tr: dict, path: Path) -> None:
+    """The input disparity stepping and the vergence following it, and the vergence error (figs. 2.13/2.14)."""
+    fig = Figure(figsize=(7, 5))
+    a1, a2 = fig.subplots(2, 1, sharex=True)
+    a1.step(range(len(tr["disparity"])), tr["disparity"], where="post", label="input disparity")
+    a1.plot(tr["vergence"], label="vergence")
+    a1.set_ylabel("px")
+    a1.legend(loc="best")
+    a1.set_title("Vergence tracking (fig. 2.13)")
+    a2.plot([v - d for v, d in zip(tr["vergence"], tr["disparity"])], color="C3")
+    a2.set_ylabel("vergence error (px)")
+    a2.set_xlabel("iteration")
+    a2.grid(alpha=0.3)
     _save(fig, path)

@@ -337,18 +337,16 @@ def aggregate(results: list[dict], reference: dict) -> dict:
 
 
 # --- figures -----------------------------------------------------------------------------------------
-def _plt():
-    import matplotlib
+def _figure(**kw):
+    """A :class:`matplotlib.figure.Figure`: no pyplot, no backend switch (``savefig`` renders PNG with Agg)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return Figure(**kw)
 
 
 def plot_ame_curves(results, part: str, path: Path, title: str, band=None, level=None, xlabel="training step"):
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    fig = _figure(figsize=(6.5, 3.6))
+    ax = fig.subplots()
     for r in sorted((r for r in results if r["part"] == part and "error" not in r), key=lambda r: r["seed"]):
         if r["history"]:
             s, a = zip(*r["history"])
@@ -364,12 +362,11 @@ def plot_ame_curves(results, part: str, path: Path, title: str, band=None, level
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def plot_tracking_all(results, path: Path, max_error_px: float):
-    plt = _plt()
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 5.2), sharex=True)
+    fig = _figure(figsize=(7, 5.2))
+    a1, a2 = fig.subplots(2, 1, sharex=True)
     rs = sorted((r for r in results if r["part"] == "vergence" and "error" not in r), key=lambda r: r["seed"])
     for i, r in enumerate(rs):
         tr = r["metrics"]["tracking"]
@@ -388,13 +385,12 @@ def plot_tracking_all(results, path: Path, max_error_px: float):
     a2.legend(fontsize=7, loc="best")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def plot_depth_histograms(results, parts, path: Path):
-    plt = _plt()
     parts = [p for p in parts if any(r["part"] == p and "error" not in r for r in results)]
-    fig, axes = plt.subplots(1, len(parts), figsize=(5.2 * len(parts), 3.6), squeeze=False)
+    fig = _figure(figsize=(5.2 * len(parts), 3.6))
+    axes = fig.subplots(1, len(parts), squeeze=False)
     for ax, part in zip(axes[0], parts):
         errs = []
         for r in results:
@@ -410,7 +406,6 @@ def plot_depth_histograms(results, parts, path: Path):
     fig.suptitle("Depth head error histogram (fig. 3.9), evaluation sweeps")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def make_figures(results, parts: dict, root: Path, reference: dict) -> dict:

@@ -1,5 +1,9 @@
 # Capture sweeps on the rig: `python -m motionparallax.apps.capture out=DIR port=/dev/ttyACM0 camera=0`.
 # Thesis section 3.4.1: 4 steps of 3 cm, the object at 40-100 cm moved by hand in 10 cm steps.
+defaults:
+  - override hydra/help: capture   # python -m motionparallax.apps.capture --help
+  - _self_
+
 out: ???                 # the dataset folder (images + manifest.json); an existing one is resumed
 port: null               # the XY table: a device path or pyserial URL (socket://host:port, rfc2217://...)
 emulate: false           # true: the built-in emulator (firmware compiled for the host) and a virtual camera

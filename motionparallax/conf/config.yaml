@@ -4,6 +4,7 @@ defaults:
   - agent: nac
   - task: vergence
   - data: shift
+  - override hydra/help: train   # mp-train --help
   - _self_
 
 seed: 0          # drives Python, NumPy, torch and every env
@@ -15,7 +16,9 @@ train:
   log_every: 250         # TensorBoard scalars every so many steps
   atoms_every: 5000      # dictionary atoms as images
   checkpoint_every: 10000
-  resume: null           # a checkpoint or run dir to continue from, bit for bit (same config but train.steps etc.)
+  resume: null           # a checkpoint or run dir to continue from, bit for bit (same config but train.steps etc.);
+                         # auto: this run directory's latest checkpoint if it has one, else a fresh start — so a
+                         # job that is requeued (SLURM) or simply run again with the same hydra.run.dir continues
   fused: true           # the step on plain tensors (motionparallax/fused.py); false: TorchRL's env.step/loss/backward
   threads: 1             # torch intra-op threads: 1 = one core per job of a parallel sweep; for a single run use every
                          # core (train.threads=2 here: at B ≤ 4 the two scales then run side by side, 1.4× faster)
@@ -30,6 +33,9 @@ hydra:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${hydra.job.num}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}   # 0_seed=0, 1_seed=1: TensorBoard runs named by their values
   job:
     chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [train.progress, train.threads, train.resume]   # bookkeeping, not what a job is

@@ -2,6 +2,7 @@
 defaults:
   - coder: null        # (only so that a task's choice of coder composes; the checkpoint's coder is used)
   - task: null         # optional task=vergence|parallax: checked against the checkpoint's task
+  - override hydra/help: evaluate   # mp-evaluate --help
   - _self_
 
 checkpoint: ???        # a .pt file or a training run directory (uses checkpoints/last.pt)
