@@ -126,8 +126,12 @@ def test_multirun_sweep_over_seeds(tmp_path, subprocess_env):
     subprocess.run([sys.executable, "-m", "motionparallax.apps.train", "-m", "seed=0,1", "train.steps=12",
                     "train.log_every=6", "train.progress=false", "data.builtin_count=2", "data.builtin_size=200",
                     f"hydra.sweep.dir={sweep}"], check=True, env=subprocess_env, capture_output=True, timeout=300)
-    a = load_checkpoint(sweep / "0")
-    b = load_checkpoint(sweep / "1")
+    # the jobs' directories are named by their overrides (but train.progress), so TensorBoard shows them side by side
+    rest = "data.builtin_count=2,data.builtin_size=200,{},train.log_every=6,train.steps=12"
+    assert sorted(p.name for p in sweep.iterdir() if p.is_dir() and p.name[0] != ".") == [
+        "0_" + rest.format("seed=0"), "1_" + rest.format("seed=1")]
+    a = load_checkpoint(sweep / ("0_" + rest.format("seed=0")))
+    b = load_checkpoint(sweep / ("1_" + rest.format("seed=1")))
     assert a["step"] == b["step"] == 12
     assert "seed: 0" in a["config"] and "seed: 1" in b["config"]
 

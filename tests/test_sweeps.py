@@ -39,8 +39,14 @@ def _hydra_compose(overrides):
         return compose("config", overrides=list(overrides), return_hydra_config=True)
 
 
+def _job(sweep, i) -> Path:
+    """Job ``i``'s directory: ``{num}_{its overrides}`` (``hydra.sweep.subdir``), so TensorBoard names the runs."""
+    (d,) = sweep.glob(f"{i}_*")
+    return d
+
+
 def _summaries(sweep, n):
-    return [json.loads((sweep / str(i) / "train_summary.json").read_text()) for i in range(n)]
+    return [json.loads((_job(sweep, i) / "train_summary.json").read_text()) for i in range(n)]
 
 
 @needs_joblib
@@ -53,7 +59,7 @@ def test_joblib_launcher_runs_the_jobs_in_parallel(tmp_path, subprocess_env):
     assert proc.returncode == 0, err
     s = _summaries(sweep, 2)
     assert [x["steps"] for x in s] == [1500, 1500]  # long enough that the jobs overlap however fast a step is
-    assert [OmegaConf.load(sweep / str(i) / ".hydra" / "config.yaml").seed for i in (0, 1)] == [0, 1]
+    assert [OmegaConf.load(_job(sweep, i) / ".hydra" / "config.yaml").seed for i in (0, 1)] == [0, 1]
     pids = {x["pid"] for x in s}
     assert len(pids) == 2 and proc.pid not in pids  # two worker processes, neither of them the launcher
     # at the same time: each job started before the other one finished
@@ -67,8 +73,8 @@ def test_a_diverging_job_does_not_end_the_sweep(tmp_path, subprocess_env):
                          env=subprocess_env, capture_output=True, text=True, timeout=300)
     assert res.returncode != 0  # the multirun reports the failed job at the end
     assert "became NaN or inf" in res.stderr and "Error executing job with overrides: ['agent.alpha=1e+30'" in res.stderr
-    assert not (sweep / "0" / "train_summary.json").exists()
-    assert json.loads((sweep / "1" / "train_summary.json").read_text())["steps"] == 20  # the next job ran all the same
+    assert not (_job(sweep, 0) / "train_summary.json").exists()
+    assert json.loads((_job(sweep, 1) / "train_summary.json").read_text())["steps"] == 20  # the next job ran all the same
 
 
 @needs_submitit
@@ -144,7 +150,7 @@ def test_optuna_study_runs_trials_and_keeps_the_best(tmp_path, subprocess_env):
     assert best.best_value == pytest.approx(min(x["train_ame_mean_px"] for x in s))
     assert set(best.best_params) == SEARCHED
     assert 0.02 <= best.best_params["agent.alpha"] <= 0.5 and 0.1 <= best.best_params["agent.feature_gain"] <= 2.0
-    job = OmegaConf.load(sweep / "0" / ".hydra" / "config.yaml")
+    job = OmegaConf.load(_job(sweep, 0) / ".hydra" / "config.yaml")
     assert job.train.objective == "mean" and job.agent.feature_scaling in ("standardize", "standardize_l2", "rms_l2", "l2")
 
 

@@ -33,7 +33,9 @@ hydra:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${hydra.job.num}_${hydra.job.override_dirname}   # 0_seed=0, 1_seed=1: TensorBoard runs named by their values
+    # 0_seed=0, 1_seed=1: TensorBoard names a sweep's runs by their values.  An Optuna study's trials (values
+    # too long for a file name): 0_nac_step_sizes, ... by the study's name; the HParams dashboard has the values
+    subdir: ${hydra.job.num}_${oc.select:hydra.sweeper.study_name,${hydra.job.override_dirname}}
   job:
     chdir: false
     config:
