@@ -177,8 +177,8 @@ def test_infer_leaves_nothing_behind(tmp_path, compose, small_images):
 
 
 def test_importing_the_package_changes_no_process_setting():
-    code = ("import motionparallax, motionparallax.apps.train, motionparallax.apps.evaluate, motionparallax.apps.infer, "
-            "motionparallax.apps.capture, motionparallax.apps.reproduce, motionparallax.apps.plots; "
+    code = ("import motionparallax, motionparallax.apps.train, motionparallax.apps.evaluate, "
+            "motionparallax.apps.infer, motionparallax.apps.capture, motionparallax.apps.reproduce, motionparallax.apps.plots; "
             "import os, matplotlib; assert 'GOMP_SPINCOUNT' not in os.environ; "
             "assert matplotlib.get_backend().lower() == 'svg', matplotlib.get_backend()")
     res = subprocess.run([sys.executable, "-c", code], env=_env(MPLBACKEND="svg"), capture_output=True, text=True,

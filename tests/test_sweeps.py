@@ -74,7 +74,8 @@ def test_a_diverging_job_does_not_end_the_sweep(tmp_path, subprocess_env):
     assert res.returncode != 0  # the multirun reports the failed job at the end
     assert "became NaN or inf" in res.stderr and "Error executing job with overrides: ['agent.alpha=1e+30'" in res.stderr
     assert not (_job(sweep, 0) / "train_summary.json").exists()
-    assert json.loads((_job(sweep, 1) / "train_summary.json").read_text())["steps"] == 20  # the next job ran all the same
+    # the next job ran all the same
+    assert json.loads((_job(sweep, 1) / "train_summary.json").read_text())["steps"] == 20
 
 
 @needs_submitit

@@ -38,13 +38,14 @@ from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 from torch.utils.tensorboard.summary import hparams  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from motionparallax.runtime.factory import (ConfigError, build_agent, build_coder, build_env, build_retina,  # noqa: E402
-                                            check_common, close_source, seed_everything)
+from motionparallax.runtime.factory import (ConfigError, build_agent, build_coder, build_env,  # noqa: E402
+                                            build_retina, check_common, close_source, seed_everything)
 from motionparallax.depth.calibration import calibrate_depth  # noqa: E402
 from motionparallax.accel import fused as fused_step  # noqa: E402
 from motionparallax.accel import kernel as native  # noqa: E402
 from motionparallax.runtime.cli import CONF_DIR, run_app  # noqa: E402
-from motionparallax.runtime.checkpoint import atomic_write_bytes, checkpoint_config, load_checkpoint, save_checkpoint  # noqa: E402
+from motionparallax.runtime.checkpoint import (atomic_write_bytes, checkpoint_config, load_checkpoint,  # noqa: E402
+                                               save_checkpoint)
 from motionparallax.envs.vergence import feature_count  # noqa: E402
 from motionparallax.runtime.guard import NumericalFault, StopSignals, fault_message, find_fault  # noqa: E402
 from motionparallax.apps.plots import error_histogram_figure, plot_error_histogram  # noqa: E402
@@ -211,7 +212,8 @@ class Checkpoints:
     good one for the fault message."""
 
     def __init__(self, ck_dir: Path, cfg_yaml: str, env, coder, agent, optim, history: list, extra: dict):
-        self.dir, self.cfg_yaml, self.env, self.coder, self.agent, self.optim = ck_dir, cfg_yaml, env, coder, agent, optim
+        self.dir, self.cfg_yaml, self.env = ck_dir, cfg_yaml, env
+        self.coder, self.agent, self.optim = coder, agent, optim
         self.history, self.extra = history, extra  # extra: the depth head and its data, once calibrated
         self.last_good: str | None = None
         ck_dir.mkdir(parents=True, exist_ok=True)
@@ -236,7 +238,8 @@ class Learner:
     the agent, the feature statistics absorb the views; a value that became NaN or inf stops it."""
 
     def __init__(self, cfg: DictConfig, env, agent, coder, optim, fused, checkpoints: Checkpoints):
-        self.env, self.agent, self.coder, self.optim, self.fused, self.checkpoints = env, agent, coder, optim, fused, checkpoints
+        self.env, self.agent, self.coder, self.optim = env, agent, coder, optim
+        self.fused, self.checkpoints = fused, checkpoints
         self.stats_at_onset = cfg.agent.feature_stats == "onset"
         self.every_step = torch.device(cfg.device).type == "cpu"
         self.log_every = int(cfg.train.log_every)
