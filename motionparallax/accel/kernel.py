@@ -4,10 +4,11 @@ The pick loop of matching pursuit is the training's hot path.  Written with whol
 streams the ``(M, N)`` correlations through memory about six times per pick; the C kernel keeps each
 row in L1 for all ``k`` picks and fuses the Gram update with the next argmax (``scripts/bench.py``
 measures both).  It is compiled once per source version, compiler and CPU with the system's C compiler
-(``cc``/``gcc``/``clang``, ``-O3 -march=native``) into a private per-user cache (:mod:`.buildcache`).  Where no compiler
-is found or the build fails, :func:`load` says why and the coder falls back to the torch loop.
-``MOTIONPARALLAX_NATIVE=0`` in the environment turns the kernel off for the whole process (crops included);
-``coder.backend=torch`` for the coder and retina only.
+(``cc``/``gcc``/``clang``, ``-O3 -march=native``) into a private per-user cache (:mod:`.build_cache`).  Where no
+compiler is found or the build fails, :func:`load` warns once and :func:`unavailable_reason` says why; the
+accelerated modules (:mod:`.modules`) then run the reference torch ops.  ``MOTIONPARALLAX_NATIVE=0`` in the
+environment turns the kernel off for the whole process, silently; ``coder.backend=torch`` builds the
+reference modules (:mod:`motionparallax.accel`).
 """
 
 from __future__ import annotations
@@ -67,8 +68,21 @@ def turned_off() -> bool:
     return os.environ.get("MOTIONPARALLAX_NATIVE", "1") == "0"
 
 
+_warned: set[str] = set()
+
+
+def warn_unavailable(part: str, reason: str, cost: str) -> None:
+    """One warning a process for ``part`` (what could not be built, why, and what runs instead at what cost);
+    none when ``MOTIONPARALLAX_NATIVE=0`` turned it off on purpose."""
+    if part in _warned or turned_off():
+        return
+    _warned.add(part)
+    warnings.warn(f"{part} could not be built ({reason}); {cost}", RuntimeWarning, stacklevel=3)
+
+
 def load() -> ctypes.CDLL | None:
-    """The compiled kernel, or None (then :func:`unavailable_reason` says why); built at most once a process."""
+    """The compiled kernel, or None (then :func:`unavailable_reason` says why, and a warning said so once);
+    built at most once a process."""
     global _lib, _error
     if _lib is not None or _error is not None:
         return _lib
@@ -76,13 +90,15 @@ def load() -> ctypes.CDLL | None:
         _error = "MOTIONPARALLAX_NATIVE=0 turns it off"
         return None
     cc = find_compiler("CC", ("cc", "gcc", "clang"))
-    if cc is None:
-        _error = "no C compiler found (install gcc, or set CC)"
-        return None
     try:
+        if cc is None:
+            raise BuildError("no C compiler found (install gcc, or set CC)")
         lib = ctypes.CDLL(str(_compile(cc)))
     except (OSError, BuildError) as e:
         _error = str(e)
+        warn_unavailable("the native matching-pursuit kernel", _error,
+                         "matching pursuit, the retina's patches and the crops run as torch ops, several times "
+                         "slower on the CPU (install a C compiler, or set CC)")
         return None
     p, i, L = ctypes.c_void_p, ctypes.c_int, ctypes.c_long
     lib.mp_encode.argtypes = [p] * 9 + [L, L, i, i, i, i]
@@ -282,14 +298,3 @@ def tune_allocator() -> bool:
         return bool(libc.mallopt(-3, 32 << 20) and libc.mallopt(-1, 1 << 30))  # M_MMAP_THRESHOLD, M_TRIM_THRESHOLD
     except (OSError, AttributeError):
         return False
-
-
-def warn_fallback_once() -> None:
-    global _warned
-    if not _warned and os.environ.get("MOTIONPARALLAX_NATIVE", "1") != "0":  # no warning when turned off on purpose
-        _warned = True
-        warnings.warn(f"coder.backend=auto: using the torch matching-pursuit loop ({_error}); "
-                      "install a C compiler for the faster native kernel", RuntimeWarning, stacklevel=3)
-
-
-_warned = False

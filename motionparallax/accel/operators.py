@@ -8,25 +8,33 @@ Python modules spell it with (README "Speed"), so the step's parts are also writ
     nac_update      the natural actor-critic recurrences (table 2.1)
     stats_update    the feature statistics' running mean and variance
 
-registered as ``torch.ops.motionparallax.*``.  They do what :mod:`.retina`, :mod:`.coder`,
-:mod:`.features` and :mod:`.nac` do, which stay the reference (``tests/test_native_step.py`` compares
-them); the envs and the fused step use them where they can run — float32 on the CPU, the native kernel
-on, no ``coder.backend=torch`` — and the Python modules elsewhere.  The library is built with the C++
-compiler against the installed torch's headers (``-march=native``, cached per source, torch and CPU in
-the same private cache as the kernel, :mod:`.buildcache`); where that fails, :func:`unavailable_reason`
-says why and everything runs in Python.  ``MOTIONPARALLAX_NATIVE=0`` turns it off with the kernel.
+registered as ``torch.ops.motionparallax.*``, plus ``code_shifted_pairs`` (the shift source's crops and
+``code_views`` in one call) and ``vergence_step`` (a whole training step of the vergence task).  They do
+what :mod:`motionparallax.coding.retina`, :mod:`~motionparallax.coding.coder`,
+:mod:`~motionparallax.agent.features` and :mod:`~motionparallax.agent.nac` do, which stay the reference
+(``tests/test_native_step.py`` compares them); the accelerated modules of :mod:`motionparallax.accel.modules`
+and the native step (:mod:`motionparallax.accel.step`) call them where they can run — float32 on the CPU —
+and the reference modules' methods elsewhere.  The library is built with the C++ compiler against the
+installed torch's headers (``-march=native``, cached per source, torch and CPU in the same private cache
+as the kernel, :mod:`motionparallax.accel.build_cache`); where that fails, :func:`unavailable_reason` says
+why and :mod:`motionparallax.accel` warns once.  ``MOTIONPARALLAX_NATIVE=0`` turns it off with the kernel.
+
+The operators take long positional argument lists; they are built once as :class:`CodingArgs`,
+:class:`AgentArgs` and :class:`EnvArgs` and flattened here only, in the order of ``csrc/step.cpp``'s schemas.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from motionparallax.accel import kernel as native
+from motionparallax.accel import kernel
 from motionparallax.accel.build_cache import BuildError, cached_build
+from motionparallax.agent.features import SCALINGS
 
-SOURCE = native.SOURCE.parent / "step.cpp"
+SOURCE = kernel.SOURCE.parent / "step.cpp"
 FLAGS = ["-O3", "-march=native", "-shared", "-fPIC", "-std=c++20", "-Wno-psabi"]
 
 _loaded = False
@@ -38,10 +46,10 @@ def _compile(cxx: str) -> str:
     includes = [f"-I{root / 'include'}", f"-I{root / 'include' / 'torch' / 'csrc' / 'api' / 'include'}"]  # setuptools
     libdir = str(root / "lib")
     abi = f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}"
-    command = [cxx, *FLAGS, abi, *includes, str(SOURCE), "-x", "c", str(native.SOURCE), "-x", "none",
+    command = [cxx, *FLAGS, abi, *includes, str(SOURCE), "-x", "c", str(kernel.SOURCE), "-x", "none",
                f"-L{libdir}", "-lc10", "-ltorch_cpu", f"-Wl,-rpath,{libdir}", "-Wl,-Bsymbolic", "-lpthread", "-lm"]
-    key = (SOURCE.read_bytes() + native.SOURCE.read_bytes() + " ".join(command).encode() + torch.__version__.encode()
-           + native._cpu_signature())
+    key = (SOURCE.read_bytes() + kernel.SOURCE.read_bytes() + " ".join(command).encode() + torch.__version__.encode()
+           + kernel._cpu_signature())
     try:
         return str(cached_build("mp-step.so", key, command))
     except BuildError:  # a compiler without -march=native for this CPU: the portable build
@@ -50,21 +58,24 @@ def _compile(cxx: str) -> str:
 
 
 def load() -> bool:
-    """Whether the operators are registered (built and loaded at most once a process)."""
+    """Whether the operators are registered (built and loaded at most once a process; where they cannot be,
+    :func:`unavailable_reason` says why and a warning said so once)."""
     global _loaded, _error
     if _loaded or _error is not None:
         return _loaded
-    if native.turned_off():
+    if kernel.turned_off():
         _error = "MOTIONPARALLAX_NATIVE=0 turns it off"
         return False
-    cxx = native.find_compiler("CXX", ("c++", "g++", "clang++"))
-    if cxx is None:
-        _error = "no C++ compiler found (install g++, or set CXX)"
-        return False
+    cxx = kernel.find_compiler("CXX", ("c++", "g++", "clang++"))
     try:
+        if cxx is None:
+            raise BuildError("no C++ compiler found (install g++, or set CXX)")
         torch.ops.load_library(_compile(cxx))
     except (OSError, BuildError, RuntimeError) as e:
         _error = str(e)
+        kernel.warn_unavailable("the native training step", _error,
+                                "training runs the Python step, about 2-3x slower at B = 1 (the feature "
+                                "statistics, NAC updates and one-call coding run as torch ops)")
         return False
     _loaded = True
     return True
@@ -76,17 +87,16 @@ def unavailable_reason() -> str | None:
 
 
 def can_code(retina, coder) -> bool:
-    """Whether :func:`code_views` can code for this retina and multi-scale coder (CPU float32, native
-    backends, the default concatenated or summed pooling)."""
-    if retina.backend == "torch" or any(c.backend == "torch" for c in coder.coders.values()):
-        return False
+    """Whether :func:`code_views` can code for this retina and multi-scale coder (CPU float32, the scales the
+    retina has, one k and one N for every scale) and the operators are loaded.  It does not ask whether the
+    modules are the accelerated ones: :class:`~motionparallax.accel.modules.NativeMultiScaleCoder` does."""
     if list(coder.scales) != list(retina.scales):
         return False
     coders = list(coder.coders.values())
     if len({c.k for c in coders}) != 1 or len({c.n_atoms for c in coders}) != 1:
         return False  # the operator takes one k and one N for every scale
     for c in coders:
-        if not native.supports(c.dictionary, c.dictionary) or c.gram.shape != (c.n_atoms, c.n_atoms) \
+        if not kernel.supports(c.dictionary, c.dictionary) or c.gram.shape != (c.n_atoms, c.n_atoms) \
                 or not c.gram.is_contiguous() or not c.dictionary.is_contiguous():
             return False
     return load()
@@ -99,31 +109,106 @@ def _ops():
     return torch.ops.motionparallax
 
 
-def coding_args(retina, coder, learn: bool, combine: str) -> list:
-    """The coder's part of the arguments of the coding operators (pyramids, atoms, Gram matrices, windows,
-    strides, patch, k, the scales' learning rates, ``learn``, concatenated pooling)."""
-    names = list(retina.scales)
-    coders = [coder.coders[s] for s in names]
-    specs = [retina.scales[s] for s in names]
-    return [[getattr(retina, f"pyramid_{s}") for s in names], [c.dictionary for c in coders], [c.gram for c in coders],
-            [sp.window for sp in specs], [sp.stride for sp in specs], retina.patch, coders[0].k, [c.lr for c in coders],
-            learn, combine == "concat"]
+@dataclass
+class CodingArgs:
+    """The coder's part of the coding operators' arguments, built once for a retina, a multi-scale coder and a
+    way of combining the scales' pooled activity (:meth:`of`): the pyramids, atoms, Gram matrices, windows,
+    strides, patch, k and concatenated pooling.  The scales' learning rates (a schedule changes them) and
+    ``learn`` are read at each call (:meth:`flat`).  The tensors are the modules' own: the operators step
+    the atoms and Gram matrices in place."""
+
+    pyramids: list[torch.Tensor]
+    dictionaries: list[torch.Tensor]
+    grams: list[torch.Tensor]
+    windows: list[int]
+    strides: list[int]
+    patch: int
+    k: int
+    coders: list  # the scales' SparseCoders, for their current learning rates
+    concat: bool
+
+    @classmethod
+    def of(cls, retina, coder, combine: str) -> "CodingArgs":
+        names = list(retina.scales)
+        coders = [coder.coders[s] for s in names]
+        specs = [retina.scales[s] for s in names]
+        return cls([getattr(retina, f"pyramid_{s}") for s in names], [c.dictionary for c in coders],
+                   [c.gram for c in coders], [sp.window for sp in specs], [sp.stride for sp in specs], retina.patch,
+                   coders[0].k, coders, combine == "concat")
+
+    def flat(self, learn: bool) -> list:
+        """The arguments in the operators' order (``pyramids … lrs, learn, concat``)."""
+        return [self.pyramids, self.dictionaries, self.grams, self.windows, self.strides, self.patch, self.k,
+                [c.lr for c in self.coders], bool(learn), self.concat]
+
+
+def _scaling(scaler) -> tuple:
+    """The feature scaler's settings as the operators take them (``SCALINGS``' index is the C++ enum)."""
+    return SCALINGS.index(scaler.scaling), scaler.transform == "sqrt", scaler.gain, scaler.bias, scaler.eps
+
+
+@dataclass
+class AgentArgs:
+    """The agent's part of ``vergence_step``'s arguments (:meth:`of`): the feature scaler's statistics and
+    settings, θ, w, v and Ĵ (the modules' own tensors, updated in place) and, read at each call
+    (:meth:`flat`), the step sizes α, β, ξ with the schedule's scale and the weight decay."""
+
+    scaler: object
+    loss: object
+    mean: torch.Tensor
+    var: torch.Tensor
+    scaling: tuple
+    theta: torch.Tensor
+    w: torch.Tensor
+    v: torch.Tensor
+    avg_reward: torch.Tensor
+
+    @classmethod
+    def of(cls, agent) -> "AgentArgs":
+        loss = agent.loss
+        return cls(agent.scaler, loss, agent.scaler.mean, agent.scaler.var, _scaling(agent.scaler), loss.actor.weight,
+                   loss.natural_gradient, loss.critic.module.weight, loss.avg_reward)
+
+    def current(self, agent) -> bool:
+        """Whether these are still ``agent``'s tensors (not after θ or the statistics were replaced)."""
+        return self.scaler is agent.scaler and self.loss is agent.loss and self.mean is agent.scaler.mean \
+            and self.theta is agent.loss.actor.weight
+
+    def flat(self) -> list:
+        loss, c = self.loss, self.loss.step_scale
+        return [self.mean, self.var, *self.scaling, self.theta, self.w, self.v, self.avg_reward, loss.alpha * c,
+                loss.beta * c, loss.xi * c, loss.weight_decay]
+
+
+@dataclass
+class EnvArgs:
+    """The vergence env's part of ``vergence_step``'s arguments: its bank, stimuli and eyes (read at each call:
+    the env replaces its state tensors on reset, the operator moves the vergence and the iteration in place),
+    actions, clip, period and view, and its coder's :class:`CodingArgs`."""
+
+    env: object
+    coding: CodingArgs
+
+    def flat(self) -> list:
+        e = self.env
+        return [e.bank.images, e._index, e._x0, e._y0, e._disparity, e._vergence, e._iteration, e.actions,
+                e.max_vergence, e._period, e.bank.view, *self.coding.flat(e.learn_coder)]
 
 
 def code_shifted_pairs(bank, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, shift: torch.Tensor,
-                       args: list) -> tuple[torch.Tensor, torch.Tensor]:
+                       coding: CodingArgs, learn: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`code_views` of the B binocular pairs of the shift source, cropped in the same call: the left
     views at ``(x0, y0)`` of ``bank`` image ``index``, the right ones at ``x0 + shift`` (``(B,)`` each; the
-    crop of :meth:`ImageBank.crop`); ``args``: :func:`coding_args`.  Raises IndexError when a view leaves
-    the bank."""
-    return _ops().code_shifted_pairs(bank.images, index, x0, y0, shift.to(torch.float32), bank.view, *args)
+    crop of :meth:`ImageBank.crop`).  Raises IndexError when a view leaves the bank."""
+    return _ops().code_shifted_pairs(bank.images, index, x0, y0, shift.to(torch.float32), bank.view,
+                                     *coding.flat(learn))
 
 
-def code_views(retina, coder, views: torch.Tensor, learn: bool, combine: str) -> tuple[torch.Tensor, torch.Tensor]:
+def code_views(views: torch.Tensor, coding: CodingArgs, learn: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """``(2B, S, S)`` views (B left, then B right) → pooled activity ``(B, F)`` and reconstruction error
     per scale ``(B, n_scales)``, with one learning step of every scale's dictionary when ``learn`` — what
-    ``retina`` → ``coder`` → ``coder.learn`` do (see :func:`motionparallax.envs.vergence.encode_views`)."""
-    return _ops().code_views(views, *coding_args(retina, coder, learn, combine))
+    retina → coder → ``coder.learn`` do (see :func:`motionparallax.envs.vergence.encode_views`)."""
+    return _ops().code_views(views, *coding.flat(learn))
 
 
 def can_act(scaler, theta: torch.Tensor) -> bool:
@@ -131,13 +216,6 @@ def can_act(scaler, theta: torch.Tensor) -> bool:
     mean = scaler.mean
     return mean.device.type == "cpu" and mean.dtype == torch.float32 and theta.device.type == "cpu" \
         and theta.dtype == torch.float32 and load()
-
-
-def _scaling(scaler) -> tuple:
-    return _SCALINGS.index(scaler.scaling), scaler.transform == "sqrt", scaler.gain, scaler.bias, scaler.eps
-
-
-_SCALINGS = ("standardize_l2", "standardize", "rms_l2", "l2", "none")  # features.SCALINGS, in the C++ enum's order
 
 
 def features(scaler, pooled: torch.Tensor) -> torch.Tensor:
@@ -150,8 +228,7 @@ def policy_sample(scaler, theta: torch.Tensor, pooled: torch.Tensor) -> tuple[to
     (the draw ``torch.distributions.Categorical(logits=θf).sample()`` makes: ``argmax π/q``, ``q ~ Exp(1)``)
     and the features ``(B, F')`` they were drawn from.  π is computed here, not by torch's softmax, so where
     two of the ``π_a/q_a`` lie within float rounding of each other the pick may differ from torch's."""
-    return _ops().policy_sample(pooled.contiguous(), scaler.mean, scaler.var, theta.detach(),
-                                                  *_scaling(scaler))
+    return _ops().policy_sample(pooled.contiguous(), scaler.mean, scaler.var, theta.detach(), *_scaling(scaler))
 
 
 def nac_update(scaler, features: torch.Tensor, action: torch.Tensor, next_pooled: torch.Tensor, reward: torch.Tensor,
@@ -170,28 +247,16 @@ def nac_update(scaler, features: torch.Tensor, action: torch.Tensor, next_pooled
 
 def stats_update(scaler, pooled: torch.Tensor) -> None:
     """``scaler.update(pooled)`` for ``(B, F)`` pooled activity, in place."""
-    _ops().stats_update(pooled.contiguous(), scaler.mean, scaler.var, scaler.count,
-                                          scaler.transform == "sqrt", scaler.rate)
+    _ops().stats_update(pooled.contiguous(), scaler.mean, scaler.var, scaler.count, scaler.transform == "sqrt",
+                        scaler.rate)
 
 
-def agent_args(agent, cache: dict | None = None) -> list:
-    """The agent's part of the arguments of ``vergence_step``: the feature scaler's statistics and settings,
-    θ, w, v and Ĵ, and the step sizes α, β, ξ (with the schedule's scale) and the weight decay.  With a
-    ``cache`` (a dict the caller keeps), the tensors are looked up again only when θ or the statistics are
-    other tensors than last time."""
-    loss = agent.loss
-    key = (id(agent.scaler.mean), id(loss.actor.weight))
-    if cache is None or cache.get("key") != key:
-        tensors = [agent.scaler.mean, agent.scaler.var, *_scaling(agent.scaler), loss.actor.weight,
-                   loss.natural_gradient, loss.critic.module.weight, loss.avg_reward]
-        if cache is None:
-            cache = {}
-        cache.update(key=key, tensors=tensors)
-    c = loss.step_scale
-    return [*cache["tensors"], loss.alpha * c, loss.beta * c, loss.xi * c, loss.weight_decay]
-
-
-def vergence_step(*args) -> list[torch.Tensor]:
-    """``torch.ops.motionparallax.vergence_step``: one whole training step of the vergence task (see
-    ``csrc/step.cpp`` and :meth:`motionparallax.accel.fused.FusedStep.step`, which builds the arguments)."""
-    return _ops().vergence_step(*args)
+def vergence_step(pooled: torch.Tensor, agent: AgentArgs, env: EnvArgs, update_stats: bool) -> list[torch.Tensor]:
+    """``torch.ops.motionparallax.vergence_step``: one whole training step of the vergence task from the
+    ``(B, F)`` pooled activity the policy acts on (see ``csrc/step.cpp`` and
+    :meth:`motionparallax.accel.step.NativeStep.step`); with ``update_stats`` the feature statistics also take
+    the next pooled activity.  Returns (action, pooled, errors, reward, disparity, vergence, retinal
+    disparity, iteration, done, terminated, truncated, td_error, avg_reward, entropy, natural_gradient_norm)."""
+    scaler = agent.scaler
+    return _ops().vergence_step(pooled.contiguous(), *agent.flat(), *env.flat(), scaler.count, scaler.rate,
+                                bool(update_stats))

@@ -9,7 +9,8 @@ scaled to exactly length ``gain``), ``rms_l2`` (no centring), ``l2`` and ``none`
 
 The statistics are an exponential moving average (rate 1e-3 by default; a plain running average for the
 first 1/rate updates, so early estimates are not biased toward the initial values), kept as buffers, so
-they live in ``state_dict`` and in every checkpoint.
+they live in ``state_dict`` and in every checkpoint.  The update in one native call is
+:class:`~motionparallax.accel.modules.NativeFeatureScaler` (:mod:`motionparallax.accel`).
 """
 
 from __future__ import annotations
@@ -17,10 +18,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from motionparallax.accel import operators as native_step
-
 TRANSFORMS = ("none", "sqrt")
-SCALINGS = ("standardize_l2", "standardize", "rms_l2", "l2", "none")
+SCALINGS = ("standardize_l2", "standardize", "rms_l2", "l2", "none")  # the native operators' enum takes this order
 
 
 class FeatureScaler(nn.Module):
@@ -84,9 +83,6 @@ class FeatureScaler(nn.Module):
     def update(self, pooled: torch.Tensor) -> None:
         """Fold a batch ``(*B, F)`` of new pooled activity into the running statistics."""
         if not self.tracks_stats:
-            return
-        if pooled.dim() == 2 and pooled.dtype == torch.float32 and native_step.can_act(self, self.mean):
-            native_step.stats_update(self, pooled)  # the same update in one native call
             return
         x = self._pre(pooled).reshape(-1, self.mean.shape[0])
         n = int(self.count.add_(1))

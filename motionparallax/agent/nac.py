@@ -13,6 +13,8 @@ with the compatible features of the Gibbs policy ``ψ = ∇_θ log π(a_t|s_t) =
 its gradient is exactly minus the update above: one step of ``torch.optim.SGD(loss.parameters(),
 lr=1.0)`` on ``sum(loss_*)`` applies the recurrences.  With a batch of ``B`` transitions the updates are
 averaged over the batch (one agent learning from ``B`` eyes at once); ``B = 1`` is the thesis.
+:meth:`NaturalActorCriticLoss.update` in native loops is
+:class:`~motionparallax.accel.modules.NativeNaturalActorCriticLoss` (:mod:`motionparallax.accel`).
 """
 
 from __future__ import annotations
@@ -25,7 +27,6 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.objectives import LossModule
 
-from motionparallax.accel import operators as native_step
 from motionparallax.agent.policy import GibbsPolicy
 from motionparallax.agent.features import FeatureScaler
 
@@ -157,11 +158,6 @@ class NaturalActorCriticLoss(LossModule):
         ``mean_b(ψ s_b) = ((e_a − π) s)ᵀ f / B``."""
         alpha, beta, xi = (c * self.step_scale for c in (self.alpha, self.beta, self.xi))
         theta, w = self.actor.weight, self.natural_gradient  # (A, F)
-        if pooled.dim() == 2 and native_step.can_act(self.scaler, theta):  # the same recurrences in native loops
-            f = native_step.features(self.scaler, pooled) if features is None else features
-            d = native_step.nac_update(self.scaler, f, action, next_pooled, reward, theta, w, self.critic.module.weight,
-                                       self.avg_reward, alpha, beta, xi, self.weight_decay).unbind()
-            return {"td_error": d[0], "avg_reward": d[1], "entropy": d[2], "natural_gradient_norm": d[3]}
         f = self.scaler(pooled) if features is None else features
         f = f.reshape(-1, f.shape[-1])
         f_next = self.scaler(next_pooled).reshape(-1, f.shape[-1])

@@ -29,8 +29,7 @@ from tqdm import tqdm
 from motionparallax.runtime.factory import (ConfigError, build_agent, build_coder, build_env, build_retina, check_common, close_source,
                     seed_everything)
 from motionparallax.depth.calibration import calibrate_depth
-from motionparallax.accel import fused as fused_step
-from motionparallax.accel import kernel as native
+from motionparallax import accel
 from motionparallax.runtime.cli import CONF_DIR, run_app
 from motionparallax.runtime.checkpoint import atomic_write_bytes, checkpoint_config, load_checkpoint, save_checkpoint
 from motionparallax.envs.vergence import feature_count
@@ -91,7 +90,7 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     check_common(cfg)
     if cfg.train.threads:
         torch.set_num_threads(int(cfg.train.threads))
-    native.tune_allocator()
+    accel.tune_allocator()
     seed_everything(int(cfg.seed))
     device = torch.device(cfg.device)
     # Independent streams from the one seed: initial weights (dictionary, θ, v) and the env's stimuli.
@@ -153,7 +152,7 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
 
     stats_at_onset = cfg.agent.feature_stats == "onset"
     try:
-        fused = fused_step.FusedStep(env, agent) if cfg.train.fused else None
+        fused = accel.select_step(cfg, env, agent)  # None: TorchRL's step below
     except TypeError as e:  # an env without the plain-tensor step
         raise ConfigError(f"train.fused=true: {e}") from None
     start = 1
@@ -195,7 +194,7 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
                 for name, coder_s in coder.coders.items():
                     coder_s.lr = coder_lr[name] * c
             try:
-                if fused is not None:  # the same step on plain tensors (motionparallax/fused.py)
+                if fused is not None:  # the same step on plain tensors (motionparallax/accel/fused.py, step.py)
                     out, td, losses = fused.step(td, update_stats=not stats_at_onset)
                 else:
                     with torch.no_grad():

@@ -7,6 +7,10 @@ patch, adds ``c_k`` to that atom's coefficient (an atom picked twice accumulates
 pick from the correlations with one row of ``G = ΦΦᵀ``.  The residual ``X − AΦ`` is formed once at the
 end.  Learning is one gradient step on the reconstruction error of eq. 2.3, then the atoms are
 renormalised to unit length.
+
+This module is the reference: plain torch ops on any device.  Faster implementations of the same
+interface (the C kernel's :class:`~motionparallax.accel.modules.NativeSparseCoder`) are registered in
+:mod:`motionparallax.accel`, which the config factory applies; a coder built here by hand runs these ops.
 """
 
 from __future__ import annotations
@@ -14,10 +18,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from motionparallax.accel import kernel as native
-
 _EPS = 1e-8
-BACKENDS = ("auto", "native", "torch")
 
 
 class SparseCode:
@@ -27,31 +28,25 @@ class SparseCode:
         coefficients: ``(*B, P, N)``, at most ``k`` non-zeros per patch.
         residual: ``(*B, P, D)``, ``x − coefficients @ Φ``.
         error: ``(*B,)``, eq. 2.3: mean over patches of ``‖residual‖² / ‖x‖²``.
-        pooled: ``(*B, N)``, eq. 2.2: the pooled activity ``Σ_p a_pn²``.
+        pooled: ``(*B, N)``, eq. 2.2: the pooled activity ``Σ_p a_pn²`` (built from the coefficients on
+        first access when not given).
 
-    The native backend returns the picks in sparse form (``kernel``); the dense ``coefficients`` and
-    ``residual`` are then built on first access (training reads only ``error`` and ``pooled``).
+    An implementation that keeps the picks in a sparse form (a subclass) builds the dense tensors on
+    first access instead (training reads only ``error`` and ``pooled``).
     """
 
-    __slots__ = ("_coefficients", "_residual", "error", "_pooled", "kernel", "_shape")
+    __slots__ = ("_coefficients", "_residual", "error", "_pooled")
 
     def __init__(self, coefficients: torch.Tensor | None, residual: torch.Tensor | None, error: torch.Tensor,
-                 pooled: torch.Tensor | None = None, kernel: "native.NativeCode | None" = None,
-                 shape: tuple[int, ...] | None = None) -> None:
-        self._coefficients, self._residual, self.error, self._pooled, self.kernel = coefficients, residual, error, pooled, kernel
-        self._shape = shape  # (*B, P, D) of the input, to shape the lazily built tensors
+                 pooled: torch.Tensor | None = None) -> None:
+        self._coefficients, self._residual, self.error, self._pooled = coefficients, residual, error, pooled
 
     @property
     def coefficients(self) -> torch.Tensor:
-        if self._coefficients is None:
-            *lead, d = self._shape
-            self._coefficients = self.kernel.coefficients().reshape(*lead, -1)
         return self._coefficients
 
     @property
     def residual(self) -> torch.Tensor:
-        if self._residual is None:
-            self._residual = self.kernel.residual().reshape(self._shape)
         return self._residual
 
     @property
@@ -62,31 +57,23 @@ class SparseCode:
 
 
 def matching_pursuit(
-    x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor | None = None, backend: str = "auto"
+    x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Matching pursuit with ``k`` picks, batched over every leading dim of ``x``.
+    """Matching pursuit with ``k`` picks, batched over every leading dim of ``x`` (whole-tensor ops; any device).
 
     Args:
         x: ``(..., D)`` signals.
         dictionary: ``(N, D)`` unit-norm atoms.
         k: number of picks.
         gram: ``(N, N)`` ``ΦΦᵀ``; computed when not given.
-        backend: ``"native"`` (the C kernel of :mod:`motionparallax.accel.kernel`; float32 on the CPU),
-            ``"torch"`` (whole-tensor ops; any device), or ``"auto"``: native where it can run, else torch.
-            Both make the same picks; coefficients and residuals agree to float rounding.
 
     Returns:
         ``(coefficients (..., N), residual (..., D))``.
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"coder.backend={backend!r}: choose one of {BACKENDS}")
     if gram is None:
         gram = dictionary @ dictionary.T
     lead = x.shape[:-1]
     flat = x.reshape(-1, x.shape[-1])
-    if _use_native(flat, dictionary, backend):
-        code = native.encode(flat, dictionary, k, gram, group=1)
-        return code.coefficients().reshape(*lead, -1), code.residual().reshape(*lead, -1)
     corr = flat @ dictionary.T  # (M, N)
     coef = torch.zeros_like(corr)
     mag = torch.empty_like(corr)
@@ -102,23 +89,6 @@ def matching_pursuit(
     return coef.reshape(*lead, -1), residual.reshape(*lead, -1)
 
 
-def _use_native(x: torch.Tensor, dictionary: torch.Tensor, backend: str) -> bool:
-    """Whether ``backend`` means the C kernel for these tensors (raises when ``native`` cannot run)."""
-    if backend == "torch":
-        return False
-    if native.supports(x, dictionary):
-        if native.load() is not None:
-            return True
-        if backend == "auto":
-            native.warn_fallback_once()
-            return False
-    if backend == "native":
-        why = native.unavailable_reason() if native.supports(x, dictionary) else \
-            f"it takes float32 CPU tensors of at most {native.MAX_DIM} dimensions"
-        raise RuntimeError(f"coder.backend=native cannot run here: {why}; use coder.backend=auto or torch")
-    return False
-
-
 class SparseCoder(nn.Module):
     """Matching-pursuit sparse coder with a learnable unit-norm dictionary.
 
@@ -127,7 +97,6 @@ class SparseCoder(nn.Module):
         atom_dim: dimension ``D`` of an atom (thesis: 128, two 8×8 patches).
         k: non-zero picks per patch (thesis: 10).
         lr: learning rate ``η`` of the dictionary's gradient step.
-        backend: matching-pursuit implementation, see :func:`matching_pursuit`.
         generator: optional RNG for the random initial dictionary.
 
     Shape:
@@ -141,15 +110,12 @@ class SparseCoder(nn.Module):
         k: int = 10,
         lr: float = 0.5,
         *,
-        backend: str = "auto",
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
         if not 1 <= k <= n_atoms:
             raise ValueError(f"coder.k={k} must lie in [1, n_atoms={n_atoms}]: lower k or raise n_atoms")
-        if backend not in BACKENDS:
-            raise ValueError(f"coder.backend={backend!r}: choose one of {BACKENDS}")
-        self.n_atoms, self.atom_dim, self.k, self.lr, self.backend = n_atoms, atom_dim, k, float(lr), backend
+        self.n_atoms, self.atom_dim, self.k, self.lr = n_atoms, atom_dim, k, float(lr)
         phi = torch.randn(n_atoms, atom_dim, generator=generator)
         self.register_buffer("dictionary", phi / phi.norm(dim=1, keepdim=True))
         self.register_buffer("gram", self.dictionary @ self.dictionary.T, persistent=False)
@@ -166,12 +132,7 @@ class SparseCoder(nn.Module):
     def forward(self, x: torch.Tensor) -> SparseCode:
         if x.shape[-1] != self.atom_dim:
             raise ValueError(f"patch vectors have dimension {x.shape[-1]}, the coder expects {self.atom_dim}")
-        if _use_native(x, self.dictionary, self.backend):
-            lead, p = x.shape[:-2], x.shape[-2]
-            nc = native.encode(x.reshape(-1, self.atom_dim), self.dictionary, self.k, self.gram, group=p)
-            error = (nc.residual_energy / (nc.signal_energy + _EPS)).reshape(*lead, p).mean(-1)
-            return SparseCode(None, None, error, nc.pooled.reshape(*lead, self.n_atoms), nc, tuple(x.shape))
-        coef, residual = matching_pursuit(x, self.dictionary, self.k, self.gram, "torch")
+        coef, residual = matching_pursuit(x, self.dictionary, self.k, self.gram)
         return SparseCode(coef, residual, reconstruction_error(x, residual))
 
     @torch.no_grad()
@@ -181,15 +142,6 @@ class SparseCoder(nn.Module):
         The gradient of ``e = 1/P Σ_i ‖x_i − a_iΦ‖² / ‖x_i‖²`` with respect to ``Φ`` is
         ``−2/P Σ_i a_iᵀ r_i / ‖x_i‖²``; it is averaged over every leading batch dim.
         """
-        if code.kernel is not None:  # the same sum over the k picks of each patch only, then one native pass
-            rows = code.kernel.x.shape[0]
-            gsum = native.gradient_sum(code.kernel, _EPS)  # −grad · rows / 2
-            moved = native.step_atoms(self.dictionary, gsum, 2.0 * self.lr / rows, _EPS)
-            if self._gram_fits():
-                native.refresh_gram(self.dictionary, self.gram, moved)  # the moved atoms' rows and columns
-            else:
-                self._refresh_gram()
-            return
         scale = 1.0 / (x.pow(2).sum(-1, keepdim=True) + _EPS)  # (*B, P, 1)
         a = code.coefficients.reshape(-1, self.n_atoms)
         r = (code.residual * scale).reshape(-1, self.atom_dim)
@@ -247,3 +199,10 @@ class MultiScaleCoder(nn.Module):
     def learn(self, patches: dict[str, torch.Tensor], codes: dict[str, SparseCode]) -> None:
         for s, coder in self.coders.items():
             coder.learn(patches[s], codes[s])
+
+    def code_views(self, retina, left: torch.Tensor, right: torch.Tensor | None, learn: bool,
+                   combine: str) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """What :func:`motionparallax.envs.vergence.encode_views` computes (retina → coder → learning step →
+        pooled activity and errors), where an implementation does it in one call; None here: the modules'
+        path runs (an accelerated coder of :mod:`motionparallax.accel` overrides it)."""
+        return None

@@ -5,6 +5,10 @@ For each scale a centred sub-window of the eye's view is reduced by a Gaussian p
 applied as two small matmuls per scale so that it is batched and runs on any device), cut into patches with
 ``torch.nn.functional.unfold``, and each monocular patch is shifted to zero mean and scaled to unit
 norm.  The two eyes' patches are concatenated into ``2·patch²``-dimensional vectors (left first).
+
+This module is the reference (torch ops, any device); the native patch pass and crops are
+:class:`~motionparallax.accel.modules.NativeRetina`, which :mod:`motionparallax.accel` registers behind the
+same interface.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from motionparallax.accel import kernel as native
+from motionparallax.sources.image_bank import crop_views
 
 _EPS = 1e-8
 
@@ -120,19 +124,14 @@ class Retina(nn.Module):
 
     Args:
         scales: ``name -> ScaleSpec``; the order is kept.
-        backend: ``"auto"``/``"native"``: cut and normalise patches with the native kernel where it runs
-            (float32 on the CPU), ``"torch"``: always with ``unfold`` (the same numbers to float rounding).
 
     Shape:
         ``forward(left, right)``: two ``(B, S, S)`` grey views, ``S = max window`` (each scale takes
         its centred sub-window) → ``{name: (B, P_name, 2·patch²)}``.
     """
 
-    def __init__(self, scales: dict[str, ScaleSpec] | None = None, backend: str = "auto") -> None:
+    def __init__(self, scales: dict[str, ScaleSpec] | None = None) -> None:
         super().__init__()
-        if backend not in ("auto", "native", "torch"):
-            raise ValueError(f"coder.backend={backend!r}: choose one of ('auto', 'native', 'torch')")
-        self.backend = backend  # "torch": whole-tensor ops only; else the native patch pass on CPU float32
         self.scales = dict(scales or {"coarse": COARSE, "fine": FINE})
         if not self.scales:
             raise ValueError("the retina needs at least one scale")
@@ -161,6 +160,18 @@ class Retina(nn.Module):
         cols = F.unfold(self.reduce(view, name).unsqueeze(1), kernel_size=spec.patch, stride=spec.stride)  # (B, patch², P)
         return normalize_patches(cols.transpose(1, 2))
 
+    def binocular(self, both: torch.Tensor, name: str) -> torch.Tensor:
+        """``(2B, S, S)`` views (B left, then B right) → ``(B, P, 2·patch²)`` left|right patch vectors of scale ``name``."""
+        lp, rp = self.monocular(both, name).chunk(2, 0)
+        return torch.cat([lp, rp], -1)
+
+    def crop(self, images: torch.Tensor, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor,
+             out: torch.Tensor | None = None) -> torch.Tensor:
+        """The retina's ``(V, S, S)`` views of a bank of ``(n, H, W)`` grey images: :func:`crop_views` at
+        ``(x0, y0)`` (``x0`` float, sub-pixel) of images ``index``; ``out``: a buffer an implementation may
+        reuse (this one ignores it)."""
+        return crop_views(images, index, x0, y0, self.view_size, out)
+
     def forward(self, left: torch.Tensor, right: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """``left``, ``right``: ``(B, S, S)`` views; or ``left`` alone, ``(2B, S, S)``: the B left views
         then the B right views stacked (as :func:`crop_views` makes them in one call, saving a copy)."""
@@ -175,14 +186,5 @@ class Retina(nn.Module):
                     f"and {tuple(right.shape)}"
                 )
             both = torch.cat([left, right], 0)  # both eyes go through the pyramid in one batch
-        fast = self.backend != "torch" and native.supports(both, both) and native.load() is not None
-        out = {}
-        for name, spec in self.scales.items():
-            if fast:  # pyramid as two GEMMs, then cut + normalise + left|right in one native pass
-                out[name] = native.binocular_patches(self.reduce(both, name), spec.patch, spec.stride, _EPS)
-            else:
-                p = self.monocular(both, name)
-                lp, rp = p.chunk(2, 0)
-                out[name] = torch.cat([lp, rp], -1)
-        return out
+        return {name: self.binocular(both, name) for name in self.scales}
 

@@ -11,7 +11,6 @@ from motionparallax.runtime.factory import load_trained
 from motionparallax.runtime.checkpoint import load_checkpoint
 from motionparallax.envs.vergence import encode_views
 from motionparallax.sources.images import ImageError, to_grey_float
-from motionparallax.sources.image_bank import crop_views
 
 
 @dataclass
@@ -60,12 +59,12 @@ class VergenceAgent:
         bank = torch.from_numpy(np.stack([lg, rg])).to(self.device)
         zero = torch.zeros(1, dtype=torch.long, device=self.device)
         y = torch.tensor([y0], device=self.device)
-        lview = crop_views(bank, zero, torch.tensor([float(x0)], device=self.device), y, s)
+        lview = self.retina.crop(bank, zero, torch.tensor([float(x0)], device=self.device), y)
         v = 0.0
         trace = [v]
         for _ in range(steps):
             # The right window sits at x_left − v: vergence v = d brings a point of disparity d into register.
-            rview = crop_views(bank, zero + 1, torch.tensor([x0 - v], device=self.device), y, s)
+            rview = self.retina.crop(bank, zero + 1, torch.tensor([x0 - v], device=self.device), y)
             pooled, _ = encode_views(self.retina, self.coder, self.cfg.task.combine, lview, rview)
             a = self.agent.gibbs(self.agent.scaler(pooled)).argmax(-1)
             v = float(np.clip(v + self.actions[a].item(), -self.max_vergence, self.max_vergence))

@@ -23,7 +23,6 @@ from motionparallax.envs.parallax import window_range
 from motionparallax.envs.vergence import encode_views
 from motionparallax.sources.projection import SweepGeometry
 from motionparallax.coding.retina import Retina
-from motionparallax.sources.image_bank import crop_views
 
 PAIRS = ("all", "one")
 
@@ -66,10 +65,10 @@ def track_sweeps(frames: torch.Tensor, centers: torch.Tensor, retina: Retina, co
         # Keep both windows inside the frames (the reading of a window that left the frame is meaningless).
         cx = cx.clamp(half + max_shift, w - half - 1)
         x0 = cx - half
-        first = crop_views(flat, base + t, x0, y0, s)
+        first = retina.crop(flat, base + t, x0, y0)
         tr = [q.clone()]
         for _ in range(iterations):
-            second = crop_views(flat, base + t + 1, x0 - q, y0, s)
+            second = retina.crop(flat, base + t + 1, x0 - q, y0)
             pooled, _ = encode_views(retina, coder, combine, first, second)
             a = agent.gibbs(agent.scaler(pooled)).argmax(-1)
             q = (q + acts[a]).clamp(0.0, max_shift)

@@ -26,7 +26,6 @@ from torchrl.envs import EnvBase
 from motionparallax.coding.coder import MultiScaleCoder
 from motionparallax.sources.projection import SweepGeometry
 from motionparallax.coding.retina import Retina
-from motionparallax.sources.image_bank import crop_views
 from motionparallax.envs.vergence import ActiveCodingMixin
 
 
@@ -186,8 +185,8 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
         half = self.view // 2
         x0 = (self._u - half).float()
         y0 = self._v - half
-        first = crop_views(flat, idx, x0, y0, self.view)
-        second = crop_views(flat, idx + 1, x0 - self._shift, y0, self.view)
+        first = self.retina.crop(flat, idx, x0, y0)  # retina.view_size = self.view
+        second = self.retina.crop(flat, idx + 1, x0 - self._shift, y0)
         return first, second
 
     def observe_arrays(self, learn: bool) -> dict[str, torch.Tensor]:

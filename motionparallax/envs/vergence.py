@@ -10,6 +10,10 @@ encodes; the observation is the pooled activity of both scales and the reward is
 
 Disparity sign: ``d = x_left − x_right`` of the same scene point, positive when the point is seen
 farther left in the right image.  Vergence follows the same sign: ``v = d`` fixates.
+
+The env is written with the reference modules' methods; the crop-and-code in one native call (and the
+whole training step's environment part) is :class:`~motionparallax.accel.modules.NativeVergenceEnv`, which
+:mod:`motionparallax.accel` registers for this class.
 """
 
 from __future__ import annotations
@@ -19,7 +23,6 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from motionparallax.accel import operators as native_step
 from motionparallax.coding.coder import MultiScaleCoder
 from motionparallax.sources.image_bank import ImageBank
 from motionparallax.coding.retina import Retina
@@ -39,17 +42,15 @@ def feature_count(coder: MultiScaleCoder, combine: str) -> int:
 
 
 def encode_views(retina: Retina, coder: MultiScaleCoder, combine: str, left: torch.Tensor, right: torch.Tensor | None,
-                 learn: bool = False, native: bool | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                 learn: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """``(B, S, S)`` views (or ``left`` alone: ``(2B, S, S)``, both eyes stacked) → pooled activity ``(B, F)``
     and reconstruction error per scale ``(B, n_scales)``; with ``learn`` the coder takes one learning step.
 
-    Where the native step runs (CPU float32, :mod:`motionparallax.accel.operators`; ``native``: the caller knows
-    whether it does) all of it is one call."""
-    if native_step.can_code(retina, coder) if native is None else native:
-        views = left if right is None else torch.cat([left, right], 0)
-        if views.dim() == 3 and views.shape[0] % 2 == 0 and views.shape[-1] == views.shape[-2] == retina.view_size \
-                and views.dtype == torch.float32 and views.is_contiguous():
-            return native_step.code_views(retina, coder, views, learn, combine)
+    Where the coder does all of it in one call (:meth:`MultiScaleCoder.code_views`: an accelerated coder
+    of :mod:`motionparallax.accel`) that call runs; else the retina, the coder and its learning step."""
+    fused = coder.code_views(retina, left, right, learn, combine)
+    if fused is not None:
+        return fused
     patches = retina(left, right)
     codes = coder(patches)
     if learn:
@@ -76,22 +77,7 @@ class ActiveCodingMixin:
         return feature_count(self.coder, self.combine)
 
     def encode(self, left: torch.Tensor, right: torch.Tensor | None, learn: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        return encode_views(self.retina, self.coder, self.combine, left, right, learn, self._native_coding())
-
-    _native_key: tuple | None = None
-    _native_ok = False
-    _coding_cache: tuple | None = None
-
-    def _native_coding(self) -> bool:
-        """:func:`native_step.can_code` for this env's retina and coder, asked again only when they, their
-        backends or the coder's atoms or Gram matrices are other objects than last time (a load, a move to
-        another device).  The key holds the objects themselves, so no id is reused while it is kept."""
-        key = (self.retina, self.retina.backend,
-               *(x for c in self.coder.coders.values() for x in (c, c.backend, c.k, c.dictionary, c.gram)))
-        old = self._native_key
-        if old is None or len(old) != len(key) or any(a is not b for a, b in zip(old, key)):
-            self._native_key, self._native_ok = key, native_step.can_code(self.retina, self.coder)
-        return self._native_ok
+        return encode_views(self.retina, self.coder, self.combine, left, right, learn)
 
     def _check_common(self, retina: Retina, coder: MultiScaleCoder, actions, combine: str) -> None:
         """The checks every active-coding env makes of its arguments."""
@@ -254,39 +240,16 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         self._vergence[idx] = 0.0
         self._iteration[idx] = 0
 
-    def native_step_args(self) -> list | None:
-        """The env's part of the arguments of ``torch.ops.motionparallax.vergence_step`` (the whole training
-        step in one native call, :mod:`motionparallax.accel.fused`), or None where it cannot run (then the fused
-        step calls :meth:`step_arrays`)."""
-        cls = type(self)  # a subclass that moves, observes or steps otherwise keeps its own Python methods
-        if cls._move is not VergenceEnv._move or cls.observe_arrays is not VergenceEnv.observe_arrays \
-                or cls.step_arrays is not ActiveCodingMixin.step_arrays:
-            return None
-        if not (self._native_coding() and self.bank.images.device.type == "cpu"):
-            return None
-        return [self.bank.images, self._index, self._x0, self._y0, self._disparity, self._vergence, self._iteration,
-                self.actions, self.max_vergence, self._period, self.bank.view, *self._coding_args(self.learn_coder)]
-
-    def _coding_args(self, learn: bool) -> list:
-        """:func:`native_step.coding_args`, its tensors and sizes kept while :meth:`_native_coding`'s key holds
-        (only the learning rates, which a schedule changes, are read every step)."""
-        cached = self._coding_cache
-        if cached is None or cached[0] is not self._native_key:
-            args = native_step.coding_args(self.retina, self.coder, learn, self.combine)
-            cached = self._coding_cache = (self._native_key, args[:7], list(self.coder.coders.values()))
-        return [*cached[1], [c.lr for c in cached[2]], learn, self.combine == "concat"]
-
     def observe_arrays(self, learn: bool) -> dict[str, torch.Tensor]:
         retinal = self._disparity - self._vergence
-        if self._native_coding() and self.bank.images.device.type == "cpu":  # crop and code in one native call
-            pooled, errors = native_step.code_shifted_pairs(self.bank, self._index, self._x0, self._y0, retinal,
-                                                            self._coding_args(learn))
-        else:
-            two = lambda t: torch.cat([t, t])  # noqa: E731  the left views, then the right ones, in one crop
-            views = self.bank.crop(two(self._index), two(self._x0), two(self._y0),
-                                   torch.cat([torch.zeros_like(retinal), retinal]), out=self._views)
-            self._views = views  # reused next step: the views live only inside this call
-            pooled, errors = self.encode(views, None, learn)
+        two = lambda t: torch.cat([t, t])  # noqa: E731  the left views, then the right ones, in one crop
+        x = two(self._x0).to(self.bank.images.dtype) + torch.cat([torch.zeros_like(retinal), retinal])  # as bank.crop
+        views = self.retina.crop(self.bank.images, two(self._index), x, two(self._y0), out=self._views)
+        self._views = views  # reused next step: the views live only inside this call
+        pooled, errors = self.encode(views, None, learn)
+        return self._observation(pooled, errors, retinal)
+
+    def _observation(self, pooled: torch.Tensor, errors: torch.Tensor, retinal: torch.Tensor) -> dict[str, torch.Tensor]:
         return {
             "pooled_activity": pooled,
             "reconstruction_error": errors,

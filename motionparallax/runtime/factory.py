@@ -1,4 +1,9 @@
-"""Builders: a composed config → the retina, coder, image bank, env and agent (used by every app)."""
+"""Builders: a composed config → the retina, coder, image bank, env and agent (used by every app).
+
+Each builder gives what it builds the implementation ``coder.backend`` names (``auto``: the native classes of
+:mod:`motionparallax.accel` where they run; ``torch``: the reference modules) through :func:`motionparallax.accel.accelerate`,
+so apps and ``from_checkpoint`` loaders get the accelerated modules, with the reference ones' ``state_dict``.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +14,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, open_dict
 
+from motionparallax import accel
 from motionparallax.agent.policy import GibbsPolicy, make_agent
 from motionparallax.runtime.checkpoint import checkpoint_config
 from motionparallax.coding.coder import MultiScaleCoder
@@ -29,21 +35,27 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def backend_of(cfg) -> str:
+    """``coder.backend`` of a whole config or of its ``coder`` node: auto, native or torch (see :mod:`motionparallax.accel`)."""
+    node = cfg.coder if "coder" in cfg else cfg
+    return accel.check_backend(str(node.get("backend", "auto")))
+
+
 def build_retina(coder_cfg) -> Retina:
     scales = coder_cfg.scales
     if not scales:
         raise ConfigError("coder.scales is empty: give at least one scale, e.g. coarse: {window: 128, downsample: 8, stride: 1}")
     try:
-        return Retina({name: ScaleSpec(**dict(spec)) for name, spec in scales.items()},
-                      backend=str(coder_cfg.get("backend", "auto")))
+        retina = Retina({name: ScaleSpec(**dict(spec)) for name, spec in scales.items()})
     except (TypeError, ValueError) as e:
         raise ConfigError(f"coder.scales: {e}") from e
+    return accel.accelerate(retina, backend_of(coder_cfg))
 
 
 def build_coder(coder_cfg, retina: Retina, generator: torch.Generator | None = None) -> MultiScaleCoder:
-    return MultiScaleCoder(list(retina.scales), n_atoms=int(coder_cfg.n_atoms), atom_dim=retina.vector_dim,
-                           k=int(coder_cfg.k), lr=float(coder_cfg.lr), backend=str(coder_cfg.get("backend", "auto")),
-                           generator=generator)
+    coder = MultiScaleCoder(list(retina.scales), n_atoms=int(coder_cfg.n_atoms), atom_dim=retina.vector_dim,
+                            k=int(coder_cfg.k), lr=float(coder_cfg.lr), generator=generator)
+    return accel.accelerate(coder, backend_of(coder_cfg))
 
 
 def shift_margin(data_cfg) -> float:
@@ -123,7 +135,10 @@ class Agent:
         self.loss.load_state_dict(sd["loss"])
 
 
-def build_agent(agent_cfg, n_features: int, device, generator: torch.Generator | None = None) -> Agent:
+def build_agent(agent_cfg, n_features: int, device, generator: torch.Generator | None = None,
+                backend: str = "auto") -> Agent:
+    """The agent of ``agent_cfg`` with the implementation ``backend`` (``coder.backend``) names; the training
+    app's :func:`motionparallax.accel.select_step` fits it to the config again."""
     scaler, gibbs, policy, critic = make_agent(
         n_features, len(agent_cfg.actions), feature_transform=agent_cfg.feature_transform,
         feature_scaling=agent_cfg.feature_scaling, feature_rate=float(agent_cfg.feature_rate),
@@ -132,7 +147,7 @@ def build_agent(agent_cfg, n_features: int, device, generator: torch.Generator |
     loss = NaturalActorCriticLoss(scaler, gibbs, critic, alpha=float(agent_cfg.alpha), beta=float(agent_cfg.beta),
                                   xi=float(agent_cfg.xi), weight_decay=float(agent_cfg.weight_decay))
     loss.to(device)
-    return Agent(scaler, gibbs, policy.to(device), critic, loss)
+    return accel.accelerate(Agent(scaler, gibbs, policy.to(device), critic, loss), backend)
 
 
 def load_trained(ck: dict, device="cpu", data_overrides: dict | None = None):
@@ -147,7 +162,7 @@ def load_trained(ck: dict, device="cpu", data_overrides: dict | None = None):
     retina = build_retina(cfg.coder).to(device)
     coder = build_coder(cfg.coder, retina).to(device)
     coder.load_state_dict(ck["coder"])
-    agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), device)
+    agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), device, backend=backend_of(cfg))
     agent.load_state_dict(ck["agent"])
     return cfg, retina, coder, agent
 
@@ -159,11 +174,12 @@ def build_vergence_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, 
     if images is None:
         images = load_images(d, retina.view_size)
     bank = ImageBank(images, retina.view_size, shift_margin(d), device=cfg.device)
-    return VergenceEnv(
+    env = VergenceEnv(
         bank, retina, coder, actions=list(cfg.agent.actions), max_disparity=float(d.max_disparity),
         integer_disparity=bool(d.integer_disparity), max_vergence=float(d.max_vergence),
         stimulus_period=int(stimulus_period or cfg.task.stimulus_period), random_center=bool(d.random_center),
         combine=cfg.task.combine, learn_coder=learn_coder, batch_size=[batch], device=cfg.device, seed=seed)
+    return accel.accelerate(env, backend_of(cfg))
 
 
 # --- parallax -------------------------------------------------------------------------------------

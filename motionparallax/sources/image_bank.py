@@ -11,7 +11,6 @@ import numpy as np
 import torch
 
 from motionparallax.sources.images import ImageError, check_size
-from motionparallax.accel import kernel as native
 
 
 def min_width(view: int, margin: float) -> int:
@@ -80,12 +79,10 @@ def crop_views(
         x0: ``(B,)`` float left edge of each view; fractional parts are linearly interpolated.
         y0: ``(B,)`` long top edge.
         size: side of the view.
-        out: a buffer the native path may write into (reused across steps by the envs); the torch path
-            ignores it.
+        out: a buffer a faster implementation may write into (the native crop of
+            :mod:`motionparallax.accel.modules`, reused across steps by the envs); this one ignores it.
     """
     xf = torch.floor(x0)
-    if native.supports(images, images) and native.load() is not None:
-        return native.crop(images, index, xf.long(), y0.long(), x0 - xf, size, out)
     frac = (x0 - xf).to(images.dtype).view(-1, 1, 1)
     # Every (size+1)-wide row segment of the bank is a strided view (no copy); indexing it with one
     # (image, row, column) triple per output row copies whole contiguous segments.
