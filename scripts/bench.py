@@ -39,7 +39,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from motionparallax.accel import kernel as native
-from motionparallax.accel import operators as native_step
+from motionparallax.accel import operators
 from motionparallax.runtime.factory import build_coder, build_retina
 from motionparallax.sources.image_bank import ImageBank
 from motionparallax.sources.images import builtin_images
@@ -240,10 +240,10 @@ def bench_numpy(steps: int) -> dict:
 def compute_floor_us(threads: int, steps: int = 2000) -> float | None:
     """µs per B = 1 step of the coder's compute alone, on ``threads`` threads: the native operator that crops the two
     views and, per scale, runs the pyramid, the patch pass, the correlation GEMM, matching pursuit, the
-    learning step and the Gram rows of the moved atoms (``native_step.code_shifted_pairs``),
+    learning step and the Gram rows of the moved atoms (``operators.code_shifted_pairs``),
     called back to back (no policy, NAC, env bookkeeping or logging).  It bounds what a B = 1 training step
     on as many threads can cost.  None without the native step."""
-    if not native_step.load():
+    if not operators.load():
         return None
     torch.set_num_threads(threads)
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
@@ -253,10 +253,10 @@ def compute_floor_us(threads: int, steps: int = 2000) -> float | None:
     bank = ImageBank(builtin_images(32, 320), retina.view_size, margin=26.0)
     index, x0, y0 = torch.tensor([3]), torch.tensor([60]), torch.tensor([40])
     shift = torch.tensor([2.5])
-    args = native_step.coding_args(retina, coder, True, "concat")
+    coding = operators.CodingArgs.of(retina, coder, "concat")
 
     def step() -> None:
-        native_step.code_shifted_pairs(bank, index, x0, y0, shift, args)
+        operators.code_shifted_pairs(bank, index, x0, y0, shift, coding, True)
 
     for _ in range(100):
         step()

@@ -6,6 +6,7 @@ import torch
 from motionparallax.runtime.factory import build_agent, build_coder, build_env, build_retina
 from motionparallax.runtime.checkpoint import load_checkpoint
 from motionparallax.envs.vergence import feature_count
+from motionparallax import accel
 from motionparallax.accel.fused import FusedStep
 from motionparallax.apps.train import run_training
 
@@ -67,7 +68,8 @@ def test_fused_step_merges_a_partial_reset_as_torchrl_does(compose, small_images
     start = {"env": env.get_state(), "coder": {k: v.clone() for k, v in coder.state_dict().items()},
              "agent": {k: v.clone() for k, v in agent.loss.state_dict().items()}, "torch": torch.get_rng_state()}
 
-    out_f, obs_f, _ = FusedStep(env, agent).step({"pooled_activity": td["pooled_activity"]})
+    step = accel.select_step(cfg, env, agent)  # the native step where it runs, else the fused one
+    out_f, obs_f, _ = step.step({"pooled_activity": td["pooled_activity"]})
     after_f = env.get_state(), {k: v.clone() for k, v in agent.loss.state_dict().items()}
 
     env.set_state(start["env"])

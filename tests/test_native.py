@@ -1,4 +1,5 @@
-"""The native kernel (matching pursuit, patches, crops) against the torch implementation, and what a batch shares."""
+"""The native kernel (matching pursuit, patches, crops) against the torch implementation, what a batch shares,
+and how :mod:`motionparallax.accel` plugs the native classes in."""
 
 import os
 import subprocess
@@ -7,10 +8,11 @@ import sys
 import pytest
 import torch
 
+from motionparallax import accel
 from motionparallax.accel import kernel as native
-from motionparallax.coding.coder import MultiScaleCoder, SparseCoder, matching_pursuit
+from motionparallax.accel.modules import NativeRetina, NativeSparseCode, NativeSparseCoder, crop_views, matching_pursuit
+from motionparallax.coding.coder import MultiScaleCoder, SparseCoder
 from motionparallax.coding.retina import Retina, normalize_patches
-from motionparallax.sources.image_bank import crop_views
 
 pytestmark = pytest.mark.skipif(native.load() is None, reason=f"native kernel unavailable: {native.unavailable_reason()}")
 
@@ -22,8 +24,9 @@ def patches(*shape, seed=0):
 
 
 def coder_pair(seed=1, **kw):
-    return (SparseCoder(backend="torch", generator=torch.Generator().manual_seed(seed), **kw),
-            SparseCoder(backend="native", generator=torch.Generator().manual_seed(seed), **kw))
+    """The reference coder and the native one (``coder.backend=native``), from the same initial atoms."""
+    return (SparseCoder(generator=torch.Generator().manual_seed(seed), **kw),
+            accel.accelerate(SparseCoder(generator=torch.Generator().manual_seed(seed), **kw), "native"))
 
 
 @pytest.mark.parametrize("k", [1, 10, 40])
@@ -52,14 +55,14 @@ def test_nan_propagates_to_the_error_as_in_torch():
 
 def test_sizes_the_kernel_cannot_take_fall_back_or_fail_clearly():
     x = patches(1, 4, 128)
-    big = SparseCoder(n_atoms=5000, k=3, generator=torch.Generator().manual_seed(0))  # N above any old stack limit
-    ref = SparseCoder(n_atoms=5000, k=3, backend="torch", generator=torch.Generator().manual_seed(0))
+    big = NativeSparseCoder(n_atoms=5000, k=3, generator=torch.Generator().manual_seed(0))  # N above any old stack limit
+    ref = SparseCoder(n_atoms=5000, k=3, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(big(x).coefficients, ref(x).coefficients, atol=1e-5, rtol=0)
     wide = torch.randn(2, 3, native.MAX_DIM + 2)
-    auto = SparseCoder(n_atoms=8, atom_dim=native.MAX_DIM + 2, k=2, generator=torch.Generator().manual_seed(0))
-    assert auto(wide).kernel is None  # auto: the torch loop
+    auto = NativeSparseCoder(n_atoms=8, atom_dim=native.MAX_DIM + 2, k=2, generator=torch.Generator().manual_seed(0))
+    assert not isinstance(auto(wide), NativeSparseCode)  # auto: the torch loop
     with pytest.raises(RuntimeError, match="at most 4096 dimensions"):
-        SparseCoder(n_atoms=8, atom_dim=native.MAX_DIM + 2, k=2, backend="native")(wide)
+        accel.accelerate(SparseCoder(n_atoms=8, atom_dim=native.MAX_DIM + 2, k=2), "native")(wide)
 
 
 def test_build_cache_is_private(tmp_path, monkeypatch):
@@ -105,7 +108,7 @@ def test_native_retina_and_crop_match_torch():
     g = torch.Generator().manual_seed(5)
     left, right = torch.rand(3, 128, 128, generator=g), torch.rand(3, 128, 128, generator=g)
     right[0, 40:88, 40:88] = 0.5  # a flat region: its patches stay all zeros on both paths
-    a, b = Retina(backend="torch")(left, right), Retina(backend="native")(torch.cat([left, right]))
+    a, b = Retina()(left, right), NativeRetina()(torch.cat([left, right]))
     for name in a:
         torch.testing.assert_close(b[name], a[name], atol=1e-5, rtol=0)
     bank = torch.rand(2, 60, 70, generator=g)
@@ -114,6 +117,8 @@ def test_native_retina_and_crop_match_torch():
     segs = bank.unfold(2, 33, 1)[idx.view(-1, 1), y0.view(-1, 1) + torch.arange(32), x0.floor().long().view(-1, 1)]
     want = torch.lerp(segs[..., :32], segs[..., 1:], (x0 - x0.floor()).view(-1, 1, 1))
     torch.testing.assert_close(crop_views(bank, idx, x0, y0, 32), want, atol=1e-6, rtol=0)
+    big = torch.rand(2, 140, 170, generator=g)  # the retina's crop: its view size, the same numbers
+    torch.testing.assert_close(NativeRetina().crop(big, idx, x0, y0), Retina().crop(big, idx, x0, y0), atol=1e-6, rtol=0)
     with pytest.raises(IndexError, match="leaves"):
         crop_views(bank, idx, torch.tensor([2.0, 0.0, 38.0]), y0, 32)  # 38 + 33 > 70
 
@@ -123,27 +128,79 @@ def test_backend_native_refuses_what_it_cannot_run_and_auto_falls_back():
     _, nat = coder_pair()
     with pytest.raises(RuntimeError, match="coder.backend=native cannot run here"):
         nat.double()(x)
-    auto = SparseCoder(generator=torch.Generator().manual_seed(1)).double()
-    ref = SparseCoder(backend="torch", generator=torch.Generator().manual_seed(1)).double()
+    auto = NativeSparseCoder(generator=torch.Generator().manual_seed(1)).double()
+    ref = SparseCoder(generator=torch.Generator().manual_seed(1)).double()
     torch.testing.assert_close(auto(x).coefficients, ref(x).coefficients)
     with pytest.raises(ValueError, match="coder.backend='fast'"):
         matching_pursuit(x, ref.dictionary, 3, backend="fast")
 
 
 def test_native_can_be_turned_off_for_the_process():
-    code = ("import motionparallax.accel.kernel as n, torch; from motionparallax.coding.coder import SparseCoder;"
-            "c = SparseCoder(); x = torch.randn(2, 5, 128); print(n.load() is None, n.unavailable_reason());"
-            "print(c(x).kernel is None)")
+    code = ("import warnings; warnings.simplefilter('error');"  # turned off on purpose: no warning
+            "import motionparallax.accel.kernel as n, torch; from motionparallax.accel import NativeSparseCoder;"
+            "from motionparallax.accel import operators; c = NativeSparseCoder(); x = torch.randn(2, 5, 128);"
+            "print(n.load() is None, n.unavailable_reason()); print(hasattr(c(x), 'kernel'), operators.load())")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env=dict(os.environ, MOTIONPARALLAX_NATIVE="0")).stdout.split("\n")
-    assert out[0].startswith("True") and "MOTIONPARALLAX_NATIVE=0" in out[0] and out[1] == "True"
+    assert out[0].startswith("True") and "MOTIONPARALLAX_NATIVE=0" in out[0] and out[1] == "False False"
+
+
+def test_a_part_that_cannot_be_built_warns_once_saying_which_why_and_the_cost(tmp_path):
+    code = ("import warnings, torch; from motionparallax.accel import kernel, operators, NativeSparseCoder;"
+            "warnings.simplefilter('always');\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always'); c = NativeSparseCoder(); c(torch.randn(2, 5, 128)); kernel.load();"
+            " operators.load(); operators.load()\n"
+            "print(len(w)); [print(str(x.message)) for x in w]")
+    env = dict(os.environ, CC=str(tmp_path / "no-cc"), CXX=str(tmp_path / "no-cxx"),
+               MOTIONPARALLAX_CACHE=str(tmp_path / "cache"))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout
+    lines = out.strip().split("\n")
+    assert lines[0] == "2", out
+    assert lines[1].startswith("the native matching-pursuit kernel could not be built (") and "slower" in lines[1]
+    assert lines[2].startswith("the native training step could not be built (") and "2-3x slower at B = 1" in lines[2]
+
+
+def test_accelerate_keeps_the_state_dict_and_torch_gives_the_reference_classes_back():
+    coder = MultiScaleCoder(["coarse", "fine"], generator=torch.Generator().manual_seed(0))
+    before = coder.state_dict()
+    assert accel.accelerate(coder) is coder and type(coder) is accel.NativeMultiScaleCoder
+    assert all(type(c) is NativeSparseCoder and c.backend == "auto" for c in coder.coders.values())
+    after = coder.state_dict()
+    assert list(after) == list(before) and all(after[k] is before[k] or torch.equal(after[k], before[k]) for k in after)
+    accel.accelerate(coder, "torch")
+    assert type(coder) is MultiScaleCoder and all(type(c) is SparseCoder for c in coder.coders.values())
+    assert not hasattr(coder.coders["fine"], "backend")
+    assert accel.implementation(SparseCoder, "torch") is SparseCoder
+    assert accel.implementation(SparseCoder) is NativeSparseCoder and accel.implementation(int) is int
+
+    class Own(SparseCoder):  # a subclass of one's own keeps its methods
+        pass
+
+    assert type(accel.accelerate(Own())) is Own
+    with pytest.raises(ValueError, match="coder.backend='fast'"):
+        accel.accelerate(coder, "fast")
+
+
+def test_the_factory_builds_native_classes_and_honours_coder_backend_torch(compose):
+    from motionparallax.runtime.factory import build_agent, build_coder, build_env, build_retina
+
+    for backend, native_classes in (("auto", True), ("torch", False)):
+        cfg = compose([f"coder.backend={backend}", "data.builtin_count=2", "data.builtin_size=200"])
+        retina = build_retina(cfg.coder)
+        coder = build_coder(cfg.coder, retina)
+        env = build_env(cfg, retina, coder, batch=1, seed=0)
+        agent = build_agent(cfg.agent, 576, "cpu", backend=backend)
+        parts = [retina, coder, *coder.coders.values(), env, agent.scaler, agent.loss]
+        assert all(type(p).__name__.startswith("Native") == native_classes for p in parts), parts
+        assert accel.select_step(cfg, env, agent).__class__.__name__ == ("NativeStep" if native_classes else "FusedStep")
 
 
 def test_a_batch_shares_one_dictionary_learning_from_the_averaged_update():
     """B eyes showing the same views move the shared dictionary exactly as one eye does (B = 1 is the thesis)."""
     x = patches(1, 81, 128, seed=6)
-    one = MultiScaleCoder(["fine"], generator=torch.Generator().manual_seed(7))
-    many = MultiScaleCoder(["fine"], generator=torch.Generator().manual_seed(7))
+    one = accel.accelerate(MultiScaleCoder(["fine"], generator=torch.Generator().manual_seed(7)))
+    many = accel.accelerate(MultiScaleCoder(["fine"], generator=torch.Generator().manual_seed(7)))
     one.learn({"fine": x}, one({"fine": x}))
     xb = x.expand(16, -1, -1).contiguous()
     many.learn({"fine": xb}, many({"fine": xb}))

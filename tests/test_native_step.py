@@ -1,13 +1,16 @@
-"""The native training step (csrc/step.cpp, motionparallax/native_step.py) against the Python modules it
-stands in for: retina → coder → learning step, the policy's draw, the NAC recurrences, the feature
+"""The native training step (csrc/step.cpp, motionparallax/accel/operators.py, accel/step.py) against the Python
+modules it stands in for: retina → coder → learning step, the policy's draw, the NAC recurrences, the feature
 statistics, and one whole vergence step."""
 
 import numpy as np
 import pytest
 import torch
 
+from motionparallax import accel
 from motionparallax.agent import features
 from motionparallax.accel import operators as native_step
+from motionparallax.accel.modules import NativeFeatureScaler, NativeNaturalActorCriticLoss, crop_views
+from motionparallax.accel.step import NativeStep
 from motionparallax.agent.policy import make_agent
 from motionparallax.runtime.factory import build_agent, build_coder, build_env, build_retina
 from motionparallax.coding.coder import MultiScaleCoder
@@ -21,9 +24,10 @@ pytestmark = pytest.mark.skipif(not native_step.load(), reason=f"native step una
 
 
 def _models(seed=0):
-    retina = Retina(backend="torch")
+    """The reference retina and two coders from the same atoms: the reference, and one the operators step."""
+    retina = Retina()
     gen = torch.Generator().manual_seed(seed)
-    torch_coder = MultiScaleCoder(list(retina.scales), backend="torch", generator=gen)
+    torch_coder = MultiScaleCoder(list(retina.scales), generator=gen)
     native_coder = MultiScaleCoder(list(retina.scales))
     native_coder.load_state_dict(torch_coder.state_dict())
     return retina, torch_coder, native_coder
@@ -45,7 +49,7 @@ def test_code_views_equals_retina_coder_and_learning_step(b, combine):
     for step in range(4 if b < 10 else 2):
         views = _views(b, seed=step)
         before = {s: nat.coders[s].dictionary.clone() for s in nat.scales}
-        pooled, errors = native_step.code_views(retina, nat, views, True, combine)
+        pooled, errors = native_step.code_views(views, native_step.CodingArgs.of(retina, nat, combine), True)
         patches = retina(views)
         codes = ref(patches)
         ref.learn(patches, codes)
@@ -72,9 +76,9 @@ def test_code_views_on_two_threads_equals_one():
         for step in range(3):
             views = _views(2, seed=step)
             torch.set_num_threads(1)
-            one = native_step.code_views(retina, a, views, True, "concat")
+            one = native_step.code_views(views, native_step.CodingArgs.of(retina, a, "concat"), True)
             torch.set_num_threads(2)
-            two = native_step.code_views(retina, b, views, True, "concat")
+            two = native_step.code_views(views, native_step.CodingArgs.of(retina, b, "concat"), True)
             assert all(torch.equal(x, y) for x, y in zip(one, two))
             for s in a.scales:
                 assert torch.equal(a.coders[s].dictionary, b.coders[s].dictionary)
@@ -90,18 +94,20 @@ def test_code_shifted_pairs_crops_as_the_image_bank_and_refuses_views_outside(sm
     bank = ImageBank(small_images, 128, margin=26.0)
     index, x0, y0 = torch.tensor([0, 2]), torch.tensor([40, 30]), torch.tensor([10, 50])
     shift = torch.tensor([3.25, -7.5])
-    views = bank.crop(torch.cat([index, index]), torch.cat([x0, x0]), torch.cat([y0, y0]),
-                      torch.cat([torch.zeros(2), shift]))
-    got = native_step.code_shifted_pairs(bank, index, x0, y0, shift, native_step.coding_args(retina, a, True, "concat"))
-    want = native_step.code_views(retina, b, views.contiguous(), True, "concat")
+    views = crop_views(bank.images, torch.cat([index, index]), torch.cat([x0, x0]) + torch.cat([torch.zeros(2), shift]),
+                       torch.cat([y0, y0]), 128)  # the kernel's crop
+    torch.testing.assert_close(views, bank.crop(torch.cat([index, index]), torch.cat([x0, x0]), torch.cat([y0, y0]),
+                                                torch.cat([torch.zeros(2), shift])), atol=1e-6, rtol=0)
+    got = native_step.code_shifted_pairs(bank, index, x0, y0, shift, native_step.CodingArgs.of(retina, a, "concat"), True)
+    want = native_step.code_views(views.contiguous(), native_step.CodingArgs.of(retina, b, "concat"), True)
     assert all(torch.equal(x, y) for x, y in zip(got, want))
     with pytest.raises(IndexError, match="leaves the"):
         native_step.code_shifted_pairs(bank, index, torch.tensor([40, 190]), y0, shift,
-                                       native_step.coding_args(retina, a, False, "concat"))
+                                       native_step.CodingArgs.of(retina, a, "concat"), False)
 
 
-def test_scalings_are_listed_in_the_kernels_order():
-    assert native_step._SCALINGS == features.SCALINGS
+def test_scalings_have_one_source():
+    assert native_step.SCALINGS is features.SCALINGS
 
 
 @pytest.mark.parametrize("scaling", features.SCALINGS)
@@ -126,12 +132,12 @@ def test_features_and_policy_draw_equal_the_torch_modules(scaling, transform, bi
 
 
 @pytest.mark.parametrize("b,lam", [(1, 0.0), (4, 0.01)])
-def test_nac_update_equals_the_torch_recurrences(b, lam, monkeypatch):
+def test_nac_update_equals_the_torch_recurrences(b, lam):
     torch.manual_seed(0)
     losses = []
-    for _ in range(2):
+    for cls in (NativeNaturalActorCriticLoss, NaturalActorCriticLoss):  # the same reference scaler for both
         scaler, gibbs, _, critic = make_agent(10, 5, init_std=0.3)
-        losses.append(NaturalActorCriticLoss(scaler, gibbs, critic, alpha=0.1, beta=0.01, xi=0.01, weight_decay=lam))
+        losses.append(cls(scaler, gibbs, critic, alpha=0.1, beta=0.01, xi=0.01, weight_decay=lam))
     losses[1].load_state_dict(losses[0].state_dict())
     g = torch.Generator().manual_seed(1)
     for _ in range(20):
@@ -140,9 +146,7 @@ def test_nac_update_equals_the_torch_recurrences(b, lam, monkeypatch):
         for loss in losses:
             loss.scaler.update(pooled)
         got = losses[0].update(pooled, action, nxt, reward)  # native
-        with monkeypatch.context() as m:
-            m.setattr(native_step, "can_act", lambda *a: False)
-            want = losses[1].update(pooled, action, nxt, reward)  # torch ops
+        want = losses[1].update(pooled, action, nxt, reward)  # torch ops
         for k in want:
             torch.testing.assert_close(got[k], want[k], atol=1e-5, rtol=1e-5)
         for (name, x), (_, y) in zip(losses[0].state_dict().items(), losses[1].state_dict().items()):
@@ -151,32 +155,28 @@ def test_nac_update_equals_the_torch_recurrences(b, lam, monkeypatch):
 
 @pytest.mark.parametrize("scaling,transform", [("standardize", "none"), ("rms_l2", "sqrt")])
 @pytest.mark.parametrize("b", [1, 3])
-def test_stats_update_equals_the_torch_update(scaling, transform, b, monkeypatch):
-    a = features.FeatureScaler(7, scaling=scaling, transform=transform, rate=0.1)
+def test_stats_update_equals_the_torch_update(scaling, transform, b):
+    a = NativeFeatureScaler(7, scaling=scaling, transform=transform, rate=0.1)
     t = features.FeatureScaler(7, scaling=scaling, transform=transform, rate=0.1)
     g = torch.Generator().manual_seed(0)
     for _ in range(15):
         x = torch.rand(b, 7, generator=g)
         a.update(x)
-        with monkeypatch.context() as m:
-            m.setattr(native_step, "can_act", lambda *args: False)
-            t.update(x)
+        t.update(x)
         assert int(a.count) == int(t.count)
         torch.testing.assert_close(a.mean, t.mean, atol=1e-6, rtol=1e-5)
         torch.testing.assert_close(a.var, t.var, atol=1e-6, rtol=1e-5)
 
 
 @pytest.mark.parametrize("envs", [1, 3])
-def test_one_native_vergence_step_equals_the_python_fused_step(compose, envs, monkeypatch):
-    """From one state, the one-call native step and the fused step on the Python modules alone (no native
-    operator at all) take the same actions, reach the same env state, observation and weights — over steps
-    where stimuli end too."""
-    cfg = compose([f"train.num_envs={envs}", "data.builtin_count=3", "data.builtin_size=200"])
+def test_one_native_vergence_step_equals_the_python_fused_step(compose, envs):
+    """From one state, the one-call native step and the fused step on the reference modules alone
+    (``coder.backend=torch``: no native code at all) take the same actions, reach the same env state,
+    observation and weights — over steps where stimuli end too."""
     runs = []
     for native in (True, False):
-        if not native:  # the torch modules throughout: retina, coder, policy, NAC, statistics
-            monkeypatch.setattr(native_step, "can_code", lambda *a: False)
-            monkeypatch.setattr(native_step, "can_act", lambda *a: False)
+        cfg = compose([f"train.num_envs={envs}", "data.builtin_count=3", "data.builtin_size=200",
+                       f"coder.backend={'auto' if native else 'torch'}"])
         gen = torch.Generator().manual_seed(0)
         retina = build_retina(cfg.coder)
         coder = build_coder(cfg.coder, retina, gen)
@@ -185,8 +185,10 @@ def test_one_native_vergence_step_equals_the_python_fused_step(compose, envs, mo
         torch.manual_seed(3)
         obs = env.reset_arrays(torch.ones(envs, dtype=torch.bool))
         agent.scaler.update(obs["pooled_activity"])
-        step = FusedStep(env, agent)
-        assert (step._native_args(obs["pooled_activity"]) is not None) == native  # which path each run takes
+        step = accel.select_step(cfg, env, agent)
+        assert type(step) is (NativeStep if native else FusedStep)  # which path each run takes
+        if native:
+            assert step.env_args(obs["pooled_activity"]) is not None
         actions, rewards = [], []
         for t in range(23):  # two stimulus ends (period 10)
             agent.loss.set_step_scale(1.0 / (1.0 + t / 10.0))
