@@ -8,7 +8,7 @@ import torch
 
 from motionparallax import accel
 from motionparallax.agent import features
-from motionparallax.accel import operators as native_step
+from motionparallax.accel import operators as ops
 from motionparallax.accel.modules import NativeFeatureScaler, NativeNaturalActorCriticLoss, crop_views
 from motionparallax.accel.step import NativeStep
 from motionparallax.agent.policy import make_agent
@@ -20,7 +20,7 @@ from motionparallax.sources.image_bank import ImageBank
 from motionparallax.agent.nac import NaturalActorCriticLoss
 from motionparallax.coding.retina import Retina
 
-pytestmark = pytest.mark.skipif(not native_step.load(), reason=f"native step unavailable: {native_step.unavailable_reason()}")
+pytestmark = pytest.mark.skipif(not ops.load(), reason=f"native step unavailable: {ops.unavailable_reason()}")
 
 
 def _models(seed=0):
@@ -49,7 +49,7 @@ def test_code_views_equals_retina_coder_and_learning_step(b, combine):
     for step in range(4 if b < 10 else 2):
         views = _views(b, seed=step)
         before = {s: nat.coders[s].dictionary.clone() for s in nat.scales}
-        pooled, errors = native_step.code_views(views, native_step.CodingArgs.of(retina, nat, combine), True)
+        pooled, errors = ops.code_views(views, ops.CodingArgs.of(retina, nat, combine), True)
         patches = retina(views)
         codes = ref(patches)
         ref.learn(patches, codes)
@@ -76,9 +76,9 @@ def test_code_views_on_two_threads_equals_one():
         for step in range(3):
             views = _views(2, seed=step)
             torch.set_num_threads(1)
-            one = native_step.code_views(views, native_step.CodingArgs.of(retina, a, "concat"), True)
+            one = ops.code_views(views, ops.CodingArgs.of(retina, a, "concat"), True)
             torch.set_num_threads(2)
-            two = native_step.code_views(views, native_step.CodingArgs.of(retina, b, "concat"), True)
+            two = ops.code_views(views, ops.CodingArgs.of(retina, b, "concat"), True)
             assert all(torch.equal(x, y) for x, y in zip(one, two))
             for s in a.scales:
                 assert torch.equal(a.coders[s].dictionary, b.coders[s].dictionary)
@@ -98,16 +98,16 @@ def test_code_shifted_pairs_crops_as_the_image_bank_and_refuses_views_outside(sm
                        torch.cat([y0, y0]), 128)  # the kernel's crop
     torch.testing.assert_close(views, bank.crop(torch.cat([index, index]), torch.cat([x0, x0]), torch.cat([y0, y0]),
                                                 torch.cat([torch.zeros(2), shift])), atol=1e-6, rtol=0)
-    got = native_step.code_shifted_pairs(bank, index, x0, y0, shift, native_step.CodingArgs.of(retina, a, "concat"), True)
-    want = native_step.code_views(views.contiguous(), native_step.CodingArgs.of(retina, b, "concat"), True)
+    got = ops.code_shifted_pairs(bank, index, x0, y0, shift, ops.CodingArgs.of(retina, a, "concat"), True)
+    want = ops.code_views(views.contiguous(), ops.CodingArgs.of(retina, b, "concat"), True)
     assert all(torch.equal(x, y) for x, y in zip(got, want))
     with pytest.raises(IndexError, match="leaves the"):
-        native_step.code_shifted_pairs(bank, index, torch.tensor([40, 190]), y0, shift,
-                                       native_step.CodingArgs.of(retina, a, "concat"), False)
+        ops.code_shifted_pairs(bank, index, torch.tensor([40, 190]), y0, shift,
+                                       ops.CodingArgs.of(retina, a, "concat"), False)
 
 
 def test_scalings_have_one_source():
-    assert native_step.SCALINGS is features.SCALINGS
+    assert ops.SCALINGS is features.SCALINGS
 
 
 @pytest.mark.parametrize("scaling", features.SCALINGS)
@@ -121,12 +121,12 @@ def test_features_and_policy_draw_equal_the_torch_modules(scaling, transform, bi
     pooled = torch.rand(64, 12) * 3
     scaler.update(pooled[:32])
     scaler.update(pooled[32:])
-    torch.testing.assert_close(native_step.features(scaler, pooled), scaler(pooled), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(ops.features(scaler, pooled), scaler(pooled), atol=1e-5, rtol=1e-5)
     for seed in range(10):
         torch.manual_seed(seed)
         want = torch.distributions.Categorical(logits=gibbs(scaler(pooled))).sample()
         torch.manual_seed(seed)
-        action, f = native_step.policy_sample(scaler, gibbs.weight, pooled)
+        action, f = ops.policy_sample(scaler, gibbs.weight, pooled)
         assert torch.equal(action, want)
         torch.testing.assert_close(f, scaler(pooled), atol=1e-5, rtol=1e-5)
 
