@@ -27,7 +27,8 @@ from motionparallax.accel import check_backend, kernel
 from motionparallax.accel import operators as ops
 from motionparallax.agent.features import FeatureScaler
 from motionparallax.agent.nac import NaturalActorCriticLoss
-from motionparallax.coding.coder import _EPS, MultiScaleCoder, SparseCode, SparseCoder, matching_pursuit as torch_pursuit
+from motionparallax.coding.coder import _EPS, MultiScaleCoder, SparseCode, SparseCoder
+from motionparallax.coding.coder import matching_pursuit as torch_pursuit
 from motionparallax.coding.retina import Retina
 from motionparallax.envs.vergence import ActiveCodingMixin, VergenceEnv
 from motionparallax.sources.image_bank import crop_views as torch_crop_views
@@ -95,7 +96,8 @@ class NativeSparseCode(SparseCode):
 
     __slots__ = ("kernel", "_shape")
 
-    def __init__(self, error: torch.Tensor, pooled: torch.Tensor, code: kernel.NativeCode, shape: tuple[int, ...]) -> None:
+    def __init__(self, error: torch.Tensor, pooled: torch.Tensor, code: kernel.NativeCode,
+                 shape: tuple[int, ...]) -> None:
         super().__init__(None, None, error, pooled)
         self.kernel, self._shape = code, shape  # shape: (*B, P, D) of the input, to shape the lazily built tensors
 
@@ -158,7 +160,8 @@ class NativeMultiScaleCoder(MultiScaleCoder):
         classes, k, atoms or Gram matrices are other objects than last time (a load, a move to another device).
         The key holds the objects themselves, so no id is reused while it is kept."""
         coders = self.coders.values()
-        key = (retina, type(retina), combine, *(x for c in coders for x in (c, type(c), c.backend, c.k, c.dictionary, c.gram)))
+        key = (retina, type(retina), combine,
+               *(x for c in coders for x in (c, type(c), c.backend, c.k, c.dictionary, c.gram)))
         old = self._coding_key
         if old is None or len(old) != len(key) or any(a is not b for a, b in zip(old, key)):
             ok = isinstance(retina, NativeRetina) and all(isinstance(c, NativeSparseCoder) and c.backend != "torch"

@@ -161,7 +161,8 @@ class Retina(nn.Module):
         return normalize_patches(cols.transpose(1, 2))
 
     def binocular(self, both: torch.Tensor, name: str) -> torch.Tensor:
-        """``(2B, S, S)`` views (B left, then B right) → ``(B, P, 2·patch²)`` left|right patch vectors of scale ``name``."""
+        """``(2B, S, S)`` views (B left, then B right) → ``(B, P, 2·patch²)`` left|right patch vectors of scale
+        ``name``."""
         lp, rp = self.monocular(both, name).chunk(2, 0)
         return torch.cat([lp, rp], -1)
 

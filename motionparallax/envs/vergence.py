@@ -249,7 +249,8 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         pooled, errors = self.encode(views, None, learn)
         return self._observation(pooled, errors, retinal)
 
-    def _observation(self, pooled: torch.Tensor, errors: torch.Tensor, retinal: torch.Tensor) -> dict[str, torch.Tensor]:
+    def _observation(self, pooled: torch.Tensor, errors: torch.Tensor,
+                     retinal: torch.Tensor) -> dict[str, torch.Tensor]:
         return {
             "pooled_activity": pooled,
             "reconstruction_error": errors,

@@ -1,8 +1,9 @@
 """Builders: a composed config → the retina, coder, image bank, env and agent (used by every app).
 
 Each builder gives what it builds the implementation ``coder.backend`` names (``auto``: the native classes of
-:mod:`motionparallax.accel` where they run; ``torch``: the reference modules) through :func:`motionparallax.accel.accelerate`,
-so apps and ``from_checkpoint`` loaders get the accelerated modules, with the reference ones' ``state_dict``.
+:mod:`motionparallax.accel` where they run; ``torch``: the reference modules) through
+:func:`motionparallax.accel.accelerate`, so apps and ``from_checkpoint`` loaders get the accelerated modules, with
+the reference ones' ``state_dict``.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ def seed_everything(seed: int) -> None:
 
 
 def backend_of(cfg) -> str:
-    """``coder.backend`` of a whole config or of its ``coder`` node: auto, native or torch (see :mod:`motionparallax.accel`)."""
+    """``coder.backend`` of a whole config or of its ``coder`` node: auto, native or torch (see accel)."""
     node = cfg.coder if "coder" in cfg else cfg
     return accel.check_backend(str(node.get("backend", "auto")))
 
