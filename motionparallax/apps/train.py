@@ -194,7 +194,7 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
                 for name, coder_s in coder.coders.items():
                     coder_s.lr = coder_lr[name] * c
             try:
-                if fused is not None:  # the same step on plain tensors (motionparallax/accel/fused.py, step.py)
+                if fused is not None:  # the same step on plain tensors (motionparallax/fused.py)
                     out, td, losses = fused.step(td, update_stats=not stats_at_onset)
                 else:
                     with torch.no_grad():
