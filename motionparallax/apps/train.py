@@ -41,8 +41,7 @@ from tqdm import tqdm  # noqa: E402
 from motionparallax.runtime.factory import (ConfigError, build_agent, build_coder, build_env,  # noqa: E402
                                             build_retina, check_common, close_source, seed_everything)
 from motionparallax.depth.calibration import calibrate_depth  # noqa: E402
-from motionparallax.accel import fused as fused_step  # noqa: E402
-from motionparallax.accel import kernel as native  # noqa: E402
+from motionparallax import accel  # noqa: E402
 from motionparallax.runtime.cli import CONF_DIR, run_app  # noqa: E402
 from motionparallax.runtime.checkpoint import (atomic_write_bytes, checkpoint_config, load_checkpoint,  # noqa: E402
                                                save_checkpoint)
@@ -105,7 +104,7 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     check_common(cfg)
     if cfg.train.threads:
         torch.set_num_threads(int(cfg.train.threads))
-    native.tune_allocator()
+    accel.tune_allocator()
     seed_everything(int(cfg.seed))
     device = torch.device(cfg.device)
     # Independent streams from the one seed: initial weights (dictionary, θ, v) and the env's stimuli.
@@ -404,7 +403,7 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
     step_sizes = StepSizes(cfg, agent, coder)
 
     try:
-        fused = fused_step.FusedStep(env, agent) if cfg.train.fused else None
+        fused = accel.select_step(cfg, env, agent)  # None: TorchRL's step below
     except TypeError as e:  # an env without the plain-tensor step
         raise ConfigError(f"train.fused=true: {e}") from None
     start = 1
