@@ -1,14 +1,16 @@
 """The XY table without the hardware: the firmware's own C++ logic, compiled for the host, served on TCP.
 
 :func:`build_host_firmware` compiles ``firmware/xytable/host_main.cpp`` (which includes the sketch's
-``controller.h`` against a simulated axis) with the system's ``g++``, once per source version, into the
-package's private build cache (:mod:`motionparallax.accel.build_cache`).  :class:`RigEmulator` runs it as a subprocess and bridges it to a local TCP port, so a driver
+``controller.h`` against a simulated axis) with ``$CXX`` or the system's ``g++``, once per source version,
+compiler and flags, into the package's private build cache (:mod:`motionparallax.accel.build_cache`).
+:class:`RigEmulator` runs it as a subprocess and bridges it to a local TCP port, so a driver
 opens it as ``socket://127.0.0.1:PORT`` with ``serial.serial_for_url`` exactly as it would a device.
 Faults can be injected on the reply path (see :data:`FAULTS`).
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 import socket
 import subprocess
@@ -25,15 +27,20 @@ FIRMWARE = Path(__file__).resolve().parent / "firmware" / "xytable"
 FAULTS = ("no_reply", "garbage", "partial", "disconnect", "limit")
 
 
+FLAGS = ["-O2", "-Wall"]
+
+
 def build_host_firmware() -> Path:
-    """Compile the host build of the firmware (cached by a hash of its sources); returns the executable."""
-    cxx = shutil.which("g++") or shutil.which("c++")
+    """Compile the host build of the firmware with ``$CXX`` (else ``g++``/``c++``), cached by its sources, the
+    compiler and the flags (:func:`~motionparallax.accel.build_cache.cached_build`); returns the executable."""
+    cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
     if cxx is None:
         raise RuntimeError("the XY-table emulator compiles the firmware with g++: install it (apt-get install g++)")
-    sources = sorted(FIRMWARE.glob("*.h")) + [FIRMWARE / "host_main.cpp"]
-    key = b"".join(p.read_bytes() for p in sources) + cxx.encode()
+    command = [cxx, *FLAGS, str(FIRMWARE / "host_main.cpp")]
+    # The headers host_main.cpp includes, and the command: cached_build keys its paths and compiler by content.
+    key = b"".join(p.name.encode() + b"\0" + p.read_bytes() + b"\0" for p in sorted(FIRMWARE.glob("*.h")))
     try:
-        return cached_build("xytable-host", key, [cxx, "-O2", "-Wall", str(FIRMWARE / "host_main.cpp")])
+        return cached_build("xytable-host", key + " ".join(command).encode(), command)
     except BuildError as e:
         raise RuntimeError(f"compiling the firmware for the host failed: {e}") from e
 
