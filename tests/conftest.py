@@ -1,10 +1,16 @@
-import os
-from pathlib import Path
+import motionparallax  # noqa: F401  (first: it sets GOMP_SPINCOUNT before torch loads)
 
-from motionparallax.runtime.cli import CONF_DIR
+# isort: split
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import pytest
 import torch
+from omegaconf import DictConfig
+
+from motionparallax.runtime.cli import CONF_DIR
 
 ROOT = Path(__file__).resolve().parent.parent
 CONF = Path(CONF_DIR)
@@ -31,6 +37,59 @@ def compose():
             return hcompose(config_name=name, overrides=list(overrides))
 
     return _compose
+
+
+class Parts(NamedTuple):
+    """What an app builds from a config: retina, coder, the task's env and the agent."""
+
+    cfg: DictConfig
+    retina: Any
+    coder: Any
+    env: Any
+    agent: Any
+    generator: torch.Generator
+
+
+@pytest.fixture
+def build_parts(compose):
+    """build_parts(cfg or overrides, batch=, seed=, ...) -> Parts, built as the training builds them.
+
+    The coder (and the agent, with ``agent=True``) draw from one generator (``generator``, else one seeded 0);
+    the env is the task's (vergence or parallax), on ``images`` where given, else on the config's data
+    (``env=False``: none).
+    """
+    from motionparallax.envs.vergence import feature_count
+    from motionparallax.runtime.factory import (
+        build_agent,
+        build_coder,
+        build_parallax_env,
+        build_retina,
+        build_vergence_env,
+    )
+
+    def _build(
+        cfg: DictConfig | Sequence[str] = (),
+        *,
+        batch: int = 1,
+        seed: int = 0,
+        images=None,
+        generator: torch.Generator | None = None,
+        env: bool = True,
+        agent: bool = False,
+    ) -> Parts:
+        if not isinstance(cfg, DictConfig):
+            cfg = compose(list(cfg))
+        gen = generator if generator is not None else torch.Generator().manual_seed(0)
+        retina = build_retina(cfg.coder)
+        coder = build_coder(cfg.coder, retina, gen)
+        the_env = None
+        if env:
+            build = build_parallax_env if cfg.task.name == "parallax" else build_vergence_env
+            the_env = build(cfg, retina, coder, batch=batch, seed=seed, images=images)
+        the_agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), "cpu", gen) if agent else None
+        return Parts(cfg, retina, coder, the_env, the_agent, gen)
+
+    return _build
 
 
 @pytest.fixture

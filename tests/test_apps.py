@@ -67,6 +67,7 @@ def test_not_a_checkpoint_fails_clearly(tmp_path):
         load_checkpoint(tmp_path / "missing")
 
 
+@pytest.mark.slow
 def test_cli_train_then_evaluate(tmp_path, subprocess_env):
     run = tmp_path / "run"
     exe = shutil.which("mp-train") or None
@@ -121,6 +122,7 @@ def test_evaluation_on_user_folder_and_inference(tmp_path, compose, small_images
         agent.converge(img, img, center=(10, 10))
 
 
+@pytest.mark.slow
 def test_multirun_sweep_over_seeds(tmp_path, subprocess_env):
     sweep = tmp_path / "sweep"
     subprocess.run([sys.executable, "-m", "motionparallax.apps.train", "-m", "seed=0,1", "train.steps=12",
@@ -153,6 +155,7 @@ def test_bad_config_is_one_clear_error_before_any_work(tmp_path, compose, over, 
     assert not (tmp_path / "checkpoints").exists()  # refused before anything was written
 
 
+@pytest.mark.slow
 def test_cli_bad_config_prints_one_line(tmp_path, subprocess_env):
     res = subprocess.run([sys.executable, "-m", "motionparallax.apps.train", "coder.k=ten", f"hydra.run.dir={tmp_path}"],
                          env=subprocess_env, capture_output=True, text=True, timeout=300)

@@ -75,8 +75,9 @@ def test_two_checkouts_of_the_same_source_share_one_build(cache, tmp_path):
     with_dirs = [*command, f"-I{tmp_path / 'checkout-b'}", f"-Wl,-rpath,{tmp_path / 'checkout-b' / 'csrc'}"]
     assert build_key(key, command) == build_key(*kernel_build(cc, a))
     key_dirs = key + " ".join(with_dirs).encode()
-    assert build_key(key_dirs, with_dirs) == build_key(key_dirs.replace(b"checkout-b", b"checkout-a"),
-                                                       [c.replace("checkout-b", "checkout-a") for c in with_dirs])
+    assert build_key(key_dirs, with_dirs) == build_key(
+        key_dirs.replace(b"checkout-b", b"checkout-a"), [c.replace("checkout-b", "checkout-a") for c in with_dirs]
+    )
 
 
 def test_the_key_follows_the_content(cache, tmp_path):
@@ -126,8 +127,16 @@ print(bc.cached_build("mp-kernel.so", source + " ".join(command).encode(), comma
 
 def start_builders(n, cc, source, env):
     """``n`` processes that build the same library (build_cache loaded by itself: no torch import)."""
-    return [subprocess.Popen([sys.executable, "-c", BUILDER, build_cache.__file__, str(cc), str(source)], env=env,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(n)]
+    return [
+        subprocess.Popen(
+            [sys.executable, "-c", BUILDER, build_cache.__file__, str(cc), str(source)],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(n)
+    ]
 
 
 def test_parallel_builds_compile_once(cache, tmp_path):

@@ -54,6 +54,7 @@ def test_interrupted_capture_resumes_without_redoing_or_losing_frames(tmp_path):
     assert len(after) == 15 and all(after[k] == v for k, v in before.items())  # earlier frames kept, not redone
 
 
+@pytest.mark.slow
 def test_train_and_evaluate_from_a_recorded_dataset(tmp_path, subprocess_env):
     import subprocess
 

@@ -2,27 +2,22 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from motionparallax.runtime.factory import build_coder, build_retina, build_vergence_env
 
-
-def make_env(compose, small_images, batch=1, **over):
-    cfg = compose([f"{k}={v}" for k, v in over.items()])
-    retina = build_retina(cfg.coder)
-    coder = build_coder(cfg.coder, retina, torch.Generator().manual_seed(0))
-    return build_vergence_env(cfg, retina, coder, batch=batch, seed=0, images=small_images)
+def make_env(build_parts, small_images, batch=1, **over):
+    return build_parts([f"{k}={v}" for k, v in over.items()], batch=batch, images=small_images).env
 
 
 @pytest.mark.parametrize("batch", [1, 3])
-def test_check_env_specs(compose, small_images, batch):
-    env = make_env(compose, small_images, batch)
+def test_check_env_specs(build_parts, small_images, batch):
+    env = make_env(build_parts, small_images, batch)
     check_env_specs(env)
     td = env.reset()
     assert td["pooled_activity"].shape == (batch, 2 * 288)
     assert td["reconstruction_error"].shape == (batch, 2)
 
 
-def test_retinal_disparity_is_input_minus_vergence_and_stimuli_last_ten_steps(compose, small_images):
-    env = make_env(compose, small_images, batch=2)
+def test_retinal_disparity_is_input_minus_vergence_and_stimuli_last_ten_steps(build_parts, small_images):
+    env = make_env(build_parts, small_images, batch=2)
     td = env.reset()
     actions = torch.tensor([4, 0])  # +2 px and −2 px
     d0 = td["disparity"].clone()
@@ -39,10 +34,10 @@ def test_retinal_disparity_is_input_minus_vergence_and_stimuli_last_ten_steps(co
     assert ((d0 >= -10) & (d0 <= 10)).all() and (d0 == d0.round()).all()
 
 
-def test_zero_retinal_disparity_codes_better(compose, small_images):
+def test_zero_retinal_disparity_codes_better(build_parts, small_images):
     # Once the coder has learned from fixated views, identical views are coded better than disparate
     # ones: the reward carries the fixation signal.
-    env = make_env(compose, small_images, batch=8)
+    env = make_env(build_parts, small_images, batch=8)
     env.override_disparity = torch.zeros(8)
     for _ in range(30):
         env.reset()
@@ -56,9 +51,9 @@ def test_zero_retinal_disparity_codes_better(compose, small_images):
     assert e0 < e6
 
 
-def test_seeded_envs_repeat(compose, small_images):
-    a = make_env(compose, small_images, batch=4)
-    b = make_env(compose, small_images, batch=4)
+def test_seeded_envs_repeat(build_parts, small_images):
+    a = make_env(build_parts, small_images, batch=4)
+    b = make_env(build_parts, small_images, batch=4)
     torch.testing.assert_close(a.reset()["disparity"], b.reset()["disparity"])
     a.set_seed(5)
     b.set_seed(5)

@@ -3,9 +3,7 @@
 import pytest
 import torch
 
-from motionparallax.runtime.factory import build_agent, build_coder, build_env, build_retina
 from motionparallax.runtime.checkpoint import load_checkpoint
-from motionparallax.envs.vergence import feature_count
 from motionparallax.accel.fused import FusedStep
 from motionparallax.apps.train import run_training
 
@@ -34,6 +32,7 @@ def _flatten(d, prefix=""):
 
 
 @pytest.mark.parametrize("task,envs", [("vergence", 1), ("vergence", 3), ("parallax", 2)])
+@pytest.mark.slow
 def test_fused_training_equals_the_torchrl_loop(tmp_path, compose, task, envs):
     """Same seed, same config: the fused loop and the TorchRL loop (env.step_and_maybe_reset, the
     ProbabilisticActor, the loss's backward and SGD) take the same actions and end with the same weights,
@@ -52,15 +51,11 @@ def test_fused_training_equals_the_torchrl_loop(tmp_path, compose, task, envs):
     assert a["run_state"]["td"].keys() <= b["run_state"]["td"].keys()
 
 
-def test_fused_step_merges_a_partial_reset_as_torchrl_does(compose, small_images):
+def test_fused_step_merges_a_partial_reset_as_torchrl_does(build_parts):
     """Eyes whose stimulus ends get a new stimulus' first view, the others their next view — as TorchRL's
     ``maybe_reset`` does — and both paths leave the env, the coder and the agent in the same state."""
-    cfg = compose(["train.num_envs=3", "data.builtin_count=3", "data.builtin_size=200"])
-    gen = torch.Generator().manual_seed(0)
-    retina = build_retina(cfg.coder)
-    coder = build_coder(cfg.coder, retina, gen)
-    env = build_env(cfg, retina, coder, batch=3, seed=1)
-    agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), "cpu", gen)
+    cfg, _, coder, env, agent, _ = build_parts(["train.num_envs=3", "data.builtin_count=3", "data.builtin_size=200"],
+                                               batch=3, seed=1, agent=True)
     td = env.reset()
     agent.scaler.update(td["pooled_activity"])
     env._iteration = torch.tensor([cfg.task.stimulus_period - 1, 0, 3])  # only eye 0 ends its stimulus next
@@ -100,6 +95,7 @@ def test_fused_refuses_an_env_without_the_array_step():
         FusedStep(object(), None)
 
 
+@pytest.mark.slow
 def test_bench_script_runs_and_writes_its_table(tmp_path, subprocess_env):
     """scripts/bench.py end to end on a tiny budget: the real loop per B, the NumPy loop, the JSON."""
     import json

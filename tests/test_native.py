@@ -130,6 +130,7 @@ def test_backend_native_refuses_what_it_cannot_run_and_auto_falls_back():
         matching_pursuit(x, ref.dictionary, 3, backend="fast")
 
 
+@pytest.mark.slow
 def test_native_can_be_turned_off_for_the_process():
     code = ("import motionparallax.accel.kernel as n, torch; from motionparallax.coding.coder import SparseCoder;"
             "c = SparseCoder(); x = torch.randn(2, 5, 128); print(n.load() is None, n.unavailable_reason());"
@@ -151,6 +152,7 @@ def test_a_batch_shares_one_dictionary_learning_from_the_averaged_update():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.slow
 def test_cuda_training_and_evaluation(tmp_path, compose):
     from motionparallax.apps.evaluate import run_evaluation
     from motionparallax.apps.train import run_training

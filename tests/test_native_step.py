@@ -9,9 +9,7 @@ import torch
 from motionparallax.agent import features
 from motionparallax.accel import operators as native_step
 from motionparallax.agent.policy import make_agent
-from motionparallax.runtime.factory import build_agent, build_coder, build_env, build_retina
 from motionparallax.coding.coder import MultiScaleCoder
-from motionparallax.envs.vergence import feature_count
 from motionparallax.accel.fused import FusedStep
 from motionparallax.sources.image_bank import ImageBank
 from motionparallax.agent.nac import NaturalActorCriticLoss
@@ -167,7 +165,7 @@ def test_stats_update_equals_the_torch_update(scaling, transform, b, monkeypatch
 
 
 @pytest.mark.parametrize("envs", [1, 3])
-def test_one_native_vergence_step_equals_the_python_fused_step(compose, envs, monkeypatch):
+def test_one_native_vergence_step_equals_the_python_fused_step(build_parts, compose, envs, monkeypatch):
     """From one state, the one-call native step and the fused step on the Python modules alone (no native
     operator at all) take the same actions, reach the same env state, observation and weights — over steps
     where stimuli end too."""
@@ -177,11 +175,7 @@ def test_one_native_vergence_step_equals_the_python_fused_step(compose, envs, mo
         if not native:  # the torch modules throughout: retina, coder, policy, NAC, statistics
             monkeypatch.setattr(native_step, "can_code", lambda *a: False)
             monkeypatch.setattr(native_step, "can_act", lambda *a: False)
-        gen = torch.Generator().manual_seed(0)
-        retina = build_retina(cfg.coder)
-        coder = build_coder(cfg.coder, retina, gen)
-        env = build_env(cfg, retina, coder, batch=envs, seed=1)
-        agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), "cpu", gen)
+        _, _, coder, env, agent, _ = build_parts(cfg, batch=envs, seed=1, agent=True)
         torch.manual_seed(3)
         obs = env.reset_arrays(torch.ones(envs, dtype=torch.bool))
         agent.scaler.update(obs["pooled_activity"])

@@ -64,6 +64,7 @@ def object_shift(frames: np.ndarray, k: int) -> float:
     return measure_shift(frames[k].astype(np.float64), frames[k + 1].astype(np.float64), slice(200, 280), slice(300, 400))
 
 
+@pytest.mark.slow
 def test_training_moves_the_table_and_learns_from_its_frames(tmp_path):
     cfg = serial_cfg("train.steps=300")
     summary = run_training(cfg, tmp_path / "run")
@@ -151,6 +152,7 @@ def test_lost_reply_mid_training_is_one_clear_error_within_the_timeout(tmp_path)
     assert not emulators_running()
 
 
+@pytest.mark.slow
 def test_disconnect_mid_training_ends_the_app_with_one_line(tmp_path, subprocess_env):
     t0 = time.monotonic()
     res = subprocess.run([sys.executable, "-m", "motionparallax.apps.train", "task=parallax_rig", "data=serial",
@@ -163,6 +165,7 @@ def test_disconnect_mid_training_ends_the_app_with_one_line(tmp_path, subprocess
     assert time.monotonic() - t0 < 60.0
 
 
+@pytest.mark.slow
 def test_interrupted_training_stops_the_table_and_writes_its_checkpoint(tmp_path, subprocess_env):
     proc = subprocess.Popen([sys.executable, "-m", "motionparallax.apps.train", "task=parallax_rig", "data=serial",
                              "data.emulate=true", "train.steps=100000", "train.checkpoint_every=50",

@@ -19,15 +19,19 @@ def package_files() -> list[str]:
     """The files under motionparallax/, relative to the repository: git's list where this is a checkout (a
     clean clone has no others), else a walk without byte-code and build products."""
     try:
-        out = subprocess.run(["git", "-C", str(ROOT), "ls-files", "-z", "motionparallax"], capture_output=True,
-                             check=True).stdout.decode()
+        out = subprocess.run(
+            ["git", "-C", str(ROOT), "ls-files", "-z", "motionparallax"], capture_output=True, check=True
+        ).stdout.decode()
         files = [f for f in out.split("\0") if f and (ROOT / f).is_file()]
         if files:
             return sorted(files)
     except (OSError, subprocess.CalledProcessError):
         pass
-    return sorted(str(p.relative_to(ROOT)) for p in PACKAGE.rglob("*")
-                  if p.is_file() and "__pycache__" not in p.parts and p.suffix not in BUILT)
+    return sorted(
+        str(p.relative_to(ROOT))
+        for p in PACKAGE.rglob("*")
+        if p.is_file() and "__pycache__" not in p.parts and p.suffix not in BUILT
+    )
 
 
 def test_every_data_file_is_matched_by_the_package_data_globs():
@@ -56,17 +60,26 @@ def test_the_wheel_holds_every_file_of_the_package(tmp_path):
     for rel in [*package_files(), "pyproject.toml", "README.md"]:
         (src / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(ROOT / rel, src / rel)
-    res = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", str(src), "-w", str(tmp_path)],
-                         capture_output=True, text=True, timeout=600)
+    res = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", str(src), "-w", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     (wheel,) = tmp_path.glob("motionparallax-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     missing = sorted(set(package_files()) - names)
     assert not missing, f"{wheel.name} lacks {missing}"
-    for needed in ["motionparallax/conf/config.yaml", "motionparallax/conf/hydra/launcher/slurm.yaml",
-                   "motionparallax/conf/hydra/sweeper/optuna_nac.yaml", "motionparallax/accel/csrc/step.cpp",
-                   "motionparallax/accel/csrc/matching_pursuit.c", "motionparallax/reference/thesis.yaml",
-                   "motionparallax/sources/rig/firmware/xytable/xytable.ino"]:
+    for needed in [
+        "motionparallax/conf/config.yaml",
+        "motionparallax/conf/hydra/launcher/slurm.yaml",
+        "motionparallax/conf/hydra/sweeper/optuna_nac.yaml",
+        "motionparallax/accel/csrc/step.cpp",
+        "motionparallax/accel/csrc/matching_pursuit.c",
+        "motionparallax/reference/thesis.yaml",
+        "motionparallax/sources/rig/firmware/xytable/xytable.ino",
+    ]:
         assert needed in names
     entry_points = next(n for n in names if n.endswith(".dist-info/entry_points.txt"))
     scripts = zipfile.ZipFile(wheel).read(entry_points).decode()

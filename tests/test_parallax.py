@@ -14,7 +14,7 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from motionparallax import DepthEstimator
-from motionparallax.runtime.factory import ConfigError, build_coder, build_geometry, build_parallax_env, build_retina, check_common
+from motionparallax.runtime.factory import ConfigError, build_geometry, check_common
 from motionparallax.runtime.checkpoint import CheckpointError
 from motionparallax.sources.images import ImageError
 from motionparallax.sources.projection import ShiftSweeps
@@ -23,11 +23,9 @@ from motionparallax.apps.train import run_training
 SMALL = ["data.builtin_count=3", "data.builtin_size=200"]
 
 
-def make_env(compose, small_images, batch=1, *over):
-    cfg = compose(["task=parallax", *over])
-    retina = build_retina(cfg.coder)
-    coder = build_coder(cfg.coder, retina, torch.Generator().manual_seed(0))
-    return cfg, build_parallax_env(cfg, retina, coder, batch=batch, seed=0, images=small_images)
+def make_env(build_parts, small_images, batch=1, *over):
+    parts = build_parts(["task=parallax", *over], batch=batch, images=small_images)
+    return parts.cfg, parts.env
 
 
 def test_thesis_and_subpixel_settings_compose(compose):
@@ -66,15 +64,15 @@ def test_parallax_task_adds_a_full_resolution_scale_and_the_thesis_setting_keeps
 
 
 @pytest.mark.parametrize("batch", [1, 3])
-def test_check_env_specs(compose, small_images, batch):
-    _, env = make_env(compose, small_images, batch)
+def test_check_env_specs(build_parts, small_images, batch):
+    cfg, env = make_env(build_parts, small_images, batch)
     check_env_specs(env)
     td = env.reset()
-    assert td["pooled_activity"].shape == (batch, len(cfg_scales(compose)) * 288)
+    assert td["pooled_activity"].shape == (batch, len(cfg.coder.scales) * 288)
 
 
-def test_schedule_target_and_shift(compose, small_images):
-    cfg, env = make_env(compose, small_images, 2, "task.start_at_random_depth=false")
+def test_schedule_target_and_shift(build_parts, small_images):
+    cfg, env = make_env(build_parts, small_images, 2, "task.start_at_random_depth=false")
     cam = env.geometry.camera
     td = env.reset()
     depths = [td["depth"][:, 0].clone()]
@@ -101,10 +99,10 @@ def test_schedule_target_and_shift(compose, small_images):
             assert s == pytest.approx(0.1, abs=1e-4) or s == pytest.approx(-1.0, abs=1e-4)
 
 
-def test_start_at_random_depth_makes_the_starting_error_symmetric(compose, small_images):
+def test_start_at_random_depth_makes_the_starting_error_symmetric(build_parts, small_images):
     """task.start_at_random_depth=true: each training pair starts at f·b/d′ of a random training depth d′ (here
     without jitter), so the starting error q − q* takes each value and its negative equally often."""
-    cfg, env = make_env(compose, small_images, 64, "task.start_at_random_depth=true", "task.start_jitter=0")
+    cfg, env = make_env(build_parts, small_images, 64, "task.start_at_random_depth=true", "task.start_jitter=0")
     cam = env.geometry.camera
     allowed = torch.tensor([cam.shift_px(0.1, d) for d in env.depths])
     errors = []
@@ -117,12 +115,12 @@ def test_start_at_random_depth_makes_the_starting_error_symmetric(compose, small
     err = torch.cat(errors)
     assert len(set(err.round(decimals=3).tolist())) > 20
     assert abs(err.mean().item()) < 2.0 and abs(err.median().item()) < 2.0  # about zero (a fixed start: +2.8 px)
-    _, fixed = make_env(compose, small_images, 2, "task.start_jitter=0", "task.start_at_random_depth=false")
+    _, fixed = make_env(build_parts, small_images, 2, "task.start_jitter=0", "task.start_at_random_depth=false")
     assert fixed.reset()["shift"][:, 0].tolist() == pytest.approx([fixed.start_shift] * 2)
 
 
-def test_fixating_makes_both_windows_see_the_same_content(compose, small_images):
-    _, env = make_env(compose, small_images, 4)
+def test_fixating_makes_both_windows_see_the_same_content(build_parts, small_images):
+    _, env = make_env(build_parts, small_images, 4)
     env.reset()
     env._shift = env._target.clone()  # eye turned by exactly f·b/d
     a, b = env.views()
@@ -147,6 +145,7 @@ def parallax_run(tmp_path_factory):
     return out, summary
 
 
+@pytest.mark.slow
 def test_training_calibrates_a_depth_head(parallax_run):
     from motionparallax.runtime.checkpoint import load_checkpoint
 
@@ -159,6 +158,7 @@ def test_training_calibrates_a_depth_head(parallax_run):
     assert (run / "depth_error_histogram.png").is_file()
 
 
+@pytest.mark.slow
 def test_depth_estimator_round_trip_and_errors(parallax_run, small_images):
     from motionparallax.runtime.checkpoint import load_checkpoint
     from motionparallax.depth.head import DepthHead
@@ -193,6 +193,7 @@ def test_vergence_checkpoint_has_no_depth_head(tmp_path, compose):
         DepthEstimator.from_checkpoint(tmp_path)
 
 
+@pytest.mark.slow
 def test_infer_and_evaluate_clis(parallax_run, small_images, tmp_path, subprocess_env):
     from motionparallax.depth.readout import render_sweeps
 

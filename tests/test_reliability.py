@@ -19,6 +19,7 @@ SMALL = ["train.progress=false", "data.builtin_count=3", "data.builtin_size=200"
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.slow
 def test_signal_finishes_the_step_writes_a_checkpoint_and_exits_cleanly(tmp_path, subprocess_env, sig):
     run = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "motionparallax.apps.train", "train.steps=1000000", "train.log_every=20",
@@ -83,6 +84,7 @@ def test_fault_mid_run_keeps_the_last_good_checkpoint(tmp_path, compose, monkeyp
     assert ck["step"] == 10  # the last good state, intact
 
 
+@pytest.mark.slow
 def test_cli_reports_a_numerical_fault(tmp_path, subprocess_env):
     res = subprocess.run([sys.executable, "-m", "motionparallax.apps.train", "train.steps=20", *EXPLODE,
                           *SMALL, f"hydra.run.dir={tmp_path}"], env=subprocess_env, capture_output=True, text=True,
@@ -99,6 +101,7 @@ def _same_state(a: dict, b: dict) -> None:
 
 
 @pytest.mark.parametrize("task", ["vergence", "parallax"])
+@pytest.mark.slow
 def test_resume_is_bit_exact(tmp_path, compose, task):
     base = [f"task={task}", "train.steps=40", "train.log_every=7", "train.checkpoint_every=10", "train.num_envs=2",
             "task.depth.calibration_sweeps=1" if task == "parallax" else "seed=3", *SMALL[:3]]
@@ -120,6 +123,7 @@ def test_resume_refuses_another_config(tmp_path, compose):
         run_training(compose(["train.steps=20", "coder.k=5", f"train.resume={tmp_path / 'a'}", *SMALL]), tmp_path / "b")
 
 
+@pytest.mark.slow
 def test_sigkill_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_path, subprocess_env):
     import random
 

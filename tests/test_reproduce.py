@@ -34,7 +34,7 @@ def test_reference_file_has_the_thesis_tables_and_figures():
     assert f["fig_2_11"]["value_px"] == 2.0 and f["fig_2_14"]["value_px"] == 1.0 and f["fig_3_8"]["range_px"] == [1, 2]
     assert all("quote" in v and "how" in v for v in f.values())
     # the evaluation's random depths and the rig capture are the thesis' depths
-    ev = yaml.safe_load((ROOT / "conf" / "evaluate.yaml").read_text())
+    ev = yaml.safe_load((ROOT / "motionparallax" / "conf" / "evaluate.yaml").read_text())
     assert ev["parallax"]["random_depths"] == pytest.approx(depths["table_3_2"])
     assert {round(d * 100) for d in RIG_DEPTHS} >= set(depths["table_3_3"]) | set(depths["table_3_4"])
     # shipped with the package
@@ -73,6 +73,7 @@ def test_comparison_table_diff_and_mae_on_fixed_numbers():
     assert estimate_minutes(PARTS, [0, 1, 2], 2, quick=False)["makespan_min"] < 120  # the default full run's budget
 
 
+@pytest.mark.slow
 def test_quick_reproduce_writes_every_section_with_finite_numbers(tmp_path, subprocess_env):
     out = tmp_path / "report"
     res = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--quick", "--out", str(out)],

@@ -6,11 +6,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import torch
 from torchrl.envs.utils import check_env_specs
 
-from motionparallax.runtime.factory import (ConfigError, build_coder, build_parallax_env, build_retina, build_sweep_source,
-                                  check_common)
+from motionparallax.runtime.factory import ConfigError, build_sweep_source, check_common
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_projection import measure_shift  # noqa: E402
@@ -57,11 +55,8 @@ def test_object_shift_between_camera_positions_is_f_b_over_d(compose, depth):
     assert measured == pytest.approx(expected, abs=0.5)
 
 
-def test_parallax_env_on_pybullet(compose):
-    cfg = compose([*FAST, "task.depth_min=1.4", "task.depth_max=1.6", "task.depth_step=0.2"])
-    retina = build_retina(cfg.coder)
-    coder = build_coder(cfg.coder, retina, torch.Generator().manual_seed(0))
-    env = build_parallax_env(cfg, retina, coder, batch=2, seed=0)
+def test_parallax_env_on_pybullet(build_parts):
+    env = build_parts([*FAST, "task.depth_min=1.4", "task.depth_max=1.6", "task.depth_step=0.2"], batch=2).env
     check_env_specs(env)
     env._shift = env._target.clone()
     a, b = env.views()
@@ -89,6 +84,7 @@ def test_vergence_needs_the_shift_source(compose):
         check_common(compose(["data=pybullet"]))
 
 
+@pytest.mark.slow
 def test_parallax_pipeline_on_pybullet(tmp_path, compose, subprocess_env):
     """Training (with calibration), the evaluation app and inference all run on the rendered scene."""
     import json

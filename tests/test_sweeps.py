@@ -44,6 +44,7 @@ def _summaries(sweep, n):
 
 
 @needs_joblib
+@pytest.mark.slow
 def test_joblib_launcher_runs_the_jobs_in_parallel(tmp_path, subprocess_env):
     sweep = tmp_path / "sweep"
     proc = subprocess.Popen(TRAIN + ["seed=0,1", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "train.steps=1500",
@@ -60,6 +61,7 @@ def test_joblib_launcher_runs_the_jobs_in_parallel(tmp_path, subprocess_env):
     assert max(x["started_at"] for x in s) < min(x["finished_at"] for x in s), s
 
 
+@pytest.mark.slow
 def test_a_diverging_job_does_not_end_the_sweep(tmp_path, subprocess_env):
     sweep = tmp_path / "sweep"
     res = subprocess.run(TRAIN + ["agent.alpha=1e30,0.1", "agent.anneal_steps=null", "train.steps=20", "train.num_envs=1",
@@ -132,6 +134,7 @@ def test_optuna_sweeper_config_searches_values_the_app_accepts():
 
 
 @needs_optuna
+@pytest.mark.slow
 def test_optuna_study_runs_trials_and_keeps_the_best(tmp_path, subprocess_env):
     sweep = tmp_path / "sweep"
     res = subprocess.run(TRAIN + ["hydra/sweeper=optuna_nac", "hydra.sweeper.n_trials=2", "train.steps=60",
