@@ -34,7 +34,7 @@ from filelock import FileLock, Timeout
 LOCK_TIMEOUT = 1800.0
 
 #: Flag prefixes followed directly by a path (``-I/usr/include``); ``-Wl,a,b`` lists are split on commas.
-_PATH_PREFIXES = ("-I", "-L", "-B", "-isystem", "-iquote", "-include", "--sysroot=", "-o")
+_PATH_PREFIXES = ("-I", "-L", "-B", "-isystem", "-iquote", "-include", "--sysroot=")
 
 
 class BuildError(RuntimeError):
