@@ -11,16 +11,23 @@ torch before the training app's launcher (:mod:`motionparallax.apps.launch`) has
 from importlib import import_module as _import_module
 
 _EXPORTS = {  # public name → the module that defines it
-    "DepthEstimator": "motionparallax.depth.estimator", "DepthResult": "motionparallax.depth.estimator",
+    "DepthEstimator": "motionparallax.depth.estimator",
+    "DepthResult": "motionparallax.depth.estimator",
     "DepthHead": "motionparallax.depth.head",
-    "ParallaxEnv": "motionparallax.envs.parallax", "VergenceEnv": "motionparallax.envs.vergence",
-    "MultiScaleCoder": "motionparallax.coding.coder", "SparseCode": "motionparallax.coding.coder",
-    "SparseCoder": "motionparallax.coding.coder", "matching_pursuit": "motionparallax.coding.coder",
-    "pooled_activity": "motionparallax.coding.coder", "reconstruction_error": "motionparallax.coding.coder",
+    "ParallaxEnv": "motionparallax.envs.parallax",
+    "VergenceEnv": "motionparallax.envs.vergence",
+    "MultiScaleCoder": "motionparallax.coding.coder",
+    "SparseCode": "motionparallax.coding.coder",
+    "SparseCoder": "motionparallax.coding.coder",
+    "matching_pursuit": "motionparallax.coding.coder",
+    "pooled_activity": "motionparallax.coding.coder",
+    "reconstruction_error": "motionparallax.coding.coder",
     "FeatureScaler": "motionparallax.agent.features",
-    "VergenceAgent": "motionparallax.depth.disparity", "VergenceResult": "motionparallax.depth.disparity",
+    "VergenceAgent": "motionparallax.depth.disparity",
+    "VergenceResult": "motionparallax.depth.disparity",
     "NaturalActorCriticLoss": "motionparallax.agent.nac",
-    "Retina": "motionparallax.coding.retina", "ScaleSpec": "motionparallax.coding.retina",
+    "Retina": "motionparallax.coding.retina",
+    "ScaleSpec": "motionparallax.coding.retina",
 }
 __all__ = sorted(_EXPORTS)
 __version__ = "0.1.0"

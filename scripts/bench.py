@@ -31,7 +31,7 @@ import platform
 import sys
 import tempfile
 import time
-from datetime import datetime, timezone
+from datetime import datetime, UTC
 from pathlib import Path
 
 import numpy as np
@@ -102,6 +102,7 @@ def flops_per_agent_step(batch: int = 1, stimulus_period: int = 10) -> dict:
 # ----------------------------------------------------------------------------------------------------
 # The reference: one agent, one step at a time, in NumPy.
 # ----------------------------------------------------------------------------------------------------
+
 
 class NumpyVergenceAgent:
     """The whole training step of the vergence task for a single eye, in NumPy (float32).
@@ -267,29 +268,47 @@ def compute_floor_us(threads: int, steps: int = 2000) -> float | None:
 
 
 def bench_ours(batch: int, steps: int, threads: int, device: str, backend: str, fused: bool = True) -> dict:
-    overrides = [f"train.num_envs={batch}", f"train.steps={steps}", "train.progress=false", f"train.threads={threads}",
-                 "train.checkpoint_every=1000000000", "train.atoms_every=1000000000", f"device={device}",
-                 f"coder.backend={backend}", f"train.fused={str(fused).lower()}"]
+    overrides = [
+        f"train.num_envs={batch}",
+        f"train.steps={steps}",
+        "train.progress=false",
+        f"train.threads={threads}",
+        "train.checkpoint_every=1000000000",
+        "train.atoms_every=1000000000",
+        f"device={device}",
+        f"coder.backend={backend}",
+        f"train.fused={str(fused).lower()}",
+    ]
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose("config", overrides=overrides)
     with tempfile.TemporaryDirectory() as out:
         summary = run_training(cfg, out)
-    return {"B": batch, "fused": fused, "steps": steps, "wall_s": summary["wall_time_s"],
-            "agent_steps_per_s": summary["agent_steps_per_s"], "steps_per_s": summary["agent_steps_per_s"] / batch}
+    return {
+        "B": batch,
+        "fused": fused,
+        "steps": steps,
+        "wall_s": summary["wall_time_s"],
+        "agent_steps_per_s": summary["agent_steps_per_s"],
+        "steps_per_s": summary["agent_steps_per_s"] / batch,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--B", type=int, nargs="+", default=[1, 16, 64, 256, 1024], help="batch sizes (eyes per env batch)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:N] for ours (the NumPy loop is always CPU)")
-    ap.add_argument("--threads", default="auto",
-                    help="torch intra-op threads for ours: a number, or auto (every core)")
+    ap.add_argument("--threads", default="auto", help="torch intra-op threads for ours: a number, or auto (every core)")
     ap.add_argument("--agent-steps", type=int, default=12000, help="agent-steps to time per B (≥ --min-steps steps)")
     ap.add_argument("--min-steps", type=int, default=30)
     ap.add_argument("--max-steps", type=int, default=2000)
     ap.add_argument("--numpy-steps", type=int, default=1000, help="steps of the NumPy loop (0 skips it)")
-    ap.add_argument("--torchrl-B", type=int, nargs="*", default=[1],
-                    help="also time these B with train.fused=false (TorchRL's env.step, the loss and backward)")
+    ap.add_argument(
+        "--torchrl-B",
+        type=int,
+        nargs="*",
+        default=[1],
+        help="also time these B with train.fused=false (TorchRL's env.step, the loss and backward)",
+    )
     ap.add_argument("--backend", default="auto", choices=("auto", "native", "torch"), help="coder.backend for ours")
     ap.add_argument("--out", default=None, help="JSON file (default outputs/bench/bench-<time>.json)")
     args = ap.parse_args(argv)
@@ -305,9 +324,15 @@ def main(argv: list[str] | None = None) -> int:
     def threads_for(b: int) -> int:
         return cores if args.threads == "auto" else max(1, int(args.threads))
 
-    hw = {"machine": platform.machine(), "processor": platform.processor() or platform.machine(),
-          "cpu_count": cores, "threads": args.threads, "torch": torch.__version__,
-          "native_kernel": native.load() is not None, "native_unavailable": native.unavailable_reason()}
+    hw = {
+        "machine": platform.machine(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": cores,
+        "threads": args.threads,
+        "torch": torch.__version__,
+        "native_kernel": native.load() is not None,
+        "native_unavailable": native.unavailable_reason(),
+    }
     if args.device.startswith("cuda"):
         hw["gpu"] = torch.cuda.get_device_name(args.device)
     gemm = {"cpu": gemm_rate(cores, "cpu")}
@@ -321,7 +346,9 @@ def main(argv: list[str] | None = None) -> int:
         r["flops_per_agent_step"] = flops_per_agent_step(b)["total"]
         r["gflops"] = r["agent_steps_per_s"] * r["flops_per_agent_step"] / 1e9
         rows.append(r)
-        print(f"B={b:6d}: {r['agent_steps_per_s']:10.0f} agent-steps/s ({steps} steps, {r['wall_s']:.1f} s)", flush=True)
+        print(
+            f"B={b:6d}: {r['agent_steps_per_s']:10.0f} agent-steps/s ({steps} steps, {r['wall_s']:.1f} s)", flush=True
+        )
     torchrl_rows = []
     for b in args.torchrl_B:
         steps = int(min(args.max_steps, max(args.min_steps, args.agent_steps // b)))
@@ -337,13 +364,23 @@ def main(argv: list[str] | None = None) -> int:
 
     floor = compute_floor_us(threads_for(1)) if args.device == "cpu" and args.numpy_steps else None
     if floor:
-        print(f"B = 1 compute floor ({threads_for(1)} thread(s), the coder's operator alone): {floor:.0f} µs a step",
-              flush=True)
+        print(
+            f"B = 1 compute floor ({threads_for(1)} thread(s), the coder's operator alone): {floor:.0f} µs a step",
+            flush=True,
+        )
     peak = gemm.get("cuda", gemm["cpu"]) if args.device.startswith("cuda") else gemm["cpu"]
-    result = {"time": datetime.now(timezone.utc).isoformat(timespec="seconds"), "device": args.device,
-              "hardware": hw, "gemm_gflops": gemm, "ours": rows, "ours_torchrl_step": torchrl_rows, "numpy": ref,
-              "b1_compute_floor_us": floor, "b1_compute_floor_threads": threads_for(1),
-              "command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])])}
+    result = {
+        "time": datetime.now(UTC).isoformat(timespec="seconds"),
+        "device": args.device,
+        "hardware": hw,
+        "gemm_gflops": gemm,
+        "ours": rows,
+        "ours_torchrl_step": torchrl_rows,
+        "numpy": ref,
+        "b1_compute_floor_us": floor,
+        "b1_compute_floor_threads": threads_for(1),
+        "command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])]),
+    }
     best = max(rows, key=lambda r: r["agent_steps_per_s"])
     result["best"] = {"B": best["B"], "agent_steps_per_s": best["agent_steps_per_s"]}
     b1 = next((r for r in rows if r["B"] == 1), None)
@@ -359,18 +396,28 @@ def main(argv: list[str] | None = None) -> int:
     print("| B | threads | agent-steps/s | steps/s | MFLOP/agent-step | GFLOP/s | % of GEMM rate |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['B']} | {r['threads']} | {r['agent_steps_per_s']:.0f} | {r['steps_per_s']:.1f} | "
-              f"{r['flops_per_agent_step'] / 1e6:.1f} | {r['gflops']:.1f} | {100 * r['gflops'] / peak:.1f} % |")
+        print(
+            f"| {r['B']} | {r['threads']} | {r['agent_steps_per_s']:.0f} | {r['steps_per_s']:.1f} | "
+            f"{r['flops_per_agent_step'] / 1e6:.1f} | {r['gflops']:.1f} | {100 * r['gflops'] / peak:.1f} % |"
+        )
     for r in torchrl_rows:
-        print(f"| {r['B']}, `train.fused=false` | {r['threads']} | {r['agent_steps_per_s']:.0f} | {r['steps_per_s']:.1f} | | | |")
+        print(
+            f"| {r['B']}, `train.fused=false` | {r['threads']} | {r['agent_steps_per_s']:.0f} | "
+            f"{r['steps_per_s']:.1f} | | | |"
+        )
     if ref:
-        print(f"| NumPy, 1 agent | its BLAS's | {ref['agent_steps_per_s']:.0f} | {ref['agent_steps_per_s']:.1f} | "
-              f"{flops_per_agent_step(1)['total'] / 1e6:.1f} | {ref['gflops']:.1f} | {100 * ref['gflops'] / gemm['cpu']:.1f} % |")
+        print(
+            f"| NumPy, 1 agent | its BLAS's | {ref['agent_steps_per_s']:.0f} | {ref['agent_steps_per_s']:.1f} | "
+            f"{flops_per_agent_step(1)['total'] / 1e6:.1f} | {ref['gflops']:.1f} | "
+            f"{100 * ref['gflops'] / gemm['cpu']:.1f} % |"
+        )
     if "speedup_B1_vs_numpy" in result:
         print(f"\nB = 1 vs the NumPy loop: {result['speedup_B1_vs_numpy']:.2f}×")
     if floor and ref:
-        print(f"B = 1 compute floor {floor:.0f} µs a step = at most {1e6 / floor:.0f} steps/s, "
-              f"{1e6 / floor / ref['agent_steps_per_s']:.2f}× the NumPy loop")
+        print(
+            f"B = 1 compute floor {floor:.0f} µs a step = at most {1e6 / floor:.0f} steps/s, "
+            f"{1e6 / floor / ref['agent_steps_per_s']:.2f}× the NumPy loop"
+        )
     print(f"best: B = {best['B']}, {best['agent_steps_per_s']:.0f} agent-steps/s; JSON: {out}")
     return 0
 

@@ -35,16 +35,41 @@ def one_seed(seed: int, out: Path, photos: Path, extra: list[str]) -> dict:
     run_dir = out / f"seed_{seed}"
     task = [] if any(o.startswith("task=") for o in extra) else ["task=parallax"]
     t0 = time.perf_counter()
-    run([sys.executable, "-m", "motionparallax.apps.train", *task, f"seed={seed}", "train.progress=false",
-         f"hydra.run.dir={run_dir}", *extra], out / f"train_{seed}.log")
+    run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.train",
+            *task,
+            f"seed={seed}",
+            "train.progress=false",
+            f"hydra.run.dir={run_dir}",
+            *extra,
+        ],
+        out / f"train_{seed}.log",
+    )
     wall = time.perf_counter() - t0
     summary = json.loads((run_dir / "train_summary.json").read_text())
-    res = {"seed": seed, "wall_s": wall, "steps": summary["steps"], "agent_steps_per_s": summary["agent_steps_per_s"],
-           "calibration_s": summary["calibration_s"]}
+    res = {
+        "seed": seed,
+        "wall_s": wall,
+        "steps": summary["steps"],
+        "agent_steps_per_s": summary["agent_steps_per_s"],
+        "calibration_s": summary["calibration_s"],
+    }
     for name, over in (("photos", [f"data.images={photos}"]), ("fresh", ["data.builtin_seed=1"])):
         ev = run_dir / f"eval_{name}"
-        run([sys.executable, "-m", "motionparallax.apps.evaluate", f"checkpoint={run_dir}", f"hydra.run.dir={ev}", *over],
-            out / f"eval_{name}_{seed}.log")
+        run(
+            [
+                sys.executable,
+                "-m",
+                "motionparallax.apps.evaluate",
+                f"checkpoint={run_dir}",
+                f"hydra.run.dir={ev}",
+                *over,
+            ],
+            out / f"eval_{name}_{seed}.log",
+        )
         m = json.loads((ev / "metrics.json").read_text())
         res[name] = {k: m[k] for k in KEYS}
     return res
@@ -62,14 +87,18 @@ def main() -> None:
     subprocess.run([sys.executable, str(HERE / "make_photo_testset.py"), str(photos)], check=True)
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         rows = list(pool.map(lambda s: one_seed(s, args.out, photos, args.overrides), args.seeds))
-    print(f"{'seed':>4} {'wall s':>7} | {'photos: AME px':>14} {'MAE cm':>7} {'rand cm':>8} {'max cm':>7} | "
-          f"{'fresh: AME px':>13} {'MAE cm':>7} {'rand cm':>8} {'max cm':>7}")
+    print(
+        f"{'seed':>4} {'wall s':>7} | {'photos: AME px':>14} {'MAE cm':>7} {'rand cm':>8} {'max cm':>7} | "
+        f"{'fresh: AME px':>13} {'MAE cm':>7} {'rand cm':>8} {'max cm':>7}"
+    )
     for r in rows:
         p, b = r["photos"], r["fresh"]
-        print(f"{r['seed']:>4} {r['wall_s']:>7.0f} | {p['fixation_ame_px']:>14.2f} {100 * p['depth_mae_m']:>7.1f} "
-              f"{100 * p['depth_random_mae_m']:>8.1f} {100 * p['depth_max_abs_m']:>7.1f} | "
-              f"{b['fixation_ame_px']:>13.2f} {100 * b['depth_mae_m']:>7.1f} {100 * b['depth_random_mae_m']:>8.1f} "
-              f"{100 * b['depth_max_abs_m']:>7.1f}")
+        print(
+            f"{r['seed']:>4} {r['wall_s']:>7.0f} | {p['fixation_ame_px']:>14.2f} {100 * p['depth_mae_m']:>7.1f} "
+            f"{100 * p['depth_random_mae_m']:>8.1f} {100 * p['depth_max_abs_m']:>7.1f} | "
+            f"{b['fixation_ame_px']:>13.2f} {100 * b['depth_mae_m']:>7.1f} {100 * b['depth_random_mae_m']:>8.1f} "
+            f"{100 * b['depth_max_abs_m']:>7.1f}"
+        )
     tmp = args.out / ".summary.json.tmp"
     tmp.write_text(json.dumps({"overrides": args.overrides, "runs": rows}, indent=2))
     os.replace(tmp, args.out / "summary.json")

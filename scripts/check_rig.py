@@ -38,25 +38,75 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     ds, run_dir, ev = args.out / "dataset", args.out / f"seed_{args.seed}", args.out / f"eval_{args.seed}"
     t0 = time.perf_counter()
-    run([sys.executable, "-m", "motionparallax.apps.capture", f"out={ds}", "emulate=true", "interactive=false",
-         "depths=[" + ",".join(f"{d:g}" for d in RIG_DEPTHS) + "]"], args.out / "capture.log")
+    run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.capture",
+            f"out={ds}",
+            "emulate=true",
+            "interactive=false",
+            "depths=[" + ",".join(f"{d:g}" for d in RIG_DEPTHS) + "]",
+        ],
+        args.out / "capture.log",
+    )
     t1 = time.perf_counter()
-    run([sys.executable, "-m", "motionparallax.apps.train", "task=parallax_rig", "data=recorded", f"data.path={ds}",
-         f"seed={args.seed}", "train.progress=false", f"hydra.run.dir={run_dir}", *args.overrides],
-        args.out / f"train_{args.seed}.log")
+    run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.train",
+            "task=parallax_rig",
+            "data=recorded",
+            f"data.path={ds}",
+            f"seed={args.seed}",
+            "train.progress=false",
+            f"hydra.run.dir={run_dir}",
+            *args.overrides,
+        ],
+        args.out / f"train_{args.seed}.log",
+    )
     t2 = time.perf_counter()
-    run([sys.executable, "-m", "motionparallax.apps.evaluate", *EVALUATE["rig"], f"checkpoint={run_dir}",
-         f"hydra.run.dir={ev}"], args.out / f"eval_{args.seed}.log")
+    run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.evaluate",
+            *EVALUATE["rig"],
+            f"checkpoint={run_dir}",
+            f"hydra.run.dir={ev}",
+        ],
+        args.out / f"eval_{args.seed}.log",
+    )
     m = json.loads((ev / "metrics.json").read_text())
-    for name, rows in (("training depths (table 3.3)", m["depth_table"]), ("other depths (table 3.4)", m["depth_table_random"])):
+    for name, rows in (
+        ("training depths (table 3.3)", m["depth_table"]),
+        ("other depths (table 3.4)", m["depth_table_random"]),
+    ):
         print(name)
         for r in rows:
             print(f"  {r['depth_m']:.2f} m -> {r['estimate_m']:.3f} m  ({100 * r['error_m']:+.1f} cm)")
-    print(f"fixation AME {m['fixation_ame_px']:.2f} px; depth MAE {100 * m['depth_mae_m']:.2f} cm (training depths), "
-          f"{100 * m['depth_random_mae_m']:.2f} cm (45/65/85 cm)")
-    summary = {"seed": args.seed, "capture_s": t1 - t0, "train_s": t2 - t1, "overrides": args.overrides,
-               **{k: m[k] for k in ("fixation_ame_px", "depth_mae_m", "depth_random_mae_m", "depth_max_abs_m",
-                                    "depth_table", "depth_table_random")}}
+    print(
+        f"fixation AME {m['fixation_ame_px']:.2f} px; depth MAE {100 * m['depth_mae_m']:.2f} cm (training depths), "
+        f"{100 * m['depth_random_mae_m']:.2f} cm (45/65/85 cm)"
+    )
+    summary = {
+        "seed": args.seed,
+        "capture_s": t1 - t0,
+        "train_s": t2 - t1,
+        "overrides": args.overrides,
+        **{
+            k: m[k]
+            for k in (
+                "fixation_ame_px",
+                "depth_mae_m",
+                "depth_random_mae_m",
+                "depth_max_abs_m",
+                "depth_table",
+                "depth_table_random",
+            )
+        },
+    }
     tmp = args.out / ".summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2))
     os.replace(tmp, args.out / "summary.json")

@@ -32,14 +32,34 @@ def run(cmd: list[str], log: Path) -> None:
 def one_seed(seed: int, out: Path, photos: Path, trials: int, extra: list[str]) -> dict:
     run_dir = out / f"seed_{seed}"
     t0 = time.perf_counter()
-    run([sys.executable, "-m", "motionparallax.apps.train", f"seed={seed}", "train.progress=false",
-         f"hydra.run.dir={run_dir}", *extra], out / f"train_{seed}.log")
+    run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.train",
+            f"seed={seed}",
+            "train.progress=false",
+            f"hydra.run.dir={run_dir}",
+            *extra,
+        ],
+        out / f"train_{seed}.log",
+    )
     wall = time.perf_counter() - t0
     res = {"seed": seed, "wall_s": wall, **json.loads((run_dir / "train_summary.json").read_text())}
     for name, over in (("photos", [f"data.images={photos}"]), ("builtin", [])):
         ev = run_dir / f"eval_{name}"
-        run([sys.executable, "-m", "motionparallax.apps.evaluate", f"checkpoint={run_dir}", f"trials={trials}",
-             f"hydra.run.dir={ev}", *over], out / f"eval_{name}_{seed}.log")
+        run(
+            [
+                sys.executable,
+                "-m",
+                "motionparallax.apps.evaluate",
+                f"checkpoint={run_dir}",
+                f"trials={trials}",
+                f"hydra.run.dir={ev}",
+                *over,
+            ],
+            out / f"eval_{name}_{seed}.log",
+        )
         res[f"ame_{name}_px"] = json.loads((ev / "metrics.json").read_text())["ame_px"]
     return res
 
@@ -59,8 +79,10 @@ def main() -> None:
         rows = list(pool.map(lambda s: one_seed(s, args.out, photos, args.trials, args.overrides), args.seeds))
     print(f"{'seed':>4} {'wall s':>7} {'steps/s':>8} {'AME photos':>11} {'AME built-in':>13}")
     for r in rows:
-        print(f"{r['seed']:>4} {r['wall_s']:>7.0f} {r['agent_steps_per_s']:>8.0f} {r['ame_photos_px']:>11.2f} "
-              f"{r['ame_builtin_px']:>13.2f}")
+        print(
+            f"{r['seed']:>4} {r['wall_s']:>7.0f} {r['agent_steps_per_s']:>8.0f} {r['ame_photos_px']:>11.2f} "
+            f"{r['ame_builtin_px']:>13.2f}"
+        )
     mean = sum(r["ame_photos_px"] for r in rows) / len(rows)
     print(f"mean AME on unseen photographs: {mean:.2f} px")
     tmp = args.out / ".summary.json.tmp"

@@ -11,8 +11,19 @@ from pathlib import Path
 
 import cv2
 
-PHOTOS = ["astronaut", "camera", "chelsea", "coffee", "rocket", "motorcycle_left", "coins", "moon",
-          "grass", "gravel", "brick"]
+PHOTOS = [
+    "astronaut",
+    "camera",
+    "chelsea",
+    "coffee",
+    "rocket",
+    "motorcycle_left",
+    "coins",
+    "moon",
+    "grass",
+    "gravel",
+    "brick",
+]
 
 
 def main() -> None:
@@ -20,6 +31,7 @@ def main() -> None:
     ap.add_argument("out", type=Path)
     args = ap.parse_args()
     import skimage
+
     root = Path(skimage.__file__).parent / "data"
     args.out.mkdir(parents=True, exist_ok=True)
     n = 0

@@ -3,16 +3,15 @@ import shutil
 import subprocess
 import sys
 
-
 import cv2
 import numpy as np
 import pytest
 import torch
 
-from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint
 from motionparallax.apps.evaluate import run_evaluation
-from motionparallax.depth.disparity import VergenceAgent
 from motionparallax.apps.train import run_training
+from motionparallax.depth.disparity import VergenceAgent
+from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint
 
 
 def test_config_composes_with_groups(compose):
@@ -34,8 +33,18 @@ def test_unknown_key_is_rejected(compose):
 
 
 def _train(tmp_path, compose, *over):
-    cfg = compose(["train.steps=40", "train.log_every=10", "train.checkpoint_every=20", "train.atoms_every=20",
-                   "train.progress=false", "data.builtin_count=3", "data.builtin_size=200", *over])
+    cfg = compose(
+        [
+            "train.steps=40",
+            "train.log_every=10",
+            "train.checkpoint_every=20",
+            "train.atoms_every=20",
+            "train.progress=false",
+            "data.builtin_count=3",
+            "data.builtin_size=200",
+            *over,
+        ]
+    )
     return cfg, run_training(cfg, tmp_path)
 
 
@@ -72,9 +81,21 @@ def test_cli_train_then_evaluate(tmp_path, subprocess_env):
     run = tmp_path / "run"
     exe = shutil.which("mp-train") or None
     cmd = [exe] if exe else [sys.executable, "-m", "motionparallax.apps.train"]
-    subprocess.run(cmd + ["train.steps=30", "train.log_every=10", "train.progress=false", "data.builtin_count=3",
-                          "data.builtin_size=200", f"hydra.run.dir={run}"], check=True, env=subprocess_env,
-                   capture_output=True, timeout=300)
+    subprocess.run(
+        cmd
+        + [
+            "train.steps=30",
+            "train.log_every=10",
+            "train.progress=false",
+            "data.builtin_count=3",
+            "data.builtin_size=200",
+            f"hydra.run.dir={run}",
+        ],
+        check=True,
+        env=subprocess_env,
+        capture_output=True,
+        timeout=300,
+    )
     assert (run / "checkpoints" / "last.pt").is_file()
     events = list((run / "tb").glob("events.out.tfevents.*"))
     assert events
@@ -83,13 +104,30 @@ def test_cli_train_then_evaluate(tmp_path, subprocess_env):
     acc = EventAccumulator(str(run / "tb"))
     acc.Reload()
     tags = acc.Tags()["scalars"]
-    for t in ("train/ame_px", "train/reward", "train/reconstruction_error_coarse", "train/policy_entropy",
-              "time/steps_per_second"):
+    for t in (
+        "train/ame_px",
+        "train/reward",
+        "train/reconstruction_error_coarse",
+        "train/policy_entropy",
+        "time/steps_per_second",
+    ):
         assert t in tags
     ev = tmp_path / "ev"
-    subprocess.run([sys.executable, "-m", "motionparallax.apps.evaluate", f"checkpoint={run}", "trials=21",
-                    "tracking.steps_per_disparity=12", f"hydra.run.dir={ev}"], check=True, env=subprocess_env,
-                   capture_output=True, timeout=300)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.evaluate",
+            f"checkpoint={run}",
+            "trials=21",
+            "tracking.steps_per_disparity=12",
+            f"hydra.run.dir={ev}",
+        ],
+        check=True,
+        env=subprocess_env,
+        capture_output=True,
+        timeout=300,
+    )
     m = json.loads((ev / "metrics.json").read_text())
     assert m["n_trials"] == 21 and 0 <= m["ame_px"] < 30
     assert len(m["mae_per_disparity_px"]) == 21
@@ -104,9 +142,17 @@ def test_evaluation_on_user_folder_and_inference(tmp_path, compose, small_images
         cv2.imwrite(str(folder / f"{i}.png"), (im * 255).astype(np.uint8))
     from omegaconf import OmegaConf
 
-    ev = OmegaConf.create({"checkpoint": str(tmp_path / "run"), "trials": 21, "seed": 0, "device": "cpu",
-                           "threads": 1, "data": {"images": str(folder), "random_center": False, "max_disparity": None},
-                           "tracking": {"steps_per_disparity": 11, "settle_after": 10, "disparities": [0, 3]}})
+    ev = OmegaConf.create(
+        {
+            "checkpoint": str(tmp_path / "run"),
+            "trials": 21,
+            "seed": 0,
+            "device": "cpu",
+            "threads": 1,
+            "data": {"images": str(folder), "random_center": False, "max_disparity": None},
+            "tracking": {"steps_per_disparity": 11, "settle_after": 10, "disparities": [0, 3]},
+        }
+    )
     m = run_evaluation(ev, tmp_path / "ev")
     assert m["images"] == str(folder) and m["n_trials"] == 21
 
@@ -125,32 +171,53 @@ def test_evaluation_on_user_folder_and_inference(tmp_path, compose, small_images
 @pytest.mark.slow
 def test_multirun_sweep_over_seeds(tmp_path, subprocess_env):
     sweep = tmp_path / "sweep"
-    subprocess.run([sys.executable, "-m", "motionparallax.apps.train", "-m", "seed=0,1", "train.steps=12",
-                    "train.log_every=6", "train.progress=false", "data.builtin_count=2", "data.builtin_size=200",
-                    f"hydra.sweep.dir={sweep}"], check=True, env=subprocess_env, capture_output=True, timeout=300)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.train",
+            "-m",
+            "seed=0,1",
+            "train.steps=12",
+            "train.log_every=6",
+            "train.progress=false",
+            "data.builtin_count=2",
+            "data.builtin_size=200",
+            f"hydra.sweep.dir={sweep}",
+        ],
+        check=True,
+        env=subprocess_env,
+        capture_output=True,
+        timeout=300,
+    )
     # the jobs' directories are named by their overrides (but train.progress), so TensorBoard shows them side by side
     rest = "data.builtin_count=2,data.builtin_size=200,{},train.log_every=6,train.steps=12"
     assert sorted(p.name for p in sweep.iterdir() if p.is_dir() and p.name[0] != ".") == [
-        "0_" + rest.format("seed=0"), "1_" + rest.format("seed=1")]
+        "0_" + rest.format("seed=0"),
+        "1_" + rest.format("seed=1"),
+    ]
     a = load_checkpoint(sweep / ("0_" + rest.format("seed=0")))
     b = load_checkpoint(sweep / ("1_" + rest.format("seed=1")))
     assert a["step"] == b["step"] == 12
     assert "seed: 0" in a["config"] and "seed: 1" in b["config"]
 
 
-@pytest.mark.parametrize("over, match", [
-    (["coder.k=ten"], r"coder.k='ten': expected a whole number"),
-    (["coder.k=400"], r"coder.k=400 picks more atoms than the dictionary has \(coder.n_atoms=288\)"),
-    (["agent.alpha=-0.1"], r"agent.alpha=-0.1: must be > 0"),
-    (["agent.feature_scaling=zscore"], r"agent.feature_scaling='zscore': expected one of standardize"),
-    (["train.num_envs=0"], r"train.num_envs=0: must be ≥ 1"),
-    (["train.progress=maybe"], r"train.progress='maybe': expected true or false"),
-    (["train.objective=best"], r"train.objective='best': expected one of final, mean, tail"),
-    (["train.objective_tail=0"], r"train.objective_tail=0: must be in \(0, 1\]"),
-    (["agent.actions=[-1,x,1]"], r"agent.actions=.*expected a list of finite numbers"),
-    (["task=parallax", "task.object_size=[1.0]"], r"task.object_size=.*must be \[width, height\]"),
-    (["data.max_disparity=null"], r"data.max_disparity is missing or null"),
-])
+@pytest.mark.parametrize(
+    "over, match",
+    [
+        (["coder.k=ten"], r"coder.k='ten': expected a whole number"),
+        (["coder.k=400"], r"coder.k=400 picks more atoms than the dictionary has \(coder.n_atoms=288\)"),
+        (["agent.alpha=-0.1"], r"agent.alpha=-0.1: must be > 0"),
+        (["agent.feature_scaling=zscore"], r"agent.feature_scaling='zscore': expected one of standardize"),
+        (["train.num_envs=0"], r"train.num_envs=0: must be ≥ 1"),
+        (["train.progress=maybe"], r"train.progress='maybe': expected true or false"),
+        (["train.objective=best"], r"train.objective='best': expected one of final, mean, tail"),
+        (["train.objective_tail=0"], r"train.objective_tail=0: must be in \(0, 1\]"),
+        (["agent.actions=[-1,x,1]"], r"agent.actions=.*expected a list of finite numbers"),
+        (["task=parallax", "task.object_size=[1.0]"], r"task.object_size=.*must be \[width, height\]"),
+        (["data.max_disparity=null"], r"data.max_disparity is missing or null"),
+    ],
+)
 def test_bad_config_is_one_clear_error_before_any_work(tmp_path, compose, over, match):
     from motionparallax.runtime.factory import ConfigError
 
@@ -161,7 +228,12 @@ def test_bad_config_is_one_clear_error_before_any_work(tmp_path, compose, over, 
 
 @pytest.mark.slow
 def test_cli_bad_config_prints_one_line(tmp_path, subprocess_env):
-    res = subprocess.run([sys.executable, "-m", "motionparallax.apps.train", "coder.k=ten", f"hydra.run.dir={tmp_path}"],
-                         env=subprocess_env, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+        [sys.executable, "-m", "motionparallax.apps.train", "coder.k=ten", f"hydra.run.dir={tmp_path}"],
+        env=subprocess_env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 2
     assert res.stderr.strip() == "error: coder.k='ten': expected a whole number"

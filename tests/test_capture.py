@@ -5,14 +5,13 @@ import shutil
 import sys
 from pathlib import Path
 
-from motionparallax.runtime.cli import CONF_DIR
-
 import numpy as np
 import pytest
 from hydra import compose as hcompose
 from hydra import initialize_config_dir
 
 from motionparallax.apps.capture import capture
+from motionparallax.runtime.cli import CONF_DIR
 from motionparallax.sources.rig import RigError
 from motionparallax.sources.rig.dataset import SweepDataset
 
@@ -36,7 +35,9 @@ def test_capture_on_the_emulator_writes_a_complete_dataset(tmp_path):
     frames = data.frames(0.7).astype(np.float64)
     f = m["camera"]["focal_px"]
     # The camera rode the table 3 cm between frames: the object moved f·b/d px.
-    assert measure_shift(frames[1], frames[2], slice(200, 280), slice(300, 400)) == pytest.approx(f * 0.03 / 0.7, abs=0.1)
+    assert measure_shift(frames[1], frames[2], slice(200, 280), slice(300, 400)) == pytest.approx(
+        f * 0.03 / 0.7, abs=0.1
+    )
 
 
 def test_interrupted_capture_resumes_without_redoing_or_losing_frames(tmp_path):
@@ -62,13 +63,37 @@ def test_train_and_evaluate_from_a_recorded_dataset(tmp_path, subprocess_env):
 
     capture(capture_cfg(tmp_path / "ds", "depths=[0.4,0.5,0.6,0.7,0.8,0.9,1.0]"), log=lambda *_: None)
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        cfg = hcompose("config", ["task=parallax_rig", "data=recorded", f"data.path={tmp_path / 'ds'}", "train.steps=30",
-                                  "train.log_every=10", "train.progress=false", "task.depth.calibration_sweeps=1"])
+        cfg = hcompose(
+            "config",
+            [
+                "task=parallax_rig",
+                "data=recorded",
+                f"data.path={tmp_path / 'ds'}",
+                "train.steps=30",
+                "train.log_every=10",
+                "train.progress=false",
+                "task.depth.calibration_sweeps=1",
+            ],
+        )
     summary = run_training(cfg, tmp_path / "run")
     assert summary["depth_fit"]["split_sizes"]["train"] >= 1
     ev = tmp_path / "ev"
-    subprocess.run([sys.executable, "-m", "motionparallax.apps.evaluate", "task=parallax", f"checkpoint={tmp_path / 'run'}",
-                    "parallax.sweeps_per_depth=1", "parallax.random_uniform=0", "parallax.random_depths=[0.5]",
-                    f"hydra.run.dir={ev}"], check=True, env=subprocess_env, capture_output=True, timeout=300)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.evaluate",
+            "task=parallax",
+            f"checkpoint={tmp_path / 'run'}",
+            "parallax.sweeps_per_depth=1",
+            "parallax.random_uniform=0",
+            "parallax.random_depths=[0.5]",
+            f"hydra.run.dir={ev}",
+        ],
+        check=True,
+        env=subprocess_env,
+        capture_output=True,
+        timeout=300,
+    )
     m = json.loads((ev / "metrics.json").read_text())
     assert [r["depth_m"] for r in m["depth_table"]] == pytest.approx([0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0])

@@ -2,7 +2,13 @@ import numpy as np
 import pytest
 import torch
 
-from motionparallax.coding.coder import MultiScaleCoder, SparseCoder, matching_pursuit, pooled_activity, reconstruction_error
+from motionparallax.coding.coder import (
+    MultiScaleCoder,
+    SparseCoder,
+    matching_pursuit,
+    pooled_activity,
+    reconstruction_error,
+)
 
 
 def plain_mp(x: np.ndarray, d: np.ndarray, k: int):

@@ -3,13 +3,19 @@
 import pytest
 import torch
 
-from motionparallax.runtime.checkpoint import load_checkpoint
 from motionparallax import accel
 from motionparallax.accel.fused import FusedStep
 from motionparallax.apps.train import run_training
+from motionparallax.runtime.checkpoint import load_checkpoint
 
-SMALL = ["train.progress=false", "data.builtin_count=3", "data.builtin_size=200", "train.log_every=20",
-         "train.checkpoint_every=1000", "train.atoms_every=1000"]
+SMALL = [
+    "train.progress=false",
+    "data.builtin_count=3",
+    "data.builtin_size=200",
+    "train.log_every=20",
+    "train.checkpoint_every=1000",
+    "train.atoms_every=1000",
+]
 
 
 def _close(a: dict, b: dict, atol: float) -> None:
@@ -55,13 +61,18 @@ def test_fused_training_equals_the_torchrl_loop(tmp_path, compose, task, envs):
 def test_fused_step_merges_a_partial_reset_as_torchrl_does(build_parts):
     """Eyes whose stimulus ends get a new stimulus' first view, the others their next view — as TorchRL's
     ``maybe_reset`` does — and both paths leave the env, the coder and the agent in the same state."""
-    cfg, _, coder, env, agent, _ = build_parts(["train.num_envs=3", "data.builtin_count=3", "data.builtin_size=200"],
-                                               batch=3, seed=1, agent=True)
+    cfg, _, coder, env, agent, _ = build_parts(
+        ["train.num_envs=3", "data.builtin_count=3", "data.builtin_size=200"], batch=3, seed=1, agent=True
+    )
     td = env.reset()
     agent.scaler.update(td["pooled_activity"])
     env._iteration = torch.tensor([cfg.task.stimulus_period - 1, 0, 3])  # only eye 0 ends its stimulus next
-    start = {"env": env.get_state(), "coder": {k: v.clone() for k, v in coder.state_dict().items()},
-             "agent": {k: v.clone() for k, v in agent.loss.state_dict().items()}, "torch": torch.get_rng_state()}
+    start = {
+        "env": env.get_state(),
+        "coder": {k: v.clone() for k, v in coder.state_dict().items()},
+        "agent": {k: v.clone() for k, v in agent.loss.state_dict().items()},
+        "torch": torch.get_rng_state(),
+    }
 
     step = accel.select_step(cfg, env, agent)  # the native step where it runs, else the fused one
     out_f, obs_f, _ = step.step({"pooled_activity": td["pooled_activity"]})
@@ -107,9 +118,29 @@ def test_bench_script_runs_and_writes_its_table(tmp_path, subprocess_env):
 
     out = tmp_path / "bench.json"
     script = Path(__file__).resolve().parent.parent / "scripts" / "bench.py"
-    res = subprocess.run([sys.executable, str(script), "--B", "1", "8", "--agent-steps", "16", "--min-steps", "8",
-                          "--numpy-steps", "5", "--torchrl-B", "1", "--out", str(out)], env=subprocess_env, capture_output=True, text=True,
-                         timeout=300)
+    res = subprocess.run(
+        [
+            sys.executable,
+            str(script),
+            "--B",
+            "1",
+            "8",
+            "--agent-steps",
+            "16",
+            "--min-steps",
+            "8",
+            "--numpy-steps",
+            "5",
+            "--torchrl-B",
+            "1",
+            "--out",
+            str(out),
+        ],
+        env=subprocess_env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     data = json.loads(out.read_text())
     assert [r["B"] for r in data["ours"]] == [1, 8]

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import torch
 
+from motionparallax.apps.train import run_training, step_size_scale
 from motionparallax.runtime.checkpoint import load_checkpoint
 from motionparallax.runtime.schema import ConfigError, check_overrides
-from motionparallax.apps.train import run_training, step_size_scale
 
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = ["train.progress=false", "data.builtin_count=3", "data.builtin_size=200"]
@@ -28,15 +28,24 @@ def _env(**extra):
     return {**env, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT), **extra}
 
 
-@pytest.mark.parametrize("app, words", [
-    ("train", ["mp-train: learn active depth perception", "train.resume=PATH|auto", "task: parallax", "Examples"]),
-    ("evaluate", ["mp-evaluate: how well a trained checkpoint", "checkpoint=PATH", "Examples"]),
-    ("infer", ["mp-infer: the depth of the object", "frames='DIR/*.png'", "Example"]),
-    ("capture", ["capture: record sweeps on the rig", "emulate=true", "Examples"]),
-])
+@pytest.mark.parametrize(
+    "app, words",
+    [
+        ("train", ["mp-train: learn active depth perception", "train.resume=PATH|auto", "task: parallax", "Examples"]),
+        ("evaluate", ["mp-evaluate: how well a trained checkpoint", "checkpoint=PATH", "Examples"]),
+        ("infer", ["mp-infer: the depth of the object", "frames='DIR/*.png'", "Example"]),
+        ("capture", ["capture: record sweeps on the rig", "emulate=true", "Examples"]),
+    ],
+)
 def test_each_app_has_its_own_help(tmp_path, app, words):
-    res = subprocess.run([*APP, f"motionparallax.apps.{app}", "--help"], cwd=tmp_path, env=_env(),
-                         capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [*APP, f"motionparallax.apps.{app}", "--help"],
+        cwd=tmp_path,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr
     for w in words:
         assert w in res.stdout, (w, res.stdout)
@@ -44,17 +53,34 @@ def test_each_app_has_its_own_help(tmp_path, app, words):
     assert list(tmp_path.iterdir()) == []  # --help runs nothing and writes nothing
 
 
-@pytest.mark.parametrize("argv, line", [
-    (["+agent.alpah=0.5"], "error: +agent.alpah=0.5: agent.alpah is not a setting; did you mean agent.alpha=0.5 "
-                           "(without the +)?"),
-    (["coder.kk=3"], "error: coder.kk=3: coder.kk is not a setting; did you mean coder.k=3?"),
-    (["-m", "seed=0,1", "++trian.steps=5"], "error: ++trian.steps=5: trian.steps is not a setting; did you mean "
-                                            "train.steps=5 (without the ++)?"),
-])
+@pytest.mark.parametrize(
+    "argv, line",
+    [
+        (
+            ["+agent.alpah=0.5"],
+            "error: +agent.alpah=0.5: agent.alpah is not a setting; did you mean agent.alpha=0.5 (without the +)?",
+        ),
+        (["coder.kk=3"], "error: coder.kk=3: coder.kk is not a setting; did you mean coder.k=3?"),
+        (
+            ["-m", "seed=0,1", "++trian.steps=5"],
+            "error: ++trian.steps=5: trian.steps is not a setting; did you mean train.steps=5 (without the ++)?",
+        ),
+    ],
+)
 def test_an_unknown_key_is_one_line_and_exit_2(tmp_path, argv, line):
-    res = subprocess.run([*APP, "motionparallax.apps.train", *argv, f"hydra.run.dir={tmp_path / 'run'}",
-                          f"hydra.sweep.dir={tmp_path / 'sweep'}"], env=_env(), capture_output=True, text=True,
-                         timeout=120)
+    res = subprocess.run(
+        [
+            *APP,
+            "motionparallax.apps.train",
+            *argv,
+            f"hydra.run.dir={tmp_path / 'run'}",
+            f"hydra.sweep.dir={tmp_path / 'sweep'}",
+        ],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 2 and res.stderr.strip() == line, res.stderr
     assert not (tmp_path / "run").exists() and not (tmp_path / "sweep").exists()  # refused before Hydra started
 
@@ -62,32 +88,53 @@ def test_an_unknown_key_is_one_line_and_exit_2(tmp_path, argv, line):
 def test_the_app_itself_refuses_a_plus_key(tmp_path):
     """The Hydra ``main`` (the console scripts' target until they point at the launcher) checks its job's
     overrides too: a ``+key`` that no setting has never trains with the default."""
-    res = subprocess.run([sys.executable, "-c", "from motionparallax.apps.train import main; main()",
-                          "+agent.alpah=0.5", "train.steps=3", f"hydra.run.dir={tmp_path}"], env=_env(),
-                         capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from motionparallax.apps.train import main; main()",
+            "+agent.alpah=0.5",
+            "train.steps=3",
+            f"hydra.run.dir={tmp_path}",
+        ],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 2 and res.stderr.strip().splitlines() == [
-        "error: +agent.alpah=0.5: agent.alpah is not a setting; did you mean agent.alpha=0.5 (without the +)?"]
+        "error: +agent.alpah=0.5: agent.alpah is not a setting; did you mean agent.alpha=0.5 (without the +)?"
+    ]
     assert not (tmp_path / "checkpoints").exists()
 
 
-@pytest.mark.parametrize("overrides", [
-    ["seed=1", "agent.alpha=0.2", "task=parallax", "data=pybullet", "hydra/launcher=joblib", "hydra.run.dir=x"],
-    ["+coder.scales.finest={window: 40, downsample: 1, stride: 4}"],  # a scale of any name
-    ["+task.depth.hidden=5"],  # a setting of another task option: known
-    ["seed=0,1,2", "agent.alpha=interval(0.02, 0.5)", "~train.resume", "train.resume=auto"],
-    ["'agent.actions=[-1,0,1]'"],  # a line Hydra cannot parse: its own error
-])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["seed=1", "agent.alpha=0.2", "task=parallax", "data=pybullet", "hydra/launcher=joblib", "hydra.run.dir=x"],
+        ["+coder.scales.finest={window: 40, downsample: 1, stride: 4}"],  # a scale of any name
+        ["+task.depth.hidden=5"],  # a setting of another task option: known
+        ["seed=0,1,2", "agent.alpha=interval(0.02, 0.5)", "~train.resume", "train.resume=auto"],
+        ["'agent.actions=[-1,0,1]'"],  # a line Hydra cannot parse: its own error
+    ],
+)
 def test_known_keys_pass(overrides):
     check_overrides(overrides)
 
 
-@pytest.mark.parametrize("overrides, config, match", [
-    (["+agent.foo=1"], "config", r"agent.foo is not a setting; `mp-train --cfg job` lists the settings$"),
-    (["+coder.scales.finest={window: 40, dowsample: 1}"], "config",
-     r"coder.scales.finest.dowsample is not a setting; did you mean coder.scales.finest.downsample\?"),
-    (["+trals=5"], "evaluate", r"trals is not a setting; did you mean trials=5 \(without the \+\)\?"),
-    (["centre=[1,2]"], "infer", r"centre is not a setting; did you mean center=\[1,2\]\?"),
-])
+@pytest.mark.parametrize(
+    "overrides, config, match",
+    [
+        (["+agent.foo=1"], "config", r"agent.foo is not a setting; `mp-train --cfg job` lists the settings$"),
+        (
+            ["+coder.scales.finest={window: 40, dowsample: 1}"],
+            "config",
+            r"coder.scales.finest.dowsample is not a setting; did you mean coder.scales.finest.downsample\?",
+        ),
+        (["+trals=5"], "evaluate", r"trals is not a setting; did you mean trials=5 \(without the \+\)\?"),
+        (["centre=[1,2]"], "infer", r"centre is not a setting; did you mean center=\[1,2\]\?"),
+    ],
+)
 def test_unknown_keys_fail(overrides, config, match):
     with pytest.raises(ConfigError, match=match):
         check_overrides(overrides, config)
@@ -121,8 +168,9 @@ def test_tensorboard_hparams_and_step_sizes_against_agent_steps(tmp_path, compos
     from tensorboard.plugins.hparams import plugin_data_pb2
 
     B = 2
-    s = run_training(compose(["train.steps=40", "train.log_every=10", f"train.num_envs={B}", "agent.alpha=0.2",
-                              *SMALL]), tmp_path)
+    s = run_training(
+        compose(["train.steps=40", "train.log_every=10", f"train.num_envs={B}", "agent.alpha=0.2", *SMALL]), tmp_path
+    )
     acc = _events(tmp_path)
     content = acc.PluginTagToContent("hparams")
     assert set(content) == {"_hparams_/experiment", "_hparams_/session_start_info", "_hparams_/session_end_info"}
@@ -144,7 +192,8 @@ def test_tensorboard_hparams_and_step_sizes_against_agent_steps(tmp_path, compos
     assert scale[0].value == pytest.approx(step_size_scale(9, 10000)) and scale[-1].value < scale[0].value
     lr = acc.Scalars("schedule/coder_lr_coarse")
     assert lr[0].value == pytest.approx(0.5 * step_size_scale(9, 300)) and lr[-1].value == pytest.approx(
-        0.5 * step_size_scale(39, 300))
+        0.5 * step_size_scale(39, 300)
+    )
     assert "schedule/coder_lr_fine" in acc.Tags()["scalars"]
 
 
@@ -154,39 +203,67 @@ def test_infer_leaves_nothing_behind(tmp_path, compose, small_images):
     from motionparallax.sources.projection import ShiftSweeps
 
     run = tmp_path / "run"
-    run_training(compose(["task=parallax", "train.steps=20", "train.log_every=10", "task.depth.calibration_sweeps=2",
-                          *SMALL]), run)
+    run_training(
+        compose(["task=parallax", "train.steps=20", "train.log_every=10", "task.depth.calibration_sweeps=2", *SMALL]),
+        run,
+    )
     est = DepthEstimator.from_checkpoint(run)
-    frames, _ = render_sweeps(ShiftSweeps(small_images, est.geometry), [1.5], 128, est.settings["max_shift"],
-                              np.random.default_rng(0))
+    frames, _ = render_sweeps(
+        ShiftSweeps(small_images, est.geometry), [1.5], 128, est.settings["max_shift"], np.random.default_rng(0)
+    )
     sweep = tmp_path / "sweep"
     sweep.mkdir()
     for k, f in enumerate(frames[0]):
         cv2.imwrite(str(sweep / f"frame_{k}.png"), (f.numpy() * 255).round().astype(np.uint8))
     cwd = tmp_path / "empty"
     cwd.mkdir()
-    res = subprocess.run([*APP, "motionparallax.apps.infer", f"checkpoint={run}", f"frames={sweep}/frame_*.png"],
-                         cwd=cwd, env=_env(), capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+        [*APP, "motionparallax.apps.infer", f"checkpoint={run}", f"frames={sweep}/frame_*.png"],
+        cwd=cwd,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stderr
     assert math.isfinite(json.loads(res.stdout)["depth_m"])
     assert list(cwd.iterdir()) == []  # no outputs/, no .hydra/, no infer.log
-    bad = subprocess.run([*APP, "motionparallax.apps.infer", f"checkpoint={run}", "frames=nothing_*.png"],
-                         cwd=cwd, env=_env(), capture_output=True, text=True, timeout=300)
+    bad = subprocess.run(
+        [*APP, "motionparallax.apps.infer", f"checkpoint={run}", "frames=nothing_*.png"],
+        cwd=cwd,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert bad.returncode == 2 and bad.stderr.strip().startswith("error: frames=nothing_*.png: no file matches")
     assert list(cwd.iterdir()) == []
 
 
 def test_importing_the_package_changes_no_process_setting():
-    code = ("import motionparallax, motionparallax.apps.train, motionparallax.apps.evaluate, "
-            "motionparallax.apps.infer, motionparallax.apps.capture, motionparallax.apps.reproduce, motionparallax.apps.plots; "
-            "import os, matplotlib; assert 'GOMP_SPINCOUNT' not in os.environ; "
-            "assert matplotlib.get_backend().lower() == 'svg', matplotlib.get_backend()")
-    res = subprocess.run([sys.executable, "-c", code], env=_env(MPLBACKEND="svg"), capture_output=True, text=True,
-                         timeout=120)
+    code = (
+        "import motionparallax, motionparallax.apps.train, motionparallax.apps.evaluate, "
+        "motionparallax.apps.infer, motionparallax.apps.capture, motionparallax.apps.reproduce, "
+        "motionparallax.apps.plots; "
+        "import os, matplotlib; assert 'GOMP_SPINCOUNT' not in os.environ; "
+        "assert matplotlib.get_backend().lower() == 'svg', matplotlib.get_backend()"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code], env=_env(MPLBACKEND="svg"), capture_output=True, text=True, timeout=120
+    )
     assert res.returncode == 0, res.stderr
-    lazy = subprocess.run([sys.executable, "-c", "import sys, motionparallax as m; assert 'torch' not in sys.modules; "
-                           "m.SparseCoder, m.DepthEstimator; assert 'torch' in sys.modules; print(len(m.__all__))"],
-                          env=_env(), capture_output=True, text=True, timeout=120)
+    lazy = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import sys, motionparallax as m; assert 'torch' not in sys.modules; "
+            "m.SparseCoder, m.DepthEstimator; assert 'torch' in sys.modules; print(len(m.__all__))",
+        ],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert lazy.returncode == 0 and int(lazy.stdout) == 17, lazy.stderr
 
 
@@ -206,15 +283,24 @@ SPY = textwrap.dedent("""
 """)
 
 
-@pytest.mark.parametrize("run", [
-    "runpy.run_module('motionparallax.apps.train', run_name='__main__')",  # python -m motionparallax.apps.train
-    "from motionparallax.apps.launch import train; train()",  # the mp-train entry point
-])
+@pytest.mark.parametrize(
+    "run",
+    [
+        "runpy.run_module('motionparallax.apps.train', run_name='__main__')",  # python -m motionparallax.apps.train
+        "from motionparallax.apps.launch import train; train()",  # the mp-train entry point
+    ],
+)
 def test_the_training_entry_points_set_the_spin_count_before_torch(run):
-    res = subprocess.run([sys.executable, "-c", SPY.format(run=run)], env=_env(), capture_output=True, text=True,
-                         timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-c", SPY.format(run=run)], env=_env(), capture_output=True, text=True, timeout=120
+    )
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip().endswith("at torch import: 10000")
-    mine = subprocess.run([sys.executable, "-c", SPY.format(run=run)], env=_env(GOMP_SPINCOUNT="5"),
-                          capture_output=True, text=True, timeout=120)
+    mine = subprocess.run(
+        [sys.executable, "-c", SPY.format(run=run)],
+        env=_env(GOMP_SPINCOUNT="5"),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert mine.stdout.strip().endswith("at torch import: 5")  # an explicit setting wins

@@ -101,8 +101,10 @@ def test_the_pure_modules_name_nothing_native_in_their_code():
 
 
 def test_module_level_imports_have_no_cycle():
-    graph = {name: {t for _, t in _imports(name, tree, top_level_only=True) if t in MODULES and t != name}
-             for name, (_, tree) in MODULES.items()}
+    graph = {
+        name: {t for _, t in _imports(name, tree, top_level_only=True) if t in MODULES and t != name}
+        for name, (_, tree) in MODULES.items()
+    }
     state, stack, cycles = {}, [], []
 
     def dfs(n):
@@ -110,7 +112,7 @@ def test_module_level_imports_have_no_cycle():
         stack.append(n)
         for m in sorted(graph[n]):
             if state.get(m) == 1:
-                cycles.append(stack[stack.index(m):] + [m])
+                cycles.append(stack[stack.index(m) :] + [m])
             elif m not in state:
                 dfs(m)
         stack.pop()
@@ -127,8 +129,11 @@ def _choice_lists():
     from motionparallax.agent import features
     from motionparallax.envs import vergence
 
-    return {"motionparallax.accel": [accel.BACKENDS], "motionparallax.agent.features": [features.SCALINGS,
-            features.TRANSFORMS], "motionparallax.envs.vergence": [vergence.COMBINE]}
+    return {
+        "motionparallax.accel": [accel.BACKENDS],
+        "motionparallax.agent.features": [features.SCALINGS, features.TRANSFORMS],
+        "motionparallax.envs.vergence": [vergence.COMBINE],
+    }
 
 
 def test_every_choice_list_has_one_source():
@@ -141,21 +146,30 @@ def test_every_choice_list_has_one_source():
         if name == "motionparallax.runtime.schema":
             continue
         for node in ast.walk(tree):
-            if isinstance(node, (ast.Tuple, ast.List, ast.Set)) and len(node.elts) > 1 \
-                    and all(isinstance(e, ast.Constant) and isinstance(e.value, str) for e in node.elts):
+            if (
+                isinstance(node, (ast.Tuple, ast.List, ast.Set))
+                and len(node.elts) > 1
+                and all(isinstance(e, ast.Constant) and isinstance(e.value, str) for e in node.elts)
+            ):
                 choices = frozenset(e.value for e in node.elts)
                 if choices in lists:
                     seen.setdefault((name, lists[choices], choices), []).append(
-                        f"{path.relative_to(PACKAGE.parent)}:{node.lineno}")
+                        f"{path.relative_to(PACKAGE.parent)}:{node.lineno}"
+                    )
     # the owner's own assignment is the one spelling of each list; any other is a copy
     extra = [loc for (name, owner, _), locs in seen.items() for loc in (locs[1:] if name == owner else locs)]
     assert not extra, "choice lists spelt out again (import them instead):\n" + "\n".join(extra)
 
 
-@pytest.mark.parametrize("key,owner,index", [("coder.backend", "motionparallax.accel", 0),
-                                             ("agent.feature_scaling", "motionparallax.agent.features", 0),
-                                             ("agent.feature_transform", "motionparallax.agent.features", 1),
-                                             ("task.combine", "motionparallax.envs.vergence", 0)])
+@pytest.mark.parametrize(
+    "key,owner,index",
+    [
+        ("coder.backend", "motionparallax.accel", 0),
+        ("agent.feature_scaling", "motionparallax.agent.features", 0),
+        ("agent.feature_transform", "motionparallax.agent.features", 1),
+        ("task.combine", "motionparallax.envs.vergence", 0),
+    ],
+)
 def test_the_config_schema_offers_the_same_choices(key, owner, index):
     from motionparallax.runtime import schema
 

@@ -5,8 +5,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from motionparallax.agent.policy import make_agent
 from motionparallax.agent.nac import NaturalActorCriticLoss
+from motionparallax.agent.policy import make_agent
 
 
 def direct_algorithm3(f, f_next, a, r, theta, v, w, J, alpha, beta, xi, lam):
@@ -45,9 +45,14 @@ def test_sgd_steps_reproduce_algorithm_3(batch, lam, how):
     for _ in range(25):
         f, f_next = rng.normal(size=(batch, n_feat)), rng.normal(size=(batch, n_feat))
         a, r = rng.integers(n_act, size=batch), -rng.random(batch)
-        td = TensorDict({"pooled_activity": torch.from_numpy(f), "action": torch.from_numpy(a),
-                         "next": {"pooled_activity": torch.from_numpy(f_next),
-                                  "reward": torch.from_numpy(r).unsqueeze(-1)}}, batch_size=[batch])
+        td = TensorDict(
+            {
+                "pooled_activity": torch.from_numpy(f),
+                "action": torch.from_numpy(a),
+                "next": {"pooled_activity": torch.from_numpy(f_next), "reward": torch.from_numpy(r).unsqueeze(-1)},
+            },
+            batch_size=[batch],
+        )
         if how == "sgd":
             out = loss(td)
             total = sum(v_ for k, v_ in out.items() if k.startswith("loss_"))

@@ -14,7 +14,9 @@ from motionparallax.accel.modules import NativeRetina, NativeSparseCode, NativeS
 from motionparallax.coding.coder import MultiScaleCoder, SparseCoder
 from motionparallax.coding.retina import Retina, normalize_patches
 
-pytestmark = pytest.mark.skipif(native.load() is None, reason=f"native kernel unavailable: {native.unavailable_reason()}")
+pytestmark = pytest.mark.skipif(
+    native.load() is None, reason=f"native kernel unavailable: {native.unavailable_reason()}"
+)
 
 
 def patches(*shape, seed=0):
@@ -25,8 +27,10 @@ def patches(*shape, seed=0):
 
 def coder_pair(seed=1, **kw):
     """The reference coder and the native one (``coder.backend=native``), from the same initial atoms."""
-    return (SparseCoder(generator=torch.Generator().manual_seed(seed), **kw),
-            accel.accelerate(SparseCoder(generator=torch.Generator().manual_seed(seed), **kw), "native"))
+    return (
+        SparseCoder(generator=torch.Generator().manual_seed(seed), **kw),
+        accel.accelerate(SparseCoder(generator=torch.Generator().manual_seed(seed), **kw), "native"),
+    )
 
 
 @pytest.mark.parametrize("k", [1, 10, 40])
@@ -55,7 +59,9 @@ def test_nan_propagates_to_the_error_as_in_torch():
 
 def test_sizes_the_kernel_cannot_take_fall_back_or_fail_clearly():
     x = patches(1, 4, 128)
-    big = NativeSparseCoder(n_atoms=5000, k=3, generator=torch.Generator().manual_seed(0))  # N above any old stack limit
+    big = NativeSparseCoder(
+        n_atoms=5000, k=3, generator=torch.Generator().manual_seed(0)
+    )  # N above any old stack limit
     ref = SparseCoder(n_atoms=5000, k=3, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(big(x).coefficients, ref(x).coefficients, atol=1e-5, rtol=0)
     wide = torch.randn(2, 3, native.MAX_DIM + 2)
@@ -118,7 +124,9 @@ def test_native_retina_and_crop_match_torch():
     want = torch.lerp(segs[..., :32], segs[..., 1:], (x0 - x0.floor()).view(-1, 1, 1))
     torch.testing.assert_close(crop_views(bank, idx, x0, y0, 32), want, atol=1e-6, rtol=0)
     big = torch.rand(2, 140, 170, generator=g)  # the retina's crop: its view size, the same numbers
-    torch.testing.assert_close(NativeRetina().crop(big, idx, x0, y0), Retina().crop(big, idx, x0, y0), atol=1e-6, rtol=0)
+    torch.testing.assert_close(
+        NativeRetina().crop(big, idx, x0, y0), Retina().crop(big, idx, x0, y0), atol=1e-6, rtol=0
+    )
     with pytest.raises(IndexError, match="leaves"):
         crop_views(bank, idx, torch.tensor([2.0, 0.0, 38.0]), y0, 32)  # 38 + 33 > 70
 
@@ -137,24 +145,37 @@ def test_backend_native_refuses_what_it_cannot_run_and_auto_falls_back():
 
 @pytest.mark.slow
 def test_native_can_be_turned_off_for_the_process():
-    code = ("import warnings; warnings.simplefilter('error');"  # turned off on purpose: no warning
-            "import motionparallax.accel.kernel as n, torch; from motionparallax.accel import NativeSparseCoder;"
-            "from motionparallax.accel import operators; c = NativeSparseCoder(); x = torch.randn(2, 5, 128);"
-            "print(n.load() is None, n.unavailable_reason()); print(hasattr(c(x), 'kernel'), operators.load())")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         env=dict(os.environ, MOTIONPARALLAX_NATIVE="0")).stdout.split("\n")
+    code = (
+        "import warnings; warnings.simplefilter('error');"  # turned off on purpose: no warning
+        "import motionparallax.accel.kernel as n, torch; from motionparallax.accel import NativeSparseCoder;"
+        "from motionparallax.accel import operators; c = NativeSparseCoder(); x = torch.randn(2, 5, 128);"
+        "print(n.load() is None, n.unavailable_reason()); print(hasattr(c(x), 'kernel'), operators.load())"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=dict(os.environ, MOTIONPARALLAX_NATIVE="0"),
+    ).stdout.split("\n")
     assert out[0].startswith("True") and "MOTIONPARALLAX_NATIVE=0" in out[0] and out[1] == "False False"
 
 
 def test_a_part_that_cannot_be_built_warns_once_saying_which_why_and_the_cost(tmp_path):
-    code = ("import warnings, torch; from motionparallax.accel import kernel, operators, NativeSparseCoder;"
-            "warnings.simplefilter('always');\n"
-            "with warnings.catch_warnings(record=True) as w:\n"
-            "    warnings.simplefilter('always'); c = NativeSparseCoder(); c(torch.randn(2, 5, 128)); kernel.load();"
-            " operators.load(); operators.load()\n"
-            "print(len(w)); [print(str(x.message)) for x in w]")
-    env = dict(os.environ, CC=str(tmp_path / "no-cc"), CXX=str(tmp_path / "no-cxx"),
-               MOTIONPARALLAX_CACHE=str(tmp_path / "cache"))
+    code = (
+        "import warnings, torch; from motionparallax.accel import kernel, operators, NativeSparseCoder;"
+        "warnings.simplefilter('always');\n"
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always'); c = NativeSparseCoder(); c(torch.randn(2, 5, 128)); kernel.load();"
+        " operators.load(); operators.load()\n"
+        "print(len(w)); [print(str(x.message)) for x in w]"
+    )
+    env = dict(
+        os.environ,
+        CC=str(tmp_path / "no-cc"),
+        CXX=str(tmp_path / "no-cxx"),
+        MOTIONPARALLAX_CACHE=str(tmp_path / "cache"),
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout
     lines = out.strip().split("\n")
     assert lines[0] == "2", out
@@ -194,7 +215,9 @@ def test_the_factory_builds_native_classes_and_honours_coder_backend_torch(compo
         agent = build_agent(cfg.agent, 576, "cpu", backend=backend)
         parts = [retina, coder, *coder.coders.values(), env, agent.scaler, agent.loss]
         assert all(type(p).__name__.startswith("Native") == native_classes for p in parts), parts
-        assert accel.select_step(cfg, env, agent).__class__.__name__ == ("NativeStep" if native_classes else "FusedStep")
+        assert accel.select_step(cfg, env, agent).__class__.__name__ == (
+            "NativeStep" if native_classes else "FusedStep"
+        )
 
 
 def test_a_batch_shares_one_dictionary_learning_from_the_averaged_update():

@@ -7,16 +7,16 @@ import pytest
 import torch
 
 from motionparallax import accel
-from motionparallax.agent import features
 from motionparallax.accel import operators as ops
+from motionparallax.accel.fused import FusedStep
 from motionparallax.accel.modules import NativeFeatureScaler, NativeNaturalActorCriticLoss, crop_views
 from motionparallax.accel.step import NativeStep
+from motionparallax.agent import features
+from motionparallax.agent.nac import NaturalActorCriticLoss
 from motionparallax.agent.policy import make_agent
 from motionparallax.coding.coder import MultiScaleCoder
-from motionparallax.accel.fused import FusedStep
-from motionparallax.sources.image_bank import ImageBank
-from motionparallax.agent.nac import NaturalActorCriticLoss
 from motionparallax.coding.retina import Retina
+from motionparallax.sources.image_bank import ImageBank
 
 pytestmark = pytest.mark.skipif(not ops.load(), reason=f"native step unavailable: {ops.unavailable_reason()}")
 
@@ -92,16 +92,28 @@ def test_code_shifted_pairs_crops_as_the_image_bank_and_refuses_views_outside(sm
     bank = ImageBank(small_images, 128, margin=26.0)
     index, x0, y0 = torch.tensor([0, 2]), torch.tensor([40, 30]), torch.tensor([10, 50])
     shift = torch.tensor([3.25, -7.5])
-    views = crop_views(bank.images, torch.cat([index, index]), torch.cat([x0, x0]) + torch.cat([torch.zeros(2), shift]),
-                       torch.cat([y0, y0]), 128)  # the kernel's crop
-    torch.testing.assert_close(views, bank.crop(torch.cat([index, index]), torch.cat([x0, x0]), torch.cat([y0, y0]),
-                                                torch.cat([torch.zeros(2), shift])), atol=1e-6, rtol=0)
+    views = crop_views(
+        bank.images,
+        torch.cat([index, index]),
+        torch.cat([x0, x0]) + torch.cat([torch.zeros(2), shift]),
+        torch.cat([y0, y0]),
+        128,
+    )  # the kernel's crop
+    torch.testing.assert_close(
+        views,
+        bank.crop(
+            torch.cat([index, index]), torch.cat([x0, x0]), torch.cat([y0, y0]), torch.cat([torch.zeros(2), shift])
+        ),
+        atol=1e-6,
+        rtol=0,
+    )
     got = ops.code_shifted_pairs(bank, index, x0, y0, shift, ops.CodingArgs.of(retina, a, "concat"), True)
     want = ops.code_views(views.contiguous(), ops.CodingArgs.of(retina, b, "concat"), True)
     assert all(torch.equal(x, y) for x, y in zip(got, want))
     with pytest.raises(IndexError, match="leaves the"):
-        ops.code_shifted_pairs(bank, index, torch.tensor([40, 190]), y0, shift,
-                                       ops.CodingArgs.of(retina, a, "concat"), False)
+        ops.code_shifted_pairs(
+            bank, index, torch.tensor([40, 190]), y0, shift, ops.CodingArgs.of(retina, a, "concat"), False
+        )
 
 
 def test_scalings_have_one_source():
@@ -114,8 +126,9 @@ def test_features_and_policy_draw_equal_the_torch_modules(scaling, transform, bi
     """Features as FeatureScaler makes them, and the very actions torch.distributions.Categorical draws
     from the same generator state (its one-sample draw: argmax π/q, q ~ Exp(1))."""
     torch.manual_seed(0)
-    scaler, gibbs, _, _ = make_agent(12, 5, feature_transform=transform, feature_scaling=scaling, feature_bias=bias,
-                                     init_std=1.0)
+    scaler, gibbs, _, _ = make_agent(
+        12, 5, feature_transform=transform, feature_scaling=scaling, feature_bias=bias, init_std=1.0
+    )
     pooled = torch.rand(64, 12) * 3
     scaler.update(pooled[:32])
     scaler.update(pooled[32:])
@@ -173,8 +186,14 @@ def test_one_native_vergence_step_equals_the_python_fused_step(build_parts, comp
     observation and weights — over steps where stimuli end too."""
     runs = []
     for native in (True, False):
-        cfg = compose([f"train.num_envs={envs}", "data.builtin_count=3", "data.builtin_size=200",
-                       f"coder.backend={'auto' if native else 'torch'}"])
+        cfg = compose(
+            [
+                f"train.num_envs={envs}",
+                "data.builtin_count=3",
+                "data.builtin_size=200",
+                f"coder.backend={'auto' if native else 'torch'}",
+            ]
+        )
         _, _, coder, env, agent, _ = build_parts(cfg, batch=envs, seed=1, agent=True)
         torch.manual_seed(3)
         obs = env.reset_arrays(torch.ones(envs, dtype=torch.bool))
@@ -189,8 +208,17 @@ def test_one_native_vergence_step_equals_the_python_fused_step(build_parts, comp
             out, obs, diag = step.step(obs, update_stats=True)
             actions.append(out["action"].clone())
             rewards.append(out["next"]["reward"].clone())
-        runs.append((torch.stack(actions), torch.stack(rewards), obs, env.get_state(), coder.state_dict(),
-                     agent.state_dict(), diag))
+        runs.append(
+            (
+                torch.stack(actions),
+                torch.stack(rewards),
+                obs,
+                env.get_state(),
+                coder.state_dict(),
+                agent.state_dict(),
+                diag,
+            )
+        )
     (a0, r0, o0, e0, c0, g0, d0), (a1, r1, o1, e1, c1, g1, d1) = runs
     assert torch.equal(a0, a1)
     torch.testing.assert_close(r0, r1, atol=1e-5, rtol=0)

@@ -2,15 +2,13 @@
 
 import json
 import os
-import signal
 import shutil
+import signal
 import subprocess
 import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
-
-from motionparallax.runtime.cli import CONF_DIR
 
 import cv2
 import numpy as np
@@ -18,14 +16,15 @@ import pytest
 from hydra import compose as hcompose
 from hydra import initialize_config_dir
 
-from motionparallax.runtime.factory import build_geometry, build_sweep_source, check_common
-from motionparallax.runtime.checkpoint import load_checkpoint
 from motionparallax.apps.evaluate import run_evaluation
+from motionparallax.apps.train import run_training
+from motionparallax.runtime.checkpoint import load_checkpoint
+from motionparallax.runtime.cli import CONF_DIR
+from motionparallax.runtime.factory import build_geometry, build_sweep_source, check_common
+from motionparallax.runtime.schema import ConfigError
 from motionparallax.sources.images import ImageError
 from motionparallax.sources.rig import RigEmulator, RigError
 from motionparallax.sources.rig.online import open_serial_source
-from motionparallax.runtime.schema import ConfigError
-from motionparallax.apps.train import run_training
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_projection import measure_shift  # noqa: E402
@@ -39,8 +38,18 @@ REPLIES_PER_SWEEP = 1 + 3 * 5
 
 
 def serial_cfg(*over, name="config"):
-    base = ["task=parallax_rig", "data=serial", "data.emulate=true", "train.progress=false", "train.log_every=50",
-            "task.depth.calibration_sweeps=1"] if name == "config" else []
+    base = (
+        [
+            "task=parallax_rig",
+            "data=serial",
+            "data.emulate=true",
+            "train.progress=false",
+            "train.log_every=50",
+            "task.depth.calibration_sweeps=1",
+        ]
+        if name == "config"
+        else []
+    )
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         return hcompose(name, [*base, *over])
 
@@ -61,7 +70,9 @@ def emulators_running() -> list[int]:
 
 def object_shift(frames: np.ndarray, k: int) -> float:
     """How far the object moved left from frame k to k+1 (px), in a block on the object at every training depth."""
-    return measure_shift(frames[k].astype(np.float64), frames[k + 1].astype(np.float64), slice(200, 280), slice(300, 400))
+    return measure_shift(
+        frames[k].astype(np.float64), frames[k + 1].astype(np.float64), slice(200, 280), slice(300, 400)
+    )
 
 
 @pytest.mark.slow
@@ -87,8 +98,14 @@ def test_training_moves_the_table_and_learns_from_its_frames(tmp_path):
         assert object_shift(frames, k) == pytest.approx(f * 0.03 / depth, abs=0.15)
     assert not emulators_running()  # training's end stopped the table, closed the port and the emulator
 
-    ev = serial_cfg(f"checkpoint={tmp_path / 'run'}", "task=parallax", "parallax.sweeps_per_depth=1",
-                    "parallax.random_depths=[0.45]", "parallax.random_uniform=0", name="evaluate")
+    ev = serial_cfg(
+        f"checkpoint={tmp_path / 'run'}",
+        "task=parallax",
+        "parallax.sweeps_per_depth=1",
+        "parallax.random_depths=[0.45]",
+        "parallax.random_uniform=0",
+        name="evaluate",
+    )
     m = run_evaluation(ev, tmp_path / "ev")  # fresh captures on a fresh emulated rig, training's and another depth
     assert m["images"] == "serial:emulator"
     assert [r["depth_m"] for r in m["depth_table"]] == pytest.approx([0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0])
@@ -118,8 +135,13 @@ def test_a_real_camera_on_the_table_and_the_prompt(tmp_path):
     def rig(*over, ask=input):
         """The table on its own port, as a device would be (the emulator takes one connection in its life)."""
         with RigEmulator() as emu:
-            cfg = serial_cfg("data.emulate=false", f"data.url={emu.url}", f"data.camera={tmp_path / 'img_%03d.png'}",
-                             "data.timeout=0.5", *over)
+            cfg = serial_cfg(
+                "data.emulate=false",
+                f"data.url={emu.url}",
+                f"data.camera={tmp_path / 'img_%03d.png'}",
+                "data.timeout=0.5",
+                *over,
+            )
             check_common(cfg)
             with open_serial_source(cfg, build_geometry(cfg.task), ask=ask) as src:
                 yield src
@@ -143,8 +165,13 @@ def test_a_real_camera_on_the_table_and_the_prompt(tmp_path):
 
 def test_lost_reply_mid_training_is_one_clear_error_within_the_timeout(tmp_path):
     # Reply 30 is in the second sweep (the first depth change, at step 75); no retries, so it is final.
-    cfg = serial_cfg("train.steps=300", "data.emulator.fault=no_reply", "data.emulator.fault_after=30",
-                     "data.timeout=0.5", "data.retries=0")
+    cfg = serial_cfg(
+        "train.steps=300",
+        "data.emulator.fault=no_reply",
+        "data.emulator.fault_after=30",
+        "data.timeout=0.5",
+        "data.retries=0",
+    )
     t0 = time.monotonic()
     with pytest.raises(RigError, match=r"XY table: '(MOVE|POS\?)[^']*' failed: no complete reply within"):
         run_training(cfg, tmp_path / "run")
@@ -155,10 +182,26 @@ def test_lost_reply_mid_training_is_one_clear_error_within_the_timeout(tmp_path)
 @pytest.mark.slow
 def test_disconnect_mid_training_ends_the_app_with_one_line(tmp_path, subprocess_env):
     t0 = time.monotonic()
-    res = subprocess.run([sys.executable, "-m", "motionparallax.apps.train", "task=parallax_rig", "data=serial",
-                          "data.emulate=true", "data.emulator.fault=disconnect", "data.emulator.fault_after=30",
-                          "data.timeout=0.5", "train.steps=300", "train.progress=false", f"hydra.run.dir={tmp_path}"],
-                         capture_output=True, text=True, env=subprocess_env, timeout=90)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.train",
+            "task=parallax_rig",
+            "data=serial",
+            "data.emulate=true",
+            "data.emulator.fault=disconnect",
+            "data.emulator.fault_after=30",
+            "data.timeout=0.5",
+            "train.steps=300",
+            "train.progress=false",
+            f"hydra.run.dir={tmp_path}",
+        ],
+        capture_output=True,
+        text=True,
+        env=subprocess_env,
+        timeout=90,
+    )
     assert res.returncode == 2, res.stderr
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: XY table: ") and "connection lost" in lines[0], res.stderr
@@ -167,10 +210,24 @@ def test_disconnect_mid_training_ends_the_app_with_one_line(tmp_path, subprocess
 
 @pytest.mark.slow
 def test_interrupted_training_stops_the_table_and_writes_its_checkpoint(tmp_path, subprocess_env):
-    proc = subprocess.Popen([sys.executable, "-m", "motionparallax.apps.train", "task=parallax_rig", "data=serial",
-                             "data.emulate=true", "train.steps=100000", "train.checkpoint_every=50",
-                             "train.progress=false", f"hydra.run.dir={tmp_path}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=subprocess_env)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.train",
+            "task=parallax_rig",
+            "data=serial",
+            "data.emulate=true",
+            "train.steps=100000",
+            "train.checkpoint_every=50",
+            "train.progress=false",
+            f"hydra.run.dir={tmp_path}",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=subprocess_env,
+    )
     try:
         deadline = time.monotonic() + 60
         while not (tmp_path / "checkpoints" / "step_00000050.pt").exists():  # training is under way
@@ -186,12 +243,15 @@ def test_interrupted_training_stops_the_table_and_writes_its_checkpoint(tmp_path
     assert summary["interrupted"] == "SIGINT" and summary["rig"]["training"]["moves"] >= 5
 
 
-@pytest.mark.parametrize("over, match", [
-    (["data.emulate=false"], r"data.url is missing: give the XY table's port, data.url=/dev/ttyACM0"),
-    (["train.num_envs=2"], r"train.num_envs=2: data=serial has one table and one object"),
-    (["data.home=never"], r"data.home='never': expected one of sweep, start"),
-    (["data.emulator.fault=smoke"], r"data.emulator.fault='smoke': expected one of no_reply"),
-])
+@pytest.mark.parametrize(
+    "over, match",
+    [
+        (["data.emulate=false"], r"data.url is missing: give the XY table's port, data.url=/dev/ttyACM0"),
+        (["train.num_envs=2"], r"train.num_envs=2: data=serial has one table and one object"),
+        (["data.home=never"], r"data.home='never': expected one of sweep, start"),
+        (["data.emulator.fault=smoke"], r"data.emulator.fault='smoke': expected one of no_reply"),
+    ],
+)
 def test_bad_serial_config_is_one_clear_error_before_any_work(tmp_path, over, match):
     with pytest.raises(ConfigError, match=match):
         run_training(serial_cfg(*over), tmp_path / "run")

@@ -5,8 +5,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-from motionparallax.runtime.cli import CONF_DIR
-
 import cv2
 import numpy as np
 import pytest
@@ -14,11 +12,12 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from motionparallax import DepthEstimator
-from motionparallax.runtime.factory import ConfigError, build_geometry, check_common
+from motionparallax.apps.train import run_training
 from motionparallax.runtime.checkpoint import CheckpointError
+from motionparallax.runtime.cli import CONF_DIR
+from motionparallax.runtime.factory import ConfigError, build_geometry, check_common
 from motionparallax.sources.images import ImageError
 from motionparallax.sources.projection import ShiftSweeps
-from motionparallax.apps.train import run_training
 
 SMALL = ["data.builtin_count=3", "data.builtin_size=200"]
 
@@ -41,13 +40,16 @@ def test_thesis_and_subpixel_settings_compose(compose):
     check_common(thesis)
 
 
-@pytest.mark.parametrize("over, match", [
-    (["task.depth.pairs=some"], "task.depth.pairs"),
-    (["task.depth.average_from=20"], "average_from"),
-    (["task.depth_max=5.0"], "background"),
-    (["task.frames=1"], r"task.frames=1: must be ≥ 2"),
-    (["task.actions=[]"], "actions is empty"),
-])
+@pytest.mark.parametrize(
+    "over, match",
+    [
+        (["task.depth.pairs=some"], "task.depth.pairs"),
+        (["task.depth.average_from=20"], "average_from"),
+        (["task.depth_max=5.0"], "background"),
+        (["task.frames=1"], r"task.frames=1: must be ≥ 2"),
+        (["task.actions=[]"], "actions is empty"),
+    ],
+)
 def test_bad_parallax_config(compose, over, match):
     with pytest.raises(ConfigError, match=match):
         check_common(compose(["task=parallax", *over]))
@@ -77,13 +79,14 @@ def test_schedule_target_and_shift(build_parts, small_images):
     td = env.reset()
     depths = [td["depth"][:, 0].clone()]
     zero = cfg.agent.actions.index(0)
-    for pair in range(11):
+    for _ in range(11):
         for i in range(1, 16):
             td["action"] = torch.tensor([zero, list(cfg.agent.actions).index(1)])  # keep, +1 px
             nxt = env.step(td)["next"]
             torch.testing.assert_close(nxt["retinal_disparity"], nxt["target_shift"] - nxt["shift"])
-            torch.testing.assert_close(nxt["target_shift"][:, 0], torch.tensor(
-                [cam.shift_px(0.1, d) for d in nxt["depth"][:, 0].tolist()]))
+            torch.testing.assert_close(
+                nxt["target_shift"][:, 0], torch.tensor([cam.shift_px(0.1, d) for d in nxt["depth"][:, 0].tolist()])
+            )
             assert bool(nxt["truncated"].all()) == (i == 15)
             td = nxt
         start = td["shift"][:, 0] - torch.tensor([0.0, 15.0])
@@ -139,8 +142,17 @@ def parallax_run(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("px")
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        cfg = hcompose("config", ["task=parallax", "train.steps=60", "train.log_every=20", "train.progress=false",
-                                  "task.depth.calibration_sweeps=2", *SMALL])
+        cfg = hcompose(
+            "config",
+            [
+                "task=parallax",
+                "train.steps=60",
+                "train.log_every=20",
+                "train.progress=false",
+                "task.depth.calibration_sweeps=2",
+                *SMALL,
+            ],
+        )
     summary = run_training(cfg, out)
     return out, summary
 
@@ -152,22 +164,24 @@ def test_training_calibrates_a_depth_head(parallax_run):
     run, summary = parallax_run
     ck = load_checkpoint(run)
     assert "depth_head" in ck and ck["depth_data"].shape == (2, 22)  # 11 depths × 2 sweeps
-    assert set(ck["depth_data"][1].tolist()) == {round(1.0 + 0.1 * i, 10) for i in range(11)} or \
-        torch.allclose(torch.unique(ck["depth_data"][1]), torch.linspace(1.0, 2.0, 11))
+    assert set(ck["depth_data"][1].tolist()) == {round(1.0 + 0.1 * i, 10) for i in range(11)} or torch.allclose(
+        torch.unique(ck["depth_data"][1]), torch.linspace(1.0, 2.0, 11)
+    )
     assert summary["depth_fit"]["split_sizes"] == {"train": 16, "val": 3, "test": 3}
     assert (run / "depth_error_histogram.png").is_file()
 
 
 @pytest.mark.slow
 def test_depth_estimator_round_trip_and_errors(parallax_run, small_images):
-    from motionparallax.runtime.checkpoint import load_checkpoint
     from motionparallax.depth.head import DepthHead
     from motionparallax.depth.readout import render_sweeps
+    from motionparallax.runtime.checkpoint import load_checkpoint
 
     run, _ = parallax_run
     est = DepthEstimator.from_checkpoint(run)
-    frames, centers = render_sweeps(ShiftSweeps(small_images, est.geometry), [1.4], 128, est.settings["max_shift"],
-                                    np.random.default_rng(0))
+    frames, centers = render_sweeps(
+        ShiftSweeps(small_images, est.geometry), [1.4], 128, est.settings["max_shift"], np.random.default_rng(0)
+    )
     sweep = [(f.numpy() * 255).round().astype(np.uint8) for f in frames[0]]
     res = est.estimate_detail(sweep, center=centers[0].tolist())
     assert len(res.pair_shifts_px) == 4 and len(res.trace_px[0]) == 15  # q before and after each of the 14 actions
@@ -199,23 +213,47 @@ def test_infer_and_evaluate_clis(parallax_run, small_images, tmp_path, subproces
 
     run, _ = parallax_run
     est = DepthEstimator.from_checkpoint(run)
-    frames, _ = render_sweeps(ShiftSweeps(small_images, est.geometry), [1.6], 128, est.settings["max_shift"], np.random.default_rng(1))
+    frames, _ = render_sweeps(
+        ShiftSweeps(small_images, est.geometry), [1.6], 128, est.settings["max_shift"], np.random.default_rng(1)
+    )
     for k, f in enumerate(frames[0]):
         cv2.imwrite(str(tmp_path / f"frame_{k}.png"), (f.numpy() * 255).round().astype(np.uint8))
-    out = subprocess.run([sys.executable, "-m", "motionparallax.apps.infer", f"checkpoint={run}",
-                          f"frames={tmp_path}/frame_*.png"], check=True, env=subprocess_env, capture_output=True,
-                         text=True, timeout=300)
+    out = subprocess.run(
+        [sys.executable, "-m", "motionparallax.apps.infer", f"checkpoint={run}", f"frames={tmp_path}/frame_*.png"],
+        check=True,
+        env=subprocess_env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     res = json.loads(out.stdout)
     assert len(res["frames"]) == 5 and np.isfinite(res["depth_m"]) and len(res["pair_shifts_px"]) == 4
-    bad = subprocess.run([sys.executable, "-m", "motionparallax.apps.infer", f"checkpoint={run}",
-                          f"frames={tmp_path}/nothing_*.png"], env=subprocess_env, capture_output=True, text=True,
-                         timeout=300)
+    bad = subprocess.run(
+        [sys.executable, "-m", "motionparallax.apps.infer", f"checkpoint={run}", f"frames={tmp_path}/nothing_*.png"],
+        env=subprocess_env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert bad.returncode == 2 and "no file matches" in bad.stderr
 
     ev = tmp_path / "ev"
-    subprocess.run([sys.executable, "-m", "motionparallax.apps.evaluate", "task=parallax", f"checkpoint={run}",
-                    "parallax.sweeps_per_depth=1", "parallax.random_uniform=2", f"hydra.run.dir={ev}"], check=True,
-                   env=subprocess_env, capture_output=True, timeout=300)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.evaluate",
+            "task=parallax",
+            f"checkpoint={run}",
+            "parallax.sweeps_per_depth=1",
+            "parallax.random_uniform=2",
+            f"hydra.run.dir={ev}",
+        ],
+        check=True,
+        env=subprocess_env,
+        capture_output=True,
+        timeout=300,
+    )
     m = json.loads((ev / "metrics.json").read_text())
     for k in ("fixation_ame_px", "depth_mae_m", "depth_max_abs_m", "depth_random_mae_m"):
         assert np.isfinite(m[k])
@@ -223,7 +261,18 @@ def test_infer_and_evaluate_clis(parallax_run, small_images, tmp_path, subproces
     assert len(m["depth_table_random"]) == 6 and m["n_sweeps"] == {"training": 11, "random": 6}
     for png in ("ame_curve.png", "depth_table.png", "depth_table_random.png", "depth_error_histogram.png"):
         assert (ev / png).is_file()
-    wrong = subprocess.run([sys.executable, "-m", "motionparallax.apps.evaluate", "task=vergence", f"checkpoint={run}",
-                            f"hydra.run.dir={tmp_path / 'ev2'}"], env=subprocess_env, capture_output=True, text=True,
-                           timeout=300)
+    wrong = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.evaluate",
+            "task=vergence",
+            f"checkpoint={run}",
+            f"hydra.run.dir={tmp_path / 'ev2'}",
+        ],
+        env=subprocess_env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert wrong.returncode != 0 and "'parallax' checkpoint, but task=vergence" in wrong.stderr

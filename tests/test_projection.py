@@ -63,8 +63,9 @@ def test_object_moves_f_b_over_d_between_frames(textures, depth):
 
 
 def test_background_moves_less_than_object(textures):
-    geom = SweepGeometry(Camera.from_fov(640, 480, 60), frames=2, baseline=0.10, object_size=(0.5, 0.4),
-                         background_depth=4.0)
+    geom = SweepGeometry(
+        Camera.from_fov(640, 480, 60), frames=2, baseline=0.10, object_size=(0.5, 0.4), background_depth=4.0
+    )
     frames = geom.render_sweep(textures[0], textures[2], 1.0).astype(np.float64)
     # Top rows lie above the object (0.2 m high half → 111 px at 1 m): only the background is there.
     bg = measure_shift(frames[0], frames[1], slice(10, 90), slice(200, 420), max_shift=40)

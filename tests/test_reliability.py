@@ -10,10 +10,10 @@ import pytest
 import torch
 
 from motionparallax.accel import operators as native_step
-from motionparallax.runtime.checkpoint import load_checkpoint
-from motionparallax.envs.vergence import VergenceEnv
-from motionparallax.runtime.guard import NumericalFault
 from motionparallax.apps.train import run_training
+from motionparallax.envs.vergence import VergenceEnv
+from motionparallax.runtime.checkpoint import load_checkpoint
+from motionparallax.runtime.guard import NumericalFault
 
 SMALL = ["train.progress=false", "data.builtin_count=3", "data.builtin_size=200", "train.num_envs=1"]
 
@@ -22,9 +22,21 @@ SMALL = ["train.progress=false", "data.builtin_count=3", "data.builtin_size=200"
 @pytest.mark.slow
 def test_signal_finishes_the_step_writes_a_checkpoint_and_exits_cleanly(tmp_path, subprocess_env, sig):
     run = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "motionparallax.apps.train", "train.steps=1000000", "train.log_every=20",
-                             *SMALL, f"hydra.run.dir={run}"], env=subprocess_env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.train",
+            "train.steps=1000000",
+            "train.log_every=20",
+            *SMALL,
+            f"hydra.run.dir={run}",
+        ],
+        env=subprocess_env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 120
     while not list((run / "tb").glob("events.*")) and time.time() < deadline:  # training has started
         time.sleep(0.2)
@@ -86,9 +98,21 @@ def test_fault_mid_run_keeps_the_last_good_checkpoint(tmp_path, compose, monkeyp
 
 @pytest.mark.slow
 def test_cli_reports_a_numerical_fault(tmp_path, subprocess_env):
-    res = subprocess.run([sys.executable, "-m", "motionparallax.apps.train", "train.steps=20", *EXPLODE,
-                          *SMALL, f"hydra.run.dir={tmp_path}"], env=subprocess_env, capture_output=True, text=True,
-                         timeout=300)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.train",
+            "train.steps=20",
+            *EXPLODE,
+            *SMALL,
+            f"hydra.run.dir={tmp_path}",
+        ],
+        env=subprocess_env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 3 and "error: step 3: the agent's actor.weight became NaN or inf" in res.stderr
 
 
@@ -103,11 +127,19 @@ def _same_state(a: dict, b: dict) -> None:
 @pytest.mark.parametrize("task", ["vergence", "parallax"])
 @pytest.mark.slow
 def test_resume_is_bit_exact(tmp_path, compose, task):
-    base = [f"task={task}", "train.steps=40", "train.log_every=7", "train.checkpoint_every=10", "train.num_envs=2",
-            "task.depth.calibration_sweeps=1" if task == "parallax" else "seed=3", *SMALL[:3]]
+    base = [
+        f"task={task}",
+        "train.steps=40",
+        "train.log_every=7",
+        "train.checkpoint_every=10",
+        "train.num_envs=2",
+        "task.depth.calibration_sweeps=1" if task == "parallax" else "seed=3",
+        *SMALL[:3],
+    ]
     run_training(compose(base), tmp_path / "full")
-    run_training(compose([*base, f"train.resume={tmp_path / 'full' / 'checkpoints' / 'step_00000020.pt'}"]),
-                 tmp_path / "resumed")
+    run_training(
+        compose([*base, f"train.resume={tmp_path / 'full' / 'checkpoints' / 'step_00000020.pt'}"]), tmp_path / "resumed"
+    )
     a, b = load_checkpoint(tmp_path / "full"), load_checkpoint(tmp_path / "resumed")
     _same_state(a, b)
     if task == "parallax":
@@ -129,15 +161,24 @@ def test_sigkill_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_p
 
     args = ["train.steps=1500", "train.log_every=25", "train.checkpoint_every=20", "seed=7", *SMALL]
     train = [sys.executable, "-m", "motionparallax.apps.train"]
-    subprocess.run([*train, *args, f"hydra.run.dir={tmp_path / 'full'}"], check=True, env=subprocess_env,
-                   capture_output=True, timeout=600)
+    subprocess.run(
+        [*train, *args, f"hydra.run.dir={tmp_path / 'full'}"],
+        check=True,
+        env=subprocess_env,
+        capture_output=True,
+        timeout=600,
+    )
     rng = random.Random(0)
     latest, kills = None, 0
     for attempt in range(8):
         run = tmp_path / f"part{attempt}"
         resume = [f"train.resume={latest}"] if latest else []
-        proc = subprocess.Popen([*train, *args, *resume, f"hydra.run.dir={run}"], env=subprocess_env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            [*train, *args, *resume, f"hydra.run.dir={run}"],
+            env=subprocess_env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         if kills < 3:
             # Once this run has written a checkpoint of its own, SIGKILL it at a random moment soon after
             # (mid-step, mid-write or between): no handler runs.

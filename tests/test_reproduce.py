@@ -10,9 +10,17 @@ from pathlib import Path
 import pytest
 import yaml
 
+from motionparallax.apps.reproduce import (
+    PARTS,
+    RIG_DEPTHS,
+    all_finite,
+    compare_depth_table,
+    estimate_minutes,
+    fmt_pm,
+    format_depth_table,
+    mean_std,
+)
 from motionparallax.reference import load_thesis_reference
-from motionparallax.apps.reproduce import (PARTS, RIG_DEPTHS, all_finite, compare_depth_table, estimate_minutes, fmt_pm,
-                                      format_depth_table, mean_std)
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -29,7 +37,9 @@ def test_reference_file_has_the_thesis_tables_and_figures():
         scale = 100.0 if table["unit"] == "m" else 1.0
         for r in table["rows"]:  # the thesis' error column is |output − input| in cm
             assert r["error_cm"] == pytest.approx(abs(r["output"] - r["depth"]) * scale, abs=1e-6), (name, r)
-        assert table["mae_cm"] == pytest.approx(sum(r["error_cm"] for r in table["rows"]) / len(table["rows"]), abs=0.01)
+        assert table["mae_cm"] == pytest.approx(
+            sum(r["error_cm"] for r in table["rows"]) / len(table["rows"]), abs=0.01
+        )
     f = ref["figures"]
     assert f["fig_2_11"]["value_px"] == 2.0 and f["fig_2_14"]["value_px"] == 1.0 and f["fig_3_8"]["range_px"] == [1, 2]
     assert all("quote" in v and "how" in v for v in f.values())
@@ -42,10 +52,18 @@ def test_reference_file_has_the_thesis_tables_and_figures():
 
 
 def test_comparison_table_diff_and_mae_on_fixed_numbers():
-    ref = {"unit": "m", "rows": [{"depth": 1.0, "output": 1.02, "error_cm": 2}, {"depth": 1.1, "output": 1.1, "error_cm": 0}]}
-    seeds = [[{"depth_m": 1.0, "estimate_m": 1.01, "mae_m": 0.01}, {"depth_m": 1.1, "estimate_m": 1.13, "mae_m": 0.03}],
-             [{"depth_m": 1.1, "estimate_m": 1.09, "mae_m": 0.01}, {"depth_m": 1.0, "estimate_m": 1.03, "mae_m": 0.03},
-              {"depth_m": 1.5, "estimate_m": 1.5, "mae_m": 0.0}]]  # any order; extra depths are ignored
+    ref = {
+        "unit": "m",
+        "rows": [{"depth": 1.0, "output": 1.02, "error_cm": 2}, {"depth": 1.1, "output": 1.1, "error_cm": 0}],
+    }
+    seeds = [
+        [{"depth_m": 1.0, "estimate_m": 1.01, "mae_m": 0.01}, {"depth_m": 1.1, "estimate_m": 1.13, "mae_m": 0.03}],
+        [
+            {"depth_m": 1.1, "estimate_m": 1.09, "mae_m": 0.01},
+            {"depth_m": 1.0, "estimate_m": 1.03, "mae_m": 0.03},
+            {"depth_m": 1.5, "estimate_m": 1.5, "mae_m": 0.0},
+        ],
+    ]  # any order; extra depths are ignored
     c = compare_depth_table(ref, seeds)
     r0, r1 = c["rows"]
     s = math.sqrt(2) * 0.01  # sample std of {1.01, 1.03}
@@ -57,14 +75,17 @@ def test_comparison_table_diff_and_mae_on_fixed_numbers():
     assert c["mae"]["ours_cm"] == pytest.approx((2.0, 0.0), abs=1e-9)
     assert c["mae"]["diff_cm"] == pytest.approx((1.0, 0.0), abs=1e-9)
     md = format_depth_table(c).splitlines()
-    assert md[0] == ("| depth (m) | thesis output (m) | thesis error (cm) | ours output (m) | ours error (cm) | "
-                     "difference (cm) |")
+    assert md[0] == (
+        "| depth (m) | thesis output (m) | thesis error (cm) | ours output (m) | ours error (cm) | difference (cm) |"
+    )
     assert md[2] == "| 1.00 | 1.02 | 2.00 | 1.020 ± 0.014 | 2.00 ± 1.41 | 0.00 ± 1.41 |"
     assert md[3] == "| 1.10 | 1.10 | 0.00 | 1.110 ± 0.028 | 2.00 ± 1.41 | 2.00 ± 1.41 |"
     assert md[4] == "| **MAE** |  | **1.00** |  | **2.00 ± 0.00** | **1.00 ± 0.00** |"
     # centimetre tables (the rig's 3.3/3.4)
-    cm = compare_depth_table({"unit": "cm", "rows": [{"depth": 45, "output": 47.9, "error_cm": 2.9}]},
-                             [[{"depth_m": 0.45, "estimate_m": 0.46, "mae_m": 0.01}]])
+    cm = compare_depth_table(
+        {"unit": "cm", "rows": [{"depth": 45, "output": 47.9, "error_cm": 2.9}]},
+        [[{"depth_m": 0.45, "estimate_m": 0.46, "mae_m": 0.01}]],
+    )
     assert format_depth_table(cm).splitlines()[2] == "| 45 | 47.90 | 2.90 | 46.00 ± 0.00 | 1.00 ± 0.00 | -1.90 ± 0.00 |"
     with pytest.raises(KeyError):  # a thesis depth the evaluation did not cover
         compare_depth_table(ref, [[{"depth_m": 1.0, "estimate_m": 1.0, "mae_m": 0.0}]])
@@ -76,8 +97,14 @@ def test_comparison_table_diff_and_mae_on_fixed_numbers():
 @pytest.mark.slow
 def test_quick_reproduce_writes_every_section_with_finite_numbers(tmp_path, subprocess_env):
     out = tmp_path / "report"
-    res = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--quick", "--out", str(out)],
-                         env=subprocess_env, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    res = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--quick", "--out", str(out)],
+        env=subprocess_env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
+    )
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     rep = json.loads((out / "report.json").read_text())
     assert rep["problems"] == [] and set(rep["parts"]) == set(PARTS)
@@ -86,16 +113,25 @@ def test_quick_reproduce_writes_every_section_with_finite_numbers(tmp_path, subp
         assert all_finite(part), name
         assert part["timing"]["train_s"][0] > 0 and part["timing"]["span_s"] > 0
     ref = load_thesis_reference()["tables"]
-    for part, names in (("parallax_thesis", ("table_3_1", "table_3_2")), ("parallax", ("table_3_1", "table_3_2")),
-                        ("rig", ("table_3_3", "table_3_4"))):
+    for part, names in (
+        ("parallax_thesis", ("table_3_1", "table_3_2")),
+        ("parallax", ("table_3_1", "table_3_2")),
+        ("rig", ("table_3_3", "table_3_4")),
+    ):
         for n in names:
             tab = rep["parts"][part]["tables"][n]
             assert [r["depth"] for r in tab["rows"]] == [r["depth"] for r in ref[n]["rows"]]
     for rel in rep["figures"].values():
         assert (out / rel).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (out / "report.md").read_text()
-    for heading in ("## Headline", "## Wall time per part", "### Fig. 2.11", "### Figs. 2.13/2.14", "## Fig. 3.9",
-                    "## Rig on the emulator"):
+    for heading in (
+        "## Headline",
+        "## Wall time per part",
+        "### Fig. 2.11",
+        "### Figs. 2.13/2.14",
+        "## Fig. 3.9",
+        "## Rig on the emulator",
+    ):
         assert heading in md, heading
     assert md.count("### Fig. 3.8") == 2 and md.count("### Table 3.1") == 2 and md.count("### Table 3.2") == 2
     assert "### Table 3.3" in md and "### Table 3.4" in md

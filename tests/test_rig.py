@@ -13,29 +13,74 @@ pytestmark = pytest.mark.skipif(shutil.which("g++") is None, reason="the emulato
 
 def firmware(lines: list[str], *args: str) -> list[str]:
     """Feed command lines to the host build of the firmware; return its reply lines."""
-    out = subprocess.run([str(build_host_firmware()), *args], input="".join(line + "\n" for line in lines),
-                         capture_output=True, text=True, timeout=30)
+    out = subprocess.run(
+        [str(build_host_firmware()), *args],
+        input="".join(line + "\n" for line in lines),
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     return out.stdout.splitlines()
 
 
 def test_firmware_parser_accepts_the_protocol_and_rejects_malformed_input():
-    replies = firmware(["ID?", "POS?", "MOVE 10", "HOME", "MOVE 30", "  POS?  ", "MOVE 12.5", "POS?", "CFG?",
-                        "MOVE -1", "MOVE 300.5", "MOVE abc", "MOVE", "MOVE 10 20", "MOVE nan", "home", "FOO", "",
-                        "POS? x", "A" * 80, "STOP"])
+    replies = firmware(
+        [
+            "ID?",
+            "POS?",
+            "MOVE 10",
+            "HOME",
+            "MOVE 30",
+            "  POS?  ",
+            "MOVE 12.5",
+            "POS?",
+            "CFG?",
+            "MOVE -1",
+            "MOVE 300.5",
+            "MOVE abc",
+            "MOVE",
+            "MOVE 10 20",
+            "MOVE nan",
+            "home",
+            "FOO",
+            "",
+            "POS? x",
+            "A" * 80,
+            "STOP",
+        ]
+    )
     assert replies == [
-        "OK ID motionparallax-xytable 1", "OK POS 0.000", "ERR 4 not homed: send HOME first", "OK HOME 0.000",
-        "OK MOVE 30.000", "OK POS 30.000", "OK MOVE 12.500", "OK POS 12.500",
+        "OK ID motionparallax-xytable 1",
+        "OK POS 0.000",
+        "ERR 4 not homed: send HOME first",
+        "OK HOME 0.000",
+        "OK MOVE 30.000",
+        "OK POS 30.000",
+        "OK MOVE 12.500",
+        "OK POS 12.500",
         "OK CFG steps_per_mm=80.000 travel_mm=300.000 speed_mm_s=20.000",
-        "ERR 3 position must be in [0, 300.000] mm", "ERR 3 position must be in [0, 300.000] mm",
-        "ERR 2 bad number", "ERR 2 MOVE needs a position in mm", "ERR 2 bad number", "ERR 2 bad number",
-        "ERR 1 unknown command", "ERR 1 unknown command", "ERR 1 unknown command", "ERR 1 unknown command",
-        "ERR 5 line too long", "OK STOP 12.500"]
+        "ERR 3 position must be in [0, 300.000] mm",
+        "ERR 3 position must be in [0, 300.000] mm",
+        "ERR 2 bad number",
+        "ERR 2 MOVE needs a position in mm",
+        "ERR 2 bad number",
+        "ERR 2 bad number",
+        "ERR 1 unknown command",
+        "ERR 1 unknown command",
+        "ERR 1 unknown command",
+        "ERR 1 unknown command",
+        "ERR 5 line too long",
+        "OK STOP 12.500",
+    ]
 
 
 def test_firmware_stops_at_an_obstacle_and_needs_homing_again():
     assert firmware(["HOME", "MOVE 100", "POS?", "MOVE 5"], "37.5", "80", "300", "20", "0", "50") == [
-        "OK HOME 0.000", "ERR 6 limit switch hit at 49.500 mm: HOME again", "OK POS 49.500",
-        "ERR 4 not homed: send HOME first"]
+        "OK HOME 0.000",
+        "ERR 6 limit switch hit at 49.500 mm: HOME again",
+        "OK POS 49.500",
+        "ERR 4 not homed: send HOME first",
+    ]
 
 
 def test_driver_moves_the_table():

@@ -26,8 +26,17 @@ def texture_dir(tmp_path, small_images):
 
 
 def test_compose_pybullet_from_command_line_and_render(compose, texture_dir):
-    cfg = compose(["task=parallax", "data=pybullet", f"data.images={texture_dir}", "task.depth_min=1.2",
-                   "task.depth_max=1.8", "task.depth_step=0.3", "task.camera.hfov_deg=50"])
+    cfg = compose(
+        [
+            "task=parallax",
+            "data=pybullet",
+            f"data.images={texture_dir}",
+            "task.depth_min=1.2",
+            "task.depth_max=1.8",
+            "task.depth_step=0.3",
+            "task.camera.hfov_deg=50",
+        ]
+    )
     check_common(cfg)
     src = build_sweep_source(cfg)
     assert src.n_scenes == 3  # one scene per texture in the folder
@@ -65,8 +74,10 @@ def test_parallax_env_on_pybullet(build_parts):
 
 def test_user_obj_model(compose, tmp_path):
     obj = tmp_path / "board.obj"
-    obj.write_text("v -0.4 0 -0.3\nv 0.4 0 -0.3\nv 0.4 0 0.3\nv -0.4 0 0.3\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
-                   "vn 0 -1 0\nf 1/1/1 2/2/1 3/3/1\nf 1/1/1 3/3/1 4/4/1\n")
+    obj.write_text(
+        "v -0.4 0 -0.3\nv 0.4 0 -0.3\nv 0.4 0 0.3\nv -0.4 0 0.3\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
+        "vn 0 -1 0\nf 1/1/1 2/2/1 3/3/1\nf 1/1/1 3/3/1 4/4/1\n"
+    )
     cfg = compose([*FAST, f"data.object_model={obj}", "task.object_size=[0.8,0.6]"])
     src = build_sweep_source(cfg)
     near = src.sweep(0, 1.2)[2]
@@ -93,14 +104,38 @@ def test_parallax_pipeline_on_pybullet(tmp_path, compose, subprocess_env):
     from motionparallax import DepthEstimator
     from motionparallax.apps.train import run_training
 
-    cfg = compose([*FAST, "task.depth_min=1.4", "task.depth_max=1.6", "task.depth_step=0.2", "train.steps=30",
-                   "train.log_every=10", "train.progress=false", "task.depth.calibration_sweeps=2"])
+    cfg = compose(
+        [
+            *FAST,
+            "task.depth_min=1.4",
+            "task.depth_max=1.6",
+            "task.depth_step=0.2",
+            "train.steps=30",
+            "train.log_every=10",
+            "train.progress=false",
+            "task.depth.calibration_sweeps=2",
+        ]
+    )
     summary = run_training(cfg, tmp_path / "run")
     assert summary["renders"] > 0 and summary["renders_per_s"] > 0
     ev = tmp_path / "ev"
-    subprocess.run([sys.executable, "-m", "motionparallax.apps.evaluate", "task=parallax", f"checkpoint={tmp_path / 'run'}",
-                    "parallax.sweeps_per_depth=1", "parallax.random_uniform=0", "parallax.random_depths=[1.5]",
-                    f"hydra.run.dir={ev}"], check=True, env=subprocess_env, capture_output=True, timeout=600)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.evaluate",
+            "task=parallax",
+            f"checkpoint={tmp_path / 'run'}",
+            "parallax.sweeps_per_depth=1",
+            "parallax.random_uniform=0",
+            "parallax.random_depths=[1.5]",
+            f"hydra.run.dir={ev}",
+        ],
+        check=True,
+        env=subprocess_env,
+        capture_output=True,
+        timeout=600,
+    )
     m = json.loads((ev / "metrics.json").read_text())
     assert [r["depth_m"] for r in m["depth_table"]] == pytest.approx([1.4, 1.6])
     assert [r["depth_m"] for r in m["depth_table_random"]] == pytest.approx([1.5])

@@ -8,10 +8,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-from motionparallax.runtime.cli import CONF_DIR
-
 import pytest
 from omegaconf import OmegaConf
+
+from motionparallax.runtime.cli import CONF_DIR
 
 CONF = Path(CONF_DIR)
 
@@ -53,9 +53,23 @@ def _summaries(sweep, n):
 @pytest.mark.slow
 def test_joblib_launcher_runs_the_jobs_in_parallel(tmp_path, subprocess_env):
     sweep = tmp_path / "sweep"
-    proc = subprocess.Popen(TRAIN + ["seed=0,1", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "train.steps=1500",
-                                     "train.log_every=50", "train.num_envs=2", *TINY, f"hydra.sweep.dir={sweep}"],
-                            env=subprocess_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        TRAIN
+        + [
+            "seed=0,1",
+            "hydra/launcher=joblib",
+            "hydra.launcher.n_jobs=2",
+            "train.steps=1500",
+            "train.log_every=50",
+            "train.num_envs=2",
+            *TINY,
+            f"hydra.sweep.dir={sweep}",
+        ],
+        env=subprocess_env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
     s = _summaries(sweep, 2)
@@ -70,11 +84,25 @@ def test_joblib_launcher_runs_the_jobs_in_parallel(tmp_path, subprocess_env):
 @pytest.mark.slow
 def test_a_diverging_job_does_not_end_the_sweep(tmp_path, subprocess_env):
     sweep = tmp_path / "sweep"
-    res = subprocess.run(TRAIN + ["agent.alpha=1e30,0.1", "agent.anneal_steps=null", "train.steps=20", "train.num_envs=1",
-                                  *TINY, f"hydra.sweep.dir={sweep}"],
-                         env=subprocess_env, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+        TRAIN
+        + [
+            "agent.alpha=1e30,0.1",
+            "agent.anneal_steps=null",
+            "train.steps=20",
+            "train.num_envs=1",
+            *TINY,
+            f"hydra.sweep.dir={sweep}",
+        ],
+        env=subprocess_env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode != 0  # the multirun reports the failed job at the end
-    assert "became NaN or inf" in res.stderr and "Error executing job with overrides: ['agent.alpha=1e+30'" in res.stderr
+    assert (
+        "became NaN or inf" in res.stderr and "Error executing job with overrides: ['agent.alpha=1e+30'" in res.stderr
+    )
     assert not (_job(sweep, 0) / "train_summary.json").exists()
     # the next job ran all the same
     assert json.loads((_job(sweep, 1) / "train_summary.json").read_text())["steps"] == 20
@@ -117,6 +145,7 @@ def test_ray_cluster_config_fits_the_plugins_schema():
 @needs_optuna
 def test_optuna_sweeper_config_searches_values_the_app_accepts():
     from hydra.core.override_parser.overrides_parser import OverridesParser
+
     from motionparallax.runtime.schema import validate_config
 
     cfg = _hydra_compose(["hydra/sweeper=optuna_nac"])
@@ -144,9 +173,22 @@ def test_optuna_sweeper_config_searches_values_the_app_accepts():
 @pytest.mark.slow
 def test_optuna_study_runs_trials_and_keeps_the_best(tmp_path, subprocess_env):
     sweep = tmp_path / "sweep"
-    res = subprocess.run(TRAIN + ["hydra/sweeper=optuna_nac", "hydra.sweeper.n_trials=2", "train.steps=60",
-                                  "train.log_every=10", "train.num_envs=2", *TINY, f"hydra.sweep.dir={sweep}"],
-                         env=subprocess_env, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+        TRAIN
+        + [
+            "hydra/sweeper=optuna_nac",
+            "hydra.sweeper.n_trials=2",
+            "train.steps=60",
+            "train.log_every=10",
+            "train.num_envs=2",
+            *TINY,
+            f"hydra.sweep.dir={sweep}",
+        ],
+        env=subprocess_env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stderr
     s = _summaries(sweep, 2)
     assert {x["objective"] for x in s} == {"train_ame_mean_px"}  # train.objective=mean, from the sweeper's params
@@ -155,7 +197,12 @@ def test_optuna_study_runs_trials_and_keeps_the_best(tmp_path, subprocess_env):
     assert set(best.best_params) == SEARCHED
     assert 0.02 <= best.best_params["agent.alpha"] <= 0.5 and 0.1 <= best.best_params["agent.feature_gain"] <= 2.0
     job = OmegaConf.load(_job(sweep, 0) / ".hydra" / "config.yaml")
-    assert job.train.objective == "mean" and job.agent.feature_scaling in ("standardize", "standardize_l2", "rms_l2", "l2")
+    assert job.train.objective == "mean" and job.agent.feature_scaling in (
+        "standardize",
+        "standardize_l2",
+        "rms_l2",
+        "l2",
+    )
 
 
 def test_learning_curve_objectives():

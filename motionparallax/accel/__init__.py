@@ -29,8 +29,14 @@ import dataclasses
 
 BACKENDS = ("auto", "native", "torch")  # coder.backend: native where it runs, always native, the reference only
 
-_NATIVE_CLASSES = ("NativeRetina", "NativeSparseCoder", "NativeMultiScaleCoder", "NativeFeatureScaler",
-                   "NativeNaturalActorCriticLoss", "NativeVergenceEnv")
+_NATIVE_CLASSES = (
+    "NativeRetina",
+    "NativeSparseCoder",
+    "NativeMultiScaleCoder",
+    "NativeFeatureScaler",
+    "NativeNaturalActorCriticLoss",
+    "NativeVergenceEnv",
+)
 
 
 def __getattr__(name: str):  # the native classes and the native crop_views, imported on first use
@@ -56,9 +62,14 @@ def registry() -> dict[type, type]:
     from motionparallax.coding.retina import Retina
     from motionparallax.envs.vergence import VergenceEnv
 
-    return {Retina: m.NativeRetina, SparseCoder: m.NativeSparseCoder, MultiScaleCoder: m.NativeMultiScaleCoder,
-            FeatureScaler: m.NativeFeatureScaler, NaturalActorCriticLoss: m.NativeNaturalActorCriticLoss,
-            VergenceEnv: m.NativeVergenceEnv}
+    return {
+        Retina: m.NativeRetina,
+        SparseCoder: m.NativeSparseCoder,
+        MultiScaleCoder: m.NativeMultiScaleCoder,
+        FeatureScaler: m.NativeFeatureScaler,
+        NaturalActorCriticLoss: m.NativeNaturalActorCriticLoss,
+        VergenceEnv: m.NativeVergenceEnv,
+    }
 
 
 def implementation(cls: type, backend: str = "auto") -> type:
@@ -132,8 +143,10 @@ def select_step(cfg, env, agent):
 
     if not operators.load():
         if backend == "native":
-            raise RuntimeError(f"coder.backend=native: the native training step cannot be built here "
-                               f"({operators.unavailable_reason()}); use coder.backend=auto or torch")
+            raise RuntimeError(
+                f"coder.backend=native: the native training step cannot be built here "
+                f"({operators.unavailable_reason()}); use coder.backend=auto or torch"
+            )
         return FusedStep(env, agent)  # operators.load has warned, once
     return NativeStep(env, agent)
 

@@ -96,9 +96,12 @@ def load() -> ctypes.CDLL | None:
         lib = ctypes.CDLL(str(_compile(cc)))
     except (OSError, BuildError) as e:
         _error = str(e)
-        warn_unavailable("the native matching-pursuit kernel", _error,
-                         "matching pursuit, the retina's patches and the crops run as torch ops, several times "
-                         "slower on the CPU (install a C compiler, or set CC)")
+        warn_unavailable(
+            "the native matching-pursuit kernel",
+            _error,
+            "matching pursuit, the retina's patches and the crops run as torch ops, several times "
+            "slower on the CPU (install a C compiler, or set CC)",
+        )
         return None
     p, i, L = ctypes.c_void_p, ctypes.c_int, ctypes.c_long
     lib.mp_encode.argtypes = [p] * 9 + [L, L, i, i, i, i]
@@ -128,8 +131,14 @@ MAX_DIM = 4096  # the kernel keeps a row's residual (D floats) on its stack
 def supports(x: torch.Tensor, dictionary: torch.Tensor) -> bool:
     """Whether the kernel can take these tensors: float32 on the CPU, rows of at most :data:`MAX_DIM`
     (anything else uses the torch loop)."""
-    return (x.device.type == "cpu" and dictionary.device.type == "cpu" and x.dtype == torch.float32
-            and dictionary.dtype == torch.float32 and not x.requires_grad and x.shape[-1] <= MAX_DIM)
+    return (
+        x.device.type == "cpu"
+        and dictionary.device.type == "cpu"
+        and x.dtype == torch.float32
+        and dictionary.dtype == torch.float32
+        and not x.requires_grad
+        and x.shape[-1] <= MAX_DIM
+    )
 
 
 class NativeCode(NamedTuple):
@@ -180,10 +189,17 @@ def encode(x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor
     x, dictionary, gram = x.contiguous(), dictionary.contiguous(), gram.contiguous()
     m, d = x.shape
     n = dictionary.shape[0]
-    if not (supports(x, dictionary) and dictionary.shape[1] == d and gram.shape == (n, n)
-            and gram.dtype == torch.float32 and gram.device.type == "cpu"):
-        raise ValueError(f"native.encode takes float32 CPU tensors x (M, D ≤ {MAX_DIM}), atoms (N, D) and their "
-                         f"Gram matrix (N, N); got {tuple(x.shape)}, {tuple(dictionary.shape)}, {tuple(gram.shape)}")
+    if not (
+        supports(x, dictionary)
+        and dictionary.shape[1] == d
+        and gram.shape == (n, n)
+        and gram.dtype == torch.float32
+        and gram.device.type == "cpu"
+    ):
+        raise ValueError(
+            f"native.encode takes float32 CPU tensors x (M, D ≤ {MAX_DIM}), atoms (N, D) and their "
+            f"Gram matrix (N, N); got {tuple(x.shape)}, {tuple(dictionary.shape)}, {tuple(gram.shape)}"
+        )
     if group < 1 or m % group:
         raise ValueError(f"{m} rows do not split into groups of {group}")
     support = torch.empty(m, k, dtype=torch.int32)
@@ -197,9 +213,23 @@ def encode(x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor
         r1 = min(m, r0 + rows)
         c = corr[: r1 - r0]
         torch.mm(x[r0:r1], dictionary.T, out=c)
-        got = lib.mp_encode(c.data_ptr(), gram.data_ptr(), dictionary.data_ptr(), x[r0].data_ptr(),
-                            support[r0].data_ptr(), value[r0].data_ptr(), xsq[r0:].data_ptr(), rsq[r0:].data_ptr(),
-                            pooled[r0 // group].data_ptr(), r1 - r0, group, n, d, int(k), threads)
+        got = lib.mp_encode(
+            c.data_ptr(),
+            gram.data_ptr(),
+            dictionary.data_ptr(),
+            x[r0].data_ptr(),
+            support[r0].data_ptr(),
+            value[r0].data_ptr(),
+            xsq[r0:].data_ptr(),
+            rsq[r0:].data_ptr(),
+            pooled[r0 // group].data_ptr(),
+            r1 - r0,
+            group,
+            n,
+            d,
+            int(k),
+            threads,
+        )
         if got < 0:
             raise ValueError(f"the native kernel refused N={n}, D={d}, k={k}, group={group}: use coder.backend=torch")
     return NativeCode(x, dictionary, dictionary._version, support, value, xsq, rsq, pooled)
@@ -216,9 +246,21 @@ def gradient_sum(code: NativeCode, eps: float) -> torch.Tensor:
     threads = max(1, min(torch.get_num_threads(), m // 256))  # as the kernel clamps it: 256 rows a thread at least
     grad = code.x.new_empty(n, d)
     scratch = code.x.new_empty(threads - 1, n, d)
-    got = lib.mp_gradient(dictionary.data_ptr(), code.x.data_ptr(), code.support.data_ptr(), code.value.data_ptr(),
-                          code.signal_energy.data_ptr(), grad.data_ptr(), scratch.data_ptr(), m, n, d, k, float(eps),
-                          threads)
+    got = lib.mp_gradient(
+        dictionary.data_ptr(),
+        code.x.data_ptr(),
+        code.support.data_ptr(),
+        code.value.data_ptr(),
+        code.signal_energy.data_ptr(),
+        grad.data_ptr(),
+        scratch.data_ptr(),
+        m,
+        n,
+        d,
+        k,
+        float(eps),
+        threads,
+    )
     if got < 0:
         raise ValueError(f"the native kernel refused D={d}: use coder.backend=torch")
     return grad
@@ -229,13 +271,22 @@ def step_atoms(dictionary: torch.Tensor, grad: torch.Tensor, scale: float, eps: 
     whose gradient row is all zero (picked by no code) are left exactly as they are.  Returns the indices
     of the atoms that moved (int32), for :func:`refresh_gram`."""
     lib = _lib_or_raise()
-    if not (dictionary.is_contiguous() and grad.is_contiguous() and dictionary.shape == grad.shape
-            and dictionary.dtype == grad.dtype == torch.float32 and dictionary.device.type == "cpu"):
-        raise ValueError(f"native.step_atoms takes contiguous float32 CPU tensors of one shape, got "
-                         f"{tuple(dictionary.shape)} and {tuple(grad.shape)}")
+    if not (
+        dictionary.is_contiguous()
+        and grad.is_contiguous()
+        and dictionary.shape == grad.shape
+        and dictionary.dtype == grad.dtype == torch.float32
+        and dictionary.device.type == "cpu"
+    ):
+        raise ValueError(
+            f"native.step_atoms takes contiguous float32 CPU tensors of one shape, got "
+            f"{tuple(dictionary.shape)} and {tuple(grad.shape)}"
+        )
     n, d = dictionary.shape
     changed = torch.empty(n, dtype=torch.int32)
-    moved = lib.mp_step_atoms(dictionary.data_ptr(), grad.data_ptr(), n, d, float(scale), float(eps), changed.data_ptr())
+    moved = lib.mp_step_atoms(
+        dictionary.data_ptr(), grad.data_ptr(), n, d, float(scale), float(eps), changed.data_ptr()
+    )
     torch.autograd.graph.increment_version(dictionary)  # the C write is in place: codes made before see it
     return changed[:moved]
 
@@ -250,7 +301,9 @@ def refresh_gram(dictionary: torch.Tensor, gram: torch.Tensor, changed: torch.Te
     if 4 * c >= 3 * n:
         torch.mm(dictionary, dictionary.T, out=gram)
         return
-    if not (gram.is_contiguous() and gram.shape == (n, n) and gram.dtype == torch.float32 and changed.dtype == torch.int32):
+    if not (
+        gram.is_contiguous() and gram.shape == (n, n) and gram.dtype == torch.float32 and changed.dtype == torch.int32
+    ):
         raise ValueError("native.refresh_gram takes a contiguous float32 (N, N) Gram matrix and int32 indices")
     rows = dictionary.index_select(0, changed) @ dictionary.T
     _lib_or_raise().mp_gram_rows(gram.data_ptr(), rows.data_ptr(), changed.data_ptr(), c, n)
@@ -270,8 +323,15 @@ def binocular_patches(reduced: torch.Tensor, patch: int, stride: int, eps: float
     return out
 
 
-def crop(images: torch.Tensor, index: torch.Tensor, col: torch.Tensor, row: torch.Tensor, frac: torch.Tensor,
-         size: int, out: torch.Tensor | None = None) -> torch.Tensor:
+def crop(
+    images: torch.Tensor,
+    index: torch.Tensor,
+    col: torch.Tensor,
+    row: torch.Tensor,
+    frac: torch.Tensor,
+    size: int,
+    out: torch.Tensor | None = None,
+) -> torch.Tensor:
     """``(V, size, size)`` windows of the ``(n, H, W)`` bank at whole-pixel ``col``/``row`` (long, ``(V,)``),
     interpolated towards the next column by ``frac``, written into ``out`` when given (a reused buffer);
     raises IndexError when a window leaves the bank."""
@@ -283,8 +343,23 @@ def crop(images: torch.Tensor, index: torch.Tensor, col: torch.Tensor, row: torc
     images = images.contiguous()
     if out is None or out.shape != (v, size, size) or out.dtype != torch.float32 or not out.is_contiguous():
         out = images.new_empty(v, size, size)
-    if lib.mp_crop(images.data_ptr(), index.data_ptr(), col.data_ptr(), row.data_ptr(), frac.data_ptr(), out.data_ptr(),
-                   v, n, h, w, int(size), torch.get_num_threads()) < 0:
+    if (
+        lib.mp_crop(
+            images.data_ptr(),
+            index.data_ptr(),
+            col.data_ptr(),
+            row.data_ptr(),
+            frac.data_ptr(),
+            out.data_ptr(),
+            v,
+            n,
+            h,
+            w,
+            int(size),
+            torch.get_num_threads(),
+        )
+        < 0
+    ):
         raise IndexError(f"a {size} px view leaves the {n} × {h} × {w} image bank")
     return out
 

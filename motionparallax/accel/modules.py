@@ -33,8 +33,15 @@ from motionparallax.coding.retina import Retina
 from motionparallax.envs.vergence import ActiveCodingMixin, VergenceEnv
 from motionparallax.sources.image_bank import crop_views as torch_crop_views
 
-def crop_views(images: torch.Tensor, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, size: int,
-               out: torch.Tensor | None = None) -> torch.Tensor:
+
+def crop_views(
+    images: torch.Tensor,
+    index: torch.Tensor,
+    x0: torch.Tensor,
+    y0: torch.Tensor,
+    size: int,
+    out: torch.Tensor | None = None,
+) -> torch.Tensor:
     """:func:`motionparallax.sources.image_bank.crop_views` by the kernel where it runs (float32 CPU bank),
     written into ``out`` when it fits; the reference crop elsewhere."""
     if kernel.supports(images, images) and kernel.load() is not None:
@@ -50,14 +57,18 @@ def _kernel_runs(x: torch.Tensor, dictionary: torch.Tensor, backend: str) -> boo
     if kernel.supports(x, dictionary) and kernel.load() is not None:
         return True
     if backend == "native":
-        why = kernel.unavailable_reason() if kernel.supports(x, dictionary) else \
-            f"it takes float32 CPU tensors of at most {kernel.MAX_DIM} dimensions"
+        why = (
+            kernel.unavailable_reason()
+            if kernel.supports(x, dictionary)
+            else f"it takes float32 CPU tensors of at most {kernel.MAX_DIM} dimensions"
+        )
         raise RuntimeError(f"coder.backend=native cannot run here: {why}; use coder.backend=auto or torch")
     return False
 
 
-def matching_pursuit(x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor | None = None,
-                     backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+def matching_pursuit(
+    x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor | None = None, backend: str = "auto"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`motionparallax.coding.coder.matching_pursuit` with ``backend``: ``"native"`` (the C kernel;
     float32 on the CPU), ``"torch"`` (the reference), or ``"auto"``: native where it can run.  Both make
     the same picks; coefficients and residuals agree to float rounding."""
@@ -84,8 +95,14 @@ class NativeRetina(Retina):
             return kernel.binocular_patches(self.reduce(both, name), spec.patch, spec.stride, _EPS)
         return super().binocular(both, name)
 
-    def crop(self, images: torch.Tensor, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor,
-             out: torch.Tensor | None = None) -> torch.Tensor:
+    def crop(
+        self,
+        images: torch.Tensor,
+        index: torch.Tensor,
+        x0: torch.Tensor,
+        y0: torch.Tensor,
+        out: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         return crop_views(images, index, x0, y0, self.view_size, out)
 
 
@@ -96,8 +113,9 @@ class NativeSparseCode(SparseCode):
 
     __slots__ = ("kernel", "_shape")
 
-    def __init__(self, error: torch.Tensor, pooled: torch.Tensor, code: kernel.NativeCode,
-                 shape: tuple[int, ...]) -> None:
+    def __init__(
+        self, error: torch.Tensor, pooled: torch.Tensor, code: kernel.NativeCode, shape: tuple[int, ...]
+    ) -> None:
         super().__init__(None, None, error, pooled)
         self.kernel, self._shape = code, shape  # shape: (*B, P, D) of the input, to shape the lazily built tensors
 
@@ -160,23 +178,36 @@ class NativeMultiScaleCoder(MultiScaleCoder):
         classes, k, atoms or Gram matrices are other objects than last time (a load, a move to another device).
         The key holds the objects themselves, so no id is reused while it is kept."""
         coders = self.coders.values()
-        key = (retina, type(retina), combine,
-               *(x for c in coders for x in (c, type(c), c.backend, c.k, c.dictionary, c.gram)))
+        key = (
+            retina,
+            type(retina),
+            combine,
+            *(x for c in coders for x in (c, type(c), c.backend, c.k, c.dictionary, c.gram)),
+        )
         old = self._coding_key
         if old is None or len(old) != len(key) or any(a is not b for a, b in zip(old, key)):
-            ok = isinstance(retina, NativeRetina) and all(isinstance(c, NativeSparseCoder) and c.backend != "torch"
-                                                          for c in coders) and ops.can_code(retina, self)
+            ok = (
+                isinstance(retina, NativeRetina)
+                and all(isinstance(c, NativeSparseCoder) and c.backend != "torch" for c in coders)
+                and ops.can_code(retina, self)
+            )
             self._coding_key, self._coding = key, ops.CodingArgs.of(retina, self, combine) if ok else None
         return self._coding
 
-    def code_views(self, retina, left: torch.Tensor, right: torch.Tensor | None, learn: bool,
-                   combine: str) -> tuple[torch.Tensor, torch.Tensor] | None:
+    def code_views(
+        self, retina, left: torch.Tensor, right: torch.Tensor | None, learn: bool, combine: str
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
         coding = self.coding(retina, combine)
         if coding is None:
             return None
         views = left if right is None else torch.cat([left, right], 0)
-        if views.dim() == 3 and views.shape[0] % 2 == 0 and views.shape[-1] == views.shape[-2] == retina.view_size \
-                and views.dtype == torch.float32 and views.is_contiguous():
+        if (
+            views.dim() == 3
+            and views.shape[0] % 2 == 0
+            and views.shape[-1] == views.shape[-2] == retina.view_size
+            and views.dtype == torch.float32
+            and views.is_contiguous()
+        ):
             return ops.code_views(views, coding, learn)
         return None
 
@@ -202,15 +233,34 @@ class NativeNaturalActorCriticLoss(NaturalActorCriticLoss):
     backend = "auto"
 
     @torch.no_grad()
-    def update(self, pooled: torch.Tensor, action: torch.Tensor, next_pooled: torch.Tensor,
-               reward: torch.Tensor, features: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def update(
+        self,
+        pooled: torch.Tensor,
+        action: torch.Tensor,
+        next_pooled: torch.Tensor,
+        reward: torch.Tensor,
+        features: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
         theta = self.actor.weight
         if pooled.dim() != 2 or not ops.can_act(self.scaler, theta):
             return super().update(pooled, action, next_pooled, reward, features)
         alpha, beta, xi = (c * self.step_scale for c in (self.alpha, self.beta, self.xi))
         f = ops.features(self.scaler, pooled) if features is None else features
-        d = ops.nac_update(self.scaler, f, action, next_pooled, reward, theta, self.natural_gradient,
-                           self.critic.module.weight, self.avg_reward, alpha, beta, xi, self.weight_decay).unbind()
+        d = ops.nac_update(
+            self.scaler,
+            f,
+            action,
+            next_pooled,
+            reward,
+            theta,
+            self.natural_gradient,
+            self.critic.module.weight,
+            self.avg_reward,
+            alpha,
+            beta,
+            xi,
+            self.weight_decay,
+        ).unbind()
         return {"td_error": d[0], "avg_reward": d[1], "entropy": d[2], "natural_gradient_norm": d[3]}
 
 
@@ -232,8 +282,11 @@ class NativeVergenceEnv(VergenceEnv):
         it cannot run (then the step calls :meth:`step_arrays`): not for a subclass that moves, observes or
         steps otherwise (it keeps its own Python methods)."""
         cls = type(self)
-        if cls._move is not VergenceEnv._move or cls.observe_arrays is not NativeVergenceEnv.observe_arrays \
-                or cls.step_arrays is not ActiveCodingMixin.step_arrays:
+        if (
+            cls._move is not VergenceEnv._move
+            or cls.observe_arrays is not NativeVergenceEnv.observe_arrays
+            or cls.step_arrays is not ActiveCodingMixin.step_arrays
+        ):
             return None
         coding = self._coding()
         return None if coding is None else ops.EnvArgs(self, coding)

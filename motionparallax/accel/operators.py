@@ -46,10 +46,32 @@ def _compile(cxx: str) -> str:
     includes = [f"-I{root / 'include'}", f"-I{root / 'include' / 'torch' / 'csrc' / 'api' / 'include'}"]  # setuptools
     libdir = str(root / "lib")
     abi = f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}"
-    command = [cxx, *FLAGS, abi, *includes, str(SOURCE), "-x", "c", str(kernel.SOURCE), "-x", "none",
-               f"-L{libdir}", "-lc10", "-ltorch_cpu", f"-Wl,-rpath,{libdir}", "-Wl,-Bsymbolic", "-lpthread", "-lm"]
-    key = (SOURCE.read_bytes() + kernel.SOURCE.read_bytes() + " ".join(command).encode() + torch.__version__.encode()
-           + kernel._cpu_signature())
+    command = [
+        cxx,
+        *FLAGS,
+        abi,
+        *includes,
+        str(SOURCE),
+        "-x",
+        "c",
+        str(kernel.SOURCE),
+        "-x",
+        "none",
+        f"-L{libdir}",
+        "-lc10",
+        "-ltorch_cpu",
+        f"-Wl,-rpath,{libdir}",
+        "-Wl,-Bsymbolic",
+        "-lpthread",
+        "-lm",
+    ]
+    key = (
+        SOURCE.read_bytes()
+        + kernel.SOURCE.read_bytes()
+        + " ".join(command).encode()
+        + torch.__version__.encode()
+        + kernel._cpu_signature()
+    )
     try:
         return str(cached_build("mp-step.so", key, command))
     except BuildError:  # a compiler without -march=native for this CPU: the portable build
@@ -73,9 +95,12 @@ def load() -> bool:
         torch.ops.load_library(_compile(cxx))
     except (OSError, BuildError, RuntimeError) as e:
         _error = str(e)
-        kernel.warn_unavailable("the native training step", _error,
-                                "training runs the Python step, about 2-3x slower at B = 1 (the feature "
-                                "statistics, NAC updates and one-call coding run as torch ops)")
+        kernel.warn_unavailable(
+            "the native training step",
+            _error,
+            "training runs the Python step, about 2-3x slower at B = 1 (the feature "
+            "statistics, NAC updates and one-call coding run as torch ops)",
+        )
         return False
     _loaded = True
     return True
@@ -96,8 +121,12 @@ def can_code(retina, coder) -> bool:
     if len({c.k for c in coders}) != 1 or len({c.n_atoms for c in coders}) != 1:
         return False  # the operator takes one k and one N for every scale
     for c in coders:
-        if not kernel.supports(c.dictionary, c.dictionary) or c.gram.shape != (c.n_atoms, c.n_atoms) \
-                or not c.gram.is_contiguous() or not c.dictionary.is_contiguous():
+        if (
+            not kernel.supports(c.dictionary, c.dictionary)
+            or c.gram.shape != (c.n_atoms, c.n_atoms)
+            or not c.gram.is_contiguous()
+            or not c.dictionary.is_contiguous()
+        ):
             return False
     return load()
 
@@ -128,18 +157,36 @@ class CodingArgs:
     concat: bool
 
     @classmethod
-    def of(cls, retina, coder, combine: str) -> "CodingArgs":
+    def of(cls, retina, coder, combine: str) -> CodingArgs:
         names = list(retina.scales)
         coders = [coder.coders[s] for s in names]
         specs = [retina.scales[s] for s in names]
-        return cls([getattr(retina, f"pyramid_{s}") for s in names], [c.dictionary for c in coders],
-                   [c.gram for c in coders], [sp.window for sp in specs], [sp.stride for sp in specs], retina.patch,
-                   coders[0].k, coders, combine == "concat")
+        return cls(
+            [getattr(retina, f"pyramid_{s}") for s in names],
+            [c.dictionary for c in coders],
+            [c.gram for c in coders],
+            [sp.window for sp in specs],
+            [sp.stride for sp in specs],
+            retina.patch,
+            coders[0].k,
+            coders,
+            combine == "concat",
+        )
 
     def flat(self, learn: bool) -> list:
         """The arguments in the operators' order (``pyramids … lrs, learn, concat``)."""
-        return [self.pyramids, self.dictionaries, self.grams, self.windows, self.strides, self.patch, self.k,
-                [c.lr for c in self.coders], bool(learn), self.concat]
+        return [
+            self.pyramids,
+            self.dictionaries,
+            self.grams,
+            self.windows,
+            self.strides,
+            self.patch,
+            self.k,
+            [c.lr for c in self.coders],
+            bool(learn),
+            self.concat,
+        ]
 
 
 def _scaling(scaler) -> tuple:
@@ -164,20 +211,44 @@ class AgentArgs:
     avg_reward: torch.Tensor
 
     @classmethod
-    def of(cls, agent) -> "AgentArgs":
+    def of(cls, agent) -> AgentArgs:
         loss = agent.loss
-        return cls(agent.scaler, loss, agent.scaler.mean, agent.scaler.var, _scaling(agent.scaler), loss.actor.weight,
-                   loss.natural_gradient, loss.critic.module.weight, loss.avg_reward)
+        return cls(
+            agent.scaler,
+            loss,
+            agent.scaler.mean,
+            agent.scaler.var,
+            _scaling(agent.scaler),
+            loss.actor.weight,
+            loss.natural_gradient,
+            loss.critic.module.weight,
+            loss.avg_reward,
+        )
 
     def current(self, agent) -> bool:
         """Whether these are still ``agent``'s tensors (not after θ or the statistics were replaced)."""
-        return self.scaler is agent.scaler and self.loss is agent.loss and self.mean is agent.scaler.mean \
+        return (
+            self.scaler is agent.scaler
+            and self.loss is agent.loss
+            and self.mean is agent.scaler.mean
             and self.theta is agent.loss.actor.weight
+        )
 
     def flat(self) -> list:
         loss, c = self.loss, self.loss.step_scale
-        return [self.mean, self.var, *self.scaling, self.theta, self.w, self.v, self.avg_reward, loss.alpha * c,
-                loss.beta * c, loss.xi * c, loss.weight_decay]
+        return [
+            self.mean,
+            self.var,
+            *self.scaling,
+            self.theta,
+            self.w,
+            self.v,
+            self.avg_reward,
+            loss.alpha * c,
+            loss.beta * c,
+            loss.xi * c,
+            loss.weight_decay,
+        ]
 
 
 @dataclass
@@ -191,17 +262,31 @@ class EnvArgs:
 
     def flat(self) -> list:
         e = self.env
-        return [e.bank.images, e._index, e._x0, e._y0, e._disparity, e._vergence, e._iteration, e.actions,
-                e.max_vergence, e._period, e.bank.view, *self.coding.flat(e.learn_coder)]
+        return [
+            e.bank.images,
+            e._index,
+            e._x0,
+            e._y0,
+            e._disparity,
+            e._vergence,
+            e._iteration,
+            e.actions,
+            e.max_vergence,
+            e._period,
+            e.bank.view,
+            *self.coding.flat(e.learn_coder),
+        ]
 
 
-def code_shifted_pairs(bank, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, shift: torch.Tensor,
-                       coding: CodingArgs, learn: bool) -> tuple[torch.Tensor, torch.Tensor]:
+def code_shifted_pairs(
+    bank, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, shift: torch.Tensor, coding: CodingArgs, learn: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`code_views` of the B binocular pairs of the shift source, cropped in the same call: the left
     views at ``(x0, y0)`` of ``bank`` image ``index``, the right ones at ``x0 + shift`` (``(B,)`` each; the
     crop of :meth:`ImageBank.crop`).  Raises IndexError when a view leaves the bank."""
-    return _ops().code_shifted_pairs(bank.images, index, x0, y0, shift.to(torch.float32), bank.view,
-                                     *coding.flat(learn))
+    return _ops().code_shifted_pairs(
+        bank.images, index, x0, y0, shift.to(torch.float32), bank.view, *coding.flat(learn)
+    )
 
 
 def code_views(views: torch.Tensor, coding: CodingArgs, learn: bool) -> tuple[torch.Tensor, torch.Tensor]:
@@ -214,8 +299,13 @@ def code_views(views: torch.Tensor, coding: CodingArgs, learn: bool) -> tuple[to
 def can_act(scaler, theta: torch.Tensor) -> bool:
     """Whether :func:`policy_sample` and :func:`nac_update` can run for this scaler and actor (CPU float32)."""
     mean = scaler.mean
-    return mean.device.type == "cpu" and mean.dtype == torch.float32 and theta.device.type == "cpu" \
-        and theta.dtype == torch.float32 and load()
+    return (
+        mean.device.type == "cpu"
+        and mean.dtype == torch.float32
+        and theta.device.type == "cpu"
+        and theta.dtype == torch.float32
+        and load()
+    )
 
 
 def features(scaler, pooled: torch.Tensor) -> torch.Tensor:
@@ -231,24 +321,50 @@ def policy_sample(scaler, theta: torch.Tensor, pooled: torch.Tensor) -> tuple[to
     return _ops().policy_sample(pooled.contiguous(), scaler.mean, scaler.var, theta.detach(), *_scaling(scaler))
 
 
-def nac_update(scaler, features: torch.Tensor, action: torch.Tensor, next_pooled: torch.Tensor, reward: torch.Tensor,
-               theta: torch.Tensor, w: torch.Tensor, v: torch.Tensor, avg_reward: torch.Tensor,
-               alpha: float, beta: float, xi: float, weight_decay: float) -> torch.Tensor:
+def nac_update(
+    scaler,
+    features: torch.Tensor,
+    action: torch.Tensor,
+    next_pooled: torch.Tensor,
+    reward: torch.Tensor,
+    theta: torch.Tensor,
+    w: torch.Tensor,
+    v: torch.Tensor,
+    avg_reward: torch.Tensor,
+    alpha: float,
+    beta: float,
+    xi: float,
+    weight_decay: float,
+) -> torch.Tensor:
     """The recurrences of table 2.1 in place on θ, w, v and Ĵ, for features ``(B, F')``, actions ``(B,)``, the
     next pooled activity ``(B, F)`` (scaled here as ``scaler`` does) and rewards ``(B, 1)``; returns
     (td_error, avg_reward, entropy, natural_gradient_norm) as one ``(4,)`` tensor (see
     :meth:`NaturalActorCriticLoss.update`)."""
     f = features.to(torch.float32).contiguous()
     return _ops().nac_update(
-        f, action.reshape(-1).long().contiguous(), next_pooled.to(torch.float32).contiguous(),
-        reward.reshape(-1, 1).to(torch.float32).contiguous(), scaler.mean, scaler.var, *_scaling(scaler), theta, w,
-        v, avg_reward, alpha, beta, xi, weight_decay)
+        f,
+        action.reshape(-1).long().contiguous(),
+        next_pooled.to(torch.float32).contiguous(),
+        reward.reshape(-1, 1).to(torch.float32).contiguous(),
+        scaler.mean,
+        scaler.var,
+        *_scaling(scaler),
+        theta,
+        w,
+        v,
+        avg_reward,
+        alpha,
+        beta,
+        xi,
+        weight_decay,
+    )
 
 
 def stats_update(scaler, pooled: torch.Tensor) -> None:
     """``scaler.update(pooled)`` for ``(B, F)`` pooled activity, in place."""
-    _ops().stats_update(pooled.contiguous(), scaler.mean, scaler.var, scaler.count, scaler.transform == "sqrt",
-                        scaler.rate)
+    _ops().stats_update(
+        pooled.contiguous(), scaler.mean, scaler.var, scaler.count, scaler.transform == "sqrt", scaler.rate
+    )
 
 
 def vergence_step(pooled: torch.Tensor, agent: AgentArgs, env: EnvArgs, update_stats: bool) -> list[torch.Tensor]:
@@ -258,5 +374,6 @@ def vergence_step(pooled: torch.Tensor, agent: AgentArgs, env: EnvArgs, update_s
     the next pooled activity.  Returns (action, pooled, errors, reward, disparity, vergence, retinal
     disparity, iteration, done, terminated, truncated, td_error, avg_reward, entropy, natural_gradient_norm)."""
     scaler = agent.scaler
-    return _ops().vergence_step(pooled.contiguous(), *agent.flat(), *env.flat(), scaler.count, scaler.rate,
-                                bool(update_stats))
+    return _ops().vergence_step(
+        pooled.contiguous(), *agent.flat(), *env.flat(), scaler.count, scaler.rate, bool(update_stats)
+    )

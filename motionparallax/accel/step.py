@@ -46,10 +46,20 @@ class NativeStep(FusedStep):
         if env_args is None:
             return super().transition(pooled, update_stats)
         stats_here = update_stats and self.agent.scaler.tracks_stats  # policy … NAC update in one native call
-        (action, p, err, reward, disp, verg, ret, it, done, term, trunc, td_error, avg_reward, entropy,
-         ng_norm) = ops.vergence_step(pooled, self.agent_args(), env_args, stats_here)
-        nxt = {"pooled_activity": p, "reconstruction_error": err, "disparity": disp, "vergence": verg,
-               "retinal_disparity": ret, "iteration": it, "reward": reward, "done": done, "terminated": term,
-               "truncated": trunc}
+        (action, p, err, reward, disp, verg, ret, it, done, term, trunc, td_error, avg_reward, entropy, ng_norm) = (
+            ops.vergence_step(pooled, self.agent_args(), env_args, stats_here)
+        )
+        nxt = {
+            "pooled_activity": p,
+            "reconstruction_error": err,
+            "disparity": disp,
+            "vergence": verg,
+            "retinal_disparity": ret,
+            "iteration": it,
+            "reward": reward,
+            "done": done,
+            "terminated": term,
+            "truncated": trunc,
+        }
         diag = {"td_error": td_error, "avg_reward": avg_reward, "entropy": entropy, "natural_gradient_norm": ng_norm}
         return action, nxt, diag, stats_here

@@ -39,8 +39,17 @@ class FeatureScaler(nn.Module):
         eps: added to variances and norms.
     """
 
-    def __init__(self, n_features: int, *, transform: str = "none", scaling: str = "standardize",
-                 rate: float = 1e-3, gain: float = 1.0, bias: float = 0.0, eps: float = 1e-6) -> None:
+    def __init__(
+        self,
+        n_features: int,
+        *,
+        transform: str = "none",
+        scaling: str = "standardize",
+        rate: float = 1e-3,
+        gain: float = 1.0,
+        bias: float = 0.0,
+        eps: float = 1e-6,
+    ) -> None:
         super().__init__()
         if transform not in TRANSFORMS:
             raise ValueError(f"agent.feature_transform={transform!r}: choose one of {TRANSFORMS}")
@@ -50,7 +59,13 @@ class FeatureScaler(nn.Module):
             raise ValueError(f"agent.feature_rate={rate} must lie in (0, 1]")
         if not gain > 0:
             raise ValueError(f"agent.feature_gain={gain} must be > 0")
-        self.transform, self.scaling, self.rate, self.gain, self.eps = transform, scaling, float(rate), float(gain), float(eps)
+        self.transform, self.scaling, self.rate, self.gain, self.eps = (
+            transform,
+            scaling,
+            float(rate),
+            float(gain),
+            float(eps),
+        )
         self.standardizes = scaling.startswith("standardize")
         self.tracks_stats = self.standardizes or scaling == "rms_l2"
         self.bias = float(bias)

@@ -27,8 +27,8 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.objectives import LossModule
 
-from motionparallax.agent.policy import GibbsPolicy
 from motionparallax.agent.features import FeatureScaler
+from motionparallax.agent.policy import GibbsPolicy
 
 
 class NaturalActorCriticLoss(LossModule):
@@ -67,8 +67,17 @@ class NaturalActorCriticLoss(LossModule):
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
 
-    def __init__(self, scaler: FeatureScaler, actor: GibbsPolicy, critic: TensorDictModule, *,
-                 alpha: float = 0.1, beta: float = 0.01, xi: float = 0.01, weight_decay: float = 0.0) -> None:
+    def __init__(
+        self,
+        scaler: FeatureScaler,
+        actor: GibbsPolicy,
+        critic: TensorDictModule,
+        *,
+        alpha: float = 0.1,
+        beta: float = 0.01,
+        xi: float = 0.01,
+        weight_decay: float = 0.0,
+    ) -> None:
         super().__init__()
         for name, val in (("alpha", alpha), ("beta", beta), ("xi", xi)):
             if not val > 0:
@@ -97,8 +106,16 @@ class NaturalActorCriticLoss(LossModule):
 
     @property
     def out_keys(self):
-        return ["loss_avg_reward", "loss_critic", "loss_natural", "loss_actor",
-                "td_error", "avg_reward", "entropy", "natural_gradient_norm"]
+        return [
+            "loss_avg_reward",
+            "loss_critic",
+            "loss_natural",
+            "loss_actor",
+            "td_error",
+            "avg_reward",
+            "entropy",
+            "natural_gradient_norm",
+        ]
 
     def compatible_features(self, features: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``ψ = (e_a − π) ⊗ f`` (eq. 2.11): ``(B, F)``, ``(B,)`` → ``ψ (B, A, F)``, ``π (B, A)``."""
@@ -146,8 +163,14 @@ class NaturalActorCriticLoss(LossModule):
         return out
 
     @torch.no_grad()
-    def update(self, pooled: torch.Tensor, action: torch.Tensor, next_pooled: torch.Tensor,
-               reward: torch.Tensor, features: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def update(
+        self,
+        pooled: torch.Tensor,
+        action: torch.Tensor,
+        next_pooled: torch.Tensor,
+        reward: torch.Tensor,
+        features: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
         """Apply the recurrences of one step directly, without autograd: the same update as one
         ``SGD(lr=1)`` step on ``sum(loss_*)`` of :meth:`forward` (equal to float rounding; the fused
         training step uses it).  Arguments as :attr:`in_keys` (``(B, F)``, ``(B,)``, ``(B, F)``,
@@ -172,5 +195,9 @@ class NaturalActorCriticLoss(LossModule):
         w.addmm_((e * (delta - w_psi).unsqueeze(-1)).T, f, alpha=alpha / b)  # w_{t+1}
         v.addmv_(f.T, delta, alpha=alpha / b)
         theta.mul_(1 - beta * self.weight_decay).add_(w, alpha=beta)
-        return {"td_error": delta.mean(), "avg_reward": j.clone(),
-                "entropy": -(pi * pi.clamp_min(1e-12).log()).sum(-1).mean(), "natural_gradient_norm": w.norm()}
+        return {
+            "td_error": delta.mean(),
+            "avg_reward": j.clone(),
+            "entropy": -(pi * pi.clamp_min(1e-12).log()).sum(-1).mean(),
+            "natural_gradient_norm": w.norm(),
+        }

@@ -22,8 +22,9 @@ class GibbsPolicy(nn.Module):
     Shape: ``(*B, F)`` features → ``(*B, A)`` logits; ``weight`` is ``θ`` as an ``(A, F)`` matrix.
     """
 
-    def __init__(self, n_features: int, n_actions: int, *, init_std: float = 0.01,
-                 generator: torch.Generator | None = None) -> None:
+    def __init__(
+        self, n_features: int, n_actions: int, *, init_std: float = 0.01, generator: torch.Generator | None = None
+    ) -> None:
         super().__init__()
         self.weight = nn.Parameter(init_std * torch.randn(n_actions, n_features, generator=generator))
 
@@ -42,13 +43,28 @@ class LinearCritic(nn.Module):
         return features @ self.weight.T
 
 
-def make_agent(n_features: int, n_actions: int, *, feature_transform: str = "none",
-               feature_scaling: str = "standardize", feature_rate: float = 1e-3, feature_gain: float = 1.0, feature_bias: float = 0.0, init_std: float = 0.01,
-               generator: torch.Generator | None = None):
+def make_agent(
+    n_features: int,
+    n_actions: int,
+    *,
+    feature_transform: str = "none",
+    feature_scaling: str = "standardize",
+    feature_rate: float = 1e-3,
+    feature_gain: float = 1.0,
+    feature_bias: float = 0.0,
+    init_std: float = 0.01,
+    generator: torch.Generator | None = None,
+):
     """Build ``(scaler, gibbs, policy, critic)``: the :class:`FeatureScaler`, the :class:`GibbsPolicy`
     (θ), and the TorchRL policy and critic modules that use them; see the module docstring."""
-    scaler = FeatureScaler(n_features, transform=feature_transform, scaling=feature_scaling, rate=feature_rate, gain=feature_gain,
-                            bias=feature_bias)
+    scaler = FeatureScaler(
+        n_features,
+        transform=feature_transform,
+        scaling=feature_scaling,
+        rate=feature_rate,
+        gain=feature_gain,
+        bias=feature_bias,
+    )
     gibbs = GibbsPolicy(scaler.out_features, n_actions, init_std=init_std, generator=generator)
     scale_td = TensorDictModule(scaler, in_keys=["pooled_activity"], out_keys=["features"])
     logits_td = TensorDictModule(gibbs, in_keys=["features"], out_keys=["logits"])
@@ -63,5 +79,7 @@ def make_agent(n_features: int, n_actions: int, *, feature_transform: str = "non
         # installed tensordict defaults to the deterministic (argmax) action and the agent never explores.
         default_interaction_type=InteractionType.RANDOM,
     )
-    critic = ValueOperator(LinearCritic(scaler.out_features, init_std=init_std, generator=generator), in_keys=["features"])
+    critic = ValueOperator(
+        LinearCritic(scaler.out_features, init_std=init_std, generator=generator), in_keys=["features"]
+    )
     return scaler, gibbs, policy, critic

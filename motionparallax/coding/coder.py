@@ -37,8 +37,13 @@ class SparseCode:
 
     __slots__ = ("_coefficients", "_residual", "error", "_pooled")
 
-    def __init__(self, coefficients: torch.Tensor | None, residual: torch.Tensor | None, error: torch.Tensor,
-                 pooled: torch.Tensor | None = None) -> None:
+    def __init__(
+        self,
+        coefficients: torch.Tensor | None,
+        residual: torch.Tensor | None,
+        error: torch.Tensor,
+        pooled: torch.Tensor | None = None,
+    ) -> None:
         self._coefficients, self._residual, self.error, self._pooled = coefficients, residual, error, pooled
 
     @property
@@ -155,8 +160,12 @@ class SparseCoder(nn.Module):
         self._refresh_gram()
 
     def _gram_fits(self) -> bool:
-        return self.gram.shape == (self.n_atoms, self.n_atoms) and self.gram.dtype == self.dictionary.dtype \
-            and self.gram.device == self.dictionary.device and self.gram.is_contiguous()
+        return (
+            self.gram.shape == (self.n_atoms, self.n_atoms)
+            and self.gram.dtype == self.dictionary.dtype
+            and self.gram.device == self.dictionary.device
+            and self.gram.is_contiguous()
+        )
 
     def _refresh_gram(self) -> None:
         """``G = ΦΦᵀ`` of the current atoms, into the existing buffer where it fits."""
@@ -200,8 +209,9 @@ class MultiScaleCoder(nn.Module):
         for s, coder in self.coders.items():
             coder.learn(patches[s], codes[s])
 
-    def code_views(self, retina, left: torch.Tensor, right: torch.Tensor | None, learn: bool,
-                   combine: str) -> tuple[torch.Tensor, torch.Tensor] | None:
+    def code_views(
+        self, retina, left: torch.Tensor, right: torch.Tensor | None, learn: bool, combine: str
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
         """What :func:`motionparallax.envs.vergence.encode_views` computes (retina → coder → learning step →
         pooled activity and errors), where an implementation does it in one call; None here: the modules'
         path runs (an accelerated coder of :mod:`motionparallax.accel` overrides it)."""

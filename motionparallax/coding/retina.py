@@ -157,7 +157,9 @@ class Retina(nn.Module):
     def monocular(self, view: torch.Tensor, name: str) -> torch.Tensor:
         """``(B, S, S)`` view → ``(B, P, patch²)`` normalised patches of one eye at one scale."""
         spec = self.scales[name]
-        cols = F.unfold(self.reduce(view, name).unsqueeze(1), kernel_size=spec.patch, stride=spec.stride)  # (B, patch², P)
+        cols = F.unfold(
+            self.reduce(view, name).unsqueeze(1), kernel_size=spec.patch, stride=spec.stride
+        )  # (B, patch², P)
         return normalize_patches(cols.transpose(1, 2))
 
     def binocular(self, both: torch.Tensor, name: str) -> torch.Tensor:
@@ -166,8 +168,14 @@ class Retina(nn.Module):
         lp, rp = self.monocular(both, name).chunk(2, 0)
         return torch.cat([lp, rp], -1)
 
-    def crop(self, images: torch.Tensor, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor,
-             out: torch.Tensor | None = None) -> torch.Tensor:
+    def crop(
+        self,
+        images: torch.Tensor,
+        index: torch.Tensor,
+        x0: torch.Tensor,
+        y0: torch.Tensor,
+        out: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """The retina's ``(V, S, S)`` views of a bank of ``(n, H, W)`` grey images: :func:`crop_views` at
         ``(x0, y0)`` (``x0`` float, sub-pixel) of images ``index``; ``out``: a buffer an implementation may
         reuse (this one ignores it)."""
@@ -179,7 +187,9 @@ class Retina(nn.Module):
         if right is None:
             both = left
             if both.dim() != 3 or both.shape[0] % 2 or both.shape[-2:] != (self.view_size, self.view_size):
-                raise ValueError(f"stacked views must be (2B, {self.view_size}, {self.view_size}); got {tuple(both.shape)}")
+                raise ValueError(
+                    f"stacked views must be (2B, {self.view_size}, {self.view_size}); got {tuple(both.shape)}"
+                )
         else:
             if left.shape != right.shape or left.shape[-1] != self.view_size or left.shape[-2] != self.view_size:
                 raise ValueError(
@@ -188,4 +198,3 @@ class Retina(nn.Module):
                 )
             both = torch.cat([left, right], 0)  # both eyes go through the pyramid in one batch
         return {name: self.binocular(both, name) for name in self.scales}
-

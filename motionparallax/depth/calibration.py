@@ -16,23 +16,30 @@ from dataclasses import asdict
 import numpy as np
 import torch
 
-from motionparallax.runtime.factory import parallax_shifts
 from motionparallax.depth.head import DepthHead, fit_depth_head
-from motionparallax.envs.parallax import depth_schedule
 from motionparallax.depth.readout import SweepReading, fixation_errors, render_sweeps, track_sweeps
+from motionparallax.envs.parallax import depth_schedule
+from motionparallax.runtime.factory import parallax_shifts
 
 
 def sweep_settings(cfg, geom) -> dict:
     """The keyword arguments of :func:`track_sweeps` that a parallax config implies."""
     start, max_shift = parallax_shifts(cfg.task, geom)
-    return {"combine": cfg.task.combine, "actions": list(cfg.agent.actions), "start_shift": start,
-            "max_shift": max_shift, "iterations": int(cfg.task.ame_iteration),
-            "average_from": int(cfg.task.depth.average_from), "pairs": str(cfg.task.depth.pairs)}
+    return {
+        "combine": cfg.task.combine,
+        "actions": list(cfg.agent.actions),
+        "start_shift": start,
+        "max_shift": max_shift,
+        "iterations": int(cfg.task.ame_iteration),
+        "average_from": int(cfg.task.depth.average_from),
+        "pairs": str(cfg.task.depth.pairs),
+    }
 
 
 @torch.no_grad()
-def read_depths(cfg, retina, coder, agent, source, depths, rng: np.random.Generator,
-                chunk: int = 32) -> tuple[torch.Tensor, SweepReading]:
+def read_depths(
+    cfg, retina, coder, agent, source, depths, rng: np.random.Generator, chunk: int = 32
+) -> tuple[torch.Tensor, SweepReading]:
     """Render one fresh sweep of ``source`` per entry of ``depths`` and read it greedily; returns
     ``(depths, readings)`` (a physical source, the rig, reads them sorted by depth: the object is moved once per
     depth, not once per sweep)."""
@@ -53,12 +60,15 @@ def calibrate_depth(cfg, retina, coder, agent, source, seed: int):
     ``D`` a ``(2, n)`` tensor (row 0: q in px, row 1: depth in m) and ``fit`` a dict of the fit's errors."""
     t = cfg.task
     rng = np.random.default_rng(seed)
-    depths = depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)) * int(t.depth.calibration_sweeps)
+    depths = depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)) * int(
+        t.depth.calibration_sweeps
+    )
     rng.shuffle(depths)
     d, reading = read_depths(cfg, retina, coder, agent, source, depths, rng)
     gen = torch.Generator().manual_seed(int(seed))
     head = DepthHead(int(t.depth.hidden), generator=gen)
-    fit = fit_depth_head(head, reading.shift, d, max_epochs=int(t.depth.max_epochs), max_fail=int(t.depth.max_fail),
-                         generator=gen)
+    fit = fit_depth_head(
+        head, reading.shift, d, max_epochs=int(t.depth.max_epochs), max_fail=int(t.depth.max_fail), generator=gen
+    )
     ame = fixation_errors(reading, d, source.geometry).mean()
     return head, torch.stack([reading.shift, d]), {**asdict(fit), "calibration_fixation_ame_px": float(ame)}

@@ -35,7 +35,9 @@ class DepthHead(nn.Module):
         h = self.hidden_layer.out_features
         with torch.no_grad():
             # Hidden units spread over the standardised input range (in the spirit of Nguyen–Widrow).
-            self.hidden_layer.weight.copy_(torch.randn(h, 1, generator=generator).sign() * (0.5 + torch.rand(h, 1, generator=generator)) * 2.0)
+            self.hidden_layer.weight.copy_(
+                torch.randn(h, 1, generator=generator).sign() * (0.5 + torch.rand(h, 1, generator=generator)) * 2.0
+            )
             self.hidden_layer.bias.copy_(torch.linspace(-2.0, 2.0, h) * self.hidden_layer.weight.abs().squeeze(-1))
             self.output_layer.weight.copy_(0.1 * torch.randn(1, h, generator=generator))
             self.output_layer.bias.zero_()
@@ -61,8 +63,14 @@ class DepthFit:
 
 def flat_parameters(head: DepthHead) -> torch.Tensor:
     """The weights as one vector: hidden weights (H), hidden biases (H), output weights (H), output bias (1)."""
-    return torch.cat([head.hidden_layer.weight.detach().reshape(-1), head.hidden_layer.bias.detach(),
-                      head.output_layer.weight.detach().reshape(-1), head.output_layer.bias.detach()]).double()
+    return torch.cat(
+        [
+            head.hidden_layer.weight.detach().reshape(-1),
+            head.hidden_layer.bias.detach(),
+            head.output_layer.weight.detach().reshape(-1),
+            head.output_layer.bias.detach(),
+        ]
+    ).double()
 
 
 def _unpack(w: torch.Tensor, n_hidden: int):
@@ -84,7 +92,9 @@ def jacobian(w: torch.Tensor, x: torch.Tensor, n_hidden: int) -> torch.Tensor:
     return torch.cat([dz * x[:, None], dz, h, torch.ones_like(x)[:, None]], 1)
 
 
-def split_indices(n: int, fractions=(0.70, 0.15, 0.15), generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+def split_indices(
+    n: int, fractions=(0.70, 0.15, 0.15), generator: torch.Generator | None = None
+) -> dict[str, torch.Tensor]:
     """A random 70/15/15 partition of ``range(n)``; every split gets at least one sample when ``n ≥ 3``."""
     if n < 3:
         raise ValueError(f"the depth data has {n} samples; fitting the depth head needs at least 3")
@@ -95,9 +105,20 @@ def split_indices(n: int, fractions=(0.70, 0.15, 0.15), generator: torch.Generat
     return {"train": perm[:n_train], "val": perm[n_train : n_train + n_val], "test": perm[n_train + n_val :]}
 
 
-def fit_depth_head(head: DepthHead, q: torch.Tensor, d: torch.Tensor, *, max_epochs: int = 1000, max_fail: int = 6,
-                   mu: float = 1e-3, mu_up: float = 10.0, mu_down: float = 0.1, mu_max: float = 1e10,
-                   min_grad: float = 1e-9, generator: torch.Generator | None = None) -> DepthFit:
+def fit_depth_head(
+    head: DepthHead,
+    q: torch.Tensor,
+    d: torch.Tensor,
+    *,
+    max_epochs: int = 1000,
+    max_fail: int = 6,
+    mu: float = 1e-3,
+    mu_up: float = 10.0,
+    mu_down: float = 0.1,
+    mu_max: float = 1e10,
+    min_grad: float = 1e-9,
+    generator: torch.Generator | None = None,
+) -> DepthFit:
     """Fit ``head`` in place on depth data ``q`` (px) → ``d`` (m), both ``(n,)``; returns a :class:`DepthFit`."""
     q = torch.as_tensor(q, dtype=torch.float64).reshape(-1)
     d = torch.as_tensor(d, dtype=torch.float64).reshape(-1)
@@ -168,6 +189,12 @@ def fit_depth_head(head: DepthHead, q: torch.Tensor, d: torch.Tensor, *, max_epo
         e = pred[idx] - d[idx]
         rmse[name] = float(e.pow(2).mean().sqrt())
         mae[name] = float(e.abs().mean())
-    return DepthFit(epochs=epoch, best_epoch=best_epoch, stop_reason=reason, rmse_m=rmse, mae_m=mae,
-                    test_errors_m=(pred[split["test"]] - d[split["test"]]).tolist(),
-                    split_sizes={k: int(v.numel()) for k, v in split.items()})
+    return DepthFit(
+        epochs=epoch,
+        best_epoch=best_epoch,
+        stop_reason=reason,
+        rmse_m=rmse,
+        mae_m=mae,
+        test_errors_m=(pred[split["test"]] - d[split["test"]]).tolist(),
+        split_sizes={k: int(v.numel()) for k, v in split.items()},
+    )

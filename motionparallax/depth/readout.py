@@ -19,10 +19,10 @@ import numpy as np
 import torch
 
 from motionparallax.coding.coder import MultiScaleCoder
+from motionparallax.coding.retina import Retina
 from motionparallax.envs.parallax import window_range
 from motionparallax.envs.vergence import encode_views
 from motionparallax.sources.projection import SweepGeometry
-from motionparallax.coding.retina import Retina
 
 PAIRS = ("all", "one")
 
@@ -38,9 +38,21 @@ class SweepReading:
 
 
 @torch.no_grad()
-def track_sweeps(frames: torch.Tensor, centers: torch.Tensor, retina: Retina, coder: MultiScaleCoder, agent, *,
-                 combine: str, actions, start_shift: float, max_shift: float, iterations: int, average_from: int,
-                 pairs: str = "all") -> SweepReading:
+def track_sweeps(
+    frames: torch.Tensor,
+    centers: torch.Tensor,
+    retina: Retina,
+    coder: MultiScaleCoder,
+    agent,
+    *,
+    combine: str,
+    actions,
+    start_shift: float,
+    max_shift: float,
+    iterations: int,
+    average_from: int,
+    pairs: str = "all",
+) -> SweepReading:
     """Run the greedy agent on ``frames`` ``(B, K, H, W)`` (grey float) with frame 0's windows centred at
     ``centers`` ``(B, 2)`` = (x, y) px; returns a :class:`SweepReading`."""
     if pairs not in PAIRS:
@@ -87,7 +99,9 @@ def fixation_errors(reading: SweepReading, depths: torch.Tensor, geom: SweepGeom
     return (reading.trace[..., -1] - target.unsqueeze(-1)).abs()
 
 
-def sweep_center_range(geom: SweepGeometry, depth: float, view: int, max_shift: float) -> tuple[tuple[int, int], tuple[int, int]]:
+def sweep_center_range(
+    geom: SweepGeometry, depth: float, view: int, max_shift: float
+) -> tuple[tuple[int, int], tuple[int, int]]:
     """Ranges of frame 0's window centre from which ideal tracking (``c_t = c_0 − t·f·b/d``) keeps every
     window of the sweep on the object and inside the frames."""
     q = geom.camera.shift_px(geom.baseline, depth)
@@ -96,13 +110,16 @@ def sweep_center_range(geom: SweepGeometry, depth: float, view: int, max_shift: 
         (ul, uh), (vl, vh) = window_range(geom, depth, t, view, 0.0, max_shift)
         u_lo, u_hi = max(u_lo, ul + t * q), min(u_hi, uh + t * q)
     if u_lo > u_hi or vl > vh:
-        raise ValueError(f"at depth {depth} m no window position keeps the {view} px windows on the object through "
-                         f"the sweep: enlarge task.object_size or narrow the depths")
+        raise ValueError(
+            f"at depth {depth} m no window position keeps the {view} px windows on the object through "
+            f"the sweep: enlarge task.object_size or narrow the depths"
+        )
     return (int(np.ceil(u_lo)), int(np.floor(u_hi))), (vl, vh)
 
 
-def render_sweeps(source, depths, view: int, max_shift: float,
-                  rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+def render_sweeps(
+    source, depths, view: int, max_shift: float, rng: np.random.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
     """One sweep per depth, each a new scene of ``source``: frames ``(B, K, H, W)`` and frame-0 window centres
     ``(B, 2)`` drawn where the whole sweep stays on the object."""
     frames, centers = [], []

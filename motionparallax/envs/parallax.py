@@ -24,9 +24,9 @@ import torch
 from torchrl.envs import EnvBase
 
 from motionparallax.coding.coder import MultiScaleCoder
-from motionparallax.sources.projection import SweepGeometry
 from motionparallax.coding.retina import Retina
 from motionparallax.envs.vergence import ActiveCodingMixin
+from motionparallax.sources.projection import SweepGeometry
 
 
 def depth_schedule(depth_min: float, depth_max: float, depth_step: float) -> list[float]:
@@ -77,12 +77,26 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
         combine, learn_coder, batch_size, device, seed: as :class:`~motionparallax.envs.vergence.VergenceEnv`.
     """
 
-    def __init__(self, source, retina: Retina, coder: MultiScaleCoder, *,
-                 actions=(-2, -1, 0, 1, 2), depths=(1.0, 1.5, 2.0), pairs_per_depth: int = 5, pair_period: int = 15,
-                 start_shift: float = 40.0, start_jitter: float = 2.0, max_shift: float = 64.0,
-                 start_at_random_depth: bool = False,
-                 combine: str = "concat", learn_coder: bool = True, batch_size=(1,), device="cpu",
-                 seed: int | None = None) -> None:
+    def __init__(
+        self,
+        source,
+        retina: Retina,
+        coder: MultiScaleCoder,
+        *,
+        actions=(-2, -1, 0, 1, 2),
+        depths=(1.0, 1.5, 2.0),
+        pairs_per_depth: int = 5,
+        pair_period: int = 15,
+        start_shift: float = 40.0,
+        start_jitter: float = 2.0,
+        max_shift: float = 64.0,
+        start_at_random_depth: bool = False,
+        combine: str = "concat",
+        learn_coder: bool = True,
+        batch_size=(1,),
+        device="cpu",
+        seed: int | None = None,
+    ) -> None:
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         self._check_common(retina, coder, actions, combine)
         if pairs_per_depth < 1 or pair_period < 1:
@@ -104,11 +118,18 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
                     raise ValueError(
                         f"at depth {d} m, frame {t}: no position of the {self.view} px window lies on the object and "
                         f"leaves room for shifts up to {self.max_shift:.1f} px in a {geometry.camera.width}×"
-                        f"{geometry.camera.height} px frame; enlarge task.object_size or the camera, or narrow the depths")
+                        f"{geometry.camera.height} px frame; "
+                        "enlarge task.object_size or the camera, or narrow the depths"
+                    )
                 self._ranges[(d, t)] = ((ul, uh), (vl, vh))
 
-        self._make_specs(depth=torch.float32, target_shift=torch.float32, shift=torch.float32,
-                         retinal_disparity=torch.float32, iteration=torch.int64)
+        self._make_specs(
+            depth=torch.float32,
+            target_shift=torch.float32,
+            shift=torch.float32,
+            retinal_disparity=torch.float32,
+            iteration=torch.int64,
+        )
         b = self.batch_size
         n, cam = b[0], geometry.camera
         self._frames = torch.zeros(n, geometry.frames, cam.height, cam.width, device=self.device)
@@ -168,7 +189,18 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
             self._iteration[i] = 0
         self._started = True
 
-    _STATE = ("_frames", "_depth_index", "_pair_count", "_pair", "_u", "_v", "_depth", "_target", "_shift", "_iteration")
+    _STATE = (
+        "_frames",
+        "_depth_index",
+        "_pair_count",
+        "_pair",
+        "_u",
+        "_v",
+        "_depth",
+        "_target",
+        "_shift",
+        "_iteration",
+    )
 
     def get_state(self) -> dict:
         return {**super().get_state(), "started": self._started}

@@ -24,8 +24,8 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from motionparallax.coding.coder import MultiScaleCoder
-from motionparallax.sources.image_bank import ImageBank
 from motionparallax.coding.retina import Retina
+from motionparallax.sources.image_bank import ImageBank
 
 COMBINE = ("concat", "sum")
 
@@ -41,8 +41,14 @@ def feature_count(coder: MultiScaleCoder, combine: str) -> int:
     return n * len(coder.scales) if combine == "concat" else n
 
 
-def encode_views(retina: Retina, coder: MultiScaleCoder, combine: str, left: torch.Tensor, right: torch.Tensor | None,
-                 learn: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+def encode_views(
+    retina: Retina,
+    coder: MultiScaleCoder,
+    combine: str,
+    left: torch.Tensor,
+    right: torch.Tensor | None,
+    learn: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``(B, S, S)`` views (or ``left`` alone: ``(2B, S, S)``, both eyes stacked) → pooled activity ``(B, F)``
     and reconstruction error per scale ``(B, n_scales)``; with ``learn`` the coder takes one learning step.
 
@@ -98,7 +104,9 @@ class ActiveCodingMixin:
             pooled_activity=Unbounded((*b, self._n_features()), device=dev),
             reconstruction_error=Unbounded((*b, len(self.coder.scales)), device=dev),
             **{k: Unbounded((*b, 1), dtype=dt, device=dev) for k, dt in obs.items()},
-            shape=b, device=dev)
+            shape=b,
+            device=dev,
+        )
         self.action_spec = Categorical(len(self.actions), shape=b, device=dev)
         self.reward_spec = Unbounded((*b, 1), device=dev)
         flag = lambda: Categorical(2, (*b, 1), dtype=torch.bool, device=dev)  # noqa: E731
@@ -174,10 +182,24 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         seed: seeds the env's own ``torch.Generator``.
     """
 
-    def __init__(self, bank: ImageBank, retina: Retina, coder: MultiScaleCoder, *, actions=(-2, -1, 0, 1, 2),
-                 max_disparity: float = 10.0, integer_disparity: bool = True, max_vergence: float = 16.0,
-                 stimulus_period: int = 10, random_center: bool = True, combine: str = "concat",
-                 learn_coder: bool = True, batch_size=(1,), device="cpu", seed: int | None = None) -> None:
+    def __init__(
+        self,
+        bank: ImageBank,
+        retina: Retina,
+        coder: MultiScaleCoder,
+        *,
+        actions=(-2, -1, 0, 1, 2),
+        max_disparity: float = 10.0,
+        integer_disparity: bool = True,
+        max_vergence: float = 16.0,
+        stimulus_period: int = 10,
+        random_center: bool = True,
+        combine: str = "concat",
+        learn_coder: bool = True,
+        batch_size=(1,),
+        device="cpu",
+        seed: int | None = None,
+    ) -> None:
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         self._check_common(retina, coder, actions, combine)
         if stimulus_period < 1:
@@ -194,8 +216,9 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         self.override_disparity: torch.Tensor | None = None  # evaluation can set the next disparities
         self._views: torch.Tensor | None = None  # the crop buffer
 
-        self._make_specs(disparity=torch.float32, vergence=torch.float32, retinal_disparity=torch.float32,
-                         iteration=torch.int64)
+        self._make_specs(
+            disparity=torch.float32, vergence=torch.float32, retinal_disparity=torch.float32, iteration=torch.int64
+        )
         b = self.batch_size
         n = b[0]
         z = lambda dtype=torch.float32: torch.zeros(n, dtype=dtype, device=self.device)  # noqa: E731
@@ -207,7 +230,9 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
     def set_disparity(self, disparity: float | torch.Tensor) -> TensorDict:
         """Change the input disparity of the current stimuli in place (the tracking test of fig. 2.13);
         the vergence carries on from where it is.  Returns the new observation (no learning)."""
-        self._disparity = torch.as_tensor(disparity, dtype=torch.float32, device=self.device).expand(self.batch_size).clone()
+        self._disparity = (
+            torch.as_tensor(disparity, dtype=torch.float32, device=self.device).expand(self.batch_size).clone()
+        )
         return self._observe(learn=False)
 
     _STATE = ("_index", "_x0", "_y0", "_disparity", "_vergence", "_iteration")
@@ -249,8 +274,9 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         pooled, errors = self.encode(views, None, learn)
         return self._observation(pooled, errors, retinal)
 
-    def _observation(self, pooled: torch.Tensor, errors: torch.Tensor,
-                     retinal: torch.Tensor) -> dict[str, torch.Tensor]:
+    def _observation(
+        self, pooled: torch.Tensor, errors: torch.Tensor, retinal: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
         return {
             "pooled_activity": pooled,
             "reconstruction_error": errors,

@@ -52,7 +52,9 @@ def resolve_checkpoint_path(path: str | Path) -> Path:
     if p.is_dir():
         p = p / "checkpoints" / "last.pt"
     if not p.is_file():
-        raise CheckpointError(f"checkpoint={path}: no such file (give a .pt file or a run directory with checkpoints/last.pt)")
+        raise CheckpointError(
+            f"checkpoint={path}: no such file (give a .pt file or a run directory with checkpoints/last.pt)"
+        )
     return p
 
 
@@ -61,11 +63,15 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
     try:
         ck = torch.load(p, map_location=map_location, weights_only=True)
     except Exception as e:  # pickle errors, zip errors, unsafe globals...
-        raise CheckpointError(f"{p}: not a motionparallax checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from e
+        raise CheckpointError(
+            f"{p}: not a motionparallax checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
+        ) from e
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
         raise CheckpointError(f"{p}: not a motionparallax checkpoint (no '{FORMAT}' marker)")
     if ck.get("version") != VERSION:
-        raise CheckpointError(f"{p}: checkpoint version {ck.get('version')} is not supported (this package reads {VERSION})")
+        raise CheckpointError(
+            f"{p}: checkpoint version {ck.get('version')} is not supported (this package reads {VERSION})"
+        )
     return ck
 
 

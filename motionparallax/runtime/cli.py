@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
-
-from typing import Callable, TypeVar
+from typing import TypeVar
 
 from motionparallax.runtime.checkpoint import CheckpointError
 from motionparallax.runtime.guard import NumericalFault
+from motionparallax.runtime.schema import ConfigError
 from motionparallax.sources.images import ImageError
 from motionparallax.sources.rig.xytable import RigError
-from motionparallax.runtime.schema import ConfigError
 
 T = TypeVar("T")
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")  # the Hydra configs, shipped in the package

@@ -21,10 +21,10 @@ def min_width(view: int, margin: float) -> int:
 
 class ImageBank:
     """Args:
-        images: grey float32 ``(H, W)`` arrays in [0, 1].
-        view: side of the square views that will be cropped.
-        margin: the largest horizontal shift (px) a view may be displaced by, on either side.
-        device: where the bank lives.
+    images: grey float32 ``(H, W)`` arrays in [0, 1].
+    view: side of the square views that will be cropped.
+    margin: the largest horizontal shift (px) a view may be displaced by, on either side.
+    device: where the bank lives.
     """
 
     def __init__(self, images: list[np.ndarray], view: int, margin: float, device: torch.device | str = "cpu") -> None:
@@ -46,7 +46,9 @@ class ImageBank:
     def __len__(self) -> int:
         return self.images.shape[0]
 
-    def sample_origins(self, index: torch.Tensor, random: bool, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample_origins(
+        self, index: torch.Tensor, random: bool, generator: torch.Generator | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Top-left corner ``(x0, y0)`` of the unshifted view for each image index: centred, or uniform
         over the positions that leave room for ``margin`` on both sides."""
         lo = int(np.ceil(self.margin)) + 1
@@ -59,8 +61,14 @@ class ImageBank:
         y0 = (u[:, 1] * (y_hi + 1).to(u.dtype)).long().clamp_max(y_hi)
         return x0, y0
 
-    def crop(self, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, shift: torch.Tensor | None = None,
-             out: torch.Tensor | None = None) -> torch.Tensor:
+    def crop(
+        self,
+        index: torch.Tensor,
+        x0: torch.Tensor,
+        y0: torch.Tensor,
+        shift: torch.Tensor | None = None,
+        out: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """``(B, view, view)`` views at ``x0 + shift`` (shift may be fractional), ``y0`` (``out``: see
         :func:`crop_views`)."""
         x = x0.to(self.images.dtype) if shift is None else x0.to(self.images.dtype) + shift.to(self.images.dtype)
@@ -68,7 +76,11 @@ class ImageBank:
 
 
 def crop_views(
-    images: torch.Tensor, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, size: int,
+    images: torch.Tensor,
+    index: torch.Tensor,
+    x0: torch.Tensor,
+    y0: torch.Tensor,
+    size: int,
     out: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Crop ``(B, size, size)`` views from a bank of grey images, sub-pixel in x.

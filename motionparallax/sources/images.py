@@ -134,7 +134,7 @@ def builtin_images(count: int = 32, size: int = 320, seed: int = BUILTIN_SEED) -
     """The built-in training set: ``count`` grey ``size × size`` float32 images in [0, 1]."""
     rng = np.random.default_rng(seed)
     out = []
-    for i in range(count):
+    for _ in range(count):
         rmin = float(rng.uniform(1.5, 4.0))
         img = _dead_leaves(rng, size, rmin=rmin, rmax=float(rng.uniform(40, 160)))
         # Shading (smooth illumination), fine texture inside regions, and 1/f noise at random strengths.

@@ -30,10 +30,12 @@ class Camera:
 
     def __post_init__(self) -> None:
         if self.width < 1 or self.height < 1 or not self.focal_px > 0:
-            raise ValueError(f"camera {self.width}×{self.height} px, f={self.focal_px}: sizes and focal length must be > 0")
+            raise ValueError(
+                f"camera {self.width}×{self.height} px, f={self.focal_px}: sizes and focal length must be > 0"
+            )
 
     @classmethod
-    def from_fov(cls, width: int, height: int, hfov_deg: float) -> "Camera":
+    def from_fov(cls, width: int, height: int, hfov_deg: float) -> Camera:
         if not 0 < hfov_deg < 180:
             raise ValueError(f"camera hfov_deg={hfov_deg} must lie in (0, 180)")
         return cls(int(width), int(height), (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0))
@@ -80,8 +82,9 @@ def _draw_plane(frame: np.ndarray, cam: Camera, plane: Plane, cam_x: float) -> N
     top = cam.cy + ppm * (plane.center[1] - h_m / 2.0)
     # Texel j (centre) lies at edge + (j + 0.5)·s in the image.
     m = np.array([[sx, 0.0, left + 0.5 * sx - 0.5], [0.0, sy, top + 0.5 * sy - 0.5]])
-    cv2.warpAffine(scaled, m, (cam.width, cam.height), dst=frame, flags=cv2.INTER_LINEAR,
-                   borderMode=cv2.BORDER_TRANSPARENT)
+    cv2.warpAffine(
+        scaled, m, (cam.width, cam.height), dst=frame, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT
+    )
 
 
 def render(cam: Camera, planes: list[Plane], cam_x: float) -> np.ndarray:
@@ -153,8 +156,10 @@ class SweepGeometry:
     def object_span_x(self, depth: float, k: int) -> tuple[float, float]:
         """Image columns ``(left, right)`` of the object's edges in frame ``k``."""
         half = self.object_size[0] / 2.0
-        return (self.camera.project_x(self.object_x - half, depth, self.cam_x(k)),
-                self.camera.project_x(self.object_x + half, depth, self.cam_x(k)))
+        return (
+            self.camera.project_x(self.object_x - half, depth, self.cam_x(k)),
+            self.camera.project_x(self.object_x + half, depth, self.cam_x(k)),
+        )
 
     def object_span_y(self, depth: float) -> tuple[float, float]:
         ppm = self.camera.focal_px / depth

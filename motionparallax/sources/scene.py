@@ -30,9 +30,20 @@ from motionparallax.sources.projection import SweepGeometry, crop_to_aspect
 
 def _quad(pb, client: int, width: float, height: float) -> int:
     """A visual quad in the x–z plane facing −y, with UVs spanning the whole texture (upright)."""
-    v = [[-width / 2, 0, -height / 2], [width / 2, 0, -height / 2], [width / 2, 0, height / 2], [-width / 2, 0, height / 2]]
-    return pb.createVisualShape(pb.GEOM_MESH, vertices=v, indices=[0, 1, 2, 0, 2, 3],
-                                uvs=[[0, 1], [1, 1], [1, 0], [0, 0]], normals=[[0, -1, 0]] * 4, physicsClientId=client)
+    v = [
+        [-width / 2, 0, -height / 2],
+        [width / 2, 0, -height / 2],
+        [width / 2, 0, height / 2],
+        [-width / 2, 0, height / 2],
+    ]
+    return pb.createVisualShape(
+        pb.GEOM_MESH,
+        vertices=v,
+        indices=[0, 1, 2, 0, 2, 3],
+        uvs=[[0, 1], [1, 1], [1, 0], [0, 0]],
+        normals=[[0, -1, 0]] * 4,
+        physicsClientId=client,
+    )
 
 
 class PyBulletSweeps:
@@ -55,18 +66,31 @@ class PyBulletSweeps:
             same scene do not render again.
     """
 
-    def __init__(self, textures: list[np.ndarray], geometry: SweepGeometry, *, eye_height: float = 0.6,
-                 near: float = 0.05, far: float = 20.0, object_thickness: float = 0.3, object_model: str | None = None,
-                 object_scale: float = 1.0, light_ambient: float = 0.6, light_diffuse: float = 0.4,
-                 cache_dir: str | None = None) -> None:
+    def __init__(
+        self,
+        textures: list[np.ndarray],
+        geometry: SweepGeometry,
+        *,
+        eye_height: float = 0.6,
+        near: float = 0.05,
+        far: float = 20.0,
+        object_thickness: float = 0.3,
+        object_model: str | None = None,
+        object_scale: float = 1.0,
+        light_ambient: float = 0.6,
+        light_diffuse: float = 0.4,
+        cache_dir: str | None = None,
+    ) -> None:
         import pybullet as pb
         import pybullet_data
 
         if not textures:
             raise ValueError("no textures for the PyBullet scene")
         if not 0 < near < geometry.background_depth < far:
-            raise ValueError(f"data.near={near}, data.far={far}: need 0 < near < background depth "
-                             f"({geometry.background_depth} m) < far")
+            raise ValueError(
+                f"data.near={near}, data.far={far}: need 0 < near < background depth "
+                f"({geometry.background_depth} m) < far"
+            )
         self.pb, self.geometry = pb, geometry
         self.eye_height, self.near, self.far = float(eye_height), float(near), float(far)
         self.light = (float(light_ambient), float(light_diffuse))
@@ -78,40 +102,57 @@ class PyBulletSweeps:
         self.render_seconds = 0.0
         self.disk_hits = 0
         cam = geometry.camera
-        self._proj = pb.computeProjectionMatrixFOV(math.degrees(2 * math.atan(cam.height / 2.0 / cam.focal_px)),
-                                                   cam.width / cam.height, self.near, self.far)
+        self._proj = pb.computeProjectionMatrixFOV(
+            math.degrees(2 * math.atan(cam.height / 2.0 / cam.focal_px)), cam.width / cam.height, self.near, self.far
+        )
         pb.loadURDF("plane.urdf", physicsClientId=self.client)
         # The wall covers the view from every camera position of the sweep.
         zb = geometry.background_depth
         wall_w = cam.width * zb / cam.focal_px + (geometry.frames - 1) * geometry.baseline + 1.0
         wall_h = 2 * max(cam.height * zb / cam.focal_px, self.eye_height + 0.5)
-        self.wall = pb.createMultiBody(baseMass=0, baseVisualShapeIndex=_quad(pb, self.client, wall_w, wall_h),
-                                       basePosition=[geometry.object_x, zb, self.eye_height], physicsClientId=self.client)
+        self.wall = pb.createMultiBody(
+            baseMass=0,
+            baseVisualShapeIndex=_quad(pb, self.client, wall_w, wall_h),
+            basePosition=[geometry.object_x, zb, self.eye_height],
+            physicsClientId=self.client,
+        )
         w, h = geometry.object_size
         self.object_model = object_model
         if object_model is None:
-            self.object = pb.createMultiBody(baseMass=0, baseVisualShapeIndex=_quad(pb, self.client, w, h),
-                                             basePosition=[0, 1, self.eye_height], physicsClientId=self.client)
-            box = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[w / 2, object_thickness / 2, h / 2],
-                                       rgbaColor=[0.45, 0.35, 0.25, 1], physicsClientId=self.client)
-            self.body = pb.createMultiBody(baseMass=0, baseVisualShapeIndex=box, basePosition=[0, 1, self.eye_height],
-                                           physicsClientId=self.client)
+            self.object = pb.createMultiBody(
+                baseMass=0,
+                baseVisualShapeIndex=_quad(pb, self.client, w, h),
+                basePosition=[0, 1, self.eye_height],
+                physicsClientId=self.client,
+            )
+            box = pb.createVisualShape(
+                pb.GEOM_BOX,
+                halfExtents=[w / 2, object_thickness / 2, h / 2],
+                rgbaColor=[0.45, 0.35, 0.25, 1],
+                physicsClientId=self.client,
+            )
+            self.body = pb.createMultiBody(
+                baseMass=0, baseVisualShapeIndex=box, basePosition=[0, 1, self.eye_height], physicsClientId=self.client
+            )
             self._body_offset = object_thickness / 2 + 1e-3  # the box sits just behind the textured face
         else:
             path = Path(object_model).expanduser()
             if not path.is_file() or path.suffix.lower() not in (".urdf", ".obj"):
                 raise ValueError(f"data.object_model={object_model}: give an existing .urdf or .obj file")
             if path.suffix.lower() == ".urdf":
-                self.object = pb.loadURDF(str(path), useFixedBase=True, globalScaling=float(object_scale),
-                                          physicsClientId=self.client)
+                self.object = pb.loadURDF(
+                    str(path), useFixedBase=True, globalScaling=float(object_scale), physicsClientId=self.client
+                )
             else:
-                vs = pb.createVisualShape(pb.GEOM_MESH, fileName=str(path), meshScale=[float(object_scale)] * 3,
-                                          physicsClientId=self.client)
+                vs = pb.createVisualShape(
+                    pb.GEOM_MESH, fileName=str(path), meshScale=[float(object_scale)] * 3, physicsClientId=self.client
+                )
                 self.object = pb.createMultiBody(baseMass=0, baseVisualShapeIndex=vs, physicsClientId=self.client)
             self.body = None
         self.cache_dir = Path(cache_dir).expanduser() if cache_dir else None
-        self._scene_hash = [self._hash_scene(i, textures, object_thickness, object_model, object_scale)
-                            for i in range(len(textures))]
+        self._scene_hash = [
+            self._hash_scene(i, textures, object_thickness, object_model, object_scale) for i in range(len(textures))
+        ]
         self.textures = []
         for i, tex in enumerate(textures):
             f = Path(self._tmp.name) / f"texture_{i}.png"
@@ -127,9 +168,27 @@ class PyBulletSweeps:
     def _hash_scene(self, i: int, textures, thickness, model, scale) -> str:
         g, cam = self.geometry, self.geometry.camera
         h = hashlib.sha1()
-        h.update(repr(("v1", cam.width, cam.height, round(cam.focal_px, 6), g.frames, g.baseline, tuple(g.object_size),
-                       g.background_depth, self.eye_height, self.near, self.far, self.light, thickness,
-                       str(model), scale)).encode())
+        h.update(
+            repr(
+                (
+                    "v1",
+                    cam.width,
+                    cam.height,
+                    round(cam.focal_px, 6),
+                    g.frames,
+                    g.baseline,
+                    tuple(g.object_size),
+                    g.background_depth,
+                    self.eye_height,
+                    self.near,
+                    self.far,
+                    self.light,
+                    thickness,
+                    str(model),
+                    scale,
+                )
+            ).encode()
+        )
         for tex in (textures[i], textures[(i + 1) % len(textures)]):
             h.update(np.ascontiguousarray(tex, np.float32).tobytes())
         if model:
@@ -148,13 +207,20 @@ class PyBulletSweeps:
         x = self.geometry.object_x
         pb.resetBasePositionAndOrientation(self.object, [x, depth, self.eye_height], [0, 0, 0, 1], physicsClientId=c)
         if self.body is not None:
-            pb.resetBasePositionAndOrientation(self.body, [x, depth + self._body_offset, self.eye_height], [0, 0, 0, 1],
-                                               physicsClientId=c)
+            pb.resetBasePositionAndOrientation(
+                self.body, [x, depth + self._body_offset, self.eye_height], [0, 0, 0, 1], physicsClientId=c
+            )
         if self.object_model is None or self.object_model.lower().endswith(".obj"):
-            pb.changeVisualShape(self.object, -1, textureUniqueId=self._object_textures[scene], rgbaColor=[1, 1, 1, 1],
-                                 physicsClientId=c)
-        pb.changeVisualShape(self.wall, -1, textureUniqueId=self.textures[(scene + 1) % self.n_scenes],
-                             rgbaColor=[1, 1, 1, 1], physicsClientId=c)
+            pb.changeVisualShape(
+                self.object, -1, textureUniqueId=self._object_textures[scene], rgbaColor=[1, 1, 1, 1], physicsClientId=c
+            )
+        pb.changeVisualShape(
+            self.wall,
+            -1,
+            textureUniqueId=self.textures[(scene + 1) % self.n_scenes],
+            rgbaColor=[1, 1, 1, 1],
+            physicsClientId=c,
+        )
 
     def render(self, cam_x: float) -> np.ndarray:
         """One grey ``(H, W)`` float32 frame in [0, 1] from lateral position ``cam_x`` (the current scene)."""
@@ -163,10 +229,19 @@ class PyBulletSweeps:
         pb, cam, h = self.pb, self.geometry.camera, self.eye_height
         view = pb.computeViewMatrix([cam_x, 0, h], [cam_x, 1, h], [0, 0, 1], physicsClientId=self.client)
         t0 = time.perf_counter()
-        _, _, rgba, _, _ = pb.getCameraImage(cam.width, cam.height, view, self._proj, renderer=pb.ER_TINY_RENDERER,
-                                             lightDirection=[0, -1, 0.3], shadow=0, lightAmbientCoeff=self.light[0],
-                                             lightDiffuseCoeff=self.light[1], lightSpecularCoeff=0.0,
-                                             physicsClientId=self.client)
+        _, _, rgba, _, _ = pb.getCameraImage(
+            cam.width,
+            cam.height,
+            view,
+            self._proj,
+            renderer=pb.ER_TINY_RENDERER,
+            lightDirection=[0, -1, 0.3],
+            shadow=0,
+            lightAmbientCoeff=self.light[0],
+            lightDiffuseCoeff=self.light[1],
+            lightSpecularCoeff=0.0,
+            physicsClientId=self.client,
+        )
         self.render_seconds += time.perf_counter() - t0
         self.renders += 1
         rgb = np.asarray(rgba, np.uint8).reshape(cam.height, cam.width, 4)[..., :3]
@@ -177,7 +252,9 @@ class PyBulletSweeps:
         key = (int(scene), round(float(depth), 6))
         if key not in self.cache:
             if not depth < self.geometry.background_depth:
-                raise ValueError(f"object depth {depth} m must be nearer than the wall at {self.geometry.background_depth} m")
+                raise ValueError(
+                    f"object depth {depth} m must be nearer than the wall at {self.geometry.background_depth} m"
+                )
             disk = self._disk_path(*key)
             if disk is not None and disk.is_file():
                 self.cache[key] = np.load(disk)
@@ -208,8 +285,16 @@ class PyBulletSweeps:
 def build_pybullet_source(cfg, geometry: SweepGeometry, textures: list[np.ndarray]) -> PyBulletSweeps:
     """The PyBullet sweep source of a ``data=pybullet`` config, its planes textured with ``textures``."""
     d = cfg.data
-    return PyBulletSweeps(textures, geometry, eye_height=float(d.eye_height), near=float(d.near),
-                          far=float(d.far), object_thickness=float(d.object_thickness),
-                          object_model=d.object_model, object_scale=float(d.object_scale),
-                          light_ambient=float(d.light_ambient), light_diffuse=float(d.light_diffuse),
-                          cache_dir=d.get("cache_dir"))
+    return PyBulletSweeps(
+        textures,
+        geometry,
+        eye_height=float(d.eye_height),
+        near=float(d.near),
+        far=float(d.far),
+        object_thickness=float(d.object_thickness),
+        object_model=d.object_model,
+        object_scale=float(d.object_scale),
+        light_ambient=float(d.light_ambient),
+        light_diffuse=float(d.light_diffuse),
+        cache_dir=d.get("cache_dir"),
+    )

@@ -17,27 +17,36 @@ from motionparallax.sources.projection import SweepGeometry, crop_to_aspect
 
 
 class RigCamera:
-    def __init__(self, spec: int | str, *, width: int | None = None, height: int | None = None,
-                 exposure: float | None = None) -> None:
+    def __init__(
+        self, spec: int | str, *, width: int | None = None, height: int | None = None, exposure: float | None = None
+    ) -> None:
         src = int(spec) if isinstance(spec, int) or str(spec).isdigit() else str(spec)
         self.cap = cv2.VideoCapture(src)
         if not self.cap.isOpened():
-            raise ImageError(f"camera {spec!r}: cannot be opened (a device index, a video file or a pattern like img_%03d.png)")
+            raise ImageError(
+                f"camera {spec!r}: cannot be opened (a device index, a video file or a pattern like img_%03d.png)"
+            )
         if width:
             self.cap.set(cv2.CAP_PROP_FRAME_WIDTH, int(width))
         if height:
             self.cap.set(cv2.CAP_PROP_FRAME_HEIGHT, int(height))
         if exposure is not None:
             self.cap.set(cv2.CAP_PROP_EXPOSURE, float(exposure))
-        self.settings = {"source": str(spec), "width": int(self.cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
-                         "height": int(self.cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
-                         "exposure": float(self.cap.get(cv2.CAP_PROP_EXPOSURE)), "requested_exposure": exposure}
+        self.settings = {
+            "source": str(spec),
+            "width": int(self.cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+            "height": int(self.cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+            "exposure": float(self.cap.get(cv2.CAP_PROP_EXPOSURE)),
+            "requested_exposure": exposure,
+        }
 
     def grab(self) -> np.ndarray:
         """One grey uint8 frame."""
         ok, frame = self.cap.read()
         if not ok or frame is None:
-            raise ImageError(f"camera {self.settings['source']!r}: no frame (end of the sequence or a disconnected camera)")
+            raise ImageError(
+                f"camera {self.settings['source']!r}: no frame (end of the sequence or a disconnected camera)"
+            )
         grey = frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
         return np.ascontiguousarray(grey)
 
@@ -50,8 +59,9 @@ class VirtualCamera:
     the depth last given to ``set_depth`` — the emulated counterpart of moving the object by hand.
     ``origin_mm`` is the table position of the sweep's first frame (lateral position 0 of ``geometry``)."""
 
-    def __init__(self, geometry: SweepGeometry, textures: list[np.ndarray], table, *, scene: int = 0,
-                 origin_mm: float = 0.0) -> None:
+    def __init__(
+        self, geometry: SweepGeometry, textures: list[np.ndarray], table, *, scene: int = 0, origin_mm: float = 0.0
+    ) -> None:
         self.geometry, self.table, self.origin_mm = geometry, table, float(origin_mm)
         w, h = geometry.object_size
         rng = np.random.default_rng(scene)

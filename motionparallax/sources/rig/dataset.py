@@ -21,8 +21,14 @@ FORMAT = "motionparallax-sweeps"
 
 
 class SweepDataset:
-    def __init__(self, folder: str | Path, *, lateral_step_m: float | None = None, frames_per_sweep: int | None = None,
-                 camera: dict | None = None) -> None:
+    def __init__(
+        self,
+        folder: str | Path,
+        *,
+        lateral_step_m: float | None = None,
+        frames_per_sweep: int | None = None,
+        camera: dict | None = None,
+    ) -> None:
         self.folder = Path(folder).expanduser()
         self.path = self.folder / "manifest.json"
         if self.path.is_file():
@@ -36,8 +42,14 @@ class SweepDataset:
         else:
             if lateral_step_m is None or frames_per_sweep is None:
                 raise ImageError(f"{self.folder}: no manifest.json; not a captured dataset")
-            self.manifest = {"format": FORMAT, "version": 1, "camera": camera or {}, "lateral_step_m": float(lateral_step_m),
-                             "frames_per_sweep": int(frames_per_sweep), "sweeps": []}
+            self.manifest = {
+                "format": FORMAT,
+                "version": 1,
+                "camera": camera or {},
+                "lateral_step_m": float(lateral_step_m),
+                "frames_per_sweep": int(frames_per_sweep),
+                "sweeps": [],
+            }
 
     @property
     def frames_per_sweep(self) -> int:
@@ -90,8 +102,10 @@ class RecordedSweeps:
         shape = next(iter(self._cache.values())).shape
         cam = geometry.camera
         if shape[1:] != (cam.height, cam.width) or shape[0] != geometry.frames:
-            raise ImageError(f"{dataset.folder}: sweeps of {shape[0]} frames of {shape[2]}×{shape[1]} px, but the task "
-                             f"expects {geometry.frames} of {cam.width}×{cam.height}: set task.frames and task.camera")
+            raise ImageError(
+                f"{dataset.folder}: sweeps of {shape[0]} frames of {shape[2]}×{shape[1]} px, but the task "
+                f"expects {geometry.frames} of {cam.width}×{cam.height}: set task.frames and task.camera"
+            )
 
     def new_scene(self, depth: float, rng: np.random.Generator) -> np.ndarray:
         for d, frames in self._cache.items():

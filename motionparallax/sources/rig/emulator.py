@@ -57,14 +57,30 @@ class RigEmulator:
         limit_mm: where the ``limit`` fault closes the switch.
     """
 
-    def __init__(self, *, start_mm: float = 37.5, steps_per_mm: float = 80.0, travel_mm: float = 300.0,
-                 speed_mm_s: float = 20.0, time_scale: float = 0.0, fault: str | None = None, fault_after: int = 1,
-                 limit_mm: float = 50.0) -> None:
+    def __init__(
+        self,
+        *,
+        start_mm: float = 37.5,
+        steps_per_mm: float = 80.0,
+        travel_mm: float = 300.0,
+        speed_mm_s: float = 20.0,
+        time_scale: float = 0.0,
+        fault: str | None = None,
+        fault_after: int = 1,
+        limit_mm: float = 50.0,
+    ) -> None:
         if fault is not None and fault not in FAULTS:
             raise ValueError(f"fault={fault!r}: choose one of {FAULTS}")
         self.fault, self.fault_after = fault, int(fault_after)
-        args = [str(build_host_firmware()), str(start_mm), str(steps_per_mm), str(travel_mm), str(speed_mm_s),
-                str(time_scale), str(limit_mm if fault == "limit" else -1)]
+        args = [
+            str(build_host_firmware()),
+            str(start_mm),
+            str(steps_per_mm),
+            str(travel_mm),
+            str(speed_mm_s),
+            str(time_scale),
+            str(limit_mm if fault == "limit" else -1),
+        ]
         self.proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
         self.server = socket.create_server(("127.0.0.1", 0))
         self.port = self.server.getsockname()[1]
@@ -131,7 +147,7 @@ class RigEmulator:
             self.proc.kill()
         self.proc.wait(timeout=5)
 
-    def __enter__(self) -> "RigEmulator":
+    def __enter__(self) -> RigEmulator:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -99,8 +99,12 @@ class XYTable:
             except serial.SerialException as e:
                 raise RigError(line, None, f"connection lost: {e}") from e
             except TimeoutError as e:
-                last = RigError(line, str(e) or None, f"no complete reply within {wait or self.timeout:.1f} s"
-                                + (f" after {attempt + 1} tries" if tries > 1 else ""))
+                last = RigError(
+                    line,
+                    str(e) or None,
+                    f"no complete reply within {wait or self.timeout:.1f} s"
+                    + (f" after {attempt + 1} tries" if tries > 1 else ""),
+                )
                 continue
             except ValueError as e:
                 last = RigError(line, repr(e.args[0]), "garbled reply")
@@ -133,7 +137,7 @@ class XYTable:
     def close(self) -> None:
         self.port.close()
 
-    def __enter__(self) -> "XYTable":
+    def __enter__(self) -> XYTable:
         return self
 
     def __exit__(self, *exc) -> None:
