@@ -22,7 +22,9 @@ achieved GFLOP/s can be set against the GEMM rate.  Writes a JSON file and print
 
 from __future__ import annotations
 
-import motionparallax  # noqa: F401  (first: it tunes OpenMP's spinning before torch loads)
+from motionparallax.apps.launch import before_torch_training
+
+before_torch_training()  # first: the training app's OpenMP spinning, set before torch loads
 
 import argparse
 import json

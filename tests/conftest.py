@@ -1,6 +1,3 @@
-import motionparallax  # noqa: F401  (first: it sets GOMP_SPINCOUNT before torch loads)
-
-# isort: split
 import os
 from collections.abc import Sequence
 from pathlib import Path
