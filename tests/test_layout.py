@@ -10,7 +10,11 @@ import pytest
 PACKAGE = Path(__file__).resolve().parent.parent / "motionparallax"
 PURE = ("coding", "agent", "envs", "sources", "depth")  # the reference modules: plain torch
 FACADE = "motionparallax.accel"
-FACADE_USERS = ("motionparallax.runtime.factory", "motionparallax.apps.")  # who may import the facade
+FACADE_USERS = (
+    "motionparallax.runtime.factory",
+    "motionparallax.runtime.schema",
+    "motionparallax.apps.",
+)  # who may import the facade
 ALLOWED = {"motionparallax.sources.rig.emulator": {"motionparallax.accel.build_cache"}}  # the rig's firmware build
 
 
@@ -137,14 +141,11 @@ def _choice_lists():
 
 
 def test_every_choice_list_has_one_source():
-    """No module spells out a copy of BACKENDS, SCALINGS, TRANSFORMS or COMBINE (the config schema, which
-    validates the keys before anything is built, is checked to agree instead)."""
+    """No module spells out a copy of BACKENDS, SCALINGS, TRANSFORMS or COMBINE (the config schema included)."""
     sources = _choice_lists()
     lists = {frozenset(c): owner for owner, cs in sources.items() for c in cs}
     seen = {}
     for name, (path, tree) in MODULES.items():
-        if name == "motionparallax.runtime.schema":
-            continue
         for node in ast.walk(tree):
             if (
                 isinstance(node, (ast.Tuple, ast.List, ast.Set))

@@ -18,6 +18,9 @@ from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from motionparallax.accel import BACKENDS
+from motionparallax.agent.features import SCALINGS, TRANSFORMS
+from motionparallax.envs.vergence import COMBINE
 from motionparallax.sources.rig.emulator import FAULTS
 
 
@@ -65,21 +68,21 @@ COMMON = {
     "coder.k": POS_INT,
     "coder.lr": NONNEG_FLOAT,
     "coder.anneal_steps": ANNEAL,
-    "coder.backend": Rule("choice", choices=("auto", "native", "torch")),
+    "coder.backend": Rule("choice", choices=BACKENDS),
     "agent.actions": Rule("floats", lambda a: len(a) > 0, "a non-empty list of px moves, e.g. [-2,-1,0,1,2]"),
     "agent.alpha": POS_FLOAT,
     "agent.beta": POS_FLOAT,
     "agent.xi": POS_FLOAT,
     "agent.weight_decay": NONNEG_FLOAT,
-    "agent.feature_transform": Rule("choice", choices=("none", "sqrt")),
-    "agent.feature_scaling": Rule("choice", choices=("standardize", "standardize_l2", "rms_l2", "l2", "none")),
+    "agent.feature_transform": Rule("choice", choices=TRANSFORMS),
+    "agent.feature_scaling": Rule("choice", choices=SCALINGS),
     "agent.feature_rate": Rule("float", lambda x: 0 < x <= 1, "in (0, 1]"),
     "agent.feature_stats": Rule("choice", choices=("all", "onset")),
     "agent.feature_gain": POS_FLOAT,
     "agent.feature_bias": Rule("float"),
     "agent.anneal_steps": ANNEAL,
     "agent.init_std": NONNEG_FLOAT,
-    "task.combine": Rule("choice", choices=("concat", "sum")),
+    "task.combine": Rule("choice", choices=COMBINE),
     "task.ame_iteration": POS_INT,
 }
 IMAGES = {  # the sources that draw on an image set
