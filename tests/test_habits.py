@@ -28,6 +28,7 @@ def _env(**extra):
     return {**env, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT), **extra}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "app, words",
     [
@@ -53,6 +54,7 @@ def test_each_app_has_its_own_help(tmp_path, app, words):
     assert list(tmp_path.iterdir()) == []  # --help runs nothing and writes nothing
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "argv, line",
     [
@@ -85,6 +87,7 @@ def test_an_unknown_key_is_one_line_and_exit_2(tmp_path, argv, line):
     assert not (tmp_path / "run").exists() and not (tmp_path / "sweep").exists()  # refused before Hydra started
 
 
+@pytest.mark.slow
 def test_the_app_itself_refuses_a_plus_key(tmp_path):
     """The Hydra ``main`` (the console scripts' target until they point at the launcher) checks its job's
     overrides too: a ``+key`` that no setting has never trains with the default."""
@@ -140,6 +143,7 @@ def test_unknown_keys_fail(overrides, config, match):
         check_overrides(overrides, config)
 
 
+@pytest.mark.slow
 def test_resume_auto_starts_fresh_then_continues(tmp_path, compose):
     base = ["train.log_every=10", "train.checkpoint_every=10", "train.num_envs=2", "seed=2", *SMALL]
     first = run_training(compose(["train.steps=20", "train.resume=auto", *base]), tmp_path / "run")
@@ -164,6 +168,7 @@ def _events(run: Path):
     return acc
 
 
+@pytest.mark.slow
 def test_tensorboard_hparams_and_step_sizes_against_agent_steps(tmp_path, compose):
     from tensorboard.plugins.hparams import plugin_data_pb2
 
@@ -197,6 +202,7 @@ def test_tensorboard_hparams_and_step_sizes_against_agent_steps(tmp_path, compos
     assert "schedule/coder_lr_fine" in acc.Tags()["scalars"]
 
 
+@pytest.mark.slow
 def test_infer_leaves_nothing_behind(tmp_path, compose, small_images):
     from motionparallax.depth.estimator import DepthEstimator
     from motionparallax.depth.readout import render_sweeps
@@ -240,6 +246,7 @@ def test_infer_leaves_nothing_behind(tmp_path, compose, small_images):
     assert list(cwd.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_importing_the_package_changes_no_process_setting():
     code = (
         "import motionparallax, motionparallax.apps.train, motionparallax.apps.evaluate, "
@@ -283,6 +290,7 @@ SPY = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "run",
     [
