@@ -4,8 +4,10 @@ Runs the learned policy greedily (the most probable action), with no learning of
 or the feature statistics, over ``trials`` stimuli at once: each trial is one image, window and input
 disparity, the vergence starts at 0, and the error is read after ``task.ame_iteration`` actions
 (eq. 2.16).  Disparities cover the range evenly so that the error per disparity is meaningful.
-Writes ``metrics.json``, ``ame_curve.png`` (the training AME, fig. 2.11) and ``tracking.png``
-(fig. 2.13/2.14) to the run's output dir.
+Every trial also gets a confidence (:mod:`motionparallax.depth.confidence`); the sparsification curve (the AME
+of the most confident 10 %, ..., 100 %) and the threshold that keeps half go to ``metrics.json`` and
+``sparsification.png``.  Writes ``metrics.json``, ``ame_curve.png`` (the training AME, fig. 2.11),
+``tracking.png`` (fig. 2.13/2.14) and ``sparsification.png`` to the run's output dir.
 """
 
 from __future__ import annotations
@@ -24,7 +26,9 @@ from motionparallax.runtime.factory import build_vergence_env, load_trained, see
 from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint
 from motionparallax.runtime.cli import CONF_DIR, run_app
 from motionparallax.runtime.schema import check_overrides
-from motionparallax.apps.plots import plot_ame_curve, plot_tracking
+from motionparallax.apps.plots import plot_ame_curve, plot_sparsification, plot_tracking
+from motionparallax.depth import confidence as conf
+from motionparallax.depth.disparity import VergenceAgent
 
 
 def trial_disparities(n: int, max_disparity: float, integer: bool) -> torch.Tensor:
@@ -41,22 +45,40 @@ def greedy_trials(cfg, retina, coder, agent, *, trials: int, seed: int) -> dict:
     disp = trial_disparities(trials, float(cfg.data.max_disparity), bool(cfg.data.integer_disparity))
     env.override_disparity = disp
     it = int(cfg.task.ame_iteration)
-    curve = []
+    curve, trace = [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset()
         curve.append(td["retinal_disparity"].abs().mean().item())
+        trace.append(td["vergence"].reshape(-1).clone())
         for _ in range(it):
             agent.policy(td)
             td = step_mdp(env.step(td))
             curve.append(td["retinal_disparity"].abs().mean().item())
+            trace.append(td["vergence"].reshape(-1).clone())
     err = td["retinal_disparity"].reshape(-1).abs().cpu()
+    trace_t = torch.stack(trace)
+    # each fixation's confidence (motionparallax.depth.confidence): e(v) around where the eye settled, and settling
+    va = VergenceAgent(cfg, retina, coder, agent, cfg.device)
+    x0 = env._x0.to(env.bank.images.dtype)
+    curv = va.curvature_at(env.bank.images, env._index, x0, env._index, x0 + td["retinal_disparity"].reshape(-1),
+                           env._y0)
+    spread = conf.settle_spread(trace_t)
+    confidence = conf.fixation_confidence(curv, spread).cpu()
+    tail = trace_t[-min(conf.SETTLE_STEPS, trace_t.shape[0]):].mean(0)
+    err_tail = (tail - env._disparity).abs().cpu()
+    curve_rows = conf.sparsification(err.numpy(), confidence.numpy())
     per = {}
     for d in torch.unique(disp).tolist():
         m = disp == d
         per[f"{d:g}"] = err[m].mean().item()
     return {"ame_px": err.mean().item(), "n_trials": trials, "ame_iteration": it,
             "max_abs_error_px": err.max().item(), "fixated_fraction": (err <= 0.5).float().mean().item(),
-            "mae_per_disparity_px": per, "mean_abs_error_by_iteration_px": curve}
+            "mae_per_disparity_px": per, "mean_abs_error_by_iteration_px": curve,
+            "ame_mean_of_last_px": err_tail.mean().item(),  # the mean vergence of the last SETTLE_STEPS steps
+            "median_abs_error_px": err.median().item(),
+            "sparsification": curve_rows,  # the AME of the most confident 10 %, 20 %, ... of the trials
+            "confidence_threshold": conf.default_threshold(curve_rows),  # keeps half of them
+            "confidence": confidence.tolist(), "abs_error_px": err.tolist()}
 
 
 @torch.no_grad()
@@ -189,6 +211,7 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
     })
     plot_ame_curve(ck.get("history", []), out_dir / "ame_curve.png", "Training AME (fig. 2.11)")
     plot_tracking(tr, out_dir / "tracking.png")
+    plot_sparsification(metrics["sparsification"], out_dir / "sparsification.png")
     atomic_write_bytes(out_dir / "metrics.json", lambda f: f.write(json.dumps(metrics, indent=2).encode()))
     return metrics
 
@@ -197,7 +220,8 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
 def main(cfg: DictConfig) -> float:
     run_app(check_overrides, list(HydraConfig.get().overrides.task), "evaluate", "mp-evaluate")
     m = run_app(run_evaluation, cfg, HydraConfig.get().runtime.output_dir)
-    long = ("mean_abs_error_by_iteration_px", "tracking", "depth_errors_m")  # in metrics.json, not on the terminal
+    long = ("mean_abs_error_by_iteration_px", "tracking", "depth_errors_m", "sparsification", "confidence",
+            "abs_error_px")  # in metrics.json, not on the terminal
     print(json.dumps({k: v for k, v in m.items() if k not in long}, indent=2))
     return m["ame_px"] if "ame_px" in m else m["depth_mae_m"]
 

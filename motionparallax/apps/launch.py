@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import sys
 
-PROGS = {"config": "mp-train", "evaluate": "mp-evaluate", "infer": "mp-infer",
+PROGS = {"config": "mp-train", "evaluate": "mp-evaluate", "infer": "mp-infer", "depthmap": "mp-depthmap",
          "capture": "python -m motionparallax.apps.capture"}
 
 
@@ -71,6 +71,13 @@ def evaluate() -> None:
 def infer() -> None:
     check_command_line("infer")
     from motionparallax.apps.infer import main
+
+    main()
+
+
+def depthmap() -> None:
+    check_command_line("depthmap")
+    from motionparallax.apps.depthmap import main
 
     main()
 

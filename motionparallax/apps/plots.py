@@ -74,3 +74,18 @@ def plot_tracking(tr: dict, path: Path) -> None:
     a2.set_xlabel("iteration")
     a2.grid(alpha=0.3)
     _save(fig, path)
+
+
+def plot_sparsification(rows: list[dict], path: Path, title: str = "Vergence: error of the most confident") -> None:
+    """The sparsification curve: mean absolute error of the most confident x % of the estimates against x."""
+    fig = Figure(figsize=(5, 3.5))
+    ax = fig.subplots()
+    ax.plot([100 * r["fraction"] for r in rows], [r["mean_abs_error_px"] for r in rows], "o-")
+    ax.set_xlabel("most confident estimates kept (%)")
+    ax.set_ylabel("mean absolute error (px)")
+    ax.set_title(title)
+    ax.set_xlim(0, 105)
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    _save(fig, path)

@@ -1,25 +1,79 @@
-"""Inference on a user's own stereo pair: ``VergenceAgent.from_checkpoint(path).converge(left, right)``."""
+"""Inference on a user's own stereo pair: ``VergenceAgent.from_checkpoint(path).converge(left, right)`` fixates one
+point, :meth:`VergenceAgent.disparity_map` a whole grid of them in one batched call.
+
+The map goes coarse to fine.  A **scan** first codes the pair at every whole-pixel vergence of the range: the
+pyramids of the whole left image and of the right image shifted by ``v`` are cut into the retina's patches once
+(a grid point's window holds a 9 × 9 block of them at each scale, neighbouring points share most of them), the
+coder gives every patch its reconstruction error, and a box mean gives every grid point its error ``e(v)``.  Its
+minimum (refined by a parabola through its neighbours) starts each eye; the greedy **policy** then converges from
+there for ``steps`` actions, as it was trained to, on the retina's own windows.  The estimate is the mean
+vergence over the last :data:`~motionparallax.depth.confidence.SETTLE_STEPS` steps; its confidence
+(:func:`~motionparallax.depth.confidence.map_confidence`) is how unique the scan's minimum is, lowered when the eye
+kept moving or settled away from where the scan started it.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+import time
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
-from motionparallax.runtime.factory import load_trained
-from motionparallax.runtime.checkpoint import load_checkpoint
+from motionparallax.coding.retina import normalize_patches, pyr_down
+from motionparallax.depth import confidence as conf
 from motionparallax.envs.vergence import encode_views
+from motionparallax.runtime.checkpoint import load_checkpoint
+from motionparallax.runtime.factory import load_trained
 from motionparallax.sources.images import ImageError, to_grey_float
+
+ALIGN = 8  # px: grid points on multiples of this share the scan's patch lattice exactly (coarse ×8, fine stride 8)
 
 
 @dataclass
 class VergenceResult:
     """``vergence``: final vergence in px (for a rectified pair: the disparity ``x_left − x_right`` of
-    what lies in the window); ``trace``: the vergence after each step, starting with the initial 0."""
+    what lies in the window); ``trace``: the vergence after each step, starting with the initial one;
+    ``confidence``: :func:`~motionparallax.depth.confidence.fixation_confidence` (larger: more trustworthy);
+    ``curvature`` and ``spread``: what it is made of (error per px², px)."""
 
     vergence: float
     trace: list[float]
+    confidence: float = float("nan")
+    curvature: float = float("nan")
+    spread: float = float("nan")
+
+
+@dataclass
+class DisparityMap:
+    """A dense disparity map in the left image's pixels.
+
+    ``disparity``, ``confidence``: ``(H, W)`` float32, each pixel its grid cell's estimate, NaN where there is none
+    or it was rejected (``confidence < threshold``; ``confidence`` stays set where only the threshold rejected).
+    ``grid_x``, ``grid_y``: the grid points (px); ``grid_disparity``, ``grid_confidence``, ``grid_scan``:
+    ``(len(grid_y), len(grid_x))`` per point (all of them, before rejection; ``grid_scan``: where the scan
+    started the eye).  ``seconds``: the wall time of the map; ``info``: its settings."""
+
+    disparity: np.ndarray
+    confidence: np.ndarray
+    grid_x: np.ndarray
+    grid_y: np.ndarray
+    grid_disparity: np.ndarray
+    grid_confidence: np.ndarray
+    grid_scan: np.ndarray
+    threshold: float
+    seconds: float
+    info: dict = field(default_factory=dict)
+
+
+def _pair(left, right) -> tuple[np.ndarray, np.ndarray]:
+    lg, rg = to_grey_float(left, "left"), to_grey_float(right, "right")
+    if lg.shape != rg.shape:
+        raise ImageError(f"left image is {lg.shape[1]}×{lg.shape[0]} px, right is {rg.shape[1]}×{rg.shape[0]}: "
+                         "give a pair of the same size")
+    return lg, rg
 
 
 class VergenceAgent:
@@ -38,35 +92,216 @@ class VergenceAgent:
             raise ValueError(f"{path}: checkpoint of task {cfg.task.name!r}, not a vergence agent")
         return cls(cfg, retina, coder, agent, device)
 
+    # --- batched cores: B eyes at once ---------------------------------------------------------------
+    def errors_at(self, bank, lidx, lx, ridx, rx, y) -> torch.Tensor:
+        """Reconstruction error summed over the scales (``(B,)``) of left windows at ``lx`` and right ones at
+        ``rx`` (float, sub-pixel) of the bank's images ``lidx``/``ridx``, rows from ``y``."""
+        views = self.retina.crop(bank, torch.cat([lidx, ridx]), torch.cat([lx, rx]), torch.cat([y, y]))
+        _, err = encode_views(self.retina, self.coder, self.cfg.task.combine, views.contiguous(), None)
+        return err.sum(-1)
+
+    def curvature_at(self, bank, lidx, lx, ridx, rx, y, delta: float = conf.CURVATURE_DELTA) -> torch.Tensor:
+        """:func:`~motionparallax.depth.confidence.curvature` of ``e`` when the right windows (at ``rx``) move by
+        ``±delta``: three codings of every eye in one call."""
+        e = self.errors_at(bank, lidx.repeat(3), lx.repeat(3), ridx.repeat(3),
+                           torch.cat([rx + delta, rx, rx - delta]), y.repeat(3)).view(3, -1)
+        return conf.curvature(e[0], e[1], e[2], delta)
+
+    def fixate(self, bank, lidx, lx, ridx, rx, y, v0, steps: int, lo: float, hi: float) -> torch.Tensor:
+        """``steps`` greedy actions of ``B`` eyes; the right window sits at ``rx − v``.  Returns the ``(steps + 1, B)``
+        vergence traces, starting with ``v0``; the vergence is clipped to ``[lo, hi]``."""
+        v = v0.to(torch.float32).clone()
+        lview = self.retina.crop(bank, lidx, lx, y).contiguous()
+        trace = [v.clone()]
+        for _ in range(steps):
+            rview = self.retina.crop(bank, ridx, rx - v, y).contiguous()
+            pooled, _ = encode_views(self.retina, self.coder, self.cfg.task.combine, lview, rview)
+            a = self.agent.gibbs(self.agent.scaler(pooled)).argmax(-1)
+            v = (v + self.actions[a]).clamp(lo, hi)
+            trace.append(v.clone())
+        return torch.stack(trace)
+
+    # --- one point -----------------------------------------------------------------------------------
     @torch.no_grad()
     def converge(self, left: np.ndarray, right: np.ndarray, steps: int = 10, center=None) -> VergenceResult:
         """Run ``steps`` greedy vergence steps on two images (numpy uint8/uint16/float, grey or RGB, same size).
 
         ``center``: ``(x, y)`` of the windows' centre in the left image (default: the image centre).
         """
-        lg, rg = to_grey_float(left, "left"), to_grey_float(right, "right")
-        if lg.shape != rg.shape:
-            raise ImageError(f"left image is {lg.shape[1]}×{lg.shape[0]} px, right is {rg.shape[1]}×{rg.shape[0]}: "
-                             "give a pair of the same size")
+        lg, rg = _pair(left, right)
         h, w = lg.shape
         s = self.retina.view_size
         cx, cy = (w / 2.0, h / 2.0) if center is None else (float(center[0]), float(center[1]))
         x0, y0 = int(round(cx - s / 2)), int(round(cy - s / 2))
-        m = int(np.ceil(self.max_vergence))
+        m = int(np.ceil(self.max_vergence + conf.CURVATURE_DELTA))
         if y0 < 0 or y0 + s > h or x0 - m < 0 or x0 + s + m + 1 > w:
             raise ImageError(f"a {s} px window at centre ({cx:.0f}, {cy:.0f}) with ±{m} px of vergence does not fit "
                              f"in a {w}×{h} px image: move center away from the border or use a larger image")
         bank = torch.from_numpy(np.stack([lg, rg])).to(self.device)
         zero = torch.zeros(1, dtype=torch.long, device=self.device)
         y = torch.tensor([y0], device=self.device)
-        lview = self.retina.crop(bank, zero, torch.tensor([float(x0)], device=self.device), y)
-        v = 0.0
-        trace = [v]
-        for _ in range(steps):
-            # The right window sits at x_left − v: vergence v = d brings a point of disparity d into register.
-            rview = self.retina.crop(bank, zero + 1, torch.tensor([x0 - v], device=self.device), y)
-            pooled, _ = encode_views(self.retina, self.coder, self.cfg.task.combine, lview, rview)
-            a = self.agent.gibbs(self.agent.scaler(pooled)).argmax(-1)
-            v = float(np.clip(v + self.actions[a].item(), -self.max_vergence, self.max_vergence))
-            trace.append(v)
-        return VergenceResult(v, trace)
+        x = torch.tensor([float(x0)], device=self.device)
+        # The right window sits at x_left − v: vergence v = d brings a point of disparity d into register.
+        trace = self.fixate(bank, zero, x, zero + 1, x, y, torch.zeros(1, device=self.device), steps,
+                            -self.max_vergence, self.max_vergence)
+        v = trace[-1]
+        curv = self.curvature_at(bank, zero, x, zero + 1, x - v, y)
+        spread = conf.settle_spread(trace)
+        c = conf.fixation_confidence(curv, spread)
+        return VergenceResult(float(v.item()), [float(t) for t in trace[:, 0].tolist()], float(c.item()),
+                              float(curv.item()), float(spread.item()))
+
+    # --- a grid of points ----------------------------------------------------------------------------
+    def grid(self, shape: tuple[int, int], step: int, disparity_range: tuple[float, float]):
+        """The grid points ``(xs, ys)`` of a map: every ``step`` px (on multiples of ``step``), wherever the left
+        window fits in the image; raises :class:`ImageError` when the range does not fit or no point does."""
+        h, w = shape
+        s = self.retina.view_size
+        lo, hi = float(disparity_range[0]), float(disparity_range[1])
+        if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
+            raise ImageError(f"disparity_range=({lo:g}, {hi:g}): give (min, max) with min ≤ max")
+        if int(step) < 1:
+            raise ImageError(f"step={step}: the grid step must be ≥ 1 px")
+        if hi - lo + s > w:
+            raise ImageError(f"disparity_range=({lo:g}, {hi:g}) spans {hi - lo:g} px: with the {s} px window it does "
+                             f"not fit in a {w} px wide image")
+        half = s // 2
+        step = int(step)
+        first = lambda a: -(-a // step) * step  # noqa: E731  the first multiple of step ≥ a
+        xs = np.arange(first(half), w - half + 1, step)
+        ys = np.arange(first(half), h - half + 1, step)
+        if xs.size == 0 or ys.size == 0:
+            raise ImageError(f"no grid point fits: a {w}×{h} px image has no room for a {s} px window every {step} px; "
+                             f"use a larger image")
+        return xs, ys
+
+    @torch.no_grad()
+    def scan(self, lg: np.ndarray, rg: np.ndarray, xs: np.ndarray, ys: np.ndarray, vs: np.ndarray,
+             chunk: int = 8) -> torch.Tensor:
+        """Reconstruction error ``(len(vs), len(ys), len(xs))`` of every grid point at every vergence ``vs``
+        (whole px), summed over the scales, from patches shared between the points' windows."""
+        dev = self.device
+        lt = torch.from_numpy(lg).to(dev)
+        rt = torch.from_numpy(rg).to(dev)
+        w = lt.shape[1]
+        total = torch.zeros(len(vs), len(ys), len(xs), device=dev)
+        for name, spec in self.retina.scales.items():
+            coder = self.coder.coders[name]
+            lp, hp, wp = self._patch_map(lt[None], spec)  # (1, P, 64) normalised left patches
+            # a grid point's window of this scale starts at centre − window/2; its patches on the lattice:
+            unit = spec.downsample * spec.stride
+            ix = np.clip(np.round((xs - spec.window / 2) / unit).astype(int), 0, wp - spec.per_side)
+            iy = np.clip(np.round((ys - spec.window / 2) / unit).astype(int), 0, hp - spec.per_side)
+            ix_t, iy_t = torch.from_numpy(ix).to(dev), torch.from_numpy(iy).to(dev)
+            for c0 in range(0, len(vs), chunk):
+                vv = vs[c0 : c0 + chunk]
+                cols = (torch.arange(w, device=dev)[None] - torch.as_tensor(vv, device=dev)[:, None].long())
+                shifted = rt[:, cols.clamp(0, w - 1)].permute(1, 0, 2)  # (V, H, W): R_v(x) = R(x − v)
+                rp, _, _ = self._patch_map(shifted, spec)
+                x = torch.cat([lp.expand(len(vv), -1, -1), rp], -1)  # (V, P, 128)
+                err = coder(x.reshape(-1, 1, x.shape[-1])).error.view(len(vv), 1, hp, wp)
+                box = F.avg_pool2d(err, spec.per_side, stride=1)[:, 0]  # (V, hp − 8, wp − 8): window means
+                total[c0 : c0 + len(vv)] += box[:, iy_t][:, :, ix_t]
+        return total
+
+    def _patch_map(self, img: torch.Tensor, spec) -> tuple[torch.Tensor, int, int]:
+        """``(V, H, W)`` whole images → their normalised monocular patches of one scale on the image's own lattice
+        ``(V, hp·wp, patch²)``, and ``hp``, ``wp``."""
+        red = img
+        for _ in range(spec.levels):
+            red = pyr_down(red)
+        cols = F.unfold(red.unsqueeze(1), kernel_size=spec.patch, stride=spec.stride)  # (V, patch², P)
+        hp = (red.shape[1] - spec.patch) // spec.stride + 1
+        wp = (red.shape[2] - spec.patch) // spec.stride + 1
+        return normalize_patches(cols.transpose(1, 2)), hp, wp
+
+    @torch.no_grad()
+    def disparity_map(self, left: np.ndarray, right: np.ndarray, step: int = 8, disparity_range=(0, 64),
+                      steps: int = 6, threshold: float | None = None, batch: int = 512, progress=None) -> DisparityMap:
+        """Fixate a grid of points (every ``step`` px) of a rectified pair and return a dense disparity map.
+
+        ``disparity_range``: ``(min, max)`` px of ``d = x_left − x_right`` that the scan covers (the eyes may
+        end up to 2 px beyond).  ``steps``: greedy policy actions after the scan.  ``threshold``: estimates with
+        a lower confidence become NaN (default: the checkpoint's ``depthmap_threshold`` if it has one, else
+        :data:`DEFAULT_THRESHOLD`; 0 keeps all).  ``batch``: eyes per coding call.  ``progress``: a callable
+        ``(done, total)`` called after each batch (e.g. a progress bar's update).
+        """
+        t0 = time.perf_counter()
+        lg, rg = _pair(left, right)
+        h, w = lg.shape
+        xs, ys = self.grid((h, w), step, disparity_range)
+        lo, hi = float(disparity_range[0]), float(disparity_range[1])
+        vs = np.arange(math.floor(lo), math.ceil(hi) + 1)
+        energy = self.scan(lg, rg, xs, ys, vs)  # (V, gy, gx)
+        n_v = len(vs)
+        k = energy.argmin(0)  # (gy, gx)
+        km, kp = (k - 1).clamp(0, n_v - 1), (k + 1).clamp(0, n_v - 1)
+        e0, em, ep = (energy.gather(0, i[None])[0] for i in (k, km, kp))
+        den = em + ep - 2 * e0
+        off = torch.where((den > 0) & (k > 0) & (k < n_v - 1), 0.5 * (em - ep) / den.clamp_min(1e-12),
+                          torch.zeros_like(den)).clamp(-0.5, 0.5)
+        v_scan = (torch.as_tensor(vs, dtype=torch.float32, device=self.device)[k] + off).reshape(-1)
+
+        # the policy, from the scan's minimum, on the retina's own windows of an edge-padded pair
+        s, half = self.retina.view_size, self.retina.view_size // 2
+        margin = int(math.ceil(max(abs(lo), abs(hi)))) + 4
+        bank = torch.from_numpy(np.stack([np.pad(lg, ((0, 0), (margin, margin)), mode="edge"),
+                                          np.pad(rg, ((0, 0), (margin, margin)), mode="edge")])).to(self.device)
+        gx, gy = np.meshgrid(xs, ys)
+        lx = torch.as_tensor((gx.reshape(-1) - half + margin).astype(np.float32), device=self.device)
+        yy = torch.as_tensor((gy.reshape(-1) - half).astype(np.int64), device=self.device)
+        n = lx.numel()
+        traces = []
+        for b0 in range(0, n, batch):
+            sl = slice(b0, b0 + batch)
+            m = lx[sl].numel()
+            zero = torch.zeros(m, dtype=torch.long, device=self.device)
+            traces.append(self.fixate(bank, zero, lx[sl], zero + 1, lx[sl], yy[sl], v_scan[sl], steps, lo - 2, hi + 2))
+            if progress is not None:
+                progress(min(b0 + batch, n), n)
+        trace = torch.cat(traces, 1)  # (steps + 1, n)
+        tail = trace[-min(conf.SETTLE_STEPS, trace.shape[0]):]
+        est = tail.mean(0)
+        spread = conf.settle_spread(trace)
+        uniq = conf.scan_uniqueness(energy.reshape(n_v, -1))
+        c = conf.map_confidence(uniq, spread, (est - v_scan).abs())
+        # no estimate where the right window at the estimate leaves the real image
+        inside = (torch.as_tensor(gx.reshape(-1), device=self.device) - half - est >= 0) & \
+                 (torch.as_tensor(gx.reshape(-1), device=self.device) + half - est <= w)
+        est = torch.where(inside, est, torch.full_like(est, float("nan")))
+        c = torch.where(inside, c, torch.full_like(c, float("nan")))
+        if threshold is None:
+            threshold = float(self.cfg.get("depthmap_threshold", DEFAULT_THRESHOLD) or DEFAULT_THRESHOLD)
+        gd = est.view(len(ys), len(xs)).cpu().numpy().astype(np.float32)
+        gc = c.view(len(ys), len(xs)).cpu().numpy().astype(np.float32)
+        disp, cmap = _dense(gd, gc, xs, ys, (h, w), step, float(threshold))
+        return DisparityMap(disp, cmap, xs, ys, gd, gc, v_scan.view(len(ys), len(xs)).cpu().numpy(), float(threshold),
+                            time.perf_counter() - t0,
+                            {"step": int(step), "disparity_range": [lo, hi], "steps": int(steps), "points": int(n),
+                             "scan_vergences": int(n_v)})
+
+
+DEFAULT_THRESHOLD = 0.0  # set from the evaluation's sparsification curve (docs/depthmaps.md)
+
+
+def _dense(gd: np.ndarray, gc: np.ndarray, xs: np.ndarray, ys: np.ndarray, shape, step: int,
+           threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Grid estimates → ``(H, W)`` maps: each pixel takes its nearest grid point within half a step (its cell);
+    NaN beyond the outer cells and, in the disparity, where the confidence is below ``threshold``."""
+    h, w = shape
+    half = step / 2.0
+
+    def nearest(grid, n):
+        px = np.arange(n)
+        i = np.clip(np.round((px - grid[0]) / step).astype(int), 0, len(grid) - 1)
+        ok = np.abs(px - grid[i]) <= half
+        return i, ok
+
+    ix, okx = nearest(xs, w)
+    iy, oky = nearest(ys, h)
+    d = gd[iy][:, ix].copy()
+    c = gc[iy][:, ix].copy()
+    out = ~(oky[:, None] & okx[None, :])
+    d[out], c[out] = np.nan, np.nan
+    d[~(c >= threshold)] = np.nan
+    return d.astype(np.float32), c.astype(np.float32)

@@ -1,9 +1,12 @@
-# Binocular vergence (thesis chapter 2): left|right windows of one shifted image.
+# Binocular vergence (thesis chapter 2): left|right windows of one shifted image, with sub-pixel vergence
+# steps (the right window is cropped at a fractional x by linear interpolation) and continuous input
+# disparities.  task=vergence_thesis is the thesis' whole-pixel setting.
 name: vergence
-actions: [-2, -1, 0, 1, 2]  # vergence changes in px (thesis)
+actions: [-2, -1, -0.5, -0.25, 0, 0.25, 0.5, 1, 2]  # vergence changes in px (thesis: [-2, -1, 0, 1, 2])
 combine: concat     # pooled activity of the scales: concat (2N features) or sum (eq. 2.14, N features)
 stimulus_period: 10 # actions per stimulus (image, window, disparity)
 train_steps: 40000  # default train.steps for this task
 num_envs: 4         # default train.num_envs: 4 eyes average each update (B = 1 is the thesis' single eye)
 builtin_size: 320   # side of the built-in images (px): 128 px windows at random places
+integer_disparity: false  # continuous input disparities in ±data.max_disparity (data.integer_disparity follows it)
 ame_iteration: 9    # AME (eq. 2.16) is read after this many actions of a stimulus
