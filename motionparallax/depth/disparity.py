@@ -281,7 +281,7 @@ class VergenceAgent:
                              "scan_vergences": int(n_v)})
 
 
-DEFAULT_THRESHOLD = 0.0  # set from the evaluation's sparsification curve (docs/depthmaps.md)
+DEFAULT_THRESHOLD = 0.03  # keeps about half of the motorcycle pair's grid points (docs/depthmaps.md)
 
 
 def _dense(gd: np.ndarray, gc: np.ndarray, xs: np.ndarray, ys: np.ndarray, shape, step: int,

@@ -1,0 +1,143 @@
+"""Disparity maps, fixation confidence and the mp-depthmap app (motionparallax/depth/{disparity,confidence}.py,
+motionparallax/apps/depthmap.py)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from motionparallax.apps.depthmap import read_disparity, read_pfm, stereo_metrics
+from motionparallax.depth import confidence as conf
+from motionparallax.depth.disparity import _dense
+
+
+def test_sparsification_falls_when_confidence_orders_the_errors():
+    rng = np.random.default_rng(0)
+    err = rng.exponential(1.0, 1000)
+    c = 1.0 / (err + rng.uniform(0, 0.3, 1000))  # confident where the error is small, with noise
+    rows = conf.sparsification(err, c)
+    curve = [r["mean_abs_error_px"] for r in rows]
+    assert [r["fraction"] for r in rows] == [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]
+    assert all(a <= b for a, b in zip(curve, curve[1:])) and curve[0] < 0.3 * curve[-1]
+    assert curve[-1] == pytest.approx(err.mean())
+    assert conf.default_threshold(rows) == pytest.approx(np.sort(c)[::-1][499])
+    shuffled = conf.sparsification(err, rng.permutation(c))  # an uninformative confidence: a flat curve
+    assert abs(shuffled[0]["mean_abs_error_px"] - shuffled[-1]["mean_abs_error_px"]) < 0.3
+
+
+def test_uniqueness_curvature_and_settling():
+    v = torch.arange(0, 40).float()[:, None]
+    sharp = (v - 20).abs() * 0.05 + 0.1            # one clear minimum at 20
+    twin = torch.minimum((v - 10).abs(), (v - 30).abs()) * 0.05 + 0.1  # two equal minima: ambiguous
+    u = conf.scan_uniqueness(torch.cat([sharp, twin], 1))
+    assert u[0] > 1.0 and u[1] == pytest.approx(0.0, abs=1e-6)
+    assert conf.curvature(torch.tensor(0.3), torch.tensor(0.1), torch.tensor(0.3)).item() == pytest.approx(0.4)
+    trace = torch.tensor([[0.0, 0.0], [2.0, 2.0], [3.0, 2.0], [3.0, 3.0], [3.0, 2.0], [3.0, 3.0]])
+    s = conf.settle_spread(trace)
+    assert s.tolist() == [0.0, 1.0]
+    c = conf.map_confidence(torch.tensor([1.0, 1.0, 1.0]), torch.tensor([0.0, 1.0, 0.0]), torch.tensor([0.0, 0.0, 3.0]))
+    assert c[0] > c[1] > c[2]
+
+
+def test_dense_map_fills_each_cell_and_rejects_below_the_threshold():
+    xs, ys = np.array([64, 72]), np.array([64])
+    gd = np.array([[5.0, 7.0]], np.float32)
+    gc = np.array([[1.0, 0.1]], np.float32)
+    d, c = _dense(gd, gc, xs, ys, (140, 140), 8, threshold=0.5)
+    assert d.shape == c.shape == (140, 140) and d.dtype == np.float32
+    assert d[64, 60] == 5.0 and d[64, 67] == 5.0 and np.isnan(d[64, 72])  # the second cell: rejected
+    assert c[64, 72] == pytest.approx(0.1)                                  # its confidence stays
+    assert np.isnan(d[50, 64]) and np.isnan(d[64, 100])                     # beyond the outer cells
+
+
+def test_stereo_metrics_numbers():
+    gt = np.array([[1.0, 2.0, np.nan, 4.0]])
+    d = np.array([[1.5, 4.5, 3.0, np.nan]])
+    m = stereo_metrics(d, gt)
+    assert m["gt_pixels"] == 3 and m["coverage"] == pytest.approx(2 / 3)
+    assert m["bad_1"] == pytest.approx(0.5) and m["bad_2"] == pytest.approx(0.5)
+    assert m["avg_error_px"] == pytest.approx(1.5)
+
+
+def test_ground_truth_readers(tmp_path):
+    a = np.arange(12, dtype=np.float32).reshape(3, 4)
+    a[0, 0] = np.inf
+    with open(tmp_path / "d.pfm", "wb") as f:  # Middlebury's layout: little-endian, rows bottom to top
+        f.write(b"Pf\n4 3\n-1.0\n" + a[::-1].astype("<f4").tobytes())
+    got = read_pfm(tmp_path / "d.pfm")
+    assert np.array_equal(got[1:], a[1:]) and np.isinf(got[0, 0])
+    d = read_disparity(tmp_path / "d.pfm")
+    assert np.isnan(d[0, 0]) and d[2, 3] == 11.0
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "d.png"), (np.array([[0, 256, 512]], np.uint16)))
+    p = read_disparity(tmp_path / "d.png")
+    assert np.isnan(p[0, 0]) and p[0, 1:].tolist() == [1.0, 2.0]
+    from motionparallax.sources.images import ImageError
+
+    with pytest.raises(ImageError, match="no such file"):
+        read_disparity(tmp_path / "missing.npy")
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A short vergence run (sub-pixel task) to map with."""
+    run = tmp_path_factory.mktemp("verg")
+    subprocess.run([sys.executable, "-m", "motionparallax.apps.train", "train.steps=6000", "train.progress=false",
+                    "train.threads=2", f"hydra.run.dir={run}"], check=True, capture_output=True)
+    return run
+
+
+def _textured_pair(d: float, size=(300, 360)):
+    from motionparallax.sources.images import builtin_images
+
+    img = builtin_images(1, 512, seed=7)[0][: size[0], : size[1] + 64].astype(np.float32)
+    x = np.arange(size[1], dtype=np.float32)
+    left = img[:, 32 : 32 + size[1]]
+    right = np.stack([np.interp(x + 32 - d, np.arange(img.shape[1]), row) for row in img]).astype(np.float32)
+    return left, right  # right(x) = left(x + d): d = x_left − x_right
+
+
+@pytest.mark.slow
+def test_map_of_a_shifted_pair_is_right_on_textured_cells(trained):
+    from motionparallax.depth.disparity import VergenceAgent
+
+    left, right = _textured_pair(23.4)   # beyond the ±2 px actions and the ±10 px of training
+    agent = VergenceAgent.from_checkpoint(trained)
+    m = agent.disparity_map(left, right, step=16, disparity_range=(0, 40), threshold=0.0)
+    assert m.disparity.shape == left.shape and m.disparity.dtype == np.float32
+    g = m.grid_disparity[np.isfinite(m.grid_disparity)]
+    assert g.size >= 9
+    kept = m.grid_confidence >= np.nanmedian(m.grid_confidence)
+    assert np.nanmedian(np.abs(m.grid_disparity[kept] - 23.4)) < 0.5
+
+
+@pytest.mark.slow
+def test_depthmap_app_writes_maps_and_refuses_bad_input(trained, tmp_path):
+    import cv2
+
+    left, right = _textured_pair(12.0)
+    for name, a in (("l.png", left), ("r.png", right), ("small.png", left[:200, :200])):
+        cv2.imwrite(str(tmp_path / name), (a * 255).astype(np.uint8))
+    np.save(tmp_path / "gt.npy", np.full(left.shape, 12.0, np.float32))
+    base = [sys.executable, "-m", "motionparallax.apps.depthmap", f"checkpoint={trained}", "progress=false",
+            "step=32", "disparity_range=[0,24]"]
+    ok = subprocess.run([*base, f"left={tmp_path / 'l.png'}", f"right={tmp_path / 'r.png'}", f"out={tmp_path / 'o'}",
+                         f"gt={tmp_path / 'gt.npy'}"], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["metrics"]["gt_pixels"] == left.size and s["seconds"] > 0
+    for f in ("disparity.npy", "confidence.npy", "disparity.png", "confidence.png"):
+        assert (tmp_path / "o" / f).is_file()
+    assert np.load(tmp_path / "o" / "disparity.npy").shape == left.shape
+    cases = {"different sizes": [f"left={tmp_path / 'l.png'}", f"right={tmp_path / 'small.png'}"],
+             "does not fit": [f"left={tmp_path / 'l.png'}", f"right={tmp_path / 'r.png'}", "disparity_range=[0,300]"],
+             "no grid point fits": [f"left={tmp_path / 'small.png'}", f"right={tmp_path / 'small.png'}", "step=500"],
+             "no such file": [f"left={tmp_path / 'nope.png'}", f"right={tmp_path / 'r.png'}"]}
+    for msg, args in cases.items():
+        r = subprocess.run([*base, *args, f"out={tmp_path / 'bad'}"], capture_output=True, text=True)
+        assert r.returncode == 2 and msg in r.stderr, (msg, r.stderr)
+        assert len([ln for ln in r.stderr.splitlines() if ln.startswith("error:")]) == 1
