@@ -97,8 +97,8 @@ def _textured_pair(d: float, size=(300, 360)):
     img = builtin_images(1, 512, seed=7)[0][: size[0], : size[1] + 64].astype(np.float32)
     x = np.arange(size[1], dtype=np.float32)
     left = img[:, 32 : 32 + size[1]]
-    right = np.stack([np.interp(x + 32 - d, np.arange(img.shape[1]), row) for row in img]).astype(np.float32)
-    return left, right  # right(x) = left(x + d): d = x_left − x_right
+    right = np.stack([np.interp(x + 32 + d, np.arange(img.shape[1]), row) for row in img]).astype(np.float32)
+    return left, right  # right(x) = left(x + d), so left(x) = right(x − d): d = x_left − x_right
 
 
 @pytest.mark.slow
@@ -133,7 +133,7 @@ def test_depthmap_app_writes_maps_and_refuses_bad_input(trained, tmp_path):
     for f in ("disparity.npy", "confidence.npy", "disparity.png", "confidence.png"):
         assert (tmp_path / "o" / f).is_file()
     assert np.load(tmp_path / "o" / "disparity.npy").shape == left.shape
-    cases = {"different sizes": [f"left={tmp_path / 'l.png'}", f"right={tmp_path / 'small.png'}"],
+    cases = {"of the same size": [f"left={tmp_path / 'l.png'}", f"right={tmp_path / 'small.png'}"],
              "does not fit": [f"left={tmp_path / 'l.png'}", f"right={tmp_path / 'r.png'}", "disparity_range=[0,300]"],
              "no grid point fits": [f"left={tmp_path / 'small.png'}", f"right={tmp_path / 'small.png'}", "step=500"],
              "no such file": [f"left={tmp_path / 'nope.png'}", f"right={tmp_path / 'r.png'}"]}
