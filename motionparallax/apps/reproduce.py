@@ -45,7 +45,7 @@ RIG_DEPTHS = [0.4, 0.45, 0.5, 0.6, 0.65, 0.7, 0.8, 0.85, 0.9, 1.0]  # captured: 
 # How each part trains and is evaluated.  Evaluation runs on images the training never saw: a fresh built-in
 # image set (vergence) or fresh textures in the same scene (parallax); the rig on its recorded sweeps.
 TRAIN = {
-    "vergence": [],
+    "vergence": ["task=vergence_thesis"],   # the thesis' whole-pixel task (task=vergence is sub-pixel)
     "parallax_thesis": ["task=parallax_thesis", "data=pybullet"],
     "parallax": ["task=parallax", "data=pybullet"],
     "rig": ["task=parallax_rig", "data=recorded"],
