@@ -30,9 +30,18 @@ def opencv_maps(left: np.ndarray, right: np.ndarray, num_disp: int) -> dict:
     lg, rg = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
     out = {}
     block = 5
-    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num_disp, blockSize=block, P1=8 * block * block,
-                                 P2=32 * block * block, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
-                                 disp12MaxDiff=1, mode=cv2.STEREO_SGBM_MODE_SGBM)
+    sgbm = cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=num_disp,
+        blockSize=block,
+        P1=8 * block * block,
+        P2=32 * block * block,
+        uniquenessRatio=10,
+        speckleWindowSize=100,
+        speckleRange=2,
+        disp12MaxDiff=1,
+        mode=cv2.STEREO_SGBM_MODE_SGBM,
+    )
     bm = cv2.StereoBM_create(numDisparities=num_disp, blockSize=15)
     for name, matcher in (("StereoSGBM", sgbm), ("StereoBM", bm)):
         t0 = time.perf_counter()
@@ -59,8 +68,9 @@ def main() -> None:
     gt = gt.astype(np.float32).copy()
     gt[~np.isfinite(gt)] = np.nan
     agent = VergenceAgent.from_checkpoint(args.checkpoint)
-    m = agent.disparity_map(left, right, step=args.step, disparity_range=tuple(args.range), steps=args.steps,
-                            threshold=args.threshold)
+    m = agent.disparity_map(
+        left, right, step=args.step, disparity_range=tuple(args.range), steps=args.steps, threshold=args.threshold
+    )
     maps = {"vergence": (m.disparity, m.seconds)}
     # the same map with every estimate kept, for the coverage the confidence trades away
     allc = m.grid_disparity  # reuse the grid: no second run
@@ -74,12 +84,16 @@ def main() -> None:
     for name, (d, dt) in maps.items():
         r = {**stereo_metrics(d, gt), "seconds": dt}
         rows[name] = r
-        print(f"{name:<24} {r['coverage']:>9.3f} {r['bad_1']:>8.3f} {r['bad_2']:>8.3f} {r['avg_error_px']:>7.2f} "
-              f"{dt:>7.2f}")
+        print(
+            f"{name:<24} {r['coverage']:>9.3f} {r['bad_1']:>8.3f} {r['bad_2']:>8.3f} {r['avg_error_px']:>7.2f} "
+            f"{dt:>7.2f}"
+        )
     gg = gt[m.grid_y][:, m.grid_x]
     curve = sparsification(np.abs(m.grid_disparity - gg), m.grid_confidence)
-    print("vergence, error of the most confident x % of grid points:",
-          " ".join(f"{int(100 * c['fraction'])}%:{c['mean_abs_error_px']:.2f}" for c in curve))
+    print(
+        "vergence, error of the most confident x % of grid points:",
+        " ".join(f"{int(100 * c['fraction'])}%:{c['mean_abs_error_px']:.2f}" for c in curve),
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     from matplotlib.figure import Figure
 
@@ -88,16 +102,33 @@ def main() -> None:
     import matplotlib
 
     cm = matplotlib.colormaps["viridis"].with_extremes(bad="0.6")
-    for ax, (name, d) in zip(axes, [("ground truth", gt), ("vergence (ours)", m.disparity),
-                                    ("StereoSGBM", maps["StereoSGBM"][0]), ("StereoBM", maps["StereoBM"][0])]):
+    for ax, (name, d) in zip(
+        axes,
+        [
+            ("ground truth", gt),
+            ("vergence (ours)", m.disparity),
+            ("StereoSGBM", maps["StereoSGBM"][0]),
+            ("StereoBM", maps["StereoBM"][0]),
+        ],
+    ):
         im = ax.imshow(np.ma.masked_invalid(d), cmap=cm, vmin=args.range[0], vmax=args.range[1])
         ax.set_title(name)
         ax.set_axis_off()
     fig.colorbar(im, ax=axes, label="disparity (px); grey: none", fraction=0.02)
     fig.savefig(args.out / "maps.png", dpi=100)
-    (args.out / "benchmark.json").write_text(json.dumps({"checkpoint": args.checkpoint, "step": args.step,
-                                                          "range": args.range, "threshold": m.threshold,
-                                                          "methods": rows, "sparsification": curve}, indent=2))
+    (args.out / "benchmark.json").write_text(
+        json.dumps(
+            {
+                "checkpoint": args.checkpoint,
+                "step": args.step,
+                "range": args.range,
+                "threshold": m.threshold,
+                "methods": rows,
+                "sparsification": curve,
+            },
+            indent=2,
+        )
+    )
     print(f"wrote {args.out}/maps.png and benchmark.json")
 
 

@@ -30,7 +30,7 @@ def test_sparsification_falls_when_confidence_orders_the_errors():
 
 def test_uniqueness_curvature_and_settling():
     v = torch.arange(0, 40).float()[:, None]
-    sharp = (v - 20).abs() * 0.05 + 0.1            # one clear minimum at 20
+    sharp = (v - 20).abs() * 0.05 + 0.1  # one clear minimum at 20
     twin = torch.minimum((v - 10).abs(), (v - 30).abs()) * 0.05 + 0.1  # two equal minima: ambiguous
     u = conf.scan_uniqueness(torch.cat([sharp, twin], 1))
     assert u[0] > 1.0 and u[1] == pytest.approx(0.0, abs=1e-6)
@@ -49,8 +49,8 @@ def test_dense_map_fills_each_cell_and_rejects_below_the_threshold():
     d, c = _dense(gd, gc, xs, ys, (140, 140), 8, threshold=0.5)
     assert d.shape == c.shape == (140, 140) and d.dtype == np.float32
     assert d[64, 60] == 5.0 and d[64, 67] == 5.0 and np.isnan(d[64, 72])  # the second cell: rejected
-    assert c[64, 72] == pytest.approx(0.1)                                  # its confidence stays
-    assert np.isnan(d[50, 64]) and np.isnan(d[64, 100])                     # beyond the outer cells
+    assert c[64, 72] == pytest.approx(0.1)  # its confidence stays
+    assert np.isnan(d[50, 64]) and np.isnan(d[64, 100])  # beyond the outer cells
 
 
 def test_stereo_metrics_numbers():
@@ -86,8 +86,19 @@ def test_ground_truth_readers(tmp_path):
 def trained(tmp_path_factory):
     """A short vergence run (sub-pixel task) to map with."""
     run = tmp_path_factory.mktemp("verg")
-    subprocess.run([sys.executable, "-m", "motionparallax.apps.train", "train.steps=6000", "train.progress=false",
-                    "train.threads=2", f"hydra.run.dir={run}"], check=True, capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.train",
+            "train.steps=6000",
+            "train.progress=false",
+            "train.threads=2",
+            f"hydra.run.dir={run}",
+        ],
+        check=True,
+        capture_output=True,
+    )
     return run
 
 
@@ -105,7 +116,7 @@ def _textured_pair(d: float, size=(300, 360)):
 def test_map_of_a_shifted_pair_is_right_on_textured_cells(trained):
     from motionparallax.depth.disparity import VergenceAgent
 
-    left, right = _textured_pair(23.4)   # beyond the ±2 px actions and the ±10 px of training
+    left, right = _textured_pair(23.4)  # beyond the ±2 px actions and the ±10 px of training
     agent = VergenceAgent.from_checkpoint(trained)
     m = agent.disparity_map(left, right, step=16, disparity_range=(0, 40), threshold=0.0)
     assert m.disparity.shape == left.shape and m.disparity.dtype == np.float32
@@ -123,20 +134,38 @@ def test_depthmap_app_writes_maps_and_refuses_bad_input(trained, tmp_path):
     for name, a in (("l.png", left), ("r.png", right), ("small.png", left[:200, :200])):
         cv2.imwrite(str(tmp_path / name), (a * 255).astype(np.uint8))
     np.save(tmp_path / "gt.npy", np.full(left.shape, 12.0, np.float32))
-    base = [sys.executable, "-m", "motionparallax.apps.depthmap", f"checkpoint={trained}", "progress=false",
-            "step=32", "disparity_range=[0,24]"]
-    ok = subprocess.run([*base, f"left={tmp_path / 'l.png'}", f"right={tmp_path / 'r.png'}", f"out={tmp_path / 'o'}",
-                         f"gt={tmp_path / 'gt.npy'}"], capture_output=True, text=True)
+    base = [
+        sys.executable,
+        "-m",
+        "motionparallax.apps.depthmap",
+        f"checkpoint={trained}",
+        "progress=false",
+        "step=32",
+        "disparity_range=[0,24]",
+    ]
+    ok = subprocess.run(
+        [
+            *base,
+            f"left={tmp_path / 'l.png'}",
+            f"right={tmp_path / 'r.png'}",
+            f"out={tmp_path / 'o'}",
+            f"gt={tmp_path / 'gt.npy'}",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert ok.returncode == 0, ok.stderr
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["metrics"]["gt_pixels"] == left.size and s["seconds"] > 0
     for f in ("disparity.npy", "confidence.npy", "disparity.png", "confidence.png"):
         assert (tmp_path / "o" / f).is_file()
     assert np.load(tmp_path / "o" / "disparity.npy").shape == left.shape
-    cases = {"of the same size": [f"left={tmp_path / 'l.png'}", f"right={tmp_path / 'small.png'}"],
-             "does not fit": [f"left={tmp_path / 'l.png'}", f"right={tmp_path / 'r.png'}", "disparity_range=[0,300]"],
-             "no grid point fits": [f"left={tmp_path / 'small.png'}", f"right={tmp_path / 'small.png'}", "step=500"],
-             "no such file": [f"left={tmp_path / 'nope.png'}", f"right={tmp_path / 'r.png'}"]}
+    cases = {
+        "of the same size": [f"left={tmp_path / 'l.png'}", f"right={tmp_path / 'small.png'}"],
+        "does not fit": [f"left={tmp_path / 'l.png'}", f"right={tmp_path / 'r.png'}", "disparity_range=[0,300]"],
+        "no grid point fits": [f"left={tmp_path / 'small.png'}", f"right={tmp_path / 'small.png'}", "step=500"],
+        "no such file": [f"left={tmp_path / 'nope.png'}", f"right={tmp_path / 'r.png'}"],
+    }
     for msg, args in cases.items():
         r = subprocess.run([*base, *args, f"out={tmp_path / 'bad'}"], capture_output=True, text=True)
         assert r.returncode == 2 and msg in r.stderr, (msg, r.stderr)

@@ -79,10 +79,13 @@ def stereo_metrics(disparity: np.ndarray, gt: np.ndarray) -> dict:
     have = known & np.isfinite(disparity)
     e = np.abs(disparity[have] - gt[have])
     n = int(known.sum())
-    return {"gt_pixels": n, "coverage": float(have.sum() / max(n, 1)),
-            "bad_1": float((e > 1.0).mean()) if e.size else float("nan"),
-            "bad_2": float((e > 2.0).mean()) if e.size else float("nan"),
-            "avg_error_px": float(e.mean()) if e.size else float("nan")}
+    return {
+        "gt_pixels": n,
+        "coverage": float(have.sum() / max(n, 1)),
+        "bad_1": float((e > 1.0).mean()) if e.size else float("nan"),
+        "bad_2": float((e > 2.0).mean()) if e.size else float("nan"),
+        "avg_error_px": float(e.mean()) if e.size else float("nan"),
+    }
 
 
 def plot_map(a: np.ndarray, path: Path, title: str, label: str, cmap: str = "viridis") -> None:
@@ -96,7 +99,7 @@ def plot_map(a: np.ndarray, path: Path, title: str, label: str, cmap: str = "vir
     fig = Figure(figsize=(6.5, 6.5 * h / w + 0.8))
     ax = fig.subplots()
     finite = a[np.isfinite(a)]
-    vmin, vmax = (np.percentile(finite, [1, 99]) if finite.size else (0.0, 1.0))
+    vmin, vmax = np.percentile(finite, [1, 99]) if finite.size else (0.0, 1.0)
     im = ax.imshow(np.ma.masked_invalid(a), cmap=cm, vmin=vmin, vmax=max(vmax, vmin + 1e-6), interpolation="nearest")
     fig.colorbar(im, ax=ax, label=label, fraction=0.046, pad=0.04)
     ax.legend(handles=[Patch(color="0.6", label="NaN: no estimate")], loc="lower right", fontsize=7)
@@ -134,8 +137,10 @@ def run_depthmap(cfg: DictConfig) -> dict:
     except ValueError as e:  # a checkpoint of another task
         raise CheckpointError(str(e)) from e
     if left.shape != right.shape:
-        raise ImageError(f"left image is {left.shape[1]}×{left.shape[0]} px, right is {right.shape[1]}×{right.shape[0]}: "
-                         "give a pair of the same size")
+        raise ImageError(
+            f"left image is {left.shape[1]}×{left.shape[0]} px, right is {right.shape[1]}×{right.shape[0]}: "
+            "give a pair of the same size"
+        )
     agent.grid(left.shape, int(cfg.step), (float(rng[0]), float(rng[1])))  # a range or grid that does not fit: now
     bar = None
     if cfg.progress:
@@ -148,9 +153,16 @@ def run_depthmap(cfg: DictConfig) -> dict:
         bar.update(done - bar.n)
 
     try:
-        m = agent.disparity_map(left, right, step=int(cfg.step), disparity_range=(float(rng[0]), float(rng[1])),
-                                steps=int(cfg.steps), threshold=None if cfg.threshold is None else float(cfg.threshold),
-                                batch=int(cfg.batch), progress=progress if bar is not None else None)
+        m = agent.disparity_map(
+            left,
+            right,
+            step=int(cfg.step),
+            disparity_range=(float(rng[0]), float(rng[1])),
+            steps=int(cfg.steps),
+            threshold=None if cfg.threshold is None else float(cfg.threshold),
+            batch=int(cfg.batch),
+            progress=progress if bar is not None else None,
+        )
     finally:
         if bar is not None:
             bar.close()
@@ -160,10 +172,16 @@ def run_depthmap(cfg: DictConfig) -> dict:
     _save_npy(out / "confidence.npy", m.confidence)
     plot_map(m.disparity, out / "disparity.png", "disparity (px, x_left − x_right)", "px")
     plot_map(m.confidence, out / "confidence.png", "confidence", "confidence", "magma")
-    summary = {"checkpoint": str(cfg.checkpoint), "left": str(cfg.left), "right": str(cfg.right),
-               "size": [int(m.disparity.shape[1]), int(m.disparity.shape[0])], **m.info,
-               "threshold": m.threshold, "seconds": m.seconds,
-               "estimated_fraction": float(np.isfinite(m.disparity).mean())}
+    summary = {
+        "checkpoint": str(cfg.checkpoint),
+        "left": str(cfg.left),
+        "right": str(cfg.right),
+        "size": [int(m.disparity.shape[1]), int(m.disparity.shape[0])],
+        **m.info,
+        "threshold": m.threshold,
+        "seconds": m.seconds,
+        "estimated_fraction": float(np.isfinite(m.disparity).mean()),
+    }
     if gt is not None:
         summary["gt"] = str(cfg.gt)
         summary["metrics"] = stereo_metrics(m.disparity, gt)

@@ -12,8 +12,13 @@ from __future__ import annotations
 import os
 import sys
 
-PROGS = {"config": "mp-train", "evaluate": "mp-evaluate", "infer": "mp-infer", "depthmap": "mp-depthmap",
-         "capture": "python -m motionparallax.apps.capture"}
+PROGS = {
+    "config": "mp-train",
+    "evaluate": "mp-evaluate",
+    "infer": "mp-infer",
+    "depthmap": "mp-depthmap",
+    "capture": "python -m motionparallax.apps.capture",
+}
 
 
 def before_torch_training() -> None:

@@ -45,7 +45,7 @@ RIG_DEPTHS = [0.4, 0.45, 0.5, 0.6, 0.65, 0.7, 0.8, 0.85, 0.9, 1.0]  # captured: 
 # How each part trains and is evaluated.  Evaluation runs on images the training never saw: a fresh built-in
 # image set (vergence) or fresh textures in the same scene (parallax); the rig on its recorded sweeps.
 TRAIN = {
-    "vergence": ["task=vergence_thesis"],   # the thesis' whole-pixel task (task=vergence is sub-pixel)
+    "vergence": ["task=vergence_thesis"],  # the thesis' whole-pixel task (task=vergence is sub-pixel)
     "parallax_thesis": ["task=parallax_thesis", "data=pybullet"],
     "parallax": ["task=parallax", "data=pybullet"],
     "rig": ["task=parallax_rig", "data=recorded"],
@@ -54,14 +54,22 @@ EVALUATE = {
     "vergence": ["data.builtin_seed=1"],
     "parallax_thesis": ["task=parallax", "data.builtin_seed=1"],
     "parallax": ["task=parallax", "data.builtin_seed=1"],
-    "rig": ["task=parallax", "parallax.sweeps_per_depth=1", "parallax.random_depths=[0.45,0.65,0.85]",
-            "parallax.random_uniform=0"],
+    "rig": [
+        "task=parallax",
+        "parallax.sweeps_per_depth=1",
+        "parallax.random_depths=[0.45,0.65,0.85]",
+        "parallax.random_uniform=0",
+    ],
 }
 # --quick: every section, finite numbers, a few minutes on 2 cores (a smoke test, not of the accuracy).
 QUICK_TRAIN = {
     "vergence": ["train.steps=300", "train.log_every=50"],
-    "parallax_thesis": ["train.steps=300", "train.log_every=50", "data.builtin_count=2",
-                        "task.depth.calibration_sweeps=4"],
+    "parallax_thesis": [
+        "train.steps=300",
+        "train.log_every=50",
+        "data.builtin_count=2",
+        "task.depth.calibration_sweeps=4",
+    ],
     "parallax": ["train.steps=300", "train.log_every=50", "data.builtin_count=2", "task.depth.calibration_sweeps=4"],
     "rig": ["train.steps=300", "train.log_every=50", "task.depth.calibration_sweeps=4"],
 }
@@ -81,10 +89,12 @@ COST_MIN = {
     "quick": {"vergence": (0.3, 0.2), "parallax_thesis": (0.6, 0.4), "parallax": (0.7, 0.4), "rig": (0.4, 0.2)},
 }
 ORDER = ("parallax_thesis", "parallax", "rig", "vergence")  # longest first: a shorter makespan in the pool
-TITLES = {"vergence": "Vergence (chapter 2, multi-scale)",
-          "parallax_thesis": "Motion parallax, thesis setting (task=parallax_thesis data=pybullet)",
-          "parallax": "Motion parallax, sub-pixel setting (task=parallax data=pybullet)",
-          "rig": "Rig on the emulator (task=parallax_rig data=recorded)"}
+TITLES = {
+    "vergence": "Vergence (chapter 2, multi-scale)",
+    "parallax_thesis": "Motion parallax, thesis setting (task=parallax_thesis data=pybullet)",
+    "parallax": "Motion parallax, sub-pixel setting (task=parallax data=pybullet)",
+    "rig": "Rig on the emulator (task=parallax_rig data=recorded)",
+}
 
 
 # --- numbers and tables (pure functions) ------------------------------------------------------------
@@ -131,14 +141,28 @@ def compare_depth_table(ref: dict, seed_tables: list[list[dict]]) -> dict:
     for i, row in enumerate(ref["rows"]):
         est = [o[i]["estimate_m"] * out_scale for o in ours]
         err = [100.0 * o[i]["mae_m"] for o in ours]
-        rows.append({"depth": float(row["depth"]), "thesis_output": float(row["output"]),
-                     "thesis_error_cm": float(row["error_cm"]), "ours_output": mean_std(est),
-                     "ours_error_cm": mean_std(err), "diff_cm": mean_std([e - float(row["error_cm"]) for e in err])})
+        rows.append(
+            {
+                "depth": float(row["depth"]),
+                "thesis_output": float(row["output"]),
+                "thesis_error_cm": float(row["error_cm"]),
+                "ours_output": mean_std(est),
+                "ours_error_cm": mean_std(err),
+                "diff_cm": mean_std([e - float(row["error_cm"]) for e in err]),
+            }
+        )
     thesis_mae = float(np.mean([float(r["error_cm"]) for r in ref["rows"]]))
     seed_mae = [float(np.mean([100.0 * r["mae_m"] for r in o])) for o in ours]
-    return {"unit": ref["unit"], "rows": rows, "n_seeds": len(seed_tables),
-            "mae": {"thesis_cm": thesis_mae, "ours_cm": mean_std(seed_mae),
-                    "diff_cm": mean_std([m - thesis_mae for m in seed_mae])}}
+    return {
+        "unit": ref["unit"],
+        "rows": rows,
+        "n_seeds": len(seed_tables),
+        "mae": {
+            "thesis_cm": thesis_mae,
+            "ours_cm": mean_std(seed_mae),
+            "diff_cm": mean_std([m - thesis_mae for m in seed_mae]),
+        },
+    }
 
 
 def format_depth_table(cmp: dict) -> str:
@@ -146,13 +170,29 @@ def format_depth_table(cmp: dict) -> str:
     u = cmp["unit"]
     dd = 2 if u == "m" else 0
     od = 3 if u == "m" else 2
-    headers = [f"depth ({u})", f"thesis output ({u})", "thesis error (cm)", f"ours output ({u})",
-               "ours error (cm)", "difference (cm)"]
-    rows = [[f"{r['depth']:.{dd}f}", f"{r['thesis_output']:.2f}", f"{r['thesis_error_cm']:.2f}",
-             fmt_pm(r["ours_output"], od), fmt_pm(r["ours_error_cm"]), fmt_pm(r["diff_cm"])] for r in cmp["rows"]]
+    headers = [
+        f"depth ({u})",
+        f"thesis output ({u})",
+        "thesis error (cm)",
+        f"ours output ({u})",
+        "ours error (cm)",
+        "difference (cm)",
+    ]
+    rows = [
+        [
+            f"{r['depth']:.{dd}f}",
+            f"{r['thesis_output']:.2f}",
+            f"{r['thesis_error_cm']:.2f}",
+            fmt_pm(r["ours_output"], od),
+            fmt_pm(r["ours_error_cm"]),
+            fmt_pm(r["diff_cm"]),
+        ]
+        for r in cmp["rows"]
+    ]
     m = cmp["mae"]
-    rows.append(["**MAE**", "", f"**{m['thesis_cm']:.2f}**", "", f"**{fmt_pm(m['ours_cm'])}**",
-                 f"**{fmt_pm(m['diff_cm'])}**"])
+    rows.append(
+        ["**MAE**", "", f"**{m['thesis_cm']:.2f}**", "", f"**{fmt_pm(m['ours_cm'])}**", f"**{fmt_pm(m['diff_cm'])}**"]
+    )
     return markdown_table(headers, rows)
 
 
@@ -195,24 +235,39 @@ def plan_jobs(parts, seeds, quick: bool, root: Path, cache_dir: Path, rig_datase
                 train += [*QUICK_TRAIN[part], "train.checkpoint_every=100000", "train.atoms_every=100000"]
                 ev += QUICK_EVALUATE[part]
             run = root / "runs" / part / f"seed_{seed}"
-            jobs.append({"part": part, "seed": seed, "train": train, "evaluate": ev, "run_dir": str(run),
-                         "eval_dir": str(run / "eval"), "log": str(root / "logs" / f"{part}_seed_{seed}.log")})
+            jobs.append(
+                {
+                    "part": part,
+                    "seed": seed,
+                    "train": train,
+                    "evaluate": ev,
+                    "run_dir": str(run),
+                    "eval_dir": str(run / "eval"),
+                    "log": str(root / "logs" / f"{part}_seed_{seed}.log"),
+                }
+            )
     return jobs
 
 
 def run_job(job: dict) -> dict:
     """Train, then evaluate, one (part, seed) in this process (one torch thread); never raises."""
-    res = {"part": job["part"], "seed": job["seed"], "run_dir": job["run_dir"], "eval_dir": job["eval_dir"],
-           "pid": os.getpid(), "start": time.time()}
+    res = {
+        "part": job["part"],
+        "seed": job["seed"],
+        "run_dir": job["run_dir"],
+        "eval_dir": job["eval_dir"],
+        "pid": os.getpid(),
+        "start": time.time(),
+    }
     Path(job["log"]).parent.mkdir(parents=True, exist_ok=True)
     with open(job["log"], "w") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         try:
             import torch
 
             torch.set_num_threads(1)
-            from motionparallax.runtime.checkpoint import load_checkpoint
             from motionparallax.apps.evaluate import run_evaluation
             from motionparallax.apps.train import run_training
+            from motionparallax.runtime.checkpoint import load_checkpoint
 
             print("train:", " ".join(job["train"]), flush=True)
             t0 = time.perf_counter()
@@ -270,10 +325,18 @@ def hardware() -> dict:
                 mem = round(int(line.split()[1]) / 2**20, 1)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
-    return {"cpu": cpu, "cores": cores, "memory_gib": mem, "platform": platform.platform(),
-            "python": platform.python_version(), "torch": torch.__version__, "device": "cpu",
-            "torch_threads_per_job": 1, "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-            "load_average_at_start": [round(x, 2) for x in load] if load else None}
+    return {
+        "cpu": cpu,
+        "cores": cores,
+        "memory_gib": mem,
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "device": "cpu",
+        "torch_threads_per_job": 1,
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "load_average_at_start": [round(x, 2) for x in load] if load else None,
+    }
 
 
 # --- aggregation -------------------------------------------------------------------------------------
@@ -292,10 +355,16 @@ def aggregate(results: list[dict], reference: dict) -> dict:
         if not rs:
             continue
         ok = [r for r in rs if "error" not in r]
-        entry = {"seeds": [r["seed"] for r in ok], "failed": {r["seed"]: r["error"] for r in rs if "error" in r},
-                 "timing": {"train_s": mean_std([r["train_s"] for r in ok]), "eval_s": mean_std([r["eval_s"] for r in ok]),
-                            "job_s_total": sum(r["end"] - r["start"] for r in rs),
-                            "span_s": max(r["end"] for r in rs) - min(r["start"] for r in rs)}}
+        entry = {
+            "seeds": [r["seed"] for r in ok],
+            "failed": {r["seed"]: r["error"] for r in rs if "error" in r},
+            "timing": {
+                "train_s": mean_std([r["train_s"] for r in ok]),
+                "eval_s": mean_std([r["eval_s"] for r in ok]),
+                "job_s_total": sum(r["end"] - r["start"] for r in rs),
+                "span_s": max(r["end"] for r in rs) - min(r["start"] for r in rs),
+            },
+        }
         if not ok:
             parts[part] = entry
             continue
@@ -306,31 +375,53 @@ def aggregate(results: list[dict], reference: dict) -> dict:
         entry["final_train_ame_px"] = mean_std([_last_ame(r["history"]) for r in ok])
         per_seed = []
         if part == "vergence":
-            entry["thesis"] = {"fig_2_11_ame_px": figs["fig_2_11"]["value_px"],
-                               "fig_2_14_max_error_px": figs["fig_2_14"]["value_px"]}
+            entry["thesis"] = {
+                "fig_2_11_ame_px": figs["fig_2_11"]["value_px"],
+                "fig_2_14_max_error_px": figs["fig_2_14"]["value_px"],
+            }
             for k in ("ame_px", "fixated_fraction", "tracking_settled_mae_px", "tracking_settled_max_px"):
                 entry[k] = mean_std([m[k] for m in mt])
             for r in ok:
-                per_seed.append({"seed": r["seed"], "final_train_ame_px": _last_ame(r["history"]),
-                                 **{k: r["metrics"][k] for k in ("ame_px", "tracking_settled_mae_px",
-                                                                 "tracking_settled_max_px")}})
+                per_seed.append(
+                    {
+                        "seed": r["seed"],
+                        "final_train_ame_px": _last_ame(r["history"]),
+                        **{
+                            k: r["metrics"][k] for k in ("ame_px", "tracking_settled_mae_px", "tracking_settled_max_px")
+                        },
+                    }
+                )
         else:
-            for k in ("fixation_ame_px", "fixation_ame_all_pairs_px", "depth_mae_m", "depth_random_mae_m",
-                      "depth_max_abs_m"):
+            for k in (
+                "fixation_ame_px",
+                "fixation_ame_all_pairs_px",
+                "depth_mae_m",
+                "depth_random_mae_m",
+                "depth_max_abs_m",
+            ):
                 entry[k] = mean_std([m[k] for m in mt])
             entry["depth_fit_test_mae_m"] = mean_std([s["depth_fit"]["mae_m"]["test"] for s in sm])
             entry["n_random_depths"] = len(mt[0]["depth_table_random"])
             entry["n_random_sweeps"] = mt[0]["n_sweeps"]["random"]
             names = ("table_3_3", "table_3_4") if part == "rig" else ("table_3_1", "table_3_2")
-            entry["tables"] = {names[0]: compare_depth_table(tabs[names[0]], [m["depth_table"] for m in mt]),
-                               names[1]: compare_depth_table(tabs[names[1]], [m["depth_table_random"] for m in mt])}
+            entry["tables"] = {
+                names[0]: compare_depth_table(tabs[names[0]], [m["depth_table"] for m in mt]),
+                names[1]: compare_depth_table(tabs[names[1]], [m["depth_table_random"] for m in mt]),
+            }
             if part != "rig":
                 entry["thesis"] = {"fig_3_8_ame_range_px": figs["fig_3_8"]["range_px"]}
             for r in ok:
                 m = r["metrics"]
-                per_seed.append({"seed": r["seed"], "final_train_ame_px": _last_ame(r["history"]),
-                                 "fixation_ame_px": m["fixation_ame_px"], "depth_mae_m": m["depth_mae_m"],
-                                 "depth_random_mae_m": m["depth_random_mae_m"], "train_s": r["train_s"]})
+                per_seed.append(
+                    {
+                        "seed": r["seed"],
+                        "final_train_ame_px": _last_ame(r["history"]),
+                        "fixation_ame_px": m["fixation_ame_px"],
+                        "depth_mae_m": m["depth_mae_m"],
+                        "depth_random_mae_m": m["depth_random_mae_m"],
+                        "train_s": r["train_s"],
+                    }
+                )
         entry["per_seed"] = per_seed
         parts[part] = entry
     return parts
@@ -371,7 +462,9 @@ def plot_tracking_all(results, path: Path, max_error_px: float):
     for i, r in enumerate(rs):
         tr = r["metrics"]["tracking"]
         if i == 0:
-            a1.step(range(len(tr["disparity"])), tr["disparity"], where="post", color="k", lw=1.4, label="input disparity")
+            a1.step(
+                range(len(tr["disparity"])), tr["disparity"], where="post", color="k", lw=1.4, label="input disparity"
+            )
         a1.plot(tr["vergence"], lw=1.0, label=f"vergence, seed {r['seed']}")
         a2.plot([v - d for v, d in zip(tr["vergence"], tr["disparity"])], lw=1.0, label=f"seed {r['seed']}")
     a2.axhspan(-max_error_px, max_error_px, color="C7", alpha=0.2, label=f"thesis: ≤ {max_error_px:g} px settled")
@@ -416,22 +509,35 @@ def make_figures(results, parts: dict, root: Path, reference: dict) -> dict:
     out = {}
     if "vergence" in parts and parts["vergence"].get("seeds"):
         out["fig_2_11"] = "figures/fig_2_11_vergence_ame.png"
-        plot_ame_curves(results, "vergence", root / out["fig_2_11"], "Vergence AME over training (fig. 2.11)",
-                        level=figs["fig_2_11"]["value_px"], xlabel="training step (4 eyes each)")
+        plot_ame_curves(
+            results,
+            "vergence",
+            root / out["fig_2_11"],
+            "Vergence AME over training (fig. 2.11)",
+            level=figs["fig_2_11"]["value_px"],
+            xlabel="training step (4 eyes each)",
+        )
         out["fig_2_13_14"] = "figures/fig_2_13_14_tracking.png"
         plot_tracking_all(results, root / out["fig_2_13_14"], figs["fig_2_14"]["value_px"])
     for part in ("parallax_thesis", "parallax"):
         if part in parts and parts[part].get("seeds"):
             out[f"fig_3_8_{part}"] = f"figures/fig_3_8_{part}_ame.png"
-            plot_ame_curves(results, part, root / out[f"fig_3_8_{part}"], f"Fixation AME over training (fig. 3.8), {part}",
-                            band=figs["fig_3_8"]["range_px"])
+            plot_ame_curves(
+                results,
+                part,
+                root / out[f"fig_3_8_{part}"],
+                f"Fixation AME over training (fig. 3.8), {part}",
+                band=figs["fig_3_8"]["range_px"],
+            )
     hist_parts = [p for p in ("parallax_thesis", "parallax") if p in parts and parts[p].get("seeds")]
     if hist_parts:
         out["fig_3_9"] = "figures/fig_3_9_depth_error_histogram.png"
         plot_depth_histograms(results, hist_parts, root / out["fig_3_9"])
     if "rig" in parts and parts["rig"].get("seeds"):
         out["fig_3_14"] = "figures/fig_3_14_rig_ame.png"
-        plot_ame_curves(results, "rig", root / out["fig_3_14"], "Rig (emulator): fixation AME over training (fig. 3.14)")
+        plot_ame_curves(
+            results, "rig", root / out["fig_3_14"], "Rig (emulator): fixation AME over training (fig. 3.14)"
+        )
         out["fig_3_15"] = "figures/fig_3_15_rig_depth_error_histogram.png"
         plot_depth_histograms(results, ["rig"], root / out["fig_3_15"])
     for r in results:  # each seed's own figures, as the apps wrote them
@@ -455,118 +561,252 @@ def headline_rows(parts: dict, reference: dict) -> list[list[str]]:
     rows = []
     v = parts.get("vergence")
     if v and v.get("seeds"):
-        rows += [["fig. 2.11 vergence AME at the end of training (px)", f"~{f['fig_2_11']['value_px']:g}",
-                  fmt_pm(v["final_train_ame_px"])],
-                 ["vergence AME, greedy, fresh images (px)", "—", fmt_pm(v["ame_px"])],
-                 ["fig. 2.14 settled tracking error, max (px)", f"≤ {f['fig_2_14']['value_px']:g}",
-                  fmt_pm(v["tracking_settled_max_px"])]]
+        rows += [
+            [
+                "fig. 2.11 vergence AME at the end of training (px)",
+                f"~{f['fig_2_11']['value_px']:g}",
+                fmt_pm(v["final_train_ame_px"]),
+            ],
+            ["vergence AME, greedy, fresh images (px)", "—", fmt_pm(v["ame_px"])],
+            [
+                "fig. 2.14 settled tracking error, max (px)",
+                f"≤ {f['fig_2_14']['value_px']:g}",
+                fmt_pm(v["tracking_settled_max_px"]),
+            ],
+        ]
     for part, label in (("parallax_thesis", "thesis setting"), ("parallax", "sub-pixel")):
         p = parts.get(part)
         if p and p.get("seeds"):
             lo, hi = f["fig_3_8"]["range_px"]
-            rows += [[f"fig. 3.8 fixation AME at the end of training, {label} (px)", f"{lo:g}–{hi:g}",
-                      fmt_pm(p["final_train_ame_px"])],
-                     [f"table 3.1 depth MAE, training depths, {label} (cm)", f"{t['table_3_1']['mae_cm']:.2f}",
-                      fmt_pm(p["tables"]["table_3_1"]["mae"]["ours_cm"])],
-                     [f"table 3.2 depth MAE, random depths, {label} (cm)", f"{t['table_3_2']['mae_cm']:.2f}",
-                      fmt_pm(p["tables"]["table_3_2"]["mae"]["ours_cm"])]]
+            rows += [
+                [
+                    f"fig. 3.8 fixation AME at the end of training, {label} (px)",
+                    f"{lo:g}–{hi:g}",
+                    fmt_pm(p["final_train_ame_px"]),
+                ],
+                [
+                    f"table 3.1 depth MAE, training depths, {label} (cm)",
+                    f"{t['table_3_1']['mae_cm']:.2f}",
+                    fmt_pm(p["tables"]["table_3_1"]["mae"]["ours_cm"]),
+                ],
+                [
+                    f"table 3.2 depth MAE, random depths, {label} (cm)",
+                    f"{t['table_3_2']['mae_cm']:.2f}",
+                    fmt_pm(p["tables"]["table_3_2"]["mae"]["ours_cm"]),
+                ],
+            ]
     r = parts.get("rig")
     if r and r.get("seeds"):
-        rows += [["table 3.3 depth MAE, rig (emulator), training depths (cm)", f"{t['table_3_3']['mae_cm']:.2f}",
-                  fmt_pm(r["tables"]["table_3_3"]["mae"]["ours_cm"])],
-                 ["table 3.4 depth MAE, rig (emulator), other depths (cm)", f"{t['table_3_4']['mae_cm']:.2f}",
-                  fmt_pm(r["tables"]["table_3_4"]["mae"]["ours_cm"])]]
+        rows += [
+            [
+                "table 3.3 depth MAE, rig (emulator), training depths (cm)",
+                f"{t['table_3_3']['mae_cm']:.2f}",
+                fmt_pm(r["tables"]["table_3_3"]["mae"]["ours_cm"]),
+            ],
+            [
+                "table 3.4 depth MAE, rig (emulator), other depths (cm)",
+                f"{t['table_3_4']['mae_cm']:.2f}",
+                fmt_pm(r["tables"]["table_3_4"]["mae"]["ours_cm"]),
+            ],
+        ]
     return rows
 
 
 def write_report(root: Path, report: dict, reference: dict) -> str:
     parts, figs, hw = report["parts"], report["figures"], report["hardware"]
     n = len(report["seeds"])
-    L = [f"# Reproduction report{' (--quick: a smoke test of the pipeline, not of the accuracy)' if report['quick'] else ''}",
-         "",
-         f"Command: `{report['command']}`  ",
-         f"Started {report['started']}, finished {report['finished']}, wall time {report['wall_s'] / 60:.1f} min "
-         f"({report['jobs']} jobs at once).  ",
-         f"Seeds: {' '.join(map(str, report['seeds']))} — every number of ours is the mean ± sample std over the "
-         f"{n} seed{'s' if n != 1 else ''}{' (std 0 with one seed)' if n == 1 else ''}.  ",
-         f"Hardware: {hw['cpu']}, {hw['cores']} cores, {hw['memory_gib']} GiB, {hw['platform']}, Python {hw['python']}, "
-         f"torch {hw['torch']} on the CPU, one torch thread per job; load average at the start "
-         f"{hw['load_average_at_start']}.  ",
-         f"Thesis values: `motionparallax/reference/thesis.yaml` ({reference['source'].strip().rstrip('.')}).",
-         ""]
+    L = [
+        f"# Reproduction report{' (--quick: a smoke test of the pipeline, not of the accuracy)' if report['quick'] else ''}",
+        "",
+        f"Command: `{report['command']}`  ",
+        f"Started {report['started']}, finished {report['finished']}, wall time {report['wall_s'] / 60:.1f} min "
+        f"({report['jobs']} jobs at once).  ",
+        f"Seeds: {' '.join(map(str, report['seeds']))} — every number of ours is the mean ± sample std over the "
+        f"{n} seed{'s' if n != 1 else ''}{' (std 0 with one seed)' if n == 1 else ''}.  ",
+        f"Hardware: {hw['cpu']}, {hw['cores']} cores, {hw['memory_gib']} GiB, {hw['platform']}, Python {hw['python']}, "
+        f"torch {hw['torch']} on the CPU, one torch thread per job; load average at the start "
+        f"{hw['load_average_at_start']}.  ",
+        f"Thesis values: `motionparallax/reference/thesis.yaml` ({reference['source'].strip().rstrip('.')}).",
+        "",
+    ]
     if any(p.get("failed") for p in parts.values()):
-        L += ["**Failed jobs:** " + "; ".join(f"{k} seed {s}: {e}" for k, p in parts.items()
-                                               for s, e in p.get("failed", {}).items()), ""]
+        L += [
+            "**Failed jobs:** "
+            + "; ".join(f"{k} seed {s}: {e}" for k, p in parts.items() for s, e in p.get("failed", {}).items()),
+            "",
+        ]
     L += ["## Headline", "", markdown_table(["quantity", "thesis", "ours"], headline_rows(parts, reference)), ""]
-    L += ["## Wall time per part", "",
-          markdown_table(["part", "hardware", "seeds", "train steps", "train (s per seed)", "evaluate (s per seed)",
-                          "agent-steps/s", "span in the pool (s)"],
-                         [[k, "CPU, 1 thread", len(p.get("seeds", [])), p.get("train_steps", "—"),
-                           fmt_pm(p["timing"]["train_s"], 0),
-                           fmt_pm(p["timing"]["eval_s"], 0), fmt_pm(p["timing"].get("agent_steps_per_s"), 0),
-                           f"{p['timing']['span_s']:.0f}"] for k, p in parts.items()])]
+    L += [
+        "## Wall time per part",
+        "",
+        markdown_table(
+            [
+                "part",
+                "hardware",
+                "seeds",
+                "train steps",
+                "train (s per seed)",
+                "evaluate (s per seed)",
+                "agent-steps/s",
+                "span in the pool (s)",
+            ],
+            [
+                [
+                    k,
+                    "CPU, 1 thread",
+                    len(p.get("seeds", [])),
+                    p.get("train_steps", "—"),
+                    fmt_pm(p["timing"]["train_s"], 0),
+                    fmt_pm(p["timing"]["eval_s"], 0),
+                    fmt_pm(p["timing"].get("agent_steps_per_s"), 0),
+                    f"{p['timing']['span_s']:.0f}",
+                ]
+                for k, p in parts.items()
+            ],
+        ),
+    ]
     if report.get("rig_capture_s") is not None:
-        L += ["", f"Rig capture on the emulator ({len(RIG_DEPTHS)} depths × 5 frames): {report['rig_capture_s']:.1f} s."]
+        L += [
+            "",
+            f"Rig capture on the emulator ({len(RIG_DEPTHS)} depths × 5 frames): {report['rig_capture_s']:.1f} s.",
+        ]
     L += [""]
     v = parts.get("vergence")
     if v and v.get("seeds"):
         f = reference["figures"]
-        L += [f"## {TITLES['vergence']}", "",
-              f"Training `mp-train seed=S` ({v['train_steps']} steps × 4 eyes); evaluation greedy on a fresh built-in "
-              "image set (`data.builtin_seed=1`, never seen in training).", "",
-              "### Fig. 2.11: AME over training", "", f"![fig. 2.11]({figs['fig_2_11']})", "",
-              f"Thesis: \"{f['fig_2_11']['quote']}\" Ours at the end of training: {fmt_pm(v['final_train_ame_px'])} px; "
-              f"greedy after training: {fmt_pm(v['ame_px'])} px ({fmt_pm(v['fixated_fraction'])} of the trials within 0.5 px).",
-              "", "### Figs. 2.13/2.14: tracking after training", "", f"![figs. 2.13/2.14]({figs['fig_2_13_14']})", "",
-              f"Thesis: \"{f['fig_2_14']['quote']}\" Ours, after each transition's first 10 steps: mean "
-              f"{fmt_pm(v['tracking_settled_mae_px'])} px, max {fmt_pm(v['tracking_settled_max_px'])} px.", "",
-              markdown_table(["seed", "final training AME (px)", "greedy AME (px)", "settled tracking MAE (px)",
-                              "settled max (px)"],
-                             [[s["seed"], fmt_pm(s["final_train_ame_px"]), fmt_pm(s["ame_px"]),
-                               fmt_pm(s["tracking_settled_mae_px"]), fmt_pm(s["tracking_settled_max_px"])]
-                              for s in v["per_seed"]]), ""]
+        L += [
+            f"## {TITLES['vergence']}",
+            "",
+            f"Training `mp-train seed=S` ({v['train_steps']} steps × 4 eyes); evaluation greedy on a fresh built-in "
+            "image set (`data.builtin_seed=1`, never seen in training).",
+            "",
+            "### Fig. 2.11: AME over training",
+            "",
+            f"![fig. 2.11]({figs['fig_2_11']})",
+            "",
+            f'Thesis: "{f["fig_2_11"]["quote"]}" Ours at the end of training: {fmt_pm(v["final_train_ame_px"])} px; '
+            f"greedy after training: {fmt_pm(v['ame_px'])} px ({fmt_pm(v['fixated_fraction'])} of the trials within 0.5 px).",
+            "",
+            "### Figs. 2.13/2.14: tracking after training",
+            "",
+            f"![figs. 2.13/2.14]({figs['fig_2_13_14']})",
+            "",
+            f'Thesis: "{f["fig_2_14"]["quote"]}" Ours, after each transition\'s first 10 steps: mean '
+            f"{fmt_pm(v['tracking_settled_mae_px'])} px, max {fmt_pm(v['tracking_settled_max_px'])} px.",
+            "",
+            markdown_table(
+                ["seed", "final training AME (px)", "greedy AME (px)", "settled tracking MAE (px)", "settled max (px)"],
+                [
+                    [
+                        s["seed"],
+                        fmt_pm(s["final_train_ame_px"]),
+                        fmt_pm(s["ame_px"]),
+                        fmt_pm(s["tracking_settled_mae_px"]),
+                        fmt_pm(s["tracking_settled_max_px"]),
+                    ]
+                    for s in v["per_seed"]
+                ],
+            ),
+            "",
+        ]
     for part in ("parallax_thesis", "parallax"):
         p = parts.get(part)
         if not (p and p.get("seeds")):
             continue
-        L += [f"## {TITLES[part]}", "",
-              f"Training {p['train_steps']} steps with depth calibration; evaluation greedy on fresh textures in the "
-              "same scene (`data.builtin_seed=1`).", "",
-              "### Fig. 3.8: fixation AME over training", "", f"![fig. 3.8]({figs[f'fig_3_8_{part}']})", "",
-              f"Thesis: \"{reference['figures']['fig_3_8']['quote']}\" Ours at the end of training: "
-              f"{fmt_pm(p['final_train_ame_px'])} px; greedy after training (first pair): {fmt_pm(p['fixation_ame_px'])} px.",
-              "", "### Table 3.1: training depths", "", format_depth_table(p["tables"]["table_3_1"]), "",
-              "### Table 3.2: random depths", "", format_depth_table(p["tables"]["table_3_2"]), "",
-              f"Over all {p['n_random_depths']} evaluated random depths (the thesis' four"
-              f"{' plus uniform draws' if p['n_random_depths'] > 4 else ''}, {p['n_random_sweeps']} sweeps): "
-              f"MAE {fmt_pm(_cm(p['depth_random_mae_m']))} cm; worst sweep of all {fmt_pm(_cm(p['depth_max_abs_m']), 1)} cm; "
-              f"the depth head's own test split (calibration): {fmt_pm(_cm(p['depth_fit_test_mae_m']))} cm.", "",
-              "Per seed:", "",
-              markdown_table(["seed", "final training AME (px)", "fixation AME (px)", "depth MAE, training depths (cm)",
-                              "random depths (cm)", "train wall (s)"],
-                             [[s["seed"], fmt_pm(s["final_train_ame_px"]), fmt_pm(s["fixation_ame_px"]),
-                               fmt_pm(100 * s["depth_mae_m"]), fmt_pm(100 * s["depth_random_mae_m"]),
-                               f"{s['train_s']:.0f}"] for s in p["per_seed"]]), ""]
+        L += [
+            f"## {TITLES[part]}",
+            "",
+            f"Training {p['train_steps']} steps with depth calibration; evaluation greedy on fresh textures in the "
+            "same scene (`data.builtin_seed=1`).",
+            "",
+            "### Fig. 3.8: fixation AME over training",
+            "",
+            f"![fig. 3.8]({figs[f'fig_3_8_{part}']})",
+            "",
+            f'Thesis: "{reference["figures"]["fig_3_8"]["quote"]}" Ours at the end of training: '
+            f"{fmt_pm(p['final_train_ame_px'])} px; greedy after training (first pair): {fmt_pm(p['fixation_ame_px'])} px.",
+            "",
+            "### Table 3.1: training depths",
+            "",
+            format_depth_table(p["tables"]["table_3_1"]),
+            "",
+            "### Table 3.2: random depths",
+            "",
+            format_depth_table(p["tables"]["table_3_2"]),
+            "",
+            f"Over all {p['n_random_depths']} evaluated random depths (the thesis' four"
+            f"{' plus uniform draws' if p['n_random_depths'] > 4 else ''}, {p['n_random_sweeps']} sweeps): "
+            f"MAE {fmt_pm(_cm(p['depth_random_mae_m']))} cm; worst sweep of all {fmt_pm(_cm(p['depth_max_abs_m']), 1)} cm; "
+            f"the depth head's own test split (calibration): {fmt_pm(_cm(p['depth_fit_test_mae_m']))} cm.",
+            "",
+            "Per seed:",
+            "",
+            markdown_table(
+                [
+                    "seed",
+                    "final training AME (px)",
+                    "fixation AME (px)",
+                    "depth MAE, training depths (cm)",
+                    "random depths (cm)",
+                    "train wall (s)",
+                ],
+                [
+                    [
+                        s["seed"],
+                        fmt_pm(s["final_train_ame_px"]),
+                        fmt_pm(s["fixation_ame_px"]),
+                        fmt_pm(100 * s["depth_mae_m"]),
+                        fmt_pm(100 * s["depth_random_mae_m"]),
+                        f"{s['train_s']:.0f}",
+                    ]
+                    for s in p["per_seed"]
+                ],
+            ),
+            "",
+        ]
     if figs.get("fig_3_9"):
-        L += ["## Fig. 3.9: depth error histogram", "", f"![fig. 3.9]({figs['fig_3_9']})", "",
-              f"Thesis: \"{reference['figures']['fig_3_9']['quote']}\" (no number). The histogram pools every "
-              "evaluation sweep of every seed; each seed's histogram of the depth head's test split (the thesis' "
-              "exact figure) is in `figures/*_train_depth_error_histogram.png`.", ""]
+        L += [
+            "## Fig. 3.9: depth error histogram",
+            "",
+            f"![fig. 3.9]({figs['fig_3_9']})",
+            "",
+            f'Thesis: "{reference["figures"]["fig_3_9"]["quote"]}" (no number). The histogram pools every '
+            "evaluation sweep of every seed; each seed's histogram of the depth head's test split (the thesis' "
+            "exact figure) is in `figures/*_train_depth_error_histogram.png`.",
+            "",
+        ]
     r = parts.get("rig")
     if r and r.get("seeds"):
-        L += [f"## {TITLES['rig']} (optional)", "",
-              "The thesis' rig protocol on the emulated XY table and virtual camera (as `scripts/check_rig.py`): one "
-              "captured sweep per depth, training on 40–100 cm, evaluation on the recorded sweeps. The emulator's "
-              "scene is not the thesis' room, so these tables show the pipeline, not a replication of the hardware.",
-              "", f"![fig. 3.14]({figs['fig_3_14']})", "", "### Table 3.3: training depths", "",
-              format_depth_table(r["tables"]["table_3_3"]), "", "### Table 3.4: other depths", "",
-              format_depth_table(r["tables"]["table_3_4"]), "", f"![fig. 3.15]({figs['fig_3_15']})", ""]
-    L += ["## How to read the tables", "",
-          "*thesis error* is the thesis' error column (a magnitude, |output − input|); *ours error* is our mean "
-          "absolute error over the evaluation sweeps at that depth (the error of one test, like the thesis' single "
-          "test), *ours output* our mean estimate; *difference* = ours error − thesis error (negative: smaller than "
-          "the thesis'). The MAE row is each error column's mean over the table's depths. Each seed's own depth "
-          "tables are `figures/*_eval_depth_table*.png`; every number is in `report.json`.", ""]
+        L += [
+            f"## {TITLES['rig']} (optional)",
+            "",
+            "The thesis' rig protocol on the emulated XY table and virtual camera (as `scripts/check_rig.py`): one "
+            "captured sweep per depth, training on 40–100 cm, evaluation on the recorded sweeps. The emulator's "
+            "scene is not the thesis' room, so these tables show the pipeline, not a replication of the hardware.",
+            "",
+            f"![fig. 3.14]({figs['fig_3_14']})",
+            "",
+            "### Table 3.3: training depths",
+            "",
+            format_depth_table(r["tables"]["table_3_3"]),
+            "",
+            "### Table 3.4: other depths",
+            "",
+            format_depth_table(r["tables"]["table_3_4"]),
+            "",
+            f"![fig. 3.15]({figs['fig_3_15']})",
+            "",
+        ]
+    L += [
+        "## How to read the tables",
+        "",
+        "*thesis error* is the thesis' error column (a magnitude, |output − input|); *ours error* is our mean "
+        "absolute error over the evaluation sweeps at that depth (the error of one test, like the thesis' single "
+        "test), *ours output* our mean estimate; *difference* = ours error − thesis error (negative: smaller than "
+        "the thesis'). The MAE row is each error column's mean over the table's depths. Each seed's own depth "
+        "tables are `figures/*_eval_depth_table*.png`; every number is in `report.json`.",
+        "",
+    ]
     text = "\n".join(L)
     (root / "report.md").write_text(text)
     return text
@@ -582,8 +822,12 @@ def check_report(report: dict, parts) -> list[str]:
             continue
         if not all_finite({k: v for k, v in p.items() if k != "failed"}):
             problems.append(f"{part}: a number is not finite")
-    need = {"vergence": ["fig_2_11", "fig_2_13_14"], "parallax_thesis": ["fig_3_8_parallax_thesis", "fig_3_9"],
-            "parallax": ["fig_3_8_parallax", "fig_3_9"], "rig": ["fig_3_14", "fig_3_15"]}
+    need = {
+        "vergence": ["fig_2_11", "fig_2_13_14"],
+        "parallax_thesis": ["fig_3_8_parallax_thesis", "fig_3_9"],
+        "parallax": ["fig_3_8_parallax", "fig_3_9"],
+        "rig": ["fig_3_14", "fig_3_15"],
+    }
     for part in parts:
         for name in need[part]:
             if name not in report["figures"]:
@@ -599,11 +843,18 @@ def main(argv: list[str] | None = None) -> int:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     ap.add_argument("--jobs", type=int, default=cores, help=f"runs at once (default: the cores, {cores})")
     ap.add_argument("--out", type=Path, default=None, help="report folder (default: outputs/reproduce/<time>)")
-    ap.add_argument("--cache-dir", type=Path, default=None,
-                    help="PyBullet render cache shared by the runs (default: <out>/render_cache)")
+    ap.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=None,
+        help="PyBullet render cache shared by the runs (default: <out>/render_cache)",
+    )
     ap.add_argument("--dry-run", action="store_true", help="print the plan and the time estimate, run nothing")
-    ap.add_argument("--report-only", action="store_true",
-                    help="rebuild report.md/json from <out>/results.json of an earlier run, train nothing")
+    ap.add_argument(
+        "--report-only",
+        action="store_true",
+        help="rebuild report.md/json from <out>/results.json of an earlier run, train nothing",
+    )
     args = ap.parse_args(argv)
     if args.report_only:
         if args.out is None:
@@ -616,12 +867,17 @@ def main(argv: list[str] | None = None) -> int:
     rig_ds = root / "rig_dataset"
     jobs = plan_jobs(args.parts, seeds, args.quick, root, cache, rig_ds)
     est = estimate_minutes(args.parts, seeds, args.jobs, args.quick)
-    print(f"{len(jobs)} jobs ({', '.join(args.parts)} × seeds {' '.join(map(str, seeds))}), {args.jobs} at once; "
-          f"estimated wall time {est['makespan_min']:.0f} min ({est['job_minutes']:.0f} job-minutes; "
-          f"{'quick' if args.quick else 'full'} costs of this 2-core machine); report: {root}", flush=True)
+    print(
+        f"{len(jobs)} jobs ({', '.join(args.parts)} × seeds {' '.join(map(str, seeds))}), {args.jobs} at once; "
+        f"estimated wall time {est['makespan_min']:.0f} min ({est['job_minutes']:.0f} job-minutes; "
+        f"{'quick' if args.quick else 'full'} costs of this 2-core machine); report: {root}",
+        flush=True,
+    )
     if args.dry_run:
         for j in jobs:
-            print(f"  {j['part']} seed {j['seed']}: mp-train {' '.join(j['train'])} | evaluate {' '.join(j['evaluate'])}")
+            print(
+                f"  {j['part']} seed {j['seed']}: mp-train {' '.join(j['train'])} | evaluate {' '.join(j['evaluate'])}"
+            )
         return 0
     root.mkdir(parents=True, exist_ok=True)
     os.environ["OMP_NUM_THREADS"] = "1"  # inherited by the workers
@@ -637,19 +893,39 @@ def main(argv: list[str] | None = None) -> int:
                 capture_s = capture_rig_dataset(rig_ds, root / "logs" / "rig_capture.log")
                 futures += [pool.submit(run_job, j) for j in jobs if j["part"] == "rig"]
             except Exception as e:  # noqa: BLE001
-                results += [{"part": "rig", "seed": j["seed"], "error": f"capture failed: {e}", "start": time.time(),
-                             "end": time.time(), "run_dir": j["run_dir"], "eval_dir": j["eval_dir"]}
-                            for j in jobs if j["part"] == "rig"]
+                results += [
+                    {
+                        "part": "rig",
+                        "seed": j["seed"],
+                        "error": f"capture failed: {e}",
+                        "start": time.time(),
+                        "end": time.time(),
+                        "run_dir": j["run_dir"],
+                        "eval_dir": j["eval_dir"],
+                    }
+                    for j in jobs
+                    if j["part"] == "rig"
+                ]
         for fut in futures:
             r = fut.result()
             results.append(r)
             status = r.get("error") or (f"train {r['train_s']:.0f} s, evaluate {r['eval_s']:.0f} s")
             print(f"  {r['part']} seed {r['seed']}: {status}", flush=True)
     wall = time.perf_counter() - t0
-    run = {"command": " ".join(["python", "scripts/reproduce.py", *(argv if argv is not None else sys.argv[1:])]),
-           "quick": args.quick, "seeds": seeds, "parts_requested": args.parts, "jobs": args.jobs,
-           "started": started, "finished": _dt.datetime.now().isoformat(timespec="seconds"), "wall_s": wall,
-           "estimate_min": est, "hardware": hw, "rig_capture_s": capture_s, "results": results}
+    run = {
+        "command": " ".join(["python", "scripts/reproduce.py", *(argv if argv is not None else sys.argv[1:])]),
+        "quick": args.quick,
+        "seeds": seeds,
+        "parts_requested": args.parts,
+        "jobs": args.jobs,
+        "started": started,
+        "finished": _dt.datetime.now().isoformat(timespec="seconds"),
+        "wall_s": wall,
+        "estimate_min": est,
+        "hardware": hw,
+        "rig_capture_s": capture_s,
+        "results": results,
+    }
     (root / "results.json").write_text(json.dumps(run, default=float))  # everything the report is made from
     return build_report(root, run)
 
@@ -661,8 +937,9 @@ def build_report(root: Path, run: dict) -> int:
     parts = aggregate(results, reference)
     report = {k: v for k, v in run.items() if k != "results"}
     report["parts"] = parts
-    report["runs"] = [{k: r.get(k) for k in ("part", "seed", "run_dir", "eval_dir", "train_s", "eval_s", "error")}
-                      for r in results]
+    report["runs"] = [
+        {k: r.get(k) for k in ("part", "seed", "run_dir", "eval_dir", "train_s", "eval_s", "error")} for r in results
+    ]
     report["figures"] = make_figures(results, parts, root, reference)
     report["problems"] = check_report(report, run["parts_requested"])
     (root / "report.json").write_text(json.dumps(report, indent=2, default=float))

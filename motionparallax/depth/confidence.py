@@ -24,26 +24,26 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-CURVATURE_DELTA = 1.0   # δ in px: e(v* ± δ) for the curvature
-SETTLE_STEPS = 4        # the settling spread looks at this many last vergences
-SETTLE_SCALE = 1.0      # px: a spread of this much halves the confidence
-FRACTIONS = tuple(round(0.1 * i, 1) for i in range(1, 11))   # 10 %, 20 %, ..., 100 %
+CURVATURE_DELTA = 1.0  # δ in px: e(v* ± δ) for the curvature
+SETTLE_STEPS = 4  # the settling spread looks at this many last vergences
+SETTLE_SCALE = 1.0  # px: a spread of this much halves the confidence
+FRACTIONS = tuple(round(0.1 * i, 1) for i in range(1, 11))  # 10 %, 20 %, ..., 100 %
 
 
-def curvature(e_minus: torch.Tensor, e_zero: torch.Tensor, e_plus: torch.Tensor,
-              delta: float = CURVATURE_DELTA) -> torch.Tensor:
+def curvature(
+    e_minus: torch.Tensor, e_zero: torch.Tensor, e_plus: torch.Tensor, delta: float = CURVATURE_DELTA
+) -> torch.Tensor:
     """Second difference of the reconstruction error around the settled vergence, per px²."""
     return (e_minus + e_plus - 2.0 * e_zero) / (delta * delta)
 
 
 def settle_spread(trace: torch.Tensor, last: int = SETTLE_STEPS) -> torch.Tensor:
     """``(T, B)`` vergence traces → ``(B,)`` max − min over the last ``last`` of them (0: settled)."""
-    tail = trace[-min(last, trace.shape[0]):]
+    tail = trace[-min(last, trace.shape[0]) :]
     return tail.max(0).values - tail.min(0).values
 
 
-def fixation_confidence(curv: torch.Tensor, spread: torch.Tensor,
-                        settle_scale: float = SETTLE_SCALE) -> torch.Tensor:
+def fixation_confidence(curv: torch.Tensor, spread: torch.Tensor, settle_scale: float = SETTLE_SCALE) -> torch.Tensor:
     """One confidence per fixation: the curvature (clipped at 0), divided by ``1 + spread / settle_scale``.
 
     The curvature carries the texture too: the normalised patches of a flat window code as well at any
@@ -66,8 +66,9 @@ def scan_uniqueness(energy: torch.Tensor, exclude: int = UNIQUE_EXCLUDE) -> torc
     return torch.nan_to_num((e2 - e1) / e1.clamp_min(1e-12), posinf=0.0)
 
 
-def map_confidence(uniqueness: torch.Tensor, spread: torch.Tensor, disagreement: torch.Tensor,
-                   settle_scale: float = SETTLE_SCALE) -> torch.Tensor:
+def map_confidence(
+    uniqueness: torch.Tensor, spread: torch.Tensor, disagreement: torch.Tensor, settle_scale: float = SETTLE_SCALE
+) -> torch.Tensor:
     """A map point's confidence: the scan's uniqueness, divided by ``1 + (spread + disagreement) / settle_scale``
     (``disagreement``: how far the policy settled from where the scan started it, px)."""
     return uniqueness.clamp_min(0.0) / (1.0 + (spread + disagreement) / settle_scale)
@@ -86,9 +87,14 @@ def sparsification(error: np.ndarray, confidence: np.ndarray, fractions=FRACTION
     for f in fractions:
         n = max(1, int(round(f * err.size))) if err.size else 0
         kept = order[:n]
-        rows.append({"fraction": float(f), "n": int(n),
-                     "mean_abs_error_px": float(err[kept].mean()) if n else float("nan"),
-                     "threshold": float(conf[kept].min()) if n else float("nan")})
+        rows.append(
+            {
+                "fraction": float(f),
+                "n": int(n),
+                "mean_abs_error_px": float(err[kept].mean()) if n else float("nan"),
+                "threshold": float(conf[kept].min()) if n else float("nan"),
+            }
+        )
     return rows
 
 

@@ -71,8 +71,10 @@ class DisparityMap:
 def _pair(left, right) -> tuple[np.ndarray, np.ndarray]:
     lg, rg = to_grey_float(left, "left"), to_grey_float(right, "right")
     if lg.shape != rg.shape:
-        raise ImageError(f"left image is {lg.shape[1]}×{lg.shape[0]} px, right is {rg.shape[1]}×{rg.shape[0]}: "
-                         "give a pair of the same size")
+        raise ImageError(
+            f"left image is {lg.shape[1]}×{lg.shape[0]} px, right is {rg.shape[1]}×{rg.shape[0]}: "
+            "give a pair of the same size"
+        )
     return lg, rg
 
 
@@ -85,7 +87,7 @@ class VergenceAgent:
         self.max_vergence = float(cfg.data.max_vergence)
 
     @classmethod
-    def from_checkpoint(cls, path, device="cpu") -> "VergenceAgent":
+    def from_checkpoint(cls, path, device="cpu") -> VergenceAgent:
         ck = load_checkpoint(path, map_location=device)
         cfg, retina, coder, agent = load_trained(ck, device)
         if cfg.task.name != "vergence":
@@ -103,8 +105,9 @@ class VergenceAgent:
     def curvature_at(self, bank, lidx, lx, ridx, rx, y, delta: float = conf.CURVATURE_DELTA) -> torch.Tensor:
         """:func:`~motionparallax.depth.confidence.curvature` of ``e`` when the right windows (at ``rx``) move by
         ``±delta``: three codings of every eye in one call."""
-        e = self.errors_at(bank, lidx.repeat(3), lx.repeat(3), ridx.repeat(3),
-                           torch.cat([rx + delta, rx, rx - delta]), y.repeat(3)).view(3, -1)
+        e = self.errors_at(
+            bank, lidx.repeat(3), lx.repeat(3), ridx.repeat(3), torch.cat([rx + delta, rx, rx - delta]), y.repeat(3)
+        ).view(3, -1)
         return conf.curvature(e[0], e[1], e[2], delta)
 
     def fixate(self, bank, lidx, lx, ridx, rx, y, v0, steps: int, lo: float, hi: float) -> torch.Tensor:
@@ -135,21 +138,38 @@ class VergenceAgent:
         x0, y0 = int(round(cx - s / 2)), int(round(cy - s / 2))
         m = int(np.ceil(self.max_vergence + conf.CURVATURE_DELTA))
         if y0 < 0 or y0 + s > h or x0 - m < 0 or x0 + s + m + 1 > w:
-            raise ImageError(f"a {s} px window at centre ({cx:.0f}, {cy:.0f}) with ±{m} px of vergence does not fit "
-                             f"in a {w}×{h} px image: move center away from the border or use a larger image")
+            raise ImageError(
+                f"a {s} px window at centre ({cx:.0f}, {cy:.0f}) with ±{m} px of vergence does not fit "
+                f"in a {w}×{h} px image: move center away from the border or use a larger image"
+            )
         bank = torch.from_numpy(np.stack([lg, rg])).to(self.device)
         zero = torch.zeros(1, dtype=torch.long, device=self.device)
         y = torch.tensor([y0], device=self.device)
         x = torch.tensor([float(x0)], device=self.device)
         # The right window sits at x_left − v: vergence v = d brings a point of disparity d into register.
-        trace = self.fixate(bank, zero, x, zero + 1, x, y, torch.zeros(1, device=self.device), steps,
-                            -self.max_vergence, self.max_vergence)
+        trace = self.fixate(
+            bank,
+            zero,
+            x,
+            zero + 1,
+            x,
+            y,
+            torch.zeros(1, device=self.device),
+            steps,
+            -self.max_vergence,
+            self.max_vergence,
+        )
         v = trace[-1]
         curv = self.curvature_at(bank, zero, x, zero + 1, x - v, y)
         spread = conf.settle_spread(trace)
         c = conf.fixation_confidence(curv, spread)
-        return VergenceResult(float(v.item()), [float(t) for t in trace[:, 0].tolist()], float(c.item()),
-                              float(curv.item()), float(spread.item()))
+        return VergenceResult(
+            float(v.item()),
+            [float(t) for t in trace[:, 0].tolist()],
+            float(c.item()),
+            float(curv.item()),
+            float(spread.item()),
+        )
 
     # --- a grid of points ----------------------------------------------------------------------------
     def grid(self, shape: tuple[int, int], step: int, disparity_range: tuple[float, float]):
@@ -163,21 +183,26 @@ class VergenceAgent:
         if int(step) < 1:
             raise ImageError(f"step={step}: the grid step must be ≥ 1 px")
         if hi - lo + s > w:
-            raise ImageError(f"disparity_range=({lo:g}, {hi:g}) spans {hi - lo:g} px: with the {s} px window it does "
-                             f"not fit in a {w} px wide image")
+            raise ImageError(
+                f"disparity_range=({lo:g}, {hi:g}) spans {hi - lo:g} px: with the {s} px window it does "
+                f"not fit in a {w} px wide image"
+            )
         half = s // 2
         step = int(step)
         first = lambda a: -(-a // step) * step  # noqa: E731  the first multiple of step ≥ a
         xs = np.arange(first(half), w - half + 1, step)
         ys = np.arange(first(half), h - half + 1, step)
         if xs.size == 0 or ys.size == 0:
-            raise ImageError(f"no grid point fits: a {w}×{h} px image has no room for a {s} px window every {step} px; "
-                             f"use a larger image")
+            raise ImageError(
+                f"no grid point fits: a {w}×{h} px image has no room for a {s} px window every {step} px; "
+                f"use a larger image"
+            )
         return xs, ys
 
     @torch.no_grad()
-    def scan(self, lg: np.ndarray, rg: np.ndarray, xs: np.ndarray, ys: np.ndarray, vs: np.ndarray,
-             chunk: int = 8) -> torch.Tensor:
+    def scan(
+        self, lg: np.ndarray, rg: np.ndarray, xs: np.ndarray, ys: np.ndarray, vs: np.ndarray, chunk: int = 8
+    ) -> torch.Tensor:
         """Reconstruction error ``(len(vs), len(ys), len(xs))`` of every grid point at every vergence ``vs``
         (whole px), summed over the scales, from patches shared between the points' windows."""
         dev = self.device
@@ -195,7 +220,7 @@ class VergenceAgent:
             ix_t, iy_t = torch.from_numpy(ix).to(dev), torch.from_numpy(iy).to(dev)
             for c0 in range(0, len(vs), chunk):
                 vv = vs[c0 : c0 + chunk]
-                cols = (torch.arange(w, device=dev)[None] - torch.as_tensor(vv, device=dev)[:, None].long())
+                cols = torch.arange(w, device=dev)[None] - torch.as_tensor(vv, device=dev)[:, None].long()
                 shifted = rt[:, cols.clamp(0, w - 1)].permute(1, 0, 2)  # (V, H, W): R_v(x) = R(x − v)
                 rp, _, _ = self._patch_map(shifted, spec)
                 x = torch.cat([lp.expand(len(vv), -1, -1), rp], -1)  # (V, P, 128)
@@ -216,8 +241,17 @@ class VergenceAgent:
         return normalize_patches(cols.transpose(1, 2)), hp, wp
 
     @torch.no_grad()
-    def disparity_map(self, left: np.ndarray, right: np.ndarray, step: int = 8, disparity_range=(0, 64),
-                      steps: int = 6, threshold: float | None = None, batch: int = 512, progress=None) -> DisparityMap:
+    def disparity_map(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        step: int = 8,
+        disparity_range=(0, 64),
+        steps: int = 6,
+        threshold: float | None = None,
+        batch: int = 512,
+        progress=None,
+    ) -> DisparityMap:
         """Fixate a grid of points (every ``step`` px) of a rectified pair and return a dense disparity map.
 
         ``disparity_range``: ``(min, max)`` px of ``d = x_left − x_right`` that the scan covers (the eyes may
@@ -238,15 +272,22 @@ class VergenceAgent:
         km, kp = (k - 1).clamp(0, n_v - 1), (k + 1).clamp(0, n_v - 1)
         e0, em, ep = (energy.gather(0, i[None])[0] for i in (k, km, kp))
         den = em + ep - 2 * e0
-        off = torch.where((den > 0) & (k > 0) & (k < n_v - 1), 0.5 * (em - ep) / den.clamp_min(1e-12),
-                          torch.zeros_like(den)).clamp(-0.5, 0.5)
+        off = torch.where(
+            (den > 0) & (k > 0) & (k < n_v - 1), 0.5 * (em - ep) / den.clamp_min(1e-12), torch.zeros_like(den)
+        ).clamp(-0.5, 0.5)
         v_scan = (torch.as_tensor(vs, dtype=torch.float32, device=self.device)[k] + off).reshape(-1)
 
         # the policy, from the scan's minimum, on the retina's own windows of an edge-padded pair
         s, half = self.retina.view_size, self.retina.view_size // 2
         margin = int(math.ceil(max(abs(lo), abs(hi)))) + 4
-        bank = torch.from_numpy(np.stack([np.pad(lg, ((0, 0), (margin, margin)), mode="edge"),
-                                          np.pad(rg, ((0, 0), (margin, margin)), mode="edge")])).to(self.device)
+        bank = torch.from_numpy(
+            np.stack(
+                [
+                    np.pad(lg, ((0, 0), (margin, margin)), mode="edge"),
+                    np.pad(rg, ((0, 0), (margin, margin)), mode="edge"),
+                ]
+            )
+        ).to(self.device)
         gx, gy = np.meshgrid(xs, ys)
         lx = torch.as_tensor((gx.reshape(-1) - half + margin).astype(np.float32), device=self.device)
         yy = torch.as_tensor((gy.reshape(-1) - half).astype(np.int64), device=self.device)
@@ -260,14 +301,15 @@ class VergenceAgent:
             if progress is not None:
                 progress(min(b0 + batch, n), n)
         trace = torch.cat(traces, 1)  # (steps + 1, n)
-        tail = trace[-min(conf.SETTLE_STEPS, trace.shape[0]):]
+        tail = trace[-min(conf.SETTLE_STEPS, trace.shape[0]) :]
         est = tail.mean(0)
         spread = conf.settle_spread(trace)
         uniq = conf.scan_uniqueness(energy.reshape(n_v, -1))
         c = conf.map_confidence(uniq, spread, (est - v_scan).abs())
         # no estimate where the right window at the estimate leaves the real image
-        inside = (torch.as_tensor(gx.reshape(-1), device=self.device) - half - est >= 0) & \
-                 (torch.as_tensor(gx.reshape(-1), device=self.device) + half - est <= w)
+        inside = (torch.as_tensor(gx.reshape(-1), device=self.device) - half - est >= 0) & (
+            torch.as_tensor(gx.reshape(-1), device=self.device) + half - est <= w
+        )
         est = torch.where(inside, est, torch.full_like(est, float("nan")))
         c = torch.where(inside, c, torch.full_like(c, float("nan")))
         if threshold is None:
@@ -275,17 +317,32 @@ class VergenceAgent:
         gd = est.view(len(ys), len(xs)).cpu().numpy().astype(np.float32)
         gc = c.view(len(ys), len(xs)).cpu().numpy().astype(np.float32)
         disp, cmap = _dense(gd, gc, xs, ys, (h, w), step, float(threshold))
-        return DisparityMap(disp, cmap, xs, ys, gd, gc, v_scan.view(len(ys), len(xs)).cpu().numpy(), float(threshold),
-                            time.perf_counter() - t0,
-                            {"step": int(step), "disparity_range": [lo, hi], "steps": int(steps), "points": int(n),
-                             "scan_vergences": int(n_v)})
+        return DisparityMap(
+            disp,
+            cmap,
+            xs,
+            ys,
+            gd,
+            gc,
+            v_scan.view(len(ys), len(xs)).cpu().numpy(),
+            float(threshold),
+            time.perf_counter() - t0,
+            {
+                "step": int(step),
+                "disparity_range": [lo, hi],
+                "steps": int(steps),
+                "points": int(n),
+                "scan_vergences": int(n_v),
+            },
+        )
 
 
 DEFAULT_THRESHOLD = 0.03  # keeps about half of the motorcycle pair's grid points (docs/depthmaps.md)
 
 
-def _dense(gd: np.ndarray, gc: np.ndarray, xs: np.ndarray, ys: np.ndarray, shape, step: int,
-           threshold: float) -> tuple[np.ndarray, np.ndarray]:
+def _dense(
+    gd: np.ndarray, gc: np.ndarray, xs: np.ndarray, ys: np.ndarray, shape, step: int, threshold: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Grid estimates → ``(H, W)`` maps: each pixel takes its nearest grid point within half a step (its cell);
     NaN beyond the outer cells and, in the disparity, where the confidence is below ``threshold``."""
     h, w = shape
