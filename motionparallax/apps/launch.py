@@ -16,6 +16,7 @@ PROGS = {
     "config": "mp-train",
     "evaluate": "mp-evaluate",
     "infer": "mp-infer",
+    "depthmap": "mp-depthmap",
     "capture": "python -m motionparallax.apps.capture",
 }
 
@@ -75,6 +76,13 @@ def evaluate() -> None:
 def infer() -> None:
     check_command_line("infer")
     from motionparallax.apps.infer import main
+
+    main()
+
+
+def depthmap() -> None:
+    check_command_line("depthmap")
+    from motionparallax.apps.depthmap import main
 
     main()
 
