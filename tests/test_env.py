@@ -16,22 +16,29 @@ def test_check_env_specs(build_parts, small_images, batch):
     assert td["reconstruction_error"].shape == (batch, 2)
 
 
-def test_retinal_disparity_is_input_minus_vergence_and_stimuli_last_ten_steps(build_parts, small_images):
-    env = make_env(build_parts, small_images, batch=2)
+@pytest.mark.parametrize(
+    "task,moves,whole", [("vergence_thesis", (2.0, -2.0), True), ("vergence", (0.25, -0.5), False)]
+)
+def test_retinal_disparity_is_input_minus_vergence_and_stimuli_last_ten_steps(
+    build_parts, small_images, task, moves, whole
+):
+    """The thesis' whole-pixel task and the default sub-pixel one: the vergence sums the moves, the retinal
+    disparity is input minus vergence, a stimulus lasts ten steps, its disparity whole-pixel or continuous."""
+    env = build_parts([f"task={task}"], batch=2, images=small_images).env
+    actions = torch.tensor([env.actions.tolist().index(m) for m in moves])
     td = env.reset()
-    actions = torch.tensor([4, 0])  # +2 px and −2 px
     d0 = td["disparity"].clone()
     for i in range(1, 11):
         td["action"] = actions
         out = env.step(td)
         nxt = out["next"]
-        torch.testing.assert_close(nxt["vergence"][:, 0], torch.tensor([2.0 * i, -2.0 * i]).clamp(-16, 16))
+        torch.testing.assert_close(nxt["vergence"][:, 0], (torch.tensor(moves) * i).clamp(-16, 16))
         torch.testing.assert_close(nxt["retinal_disparity"], nxt["disparity"] - nxt["vergence"])
         torch.testing.assert_close(nxt["disparity"], d0)
         assert nxt["truncated"].all() == (i == 10)
         assert (nxt["reward"] == -nxt["reconstruction_error"].sum(-1, keepdim=True)).all()
         td = nxt
-    assert ((d0 >= -10) & (d0 <= 10)).all() and (d0 == d0.round()).all()
+    assert ((d0 >= -10) & (d0 <= 10)).all() and bool((d0 == d0.round()).all()) == whole
 
 
 def test_zero_retinal_disparity_codes_better(build_parts, small_images):

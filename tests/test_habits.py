@@ -183,7 +183,7 @@ def test_tensorboard_hparams_and_step_sizes_against_agent_steps(tmp_path, compos
     ssi = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"]).session_start_info
     assert ssi.hparams["agent.alpha"].number_value == pytest.approx(0.2)
     assert ssi.hparams["task.name"].string_value == "vergence" and ssi.hparams["seed"].number_value == 0
-    assert ssi.hparams["agent.actions"].string_value == "[-2, -1, 0, 1, 2]"
+    assert ssi.hparams["agent.actions"].string_value == "[-2, -1, -0.5, -0.25, 0, 0.25, 0.5, 1, 2]"
     assert "train.progress" not in ssi.hparams and {h.name for h in exp.hparam_infos} == set(ssi.hparams)
     metrics = {m.name.tag for m in exp.metric_infos}
     assert metrics == {"summary/train_ame_px", "summary/train_ame_mean_px", "summary/train_ame_tail_px"}
