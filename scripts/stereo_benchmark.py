@@ -26,6 +26,69 @@ from motionparallax.depth.confidence import sparsification
 from motionparallax.depth.disparity import VergenceAgent
 
 
+def synthetic_pair(image: np.ndarray, seed: int = 0, n_rects: int = 8, d_range=(4, 56)):
+    """A rectified pair with known disparity from one photograph (grey or RGB): a piecewise-constant disparity
+    field (a background plane and ``n_rects`` fronto-parallel rectangles, nearer = larger ``d``, drawn in
+    order of depth) and the right image ``R(x − d) = L(x)``, nearest surface winning, holes filled from the
+    left.  Returns ``(left, right, gt)`` with ``gt = NaN`` on pixels the right eye does not see."""
+    rng = np.random.default_rng(seed)
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    h, w = grey.shape
+    d = np.full((h, w), float(rng.uniform(*d_range)) * 0.3, np.float32)
+    for dv in np.sort(rng.uniform(*d_range, n_rects)):
+        rh, rw = int(rng.uniform(0.15, 0.4) * h), int(rng.uniform(0.1, 0.3) * w)
+        y0, x0 = int(rng.uniform(0, h - rh)), int(rng.uniform(0, w - rw))
+        d[y0 : y0 + rh, x0 : x0 + rw] = np.round(dv)
+    right = np.zeros_like(grey)
+    zbuf = np.full((h, w), -1.0, np.float32)
+    seen = np.zeros((h, w), bool)
+    xs = np.arange(w)
+    for y in range(h):
+        xr = xs - np.round(d[y]).astype(int)
+        for x in np.argsort(d[y], kind="stable"):  # far first: nearer surfaces overwrite
+            if 0 <= xr[x] < w and d[y, x] >= zbuf[y, xr[x]]:
+                right[y, xr[x]], zbuf[y, xr[x]] = grey[y, x], d[y, x]
+        filled = zbuf[y] >= 0
+        idx = np.maximum.accumulate(np.where(filled, xs, 0))
+        right[y] = right[y][idx]
+        # a left pixel is seen when it won its right pixel
+        ok = (xr >= 0) & (xr < w)
+        seen[y, ok] = np.abs(zbuf[y, xr[ok]] - d[y, ok]) < 0.5
+    gt = np.where(seen, np.round(d), np.nan).astype(np.float32)
+    return grey, right, gt
+
+
+def calibrate(agent, step: int, rng_range, target_bad2: float = 0.05, seeds=(0, 1)) -> dict:
+    """The lowest uniqueness threshold whose bad-2.0 on synthetic pairs (:func:`synthetic_pair` of scikit-image's
+    ``astronaut`` and ``coffee``, never the benchmark pair) is at most ``target_bad2``."""
+    pairs = [synthetic_pair(img, s) for s in seeds for img in (skdata.astronaut(), skdata.coffee())]
+    maps = [
+        (agent.disparity_map(lft, rgt, step=step, disparity_range=rng_range, threshold=0.0), gt)
+        for lft, rgt, gt in pairs
+    ]
+    rows = []
+    for th in (0.0, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3):
+        ms = []
+        for m, gt in maps:
+            d = m.disparity.copy()
+            d[~(m.confidence >= th)] = np.nan
+            ms.append(stereo_metrics(d, gt))
+        rows.append(
+            {
+                "threshold": th,
+                "coverage": float(np.mean([x["coverage"] for x in ms])),
+                "bad_2": float(np.mean([x["bad_2"] for x in ms])),
+                "avg_error_px": float(np.mean([x["avg_error_px"] for x in ms])),
+            }
+        )
+        print(
+            f"calibration threshold {th:<5} "
+            + " ".join(f"{k} {rows[-1][k]:.3f}" for k in ("coverage", "bad_2", "avg_error_px"))
+        )
+    good = [r for r in rows if r["bad_2"] <= target_bad2]
+    return {"rows": rows, "threshold": (good[0] if good else rows[-1])["threshold"]}
+
+
 def opencv_maps(left: np.ndarray, right: np.ndarray, num_disp: int) -> dict:
     lg, rg = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
     out = {}
@@ -60,6 +123,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=6)
     ap.add_argument("--threshold", type=float, default=None)
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--method", default="patch", choices=["patch", "vergence"])
+    ap.add_argument("--calibrate", action="store_true", help="choose the threshold on synthetic pairs first")
     ap.add_argument("--out", type=Path, default=Path("outputs/stereo_benchmark"))
     args = ap.parse_args()
     if args.threads:
@@ -68,15 +133,28 @@ def main() -> None:
     gt = gt.astype(np.float32).copy()
     gt[~np.isfinite(gt)] = np.nan
     agent = VergenceAgent.from_checkpoint(args.checkpoint)
+    calibration = None
+    if args.calibrate:
+        calibration = calibrate(agent, args.step, tuple(args.range))
+        args.threshold = calibration["threshold"]
+        print(f"threshold {args.threshold} (synthetic pairs)")
     m = agent.disparity_map(
-        left, right, step=args.step, disparity_range=tuple(args.range), steps=args.steps, threshold=args.threshold
+        left,
+        right,
+        step=args.step,
+        disparity_range=tuple(args.range),
+        steps=args.steps,
+        threshold=args.threshold,
+        method=args.method,
     )
     maps = {"vergence": (m.disparity, m.seconds)}
     # the same map with every estimate kept, for the coverage the confidence trades away
     allc = m.grid_disparity  # reuse the grid: no second run
     from motionparallax.depth.disparity import _dense
 
-    keep_all, _ = _dense(allc, m.grid_confidence, m.grid_x, m.grid_y, gt.shape, args.step, -np.inf)
+    keep_all, _ = _dense(
+        allc, m.grid_confidence, m.grid_x, m.grid_y, gt.shape, args.step, -np.inf, extend=args.method == "patch"
+    )
     maps["vergence, no rejection"] = (keep_all, m.seconds)
     maps.update(opencv_maps(left, right, int(np.ceil(args.range[1] / 16.0)) * 16))
     rows = {}
@@ -88,7 +166,7 @@ def main() -> None:
             f"{name:<24} {r['coverage']:>9.3f} {r['bad_1']:>8.3f} {r['bad_2']:>8.3f} {r['avg_error_px']:>7.2f} "
             f"{dt:>7.2f}"
         )
-    gg = gt[m.grid_y][:, m.grid_x]
+    gg = gt[np.floor(m.grid_y).astype(int)][:, np.floor(m.grid_x).astype(int)]
     curve = sparsification(np.abs(m.grid_disparity - gg), m.grid_confidence)
     print(
         "vergence, error of the most confident x % of grid points:",
@@ -123,6 +201,8 @@ def main() -> None:
                 "step": args.step,
                 "range": args.range,
                 "threshold": m.threshold,
+                "method": args.method,
+                "calibration": calibration,
                 "methods": rows,
                 "sparsification": curve,
             },

@@ -170,3 +170,85 @@ def test_depthmap_app_writes_maps_and_refuses_bad_input(trained, tmp_path):
         r = subprocess.run([*base, *args, f"out={tmp_path / 'bad'}"], capture_output=True, text=True)
         assert r.returncode == 2 and msg in r.stderr, (msg, r.stderr)
         assert len([ln for ln in r.stderr.splitlines() if ln.startswith("error:")]) == 1
+
+
+# --- the patch cost volume (method="patch") ---------------------------------------------------------------
+def test_winner_parabola_and_uniqueness():
+    from motionparallax.depth.disparity import winner
+
+    v = np.arange(0, 20)
+    t = torch.arange(0, 20).float()[:, None]
+    cost = torch.cat([(t - 7.3) ** 2 + 1.0, torch.minimum((t - 4) ** 2, (t - 14) ** 2) + 1.0], 1)
+    d, u = winner(cost, v)
+    assert d[0].item() == pytest.approx(7.3, abs=1e-4)  # a parabola is refined exactly
+    assert u[0] > 0.3 and u[1] == pytest.approx(0.0, abs=1e-6)  # twin minima: not unique
+
+
+def test_semi_global_fills_a_flat_row_from_its_neighbours():
+    from motionparallax.depth.disparity import semi_global, winner
+
+    V, h, w = 12, 5, 9
+    cost = torch.rand(V, h, w, generator=torch.Generator().manual_seed(0)) * 0.01 + 0.5
+    cost[6] -= 0.3  # the true disparity 6 everywhere...
+    cost[:, 2, 4] = 0.5  # ...but one cell has no evidence (flat)
+    cost[2, 2, 3] = 0.17  # and one a spurious minimum, a little below the true one
+    d, _ = winner(cost, np.arange(V))
+    assert d[2, 4] != 6
+    d2, _ = winner(semi_global(cost, 0.03, 0.1), np.arange(V))
+    assert torch.allclose(d2.round(), torch.full_like(d2, 6.0))
+
+
+def test_left_right_check_rejects_disagreeing_cells():
+    from motionparallax.depth.disparity import box2, left_right_agree
+
+    centers = 8 * np.arange(6) + 7.5
+    dl = np.full((1, 6), 16.0)
+    dr = np.full((1, 6), 16.0)
+    dr[0, 1] = 3.0  # the right map's cell that the left cell at x = 31.5 (→ 15.5) lands on
+    ok = left_right_agree(dl, dr, centers, 8, 1.0)
+    assert ok.tolist() == [[False, False, True, False, True, True]]  # x − 16 < 0: outside the right image
+    b = box2(torch.arange(6.0).view(1, 2, 3))
+    assert b.shape == (1, 2, 3) and b[0, 0, 0].item() == pytest.approx((0 + 1 + 3 + 4) / 4)
+
+
+def _binocular_agent(n_atoms=288, seed=0):
+    """A VergenceAgent whose fine coder holds random binocular atoms ``[u | u] / √2``: a pair in register codes best."""
+    from omegaconf import OmegaConf
+
+    from motionparallax.coding.coder import MultiScaleCoder
+    from motionparallax.coding.retina import Retina
+    from motionparallax.depth.disparity import VergenceAgent
+
+    coder = MultiScaleCoder(["fine"], n_atoms=n_atoms, atom_dim=128, k=10)
+    u = torch.randn(n_atoms, 64, generator=torch.Generator().manual_seed(seed))
+    u = u - u.mean(1, keepdim=True)
+    with torch.no_grad():
+        coder.coders["fine"].dictionary.copy_(torch.cat([u, u], 1) / torch.cat([u, u], 1).norm(dim=1, keepdim=True))
+    coder.coders["fine"].normalize_atoms()
+    cfg = OmegaConf.create({"agent": {"actions": [0.0]}, "data": {"max_vergence": 10}})
+    return VergenceAgent(cfg, Retina(), coder, None)
+
+
+def test_patch_map_recovers_two_depths_and_rejects_the_occluded_border():
+    rng = np.random.default_rng(3)
+    h, w = 96, 160
+    tex = rng.uniform(0, 1, (h, w + 40)).astype(np.float32)
+    import cv2
+
+    tex = cv2.GaussianBlur(tex, (0, 0), 1.0)
+    gt = np.where(np.arange(w)[None, :] < 80, 13.0, 6.0).repeat(h, 0).astype(np.float32)
+    left = tex[:, 20 : 20 + w]
+    xs = np.arange(w)
+    right = np.zeros_like(left)
+    for y in range(h):  # right(x − d) = left(x): sample the texture at x + d
+        right[y] = np.where(xs + 13 < 80, tex[y, 20 + xs + 13], tex[y, 20 + xs + 6])
+    m = _binocular_agent().disparity_map(left, right, step=8, disparity_range=(0, 16), threshold=0.0)
+    assert m.disparity.shape == (h, w) and m.info["method"] == "patch"
+    assert np.isfinite(m.disparity).all()  # threshold 0 and extended border cells: every pixel has a value
+    inner = np.abs(np.arange(w) - 80) > 12
+    ok = np.abs(m.disparity - gt)[:, inner & (np.arange(w) > 16)]
+    assert np.median(ok) < 0.3 and (ok > 1).mean() < 0.05
+    # the left border cells (x − d < 0: not seen by the right eye) fail the left-right check
+    assert (m.grid_confidence[:, 0] == 0).mean() > 0.5
+    m2 = _binocular_agent().disparity_map(left, right, step=8, disparity_range=(0, 16))
+    assert m2.threshold > 0 and np.isnan(m2.disparity[:, :4]).mean() > 0.5

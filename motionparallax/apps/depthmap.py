@@ -141,7 +141,10 @@ def run_depthmap(cfg: DictConfig) -> dict:
             f"left image is {left.shape[1]}×{left.shape[0]} px, right is {right.shape[1]}×{right.shape[0]}: "
             "give a pair of the same size"
         )
-    agent.grid(left.shape, int(cfg.step), (float(rng[0]), float(rng[1])))  # a range or grid that does not fit: now
+    if cfg.method not in ("patch", "vergence"):
+        raise ConfigError(f"method={cfg.method}: give patch or vergence")
+    if cfg.method == "vergence":  # a range or grid that does not fit: now (the patch method checks at once)
+        agent.grid(left.shape, int(cfg.step), (float(rng[0]), float(rng[1])))
     bar = None
     if cfg.progress:
         from tqdm import tqdm
@@ -162,6 +165,7 @@ def run_depthmap(cfg: DictConfig) -> dict:
             threshold=None if cfg.threshold is None else float(cfg.threshold),
             batch=int(cfg.batch),
             progress=progress if bar is not None else None,
+            method=str(cfg.method),
         )
     finally:
         if bar is not None:

@@ -10,9 +10,10 @@ left: ???              # the rectified pair's left image (any format OpenCV read
 right: ???             # and its right image, of the same size
 out: ???               # folder for disparity.npy, confidence.npy, disparity.png, confidence.png, summary.json
 gt: null               # optional ground-truth disparity (.npy, .pfm, or a PNG: 16-bit /256 or 8-bit; 0/inf = unknown)
-step: 8                # px between grid points (each fixated once)
+method: patch          # patch: the coder's 16 px patch cost volume, semi-global, left-right check; vergence: scan + policy
+step: 8                # px between grid points (map cells)
 disparity_range: [0, 64]   # [min, max] px of d = x_left − x_right that the scan covers
-steps: 6               # greedy policy actions after the scan
+steps: 6               # method=vergence: greedy policy actions after the scan
 threshold: null        # estimates of lower confidence become NaN; null: the default (docs/depthmaps.md), 0: keep all
 batch: 512             # eyes per coding call (memory: ~70 MB per 512)
 threads: 0             # torch threads; 0: all cores

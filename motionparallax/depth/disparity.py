@@ -30,6 +30,9 @@ from motionparallax.runtime.factory import load_trained
 from motionparallax.sources.images import ImageError, to_grey_float
 
 ALIGN = 8  # px: grid points on multiples of this share the scan's patch lattice exactly (coarse ×8, fine stride 8)
+PATCH_PENALTIES = (0.03, 0.1)  # (P1, P2) of the semi-global aggregation, in units of the coder's error
+PATCH_THRESHOLD = 0.02  # uniqueness below this is rejected (chosen on synthetic pairs: stereo_benchmark --calibrate)
+LR_TOLERANCE = 1.0  # px: the left- and right-referenced maps must agree this well
 
 
 @dataclass
@@ -241,6 +244,108 @@ class VergenceAgent:
         return normalize_patches(cols.transpose(1, 2)), hp, wp
 
     @torch.no_grad()
+    def patch_volume(
+        self, lg: np.ndarray, rg: np.ndarray, vs: np.ndarray, reference: str = "left", stride: int = ALIGN, chunk=8
+    ) -> torch.Tensor:
+        """The reconstruction error ``(len(vs), h, w)`` of every 8 × 8 patch of the full-resolution reference image
+        (every ``stride`` px) paired with the other image shifted by each whole-px ``v`` (edge-padded): the fine
+        scale's dictionary on unreduced patches.  ``reference="left"``: left patch at ``x`` with the right one at
+        ``x − v``; ``"right"``: right patch at ``x`` with the left one at ``x + v`` (left first, as trained)."""
+        dev = self.device
+        coder = self.coder.coders["fine" if "fine" in self.coder.coders else next(iter(self.coder.coders))]
+        ref, oth = (lg, rg) if reference == "left" else (rg, lg)
+        sign = 1 if reference == "left" else -1
+        ref_t, oth_t = torch.from_numpy(ref).to(dev), torch.from_numpy(oth).to(dev)
+        p = self.retina.patch
+        w = ref_t.shape[1]
+
+        def cut(img):  # (V, H, W) → (V, P, p²) normalised, and the lattice's shape
+            cols = F.unfold(img.unsqueeze(1), kernel_size=p, stride=stride)
+            return normalize_patches(cols.transpose(1, 2)), (img.shape[1] - p) // stride + 1, (w - p) // stride + 1
+
+        rp, hp, wp = cut(ref_t[None])
+        out = []
+        for c0 in range(0, len(vs), chunk):
+            vv = torch.as_tensor(vs[c0 : c0 + chunk], device=dev).long()
+            cols = (torch.arange(w, device=dev)[None] - sign * vv[:, None]).clamp(0, w - 1)
+            op, _, _ = cut(oth_t[:, cols].permute(1, 0, 2))
+            both = (rp.expand(len(vv), -1, -1), op) if sign > 0 else (op, rp.expand(len(vv), -1, -1))
+            x = torch.cat(both, -1)
+            out.append(coder(x.reshape(-1, 1, x.shape[-1])).error.view(len(vv), hp, wp))
+        return torch.cat(out)
+
+    @torch.no_grad()
+    def patch_map(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        step: int = ALIGN,
+        disparity_range=(0, 64),
+        threshold: float | None = None,
+        penalties=PATCH_PENALTIES,
+        lr_tolerance: float = LR_TOLERANCE,
+    ) -> DisparityMap:
+        """A disparity map from the coder's patch cost volume (see :meth:`disparity_map`, ``method="patch"``)."""
+        t0 = time.perf_counter()
+        lg, rg = _pair(left, right)
+        h, w = lg.shape
+        lo, hi = float(disparity_range[0]), float(disparity_range[1])
+        if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
+            raise ImageError(f"disparity_range=({lo:g}, {hi:g}): give (min, max) with min ≤ max")
+        step = int(step)
+        p = self.retina.patch
+        if step < 1:
+            raise ImageError(f"step={step}: the grid step must be ≥ 1 px")
+        if min(h, w) < p + step:
+            raise ImageError(
+                f"no grid point fits: a {w}×{h} px image has no room for {p + step} px cells; "
+                f"use step < {min(h, w) - p}"
+            )
+        if hi - lo + p + step > w:
+            raise ImageError(
+                f"disparity_range=({lo:g}, {hi:g}) spans {hi - lo:g} px: with {p + step} px cells it does not fit "
+                f"in a {w} px wide image"
+            )
+        vs = np.arange(math.floor(lo), math.ceil(hi) + 1)
+        p1, p2 = (float(x) for x in penalties)
+        maps = {}
+        for ref in ("left", "right"):
+            cost = box2(self.patch_volume(lg, rg, vs, ref, step))
+            if p2 > 0:
+                cost = semi_global(cost, p1, p2)
+            maps[ref] = winner(cost, vs)
+        d_left, uniq = (t.cpu().numpy().astype(np.float32) for t in maps["left"])
+        d_right = maps["right"][0].cpu().numpy()
+        centre = (step + p - 1) / 2.0  # of a 2 × 2 block of patches
+        xs = step * np.arange(d_left.shape[1]) + centre
+        ys = step * np.arange(d_left.shape[0]) + centre
+        agree = left_right_agree(d_left, d_right, xs, step, lr_tolerance)
+        gc = np.where(agree, uniq, 0.0).astype(np.float32)
+        if threshold is None:
+            threshold = PATCH_THRESHOLD
+        disp, cmap = _dense(d_left, gc, xs, ys, (h, w), step, float(threshold), extend=True)
+        return DisparityMap(
+            disp,
+            cmap,
+            xs,
+            ys,
+            d_left,
+            gc,
+            d_left.copy(),
+            float(threshold),
+            time.perf_counter() - t0,
+            {
+                "method": "patch",
+                "step": step,
+                "disparity_range": [lo, hi],
+                "points": int(d_left.size),
+                "scan_vergences": int(len(vs)),
+                "penalties": [p1, p2],
+                "left_right_agree": float(agree.mean()),
+            },
+        )
+
+    @torch.no_grad()
     def disparity_map(
         self,
         left: np.ndarray,
@@ -251,6 +356,7 @@ class VergenceAgent:
         threshold: float | None = None,
         batch: int = 512,
         progress=None,
+        method: str = "patch",
     ) -> DisparityMap:
         """Fixate a grid of points (every ``step`` px) of a rectified pair and return a dense disparity map.
 
@@ -260,6 +366,13 @@ class VergenceAgent:
         :data:`DEFAULT_THRESHOLD`; 0 keeps all).  ``batch``: eyes per coding call.  ``progress``: a callable
         ``(done, total)`` called after each batch (e.g. a progress bar's update).
         """
+        if method == "patch":
+            m = self.patch_map(left, right, step, disparity_range, threshold)
+            if progress is not None:
+                progress(1, 1)
+            return m
+        if method != "vergence":
+            raise ValueError(f"method={method!r}: give 'patch' or 'vergence'")
         t0 = time.perf_counter()
         lg, rg = _pair(left, right)
         h, w = lg.shape
@@ -333,18 +446,81 @@ class VergenceAgent:
                 "steps": int(steps),
                 "points": int(n),
                 "scan_vergences": int(n_v),
+                "method": "vergence",
             },
         )
+
+
+# --- the patch cost volume (method="patch") ------------------------------------------------------------
+
+
+def box2(cost: torch.Tensor) -> torch.Tensor:
+    """``(V, h, w)`` → the mean of each 2 × 2 block of neighbouring lattice cells (the last row/column edge-padded):
+    8 px patches every 8 px become a 16 px support every 8 px."""
+    return F.avg_pool2d(F.pad(cost[None], (0, 1, 0, 1), mode="replicate"), 2, stride=1)[0]
+
+
+def semi_global(cost: torch.Tensor, p1: float, p2: float) -> torch.Tensor:
+    """Semi-global aggregation of a ``(V, h, w)`` cost volume along the lattice's 4 directions (rows both ways,
+    columns both ways): ``L(p, d) = C(p, d) + min(L(p−r, d), L(p−r, d ± 1) + p1, min_k L(p−r, k) + p2) − min_k
+    L(p−r, k)``, summed over the directions."""
+
+    def run(c: torch.Tensor) -> torch.Tensor:  # (V, lines, length): the recursion along the last dim
+        prev = c[:, :, 0]
+        out = [prev]
+        inf = torch.full_like(prev[:1], float("inf"))
+        for t in range(1, c.shape[2]):
+            m = prev.min(0, keepdim=True).values
+            near = torch.minimum(torch.cat([prev[1:], inf]), torch.cat([inf, prev[:-1]])) + p1
+            prev = c[:, :, t] + torch.minimum(torch.minimum(prev, near), m + p2) - m
+            out.append(prev)
+        return torch.stack(out, -1)
+
+    ct = cost.transpose(1, 2)
+    return run(cost) + run(cost.flip(2)).flip(2) + run(ct).transpose(1, 2) + run(ct.flip(2)).flip(2).transpose(1, 2)
+
+
+def winner(cost: torch.Tensor, vs: np.ndarray, exclude: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(V, ...)`` costs at whole-px vergences ``vs`` → the minimum refined by a parabola through its neighbours
+    (px) and its uniqueness ``(e₂ − e₁) / e₁`` (``e₂``: the lowest cost more than ``exclude`` samples away)."""
+    n = cost.shape[0]
+    k = cost.argmin(0)
+    e0, em, ep = (cost.gather(0, i[None])[0] for i in (k, (k - 1).clamp(0, n - 1), (k + 1).clamp(0, n - 1)))
+    den = em + ep - 2 * e0
+    inner = (den > 0) & (k > 0) & (k < n - 1)
+    off = torch.where(inner, 0.5 * (em - ep) / den.clamp_min(1e-12), torch.zeros_like(den)).clamp(-0.5, 0.5)
+    d = torch.as_tensor(vs, dtype=torch.float32, device=cost.device)[k] + off
+    idx = torch.arange(n, device=cost.device).view(-1, *([1] * k.dim()))
+    e2 = torch.where((idx - k[None]).abs() > exclude, cost, torch.full_like(cost, float("inf"))).min(0).values
+    uniq = torch.nan_to_num((e2 - e0) / e0.clamp_min(1e-12), posinf=0.0)
+    return d, uniq
+
+
+def left_right_agree(d_left: np.ndarray, d_right: np.ndarray, centers: np.ndarray, step: int, tol: float) -> np.ndarray:
+    """Where a left-referenced estimate ``d`` at ``x`` agrees within ``tol`` px with the right-referenced one at
+    ``x − d`` (its nearest lattice cell; both maps on the same lattice of cell centres ``centers``), and ``x − d``
+    lies in the right image (a cell that the right eye does not see is rejected)."""
+    xr = centers[None, :] - d_left
+    j = np.clip(np.round((xr - centers[0]) / step).astype(int), 0, d_right.shape[1] - 1)
+    return (np.abs(d_left - np.take_along_axis(d_right, j, 1)) <= tol) & (xr >= 0)
 
 
 DEFAULT_THRESHOLD = 0.03  # keeps about half of the motorcycle pair's grid points (docs/depthmaps.md)
 
 
 def _dense(
-    gd: np.ndarray, gc: np.ndarray, xs: np.ndarray, ys: np.ndarray, shape, step: int, threshold: float
+    gd: np.ndarray,
+    gc: np.ndarray,
+    xs: np.ndarray,
+    ys: np.ndarray,
+    shape,
+    step: int,
+    threshold: float,
+    extend: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Grid estimates → ``(H, W)`` maps: each pixel takes its nearest grid point within half a step (its cell);
-    NaN beyond the outer cells and, in the disparity, where the confidence is below ``threshold``."""
+    NaN beyond the outer cells (``extend``: the outer cells reach to the border) and, in the disparity, where the
+    confidence is below ``threshold``."""
     h, w = shape
     half = step / 2.0
 
@@ -352,7 +528,7 @@ def _dense(
         px = np.arange(n)
         i = np.clip(np.round((px - grid[0]) / step).astype(int), 0, len(grid) - 1)
         ok = np.abs(px - grid[i]) <= half
-        return i, ok
+        return i, ok | extend
 
     ix, okx = nearest(xs, w)
     iy, oky = nearest(ys, h)
