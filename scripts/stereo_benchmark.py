@@ -147,7 +147,8 @@ def main() -> None:
         threshold=args.threshold,
         method=args.method,
     )
-    maps = {"vergence": (m.disparity, m.seconds)}
+    ours = f"ours ({args.method})"
+    maps = {ours: (m.disparity, m.seconds)}
     # the same map with every estimate kept, for the coverage the confidence trades away
     allc = m.grid_disparity  # reuse the grid: no second run
     from motionparallax.depth.disparity import _dense
@@ -155,21 +156,21 @@ def main() -> None:
     keep_all, _ = _dense(
         allc, m.grid_confidence, m.grid_x, m.grid_y, gt.shape, args.step, -np.inf, extend=args.method == "patch"
     )
-    maps["vergence, no rejection"] = (keep_all, m.seconds)
+    maps[f"{ours}, no rejection"] = (keep_all, m.seconds)
     maps.update(opencv_maps(left, right, int(np.ceil(args.range[1] / 16.0)) * 16))
     rows = {}
-    print(f"{'method':<24} {'coverage':>9} {'bad-1.0':>8} {'bad-2.0':>8} {'avg px':>7} {'time s':>7}")
+    print(f"{'method':<28} {'coverage':>9} {'bad-1.0':>8} {'bad-2.0':>8} {'avg px':>7} {'time s':>7}")
     for name, (d, dt) in maps.items():
         r = {**stereo_metrics(d, gt), "seconds": dt}
         rows[name] = r
         print(
-            f"{name:<24} {r['coverage']:>9.3f} {r['bad_1']:>8.3f} {r['bad_2']:>8.3f} {r['avg_error_px']:>7.2f} "
+            f"{name:<28} {r['coverage']:>9.3f} {r['bad_1']:>8.3f} {r['bad_2']:>8.3f} {r['avg_error_px']:>7.2f} "
             f"{dt:>7.2f}"
         )
     gg = gt[np.floor(m.grid_y).astype(int)][:, np.floor(m.grid_x).astype(int)]
     curve = sparsification(np.abs(m.grid_disparity - gg), m.grid_confidence)
     print(
-        "vergence, error of the most confident x % of grid points:",
+        f"{ours}, error of the most confident x % of grid points:",
         " ".join(f"{int(100 * c['fraction'])}%:{c['mean_abs_error_px']:.2f}" for c in curve),
     )
     args.out.mkdir(parents=True, exist_ok=True)
@@ -184,7 +185,7 @@ def main() -> None:
         axes,
         [
             ("ground truth", gt),
-            ("vergence (ours)", m.disparity),
+            (ours, m.disparity),
             ("StereoSGBM", maps["StereoSGBM"][0]),
             ("StereoBM", maps["StereoBM"][0]),
         ],

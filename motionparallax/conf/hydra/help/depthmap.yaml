@@ -21,7 +21,9 @@ template: |-
     gt=FILE                  ground-truth disparity: .npy, .pfm or PNG (16-bit: value/256; 0 or inf = unknown)
     step=8                   px between grid points
     disparity_range=[0,64]   the range of d = x_left − x_right to scan (px)
-    steps=6                  greedy policy actions after the scan
+    method=patch             patch: the coder's 16 px patch cost volume, semi-global, left-right check;
+                             vergence: a coarse scan, then the greedy policy converges
+    steps=6                  method=vergence: greedy policy actions after the scan
     threshold=T              reject estimates of confidence < T (null: the default; 0: keep all)
     threads=0 device=cpu progress=true
 
