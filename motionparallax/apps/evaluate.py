@@ -10,6 +10,11 @@ Writes ``metrics.json``, ``ame_curve.png`` (the training AME, fig. 2.11) and ``t
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # `python -m motionparallax.apps.evaluate`: imported and run by launch, signals guarded
+    from motionparallax.apps.launch import run_module
+
+    run_module("evaluate")
+
 import json
 from pathlib import Path
 
@@ -21,7 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from motionparallax.runtime.factory import build_vergence_env, load_trained, seed_everything
-from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint
+from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint, load_state
 from motionparallax.runtime.cli import CONF_DIR, run_app
 from motionparallax.runtime.schema import check_overrides
 from motionparallax.apps.plots import plot_ame_curve, plot_tracking
@@ -107,7 +112,7 @@ def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out
         raise CheckpointError(f"{cfg.checkpoint}: parallax checkpoint without a depth head; use a finished run's last.pt")
     t = tcfg.task
     head = DepthHead(int(t.depth.hidden))
-    head.load_state_dict(ck["depth_head"])
+    load_state(head, ck["depth_head"], ck, "depth head")
     source = build_sweep_source(tcfg)
     try:
         return _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir)
@@ -200,9 +205,3 @@ def main(cfg: DictConfig) -> float:
     long = ("mean_abs_error_by_iteration_px", "tracking", "depth_errors_m")  # in metrics.json, not on the terminal
     print(json.dumps({k: v for k, v in m.items() if k not in long}, indent=2))
     return m["ame_px"] if "ame_px" in m else m["depth_mae_m"]
-
-
-if __name__ == "__main__":
-    from motionparallax.apps.launch import run
-
-    run("evaluate", main)

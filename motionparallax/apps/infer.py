@@ -6,6 +6,11 @@ camera must be the one the checkpoint was trained with (``task.camera``, ``task.
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # `python -m motionparallax.apps.infer`: imported and run by launch, signals guarded
+    from motionparallax.apps.launch import run_module
+
+    run_module("infer")
+
 import glob
 import json
 from pathlib import Path
@@ -35,9 +40,3 @@ def main(cfg: DictConfig) -> None:
     run_app(check_overrides, list(HydraConfig.get().overrides.task), "infer", "mp-infer")
     out = run_app(run_inference, cfg)
     print(json.dumps(out, indent=2))
-
-
-if __name__ == "__main__":
-    from motionparallax.apps.launch import run
-
-    run("infer", main)

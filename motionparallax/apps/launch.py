@@ -4,16 +4,21 @@ Importing :mod:`motionparallax` changes no process-wide setting; an app that wan
 entry point, before torch is imported (``GOMP_SPINCOUNT`` is read when torch loads libgomp).  Each entry
 point then checks the command line's overrides against its config's settings — a typo'd ``key=value`` or a
 ``+key=value`` that no setting has is one line on stderr and exit 2 before Hydra starts — and runs the app.
-Hydra's own flags (``--help``, ``--cfg job``, ``-m`` ...) pass through unchanged.
+Hydra's own flags (``--help``, ``--cfg job``, ``-m`` ...) pass through unchanged.  SIGINT / SIGTERM at any
+moment, the imports and Hydra's start-up included, end with one line and exit 130 / 143
+(:func:`motionparallax.runtime.guard.exit_on_signals`).
 """
 
 from __future__ import annotations
 
+import importlib
 import os
 import sys
 
 PROGS = {"config": "mp-train", "evaluate": "mp-evaluate", "infer": "mp-infer",
          "capture": "python -m motionparallax.apps.capture"}
+MODULES = {"config": "motionparallax.apps.train", "evaluate": "motionparallax.apps.evaluate",
+           "infer": "motionparallax.apps.infer", "capture": "motionparallax.apps.capture"}
 
 
 def before_torch_training() -> None:
@@ -48,35 +53,40 @@ def check_command_line(config_name: str, argv: list[str] | None = None) -> None:
 
 
 def run(config_name: str, main) -> None:
-    """``python -m motionparallax.apps.<app>``: the command-line check, then the app's Hydra ``main``."""
-    check_command_line(config_name)
-    main()
+    """The command-line check, then the app's Hydra ``main``, SIGINT/SIGTERM as one line."""
+    from motionparallax.runtime.guard import exit_on_signals
+
+    with exit_on_signals():
+        check_command_line(config_name)
+        main()
+
+
+def run_module(config_name: str) -> None:
+    """``python -m motionparallax.apps.<app>``, called first thing in the app's ``__main__``: the app's module
+    imported under its own name (torch and Hydra loading inside the signal guard), run, and the process ended;
+    the rest of ``__main__`` never runs."""
+    from motionparallax.runtime.guard import exit_on_signals
+
+    with exit_on_signals():
+        if config_name == "config":
+            before_torch_training()
+        check_command_line(config_name)
+        main = importlib.import_module(MODULES[config_name]).main
+        main()
+    sys.exit(0)
 
 
 def train() -> None:
-    before_torch_training()
-    check_command_line("config")
-    from motionparallax.apps.train import main
-
-    main()
+    run_module("config")
 
 
 def evaluate() -> None:
-    check_command_line("evaluate")
-    from motionparallax.apps.evaluate import main
-
-    main()
+    run_module("evaluate")
 
 
 def infer() -> None:
-    check_command_line("infer")
-    from motionparallax.apps.infer import main
-
-    main()
+    run_module("infer")
 
 
 def capture() -> None:
-    check_command_line("capture")
-    from motionparallax.apps.capture import main
-
-    main()
+    run_module("capture")

@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import os
 
-if __name__ == "__main__":  # `python -m motionparallax.apps.train`: the entry point's settings, before torch loads
-    from motionparallax.apps.launch import before_torch_training
+if __name__ == "__main__":  # `python -m motionparallax.apps.train`: the entry point's settings before torch loads,
+    from motionparallax.apps.launch import run_module  # and the run guarded against SIGINT/SIGTERM; never returns
 
-    before_torch_training()
+    run_module("config")
 
 import json  # noqa: E402
 import math  # noqa: E402
@@ -43,13 +43,15 @@ from motionparallax.runtime.factory import (ConfigError, build_agent, build_code
 from motionparallax.depth.calibration import calibrate_depth  # noqa: E402
 from motionparallax import accel  # noqa: E402
 from motionparallax.runtime.cli import CONF_DIR, run_app  # noqa: E402
-from motionparallax.runtime.checkpoint import (atomic_write_bytes, checkpoint_config, load_checkpoint,  # noqa: E402
-                                               save_checkpoint)
+from motionparallax.runtime.checkpoint import (CheckpointError, atomic_write_bytes, checkpoint_bytes,  # noqa: E402
+                                               checkpoint_config, load_checkpoint, load_state, save_checkpoint)
 from motionparallax.envs.vergence import feature_count  # noqa: E402
 from motionparallax.runtime.guard import NumericalFault, StopSignals, fault_message, find_fault  # noqa: E402
 from motionparallax.apps.plots import error_histogram_figure, plot_error_histogram  # noqa: E402
 from motionparallax.runtime.resume import (RESUME_FREE, config_differences, latest_checkpoint,  # noqa: E402
                                            restore_run_state, run_state)
+from motionparallax.runtime.resources import check_disk, check_memory, resource_failure  # noqa: E402
+from motionparallax.runtime.rundir import take_over  # noqa: E402
 from motionparallax.runtime.schema import check_overrides  # noqa: E402
 
 
@@ -99,9 +101,31 @@ def learning_curve_summary(history: list, tail: float = 0.5) -> dict:
 
 
 def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
-    """Train as configured, writing TensorBoard events and checkpoints under ``out_dir``; returns a summary."""
+    """Train as configured, writing TensorBoard events and checkpoints under ``out_dir``; returns a summary.
+
+    ``out_dir`` is this process's while it trains (a second run into it is refused), checked writable and
+    cleared of the temp files of an interrupted write; a full disk or a failed allocation ends in one line
+    naming the last good checkpoint."""
     out_dir = Path(out_dir)
     check_common(cfg)
+    lock = take_over(out_dir, "hydra.run.dir", "mp-train", ("checkpoints",))
+    try:
+        return _run_training(cfg, out_dir)
+    except (OSError, RuntimeError, MemoryError) as e:
+        err = resource_failure(e, None, _latest(out_dir))
+        if err is None:
+            raise
+        raise err from None
+    finally:
+        lock.release()
+
+
+def _latest(out_dir: Path) -> str | None:
+    path = latest_checkpoint(out_dir)
+    return str(path) if path else None
+
+
+def _run_training(cfg: DictConfig, out_dir: Path) -> dict:
     if cfg.train.threads:
         torch.set_num_threads(int(cfg.train.threads))
     accel.tune_allocator()
@@ -113,6 +137,7 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     B = int(cfg.train.num_envs)
 
     retina = build_retina(cfg.coder).to(device)
+    check_memory(cfg)  # before the eyes and the images take it
     coder = build_coder(cfg.coder, retina, gen).to(device)
     env = build_env(cfg, retina, coder, batch=B, seed=env_seed)
     try:
@@ -220,16 +245,31 @@ class Checkpoints:
     def fault(self, step: int, what: str) -> NumericalFault:
         return NumericalFault(fault_message(step, what, self.last_good))
 
+    def payload(self, step: int, td, log: "TrainLog") -> dict:
+        return {"step": step, "config": self.cfg_yaml, "coder": self.coder.state_dict(),
+                "agent": self.agent.state_dict(), "optimizer": self.optim.state_dict(), "history": self.history,
+                **self.extra, "run_state": run_state(self.env, td, log.acc, log.trials)}
+
+    def check_disk(self, step: int, td, log: "TrainLog", steps: int, every: int) -> None:
+        """Enough free disk for the checkpoints still to come (their size measured on the current state)?"""
+        count = steps // every - (step // every) + 1  # step_*.pt still to be written, and last.pt
+        check_disk(self.dir, len(checkpoint_bytes(self.payload(step, td, log))), count)
+
     def save(self, step: int, td, log: "TrainLog", *names: str) -> None:
         what = find_fault(None, self.agent, self.coder)
         if what:
             raise self.fault(step, what)
-        payload = {"step": step, "config": self.cfg_yaml, "coder": self.coder.state_dict(),
-                   "agent": self.agent.state_dict(), "optimizer": self.optim.state_dict(), "history": self.history,
-                   **self.extra, "run_state": run_state(self.env, td, log.acc, log.trials)}
+        payload = self.payload(step, td, log)
         for name in names:
-            save_checkpoint(self.dir / name, payload)
-        self.last_good = str(self.dir / names[-1])
+            try:
+                save_checkpoint(self.dir / name, payload)
+            except OSError as e:  # a full disk (ENOSPC), a file-size limit (EFBIG), a folder gone read-only
+                e.filename = e.filename or str(self.dir / name)
+                err = resource_failure(e, step, self.last_good)
+                if err is None:
+                    raise
+                raise err from None
+            self.last_good = str(self.dir / name)
 
 
 class Learner:
@@ -414,13 +454,19 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
         td = env.reset()
         agent.scaler.update(td["pooled_activity"])
     else:  # everything as it was after step resume["step"], so the run goes on as if never stopped
-        coder.load_state_dict(resume["coder"])
-        agent.load_state_dict(resume["agent"])
-        optim.load_state_dict(resume["optimizer"])
-        history.extend(resume["history"])
-        td, log.acc, past_trials = restore_run_state(resume["run_state"], env)
+        load_state(coder, resume["coder"], resume, "coder")
+        load_state(agent, resume["agent"], resume, "agent")
+        load_state(optim, resume.get("optimizer"), resume, "optimizer")
+        try:
+            history.extend(resume["history"])
+            td, log.acc, past_trials = restore_run_state(resume["run_state"], env)
+        except (KeyError, TypeError, ValueError, RuntimeError, IndexError, AttributeError) as e:
+            raise CheckpointError(f"{resume_path}: damaged checkpoint: its run state does not fit the run "
+                                  f"({type(e).__name__}: {' '.join(str(e).split())[:200]})") from None
         log.trials.extend(past_trials)
         start = int(resume["step"]) + 1
+        checkpoints.last_good = str(resume_path)
+    checkpoints.check_disk(start - 1, td, log, steps, int(cfg.train.checkpoint_every))
     learner = Learner(cfg, env, agent, coder, optim, fused, checkpoints)
 
     started_at = time.time()  # wall clock (epoch s): when jobs of a sweep ran, next to pid and host
@@ -490,9 +536,3 @@ def main(cfg: DictConfig) -> float | None:
     summary = run_app(run_training, cfg, hc.runtime.output_dir, raise_faults=hc.mode == RunMode.MULTIRUN)
     print(json.dumps(summary, indent=2))
     return summary[summary["objective"]]
-
-
-if __name__ == "__main__":
-    from motionparallax.apps.launch import run
-
-    run("config", main)

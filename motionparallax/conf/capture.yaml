@@ -8,6 +8,7 @@ out: ???                 # the dataset folder (images + manifest.json); an exist
 port: null               # the XY table: a device path or pyserial URL (socket://host:port, rfc2217://...)
 emulate: false           # true: the built-in emulator (firmware compiled for the host) and a virtual camera
 camera: 0                # a device index, a video file or an image-sequence pattern
+camera_timeout: 5.0      # seconds a frame may take; a camera that stops delivering ends the capture (exit 2)
 width: null              # requested resolution and exposure (what the camera reports is recorded)
 height: null
 exposure: null

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from motionparallax.runtime.factory import load_trained
-from motionparallax.runtime.checkpoint import load_checkpoint
+from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint
 from motionparallax.envs.vergence import encode_views
 from motionparallax.sources.images import ImageError, to_grey_float
 
@@ -35,7 +35,8 @@ class VergenceAgent:
         ck = load_checkpoint(path, map_location=device)
         cfg, retina, coder, agent = load_trained(ck, device)
         if cfg.task.name != "vergence":
-            raise ValueError(f"{path}: checkpoint of task {cfg.task.name!r}, not a vergence agent")
+            raise CheckpointError(f"{ck.path}: checkpoint of task {cfg.task.name!r}, not a vergence agent; load it "
+                                  "with DepthEstimator.from_checkpoint")
         return cls(cfg, retina, coder, agent, device)
 
     @torch.no_grad()

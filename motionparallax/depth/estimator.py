@@ -14,7 +14,7 @@ import torch
 
 from motionparallax.runtime.factory import build_geometry, load_trained
 from motionparallax.depth.calibration import sweep_settings
-from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint_path
+from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint, load_state, resolve_checkpoint_path
 from motionparallax.depth.head import DepthHead
 from motionparallax.sources.images import ImageError, to_grey_float
 from motionparallax.depth.readout import track_sweeps
@@ -51,7 +51,7 @@ class DepthEstimator:
             raise CheckpointError(f"{resolve_checkpoint_path(path)}: parallax checkpoint without a depth head (saved before "
                                   "calibration finished); use the final checkpoints/last.pt of a completed run")
         head = DepthHead(int(cfg.task.depth.hidden))
-        head.load_state_dict(ck["depth_head"])
+        load_state(head, ck["depth_head"], ck, "depth head")
         return cls(cfg, retina, coder, agent, head.to(device), device)
 
     @property

@@ -17,7 +17,7 @@ from omegaconf import DictConfig, open_dict
 
 from motionparallax import accel
 from motionparallax.agent.policy import GibbsPolicy, make_agent
-from motionparallax.runtime.checkpoint import checkpoint_config
+from motionparallax.runtime.checkpoint import CheckpointError, checkpoint_config, load_state
 from motionparallax.coding.coder import MultiScaleCoder
 from motionparallax.envs.parallax import ParallaxEnv, depth_schedule
 from motionparallax.envs.vergence import VergenceEnv, feature_count
@@ -155,16 +155,27 @@ def load_trained(ck: dict, device="cpu", data_overrides: dict | None = None):
     """Rebuild ``(cfg, retina, coder, agent)`` from a loaded checkpoint, with optional ``data`` overrides
     (``None`` values keep the trained setting)."""
     cfg = checkpoint_config(ck)
+    where = getattr(ck, "path", "checkpoint")
     with open_dict(cfg):
         cfg.device = str(device)
         for k, v in (data_overrides or {}).items():
             if v is not None:
                 cfg.data[k] = v
-    retina = build_retina(cfg.coder).to(device)
-    coder = build_coder(cfg.coder, retina).to(device)
-    coder.load_state_dict(ck["coder"])
-    agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), device, backend=backend_of(cfg))
-    agent.load_state_dict(ck["agent"])
+    try:
+        retina = build_retina(cfg.coder).to(device)
+        coder = build_coder(cfg.coder, retina).to(device)
+    except CheckpointError:
+        raise
+    except Exception as e:  # noqa: BLE001 - a hand-edited config: missing keys, wrong types, impossible values
+        raise CheckpointError(f"{where}: damaged checkpoint: its coder config cannot be built ({type(e).__name__}: "
+                              f"{' '.join(str(e).split())[:200]})") from None
+    load_state(coder, ck["coder"], ck, "coder")
+    try:
+        agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), device, backend=backend_of(cfg))
+    except Exception as e:  # noqa: BLE001
+        raise CheckpointError(f"{where}: damaged checkpoint: its agent config cannot be built ({type(e).__name__}: "
+                              f"{' '.join(str(e).split())[:200]})") from None
+    load_state(agent, ck["agent"], ck, "agent")
     return cfg, retina, coder, agent
 
 

@@ -17,9 +17,10 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-# Keys a resumed run may change: how long it runs, how often it logs/saves, where it resumes from.
+# Keys a resumed run may change: how long it runs, how often it logs/saves, where it resumes from, and where
+# the rig's hardware is (the table's port or URL, the camera's index, how long a frame may take).
 RESUME_FREE = ("train.steps", "train.resume", "train.progress", "train.checkpoint_every", "train.atoms_every",
-               "train.objective", "train.objective_tail")
+               "train.objective", "train.objective_tail", "data.url", "data.camera", "data.camera_timeout")
 
 
 def rng_state() -> dict:

@@ -9,6 +9,7 @@ baudrate: 115200         # the sketch's
 timeout: 2.0             # seconds any reply may take (moves get their travel time on top)
 retries: 2               # extra tries of a command that is safe to repeat (queries, HOME, MOVE)
 camera: 0                # a device index, a video file or an image-sequence pattern (as capture's)
+camera_timeout: 5.0      # seconds a frame may take; a camera that stops delivering ends the run (exit 2)
 width: null              # requested resolution and exposure; the frames must be task.camera's size
 height: null
 exposure: null

@@ -169,7 +169,8 @@ def open_serial_source(cfg, geometry: SweepGeometry, ask: Callable[[str], str] =
             textures = builtin_images(2, int(cfg.task.builtin_size), seed=int(d.emulator.textures_seed))
             camera = VirtualCamera(geometry, textures, table, origin_mm=float(d.start_mm))
         else:
-            camera = RigCamera(d.camera, width=d.width, height=d.height, exposure=d.exposure)
+            camera = RigCamera(d.camera, width=d.width, height=d.height, exposure=d.exposure,
+                               timeout=float(d.get("camera_timeout", 5.0)))
         stack.callback(camera.close)
         source = SerialSweeps(table, camera, geometry, start_mm=float(d.start_mm), home=str(d.home),
                               settle_s=float(d.settle_s), discard_frames=int(d.discard_frames),
