@@ -238,7 +238,7 @@ def test_disk_full_during_training_ends_in_one_line_naming_the_last_good_checkpo
     _mount(disk, "size=24m")
     try:
         runs = disk / "run"
-        proc = subprocess.Popen([*TRAIN, "train.steps=100000", "train.checkpoint_every=40", "train.log_every=20",
+        proc = subprocess.Popen([*TRAIN, "train.steps=1000", "train.checkpoint_every=40", "train.log_every=20",
                                  *SMALL, f"hydra.run.dir={runs}"], env=subprocess_env, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.PIPE, text=True)
         deadline = time.time() + 120
@@ -268,7 +268,7 @@ def test_a_read_only_checkpoints_folder_is_refused_before_training(tmp_path, sub
     _mount(runs / "checkpoints", "ro", "size=100k")
     try:
         res = run([*TRAIN, "train.steps=20", *SMALL, f"hydra.run.dir={runs}"], subprocess_env)
-        one_line_error(res, 2, f"hydra.run.dir/checkpoints={runs / 'checkpoints'}: cannot write there")
+        one_line_error(res, 2, f"hydra.run.dir/checkpoints={runs / 'checkpoints'}: not writable")
         assert not (runs / "tb").exists()  # before any work
     finally:
         _umount(runs / "checkpoints")
@@ -383,7 +383,8 @@ def test_a_signal_during_capture_ends_in_one_line(tmp_path, subprocess_env, sig,
 @pytest.mark.slow
 def test_sigterm_during_evaluation_ends_in_one_line(tmp_path, trained, subprocess_env):
     proc = subprocess.Popen([sys.executable, "-m", "motionparallax.apps.evaluate", f"checkpoint={trained}",
-                             "trials=100000", f"hydra.run.dir={tmp_path}"], env=subprocess_env,
+                             "trials=200", "tracking.steps_per_disparity=100000", f"hydra.run.dir={tmp_path}"],
+                            env=subprocess_env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(8)
     proc.send_signal(signal.SIGTERM)

@@ -6,7 +6,7 @@ point then checks the command line's overrides against its config's settings —
 ``+key=value`` that no setting has is one line on stderr and exit 2 before Hydra starts — and runs the app.
 Hydra's own flags (``--help``, ``--cfg job``, ``-m`` ...) pass through unchanged.  SIGINT / SIGTERM at any
 moment, the imports and Hydra's start-up included, end with one line and exit 130 / 143
-(:func:`motionparallax.runtime.guard.exit_on_signals`).
+(:func:`motionparallax.runtime.signals.exit_on_signals`).
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ def check_command_line(config_name: str, argv: list[str] | None = None) -> None:
 
 def run(config_name: str, main) -> None:
     """The command-line check, then the app's Hydra ``main``, SIGINT/SIGTERM as one line."""
-    from motionparallax.runtime.guard import exit_on_signals
+    from motionparallax.runtime.signals import exit_on_signals
 
     with exit_on_signals():
         check_command_line(config_name)
@@ -65,7 +65,7 @@ def run_module(config_name: str) -> None:
     """``python -m motionparallax.apps.<app>``, called first thing in the app's ``__main__``: the app's module
     imported under its own name (torch and Hydra loading inside the signal guard), run, and the process ended;
     the rest of ``__main__`` never runs."""
-    from motionparallax.runtime.guard import exit_on_signals
+    from motionparallax.runtime.signals import exit_on_signals
 
     with exit_on_signals():
         if config_name == "config":

@@ -8,7 +8,8 @@ from pathlib import Path
 from typing import Callable, TypeVar
 
 from motionparallax.runtime.checkpoint import CheckpointError
-from motionparallax.runtime.guard import NumericalFault, install_exit_signals, interrupt_exit
+from motionparallax.runtime.guard import NumericalFault
+from motionparallax.runtime.signals import install_exit_signals, interrupt_exit
 from motionparallax.runtime.resources import ResourceError
 from motionparallax.runtime.rundir import RunDirError
 from motionparallax.sources.images import ImageError

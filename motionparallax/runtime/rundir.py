@@ -89,7 +89,8 @@ def check_writable(folder: str | Path, what: str) -> None:
     except OSError as e:
         raise RunDirError(f"{what}={folder}: cannot be created ({e.strerror or e}): give a writable directory") from None
     if not os.access(folder, os.W_OK | os.X_OK):
-        raise RunDirError(f"{what}={folder}: not writable (permissions): give a writable directory")
+        raise RunDirError(f"{what}={folder}: not writable (permissions, a read-only mount or an immutable folder): "
+                          "give a writable directory")
     try:
         fd, tmp = tempfile.mkstemp(prefix=".write-probe.", suffix=".tmp", dir=folder)
         os.close(fd)
