@@ -62,9 +62,9 @@ def run(config_name: str, main) -> None:
 
 
 def run_module(config_name: str) -> None:
-    """``python -m motionparallax.apps.<app>``, called first thing in the app's ``__main__``: the app's module
-    imported under its own name (torch and Hydra loading inside the signal guard), run, and the process ended;
-    the rest of ``__main__`` never runs."""
+    """``python -m motionparallax.apps.<app>`` (called first thing in the app's ``__main__``) and the console
+    scripts: the app's module imported under its own name — torch and Hydra load inside the signal guard — and
+    its Hydra ``main`` run.  The rest of ``__main__`` then only defines names."""
     from motionparallax.runtime.signals import exit_on_signals
 
     with exit_on_signals():
@@ -73,7 +73,6 @@ def run_module(config_name: str) -> None:
         check_command_line(config_name)
         main = importlib.import_module(MODULES[config_name]).main
         main()
-    sys.exit(0)
 
 
 def train() -> None:

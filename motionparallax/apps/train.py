@@ -17,7 +17,7 @@ from __future__ import annotations
 import os
 
 if __name__ == "__main__":  # `python -m motionparallax.apps.train`: the entry point's settings before torch loads,
-    from motionparallax.apps.launch import run_module  # and the run guarded against SIGINT/SIGTERM; never returns
+    from motionparallax.apps.launch import run_module  # and the run guarded against SIGINT/SIGTERM
 
     run_module("config")
 
