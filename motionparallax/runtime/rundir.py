@@ -87,7 +87,8 @@ def check_writable(folder: str | Path, what: str) -> None:
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise RunDirError(f"{what}={folder}: cannot be created ({e.strerror or e}): give a writable directory") from None
+        raise RunDirError(f"{what}={folder}: cannot be created ({e.strerror or e}): give a writable "
+                          "directory") from None
     if not os.access(folder, os.W_OK | os.X_OK):
         raise RunDirError(f"{what}={folder}: not writable (permissions, a read-only mount or an immutable folder): "
                           "give a writable directory")
@@ -96,7 +97,8 @@ def check_writable(folder: str | Path, what: str) -> None:
         os.close(fd)
         os.unlink(tmp)
     except OSError as e:
-        raise RunDirError(f"{what}={folder}: cannot write there ({e.strerror or e}): give a writable directory") from None
+        raise RunDirError(f"{what}={folder}: cannot write there ({e.strerror or e}): give a writable "
+                          "directory") from None
 
 
 def take_over(folder: str | Path, what: str, app: str, subfolders: tuple[str, ...] = ()) -> RunLock:

@@ -90,7 +90,8 @@ PARALLAX = {
 }
 SERIAL = {  # data=serial: the rig, online
     "data.url": Rule("str", nullable=True), "data.baudrate": POS_INT, "data.timeout": POS_FLOAT,
-    "data.retries": NONNEG_INT, "data.camera": Rule("device"), "data.camera_timeout": POS_FLOAT, "data.width": Rule("int", _pos, "≥ 1", nullable=True),
+    "data.retries": NONNEG_INT, "data.camera": Rule("device"), "data.camera_timeout": POS_FLOAT,
+    "data.width": Rule("int", _pos, "≥ 1", nullable=True),
     "data.height": Rule("int", _pos, "≥ 1", nullable=True), "data.exposure": Rule("float", nullable=True),
     "data.start_mm": NONNEG_FLOAT, "data.home": Rule("choice", choices=("sweep", "start")),
     "data.settle_s": NONNEG_FLOAT, "data.discard_frames": NONNEG_INT, "data.interactive": Rule("bool"),

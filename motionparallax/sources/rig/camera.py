@@ -5,9 +5,10 @@
 actually reports (``settings``).  ``cv2.VideoCapture.read()`` has no timeout of its own, so each grab runs
 in a watchdog thread: a frame that does not come within ``timeout`` seconds ends in a :class:`CameraError`
 (a :class:`RigError`: one line, exit 2); the backend's own ``CAP_PROP_READ_TIMEOUT_MSEC`` is set too where
-it has one.  ``capture`` injects another capture object (tests: one whose ``read()`` blocks).  ``VirtualCamera`` renders what a camera on the (emulated) table would
-see at the table's current position, from a sweep source's geometry: the object plane at the depth the
-user "placed" it (``set_depth``), by the exact projection of :mod:`motionparallax.sources.projection`.
+it has one.  ``capture`` injects another capture object (tests: one whose ``read()`` blocks).
+``VirtualCamera`` renders what a camera on the (emulated) table would see at the table's current position,
+from a sweep source's geometry: the object plane at the depth the user "placed" it (``set_depth``), by the
+exact projection of :mod:`motionparallax.sources.projection`.
 """
 
 from __future__ import annotations
