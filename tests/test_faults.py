@@ -516,3 +516,19 @@ def test_ten_sigkills_resumed_with_auto_leave_no_temp_file_and_equal_an_uninterr
     _same_state(full, resumed)
     assert resumed["step"] == 1200
     print(f"kills={kills} temp files seen after the kills={temps_seen} steps at the kills={steps_at_kill}")
+
+
+def test_a_disk_or_memory_failure_in_the_middle_is_one_line():
+    import errno
+
+    from motionparallax.runtime.resources import resource_failure
+
+    full = resource_failure(OSError(errno.ENOSPC, "No space left on device", "/r/checkpoints/last.pt"), 120,
+                            "/r/checkpoints/step_00000080.pt")
+    assert str(full).startswith("step 120: cannot write /r/checkpoints/last.pt (ENOSPC: No space left on device); "
+                                "training stopped and the last good checkpoint is /r/checkpoints/step_00000080.pt")
+    assert "EFBIG" in str(resource_failure(OSError(errno.EFBIG, "File too large"), 3, None))
+    oom = resource_failure(RuntimeError("[enforce fail at alloc_cpu.cpp:117] DefaultCPUAllocator: can't allocate "
+                                        "memory: you tried to allocate 4000000000000 bytes.\nmore"), None, None)
+    assert "out of memory" in str(oom) and "\n" not in str(oom) and "no checkpoint had been written yet" in str(oom)
+    assert resource_failure(RuntimeError("shape mismatch"), 1, None) is None
