@@ -91,9 +91,14 @@ def _bad_config(ck):
     ck["config"] = "just: [a, broken"
 
 
-DAMAGE = {"nan": (_nan, "holds NaN or inf"), "inf": (_inf_agent, "holds NaN or inf"),
-          "wrong_shape": (_wrong_shape, "do not fit its config"), "missing_tensor": (_missing_tensor, "do not fit"),
-          "missing_entry": (_missing_entry, "no coder entry"), "bad_config": (_bad_config, "config does not parse")}
+DAMAGE = {
+    "nan": (_nan, "holds NaN or inf"),
+    "inf": (_inf_agent, "holds NaN or inf"),
+    "wrong_shape": (_wrong_shape, "do not fit its config"),
+    "missing_tensor": (_missing_tensor, "do not fit"),
+    "missing_entry": (_missing_entry, "no coder entry"),
+    "bad_config": (_bad_config, "config does not parse"),
+}
 
 
 # --- row: two trainings into one run directory ---------------------------------------------------------
@@ -101,8 +106,11 @@ def test_a_second_run_into_a_held_directory_is_refused(tmp_path, compose):
     from motionparallax.apps.train import run_training
 
     with RunLock(tmp_path, app="another-run"):
-        with pytest.raises(RunDirError, match=rf"hydra.run.dir={tmp_path} is in use by pid {os.getpid()} on .*"
-                                              "another-run"):
+        with pytest.raises(
+            RunDirError,
+            match=rf"hydra.run.dir={tmp_path} is in use by pid {os.getpid()} on .*"
+            "another-run",
+        ):
             run_training(compose(["train.steps=5", *SMALL]), tmp_path)
         assert not (tmp_path / "checkpoints").exists()  # refused before writing anything
     run_training(compose(["train.steps=5", *SMALL]), tmp_path)  # the lock went with its holder
@@ -112,16 +120,21 @@ def test_a_second_run_into_a_held_directory_is_refused(tmp_path, compose):
 @pytest.mark.slow
 def test_two_trainings_into_one_directory_the_second_is_refused(tmp_path, subprocess_env):
     runs = tmp_path / "run"
-    first = subprocess.Popen([*TRAIN, "train.steps=1000000", "train.checkpoint_every=50", *SMALL,
-                              f"hydra.run.dir={runs}"], env=subprocess_env, stdout=subprocess.DEVNULL,
-                             stderr=subprocess.PIPE, text=True)
+    first = subprocess.Popen(
+        [*TRAIN, "train.steps=1000000", "train.checkpoint_every=50", *SMALL, f"hydra.run.dir={runs}"],
+        env=subprocess_env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.time() + 120
         while not (runs / "checkpoints" / "step_00000050.pt").exists() and time.time() < deadline:
             time.sleep(0.2)
         before = (runs / "checkpoints" / "step_00000050.pt").read_bytes()
-        res = run([*TRAIN, "train.steps=100", "train.checkpoint_every=50", *SMALL, f"hydra.run.dir={runs}"],
-                  subprocess_env)
+        res = run(
+            [*TRAIN, "train.steps=100", "train.checkpoint_every=50", *SMALL, f"hydra.run.dir={runs}"], subprocess_env
+        )
         one_line_error(res, 2, f"is in use by pid {first.pid} on ")
         assert first.poll() is None  # the first goes on, its checkpoints its own
         assert (runs / "checkpoints" / "step_00000050.pt").read_bytes() == before
@@ -159,8 +172,12 @@ def test_a_damaged_checkpoint_is_one_checkpoint_error(tmp_path, trained, compose
         VergenceAgent.from_checkpoint(path)
     assert "\n" not in str(e.value) and str(path) in str(e.value)
     with pytest.raises(CheckpointError, match=match):
-        run_training(compose(["train.steps=30", "train.checkpoint_every=10", "train.log_every=10",
-                              f"train.resume={path}", *SMALL]), tmp_path / "resumed")
+        run_training(
+            compose(
+                ["train.steps=30", "train.checkpoint_every=10", "train.log_every=10", f"train.resume={path}", *SMALL]
+            ),
+            tmp_path / "resumed",
+        )
 
 
 def test_a_parallax_loader_refuses_a_vergence_checkpoint_with_a_checkpoint_error(trained):
@@ -179,11 +196,28 @@ def test_evaluate_and_infer_refuse_a_bad_checkpoint_in_one_line(tmp_path, traine
     else:
         edit, match = DAMAGE[kind]
         path = damaged(tmp_path, trained, edit)
-    res = run([sys.executable, "-m", "motionparallax.apps.evaluate", f"checkpoint={path}", "trials=5",
-               f"hydra.run.dir={tmp_path / 'eval'}"], subprocess_env)
+    res = run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.evaluate",
+            f"checkpoint={path}",
+            "trials=5",
+            f"hydra.run.dir={tmp_path / 'eval'}",
+        ],
+        subprocess_env,
+    )
     one_line_error(res, 2, match)
-    res = run([sys.executable, "-m", "motionparallax.apps.infer", f"checkpoint={path}",
-               f"frames={trained / 'checkpoints' / '*.pt'}"], subprocess_env)
+    res = run(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.infer",
+            f"checkpoint={path}",
+            f"frames={trained / 'checkpoints' / '*.pt'}",
+        ],
+        subprocess_env,
+    )
     one_line_error(res, 2, match)
 
 
@@ -198,8 +232,9 @@ def test_num_envs_beyond_the_memory_is_refused_before_any_work(tmp_path, compose
 
 @pytest.mark.slow
 def test_num_envs_beyond_the_memory_cli(tmp_path, subprocess_env):
-    res = run([*TRAIN, "train.steps=5", *SMALL[:3], "train.num_envs=100000000", f"hydra.run.dir={tmp_path}"],
-              subprocess_env)
+    res = run(
+        [*TRAIN, "train.steps=5", *SMALL[:3], "train.num_envs=100000000", f"hydra.run.dir={tmp_path}"], subprocess_env
+    )
     one_line_error(res, 2, "train.num_envs=100000000: needs at least")
 
 
@@ -208,8 +243,9 @@ def _mount(target: Path, *options: str) -> None:
     target.mkdir(parents=True, exist_ok=True)
     if os.geteuid() != 0 or shutil.which("mount") is None:
         pytest.skip("mounting a tmpfs needs root and mount(8)")
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", ",".join(options), "tmpfs", str(target)],
-                         capture_output=True, text=True)
+    res = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", ",".join(options), "tmpfs", str(target)], capture_output=True, text=True
+    )
     if res.returncode:
         pytest.skip(f"mounting a tmpfs is refused here: {res.stderr.strip()}")
 
@@ -238,9 +274,20 @@ def test_disk_full_during_training_ends_in_one_line_naming_the_last_good_checkpo
     _mount(disk, "size=24m")
     try:
         runs = disk / "run"
-        proc = subprocess.Popen([*TRAIN, "train.steps=1000", "train.checkpoint_every=40", "train.log_every=20",
-                                 *SMALL, f"hydra.run.dir={runs}"], env=subprocess_env, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            [
+                *TRAIN,
+                "train.steps=1000",
+                "train.checkpoint_every=40",
+                "train.log_every=20",
+                *SMALL,
+                f"hydra.run.dir={runs}",
+            ],
+            env=subprocess_env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         deadline = time.time() + 120
         while not (runs / "checkpoints" / "last.pt").exists() and time.time() < deadline:
             time.sleep(0.05)
@@ -303,8 +350,9 @@ def test_temp_files_of_an_interrupted_write_are_removed_at_the_next_start(tmp_pa
     others = [run / "checkpoints" / "notes.tmp", run / "checkpoints" / ".last.pt.tmp", run / "tb" / ".x.abcdefgh.tmp"]
     for p in ours + others:
         p.write_bytes(b"partial")
-    run_training(compose(["train.steps=30", "train.checkpoint_every=10", "train.log_every=10", "train.resume=auto",
-                          *SMALL]), run)
+    run_training(
+        compose(["train.steps=30", "train.checkpoint_every=10", "train.log_every=10", "train.resume=auto", *SMALL]), run
+    )
     assert not any(p.exists() for p in ours) and all(p.exists() for p in others)
     assert load_checkpoint(run)["step"] == 30
 
@@ -340,21 +388,28 @@ def test_capture_cleans_and_locks_its_folder(tmp_path, compose):
 
 # --- row: SIGINT / SIGTERM during start-up, capture, evaluation ------------------------------------------
 @pytest.mark.slow
-@pytest.mark.parametrize("sig,rc,delay", [(signal.SIGINT, 130, 0.5), (signal.SIGTERM, 143, 0.5),
-                                          (signal.SIGINT, 130, 3.0), (signal.SIGTERM, 143, 3.0)])
+@pytest.mark.parametrize(
+    "sig,rc,delay",
+    [(signal.SIGINT, 130, 0.5), (signal.SIGTERM, 143, 0.5), (signal.SIGINT, 130, 3.0), (signal.SIGTERM, 143, 3.0)],
+)
 def test_a_signal_during_start_up_ends_in_one_line(tmp_path, subprocess_env, sig, rc, delay):
-    proc = subprocess.Popen([*TRAIN, "train.steps=100", *SMALL, f"hydra.run.dir={tmp_path}"], env=subprocess_env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [*TRAIN, "train.steps=100", *SMALL, f"hydra.run.dir={tmp_path}"],
+        env=subprocess_env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     time.sleep(delay)  # importing torch (0.5 s), or Hydra composing / the env building (3 s)
     if proc.poll() is not None or (tmp_path / "tb").exists():
         proc.kill()
         pytest.skip("the start-up was over before the signal")
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=120)
-    one_line_error(subprocess.CompletedProcess(proc.args, proc.returncode, out, err), rc,
-                   f"interrupted by {sig.name}")
+    one_line_error(subprocess.CompletedProcess(proc.args, proc.returncode, out, err), rc, f"interrupted by {sig.name}")
     assert not (tmp_path / "checkpoints").exists() or not [
-        p for p in (tmp_path / "checkpoints").iterdir() if p.name.endswith(".tmp")]
+        p for p in (tmp_path / "checkpoints").iterdir() if p.name.endswith(".tmp")
+    ]
 
 
 @pytest.mark.slow
@@ -362,9 +417,23 @@ def test_a_signal_during_start_up_ends_in_one_line(tmp_path, subprocess_env, sig
 @pytest.mark.parametrize("sig,rc", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_signal_during_capture_ends_in_one_line(tmp_path, subprocess_env, sig, rc):
     out = tmp_path / "data"
-    proc = subprocess.Popen([sys.executable, "-m", "motionparallax.apps.capture", f"out={out}", "emulate=true",
-                             "interactive=true", "depths=[0.4,0.5]", "steps=2"], env=subprocess_env,
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.capture",
+            f"out={out}",
+            "emulate=true",
+            "interactive=true",
+            "depths=[0.4,0.5]",
+            "steps=2",
+        ],
+        env=subprocess_env,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     proc.stdin.write("\n")  # the first depth: confirmed; the second waits at the prompt
     proc.stdin.flush()
     deadline = time.time() + 120
@@ -373,8 +442,9 @@ def test_a_signal_during_capture_ends_in_one_line(tmp_path, subprocess_env, sig,
     time.sleep(0.5)
     proc.send_signal(sig)
     stdout, err = proc.communicate(timeout=60)
-    one_line_error(subprocess.CompletedProcess(proc.args, proc.returncode, stdout, err), rc,
-                   f"interrupted by {sig.name}")
+    one_line_error(
+        subprocess.CompletedProcess(proc.args, proc.returncode, stdout, err), rc, f"interrupted by {sig.name}"
+    )
     manifest = json.loads((out / "manifest.json").read_text())
     assert len(manifest["sweeps"][0]["frames"]) == 3  # every frame captured before the signal kept
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
@@ -382,10 +452,21 @@ def test_a_signal_during_capture_ends_in_one_line(tmp_path, subprocess_env, sig,
 
 @pytest.mark.slow
 def test_sigterm_during_evaluation_ends_in_one_line(tmp_path, trained, subprocess_env):
-    proc = subprocess.Popen([sys.executable, "-m", "motionparallax.apps.evaluate", f"checkpoint={trained}",
-                             "trials=200", "tracking.steps_per_disparity=100000", f"hydra.run.dir={tmp_path}"],
-                            env=subprocess_env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "motionparallax.apps.evaluate",
+            f"checkpoint={trained}",
+            "trials=200",
+            "tracking.steps_per_disparity=100000",
+            f"hydra.run.dir={tmp_path}",
+        ],
+        env=subprocess_env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     time.sleep(8)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=60)
@@ -468,8 +549,11 @@ def _same_state(a: dict, b: dict) -> None:
         assert torch.equal(a["agent"]["loss"][k], b["agent"]["loss"][k]), k
     for k, v in a["optimizer"]["state"].items():
         for kk, t in v.items():
-            assert torch.equal(t, b["optimizer"]["state"][k][kk]) if isinstance(t, torch.Tensor) else t == \
-                b["optimizer"]["state"][k][kk]
+            assert (
+                torch.equal(t, b["optimizer"]["state"][k][kk])
+                if isinstance(t, torch.Tensor)
+                else t == b["optimizer"]["state"][k][kk]
+            )
     assert str(a["history"]) == str(b["history"])  # NaN-safe
     assert a["step"] == b["step"]
 
@@ -479,22 +563,33 @@ def test_ten_sigkills_resumed_with_auto_leave_no_temp_file_and_equal_an_uninterr
     import random
 
     args = ["train.steps=1200", "train.log_every=25", "train.checkpoint_every=10", "seed=11", *SMALL]
-    subprocess.run([*TRAIN, *args, f"hydra.run.dir={tmp_path / 'full'}"], check=True, env=subprocess_env,
-                   capture_output=True, timeout=600)
+    subprocess.run(
+        [*TRAIN, *args, f"hydra.run.dir={tmp_path / 'full'}"],
+        check=True,
+        env=subprocess_env,
+        capture_output=True,
+        timeout=600,
+    )
     runs = tmp_path / "killed"
     last = runs / "checkpoints" / "last.pt"
     rng = random.Random(1)
     kills, temps_seen, steps_at_kill = 0, 0, []
     for attempt in range(40):
         before = last.stat().st_ino if last.exists() else None
-        proc = subprocess.Popen([*TRAIN, *args, "train.resume=auto", f"hydra.run.dir={runs}"], env=subprocess_env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            [*TRAIN, *args, "train.resume=auto", f"hydra.run.dir={runs}"],
+            env=subprocess_env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         if kills < 10:
             # Once this attempt has written a checkpoint of its own, SIGKILL it at a random moment soon after
             # (mid-step, mid-write or between): no handler runs.
             deadline = time.time() + 120
-            while proc.poll() is None and time.time() < deadline and (
-                    not last.exists() or last.stat().st_ino == before):
+            while (
+                proc.poll() is None and time.time() < deadline and (not last.exists() or last.stat().st_ino == before)
+            ):
                 time.sleep(0.01)
             time.sleep(rng.uniform(0.0, 0.4))
             proc.kill()
@@ -523,12 +618,23 @@ def test_a_disk_or_memory_failure_in_the_middle_is_one_line():
 
     from motionparallax.runtime.resources import resource_failure
 
-    full = resource_failure(OSError(errno.ENOSPC, "No space left on device", "/r/checkpoints/last.pt"), 120,
-                            "/r/checkpoints/step_00000080.pt")
-    assert str(full).startswith("step 120: cannot write /r/checkpoints/last.pt (ENOSPC: No space left on device); "
-                                "training stopped and the last good checkpoint is /r/checkpoints/step_00000080.pt")
+    full = resource_failure(
+        OSError(errno.ENOSPC, "No space left on device", "/r/checkpoints/last.pt"),
+        120,
+        "/r/checkpoints/step_00000080.pt",
+    )
+    assert str(full).startswith(
+        "step 120: cannot write /r/checkpoints/last.pt (ENOSPC: No space left on device); "
+        "training stopped and the last good checkpoint is /r/checkpoints/step_00000080.pt"
+    )
     assert "EFBIG" in str(resource_failure(OSError(errno.EFBIG, "File too large"), 3, None))
-    oom = resource_failure(RuntimeError("[enforce fail at alloc_cpu.cpp:117] DefaultCPUAllocator: can't allocate "
-                                        "memory: you tried to allocate 4000000000000 bytes.\nmore"), None, None)
+    oom = resource_failure(
+        RuntimeError(
+            "[enforce fail at alloc_cpu.cpp:117] DefaultCPUAllocator: can't allocate "
+            "memory: you tried to allocate 4000000000000 bytes.\nmore"
+        ),
+        None,
+        None,
+    )
     assert "out of memory" in str(oom) and "\n" not in str(oom) and "no checkpoint had been written yet" in str(oom)
     assert resource_failure(RuntimeError("shape mismatch"), 1, None) is None

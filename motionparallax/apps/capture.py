@@ -22,14 +22,14 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from motionparallax.runtime.cli import CONF_DIR, run_app
+from motionparallax.runtime.rundir import take_over
+from motionparallax.runtime.schema import ConfigError, check_overrides
 from motionparallax.sources.images import builtin_images
 from motionparallax.sources.projection import Camera, SweepGeometry
 from motionparallax.sources.rig import RigEmulator, RigError, XYTable
 from motionparallax.sources.rig.camera import RigCamera, VirtualCamera
 from motionparallax.sources.rig.dataset import SweepDataset
-from motionparallax.runtime.cli import CONF_DIR, run_app
-from motionparallax.runtime.rundir import take_over
-from motionparallax.runtime.schema import ConfigError, check_overrides
 
 
 def capture(cfg: DictConfig, ask=input, log=print) -> SweepDataset:
@@ -44,8 +44,9 @@ def _confirm(ask, prompt: str) -> None:
     try:
         ask(prompt)
     except EOFError:  # no terminal (a job, a pipe): nobody can confirm
-        raise ConfigError("interactive=true but the input is closed: nobody can confirm the object's placement; "
-                          "use interactive=false") from None
+        raise ConfigError(
+            "interactive=true but the input is closed: nobody can confirm the object's placement; use interactive=false"
+        ) from None
 
 
 def _capture(cfg: DictConfig, ask, log) -> SweepDataset:
@@ -59,15 +60,29 @@ def _capture(cfg: DictConfig, ask, log) -> SweepDataset:
         with XYTable(url, timeout=float(cfg.timeout)) as table:
             if emulator:
                 v = cfg.virtual
-                cam = Camera(int(v.camera.width), int(v.camera.height), float(v.camera.focal_px)) if v.camera.focal_px \
+                cam = (
+                    Camera(int(v.camera.width), int(v.camera.height), float(v.camera.focal_px))
+                    if v.camera.focal_px
                     else Camera.from_fov(int(v.camera.width), int(v.camera.height), float(v.camera.hfov_deg))
-                geom = SweepGeometry(cam, frames=frames, baseline=step_m, object_size=tuple(v.object_size),
-                                     background_depth=float(v.background_depth))
-                camera = VirtualCamera(geom, builtin_images(4, 640, seed=int(cfg.seed) + 1), table,
-                                       origin_mm=float(cfg.start_mm))
+                )
+                geom = SweepGeometry(
+                    cam,
+                    frames=frames,
+                    baseline=step_m,
+                    object_size=tuple(v.object_size),
+                    background_depth=float(v.background_depth),
+                )
+                camera = VirtualCamera(
+                    geom, builtin_images(4, 640, seed=int(cfg.seed) + 1), table, origin_mm=float(cfg.start_mm)
+                )
             else:
-                camera = RigCamera(cfg.camera, width=cfg.width, height=cfg.height, exposure=cfg.exposure,
-                                   timeout=float(cfg.camera_timeout))
+                camera = RigCamera(
+                    cfg.camera,
+                    width=cfg.width,
+                    height=cfg.height,
+                    exposure=cfg.exposure,
+                    timeout=float(cfg.camera_timeout),
+                )
             data = SweepDataset(cfg.out, lateral_step_m=step_m, frames_per_sweep=frames, camera=camera.settings)
             try:
                 for depth in [float(d) for d in cfg.depths]:

@@ -25,11 +25,11 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from motionparallax.runtime.factory import build_vergence_env, load_trained, seed_everything
+from motionparallax.apps.plots import plot_ame_curve, plot_tracking
 from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint, load_state
 from motionparallax.runtime.cli import CONF_DIR, run_app
+from motionparallax.runtime.factory import build_vergence_env, load_trained, seed_everything
 from motionparallax.runtime.schema import check_overrides
-from motionparallax.apps.plots import plot_ame_curve, plot_tracking
 
 
 def trial_disparities(n: int, max_disparity: float, integer: bool) -> torch.Tensor:
@@ -59,9 +59,15 @@ def greedy_trials(cfg, retina, coder, agent, *, trials: int, seed: int) -> dict:
     for d in torch.unique(disp).tolist():
         m = disp == d
         per[f"{d:g}"] = err[m].mean().item()
-    return {"ame_px": err.mean().item(), "n_trials": trials, "ame_iteration": it,
-            "max_abs_error_px": err.max().item(), "fixated_fraction": (err <= 0.5).float().mean().item(),
-            "mae_per_disparity_px": per, "mean_abs_error_by_iteration_px": curve}
+    return {
+        "ame_px": err.mean().item(),
+        "n_trials": trials,
+        "ame_iteration": it,
+        "max_abs_error_px": err.max().item(),
+        "fixated_fraction": (err <= 0.5).float().mean().item(),
+        "mae_per_disparity_px": per,
+        "mean_abs_error_by_iteration_px": curve,
+    }
 
 
 @torch.no_grad()
@@ -97,19 +103,29 @@ def depth_rows(depths: torch.Tensor, estimates: torch.Tensor) -> list[dict]:
     for d in torch.unique(depths).tolist():
         e = estimates[depths == d]
         err = e - d
-        rows.append({"depth_m": round(d, 4), "estimate_m": e.mean().item(), "error_m": e.mean().item() - d,
-                     "mae_m": err.abs().mean().item(), "max_abs_m": err.abs().max().item(), "n_sweeps": int(e.numel())})
+        rows.append(
+            {
+                "depth_m": round(d, 4),
+                "estimate_m": e.mean().item(),
+                "error_m": e.mean().item() - d,
+                "mae_m": err.abs().mean().item(),
+                "max_abs_m": err.abs().max().item(),
+                "n_sweeps": int(e.numel()),
+            }
+        )
     return rows
 
 
 @torch.no_grad()
 def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out_dir: Path) -> dict:
     """Fixation AME and depth errors of a parallax checkpoint on fresh sweeps (tables 3.1, 3.2; figs. 3.8, 3.9)."""
-    from motionparallax.runtime.factory import build_sweep_source, close_source
     from motionparallax.depth.head import DepthHead
+    from motionparallax.runtime.factory import build_sweep_source, close_source
 
     if "depth_head" not in ck:
-        raise CheckpointError(f"{cfg.checkpoint}: parallax checkpoint without a depth head; use a finished run's last.pt")
+        raise CheckpointError(
+            f"{cfg.checkpoint}: parallax checkpoint without a depth head; use a finished run's last.pt"
+        )
     t = tcfg.task
     head = DepthHead(int(t.depth.hidden))
     load_state(head, ck["depth_head"], ck, "depth head")
@@ -122,17 +138,18 @@ def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out
 
 def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir: Path) -> dict:
     """:func:`evaluate_parallax` on an open sweep source: the greedy readings, the depth tables and the PNGs."""
-    from motionparallax.depth.calibration import read_depths
-    from motionparallax.envs.parallax import depth_schedule
     from motionparallax.apps.plots import plot_depth_table, plot_error_histogram
+    from motionparallax.depth.calibration import read_depths
     from motionparallax.depth.readout import fixation_errors
+    from motionparallax.envs.parallax import depth_schedule
 
     t = tcfg.task
     rng = np.random.default_rng(int(cfg.seed))
     p = cfg.parallax
     train_depths = depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)) * int(p.sweeps_per_depth)
-    rand = [float(x) for x in p.random_depths] + rng.uniform(float(t.depth_min), float(t.depth_max),
-                                                             int(p.random_uniform)).round(3).tolist()
+    rand = [float(x) for x in p.random_depths] + rng.uniform(
+        float(t.depth_min), float(t.depth_max), int(p.random_uniform)
+    ).round(3).tolist()
     rand_depths = rand * int(p.sweeps_per_depth)
     out = {}
     for name, depths in (("training", train_depths), ("random", rand_depths)):
@@ -144,15 +161,20 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
     err_tr, err_rd = tr["est"] - tr["d"], rd["est"] - rd["d"]
     table, table_rand = depth_rows(tr["d"], tr["est"]), depth_rows(rd["d"], rd["est"])
     metrics = {
-        "task": "parallax", "depth_pairs": str(t.depth.pairs), "actions": list(tcfg.agent.actions),
+        "task": "parallax",
+        "depth_pairs": str(t.depth.pairs),
+        "actions": list(tcfg.agent.actions),
         "fixation_ame_px": torch.cat([tr["first_pair"], rd["first_pair"]]).mean().item(),
-        "fixation_ame_all_pairs_px": torch.cat([tr["all_pairs"].reshape(-1), rd["all_pairs"].reshape(-1)]).mean().item(),
+        "fixation_ame_all_pairs_px": torch.cat([tr["all_pairs"].reshape(-1), rd["all_pairs"].reshape(-1)])
+        .mean()
+        .item(),
         "depth_mae_m": err_tr.abs().mean().item(),
         "depth_random_mae_m": err_rd.abs().mean().item(),
         "depth_max_abs_m": torch.cat([err_tr, err_rd]).abs().max().item(),
         "depth_rmse_m": err_tr.pow(2).mean().sqrt().item(),
         "n_sweeps": {"training": len(train_depths), "random": len(rand_depths)},
-        "depth_table": table, "depth_table_random": table_rand,
+        "depth_table": table,
+        "depth_table_random": table_rand,
         "depth_errors_m": {"training": err_tr.tolist(), "random": err_rd.tolist()},  # per sweep, estimate − truth
     }
     plot_depth_table(table, out_dir / "depth_table.png", "Training depths (table 3.1)")
@@ -172,26 +194,42 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
     overrides = OmegaConf.to_container(cfg.data, resolve=True)
     tcfg, retina, coder, agent = load_trained(ck, cfg.device, overrides)
     if cfg.get("task") and cfg.task.name != tcfg.task.name:
-        raise CheckpointError(f"{cfg.checkpoint}: a {tcfg.task.name!r} checkpoint, but task={cfg.task.name} was asked for")
+        raise CheckpointError(
+            f"{cfg.checkpoint}: a {tcfg.task.name!r} checkpoint, but task={cfg.task.name} was asked for"
+        )
     if tcfg.task.name == "parallax":
         metrics = evaluate_parallax(cfg, ck, tcfg, retina, coder, agent, out_dir)
-        metrics.update({"checkpoint": str(cfg.checkpoint), "trained_steps": ck["step"],
-                        "images": data_description(tcfg.data)})
+        metrics.update(
+            {"checkpoint": str(cfg.checkpoint), "trained_steps": ck["step"], "images": data_description(tcfg.data)}
+        )
         atomic_write_bytes(out_dir / "metrics.json", lambda f: f.write(json.dumps(metrics, indent=2).encode()))
         return metrics
     metrics = greedy_trials(tcfg, retina, coder, agent, trials=int(cfg.trials), seed=int(cfg.seed))
-    tr = tracking_test(tcfg, retina, coder, agent, disparities=list(cfg.tracking.disparities),
-                       steps_per_disparity=int(cfg.tracking.steps_per_disparity), seed=int(cfg.seed))
+    tr = tracking_test(
+        tcfg,
+        retina,
+        coder,
+        agent,
+        disparities=list(cfg.tracking.disparities),
+        steps_per_disparity=int(cfg.tracking.steps_per_disparity),
+        seed=int(cfg.seed),
+    )
     after = int(cfg.tracking.settle_after)
-    settle = [abs(v - d) for i, (v, d) in enumerate(zip(tr["vergence"], tr["disparity"]))
-              if i % int(cfg.tracking.steps_per_disparity) >= after]
-    metrics.update({
-        "checkpoint": str(cfg.checkpoint), "trained_steps": ck["step"],
-        "images": data_description(tcfg.data),
-        "tracking_settled_mae_px": sum(settle) / len(settle) if settle else None,
-        "tracking_settled_max_px": max(settle) if settle else None,
-        "tracking": tr,  # the input disparity and the vergence after every step (figs. 2.13/2.14)
-    })
+    settle = [
+        abs(v - d)
+        for i, (v, d) in enumerate(zip(tr["vergence"], tr["disparity"]))
+        if i % int(cfg.tracking.steps_per_disparity) >= after
+    ]
+    metrics.update(
+        {
+            "checkpoint": str(cfg.checkpoint),
+            "trained_steps": ck["step"],
+            "images": data_description(tcfg.data),
+            "tracking_settled_mae_px": sum(settle) / len(settle) if settle else None,
+            "tracking_settled_max_px": max(settle) if settle else None,
+            "tracking": tr,  # the input disparity and the vergence after every step (figs. 2.13/2.14)
+        }
+    )
     plot_ame_curve(ck.get("history", []), out_dir / "ame_curve.png", "Training AME (fig. 2.11)")
     plot_tracking(tr, out_dir / "tracking.png")
     atomic_write_bytes(out_dir / "metrics.json", lambda f: f.write(json.dumps(metrics, indent=2).encode()))

@@ -20,9 +20,9 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from motionparallax.depth.estimator import DepthEstimator
-from motionparallax.sources.images import ImageError, read_image
 from motionparallax.runtime.cli import CONF_DIR, run_app
 from motionparallax.runtime.schema import check_overrides
+from motionparallax.sources.images import ImageError, read_image
 
 
 def run_inference(cfg: DictConfig) -> dict:
@@ -31,8 +31,13 @@ def run_inference(cfg: DictConfig) -> dict:
         raise ImageError(f"frames={cfg.frames}: no file matches; give a glob of the sweep's frames, e.g. 'sweep/*.png'")
     est = DepthEstimator.from_checkpoint(cfg.checkpoint, device=cfg.device)
     res = est.estimate_detail([read_image(p) for p in paths], center=None if cfg.center is None else list(cfg.center))
-    return {"depth_m": res.depth_m, "shift_px": res.shift_px, "pair_shifts_px": res.pair_shifts_px, "frames": paths,
-            "checkpoint": str(cfg.checkpoint)}
+    return {
+        "depth_m": res.depth_m,
+        "shift_px": res.shift_px,
+        "pair_shifts_px": res.pair_shifts_px,
+        "frames": paths,
+        "checkpoint": str(cfg.checkpoint),
+    }
 
 
 @hydra.main(config_path=CONF_DIR, config_name="infer", version_base="1.3")

@@ -15,10 +15,18 @@ import importlib
 import os
 import sys
 
-PROGS = {"config": "mp-train", "evaluate": "mp-evaluate", "infer": "mp-infer",
-         "capture": "python -m motionparallax.apps.capture"}
-MODULES = {"config": "motionparallax.apps.train", "evaluate": "motionparallax.apps.evaluate",
-           "infer": "motionparallax.apps.infer", "capture": "motionparallax.apps.capture"}
+PROGS = {
+    "config": "mp-train",
+    "evaluate": "mp-evaluate",
+    "infer": "mp-infer",
+    "capture": "python -m motionparallax.apps.capture",
+}
+MODULES = {
+    "config": "motionparallax.apps.train",
+    "evaluate": "motionparallax.apps.evaluate",
+    "infer": "motionparallax.apps.infer",
+    "capture": "motionparallax.apps.capture",
+}
 
 
 def before_torch_training() -> None:

@@ -38,19 +38,39 @@ from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 from torch.utils.tensorboard.summary import hparams  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from motionparallax.runtime.factory import (ConfigError, build_agent, build_coder, build_env,  # noqa: E402
-                                            build_retina, check_common, close_source, seed_everything)
-from motionparallax.depth.calibration import calibrate_depth  # noqa: E402
 from motionparallax import accel  # noqa: E402
-from motionparallax.runtime.cli import CONF_DIR, run_app  # noqa: E402
-from motionparallax.runtime.checkpoint import (CheckpointError, atomic_write_bytes, checkpoint_bytes,  # noqa: E402
-                                               checkpoint_config, load_checkpoint, load_state, save_checkpoint)
-from motionparallax.envs.vergence import feature_count  # noqa: E402
-from motionparallax.runtime.guard import NumericalFault, StopSignals, fault_message, find_fault  # noqa: E402
 from motionparallax.apps.plots import error_histogram_figure, plot_error_histogram  # noqa: E402
-from motionparallax.runtime.resume import (RESUME_FREE, config_differences, latest_checkpoint,  # noqa: E402
-                                           restore_run_state, run_state)
+from motionparallax.depth.calibration import calibrate_depth  # noqa: E402
+from motionparallax.envs.vergence import feature_count  # noqa: E402
+from motionparallax.runtime.checkpoint import (  # noqa: E402
+    CheckpointError,
+    atomic_write_bytes,
+    checkpoint_bytes,
+    checkpoint_config,
+    load_checkpoint,
+    load_state,
+    save_checkpoint,
+)
+from motionparallax.runtime.cli import CONF_DIR, run_app  # noqa: E402
+from motionparallax.runtime.factory import (  # noqa: E402
+    ConfigError,
+    build_agent,
+    build_coder,
+    build_env,
+    build_retina,
+    check_common,
+    close_source,
+    seed_everything,
+)
+from motionparallax.runtime.guard import NumericalFault, StopSignals, fault_message, find_fault  # noqa: E402
 from motionparallax.runtime.resources import check_disk, check_memory, resource_failure  # noqa: E402
+from motionparallax.runtime.resume import (  # noqa: E402
+    RESUME_FREE,
+    config_differences,
+    latest_checkpoint,
+    restore_run_state,
+    run_state,
+)
 from motionparallax.runtime.rundir import take_over  # noqa: E402
 from motionparallax.runtime.schema import check_overrides  # noqa: E402
 
@@ -68,7 +88,9 @@ def atoms_image(dictionary: torch.Tensor, patch: int) -> torch.Tensor:
     grid = torch.ones(rows * (patch + 1), cols * (2 * patch + 1))
     for i in range(n):
         r, c = divmod(i, cols)
-        grid[r * (patch + 1) : r * (patch + 1) + patch, c * (2 * patch + 1) : c * (2 * patch + 1) + 2 * patch] = cells[i]
+        grid[r * (patch + 1) : r * (patch + 1) + patch, c * (2 * patch + 1) : c * (2 * patch + 1) + 2 * patch] = cells[
+            i
+        ]
     return grid.unsqueeze(0)
 
 
@@ -96,8 +118,11 @@ def learning_curve_summary(history: list, tail: float = 0.5) -> dict:
         return sum(vals) / len(vals) if vals else float("nan")
 
     n_tail = max(1, math.ceil(tail * len(history)))
-    return {"train_ame_px": history[-1][1], "train_ame_mean_px": mean(history),
-            "train_ame_tail_px": mean(history[-n_tail:])}
+    return {
+        "train_ame_px": history[-1][1],
+        "train_ame_mean_px": mean(history),
+        "train_ame_tail_px": mean(history[-n_tail:]),
+    }
 
 
 def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
@@ -158,12 +183,16 @@ def load_resume(cfg: DictConfig, out_dir: Path, device) -> tuple[dict | None, Pa
         return None, None
     ck = load_checkpoint(path, map_location=device)
     if "run_state" not in ck:
-        raise ConfigError(f"train.resume={asked}: this checkpoint holds no run state (written by an "
-                          "older version); it can be evaluated but not resumed")
+        raise ConfigError(
+            f"train.resume={asked}: this checkpoint holds no run state (written by an "
+            "older version); it can be evaluated but not resumed"
+        )
     diffs = config_differences(checkpoint_config(ck), cfg)
     if diffs:
-        raise ConfigError(f"train.resume={asked}: the checkpoint was trained with another config; "
-                          "only " + ", ".join(RESUME_FREE) + " may change. Differences: " + "; ".join(diffs))
+        raise ConfigError(
+            f"train.resume={asked}: the checkpoint was trained with another config; "
+            "only " + ", ".join(RESUME_FREE) + " may change. Differences: " + "; ".join(diffs)
+        )
     return ck, path
 
 
@@ -227,8 +256,10 @@ class StepSizes:
 
     def current(self) -> dict:
         """What is in use now, for the log: the agent's step scale and each coder scale's η."""
-        return {"agent_step_scale": float(self.agent.loss.step_scale),
-                **{f"coder_lr_{name}": float(c.lr) for name, c in self.coder.coders.items()}}
+        return {
+            "agent_step_scale": float(self.agent.loss.step_scale),
+            **{f"coder_lr_{name}": float(c.lr) for name, c in self.coder.coders.items()},
+        }
 
 
 class Checkpoints:
@@ -245,17 +276,24 @@ class Checkpoints:
     def fault(self, step: int, what: str) -> NumericalFault:
         return NumericalFault(fault_message(step, what, self.last_good))
 
-    def payload(self, step: int, td, log: "TrainLog") -> dict:
-        return {"step": step, "config": self.cfg_yaml, "coder": self.coder.state_dict(),
-                "agent": self.agent.state_dict(), "optimizer": self.optim.state_dict(), "history": self.history,
-                **self.extra, "run_state": run_state(self.env, td, log.acc, log.trials)}
+    def payload(self, step: int, td, log: TrainLog) -> dict:
+        return {
+            "step": step,
+            "config": self.cfg_yaml,
+            "coder": self.coder.state_dict(),
+            "agent": self.agent.state_dict(),
+            "optimizer": self.optim.state_dict(),
+            "history": self.history,
+            **self.extra,
+            "run_state": run_state(self.env, td, log.acc, log.trials),
+        }
 
-    def check_disk(self, step: int, td, log: "TrainLog", steps: int, every: int) -> None:
+    def check_disk(self, step: int, td, log: TrainLog, steps: int, every: int) -> None:
         """Enough free disk for the checkpoints still to come (their size measured on the current state)?"""
         count = steps // every - (step // every) + 1  # step_*.pt still to be written, and last.pt
         check_disk(self.dir, len(checkpoint_bytes(self.payload(step, td, log))), count)
 
-    def save(self, step: int, td, log: "TrainLog", *names: str) -> None:
+    def save(self, step: int, td, log: TrainLog, *names: str) -> None:
         what = find_fault(None, self.agent, self.coder)
         if what:
             raise self.fault(step, what)
@@ -307,7 +345,8 @@ class Learner:
         # Every step on the CPU; on a GPU only at the log steps (each check is a host-device sync).
         reward = out["next"]["reward"]
         if (self.every_step or step % self.log_every == 0) and not (
-                math.isfinite(reward.item()) if self.one_eye else bool(torch.isfinite(reward).all())):
+            math.isfinite(reward.item()) if self.one_eye else bool(torch.isfinite(reward).all())
+        ):
             raise self.checkpoints.fault(step, find_fault(out, agent, self.coder) or "the reward")
         if self.stats_at_onset:  # statistics of the stimulus-onset views only: a policy-independent distribution
             onset = td["iteration"].reshape(-1) == 0
@@ -383,12 +422,14 @@ class TrainLog:
 
     def atoms(self, step: int) -> None:
         for name in self.coder.scales:
-            self.writer.add_image(f"coder/atoms_{name}", atoms_image(self.coder.coders[name].dictionary,
-                                                                    self.retina.patch), step * self.B)
+            self.writer.add_image(
+                f"coder/atoms_{name}", atoms_image(self.coder.coders[name].dictionary, self.retina.patch), step * self.B
+            )
 
 
-def calibrate(cfg: DictConfig, out_dir: Path, retina, coder, agent, env, calib_seed: int, writer: SummaryWriter,
-              agent_step: int) -> tuple[dict, dict]:
+def calibrate(
+    cfg: DictConfig, out_dir: Path, retina, coder, agent, env, calib_seed: int, writer: SummaryWriter, agent_step: int
+) -> tuple[dict, dict]:
     """Parallax: the depth head fitted on greedy sweeps (eq. 3.1); returns the checkpoint's extra entries and
     the summary's, and logs the fit."""
     t_cal = time.perf_counter()
@@ -399,20 +440,40 @@ def calibrate(cfg: DictConfig, out_dir: Path, retina, coder, agent, env, calib_s
     writer.add_scalar("depth/calibration_fixation_ame_px", fit["calibration_fixation_ame_px"], agent_step)
     writer.add_figure("depth/error_histogram", error_histogram_figure(fit["test_errors_m"]), agent_step)
     plot_error_histogram(fit["test_errors_m"], out_dir / "depth_error_histogram.png")
-    return ({"depth_head": head.state_dict(), "depth_data": data},
-            {"depth_fit": {k: v for k, v in fit.items() if k != "test_errors_m"},
-             "calibration_s": time.perf_counter() - t_cal})
+    return (
+        {"depth_head": head.state_dict(), "depth_data": data},
+        {
+            "depth_fit": {k: v for k, v in fit.items() if k != "test_errors_m"},
+            "calibration_s": time.perf_counter() - t_cal,
+        },
+    )
 
 
-def run_summary(cfg: DictConfig, history: list, steps_run: int, steps_done: int, wall: float, ck_dir: Path,
-                started_at: float, resumed: tuple | None) -> dict:
+def run_summary(
+    cfg: DictConfig,
+    history: list,
+    steps_run: int,
+    steps_done: int,
+    wall: float,
+    ck_dir: Path,
+    started_at: float,
+    resumed: tuple | None,
+) -> dict:
     """``train_summary.json``: the objectives, the speed, where the checkpoint is, when and where it ran."""
     B = int(cfg.train.num_envs)
     curve = learning_curve_summary(history, float(cfg.train.objective_tail))
-    summary = {"steps": steps_done, "num_envs": B, **curve, "objective": OBJECTIVES[cfg.train.objective],
-               "wall_time_s": wall, "agent_steps_per_s": steps_run * B / wall,
-               "checkpoint": str(ck_dir / "last.pt"), "pid": os.getpid(), "host": socket.gethostname(),
-               "started_at": started_at}
+    summary = {
+        "steps": steps_done,
+        "num_envs": B,
+        **curve,
+        "objective": OBJECTIVES[cfg.train.objective],
+        "wall_time_s": wall,
+        "agent_steps_per_s": steps_run * B / wall,
+        "checkpoint": str(ck_dir / "last.pt"),
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "started_at": started_at,
+    }
     if resumed is not None:
         summary["resumed_from"] = {"checkpoint": str(resumed[0]), "step": int(resumed[1])}
     return summary
@@ -447,8 +508,13 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
     except TypeError as e:  # an env without the plain-tensor step
         raise ConfigError(f"train.fused=true: {e}") from None
     start = 1
-    bar = tqdm(total=steps, initial=int(resume["step"]) if resume else 0, disable=not cfg.train.progress, unit="step",
-               dynamic_ncols=True)
+    bar = tqdm(
+        total=steps,
+        initial=int(resume["step"]) if resume else 0,
+        disable=not cfg.train.progress,
+        unit="step",
+        dynamic_ncols=True,
+    )
     log = TrainLog(cfg, writer, retina, coder, history, bar)
     if resume is None:
         td = env.reset()
@@ -461,8 +527,10 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
             history.extend(resume["history"])
             td, log.acc, past_trials = restore_run_state(resume["run_state"], env)
         except (KeyError, TypeError, ValueError, RuntimeError, IndexError, AttributeError) as e:
-            raise CheckpointError(f"{resume_path}: damaged checkpoint: its run state does not fit the run "
-                                  f"({type(e).__name__}: {' '.join(str(e).split())[:200]})") from None
+            raise CheckpointError(
+                f"{resume_path}: damaged checkpoint: its run state does not fit the run "
+                f"({type(e).__name__}: {' '.join(str(e).split())[:200]})"
+            ) from None
         log.trials.extend(past_trials)
         start = int(resume["step"]) + 1
         checkpoints.last_good = str(resume_path)
@@ -493,8 +561,16 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
     bar.close()
     wall = time.perf_counter() - t0
 
-    summary = run_summary(cfg, history, step_done - start + 1, step_done, wall, ck_dir, started_at,
-                          (resume_path, resume["step"]) if resume is not None else None)
+    summary = run_summary(
+        cfg,
+        history,
+        step_done - start + 1,
+        step_done,
+        wall,
+        ck_dir,
+        started_at,
+        (resume_path, resume["step"]) if resume is not None else None,
+    )
     source = getattr(env, "source", None)
     rig = source.stats() if hasattr(source, "stats") else None  # the rig, online: what the table did while learning
     if rig is not None:
@@ -506,8 +582,13 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
         writer.close()
         return summary
     if getattr(source, "renders", 0):  # a rendered scene: how much of the wall time rendering took
-        summary.update({"renders": source.renders, "render_s": source.render_seconds,
-                        "renders_per_s": source.renders / max(source.render_seconds, 1e-9)})
+        summary.update(
+            {
+                "renders": source.renders,
+                "render_s": source.render_seconds,
+                "renders_per_s": source.renders / max(source.render_seconds, 1e-9),
+            }
+        )
     if cfg.task.name == "parallax":
         checkpoints.save(steps, td, log, "last.pt")  # the agent is safe before calibration starts
         ck_extra, fit_summary = calibrate(cfg, out_dir, retina, coder, agent, env, calib_seed, writer, steps * B)

@@ -7,9 +7,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from motionparallax.runtime.factory import load_trained
-from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint
 from motionparallax.envs.vergence import encode_views
+from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint
+from motionparallax.runtime.factory import load_trained
 from motionparallax.sources.images import ImageError, to_grey_float
 
 
@@ -31,12 +31,14 @@ class VergenceAgent:
         self.max_vergence = float(cfg.data.max_vergence)
 
     @classmethod
-    def from_checkpoint(cls, path, device="cpu") -> "VergenceAgent":
+    def from_checkpoint(cls, path, device="cpu") -> VergenceAgent:
         ck = load_checkpoint(path, map_location=device)
         cfg, retina, coder, agent = load_trained(ck, device)
         if cfg.task.name != "vergence":
-            raise CheckpointError(f"{ck.path}: checkpoint of task {cfg.task.name!r}, not a vergence agent; load it "
-                                  "with DepthEstimator.from_checkpoint")
+            raise CheckpointError(
+                f"{ck.path}: checkpoint of task {cfg.task.name!r}, not a vergence agent; load it "
+                "with DepthEstimator.from_checkpoint"
+            )
         return cls(cfg, retina, coder, agent, device)
 
     @torch.no_grad()
@@ -47,16 +49,20 @@ class VergenceAgent:
         """
         lg, rg = to_grey_float(left, "left"), to_grey_float(right, "right")
         if lg.shape != rg.shape:
-            raise ImageError(f"left image is {lg.shape[1]}×{lg.shape[0]} px, right is {rg.shape[1]}×{rg.shape[0]}: "
-                             "give a pair of the same size")
+            raise ImageError(
+                f"left image is {lg.shape[1]}×{lg.shape[0]} px, right is {rg.shape[1]}×{rg.shape[0]}: "
+                "give a pair of the same size"
+            )
         h, w = lg.shape
         s = self.retina.view_size
         cx, cy = (w / 2.0, h / 2.0) if center is None else (float(center[0]), float(center[1]))
         x0, y0 = int(round(cx - s / 2)), int(round(cy - s / 2))
         m = int(np.ceil(self.max_vergence))
         if y0 < 0 or y0 + s > h or x0 - m < 0 or x0 + s + m + 1 > w:
-            raise ImageError(f"a {s} px window at centre ({cx:.0f}, {cy:.0f}) with ±{m} px of vergence does not fit "
-                             f"in a {w}×{h} px image: move center away from the border or use a larger image")
+            raise ImageError(
+                f"a {s} px window at centre ({cx:.0f}, {cy:.0f}) with ±{m} px of vergence does not fit "
+                f"in a {w}×{h} px image: move center away from the border or use a larger image"
+            )
         bank = torch.from_numpy(np.stack([lg, rg])).to(self.device)
         zero = torch.zeros(1, dtype=torch.long, device=self.device)
         y = torch.tensor([y0], device=self.device)

@@ -12,12 +12,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from motionparallax.runtime.factory import build_geometry, load_trained
 from motionparallax.depth.calibration import sweep_settings
-from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint, load_state, resolve_checkpoint_path
 from motionparallax.depth.head import DepthHead
-from motionparallax.sources.images import ImageError, to_grey_float
 from motionparallax.depth.readout import track_sweeps
+from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint, load_state, resolve_checkpoint_path
+from motionparallax.runtime.factory import build_geometry, load_trained
+from motionparallax.sources.images import ImageError, to_grey_float
 
 
 @dataclass
@@ -41,15 +41,19 @@ class DepthEstimator:
         self.settings = sweep_settings(cfg, self.geometry)
 
     @classmethod
-    def from_checkpoint(cls, path, device="cpu") -> "DepthEstimator":
+    def from_checkpoint(cls, path, device="cpu") -> DepthEstimator:
         ck = load_checkpoint(path, map_location=device)
         cfg, retina, coder, agent = load_trained(ck, device)
         if cfg.task.name != "parallax":
-            raise CheckpointError(f"{resolve_checkpoint_path(path)}: a {cfg.task.name!r} checkpoint has no depth head; "
-                                  "train one with task=parallax")
+            raise CheckpointError(
+                f"{resolve_checkpoint_path(path)}: a {cfg.task.name!r} checkpoint has no depth head; "
+                "train one with task=parallax"
+            )
         if "depth_head" not in ck:
-            raise CheckpointError(f"{resolve_checkpoint_path(path)}: parallax checkpoint without a depth head (saved before "
-                                  "calibration finished); use the final checkpoints/last.pt of a completed run")
+            raise CheckpointError(
+                f"{resolve_checkpoint_path(path)}: parallax checkpoint without a depth head (saved before "
+                "calibration finished); use the final checkpoints/last.pt of a completed run"
+            )
         head = DepthHead(int(cfg.task.depth.hidden))
         load_state(head, ck["depth_head"], ck, "depth head")
         return cls(cfg, retina, coder, agent, head.to(device), device)
@@ -74,18 +78,24 @@ class DepthEstimator:
         """As :meth:`estimate`, with the readings; ``center`` = (x, y) of the window in the first frame."""
         frames = list(frames)
         if len(frames) != self.frames:
-            raise ImageError(f"got {len(frames)} frames; this checkpoint was trained on sweeps of {self.frames} frames "
-                             f"{self.geometry.baseline * 100:g} cm apart: give exactly {self.frames}")
+            raise ImageError(
+                f"got {len(frames)} frames; this checkpoint was trained on sweeps of {self.frames} frames "
+                f"{self.geometry.baseline * 100:g} cm apart: give exactly {self.frames}"
+            )
         grey = [to_grey_float(f, f"frame {i}") for i, f in enumerate(frames)]
         shapes = {g.shape for g in grey}
         if len(shapes) != 1:
-            raise ImageError(f"frames differ in size ({sorted(f'{s[1]}×{s[0]}' for s in shapes)}): give frames of one camera")
+            raise ImageError(
+                f"frames differ in size ({sorted(f'{s[1]}×{s[0]}' for s in shapes)}): give frames of one camera"
+            )
         h, w = grey[0].shape
         cam = self.geometry.camera
         if (w, h) != (cam.width, cam.height):
-            raise ImageError(f"frames are {w}×{h} px but the checkpoint's camera is {cam.width}×{cam.height} px "
-                             f"(f = {cam.focal_px:.1f} px): the depth head reads eye rotations of that camera only; "
-                             "resize the frames or train with task.camera set to your camera")
+            raise ImageError(
+                f"frames are {w}×{h} px but the checkpoint's camera is {cam.width}×{cam.height} px "
+                f"(f = {cam.focal_px:.1f} px): the depth head reads eye rotations of that camera only; "
+                "resize the frames or train with task.camera set to your camera"
+            )
         cx, cy = self.default_center(w, h) if center is None else (float(center[0]), float(center[1]))
         stack = torch.from_numpy(np.stack(grey)).unsqueeze(0).to(self.device)
         reading = track_sweeps(stack, torch.tensor([[cx, cy]]), self.retina, self.coder, self.agent, **self.settings)

@@ -97,7 +97,9 @@ def resolve_checkpoint_path(path: str | Path) -> Path:
     if p.is_dir():
         p = p / "checkpoints" / "last.pt"
     if not p.is_file():
-        raise CheckpointError(f"checkpoint={path}: no such file (give a .pt file or a run directory with checkpoints/last.pt)")
+        raise CheckpointError(
+            f"checkpoint={path}: no such file (give a .pt file or a run directory with checkpoints/last.pt)"
+        )
     return p
 
 
@@ -137,8 +139,9 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> Checkpoint:
     except OSError as e:
         raise CheckpointError(f"{p}: cannot be read ({_first_line(e)})") from None
     if size == 0:
-        raise CheckpointError(f"{p}: the file is empty (0 bytes), not a checkpoint; use another one, e.g. a "
-                              "step_*.pt of the same run")
+        raise CheckpointError(
+            f"{p}: the file is empty (0 bytes), not a checkpoint; use another one, e.g. a step_*.pt of the same run"
+        )
     try:
         ck = torch.load(p, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - pickle errors, zip errors, unsafe globals, truncation...
@@ -146,7 +149,9 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> Checkpoint:
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
         raise CheckpointError(f"{p}: not a motionparallax checkpoint (no '{FORMAT}' marker)")
     if ck.get("version") != VERSION:
-        raise CheckpointError(f"{p}: checkpoint version {ck.get('version')} is not supported (this package reads {VERSION})")
+        raise CheckpointError(
+            f"{p}: checkpoint version {ck.get('version')} is not supported (this package reads {VERSION})"
+        )
     missing = [k for k in REQUIRED if k not in ck]
     if missing:
         raise CheckpointError(f"{p}: damaged checkpoint: no {', '.join(missing)} entry")
@@ -162,8 +167,10 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> Checkpoint:
     checkpoint_config(out)  # the config parses
     bad = first_nonfinite({k: ck[k] for k in FINITE_CHECKED if k in ck})
     if bad:
-        raise CheckpointError(f"{p}: {bad} holds NaN or inf; the weights are unusable: use an earlier checkpoint "
-                              "of the run (checkpoints/step_*.pt)")
+        raise CheckpointError(
+            f"{p}: {bad} holds NaN or inf; the weights are unusable: use an earlier checkpoint "
+            "of the run (checkpoints/step_*.pt)"
+        )
     return out
 
 
@@ -186,5 +193,7 @@ def load_state(module, state: dict, ck: dict, what: str) -> None:
         if isinstance(e, CheckpointError):
             raise
         msg = " ".join(str(e).split())  # torch's message spans lines: one line, the first problems
-        raise CheckpointError(f"{getattr(ck, 'path', 'checkpoint')}: the {what} weights do not fit its config "
-                              f"({type(e).__name__}: {msg[:300]})") from None
+        raise CheckpointError(
+            f"{getattr(ck, 'path', 'checkpoint')}: the {what} weights do not fit its config "
+            f"({type(e).__name__}: {msg[:300]})"
+        ) from None

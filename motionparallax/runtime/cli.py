@@ -3,18 +3,18 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
-
-from typing import Callable, TypeVar
+from typing import TypeVar
 
 from motionparallax.runtime.checkpoint import CheckpointError
 from motionparallax.runtime.guard import NumericalFault
-from motionparallax.runtime.signals import install_exit_signals, interrupt_exit
 from motionparallax.runtime.resources import ResourceError
 from motionparallax.runtime.rundir import RunDirError
+from motionparallax.runtime.schema import ConfigError
+from motionparallax.runtime.signals import install_exit_signals, interrupt_exit
 from motionparallax.sources.images import ImageError
 from motionparallax.sources.rig.xytable import RigError
-from motionparallax.runtime.schema import ConfigError
 
 T = TypeVar("T")
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")  # the Hydra configs, shipped in the package

@@ -16,17 +16,17 @@ import torch
 from omegaconf import DictConfig, open_dict
 
 from motionparallax import accel
+from motionparallax.agent.nac import NaturalActorCriticLoss
 from motionparallax.agent.policy import GibbsPolicy, make_agent
-from motionparallax.runtime.checkpoint import CheckpointError, checkpoint_config, load_state
 from motionparallax.coding.coder import MultiScaleCoder
+from motionparallax.coding.retina import Retina, ScaleSpec
 from motionparallax.envs.parallax import ParallaxEnv, depth_schedule
 from motionparallax.envs.vergence import VergenceEnv, feature_count
+from motionparallax.runtime.checkpoint import CheckpointError, checkpoint_config, load_state
+from motionparallax.runtime.schema import ConfigError, validate_config
 from motionparallax.sources.image_bank import ImageBank, min_width
 from motionparallax.sources.images import builtin_images, load_folder
 from motionparallax.sources.projection import Camera, ShiftSweeps, SweepGeometry
-from motionparallax.agent.nac import NaturalActorCriticLoss
-from motionparallax.coding.retina import Retina, ScaleSpec
-from motionparallax.runtime.schema import ConfigError, validate_config
 
 
 def seed_everything(seed: int) -> None:
@@ -45,7 +45,9 @@ def backend_of(cfg) -> str:
 def build_retina(coder_cfg) -> Retina:
     scales = coder_cfg.scales
     if not scales:
-        raise ConfigError("coder.scales is empty: give at least one scale, e.g. coarse: {window: 128, downsample: 8, stride: 1}")
+        raise ConfigError(
+            "coder.scales is empty: give at least one scale, e.g. coarse: {window: 128, downsample: 8, stride: 1}"
+        )
     try:
         retina = Retina({name: ScaleSpec(**dict(spec)) for name, spec in scales.items()})
     except (TypeError, ValueError) as e:
@@ -54,8 +56,14 @@ def build_retina(coder_cfg) -> Retina:
 
 
 def build_coder(coder_cfg, retina: Retina, generator: torch.Generator | None = None) -> MultiScaleCoder:
-    coder = MultiScaleCoder(list(retina.scales), n_atoms=int(coder_cfg.n_atoms), atom_dim=retina.vector_dim,
-                            k=int(coder_cfg.k), lr=float(coder_cfg.lr), generator=generator)
+    coder = MultiScaleCoder(
+        list(retina.scales),
+        n_atoms=int(coder_cfg.n_atoms),
+        atom_dim=retina.vector_dim,
+        k=int(coder_cfg.k),
+        lr=float(coder_cfg.lr),
+        generator=generator,
+    )
     return accel.accelerate(coder, backend_of(coder_cfg))
 
 
@@ -66,8 +74,9 @@ def shift_margin(data_cfg) -> float:
 def builtin_set(data_cfg) -> list[np.ndarray]:
     """The built-in images, from their own seed (``data.builtin_seed``; another value gives a fresh set)."""
     seed = data_cfg.get("builtin_seed")
-    return builtin_images(int(data_cfg.builtin_count), int(data_cfg.builtin_size),
-                          **({} if seed is None else {"seed": int(seed)}))
+    return builtin_images(
+        int(data_cfg.builtin_count), int(data_cfg.builtin_size), **({} if seed is None else {"seed": int(seed)})
+    )
 
 
 def load_images(data_cfg, view: int) -> list[np.ndarray]:
@@ -89,32 +98,46 @@ def check_common(cfg: DictConfig) -> None:
     if not cfg.agent.actions:
         raise ConfigError("task.actions is empty: give the eye's moves in px, e.g. [-2,-1,0,1,2]")
     if cfg.task.name == "vergence" and cfg.data.source != "shift":
-        raise ConfigError(f"task=vergence needs data=shift (data.source={cfg.data.source!r} renders parallax sweeps): "
-                          "use task=parallax with it")
+        raise ConfigError(
+            f"task=vergence needs data=shift (data.source={cfg.data.source!r} renders parallax sweeps): "
+            "use task=parallax with it"
+        )
     validate_config(cfg)  # types and ranges of every key; what follows relates keys to each other
     if cfg.data.source not in SOURCES:
-        raise ConfigError(f"data.source={cfg.data.source!r}: choose data=shift, data=pybullet, data=recorded or data=serial")
+        raise ConfigError(
+            f"data.source={cfg.data.source!r}: choose data=shift, data=pybullet, data=recorded or data=serial"
+        )
     if cfg.data.source == "serial":
         if not cfg.data.emulate and not cfg.data.url:
-            raise ConfigError("data.url is missing: give the XY table's port, data.url=/dev/ttyACM0 (or a pyserial URL "
-                              "such as socket://host:port), or data.emulate=true to train on the emulator")
+            raise ConfigError(
+                "data.url is missing: give the XY table's port, data.url=/dev/ttyACM0 (or a pyserial URL "
+                "such as socket://host:port), or data.emulate=true to train on the emulator"
+            )
         if int(cfg.train.num_envs) != 1:
-            raise ConfigError(f"train.num_envs={cfg.train.num_envs}: data=serial has one table and one object, so one "
-                              "eye; set train.num_envs=1")
+            raise ConfigError(
+                f"train.num_envs={cfg.train.num_envs}: data=serial has one table and one object, so one "
+                "eye; set train.num_envs=1"
+            )
     period_key = "stimulus_period" if cfg.task.name == "vergence" else "pair_period"
     if not 1 <= cfg.task.ame_iteration <= cfg.task[period_key]:
-        raise ConfigError(f"task.ame_iteration={cfg.task.ame_iteration} must lie in [1, task.{period_key}={cfg.task[period_key]}]")
+        raise ConfigError(
+            f"task.ame_iteration={cfg.task.ame_iteration} must lie in [1, task.{period_key}={cfg.task[period_key]}]"
+        )
     if cfg.task.name == "parallax":
         if not 1 <= cfg.task.depth.average_from <= cfg.task.ame_iteration:
-            raise ConfigError(f"task.depth.average_from={cfg.task.depth.average_from} must lie in "
-                              f"[1, task.ame_iteration={cfg.task.ame_iteration}]")
+            raise ConfigError(
+                f"task.depth.average_from={cfg.task.depth.average_from} must lie in "
+                f"[1, task.ame_iteration={cfg.task.ame_iteration}]"
+            )
         try:
             geom = build_geometry(cfg.task)
             depth_schedule(float(cfg.task.depth_min), float(cfg.task.depth_max), float(cfg.task.depth_step))
         except ValueError as e:
             raise ConfigError(str(e)) from e
         if not cfg.task.depth_max < geom.background_depth:
-            raise ConfigError(f"task.depth_max={cfg.task.depth_max} must be nearer than task.background_depth={geom.background_depth}")
+            raise ConfigError(
+                f"task.depth_max={cfg.task.depth_max} must be nearer than task.background_depth={geom.background_depth}"
+            )
     if str(cfg.device).startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"device={cfg.device} but no CUDA device is available: use device=cpu")
 
@@ -136,17 +159,31 @@ class Agent:
         self.loss.load_state_dict(sd["loss"])
 
 
-def build_agent(agent_cfg, n_features: int, device, generator: torch.Generator | None = None,
-                backend: str = "auto") -> Agent:
+def build_agent(
+    agent_cfg, n_features: int, device, generator: torch.Generator | None = None, backend: str = "auto"
+) -> Agent:
     """The agent of ``agent_cfg`` with the implementation ``backend`` (``coder.backend``) names; the training
     app's :func:`motionparallax.accel.select_step` fits it to the config again."""
     scaler, gibbs, policy, critic = make_agent(
-        n_features, len(agent_cfg.actions), feature_transform=agent_cfg.feature_transform,
-        feature_scaling=agent_cfg.feature_scaling, feature_rate=float(agent_cfg.feature_rate),
+        n_features,
+        len(agent_cfg.actions),
+        feature_transform=agent_cfg.feature_transform,
+        feature_scaling=agent_cfg.feature_scaling,
+        feature_rate=float(agent_cfg.feature_rate),
         feature_gain=float(agent_cfg.feature_gain),
-        feature_bias=float(agent_cfg.feature_bias), init_std=float(agent_cfg.init_std), generator=generator)
-    loss = NaturalActorCriticLoss(scaler, gibbs, critic, alpha=float(agent_cfg.alpha), beta=float(agent_cfg.beta),
-                                  xi=float(agent_cfg.xi), weight_decay=float(agent_cfg.weight_decay))
+        feature_bias=float(agent_cfg.feature_bias),
+        init_std=float(agent_cfg.init_std),
+        generator=generator,
+    )
+    loss = NaturalActorCriticLoss(
+        scaler,
+        gibbs,
+        critic,
+        alpha=float(agent_cfg.alpha),
+        beta=float(agent_cfg.beta),
+        xi=float(agent_cfg.xi),
+        weight_decay=float(agent_cfg.weight_decay),
+    )
     loss.to(device)
     return accel.accelerate(Agent(scaler, gibbs, policy.to(device), critic, loss), backend)
 
@@ -167,30 +204,53 @@ def load_trained(ck: dict, device="cpu", data_overrides: dict | None = None):
     except CheckpointError:
         raise
     except Exception as e:  # noqa: BLE001 - a hand-edited config: missing keys, wrong types, impossible values
-        raise CheckpointError(f"{where}: damaged checkpoint: its coder config cannot be built ({type(e).__name__}: "
-                              f"{' '.join(str(e).split())[:200]})") from None
+        raise CheckpointError(
+            f"{where}: damaged checkpoint: its coder config cannot be built ({type(e).__name__}: "
+            f"{' '.join(str(e).split())[:200]})"
+        ) from None
     load_state(coder, ck["coder"], ck, "coder")
     try:
         agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), device, backend=backend_of(cfg))
     except Exception as e:  # noqa: BLE001
-        raise CheckpointError(f"{where}: damaged checkpoint: its agent config cannot be built ({type(e).__name__}: "
-                              f"{' '.join(str(e).split())[:200]})") from None
+        raise CheckpointError(
+            f"{where}: damaged checkpoint: its agent config cannot be built ({type(e).__name__}: "
+            f"{' '.join(str(e).split())[:200]})"
+        ) from None
     load_state(agent, ck["agent"], ck, "agent")
     return cfg, retina, coder, agent
 
 
-def build_vergence_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int,
-                       learn_coder: bool = True, images: list[np.ndarray] | None = None,
-                       stimulus_period: int | None = None) -> VergenceEnv:
+def build_vergence_env(
+    cfg: DictConfig,
+    retina: Retina,
+    coder: MultiScaleCoder,
+    *,
+    batch: int,
+    seed: int,
+    learn_coder: bool = True,
+    images: list[np.ndarray] | None = None,
+    stimulus_period: int | None = None,
+) -> VergenceEnv:
     d = cfg.data
     if images is None:
         images = load_images(d, retina.view_size)
     bank = ImageBank(images, retina.view_size, shift_margin(d), device=cfg.device)
     env = VergenceEnv(
-        bank, retina, coder, actions=list(cfg.agent.actions), max_disparity=float(d.max_disparity),
-        integer_disparity=bool(d.integer_disparity), max_vergence=float(d.max_vergence),
-        stimulus_period=int(stimulus_period or cfg.task.stimulus_period), random_center=bool(d.random_center),
-        combine=cfg.task.combine, learn_coder=learn_coder, batch_size=[batch], device=cfg.device, seed=seed)
+        bank,
+        retina,
+        coder,
+        actions=list(cfg.agent.actions),
+        max_disparity=float(d.max_disparity),
+        integer_disparity=bool(d.integer_disparity),
+        max_vergence=float(d.max_vergence),
+        stimulus_period=int(stimulus_period or cfg.task.stimulus_period),
+        random_center=bool(d.random_center),
+        combine=cfg.task.combine,
+        learn_coder=learn_coder,
+        batch_size=[batch],
+        device=cfg.device,
+        seed=seed,
+    )
     return accel.accelerate(env, backend_of(cfg))
 
 
@@ -199,11 +259,18 @@ def build_geometry(task_cfg) -> SweepGeometry:
     """The camera and sweep of ``task=parallax``: ``task.camera`` (width, height, focal_px or hfov_deg), frames,
     baseline, object size and background depth."""
     c = task_cfg.camera
-    cam = Camera(int(c.width), int(c.height), float(c.focal_px)) if c.get("focal_px") else \
-        Camera.from_fov(int(c.width), int(c.height), float(c.hfov_deg))
-    return SweepGeometry(cam, frames=int(task_cfg.frames), baseline=float(task_cfg.baseline),
-                         object_size=tuple(float(x) for x in task_cfg.object_size),
-                         background_depth=float(task_cfg.background_depth))
+    cam = (
+        Camera(int(c.width), int(c.height), float(c.focal_px))
+        if c.get("focal_px")
+        else Camera.from_fov(int(c.width), int(c.height), float(c.hfov_deg))
+    )
+    return SweepGeometry(
+        cam,
+        frames=int(task_cfg.frames),
+        baseline=float(task_cfg.baseline),
+        object_size=tuple(float(x) for x in task_cfg.object_size),
+        background_depth=float(task_cfg.background_depth),
+    )
 
 
 def parallax_shifts(task_cfg, geom: SweepGeometry) -> tuple[float, float]:
@@ -245,16 +312,29 @@ def build_sweep_source(cfg: DictConfig, images: list[np.ndarray] | None = None):
 
         data = SweepDataset(cfg.data.path)
         if abs(data.manifest["lateral_step_m"] - geom.baseline) > 1e-9:
-            raise ConfigError(f"data.path={cfg.data.path}: captured with {data.manifest['lateral_step_m'] * 100:g} cm steps "
-                              f"but task.baseline={geom.baseline}: use task=parallax_rig or set task.baseline")
+            raise ConfigError(
+                f"data.path={cfg.data.path}: captured with {data.manifest['lateral_step_m'] * 100:g} cm steps "
+                f"but task.baseline={geom.baseline}: use task=parallax_rig or set task.baseline"
+            )
         return RecordedSweeps(data, geom)
     if cfg.data.source != "shift":
-        raise ConfigError(f"data.source={cfg.data.source!r} has no parallax sweeps: use data=shift, pybullet, recorded or serial")
+        raise ConfigError(
+            f"data.source={cfg.data.source!r} has no parallax sweeps: use data=shift, pybullet, recorded or serial"
+        )
     return ShiftSweeps(load_textures(cfg.data) if images is None else images, geom)
 
 
-def build_parallax_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int,
-                       learn_coder: bool = True, images: list[np.ndarray] | None = None, source=None) -> ParallaxEnv:
+def build_parallax_env(
+    cfg: DictConfig,
+    retina: Retina,
+    coder: MultiScaleCoder,
+    *,
+    batch: int,
+    seed: int,
+    learn_coder: bool = True,
+    images: list[np.ndarray] | None = None,
+    source=None,
+) -> ParallaxEnv:
     t = cfg.task
     own = source is None
     if own:
@@ -262,12 +342,23 @@ def build_parallax_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, 
     try:
         start, max_shift = parallax_shifts(t, source.geometry)
         return ParallaxEnv(
-            source, retina, coder, actions=list(cfg.agent.actions),
+            source,
+            retina,
+            coder,
+            actions=list(cfg.agent.actions),
             depths=depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)),
-            pairs_per_depth=int(t.pairs_per_depth), pair_period=int(t.pair_period), start_shift=start,
-            start_jitter=float(t.start_jitter), max_shift=max_shift,
-            start_at_random_depth=bool(t.get("start_at_random_depth", False)), combine=t.combine, learn_coder=learn_coder,
-            batch_size=[batch], device=cfg.device, seed=seed)
+            pairs_per_depth=int(t.pairs_per_depth),
+            pair_period=int(t.pair_period),
+            start_shift=start,
+            start_jitter=float(t.start_jitter),
+            max_shift=max_shift,
+            start_at_random_depth=bool(t.get("start_at_random_depth", False)),
+            combine=t.combine,
+            learn_coder=learn_coder,
+            batch_size=[batch],
+            device=cfg.device,
+            seed=seed,
+        )
     except BaseException:
         if own:  # the env never came to be: give back what its source holds (the rig's port and table)
             close_source(source)
@@ -282,8 +373,9 @@ def close_source(source) -> None:
         close()
 
 
-def build_env(cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int,
-              learn_coder: bool = True):
+def build_env(
+    cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int, learn_coder: bool = True
+):
     """The training env of ``cfg.task``."""
     if cfg.task.name == "parallax":
         return build_parallax_env(cfg, retina, coder, batch=batch, seed=seed, learn_coder=learn_coder)

@@ -62,8 +62,10 @@ def find_fault(td, agent, coder) -> str | None:
 
 def fault_message(step: int, what: str, last_good: str | None) -> str:
     keep = f"the last good checkpoint is {last_good}" if last_good else "no checkpoint had been written yet"
-    return (f"step {step}: {what} became NaN or inf; training stopped and {keep}. Lower the step sizes "
-            "(agent.alpha, agent.beta, coder.lr) or check the images and config values")
+    return (
+        f"step {step}: {what} became NaN or inf; training stopped and {keep}. Lower the step sizes "
+        "(agent.alpha, agent.beta, coder.lr) or check the images and config values"
+    )
 
 
 class StopSignals:
@@ -78,7 +80,7 @@ class StopSignals:
         self.received = signal.Signals(signum).name
         signal.signal(signum, self._old.get(signum, signal.SIG_DFL))  # a second one is not caught
 
-    def __enter__(self) -> "StopSignals":
+    def __enter__(self) -> StopSignals:
         if threading.current_thread() is threading.main_thread():
             for s in (signal.SIGINT, signal.SIGTERM):
                 self._old[s] = signal.signal(s, self._handle)
@@ -88,4 +90,3 @@ class StopSignals:
         for s, h in self._old.items():
             signal.signal(s, h)
         self._old.clear()
-

@@ -49,8 +49,12 @@ def memory_estimate(cfg: DictConfig) -> tuple[int, int]:
     buffers of each scale (4 of ``patches × atoms``, 4 of ``patches × atom_dim``); for parallax each eye's sweep."""
     per_eye = 0
     for spec in (cfg.coder.scales or {}).values():
-        window, down, stride, patch = (int(spec.window), int(spec.downsample), int(spec.stride),
-                                       int(spec.get("patch", 8)))
+        window, down, stride, patch = (
+            int(spec.window),
+            int(spec.downsample),
+            int(spec.stride),
+            int(spec.get("patch", 8)),
+        )
         n_patches = max((window // max(down, 1) - patch) // max(stride, 1) + 1, 1) ** 2
         atom_dim = 2 * patch * patch
         per_eye += 4 * n_patches * (4 * int(cfg.coder.n_atoms) + 4 * atom_dim) + 4 * 2 * window * window
@@ -76,9 +80,11 @@ def check_memory(cfg: DictConfig) -> None:
         free, where = available_memory(), "available"
     if need > 0.9 * free:
         fit = max(int((0.9 * free - bank) // max(per_eye, 1)), 0)
-        raise ResourceError(f"train.num_envs={B}: needs at least {_size(need)} of memory ({_size(per_eye)} per eye, "
-                            f"{_size(bank)} for the images) but {_size(free)} is {where}: lower train.num_envs "
-                            f"(at most about {fit} fit)")
+        raise ResourceError(
+            f"train.num_envs={B}: needs at least {_size(need)} of memory ({_size(per_eye)} per eye, "
+            f"{_size(bank)} for the images) but {_size(free)} is {where}: lower train.num_envs "
+            f"(at most about {fit} fit)"
+        )
 
 
 def check_disk(folder: str | Path, checkpoint_size: int, count: int) -> None:
@@ -87,9 +93,11 @@ def check_disk(folder: str | Path, checkpoint_size: int, count: int) -> None:
     free = shutil.disk_usage(folder).free
     need = checkpoint_size * (count + 1)
     if need > free:
-        raise ResourceError(f"{folder}: {_size(free)} free, but the run's {count} checkpoints need about "
-                            f"{_size(need)} ({_size(checkpoint_size)} each): free some space, give another "
-                            "hydra.run.dir or raise train.checkpoint_every")
+        raise ResourceError(
+            f"{folder}: {_size(free)} free, but the run's {count} checkpoints need about "
+            f"{_size(need)} ({_size(checkpoint_size)} each): free some space, give another "
+            "hydra.run.dir or raise train.checkpoint_every"
+        )
 
 
 def is_disk_failure(e: BaseException) -> bool:
@@ -99,8 +107,9 @@ def is_disk_failure(e: BaseException) -> bool:
 def is_memory_failure(e: BaseException) -> bool:
     if isinstance(e, MemoryError) or type(e).__name__ == "OutOfMemoryError":
         return True
-    return isinstance(e, RuntimeError) and any(s in str(e) for s in ("can't allocate memory", "out of memory",
-                                                                       "not enough memory"))
+    return isinstance(e, RuntimeError) and any(
+        s in str(e) for s in ("can't allocate memory", "out of memory", "not enough memory")
+    )
 
 
 def resource_failure(e: BaseException, step: int | None, last_good: str | None) -> ResourceError | None:
@@ -109,10 +118,13 @@ def resource_failure(e: BaseException, step: int | None, last_good: str | None) 
     at = f"step {step}: " if step else ""
     if is_disk_failure(e):
         name = f" {e.filename}" if getattr(e, "filename", None) else ""
-        return ResourceError(f"{at}cannot write{name} ({errno.errorcode.get(e.errno, e.errno)}: {e.strerror}); "
-                             f"training stopped and {keep}. Free some space (or fix the folder), then resume with "
-                             "train.resume=auto")
+        return ResourceError(
+            f"{at}cannot write{name} ({errno.errorcode.get(e.errno, e.errno)}: {e.strerror}); "
+            f"training stopped and {keep}. Free some space (or fix the folder), then resume with "
+            "train.resume=auto"
+        )
     if is_memory_failure(e):
-        return ResourceError(f"{at}out of memory ({' '.join(str(e).split())[:160]}); training stopped and {keep}. "
-                             "Lower train.num_envs")
+        return ResourceError(
+            f"{at}out of memory ({' '.join(str(e).split())[:160]}); training stopped and {keep}. Lower train.num_envs"
+        )
     return None

@@ -19,16 +19,33 @@ from tensordict import TensorDict
 
 # Keys a resumed run may change: how long it runs, how often it logs/saves, where it resumes from, and where
 # the rig's hardware is (the table's port or URL, the camera's index, how long a frame may take).
-RESUME_FREE = ("train.steps", "train.resume", "train.progress", "train.checkpoint_every", "train.atoms_every",
-               "train.objective", "train.objective_tail", "data.url", "data.camera", "data.camera_timeout")
+RESUME_FREE = (
+    "train.steps",
+    "train.resume",
+    "train.progress",
+    "train.checkpoint_every",
+    "train.atoms_every",
+    "train.objective",
+    "train.objective_tail",
+    "data.url",
+    "data.camera",
+    "data.camera_timeout",
+)
 
 
 def rng_state() -> dict:
     kind, keys, pos, has_gauss, cached = np.random.get_state()
     py_version, py_state, py_gauss = random.getstate()
-    return {"torch": torch.get_rng_state(), "numpy": {"keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
-            "has_gauss": int(has_gauss), "cached": float(cached)},
-            "python": {"version": py_version, "state": list(py_state), "gauss": py_gauss}}
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached": float(cached),
+        },
+        "python": {"version": py_version, "state": list(py_state), "gauss": py_gauss},
+    }
 
 
 def set_rng_state(s: dict) -> None:
@@ -41,8 +58,13 @@ def set_rng_state(s: dict) -> None:
 
 def run_state(env, td: TensorDict, acc: dict, trials) -> dict:
     obs = td.to_dict() if hasattr(td, "to_dict") else dict(td)  # a TensorDict, or the fused step's dict
-    return {"env": env.get_state(), "td": obs, "acc": {k: list(v) for k, v in acc.items()},
-            "trials": list(trials), "rng": rng_state()}
+    return {
+        "env": env.get_state(),
+        "td": obs,
+        "acc": {k: list(v) for k, v in acc.items()},
+        "trials": list(trials),
+        "rng": rng_state(),
+    }
 
 
 def restore_run_state(state: dict, env) -> tuple[TensorDict, dict, list]:

@@ -46,7 +46,7 @@ class RunLock:
         self.path = self.folder / LOCK_NAME
         self.fd: int | None = None
 
-    def acquire(self) -> "RunLock":
+    def acquire(self) -> RunLock:
         self.folder.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
@@ -54,9 +54,11 @@ class RunLock:
         except OSError as e:
             os.close(fd)
             if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                raise RunDirError(f"{self.what}={self.folder} is in use by {_holder(self.path)}: two runs into one "
-                                  "directory would overwrite each other's checkpoints; give another directory, or "
-                                  "wait for that run to end (then train.resume=auto continues it)") from None
+                raise RunDirError(
+                    f"{self.what}={self.folder} is in use by {_holder(self.path)}: two runs into one "
+                    "directory would overwrite each other's checkpoints; give another directory, or "
+                    "wait for that run to end (then train.resume=auto continues it)"
+                ) from None
             raise
         info = {"pid": os.getpid(), "host": socket.gethostname(), "started_at": time.time(), "app": self.app}
         os.ftruncate(fd, 0)
@@ -73,7 +75,7 @@ class RunLock:
             os.close(self.fd)  # closing drops the flock
             self.fd = None
 
-    def __enter__(self) -> "RunLock":
+    def __enter__(self) -> RunLock:
         return self.acquire()
 
     def __exit__(self, *exc) -> None:
@@ -87,18 +89,22 @@ def check_writable(folder: str | Path, what: str) -> None:
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise RunDirError(f"{what}={folder}: cannot be created ({e.strerror or e}): give a writable "
-                          "directory") from None
+        raise RunDirError(
+            f"{what}={folder}: cannot be created ({e.strerror or e}): give a writable directory"
+        ) from None
     if not os.access(folder, os.W_OK | os.X_OK):
-        raise RunDirError(f"{what}={folder}: not writable (permissions, a read-only mount or an immutable folder): "
-                          "give a writable directory")
+        raise RunDirError(
+            f"{what}={folder}: not writable (permissions, a read-only mount or an immutable folder): "
+            "give a writable directory"
+        )
     try:
         fd, tmp = tempfile.mkstemp(prefix=".write-probe.", suffix=".tmp", dir=folder)
         os.close(fd)
         os.unlink(tmp)
     except OSError as e:
-        raise RunDirError(f"{what}={folder}: cannot write there ({e.strerror or e}): give a writable "
-                          "directory") from None
+        raise RunDirError(
+            f"{what}={folder}: cannot write there ({e.strerror or e}): give a writable directory"
+        ) from None
 
 
 def take_over(folder: str | Path, what: str, app: str, subfolders: tuple[str, ...] = ()) -> RunLock:

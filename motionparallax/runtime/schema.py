@@ -11,9 +11,10 @@ from __future__ import annotations
 import difflib
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
@@ -26,9 +27,9 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class Rule:
-    kind: str                                   # int | float | bool | str | floats (a list of numbers) | choice | device
+    kind: str  # int | float | bool | str | floats (a list of numbers) | choice | device
     check: Callable[[Any], bool] | None = None  # extra condition on the value
-    need: str = ""                              # what the condition asks, for the message
+    need: str = ""  # what the condition asks, for the message
     nullable: bool = False
     choices: tuple = ()
 
@@ -50,60 +51,106 @@ ANNEAL = Rule("float", _pos, "> 0 (or null for constant step sizes)", nullable=T
 COMMON = {
     "seed": Rule("int"),
     "device": Rule("str", lambda s: s == "cpu" or s.startswith("cuda"), "cpu or cuda[:N]"),
-    "train.steps": NONNEG_INT, "train.num_envs": POS_INT, "train.log_every": POS_INT, "train.atoms_every": POS_INT,
-    "train.checkpoint_every": POS_INT, "train.threads": NONNEG_INT, "train.progress": Rule("bool"),
+    "train.steps": NONNEG_INT,
+    "train.num_envs": POS_INT,
+    "train.log_every": POS_INT,
+    "train.atoms_every": POS_INT,
+    "train.checkpoint_every": POS_INT,
+    "train.threads": NONNEG_INT,
+    "train.progress": Rule("bool"),
     "train.fused": Rule("bool"),
     "train.objective": Rule("choice", choices=("final", "mean", "tail")),
     "train.objective_tail": Rule("float", lambda x: 0 < x <= 1, "in (0, 1]"),
-    "coder.n_atoms": POS_INT, "coder.k": POS_INT, "coder.lr": NONNEG_FLOAT, "coder.anneal_steps": ANNEAL,
+    "coder.n_atoms": POS_INT,
+    "coder.k": POS_INT,
+    "coder.lr": NONNEG_FLOAT,
+    "coder.anneal_steps": ANNEAL,
     "coder.backend": Rule("choice", choices=("auto", "native", "torch")),
     "agent.actions": Rule("floats", lambda a: len(a) > 0, "a non-empty list of px moves, e.g. [-2,-1,0,1,2]"),
-    "agent.alpha": POS_FLOAT, "agent.beta": POS_FLOAT, "agent.xi": POS_FLOAT, "agent.weight_decay": NONNEG_FLOAT,
+    "agent.alpha": POS_FLOAT,
+    "agent.beta": POS_FLOAT,
+    "agent.xi": POS_FLOAT,
+    "agent.weight_decay": NONNEG_FLOAT,
     "agent.feature_transform": Rule("choice", choices=("none", "sqrt")),
     "agent.feature_scaling": Rule("choice", choices=("standardize", "standardize_l2", "rms_l2", "l2", "none")),
     "agent.feature_rate": Rule("float", lambda x: 0 < x <= 1, "in (0, 1]"),
     "agent.feature_stats": Rule("choice", choices=("all", "onset")),
-    "agent.feature_gain": POS_FLOAT, "agent.feature_bias": Rule("float"), "agent.anneal_steps": ANNEAL,
+    "agent.feature_gain": POS_FLOAT,
+    "agent.feature_bias": Rule("float"),
+    "agent.anneal_steps": ANNEAL,
     "agent.init_std": NONNEG_FLOAT,
-    "task.combine": Rule("choice", choices=("concat", "sum")), "task.ame_iteration": POS_INT,
+    "task.combine": Rule("choice", choices=("concat", "sum")),
+    "task.ame_iteration": POS_INT,
 }
 IMAGES = {  # the sources that draw on an image set
-    "data.builtin_count": POS_INT, "data.builtin_size": Rule("int", lambda x: x >= 64, "≥ 64"),
+    "data.builtin_count": POS_INT,
+    "data.builtin_size": Rule("int", lambda x: x >= 64, "≥ 64"),
     "data.builtin_seed": Rule("int", nullable=True),
     "data.images": Rule("str", nullable=True),
 }
 VERGENCE = {
-    "task.stimulus_period": POS_INT, "data.max_disparity": NONNEG_FLOAT, "data.max_vergence": NONNEG_FLOAT,
-    "data.integer_disparity": Rule("bool"), "data.random_center": Rule("bool"),
+    "task.stimulus_period": POS_INT,
+    "data.max_disparity": NONNEG_FLOAT,
+    "data.max_vergence": NONNEG_FLOAT,
+    "data.integer_disparity": Rule("bool"),
+    "data.random_center": Rule("bool"),
 }
 PARALLAX = {
-    "task.camera.width": POS_INT, "task.camera.height": POS_INT, "task.frames": Rule("int", lambda x: x >= 2, "≥ 2"),
-    "task.baseline": POS_FLOAT, "task.background_depth": POS_FLOAT, "task.depth_min": POS_FLOAT,
-    "task.depth_max": POS_FLOAT, "task.depth_step": POS_FLOAT, "task.pairs_per_depth": POS_INT,
-    "task.pair_period": POS_INT, "task.start_shift": Rule("float", _nonneg, "≥ 0", nullable=True),
-    "task.start_jitter": NONNEG_FLOAT, "task.start_at_random_depth": Rule("bool"),
+    "task.camera.width": POS_INT,
+    "task.camera.height": POS_INT,
+    "task.frames": Rule("int", lambda x: x >= 2, "≥ 2"),
+    "task.baseline": POS_FLOAT,
+    "task.background_depth": POS_FLOAT,
+    "task.depth_min": POS_FLOAT,
+    "task.depth_max": POS_FLOAT,
+    "task.depth_step": POS_FLOAT,
+    "task.pairs_per_depth": POS_INT,
+    "task.pair_period": POS_INT,
+    "task.start_shift": Rule("float", _nonneg, "≥ 0", nullable=True),
+    "task.start_jitter": NONNEG_FLOAT,
+    "task.start_at_random_depth": Rule("bool"),
     "task.max_shift": Rule("float", _pos, "> 0", nullable=True),
     "task.object_size": Rule("floats", lambda a: len(a) == 2 and min(a) > 0, "[width, height] in metres, both > 0"),
-    "task.depth.pairs": Rule("choice", choices=("all", "one")), "task.depth.average_from": POS_INT,
-    "task.depth.hidden": POS_INT, "task.depth.calibration_sweeps": POS_INT, "task.depth.max_epochs": POS_INT,
+    "task.depth.pairs": Rule("choice", choices=("all", "one")),
+    "task.depth.average_from": POS_INT,
+    "task.depth.hidden": POS_INT,
+    "task.depth.calibration_sweeps": POS_INT,
+    "task.depth.max_epochs": POS_INT,
     "task.depth.max_fail": POS_INT,
 }
 SERIAL = {  # data=serial: the rig, online
-    "data.url": Rule("str", nullable=True), "data.baudrate": POS_INT, "data.timeout": POS_FLOAT,
-    "data.retries": NONNEG_INT, "data.camera": Rule("device"), "data.camera_timeout": POS_FLOAT,
+    "data.url": Rule("str", nullable=True),
+    "data.baudrate": POS_INT,
+    "data.timeout": POS_FLOAT,
+    "data.retries": NONNEG_INT,
+    "data.camera": Rule("device"),
+    "data.camera_timeout": POS_FLOAT,
     "data.width": Rule("int", _pos, "≥ 1", nullable=True),
-    "data.height": Rule("int", _pos, "≥ 1", nullable=True), "data.exposure": Rule("float", nullable=True),
-    "data.start_mm": NONNEG_FLOAT, "data.home": Rule("choice", choices=("sweep", "start")),
-    "data.settle_s": NONNEG_FLOAT, "data.discard_frames": NONNEG_INT, "data.interactive": Rule("bool"),
+    "data.height": Rule("int", _pos, "≥ 1", nullable=True),
+    "data.exposure": Rule("float", nullable=True),
+    "data.start_mm": NONNEG_FLOAT,
+    "data.home": Rule("choice", choices=("sweep", "start")),
+    "data.settle_s": NONNEG_FLOAT,
+    "data.discard_frames": NONNEG_INT,
+    "data.interactive": Rule("bool"),
     "data.emulate": Rule("bool"),
     "data.emulator.fault": Rule("choice", choices=FAULTS, nullable=True),
-    "data.emulator.fault_after": POS_INT, "data.emulator.limit_mm": POS_FLOAT, "data.emulator.time_scale": NONNEG_FLOAT,
-    "data.emulator.textures_seed": Rule("int"), "task.builtin_size": Rule("int", lambda x: x >= 64, "≥ 64"),
+    "data.emulator.fault_after": POS_INT,
+    "data.emulator.limit_mm": POS_FLOAT,
+    "data.emulator.time_scale": NONNEG_FLOAT,
+    "data.emulator.textures_seed": Rule("int"),
+    "task.builtin_size": Rule("int", lambda x: x >= 64, "≥ 64"),
 }
 PYBULLET = {
-    "data.eye_height": POS_FLOAT, "data.near": POS_FLOAT, "data.far": POS_FLOAT, "data.object_thickness": NONNEG_FLOAT,
-    "data.object_model": Rule("str", nullable=True), "data.object_scale": POS_FLOAT,
-    "data.light_ambient": NONNEG_FLOAT, "data.light_diffuse": NONNEG_FLOAT, "data.cache_dir": Rule("str", nullable=True),
+    "data.eye_height": POS_FLOAT,
+    "data.near": POS_FLOAT,
+    "data.far": POS_FLOAT,
+    "data.object_thickness": NONNEG_FLOAT,
+    "data.object_model": Rule("str", nullable=True),
+    "data.object_scale": POS_FLOAT,
+    "data.light_ambient": NONNEG_FLOAT,
+    "data.light_diffuse": NONNEG_FLOAT,
+    "data.cache_dir": Rule("str", nullable=True),
 }
 
 
@@ -126,7 +173,9 @@ def _typed(value, rule: Rule):
             raise TypeError("a string")
         return value
     if rule.kind == "device":  # a camera: a device index, or a video file / image-sequence pattern
-        if (isinstance(value, int) and not isinstance(value, bool) and value >= 0) or (isinstance(value, str) and value):
+        if (isinstance(value, int) and not isinstance(value, bool) and value >= 0) or (
+            isinstance(value, str) and value
+        ):
             return value
         raise TypeError("a device index (0, 1, ...), a video file or an image pattern like img_%03d.png")
     if rule.kind == "choice":
@@ -135,7 +184,8 @@ def _typed(value, rule: Rule):
         return value
     if rule.kind == "floats":
         if not isinstance(value, (list, tuple, ListConfig)) or any(
-                isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in value):
+            isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in value
+        ):
             raise TypeError("a list of finite numbers")
         return [float(v) for v in value]
     raise AssertionError(rule.kind)
@@ -163,7 +213,9 @@ def validate_config(cfg: DictConfig) -> None:
         if value is None:
             if rule.nullable:
                 continue
-            raise ConfigError(f"{key} is missing or null; it needs a value ({rule.kind}{' ' + rule.need if rule.need else ''})")
+            raise ConfigError(
+                f"{key} is missing or null; it needs a value ({rule.kind}{' ' + rule.need if rule.need else ''})"
+            )
         try:
             v = _typed(value, rule)
         except TypeError as e:
@@ -195,7 +247,7 @@ def _keys(node, prefix: str = "") -> set[str]:
     return out
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def known_keys(config_name: str = "config") -> frozenset[str]:
     """The settings an app's config can hold: the keys of its primary config, of every option of the groups
     that its defaults list names (under the group's name: ``task.depth.hidden`` although ``task=vergence``
@@ -224,15 +276,20 @@ def is_known(key: str, known) -> bool:
     if key in known:
         return True
     parts = key.split(".")
-    return any("*" in k and len(k.split(".")) == len(parts) and all(a in ("*", b) for a, b in zip(k.split("."), parts))
-               for k in known)
+    return any(
+        "*" in k and len(k.split(".")) == len(parts) and all(a in ("*", b) for a, b in zip(k.split("."), parts))
+        for k in known
+    )
 
 
 def nearest_key(key: str, known) -> str | None:
     """The setting a typo'd ``key`` most likely meant: a sibling of the same parent if the parent is known."""
     parts = key.split(".")
-    cands = {".".join(b if a == "*" else a for a, b in zip(k.split("."), parts))
-             for k in known if len(k.split(".")) == len(parts)}
+    cands = {
+        ".".join(b if a == "*" else a for a, b in zip(k.split("."), parts))
+        for k in known
+        if len(k.split(".")) == len(parts)
+    }
     parent = ".".join(parts[:-1])
     if parent and is_known(parent, known):
         siblings = {c.rsplit(".", 1)[-1]: c for c in cands if c.rsplit(".", 1)[0] == parent}
@@ -258,8 +315,13 @@ def check_overrides(overrides, config_name: str = "config", prog: str = "mp-trai
     known = known_keys(config_name)
     for o in parsed:
         key = o.key_or_group
-        if (o.type == OverrideType.DEL or o.package is not None or key.split(".")[0] == "hydra" or "/" in key
-                or (CONF / key).is_dir()):
+        if (
+            o.type == OverrideType.DEL
+            or o.package is not None
+            or key.split(".")[0] == "hydra"
+            or "/" in key
+            or (CONF / key).is_dir()
+        ):
             continue
         keys = [key]
         if o.type != OverrideType.CHANGE and not o.is_sweep_override() and isinstance(o.value(), dict):
@@ -269,7 +331,10 @@ def check_overrides(overrides, config_name: str = "config", prog: str = "mp-trai
                 continue
             plus = "" if o.type == OverrideType.CHANGE else "+" * (1 + (o.type == OverrideType.FORCE_ADD))
             near = nearest_key(k, known)
-            fix = (f"did you mean {near}{o.input_line[len(plus) + len(key):] if k == key else ''}"
-                   f"{' (without the ' + plus + ')' if plus and k == key else ''}?" if near
-                   else f"`{prog} --cfg job` lists the settings")
+            fix = (
+                f"did you mean {near}{o.input_line[len(plus) + len(key) :] if k == key else ''}"
+                f"{' (without the ' + plus + ')' if plus and k == key else ''}?"
+                if near
+                else f"`{prog} --cfg job` lists the settings"
+            )
             raise ConfigError(f"{o.input_line}: {k} is not a setting; {fix}")

@@ -45,8 +45,11 @@ def interrupt_exit(e: KeyboardInterrupt) -> None:
         sys.stdout.flush()
     except Exception:  # noqa: BLE001 - a closed pipe: the line below still goes to stderr
         pass
-    print(f"error: interrupted by {name}; stopped before the work was done (every file written so far is "
-          "complete: run the same command again to go on)", file=sys.stderr)
+    print(
+        f"error: interrupted by {name}; stopped before the work was done (every file written so far is "
+        "complete: run the same command again to go on)",
+        file=sys.stderr,
+    )
     sys.exit(128 + int(getattr(signal, name, signal.SIGINT)))
 
 

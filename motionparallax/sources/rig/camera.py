@@ -19,8 +19,8 @@ import cv2
 import numpy as np
 
 from motionparallax.sources.images import ImageError
-from motionparallax.sources.rig.xytable import RigError
 from motionparallax.sources.projection import SweepGeometry, crop_to_aspect
+from motionparallax.sources.rig.xytable import RigError
 
 
 class CameraError(RigError):
@@ -32,14 +32,24 @@ class CameraError(RigError):
 
 
 class RigCamera:
-    def __init__(self, spec: int | str, *, width: int | None = None, height: int | None = None,
-                 exposure: float | None = None, timeout: float = 5.0, capture=None) -> None:
+    def __init__(
+        self,
+        spec: int | str,
+        *,
+        width: int | None = None,
+        height: int | None = None,
+        exposure: float | None = None,
+        timeout: float = 5.0,
+        capture=None,
+    ) -> None:
         src = int(spec) if isinstance(spec, int) or str(spec).isdigit() else str(spec)
         self.timeout = float(timeout)
         self.stalled = False  # a read that never returned: the device is not touched again
         self.cap = cv2.VideoCapture(src) if capture is None else capture
         if not self.cap.isOpened():
-            raise ImageError(f"camera {spec!r}: cannot be opened (a device index, a video file or a pattern like img_%03d.png)")
+            raise ImageError(
+                f"camera {spec!r}: cannot be opened (a device index, a video file or a pattern like img_%03d.png)"
+            )
         if width:
             self.cap.set(cv2.CAP_PROP_FRAME_WIDTH, int(width))
         if height:
@@ -49,9 +59,13 @@ class RigCamera:
         read_timeout = getattr(cv2, "CAP_PROP_READ_TIMEOUT_MSEC", None)
         if read_timeout is not None:  # the backends that have one (FFmpeg streams) stop on their own too
             self.cap.set(read_timeout, self.timeout * 1000.0)
-        self.settings = {"source": str(spec), "width": int(self.cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
-                         "height": int(self.cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
-                         "exposure": float(self.cap.get(cv2.CAP_PROP_EXPOSURE)), "requested_exposure": exposure}
+        self.settings = {
+            "source": str(spec),
+            "width": int(self.cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+            "height": int(self.cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+            "exposure": float(self.cap.get(cv2.CAP_PROP_EXPOSURE)),
+            "requested_exposure": exposure,
+        }
 
     def _read(self):
         """``cap.read()`` in a daemon thread, waited for ``timeout`` s (a hung read cannot hold up the exit)."""
@@ -70,19 +84,23 @@ class RigCamera:
         worker.join(self.timeout)
         if worker.is_alive():
             self.stalled = True
-            raise CameraError(self.settings["source"], f"no frame within {self.timeout:g} s (a stalled or "
-                              "disconnected camera): check it and its cable, then run again (a capture goes on "
-                              "from the first missing frame)")
+            raise CameraError(
+                self.settings["source"],
+                f"no frame within {self.timeout:g} s (a stalled or "
+                "disconnected camera): check it and its cable, then run again (a capture goes on "
+                "from the first missing frame)",
+            )
         if "error" in box:
-            raise CameraError(self.settings["source"], f"read failed ({type(box['error']).__name__}: "
-                              f"{box['error']})")
+            raise CameraError(self.settings["source"], f"read failed ({type(box['error']).__name__}: {box['error']})")
         return box["result"]
 
     def grab(self) -> np.ndarray:
         """One grey uint8 frame, within ``timeout`` seconds."""
         ok, frame = self._read()
         if not ok or frame is None:
-            raise ImageError(f"camera {self.settings['source']!r}: no frame (end of the sequence or a disconnected camera)")
+            raise ImageError(
+                f"camera {self.settings['source']!r}: no frame (end of the sequence or a disconnected camera)"
+            )
         grey = frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
         return np.ascontiguousarray(grey)
 
@@ -96,8 +114,9 @@ class VirtualCamera:
     the depth last given to ``set_depth`` — the emulated counterpart of moving the object by hand.
     ``origin_mm`` is the table position of the sweep's first frame (lateral position 0 of ``geometry``)."""
 
-    def __init__(self, geometry: SweepGeometry, textures: list[np.ndarray], table, *, scene: int = 0,
-                 origin_mm: float = 0.0) -> None:
+    def __init__(
+        self, geometry: SweepGeometry, textures: list[np.ndarray], table, *, scene: int = 0, origin_mm: float = 0.0
+    ) -> None:
         self.geometry, self.table, self.origin_mm = geometry, table, float(origin_mm)
         w, h = geometry.object_size
         rng = np.random.default_rng(scene)

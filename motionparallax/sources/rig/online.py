@@ -15,14 +15,14 @@ port, the camera and the emulator, whatever happened before.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from contextlib import ExitStack
-from typing import Callable
 
 import numpy as np
 
+from motionparallax.runtime.schema import ConfigError
 from motionparallax.sources.images import ImageError, builtin_images, to_grey_float
 from motionparallax.sources.projection import SweepGeometry
-from motionparallax.runtime.schema import ConfigError
 from motionparallax.sources.rig.camera import RigCamera, VirtualCamera
 from motionparallax.sources.rig.emulator import RigEmulator
 from motionparallax.sources.rig.xytable import RigError, XYTable
@@ -53,10 +53,21 @@ class SerialSweeps:
 
     physical = True  # one object, moved by hand: calibration and evaluation read their sweeps depth by depth
 
-    def __init__(self, table: XYTable, camera, geometry: SweepGeometry, *, start_mm: float = 10.0,
-                 home: str = "sweep", settle_s: float = 0.0, discard_frames: int = 0, interactive: bool = True,
-                 ask: Callable[[str], str] = input, emulator: RigEmulator | None = None,
-                 closer: ExitStack | None = None) -> None:
+    def __init__(
+        self,
+        table: XYTable,
+        camera,
+        geometry: SweepGeometry,
+        *,
+        start_mm: float = 10.0,
+        home: str = "sweep",
+        settle_s: float = 0.0,
+        discard_frames: int = 0,
+        interactive: bool = True,
+        ask: Callable[[str], str] = input,
+        emulator: RigEmulator | None = None,
+        closer: ExitStack | None = None,
+    ) -> None:
         if home not in HOME_WHEN:
             raise ConfigError(f"data.home={home!r}: choose one of {HOME_WHEN}")
         self.table, self.camera, self.geometry, self.emulator = table, camera, geometry, emulator
@@ -67,8 +78,10 @@ class SerialSweeps:
         self._closer = closer or ExitStack()
         end = self.start_mm + (geometry.frames - 1) * self.step_mm
         if end > table.travel_mm + 1e-9:
-            raise ConfigError(f"data.start_mm={self.start_mm:g} + (task.frames−1)·task.baseline = {end:g} mm lies beyond "
-                              f"the table's travel of {table.travel_mm:g} mm: lower data.start_mm or the sweep")
+            raise ConfigError(
+                f"data.start_mm={self.start_mm:g} + (task.frames−1)·task.baseline = {end:g} mm lies beyond "
+                f"the table's travel of {table.travel_mm:g} mm: lower data.start_mm or the sweep"
+            )
         self._homed = False
         self._depth: float | None = None
         self._sweep: np.ndarray | None = None
@@ -95,8 +108,10 @@ class SerialSweeps:
             try:
                 self.ask(f"Place the object at {depth:.2f} m and press Enter ")
             except EOFError:
-                raise ConfigError(f"the object is to be placed at {depth:.2f} m but stdin is closed: run in a terminal, "
-                                  "or with data.interactive=false when something else places it") from None
+                raise ConfigError(
+                    f"the object is to be placed at {depth:.2f} m but stdin is closed: run in a terminal, "
+                    "or with data.interactive=false when something else places it"
+                ) from None
 
     def capture(self) -> np.ndarray:
         """Home (as configured), step through the sweep's ``K`` stops, grab a frame at each: ``(K, H, W)`` float32."""
@@ -120,8 +135,10 @@ class SerialSweeps:
                 self.camera.grab()
             frame = to_grey_float(self.camera.grab(), "camera frame")
             if frame.shape != (cam.height, cam.width):
-                raise ImageError(f"camera {self.camera.settings['source']!r}: frames of {frame.shape[1]}×{frame.shape[0]} px, "
-                                 f"but task.camera is {cam.width}×{cam.height}: set task.camera (and data.width/height)")
+                raise ImageError(
+                    f"camera {self.camera.settings['source']!r}: frames of {frame.shape[1]}×{frame.shape[0]} px, "
+                    f"but task.camera is {cam.width}×{cam.height}: set task.camera (and data.width/height)"
+                )
             frames.append(frame)
             self.counts["frames"] += 1
         self.counts["sweeps"] += 1
@@ -132,8 +149,11 @@ class SerialSweeps:
     def stats(self) -> dict:
         """What the rig did so far: sweeps captured, cache hits, HOMEs, MOVEs, frames, seconds spent capturing,
         the distinct positions reached (mm) and, on the emulator, how many replies it sent."""
-        out = {**self.counts, "capture_s": self.capture_s,
-               "positions_mm": sorted({round(p, 3) for p in self.positions_mm})}
+        out = {
+            **self.counts,
+            "capture_s": self.capture_s,
+            "positions_mm": sorted({round(p, 3) for p in self.positions_mm}),
+        }
         if self.emulator is not None:
             out["emulator_replies"] = self.emulator.commands
         return out
@@ -142,7 +162,7 @@ class SerialSweeps:
         """Stop the table and close the port, the camera and the emulator (idempotent)."""
         self._closer.close()
 
-    def __enter__(self) -> "SerialSweeps":
+    def __enter__(self) -> SerialSweeps:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -157,22 +177,46 @@ def open_serial_source(cfg, geometry: SweepGeometry, ask: Callable[[str], str] =
         emulator = None
         if d.emulate:
             e = d.emulator
-            emulator = stack.enter_context(RigEmulator(fault=e.fault, fault_after=int(e.fault_after),
-                                                       limit_mm=float(e.limit_mm), time_scale=float(e.time_scale)))
+            emulator = stack.enter_context(
+                RigEmulator(
+                    fault=e.fault,
+                    fault_after=int(e.fault_after),
+                    limit_mm=float(e.limit_mm),
+                    time_scale=float(e.time_scale),
+                )
+            )
         url = emulator.url if emulator else d.url
         if not url:
-            raise ConfigError("data.url is missing: give data.url=/dev/ttyACM0 (or a pyserial URL such as "
-                              "socket://host:port), or data.emulate=true for the emulator")
-        table = stack.enter_context(XYTable(str(url), baudrate=int(d.baudrate), timeout=float(d.timeout),
-                                            retries=int(d.retries)))
+            raise ConfigError(
+                "data.url is missing: give data.url=/dev/ttyACM0 (or a pyserial URL such as "
+                "socket://host:port), or data.emulate=true for the emulator"
+            )
+        table = stack.enter_context(
+            XYTable(str(url), baudrate=int(d.baudrate), timeout=float(d.timeout), retries=int(d.retries))
+        )
         if emulator:
             textures = builtin_images(2, int(cfg.task.builtin_size), seed=int(d.emulator.textures_seed))
             camera = VirtualCamera(geometry, textures, table, origin_mm=float(d.start_mm))
         else:
-            camera = RigCamera(d.camera, width=d.width, height=d.height, exposure=d.exposure,
-                               timeout=float(d.get("camera_timeout", 5.0)))
+            camera = RigCamera(
+                d.camera,
+                width=d.width,
+                height=d.height,
+                exposure=d.exposure,
+                timeout=float(d.get("camera_timeout", 5.0)),
+            )
         stack.callback(camera.close)
-        source = SerialSweeps(table, camera, geometry, start_mm=float(d.start_mm), home=str(d.home),
-                              settle_s=float(d.settle_s), discard_frames=int(d.discard_frames),
-                              interactive=bool(d.interactive), ask=ask, emulator=emulator, closer=stack.pop_all())
+        source = SerialSweeps(
+            table,
+            camera,
+            geometry,
+            start_mm=float(d.start_mm),
+            home=str(d.home),
+            settle_s=float(d.settle_s),
+            discard_frames=int(d.discard_frames),
+            interactive=bool(d.interactive),
+            ask=ask,
+            emulator=emulator,
+            closer=stack.pop_all(),
+        )
     return source
