@@ -12,6 +12,11 @@ of the most confident 10 %, ..., 100 %) and the threshold that keeps half go to 
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # `python -m motionparallax.apps.evaluate`: imported and run by launch, signals guarded
+    from motionparallax.apps.launch import run_module
+
+    run_module("evaluate")
+
 import json
 from pathlib import Path
 
@@ -25,7 +30,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from motionparallax.apps.plots import plot_ame_curve, plot_sparsification, plot_tracking
 from motionparallax.depth import confidence as conf
 from motionparallax.depth.disparity import VergenceAgent
-from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint
+from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint, load_state
 from motionparallax.runtime.cli import CONF_DIR, run_app
 from motionparallax.runtime.factory import build_vergence_env, load_trained, seed_everything
 from motionparallax.runtime.schema import check_overrides
@@ -147,7 +152,7 @@ def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out
         )
     t = tcfg.task
     head = DepthHead(int(t.depth.hidden))
-    head.load_state_dict(ck["depth_head"])
+    load_state(head, ck["depth_head"], ck, "depth head")
     source = build_sweep_source(tcfg)
     try:
         return _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir)
@@ -270,9 +275,3 @@ def main(cfg: DictConfig) -> float:
     )  # in metrics.json, not on the terminal
     print(json.dumps({k: v for k, v in m.items() if k not in long}, indent=2))
     return m["ame_px"] if "ame_px" in m else m["depth_mae_m"]
-
-
-if __name__ == "__main__":
-    from motionparallax.apps.launch import run
-
-    run("evaluate", main)

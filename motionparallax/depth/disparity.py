@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from motionparallax.coding.retina import normalize_patches, pyr_down
 from motionparallax.depth import confidence as conf
 from motionparallax.envs.vergence import encode_views
-from motionparallax.runtime.checkpoint import load_checkpoint
+from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint
 from motionparallax.runtime.factory import load_trained
 from motionparallax.sources.images import ImageError, to_grey_float
 
@@ -94,7 +94,10 @@ class VergenceAgent:
         ck = load_checkpoint(path, map_location=device)
         cfg, retina, coder, agent = load_trained(ck, device)
         if cfg.task.name != "vergence":
-            raise ValueError(f"{path}: checkpoint of task {cfg.task.name!r}, not a vergence agent")
+            raise CheckpointError(
+                f"{ck.path}: checkpoint of task {cfg.task.name!r}, not a vergence agent; load it "
+                "with DepthEstimator.from_checkpoint"
+            )
         return cls(cfg, retina, coder, agent, device)
 
     # --- batched cores: B eyes at once ---------------------------------------------------------------

@@ -15,7 +15,7 @@ import torch
 from motionparallax.depth.calibration import sweep_settings
 from motionparallax.depth.head import DepthHead
 from motionparallax.depth.readout import track_sweeps
-from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint_path
+from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint, load_state, resolve_checkpoint_path
 from motionparallax.runtime.factory import build_geometry, load_trained
 from motionparallax.sources.images import ImageError, to_grey_float
 
@@ -55,7 +55,7 @@ class DepthEstimator:
                 "calibration finished); use the final checkpoints/last.pt of a completed run"
             )
         head = DepthHead(int(cfg.task.depth.hidden))
-        head.load_state_dict(ck["depth_head"])
+        load_state(head, ck["depth_head"], ck, "depth head")
         return cls(cfg, retina, coder, agent, head.to(device), device)
 
     @property

@@ -6,6 +6,8 @@ step, everything at each log and checkpoint step, and whenever the policy or the
 stops with a :class:`NumericalFault` that names the step, the quantity and the last good checkpoint —
 a bad state is never written.  ``StopSignals`` turns SIGINT/SIGTERM into a flag that the loop reads
 after each step, so the step finishes, a checkpoint is written and the run exits cleanly.
+Outside the training loop, SIGINT/SIGTERM end an app with one line and exit 130/143:
+:mod:`motionparallax.runtime.signals`.
 """
 
 from __future__ import annotations

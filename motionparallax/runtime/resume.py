@@ -17,7 +17,8 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-# Keys a resumed run may change: how long it runs, how often it logs/saves, where it resumes from.
+# Keys a resumed run may change: how long it runs, how often it logs/saves, where it resumes from, and where
+# the rig's hardware is (the table's port or URL, the camera's index, how long a frame may take).
 RESUME_FREE = (
     "train.steps",
     "train.resume",
@@ -26,6 +27,9 @@ RESUME_FREE = (
     "train.atoms_every",
     "train.objective",
     "train.objective_tail",
+    "data.url",
+    "data.camera",
+    "data.camera_timeout",
 )
 
 

@@ -127,6 +127,7 @@ SERIAL = {  # data=serial: the rig, online
     "data.timeout": POS_FLOAT,
     "data.retries": NONNEG_INT,
     "data.camera": Rule("device"),
+    "data.camera_timeout": POS_FLOAT,
     "data.width": Rule("int", _pos, "≥ 1", nullable=True),
     "data.height": Rule("int", _pos, "≥ 1", nullable=True),
     "data.exposure": Rule("float", nullable=True),
