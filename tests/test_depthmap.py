@@ -162,7 +162,7 @@ def test_depthmap_app_writes_maps_and_refuses_bad_input(trained, tmp_path):
     assert np.load(tmp_path / "o" / "disparity.npy").shape == left.shape
     cases = {
         "of the same size": [f"left={tmp_path / 'l.png'}", f"right={tmp_path / 'small.png'}"],
-        "does not fit": [f"left={tmp_path / 'l.png'}", f"right={tmp_path / 'r.png'}", "disparity_range=[0,300]"],
+        "does not fit": [f"left={tmp_path / 'l.png'}", f"right={tmp_path / 'r.png'}", "disparity_range=[0,5000]"],
         "no grid point fits": [f"left={tmp_path / 'small.png'}", f"right={tmp_path / 'small.png'}", "step=500"],
         "no such file": [f"left={tmp_path / 'nope.png'}", f"right={tmp_path / 'r.png'}"],
     }

@@ -63,7 +63,12 @@ from motionparallax.runtime.factory import (  # noqa: E402
     seed_everything,
 )
 from motionparallax.runtime.guard import NumericalFault, StopSignals, fault_message, find_fault  # noqa: E402
-from motionparallax.runtime.resources import check_disk, check_memory, resource_failure  # noqa: E402
+from motionparallax.runtime.resources import (  # noqa: E402
+    check_disk,
+    check_memory,
+    quiet_disk_failures_in_threads,
+    resource_failure,
+)
 from motionparallax.runtime.resume import (  # noqa: E402
     RESUME_FREE,
     config_differences,
@@ -135,7 +140,8 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     check_common(cfg)
     lock = take_over(out_dir, "hydra.run.dir", "mp-train", ("checkpoints",))
     try:
-        return _run_training(cfg, out_dir)
+        with quiet_disk_failures_in_threads():
+            return _run_training(cfg, out_dir)
     except (OSError, RuntimeError, MemoryError) as e:
         err = resource_failure(e, None, _latest(out_dir))
         if err is None:

@@ -9,9 +9,11 @@ the middle of a run into a :class:`ResourceError` that names the last good check
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import shutil
+import threading
 from pathlib import Path
 
 import torch
@@ -102,6 +104,24 @@ def check_disk(folder: str | Path, checkpoint_size: int, count: int) -> None:
 
 def is_disk_failure(e: BaseException) -> bool:
     return isinstance(e, OSError) and e.errno in DISK_ERRNOS
+
+
+@contextlib.contextmanager
+def quiet_disk_failures_in_threads():
+    """While inside, a full disk met by a background thread (TensorBoard's event writer, say) prints nothing:
+    the main thread meets the same disk at its next write and reports it in one line.  Any other exception of
+    a thread goes to the hook that was there before."""
+    previous = threading.excepthook
+
+    def hook(args) -> None:
+        if not is_disk_failure(args.exc_value):
+            previous(args)
+
+    threading.excepthook = hook
+    try:
+        yield
+    finally:
+        threading.excepthook = previous
 
 
 def is_memory_failure(e: BaseException) -> bool:
