@@ -64,10 +64,11 @@ def check_command_line(config_name: str, argv: list[str] | None = None) -> None:
 
 def run(config_name: str, main) -> None:
     """The command-line check, then the app's Hydra ``main``, SIGINT/SIGTERM as one line."""
-    from motionparallax.runtime.signals import exit_on_signals
+    from motionparallax.runtime.signals import exit_at_once_on_signals, exit_on_signals
 
     with exit_on_signals():
-        check_command_line(config_name)
+        with exit_at_once_on_signals():
+            check_command_line(config_name)
         main()
 
 
@@ -75,13 +76,14 @@ def run_module(config_name: str) -> None:
     """``python -m motionparallax.apps.<app>`` (called first thing in the app's ``__main__``) and the console
     scripts: the app's module imported under its own name — torch and Hydra load inside the signal guard — and
     its Hydra ``main`` run.  The rest of ``__main__`` then only defines names."""
-    from motionparallax.runtime.signals import exit_on_signals
+    from motionparallax.runtime.signals import exit_at_once_on_signals, exit_on_signals
 
     with exit_on_signals():
-        if config_name == "config":
-            before_torch_training()
-        check_command_line(config_name)
-        main = importlib.import_module(MODULES[config_name]).main
+        with exit_at_once_on_signals():  # torch, Hydra and the app load: nothing written yet
+            if config_name == "config":
+                before_torch_training()
+            check_command_line(config_name)
+            main = importlib.import_module(MODULES[config_name]).main
         main()
 
 

@@ -10,6 +10,7 @@ step, write a checkpoint, exit 0 — is :class:`motionparallax.runtime.guard.Sto
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
@@ -45,12 +46,41 @@ def interrupt_exit(e: KeyboardInterrupt) -> None:
         sys.stdout.flush()
     except Exception:  # noqa: BLE001 - a closed pipe: the line below still goes to stderr
         pass
-    print(
-        f"error: interrupted by {name}; stopped before the work was done (every file written so far is "
-        "complete: run the same command again to go on)",
-        file=sys.stderr,
-    )
+    print(_message(name), file=sys.stderr)
     sys.exit(128 + int(getattr(signal, name, signal.SIGINT)))
+
+
+def _message(name: str) -> str:
+    return (
+        f"error: interrupted by {name}; stopped before the work was done (every file written so far is "
+        "complete: run the same command again to go on)"
+    )
+
+
+@contextmanager
+def exit_at_once_on_signals():
+    """While inside (the imports and checks before an app starts its work), SIGINT/SIGTERM print one line and
+    end the process at once with 130/143.  An exception raised in the middle of an import (torch's, numpy's)
+    can leave a half-initialised module that fails later with an unrelated error; nothing has been written
+    yet, so there is nothing to clean up.  On leaving, the previous handlers are back."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame) -> None:
+        name = signal.Signals(signum).name
+        try:
+            sys.stderr.write(_message(name) + "\n")
+            sys.stderr.flush()
+        finally:
+            os._exit(128 + signum)
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 @contextmanager
