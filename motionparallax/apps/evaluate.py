@@ -111,6 +111,31 @@ def depth_rows(depths: torch.Tensor, estimates: torch.Tensor) -> list[dict]:
     return rows
 
 
+def plot_sparsification(curve: dict, threshold: float, kept_tr: dict, kept_rd: dict, path: Path) -> None:
+    """The sparsification curves (MAE and worst error of the most confident x % of the sweeps) as a PNG,
+    built with :class:`matplotlib.figure.Figure` (no pyplot), as :mod:`motionparallax.apps.plots`."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 3.5))
+    a1, a2 = fig.subplots(1, 2)
+    for name, rows in curve.items():
+        x = [100 * r["fraction"] for r in rows]
+        a1.plot(x, [100 * r["mae_m"] for r in rows], marker="o", label=name)
+        a2.plot(x, [100 * r["max_abs_m"] for r in rows], marker="o", label=name)
+    for k, ax in ((kept_tr, a1), (kept_rd, a1)):
+        ax.axvline(100 * k["kept_fraction"], color="grey", lw=0.6, ls="--")
+    a1.set_title(f"MAE of the most confident (threshold {threshold:g})", fontsize=9)
+    a2.set_title("worst error of the most confident", fontsize=9)
+    a2.set_yscale("log")
+    for ax in (a1, a2):
+        ax.set_xlabel("sweeps kept, most confident first (%)")
+        ax.set_ylabel("depth error (cm)")
+        ax.grid(alpha=0.3)
+    a1.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
 @torch.no_grad()
 def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out_dir: Path) -> dict:
     """Fixation AME and depth errors of a parallax checkpoint on fresh sweeps (tables 3.1, 3.2; figs. 3.8, 3.9)."""
@@ -136,6 +161,12 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
     from motionparallax.apps.plots import plot_depth_table, plot_error_histogram
     from motionparallax.depth.calibration import read_depths
     from motionparallax.depth.readout import fixation_errors
+    from motionparallax.depth.sweep_confidence import (
+        DEFAULT_THRESHOLD,
+        confidence_from_evidence,
+        kept_stats,
+        sparsification,
+    )
     from motionparallax.envs.parallax import depth_schedule
 
     t = tcfg.task
@@ -148,13 +179,25 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
     rand_depths = rand * int(p.sweeps_per_depth)
     out = {}
     for name, depths in (("training", train_depths), ("random", rand_depths)):
-        d, reading = read_depths(tcfg, retina, coder, agent, source, depths, rng)
+        d, reading, ev = read_depths(tcfg, retina, coder, agent, source, depths, rng, evidence=True)
         est = head(reading.shift.unsqueeze(-1)).squeeze(-1)
         errors = fixation_errors(reading, d, source.geometry)
-        out[name] = {"d": d, "est": est, "first_pair": errors[:, 0], "all_pairs": errors}
+        conf = confidence_from_evidence(ev, est, source.geometry, reading.clamped)
+        out[name] = {"d": d, "est": est, "first_pair": errors[:, 0], "all_pairs": errors, "conf": conf, "ev": ev}
     tr, rd = out["training"], out["random"]
     err_tr, err_rd = tr["est"] - tr["d"], rd["est"] - rd["d"]
     table, table_rand = depth_rows(tr["d"], tr["est"]), depth_rows(rd["d"], rd["est"])
+    threshold = cfg.parallax.get("confidence_threshold")
+    if threshold is None:
+        threshold = t.depth.get("confidence_threshold")
+    threshold = DEFAULT_THRESHOLD if threshold is None else float(threshold)
+    kept_tr = kept_stats(err_tr, tr["conf"], threshold)
+    kept_rd = kept_stats(err_rd, rd["conf"], threshold)
+    curve = {
+        "training": sparsification(err_tr, tr["conf"]),
+        "random": sparsification(err_rd, rd["conf"]),
+        "all": sparsification(torch.cat([err_tr, err_rd]), torch.cat([tr["conf"], rd["conf"]])),
+    }
     metrics = {
         "task": "parallax",
         "depth_pairs": str(t.depth.pairs),
@@ -167,14 +210,28 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
         "depth_random_mae_m": err_rd.abs().mean().item(),
         "depth_max_abs_m": torch.cat([err_tr, err_rd]).abs().max().item(),
         "depth_rmse_m": err_tr.pow(2).mean().sqrt().item(),
+        "depth_confidence_threshold": threshold,
+        "depth_kept_fraction": kept_tr["kept_fraction"],
+        "depth_mae_kept_m": kept_tr["mae_kept_m"],
+        "depth_max_abs_kept_m": kept_tr["max_abs_kept_m"],
+        "depth_random_kept_fraction": kept_rd["kept_fraction"],
+        "depth_random_mae_kept_m": kept_rd["mae_kept_m"],
+        "depth_random_max_abs_kept_m": kept_rd["max_abs_kept_m"],
+        "depth_sparsification": curve,
         "n_sweeps": {"training": len(train_depths), "random": len(rand_depths)},
         "depth_table": table,
         "depth_table_random": table_rand,
         "depth_errors_m": {"training": err_tr.tolist(), "random": err_rd.tolist()},  # per sweep, estimate − truth
+        "depth_confidence": {"training": tr["conf"].tolist(), "random": rd["conf"].tolist()},  # per sweep
+        "depth_evidence": {
+            name: {f: getattr(out[name]["ev"], f).float().tolist() for f in out[name]["ev"].FIELDS}
+            for name in ("training", "random")
+        },
     }
     plot_depth_table(table, out_dir / "depth_table.png", "Training depths (table 3.1)")
     plot_depth_table(table_rand, out_dir / "depth_table_random.png", "Random depths (table 3.2)")
     plot_error_histogram(err_tr.tolist() + err_rd.tolist(), out_dir / "depth_error_histogram.png")
+    plot_sparsification(curve, threshold, kept_tr, kept_rd, out_dir / "depth_sparsification.png")
     plot_ame_curve(ck.get("history", []), out_dir / "ame_curve.png", "Training fixation AME (fig. 3.8)")
     return metrics
 
@@ -235,7 +292,14 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
 def main(cfg: DictConfig) -> float:
     run_app(check_overrides, list(HydraConfig.get().overrides.task), "evaluate", "mp-evaluate")
     m = run_app(run_evaluation, cfg, HydraConfig.get().runtime.output_dir)
-    long = ("mean_abs_error_by_iteration_px", "tracking", "depth_errors_m")  # in metrics.json, not on the terminal
+    long = (
+        "mean_abs_error_by_iteration_px",
+        "tracking",
+        "depth_errors_m",
+        "depth_confidence",
+        "depth_evidence",
+        "depth_sparsification",
+    )  # in metrics.json, not on the terminal
     print(json.dumps({k: v for k, v in m.items() if k not in long}, indent=2))
     return m["ame_px"] if "ame_px" in m else m["depth_mae_m"]
 

@@ -18,10 +18,12 @@ data:                  # null = as in the checkpoint's training config
   url: null            # data=serial checkpoints: the rig's port (null: training's), the camera,
   camera: null         # and interactive=false for an unattended evaluation
   interactive: null
+  objects: null        # task=parallax: several boards before the wall (see conf/data/shift.yaml); null = training's
 parallax:              # task=parallax checkpoints: fresh sweeps of the (test) images, greedy
   sweeps_per_depth: 10 # sweeps (new scene each) per depth
   random_depths: [1.25, 1.53, 1.77, 1.92]  # table 3.2's depths ...
   random_uniform: 16   # ... plus this many uniform in [depth_min, depth_max], drawn from `seed`
+  confidence_threshold: null  # keep estimates of at least this confidence; null = the checkpoint's task.depth one
 tracking:              # vergence, fig. 2.13/2.14: input disparity steps, vergence follows
   steps_per_disparity: 20
   settle_after: 10     # the settled error counts the steps from this one on within each disparity

@@ -38,21 +38,40 @@ def sweep_settings(cfg, geom) -> dict:
 
 @torch.no_grad()
 def read_depths(
-    cfg, retina, coder, agent, source, depths, rng: np.random.Generator, chunk: int = 32
-) -> tuple[torch.Tensor, SweepReading]:
+    cfg, retina, coder, agent, source, depths, rng: np.random.Generator, chunk: int = 32, evidence: bool = False
+):
     """Render one fresh sweep of ``source`` per entry of ``depths`` and read it greedily; returns
     ``(depths, readings)`` (a physical source, the rig, reads them sorted by depth: the object is moved once per
-    depth, not once per sweep)."""
+    depth, not once per sweep); with ``evidence``, ``(depths, readings, evidence)``, the sweeps'
+    :class:`~motionparallax.depth.sweep_confidence.SweepEvidence`."""
+    from motionparallax.depth.sweep_confidence import SweepEvidence, q_range, sweep_evidence
+
     kw = sweep_settings(cfg, source.geometry)
-    parts = []
+    parts, evs = [], []
     depths = [float(d) for d in depths]
     if getattr(source, "physical", False):
         depths.sort()
     for i in range(0, len(depths), chunk):
         frames, centers = render_sweeps(source, depths[i : i + chunk], retina.view_size, kw["max_shift"], rng)
-        parts.append(track_sweeps(frames.to(cfg.device), centers, retina, coder, agent, **kw))
-    reading = SweepReading(*(torch.cat([getattr(p, f) for p in parts]).cpu() for f in ("shift", "pair_shift", "trace")))
-    return torch.tensor(depths), reading
+        frames = frames.to(cfg.device)
+        parts.append(track_sweeps(frames, centers, retina, coder, agent, **kw))
+        if evidence:
+            evs.append(
+                sweep_evidence(
+                    frames,
+                    centers,
+                    parts[-1],
+                    retina,
+                    coder,
+                    combine=kw["combine"],
+                    max_shift=kw["max_shift"],
+                    q_range=q_range(cfg.task, source.geometry),
+                    average_from=kw["average_from"],
+                )
+            )
+    if evidence:
+        return torch.tensor(depths), SweepReading.cat(parts), SweepEvidence.cat(evs)
+    return torch.tensor(depths), SweepReading.cat(parts)
 
 
 def calibrate_depth(cfg, retina, coder, agent, source, seed: int):

@@ -7,7 +7,7 @@ with (``task.baseline``, ``task.frames``, ``task.camera``).  The trained eye fix
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -15,20 +15,53 @@ import torch
 from motionparallax.depth.calibration import sweep_settings
 from motionparallax.depth.head import DepthHead
 from motionparallax.depth.readout import track_sweeps
+from motionparallax.depth.sweep_confidence import (
+    DEFAULT_THRESHOLD,
+    confidence_from_evidence,
+    q_range,
+    sweep_evidence,
+)
 from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint_path
 from motionparallax.runtime.factory import build_geometry, load_trained
+from motionparallax.runtime.schema import ConfigError
 from motionparallax.sources.images import ImageError, to_grey_float
 
 
 @dataclass
 class DepthResult:
     """``depth_m``: the estimate; ``shift_px``: the eye rotation it was read from; ``pair_shifts_px``: each pair's
-    reading; ``trace_px``: q before and after every action of every pair."""
+    reading; ``trace_px``: q before and after every action of every pair; ``confidence``: how far to trust the
+    estimate, in [0, 1] (:mod:`motionparallax.depth.sweep_confidence`; ``kept``: it reaches the checkpoint's
+    threshold); ``evidence``: what the confidence was made of."""
 
     depth_m: float
     shift_px: float
     pair_shifts_px: list[float]
     trace_px: list[list[float]]
+    confidence: float = float("nan")
+    kept: bool = True
+    evidence: dict = field(default_factory=dict)
+
+
+@dataclass
+class SweepDepthMap:
+    """A sweep's depth map in its first frame's pixels: ``depth_m`` and ``confidence`` are ``(H, W)`` float32, each
+    pixel its grid cell's estimate, NaN where there is none (its windows do not fit in the frames) or, in
+    ``depth_m``, where the confidence is below ``threshold``.  ``points`` ``(N, 2)``: the grid points (x, y) that
+    were fixated, with their ``point_depth_m`` and ``point_confidence`` (NaN: no estimate)."""
+
+    depth_m: np.ndarray
+    confidence: np.ndarray
+    points: np.ndarray
+    point_depth_m: np.ndarray
+    point_confidence: np.ndarray
+    step: int
+    threshold: float
+
+    @property
+    def coverage(self) -> float:
+        """The fraction of pixels with a kept estimate."""
+        return float(np.isfinite(self.depth_m).mean())
 
 
 class DepthEstimator:
@@ -62,20 +95,32 @@ class DepthEstimator:
     def frames(self) -> int:
         return self.geometry.frames
 
-    def default_center(self, width: int, height: int) -> tuple[float, float]:
-        """Frame 0's window centre such that, tracking at the start shift, the sweep's middle frame is looked at
-        in its centre (the object is assumed there)."""
-        cam = self.geometry.camera
-        return cam.cx + (self.frames - 1) / 2.0 * self.settings["start_shift"], cam.cy
+    @property
+    def threshold(self) -> float:
+        """The confidence an estimate needs to be kept (``task.depth.confidence_threshold``)."""
+        value = self.cfg.task.depth.get("confidence_threshold")
+        return DEFAULT_THRESHOLD if value is None else float(value)
 
-    @torch.no_grad()
-    def estimate(self, frames, center=None) -> float:
-        """Depth in metres of what the eye fixates in ``frames`` (a sequence of ``K`` numpy images, grey or RGB)."""
-        return self.estimate_detail(frames, center).depth_m
+    def _evidence_and_confidence(self, stack, centers, reading, sweep=None):
+        s = self.settings
+        ev = sweep_evidence(
+            stack,
+            centers,
+            reading,
+            self.retina,
+            self.coder,
+            combine=s["combine"],
+            max_shift=s["max_shift"],
+            q_range=q_range(self.cfg.task, self.geometry),
+            average_from=s["average_from"],
+            sweep=sweep,
+        )
+        depth = self.head(reading.shift.reshape(-1, 1).to(self.device)).reshape(-1).cpu()
+        conf = confidence_from_evidence(ev, depth, self.geometry, reading.clamped)
+        return depth, conf, ev
 
-    @torch.no_grad()
-    def estimate_detail(self, frames, center=None) -> DepthResult:
-        """As :meth:`estimate`, with the readings; ``center`` = (x, y) of the window in the first frame."""
+    def _stack(self, frames) -> torch.Tensor:
+        """``frames`` checked against the checkpoint's sweep → ``(1, K, H, W)`` grey float32."""
         frames = list(frames)
         if len(frames) != self.frames:
             raise ImageError(
@@ -96,9 +141,102 @@ class DepthEstimator:
                 f"(f = {cam.focal_px:.1f} px): the depth head reads eye rotations of that camera only; "
                 "resize the frames or train with task.camera set to your camera"
             )
+        return torch.from_numpy(np.stack(grey)).unsqueeze(0).to(self.device)
+
+    def default_center(self, width: int, height: int) -> tuple[float, float]:
+        """Frame 0's window centre such that, tracking at the start shift, the sweep's middle frame is looked at
+        in its centre (the object is assumed there)."""
+        cam = self.geometry.camera
+        return cam.cx + (self.frames - 1) / 2.0 * self.settings["start_shift"], cam.cy
+
+    @torch.no_grad()
+    def estimate(self, frames, center=None) -> float:
+        """Depth in metres of what the eye fixates in ``frames`` (a sequence of ``K`` numpy images, grey or RGB)."""
+        return self.estimate_detail(frames, center).depth_m
+
+    @torch.no_grad()
+    def estimate_detail(self, frames, center=None) -> DepthResult:
+        """As :meth:`estimate`, with the readings and the confidence; ``center`` = (x, y) of the window in the
+        first frame."""
+        stack = self._stack(frames)
+        h, w = stack.shape[-2:]
         cx, cy = self.default_center(w, h) if center is None else (float(center[0]), float(center[1]))
-        stack = torch.from_numpy(np.stack(grey)).unsqueeze(0).to(self.device)
-        reading = track_sweeps(stack, torch.tensor([[cx, cy]]), self.retina, self.coder, self.agent, **self.settings)
-        q = reading.shift.reshape(1, 1)
-        depth = float(self.head(q.to(self.device)).item())
-        return DepthResult(depth, float(q), reading.pair_shift[0].tolist(), reading.trace[0].tolist())
+        centers = torch.tensor([[cx, cy]])
+        reading = track_sweeps(stack, centers, self.retina, self.coder, self.agent, **self.settings)
+        depth, conf, ev = self._evidence_and_confidence(stack, centers, reading)
+        c = float(conf[0])
+        return DepthResult(
+            float(depth[0]),
+            float(reading.shift[0]),
+            reading.pair_shift[0].tolist(),
+            reading.trace[0].tolist(),
+            c,
+            c >= self.threshold,
+            ev.as_dict(0),
+        )
+
+    def grid_points(self, width: int, height: int, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """The grid of :meth:`depth_map`: cell centres every ``step`` px, ``(N, 2)`` (x, y), and whether each one's
+        windows can fit in the frames at all (``(N,)`` bool)."""
+        if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 1:
+            raise ConfigError(f"step={step!r}: the grid spacing must be a whole number of px ≥ 1")
+        if step > min(width, height):
+            raise ConfigError(
+                f"step={step} px is larger than the {width}×{height} px frames: the grid would be empty; "
+                f"use a step ≤ {min(width, height)}"
+            )
+        half = self.retina.view_size // 2
+        xs = np.arange(width // step) * step + (step - 1) / 2.0
+        ys = np.arange(height // step) * step + (step - 1) / 2.0
+        gx, gy = np.meshgrid(xs, ys)
+        pts = np.stack([gx.ravel(), gy.ravel()], 1)
+        y0 = np.round(pts[:, 1]) - half
+        fits = (
+            (y0 >= 0)
+            & (y0 + self.retina.view_size <= height)
+            & (pts[:, 0] >= half + self.settings["max_shift"])
+            & (pts[:, 0] <= width - half - 1)
+        )
+        return pts, fits
+
+    @torch.no_grad()
+    def depth_map(self, frames, step: int = 16, threshold: float | None = None) -> SweepDepthMap:
+        """Depth of every ``step``-th point of the first frame: the eye fixates all the grid's points through the
+        sweep at once (one batched :func:`track_sweeps` over points sharing the frames), each reading gets its
+        confidence, and every pixel takes its cell's estimate (NaN: no estimate, or one below ``threshold``,
+        default :attr:`threshold`).  Points whose windows cannot stay in the frames through the sweep (the left
+        part of the first frame, which the sweep's later frames no longer see, and a window's half at the top
+        and bottom) have no estimate."""
+        stack = self._stack(frames)
+        h, w = stack.shape[-2:]
+        pts, fits = self.grid_points(w, h, step)
+        if not fits.any():
+            raise ConfigError(
+                f"step={step}: no grid point of the {w}×{h} px frames leaves room for the "
+                f"{self.retina.view_size} px windows through the sweep; use a smaller step"
+            )
+        thr = self.threshold if threshold is None else float(threshold)
+        sel = np.flatnonzero(fits)
+        centers = torch.from_numpy(pts[sel]).float()
+        sweep = torch.zeros(len(sel), dtype=torch.long)
+        reading = track_sweeps(stack, centers, self.retina, self.coder, self.agent, sweep=sweep, **self.settings)
+        depth, conf, _ = self._evidence_and_confidence(stack, centers, reading, sweep)
+        point_depth = np.full(len(pts), np.nan, np.float32)
+        point_conf = np.full(len(pts), np.nan, np.float32)
+        ok = ~reading.clamped.numpy()
+        point_depth[sel[ok]] = depth.numpy()[ok]
+        point_conf[sel[ok]] = conf.numpy()[ok]
+        nx, ny = w // step, h // step
+        cell_depth = np.where(point_conf >= thr, point_depth, np.nan).reshape(ny, nx)
+        cell_conf = point_conf.reshape(ny, nx)
+        depth_map = np.full((h, w), np.nan, np.float32)
+        conf_map = np.full((h, w), np.nan, np.float32)
+        up = np.ones((step, step), np.float32)
+        depth_map[: ny * step, : nx * step] = np.kron(cell_depth, up)
+        conf_map[: ny * step, : nx * step] = np.kron(cell_conf, up)
+        return SweepDepthMap(depth_map, conf_map, pts.astype(np.float32), point_depth, point_conf, int(step), thr)
+
+
+def sweep_depth_map(estimator: DepthEstimator, frames, step: int = 16, threshold: float | None = None):
+    """:meth:`DepthEstimator.depth_map` as a function (for the ``mp-depthmap`` app)."""
+    return estimator.depth_map(frames, step=step, threshold=threshold)

@@ -30,11 +30,22 @@ PAIRS = ("all", "one")
 @dataclass
 class SweepReading:
     """``shift``: ``(B,)`` the sweep's reading of ``q`` (px); ``pair_shift``: ``(B, n_pairs)`` each pair's
-    reading; ``trace``: ``(B, n_pairs, iterations + 1)`` q before and after each action."""
+    reading; ``trace``: ``(B, n_pairs, iterations + 1)`` q before and after each action; ``pair_x``:
+    ``(B, n_pairs)`` the centre column of frame ``t``'s window in pair ``t``; ``clamped``: ``(B,)`` whether a
+    window had to be moved to stay inside the frames (its reading is then not of the point asked for)."""
 
     shift: torch.Tensor
     pair_shift: torch.Tensor
     trace: torch.Tensor
+    pair_x: torch.Tensor | None = None
+    clamped: torch.Tensor | None = None
+
+    FIELDS = ("shift", "pair_shift", "trace", "pair_x", "clamped")
+
+    @classmethod
+    def cat(cls, parts: list[SweepReading]) -> SweepReading:
+        """The readings of several batches as one (on the CPU)."""
+        return cls(*(torch.cat([getattr(p, f) for p in parts]).cpu() for f in cls.FIELDS))
 
 
 @torch.no_grad()
@@ -52,30 +63,43 @@ def track_sweeps(
     iterations: int,
     average_from: int,
     pairs: str = "all",
+    sweep: torch.Tensor | None = None,
 ) -> SweepReading:
     """Run the greedy agent on ``frames`` ``(B, K, H, W)`` (grey float) with frame 0's windows centred at
-    ``centers`` ``(B, 2)`` = (x, y) px; returns a :class:`SweepReading`."""
+    ``centers`` ``(B, 2)`` = (x, y) px; returns a :class:`SweepReading`.  With ``sweep`` (``(B,)`` long), the
+    frames are ``(N, K, H, W)`` and eye ``i`` reads sweep ``sweep[i]``: many points of one sweep share its frames
+    (a depth map) instead of each holding a copy."""
     if pairs not in PAIRS:
         raise ValueError(f"task.depth.pairs={pairs!r}: choose one of {PAIRS}")
     if not 1 <= average_from <= iterations:
         raise ValueError(f"task.depth.average_from={average_from} must lie in [1, ame_iteration={iterations}]")
-    b, k, h, w = frames.shape
+    n, k, h, w = frames.shape
     dev = frames.device
+    if sweep is None:
+        sweep = torch.arange(n, device=dev)
+    sweep = sweep.to(dev, torch.long)
+    b = int(sweep.numel())
+    if centers.shape[0] != b:
+        raise ValueError(f"{centers.shape[0]} window centres for {b} eyes")
     s = retina.view_size
     half = s // 2
     acts = torch.as_tensor(list(actions), dtype=torch.float32, device=dev)
-    flat = frames.reshape(b * k, h, w)
-    base = torch.arange(b, device=dev) * k
+    flat = frames.reshape(n * k, h, w)
+    base = sweep * k
     cx = centers[:, 0].to(dev, torch.float32).clone()
     y0 = (centers[:, 1].to(dev, torch.float32).round() - half).long()
     if (y0 < 0).any() or (y0 + s > h).any():
         raise ValueError(f"window centre rows must leave {half} px above and below in a {h} px high frame")
     n_pairs = k - 1 if pairs == "all" else 1
     q = torch.full((b,), float(start_shift), device=dev)
-    readings, traces = [], []
+    readings, traces, xs = [], [], []
+    clamped = torch.zeros(b, dtype=torch.bool, device=dev)
     for t in range(n_pairs):
         # Keep both windows inside the frames (the reading of a window that left the frame is meaningless).
-        cx = cx.clamp(half + max_shift, w - half - 1)
+        inside = cx.clamp(half + max_shift, w - half - 1)
+        clamped |= (inside - cx).abs() > 1e-3
+        cx = inside
+        xs.append(cx.clone())
         x0 = cx - half
         first = retina.crop(flat, base + t, x0, y0)
         tr = [q.clone()]
@@ -90,7 +114,7 @@ def track_sweeps(
         readings.append(tr[:, average_from:].mean(-1))
         cx = cx - q  # the eye carries its fixation into the next pair
     pair_shift = torch.stack(readings, 1)
-    return SweepReading(pair_shift.mean(1), pair_shift, torch.stack(traces, 1))
+    return SweepReading(pair_shift.mean(1), pair_shift, torch.stack(traces, 1), torch.stack(xs, 1), clamped)
 
 
 def fixation_errors(reading: SweepReading, depths: torch.Tensor, geom: SweepGeometry) -> torch.Tensor:

@@ -95,6 +95,66 @@ def render(cam: Camera, planes: list[Plane], cam_x: float) -> np.ndarray:
     return frame
 
 
+def render_depth(cam: Camera, planes: list[Plane], cam_x: float) -> np.ndarray:
+    """The ground truth of :func:`render`: ``(H, W)`` float32 depth (m) of the nearest plane each pixel centre
+    falls on (``inf`` where none), with the pixel footprint :func:`render` draws a plane with — its columns
+    ``[edge − ½, edge + width − ½)`` in pixel-centre coordinates, where ``edge`` is the projected left edge."""
+    depth = np.full((cam.height, cam.width), np.inf, np.float32)
+    cols, rows = np.arange(cam.width), np.arange(cam.height)
+    for p in sorted(planes, key=lambda p: -p.depth):
+        ppm = cam.focal_px / p.depth
+        left = cam.cx + ppm * (p.center[0] - p.size[0] / 2.0 - cam_x) - 0.5
+        top = cam.cy + ppm * (p.center[1] - p.size[1] / 2.0) - 0.5
+        in_x = (cols >= left) & (cols < left + ppm * p.size[0])
+        in_y = (rows >= top) & (rows < top + ppm * p.size[1])
+        depth[np.ix_(in_y, in_x)] = p.depth
+    return depth
+
+
+@dataclass(frozen=True)
+class SceneObject:
+    """One board of a multi-object scene (``data.objects``): ``size`` = (w, h) metres, centred ``x`` metres to the
+    right of the sweep's middle and ``y`` metres above the camera's height, at ``depth`` metres (``None``: the
+    depth the sweep is asked for), textured with image ``texture`` of the set (``None``: a random one)."""
+
+    size: tuple[float, float]
+    x: float = 0.0
+    y: float = 0.0
+    depth: float | None = None
+    texture: int | None = None
+
+
+def parse_objects(spec) -> list[SceneObject] | None:
+    """``data.objects`` (``None`` or a list of mappings with ``size``, ``x``, ``y``, ``depth``, ``texture``) →
+    :class:`SceneObject` s; raises ``ValueError`` naming what is wrong."""
+    if spec is None:
+        return None
+    objects = []
+    for i, o in enumerate(spec):
+        o = dict(o)
+        unknown = set(o) - {"size", "x", "y", "depth", "texture"}
+        if unknown:
+            raise ValueError(f"data.objects[{i}]: unknown keys {sorted(unknown)}; give size, x, y, depth, texture")
+        if "size" not in o or len(o["size"]) != 2 or min(float(v) for v in o["size"]) <= 0:
+            raise ValueError(f"data.objects[{i}]: size must be [width, height] in metres, both > 0")
+        depth = o.get("depth")
+        if depth is not None and not float(depth) > 0:
+            raise ValueError(f"data.objects[{i}].depth={depth}: must be > 0 (metres), or null for the sweep's depth")
+        tex = o.get("texture")
+        objects.append(
+            SceneObject(
+                (float(o["size"][0]), float(o["size"][1])),
+                float(o.get("x") or 0.0),
+                float(o.get("y") or 0.0),
+                None if depth is None else float(depth),
+                None if tex is None else int(tex),
+            )
+        )
+    if not objects:
+        raise ValueError("data.objects is empty: give at least one object, or null for the task's single object")
+    return objects
+
+
 def cover_size(img: np.ndarray, min_w: float, min_h: float) -> tuple[float, float]:
     """Size in metres of ``img`` scaled uniformly (no distortion) so that it covers ``min_w × min_h``."""
     s = max(min_w / img.shape[1], min_h / img.shape[0])
@@ -153,6 +213,31 @@ class SweepGeometry:
         planes = self.scene(obj_tex, bg_tex, depth)
         return np.stack([render(self.camera, planes, self.cam_x(k)) for k in range(self.frames)])
 
+    def background(self, bg_tex: np.ndarray) -> Plane:
+        """The background plane, large enough to fill every frame of the sweep."""
+        cam, zb = self.camera, self.background_depth
+        need_w = cam.width * zb / cam.focal_px + (self.frames - 1) * self.baseline
+        need_h = cam.height * zb / cam.focal_px
+        return Plane(bg_tex, cover_size(bg_tex, need_w * 1.05, need_h * 1.05), (self.object_x, 0.0), zb)
+
+    def object_planes(self, objects: list[SceneObject], textures: list[np.ndarray], depth: float) -> list[Plane]:
+        """The planes of ``objects`` (a depth of ``None`` is ``depth``), ``textures[i]`` on object ``i``."""
+        planes = []
+        for o, tex in zip(objects, textures):
+            z = float(depth) if o.depth is None else o.depth
+            if not z < self.background_depth:
+                raise ValueError(f"object depth {z} m must be nearer than the background at {self.background_depth} m")
+            planes.append(Plane(tex, o.size, (self.object_x + o.x, -o.y), z))
+        return planes
+
+    def render_planes(self, planes: list[Plane]) -> tuple[np.ndarray, np.ndarray]:
+        """``(frames, H, W)`` float32 frames and their per-pixel ground-truth depth (:func:`render_depth`)."""
+        ks = range(self.frames)
+        return (
+            np.stack([render(self.camera, planes, self.cam_x(k)) for k in ks]),
+            np.stack([render_depth(self.camera, planes, self.cam_x(k)) for k in ks]),
+        )
+
     def object_span_x(self, depth: float, k: int) -> tuple[float, float]:
         """Image columns ``(left, right)`` of the object's edges in frame ``k``."""
         half = self.object_size[0] / 2.0
@@ -174,12 +259,17 @@ class ShiftSweeps:
     float32 frames in [0, 1]; :mod:`motionparallax.sources.scene` has the PyBullet one.
     """
 
-    def __init__(self, images: list[np.ndarray], geometry: SweepGeometry) -> None:
+    def __init__(self, images: list[np.ndarray], geometry: SweepGeometry, objects: list[SceneObject] | None = None):
         if not images:
             raise ValueError("no images for the object and background planes")
-        self.images, self.geometry = images, geometry
+        for i, o in enumerate(objects or []):
+            if o.texture is not None and not 0 <= o.texture < len(images):
+                raise ValueError(f"data.objects[{i}].texture={o.texture}: the image set has {len(images)} images")
+        self.images, self.geometry, self.objects = images, geometry, objects
 
     def new_scene(self, depth: float, rng: np.random.Generator) -> np.ndarray:
+        if self.objects is not None:
+            return self.new_scene_with_depth(depth, rng)[0]
         n = len(self.images)
         oi = int(rng.integers(n))
         bi = int(rng.integers(n - 1)) if n > 1 else 0
@@ -187,3 +277,32 @@ class ShiftSweeps:
         w, h = self.geometry.object_size
         obj = crop_to_aspect(self.images[oi], w / h, rng)
         return self.geometry.render_sweep(obj, self.images[bi], float(depth))
+
+    def new_scene_with_depth(self, depth: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """A new scene's frames and per-pixel ground-truth depth, both ``(K, H, W)`` float32; with ``data.objects``
+        its boards before the background, else the task's single object."""
+        n = len(self.images)
+        if self.objects is None:
+            objects = [SceneObject(tuple(self.geometry.object_size))]
+        else:
+            objects = self.objects
+        picks = list(rng.permutation(n)) * (len(objects) + 2)
+        textures, used = [], set()
+        for o in objects:
+            i = o.texture if o.texture is not None else next(j for j in picks if j not in used or len(used) >= n)
+            used.add(int(i))
+            textures.append(crop_to_aspect(self.images[int(i)], o.size[0] / o.size[1], rng))
+        bg = next((j for j in picks if j not in used), picks[0])
+        planes = [self.geometry.background(self.images[int(bg)])]
+        planes += self.geometry.object_planes(objects, textures, depth)
+        return self.geometry.render_planes(planes)
+
+
+def attach_objects(source, data_cfg):
+    """Give a :class:`ShiftSweeps` the boards of ``data.objects`` (a no-op without them or for other sources, which
+    read ``data.objects`` themselves); returns ``source``."""
+    spec = data_cfg.get("objects") if data_cfg is not None else None
+    if spec is not None and isinstance(source, ShiftSweeps):
+        objects = parse_objects(spec)
+        ShiftSweeps.__init__(source, source.images, source.geometry, objects)
+    return source

@@ -15,3 +15,7 @@ object_scale: 1.0
 light_ambient: 0.6      # TinyRenderer lighting, light from behind the camera, no shadows
 light_diffuse: 0.4
 cache_dir: null         # a folder to keep rendered sweeps in, shared by later runs and evaluations (null: memory only)
+objects: null           # several boards before the background instead of the task's one object, e.g.
+                        # [{size: [0.5, 0.6], x: 0.2, y: 0.0, depth: 1.2, texture: null}, ...]: size (w, h) m, centre x m right
+                        # of the sweep's middle and y m above the eye, depth m (null: the sweep's depth), texture: image index
+                        # (null: random). Used by the evaluation (multi-object sweeps, depth maps), not by training

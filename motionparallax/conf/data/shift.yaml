@@ -8,3 +8,7 @@ max_disparity: 10       # input disparities in [-max, max] px
 integer_disparity: true # whole-pixel disparities (the thesis); false = continuous
 max_vergence: 16        # the vergence is clipped to [-max, max] px
 random_center: true     # windows at random positions (false: the image centre, as the thesis)
+objects: null           # several boards before the background instead of the task's one object, e.g.
+                        # [{size: [0.5, 0.6], x: 0.2, y: 0.0, depth: 1.2, texture: null}, ...]: size (w, h) m, centre x m right
+                        # of the sweep's middle and y m above the eye, depth m (null: the sweep's depth), texture: image index
+                        # (null: random). Used by the evaluation (multi-object sweeps, depth maps), not by training

@@ -1,0 +1,231 @@
+"""How far to trust a sweep's depth: evidence the framework already computes, and one calibrated confidence.
+
+After the greedy eye has read a sweep (:func:`motionparallax.depth.readout.track_sweeps`) the coder is asked
+once more, with no learning, how well it reconstructs each pair at and around the reading.  A good reading sits
+in a sharp, unique minimum of the reconstruction error ``e(q)`` that every pair of the sweep agrees on; the
+readings that fail (a textureless window, a periodic texture, a window that mixes objects at different depths,
+an eye that ran to the end of its range) break one of these.  :func:`sweep_evidence` measures, per sweep:
+
+* ``pair_spread_px``: the standard deviation of the pairs' readings of ``q`` (one rigid object: they agree);
+* ``jitter_px``: how much ``q`` still moves over a pair's averaging actions (mean over pairs; a policy that
+  settled holds still);
+* ``sharpness``: the curvature of ``e`` around the reading (a parabola fitted to ``e`` at ``±offsets`` px),
+  relative to ``e`` at the reading (the median pair);
+* ``offset_px``: how far the lowest ``e`` of those offsets lies from the reading (the median pair);
+* ``ambiguity``: ``e`` at the reading over the lowest ``e`` at least ``guard`` px away, over the scanned range of
+  plausible ``q`` (≥ 1: another shift explains the pair as well — an aliased or flat texture; the worst pair);
+* ``texture``: the standard deviation of grey levels in frame 0's window;
+* ``in_range``: whether ``q`` lies within the calibrated range of the depth head (plus a margin).
+
+:func:`confidence_from_evidence` folds them into one number in ``[0, 1]``: an expected depth uncertainty
+``σ_d`` (the spread of ``q`` turned into metres through ``∂d/∂q = −d²/(f·b)``) scaled down by the sharpness and
+uniqueness of the minimum, ``confidence = 1 / (1 + σ_d / σ₀)`` times gates for ``in_range`` and a window left
+inside the frames.  Its form has no fitted parameters; the threshold that decides which estimates to keep
+(``task.depth.confidence_threshold``) was chosen on photographs that neither training nor the test set uses
+(see ``docs/sweep_maps.md``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from motionparallax.envs.vergence import encode_views
+
+DEFAULT_THRESHOLD = 0.5  # the keep threshold of checkpoints whose config predates task.depth.confidence_threshold
+
+
+@dataclass
+class SweepEvidence:
+    """Per sweep, ``(B,)`` each: see the module docstring."""
+
+    pair_spread_px: torch.Tensor
+    jitter_px: torch.Tensor
+    sharpness: torch.Tensor
+    offset_px: torch.Tensor
+    ambiguity: torch.Tensor
+    texture: torch.Tensor
+    in_range: torch.Tensor
+
+    FIELDS = ("pair_spread_px", "jitter_px", "sharpness", "offset_px", "ambiguity", "texture", "in_range")
+
+    def as_dict(self, i: int) -> dict:
+        return {f: float(getattr(self, f)[i]) for f in self.FIELDS}
+
+    @classmethod
+    def cat(cls, parts: list[SweepEvidence]) -> SweepEvidence:
+        return cls(*(torch.cat([getattr(p, f) for p in parts]).cpu() for f in cls.FIELDS))
+
+
+@torch.no_grad()
+def reconstruction_errors(
+    flat: torch.Tensor,
+    first_index: torch.Tensor,
+    x0: torch.Tensor,
+    y0: torch.Tensor,
+    shifts: torch.Tensor,
+    retina,
+    coder,
+    combine: str,
+    chunk: int = 2048,
+) -> torch.Tensor:
+    """``e(q)`` summed over scales for windows ``(M,)`` of frames ``first_index`` (at ``x0``, ``y0``) against frame
+    ``first_index + 1`` shifted by each of ``shifts`` ``(M, Q)``; returns ``(M, Q)``."""
+    m, nq = shifts.shape
+    idx = first_index.repeat_interleave(nq)
+    xs = x0.repeat_interleave(nq)
+    ys = y0.repeat_interleave(nq)
+    qs = shifts.reshape(-1)
+    out = []
+    for i in range(0, idx.numel(), chunk):
+        sl = slice(i, i + chunk)
+        first = retina.crop(flat, idx[sl], xs[sl], ys[sl])
+        second = retina.crop(flat, idx[sl] + 1, xs[sl] - qs[sl], ys[sl])
+        _, err = encode_views(retina, coder, combine, first, second)
+        out.append(err.sum(-1))
+    return torch.cat(out).reshape(m, nq)
+
+
+@torch.no_grad()
+def sweep_evidence(
+    frames: torch.Tensor,
+    centers: torch.Tensor,
+    reading,
+    retina,
+    coder,
+    *,
+    combine: str,
+    max_shift: float,
+    q_range: tuple[float, float],
+    average_from: int,
+    sweep: torch.Tensor | None = None,
+    offsets=(-3.0, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 3.0),
+    guard: float = 3.0,
+    scan_step: float = 2.0,
+    margin: float = 4.0,
+) -> SweepEvidence:
+    """The evidence of :class:`SweepEvidence` for ``reading`` (a :class:`SweepReading` of ``frames``/``centers``
+    as :func:`track_sweeps` was given them); ``q_range``: the ``q`` of the depth head's farthest and nearest
+    calibrated depths (px)."""
+    n, k, h, w = frames.shape
+    dev = frames.device
+    if sweep is None:
+        sweep = torch.arange(n, device=dev)
+    sweep = sweep.to(dev, torch.long)
+    b = int(sweep.numel())
+    s = retina.view_size
+    half = s // 2
+    pair_q = reading.pair_shift.to(dev)  # (B, P)
+    p = pair_q.shape[1]
+    flat = frames.reshape(n * k, h, w)
+    y0 = (centers[:, 1].to(dev, torch.float32).round() - half).long()
+    x0 = reading.pair_x.to(dev) - half  # (B, P)
+    first_index = (sweep.unsqueeze(1) * k + torch.arange(p, device=dev)).reshape(-1)
+    lo, hi = float(q_range[0]) - margin, float(q_range[1]) + margin
+    grid = torch.arange(max(lo, 0.0), min(hi, max_shift) + 1e-6, scan_step, device=dev)
+    q = pair_q.reshape(-1, 1)
+    off = torch.as_tensor(list(offsets), dtype=torch.float32, device=dev)
+    if not (off == 0).any():
+        raise ValueError("offsets must contain 0 (the reading itself)")
+    no = off.numel()
+    shifts = torch.cat([(q + off).clamp(0, max_shift), grid.expand(q.shape[0], -1)], 1)
+    e = reconstruction_errors(
+        flat, first_index, x0.reshape(-1), y0.repeat_interleave(p), shifts, retina, coder, combine
+    ).reshape(b, p, -1)
+    local, scan = e[..., :no], e[..., no:]
+    e0 = local[..., int((off == 0).nonzero()[0])].clamp_min(1e-8)
+    # Least-squares parabola e ≈ a·δ² + c·δ + e_c over the offsets: a/e0 is the sharpness of the minimum.
+    basis = torch.stack([off.pow(2), off, torch.ones_like(off)], 1)  # (O, 3)
+    coef = torch.linalg.lstsq(basis, local.reshape(-1, no).T).solution  # (3, B·P)
+    sharp = (coef[0].reshape(b, p) / e0).median(1).values
+    offset = off[local.argmin(-1)].abs().median(1).values
+    far = (grid.view(1, 1, -1) - pair_q.unsqueeze(-1)).abs() >= guard
+    e_far = torch.where(far, scan, torch.full_like(scan, float("inf"))).min(-1).values
+    ambiguity = (e0 / e_far.clamp_min(1e-8)).max(1).values
+    ambiguity = torch.where(torch.isfinite(ambiguity), ambiguity, torch.zeros_like(ambiguity))
+    spread = pair_q.std(1, unbiased=False) if p > 1 else torch.zeros(b, device=dev)
+    jitter = reading.trace[..., average_from:].to(dev).std(-1, unbiased=False).mean(1)
+    win = retina.crop(flat, sweep * k, x0[:, 0], y0)
+    texture = win.reshape(b, -1).std(-1)
+    qs = reading.shift.to(dev)
+    in_range = (qs >= lo) & (qs <= hi)
+    return SweepEvidence(
+        spread.cpu(), jitter.cpu(), sharp.cpu(), offset.cpu(), ambiguity.cpu(), texture.cpu(), in_range.cpu()
+    )
+
+
+def q_range(task_cfg, geom) -> tuple[float, float]:
+    """``f·b/d`` at the task's farthest and nearest training depths: the range the depth head was calibrated on."""
+    cam = geom.camera
+    return cam.shift_px(geom.baseline, float(task_cfg.depth_max)), cam.shift_px(
+        geom.baseline, float(task_cfg.depth_min)
+    )
+
+
+def confidence_from_evidence(
+    ev: SweepEvidence, depth: torch.Tensor, geom, clamped: torch.Tensor | None = None, sigma0_m: float = 0.01
+) -> torch.Tensor:
+    """One confidence in ``[0, 1]`` per sweep from its :class:`SweepEvidence` and depth estimate (m)."""
+    d = depth.detach().cpu().clamp_min(1e-3)
+    dd_dq = d.pow(2) / (geom.camera.focal_px * geom.baseline)  # |∂d/∂q|, m per px
+    sigma_q = torch.sqrt(ev.pair_spread_px.pow(2) + ev.jitter_px.pow(2))
+    sigma_d = dd_dq * sigma_q
+    conf = 1.0 / (1.0 + sigma_d / sigma0_m)
+    conf = torch.where(ev.in_range, conf, torch.zeros_like(conf))
+    if clamped is not None:
+        conf = torch.where(clamped.cpu(), torch.zeros_like(conf), conf)
+    return conf
+
+
+FRACTIONS = tuple(round(0.1 * i, 1) for i in range(1, 11))
+
+
+def sparsification(errors, confidence, fractions=FRACTIONS) -> list[dict]:
+    """The sparsification curve: for each fraction ``x``, the error of the ``x`` most confident estimates
+    (``{fraction, n, mae_m, max_abs_m, min_confidence}``); a calibrated confidence makes the error fall as ``x``
+    does."""
+    err = torch.as_tensor(errors, dtype=torch.float64).abs().reshape(-1)
+    conf = torch.as_tensor(confidence, dtype=torch.float64).reshape(-1)
+    order = torch.argsort(conf, descending=True, stable=True)
+    rows = []
+    for x in fractions:
+        n = max(1, int(round(float(x) * err.numel())))
+        sel = order[:n]
+        rows.append(
+            {
+                "fraction": float(x),
+                "n": n,
+                "mae_m": err[sel].mean().item(),
+                "max_abs_m": err[sel].max().item(),
+                "min_confidence": conf[sel].min().item(),
+            }
+        )
+    return rows
+
+
+def kept_stats(errors, confidence, threshold: float) -> dict:
+    """``{kept_fraction, mae_kept_m, max_abs_kept_m, n_kept}`` of the estimates whose confidence reaches
+    ``threshold`` (the errors of none kept are NaN)."""
+    err = torch.as_tensor(errors, dtype=torch.float64).abs().reshape(-1)
+    keep = torch.as_tensor(confidence, dtype=torch.float64).reshape(-1) >= threshold
+    n = int(keep.sum())
+    nan = float("nan")
+    return {
+        "kept_fraction": n / max(1, err.numel()),
+        "mae_kept_m": err[keep].mean().item() if n else nan,
+        "max_abs_kept_m": err[keep].max().item() if n else nan,
+        "n_kept": n,
+    }
+
+
+def choose_threshold(errors, confidence, gross_m: float = 0.10) -> float:
+    """The lowest threshold at which no kept estimate is off by more than ``gross_m``: the rule that picked
+    ``task.depth.confidence_threshold`` on validation sweeps (never on test data)."""
+    err = torch.as_tensor(errors, dtype=torch.float64).abs().reshape(-1)
+    conf = torch.as_tensor(confidence, dtype=torch.float64).reshape(-1)
+    bad = conf[err > gross_m]
+    if bad.numel() == 0:
+        return float(conf.min()) if conf.numel() else 0.0
+    above = conf[conf > bad.max()]
+    return float(above.min()) if above.numel() else float(bad.max()) + 1e-6

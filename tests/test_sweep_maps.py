@@ -1,0 +1,172 @@
+"""Sweep confidences, sweep depth maps and multi-object scenes (issue 16, the parallax half)."""
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from motionparallax.depth.estimator import DepthEstimator, sweep_depth_map
+from motionparallax.depth.head import DepthHead
+from motionparallax.depth.sweep_confidence import (
+    SweepEvidence,
+    choose_threshold,
+    confidence_from_evidence,
+    kept_stats,
+    sparsification,
+)
+from motionparallax.runtime.schema import ConfigError
+from motionparallax.sources.images import ImageError
+from motionparallax.sources.projection import (
+    Camera,
+    SceneObject,
+    ShiftSweeps,
+    SweepGeometry,
+    parse_objects,
+    render_depth,
+)
+
+SMALL_CAMERA = ["task.camera.width=320", "task.camera.height=240", "task.object_size=[1.6,1.2]"]
+FAST = ["task.ame_iteration=4", "task.depth.average_from=2"]  # a short greedy read: the map, not the eye, is tested
+
+
+def _boards_geometry():
+    return SweepGeometry(Camera.from_fov(640, 480, 60.0), frames=5, baseline=0.1, background_depth=4.0)
+
+
+def _interior(mask):
+    """``mask`` less its one-pixel rim."""
+    return cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+
+
+def test_multi_object_sweep_ground_truth_depth_is_right():
+    geom = _boards_geometry()
+    objs = [SceneObject((0.4, 0.5), x=-0.1, y=0.05, depth=1.2), SceneObject((0.5, 0.4), x=0.25, y=-0.1, depth=1.7)]
+    flat = [np.full((60, 80), v, np.float32) for v in (0.2, 0.8)]
+    planes = [geom.background(np.full((60, 80), 0.5, np.float32)), *geom.object_planes(objs, flat, depth=1.5)]
+    frames, depth = geom.render_planes(planes)
+    assert frames.shape == depth.shape == (5, 480, 640)
+    f = geom.camera.focal_px
+    for k in range(5):
+        # Where the image is a board's pure grey, the truth names that board; and the other way round except on
+        # the one-pixel seam that bilinear drawing blends.
+        for value, z in ((0.2, 1.2), (0.8, 1.7), (0.5, 4.0)):
+            pure = np.abs(frames[k] - value) < 1e-4
+            says = depth[k] == np.float32(z)
+            assert says[_interior(pure)].all() and pure[_interior(says)].all()
+        # A board's columns are its projection: width f·w/Z, left edge at c + f·(X − w/2 − x_cam)/Z.
+        cols = np.flatnonzero((depth[k] == np.float32(1.2)).any(0))
+        left = geom.camera.cx + f * (geom.object_x - 0.1 - 0.2 - geom.cam_x(k)) / 1.2 - 0.5
+        assert cols[0] == int(np.ceil(left)) and cols.size == pytest.approx(f * 0.4 / 1.2, abs=1)
+        rows = np.flatnonzero((depth[k] == np.float32(1.2)).any(1))  # y = +0.05 m is above the eye: rows up
+        assert rows.mean() == pytest.approx(geom.camera.cy - f * 0.05 / 1.2, abs=1)
+    # Between frames the near board moves f·b/Z px to the left, the far one less.
+    for z, tol in ((1.2, 1), (1.7, 1)):
+        c0 = np.flatnonzero((depth[0] == np.float32(z)).any(0))[0]
+        c4 = np.flatnonzero((depth[4] == np.float32(z)).any(0))[0]
+        assert c0 - c4 == pytest.approx(4 * f * 0.1 / z, abs=tol)
+    # The nearer board occludes the farther one where they overlap.
+    assert render_depth(geom.camera, planes[::-1], 0.0).min() == np.float32(1.2)
+
+
+def test_shift_source_renders_configured_objects(small_images):
+    geom = _boards_geometry()
+    objs = parse_objects(
+        [{"size": [0.5, 0.5], "x": 0.1, "depth": None, "texture": 1}, {"size": [0.3, 0.3], "depth": 1.1}]
+    )
+    src = ShiftSweeps(small_images, geom, objs)
+    frames, depth = src.new_scene_with_depth(1.6, np.random.default_rng(0))
+    assert frames.shape == (5, 480, 640) and set(np.unique(depth).tolist()) == {np.float32(1.1), np.float32(1.6), 4.0}
+    assert np.array_equal(src.new_scene(1.6, np.random.default_rng(0)), frames)
+
+
+@pytest.mark.parametrize(
+    "spec, match",
+    [
+        ([{"size": [0.5]}], "size must be"),
+        ([{"size": [0.5, 0.5], "depth": -1}], "must be > 0"),
+        ([{"size": [0.5, 0.5], "colour": 1}], "unknown keys"),
+        ([], "is empty"),
+    ],
+)
+def test_bad_objects(spec, match):
+    with pytest.raises(ValueError, match=match):
+        parse_objects(spec)
+
+
+def test_object_texture_index_is_checked(small_images):
+    with pytest.raises(ValueError, match="has 3 images"):
+        ShiftSweeps(small_images, _boards_geometry(), [SceneObject((0.5, 0.5), texture=3)])
+
+
+def _evidence(spread, jitter=0.0, in_range=True):
+    n = len(spread)
+    z = torch.zeros(n)
+    return SweepEvidence(
+        torch.tensor(spread), torch.full((n,), jitter), z, z, z, z + 0.1, torch.full((n,), in_range, dtype=torch.bool)
+    )
+
+
+def test_confidence_falls_with_disagreement_and_is_zero_off_range():
+    geom = _boards_geometry()
+    d = torch.tensor([1.0, 1.0, 1.0, 2.0])
+    c = confidence_from_evidence(_evidence([0.0, 0.2, 1.0, 0.2]), d, geom)
+    assert c[0] == 1.0 and c[0] > c[1] > c[2] and c[3] < c[1]  # the same px spread is 4× the depth spread at 2 m
+    assert (confidence_from_evidence(_evidence([0.0, 0.1], in_range=False), d[:2], geom) == 0).all()
+    assert confidence_from_evidence(_evidence([0.0]), d[:1], geom, torch.tensor([True]))[0] == 0
+
+
+def test_sparsification_kept_stats_and_threshold():
+    err = torch.tensor([0.01, -0.02, 0.5, 0.005, -0.3])
+    conf = torch.tensor([0.9, 0.8, 0.3, 0.95, 0.5])
+    rows = sparsification(err, conf, fractions=(0.2, 0.6, 1.0))
+    assert [r["n"] for r in rows] == [1, 3, 5]
+    assert rows[0]["mae_m"] == pytest.approx(0.005) and rows[1]["max_abs_m"] == pytest.approx(0.02)
+    assert rows[2]["mae_m"] == pytest.approx(float(err.abs().mean()))
+    thr = choose_threshold(err, conf, gross_m=0.1)
+    assert thr == pytest.approx(0.8)
+    k = kept_stats(err, conf, thr)
+    assert k["kept_fraction"] == pytest.approx(0.6) and k["max_abs_kept_m"] == pytest.approx(0.02)
+
+
+@pytest.fixture
+def small_estimator(build_parts, small_images):
+    parts = build_parts(["task=parallax", *SMALL_CAMERA, *FAST], images=small_images, agent=True, env=False)
+    return DepthEstimator(parts.cfg, parts.retina, parts.coder, parts.agent, DepthHead())
+
+
+def _sweep(est, images, depth=1.5):
+    return ShiftSweeps(images, est.geometry).new_scene(depth, np.random.default_rng(3))
+
+
+def test_depth_map_is_one_batched_read_of_the_grid(small_estimator, small_images):
+    est = small_estimator
+    frames = list(_sweep(est, small_images))
+    m = sweep_depth_map(est, frames, step=64, threshold=0.0)
+    assert m.depth_m.shape == m.confidence.shape == (240, 320) and m.depth_m.dtype == np.float32
+    has = np.isfinite(m.point_depth_m)
+    assert 0 < has.sum() < len(m.points)  # the left and top/bottom edge cells have no estimate
+    # Each pixel holds its cell's estimate; the estimate of a point is what estimate_detail reads there.
+    i = int(np.flatnonzero(has)[0])
+    x, y = m.points[i]
+    assert m.depth_m[int(y), int(x)] == m.point_depth_m[i]
+    single = est.estimate_detail(frames, center=(float(x), float(y)))
+    assert single.depth_m == pytest.approx(float(m.point_depth_m[i]), abs=1e-4)
+    assert single.confidence == pytest.approx(float(m.point_confidence[i]), abs=1e-4)
+    # A threshold above every confidence rejects every pixel, but the confidences stay.
+    strict = est.depth_map(frames, step=64, threshold=1.01)
+    assert np.isnan(strict.depth_m).all() and np.isfinite(strict.confidence).sum() == np.isfinite(m.confidence).sum()
+
+
+def test_depth_map_refuses_bad_input(small_estimator, small_images):
+    est = small_estimator
+    frames = list(_sweep(est, small_images))
+    with pytest.raises(ImageError, match="exactly 5"):
+        est.depth_map(frames[:4])
+    with pytest.raises(ImageError, match="camera is 320×240"):
+        est.depth_map([f[:200] for f in frames])
+    with pytest.raises(ConfigError, match="grid would be empty"):
+        est.depth_map(frames, step=400)
+    with pytest.raises(ConfigError, match="whole number"):
+        est.depth_map(frames, step=0)
+    with pytest.raises(ConfigError, match="no grid point"):
+        est.depth_map(frames, step=200)
