@@ -33,7 +33,7 @@ import torch
 
 from motionparallax.envs.vergence import encode_views
 
-DEFAULT_THRESHOLD = 0.5  # the keep threshold of checkpoints whose config predates task.depth.confidence_threshold
+DEFAULT_THRESHOLD = 0.1  # the keep threshold of checkpoints whose config predates task.depth.confidence_threshold
 
 
 @dataclass
@@ -164,14 +164,25 @@ def q_range(task_cfg, geom) -> tuple[float, float]:
 
 
 def confidence_from_evidence(
-    ev: SweepEvidence, depth: torch.Tensor, geom, clamped: torch.Tensor | None = None, sigma0_m: float = 0.01
+    ev: SweepEvidence,
+    depth: torch.Tensor,
+    geom,
+    clamped: torch.Tensor | None = None,
+    sigma0_m: float = 0.01,
+    unique_margin: float = 0.1,
 ) -> torch.Tensor:
-    """One confidence in ``[0, 1]`` per sweep from its :class:`SweepEvidence` and depth estimate (m)."""
+    """One confidence in ``[0, 1]`` per sweep from its :class:`SweepEvidence` and depth estimate (m):
+    ``u / (1 + σ_d/σ₀)``.  ``u = clamp((1 − ambiguity)/unique_margin, 0, 1)``: 1 when ``e`` at the reading is
+    ``unique_margin`` (10 %) below its value at any other plausible shift, 0 when some other shift explains the
+    pairs as well.  ``σ_d = |∂d/∂q|·σ_q`` with ``σ_q = √(spread² + jitter² + offset²)`` px and
+    ``|∂d/∂q| = d²/(f·b)``: the disagreement of the pairs, the policy's unrest and the distance from the reading to
+    the minimum of ``e``, in metres at the estimated depth; ``σ₀`` = 1 cm.  0 for a reading outside the calibrated
+    range or of windows that had to be moved to stay in the frames."""
     d = depth.detach().cpu().clamp_min(1e-3)
     dd_dq = d.pow(2) / (geom.camera.focal_px * geom.baseline)  # |∂d/∂q|, m per px
-    sigma_q = torch.sqrt(ev.pair_spread_px.pow(2) + ev.jitter_px.pow(2))
-    sigma_d = dd_dq * sigma_q
-    conf = 1.0 / (1.0 + sigma_d / sigma0_m)
+    sigma_q = torch.sqrt(ev.pair_spread_px.pow(2) + ev.jitter_px.pow(2) + ev.offset_px.pow(2))
+    unique = ((1.0 - ev.ambiguity) / unique_margin).clamp(0.0, 1.0)
+    conf = unique / (1.0 + dd_dq * sigma_q / sigma0_m)
     conf = torch.where(ev.in_range, conf, torch.zeros_like(conf))
     if clamped is not None:
         conf = torch.where(clamped.cpu(), torch.zeros_like(conf), conf)
