@@ -24,7 +24,7 @@ from motionparallax.apps.plots import plot_ame_curve, plot_tracking
 from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint
 from motionparallax.runtime.cli import CONF_DIR, run_app
 from motionparallax.runtime.factory import build_vergence_env, load_trained, seed_everything
-from motionparallax.runtime.schema import check_overrides
+from motionparallax.runtime.schema import ConfigError, check_overrides
 
 
 def trial_disparities(n: int, max_disparity: float, integer: bool) -> torch.Tensor:
@@ -149,11 +149,96 @@ def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out
     t = tcfg.task
     head = DepthHead(int(t.depth.hidden))
     head.load_state_dict(ck["depth_head"])
+    from motionparallax.sources.projection import attach_objects
+
     source = build_sweep_source(tcfg)
     try:
+        attach_objects(source, tcfg.data)
+        if getattr(source, "objects", None) is not None:
+            return _evaluate_maps(cfg, tcfg, retina, coder, agent, head, source, out_dir)
         return _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir)
     finally:  # the rig (data=serial): table stopped, port closed
         close_source(source)
+
+
+def _threshold(cfg, tcfg) -> float:
+    """The keep threshold: ``parallax.confidence_threshold``, else the checkpoint's, else the default."""
+    from motionparallax.depth.sweep_confidence import DEFAULT_THRESHOLD
+
+    value = cfg.parallax.get("confidence_threshold")
+    if value is None:
+        value = tcfg.task.depth.get("confidence_threshold")
+    value = DEFAULT_THRESHOLD if value is None else float(value)
+    if not 0.0 <= value <= 1.0:
+        raise ConfigError(f"parallax.confidence_threshold={value}: a confidence lies in [0, 1]")
+    return value
+
+
+def _evaluate_maps(cfg, tcfg, retina, coder, agent, head, source, out_dir: Path) -> dict:
+    """``data.objects``: depth maps of ``parallax.map_scenes`` multi-object sweeps (new textures each) against
+    their per-pixel ground truth (:func:`~motionparallax.depth.estimator.score_depth_map`; the boards are what is
+    nearer than the background), and ``depth_map.png`` of the first."""
+    from motionparallax.depth.estimator import DepthEstimator, score_depth_map
+
+    est = DepthEstimator(tcfg, retina, coder, agent, head, tcfg.device)
+    rng = np.random.default_rng(int(cfg.seed))
+    threshold = _threshold(cfg, tcfg)
+    step = int(cfg.parallax.map_step)
+    scores, first = [], None
+    for _ in range(int(cfg.parallax.map_scenes)):
+        frames, truth = source.new_scene_with_depth(float(tcfg.task.depth_min), rng)
+        m = est.depth_map(list(frames), step=step, threshold=threshold)
+        scores.append(score_depth_map(m, truth, source.geometry, retina.view_size, source.geometry.background_depth))
+        if first is None:
+            first = (frames[0], truth[0], m)
+    n_single = sum(s["n_single"] for s in scores)
+    n_kept = sum(s["n_kept"] for s in scores)
+    kept_single = [s["coverage"] * s["n_single"] for s in scores]
+
+    def wmean(key, weights):
+        pairs = [(s[key], wt) for s, wt in zip(scores, weights) if wt and np.isfinite(s[key])]
+        return sum(v * wt for v, wt in pairs) / sum(wt for _, wt in pairs) if pairs else float("nan")
+
+    metrics = {
+        "task": "parallax",
+        "objects": OmegaConf.to_container(tcfg.data.objects, resolve=True),
+        "depth_confidence_threshold": threshold,
+        "depthmap_step_px": step,
+        "depthmap_scenes": len(scores),
+        "depthmap_single_points": n_single,
+        "depthmap_coverage_single": sum(kept_single) / max(1, n_single),
+        "depthmap_mae_single_m": wmean("mae_m", kept_single),
+        "depthmap_max_abs_single_m": max((s["max_abs_m"] for s in scores if np.isfinite(s["max_abs_m"])), default=None),
+        "depthmap_kept_points": n_kept,
+        "depthmap_gross_fraction": wmean("gross_fraction", [s["n_kept"] for s in scores]),
+        "depthmap_mixed_kept_fraction": wmean("mixed_kept_fraction", [s["n_kept"] for s in scores]),
+        "depthmap_per_scene": scores,
+    }
+    plot_depth_map(*first, out_dir / "depth_map.png")
+    return metrics
+
+
+def plot_depth_map(frame: np.ndarray, truth: np.ndarray, dmap, path: Path) -> None:
+    """Frame 0, the true depth, the kept depth map and the confidence, side by side (Figure API, no pyplot)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(12, 3.2))
+    axes = fig.subplots(1, 4)
+    near = truth < np.nanmax(truth)  # the objects, not the background
+    lo, hi = (float(truth[near].min()), float(truth[near].max())) if near.any() else (1.0, 2.0)
+    axes[0].imshow(frame, cmap="gray")
+    im = axes[1].imshow(np.where(near, truth, np.nan), vmin=lo, vmax=hi)
+    axes[2].imshow(dmap.depth_m, vmin=lo, vmax=hi)
+    ic = axes[3].imshow(dmap.confidence, vmin=0, vmax=1)
+    for ax, title in zip(
+        axes, ("frame 0", "true depth (m, objects)", f"kept depth (≥ {dmap.threshold:g})", "confidence")
+    ):
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    fig.colorbar(im, ax=axes[2], fraction=0.046)
+    fig.colorbar(ic, ax=axes[3], fraction=0.046)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
 
 
 def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir: Path) -> dict:
@@ -162,7 +247,6 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
     from motionparallax.depth.calibration import read_depths
     from motionparallax.depth.readout import fixation_errors
     from motionparallax.depth.sweep_confidence import (
-        DEFAULT_THRESHOLD,
         confidence_from_evidence,
         kept_stats,
         sparsification,
@@ -187,10 +271,7 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
     tr, rd = out["training"], out["random"]
     err_tr, err_rd = tr["est"] - tr["d"], rd["est"] - rd["d"]
     table, table_rand = depth_rows(tr["d"], tr["est"]), depth_rows(rd["d"], rd["est"])
-    threshold = cfg.parallax.get("confidence_threshold")
-    if threshold is None:
-        threshold = t.depth.get("confidence_threshold")
-    threshold = DEFAULT_THRESHOLD if threshold is None else float(threshold)
+    threshold = _threshold(cfg, tcfg)
     kept_tr = kept_stats(err_tr, tr["conf"], threshold)
     kept_rd = kept_stats(err_rd, rd["conf"], threshold)
     curve = {
@@ -299,9 +380,10 @@ def main(cfg: DictConfig) -> float:
         "depth_confidence",
         "depth_evidence",
         "depth_sparsification",
+        "depthmap_per_scene",
     )  # in metrics.json, not on the terminal
     print(json.dumps({k: v for k, v in m.items() if k not in long}, indent=2))
-    return m["ame_px"] if "ame_px" in m else m["depth_mae_m"]
+    return m["ame_px"] if "ame_px" in m else m.get("depth_mae_m", m.get("depthmap_mae_single_m"))
 
 
 if __name__ == "__main__":

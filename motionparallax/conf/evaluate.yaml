@@ -23,6 +23,8 @@ parallax:              # task=parallax checkpoints: fresh sweeps of the (test) i
   sweeps_per_depth: 10 # sweeps (new scene each) per depth
   random_depths: [1.25, 1.53, 1.77, 1.92]  # table 3.2's depths ...
   random_uniform: 16   # ... plus this many uniform in [depth_min, depth_max], drawn from `seed`
+  map_scenes: 2        # with data.objects: depth maps of this many multi-object sweeps (new textures each) ...
+  map_step: 16         # ... fixating every map_step-th px of the first frame
   confidence_threshold: null  # keep estimates of at least this confidence; null = the checkpoint's task.depth one
 tracking:              # vergence, fig. 2.13/2.14: input disparity steps, vergence follows
   steps_per_disparity: 20

@@ -240,3 +240,60 @@ class DepthEstimator:
 def sweep_depth_map(estimator: DepthEstimator, frames, step: int = 16, threshold: float | None = None):
     """:meth:`DepthEstimator.depth_map` as a function (for the ``mp-depthmap`` app)."""
     return estimator.depth_map(frames, step=step, threshold=threshold)
+
+
+def single_object_points(truth: np.ndarray, points: np.ndarray, geom, view: int) -> tuple[np.ndarray, np.ndarray]:
+    """For a sweep's per-pixel ground truth ``truth`` ``(K, H, W)`` (m) and grid ``points`` ``(N, 2)`` of its
+    first frame: each point's true depth ``(N,)`` and whether its windows see one object only ``(N,)`` bool — the
+    ``view`` px window centred on the point in frame 0 and, tracked at the point's true image motion ``f·b/Z``, in
+    every later frame holds that one depth and lies inside the frame."""
+    k, h, w = truth.shape
+    half = view // 2
+    z = np.full(len(points), np.nan, np.float32)
+    single = np.zeros(len(points), bool)
+    for i, (x, y) in enumerate(points):
+        xi, yi = int(round(x)), int(round(y))
+        if not (0 <= xi < w and 0 <= yi < h):
+            continue
+        z[i] = truth[0, yi, xi]
+        if not np.isfinite(z[i]):
+            continue
+        q = geom.camera.shift_px(geom.baseline, float(z[i]))
+        ok = yi - half >= 0 and yi + half <= h
+        for t in range(k):
+            if not ok:
+                break
+            c = int(round(x - t * q))
+            ok = (
+                c - half >= 0
+                and c + half <= w
+                and bool((truth[t, yi - half : yi + half, c - half : c + half] == z[i]).all())
+            )
+        single[i] = ok
+    return z, single
+
+
+def score_depth_map(dmap: SweepDepthMap, truth: np.ndarray, geom, view: int, objects_only: float | None = None) -> dict:
+    """How a :class:`SweepDepthMap` compares with its sweep's per-pixel ground truth, per grid point (each stands
+    for its cell's pixels): over the points nearer than ``objects_only`` m (the boards, not the wall; ``None``: all)
+    whose windows see one object — ``n_single``, ``coverage`` (the kept fraction), ``mae_m``, ``max_abs_m`` — and
+    over every kept point, ``n_kept``, ``gross_fraction`` (off by > 10 cm) and ``mixed_kept_fraction`` (kept
+    points whose windows mix depths)."""
+    z, single = single_object_points(truth, dmap.points, geom, view)
+    on = np.isfinite(z) if objects_only is None else np.isfinite(z) & (z < objects_only)
+    kept = np.isfinite(dmap.point_depth_m) & (dmap.point_confidence >= dmap.threshold)
+    err = np.abs(dmap.point_depth_m - z)
+    s = on & single
+    sk = s & kept
+    nan = float("nan")
+    return {
+        "n_single": int(s.sum()),
+        "coverage": float(sk.sum() / max(1, s.sum())),
+        "mae_m": float(err[sk].mean()) if sk.any() else nan,
+        "max_abs_m": float(err[sk].max()) if sk.any() else nan,
+        "n_kept": int(kept.sum()),
+        "gross_fraction": float((err[kept] > 0.1).mean()) if kept.any() else nan,
+        "mixed_kept_fraction": float((kept & ~single).sum() / max(1, kept.sum())),
+        "n_mixed": int((on & ~single).sum()),
+        "mixed_coverage": float((kept & on & ~single).sum() / max(1, (on & ~single).sum())),
+    }
