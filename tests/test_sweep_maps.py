@@ -170,3 +170,22 @@ def test_depth_map_refuses_bad_input(small_estimator, small_images):
         est.depth_map(frames, step=0)
     with pytest.raises(ConfigError, match="no grid point"):
         est.depth_map(frames, step=200)
+
+
+def test_pybullet_boards_and_their_ground_truth_match_the_projection(small_images):
+    pytest.importorskip("pybullet")
+    from motionparallax.sources.scene import PyBulletSweeps
+
+    geom = SweepGeometry(Camera.from_fov(160, 120, 60.0), frames=2, baseline=0.1, background_depth=4.0)
+    objs = [SceneObject((0.6, 0.5), x=-0.1, y=0.1, depth=1.2), SceneObject((0.7, 0.6), x=0.3, y=-0.15, depth=None)]
+    src = PyBulletSweeps(small_images, geom, objects=objs, eye_height=2.0)  # high: no floor in view
+    try:
+        frames, truth = src.new_scene_with_depth(1.7, np.random.default_rng(0))
+    finally:
+        src.close()
+    assert frames.shape == truth.shape == (2, 120, 160)
+    flat = [np.zeros((10, 10), np.float32)] * 2
+    planes = [geom.background(flat[0]), *geom.object_planes(objs, flat, depth=1.7)]
+    expected = np.stack([render_depth(geom.camera, planes, geom.cam_x(k)) for k in range(2)])
+    assert set(np.unique(truth).tolist()) == {np.float32(1.2), np.float32(1.7), np.float32(4.0)}
+    assert (truth == expected).mean() > 0.97  # the renderers agree but for a seam of a pixel at the edges

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from motionparallax.runtime.checkpoint import atomic_write_bytes
-from motionparallax.sources.projection import SweepGeometry, crop_to_aspect
+from motionparallax.sources.projection import SceneObject, SweepGeometry, crop_to_aspect, parse_objects
 
 
 def _quad(pb, client: int, width: float, height: float) -> int:
@@ -64,6 +64,9 @@ class PyBulletSweeps:
         cache_dir: also keep rendered sweeps on disk there (one ``.npy`` per sweep, written atomically, named
             by a hash of everything that determines the image), so that later runs and evaluations of the
             same scene do not render again.
+        objects: several textured boards (:class:`~motionparallax.sources.projection.SceneObject`, ``data.objects``)
+            in place of the one object; :meth:`new_scene_with_depth` then also gives the per-pixel ground truth,
+            read from the renderer's depth buffer.
     """
 
     def __init__(
@@ -80,6 +83,7 @@ class PyBulletSweeps:
         light_ambient: float = 0.6,
         light_diffuse: float = 0.4,
         cache_dir: str | None = None,
+        objects: list[SceneObject] | None = None,
     ) -> None:
         import pybullet as pb
         import pybullet_data
@@ -118,7 +122,24 @@ class PyBulletSweeps:
         )
         w, h = geometry.object_size
         self.object_model = object_model
-        if object_model is None:
+        self.objects = objects
+        self.truth: dict[tuple[int, float], np.ndarray] = {}
+        self.boards = []
+        for i, o in enumerate(objects or []):
+            if o.texture is not None and not 0 <= o.texture < len(textures):
+                raise ValueError(f"data.objects[{i}].texture={o.texture}: the texture set has {len(textures)} images")
+            self.boards.append(
+                pb.createMultiBody(
+                    baseMass=0,
+                    baseVisualShapeIndex=_quad(pb, self.client, *o.size),
+                    basePosition=[0, -10.0 - i, self.eye_height],  # behind the camera until a scene places it
+                    physicsClientId=self.client,
+                )
+            )
+        if objects:
+            object_model = None
+            self.object = self.body = None
+        elif object_model is None:
             self.object = pb.createMultiBody(
                 baseMass=0,
                 baseVisualShapeIndex=_quad(pb, self.client, w, h),
@@ -149,7 +170,7 @@ class PyBulletSweeps:
                 )
                 self.object = pb.createMultiBody(baseMass=0, baseVisualShapeIndex=vs, physicsClientId=self.client)
             self.body = None
-        self.cache_dir = Path(cache_dir).expanduser() if cache_dir else None
+        self.cache_dir = Path(cache_dir).expanduser() if cache_dir and not objects else None
         self._scene_hash = [
             self._hash_scene(i, textures, object_thickness, object_model, object_scale) for i in range(len(textures))
         ]
@@ -164,6 +185,13 @@ class PyBulletSweeps:
             crop = crop_to_aspect(tex, w / h, np.random.default_rng(i))
             cv2.imwrite(str(f), (np.clip(crop, 0, 1) * 255).round().astype(np.uint8))
             self._object_textures.append(pb.loadTexture(str(f), physicsClientId=self.client))
+        self._board_textures = {}
+        for j, o in enumerate(objects or []):  # each board's texture cropped to its aspect, per image, once
+            for i, tex in enumerate(textures):
+                f = Path(self._tmp.name) / f"board_{j}_{i}.png"
+                crop = crop_to_aspect(tex, o.size[0] / o.size[1], np.random.default_rng(1000 * j + i))
+                cv2.imwrite(str(f), (np.clip(crop, 0, 1) * 255).round().astype(np.uint8))
+                self._board_textures[(j, i)] = pb.loadTexture(str(f), physicsClientId=self.client)
 
     def _hash_scene(self, i: int, textures, thickness, model, scale) -> str:
         g, cam = self.geometry, self.geometry.camera
@@ -205,6 +233,21 @@ class PyBulletSweeps:
     def _set_scene(self, scene: int, depth: float) -> None:
         pb, c = self.pb, self.client
         x = self.geometry.object_x
+        if self.objects:
+            n = self.n_scenes
+            for j, (o, body) in enumerate(zip(self.objects, self.boards)):
+                z = float(depth) if o.depth is None else o.depth
+                pb.resetBasePositionAndOrientation(
+                    body, [x + o.x, z, self.eye_height + o.y], [0, 0, 0, 1], physicsClientId=c
+                )
+                tex = o.texture if o.texture is not None else (scene + 2 + j) % n
+                pb.changeVisualShape(
+                    body, -1, textureUniqueId=self._board_textures[(j, tex)], rgbaColor=[1, 1, 1, 1], physicsClientId=c
+                )
+            pb.changeVisualShape(
+                self.wall, -1, textureUniqueId=self.textures[(scene + 1) % n], rgbaColor=[1, 1, 1, 1], physicsClientId=c
+            )
+            return
         pb.resetBasePositionAndOrientation(self.object, [x, depth, self.eye_height], [0, 0, 0, 1], physicsClientId=c)
         if self.body is not None:
             pb.resetBasePositionAndOrientation(
@@ -229,7 +272,7 @@ class PyBulletSweeps:
         pb, cam, h = self.pb, self.geometry.camera, self.eye_height
         view = pb.computeViewMatrix([cam_x, 0, h], [cam_x, 1, h], [0, 0, 1], physicsClientId=self.client)
         t0 = time.perf_counter()
-        _, _, rgba, _, _ = pb.getCameraImage(
+        _, _, rgba, zbuf, _ = pb.getCameraImage(
             cam.width,
             cam.height,
             view,
@@ -245,7 +288,17 @@ class PyBulletSweeps:
         self.render_seconds += time.perf_counter() - t0
         self.renders += 1
         rgb = np.asarray(rgba, np.uint8).reshape(cam.height, cam.width, 4)[..., :3]
+        self._last_depth = zbuf
         return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+
+    def _truth(self, zbuf, depths: list[float]) -> np.ndarray:
+        """Metric depth (distance from the camera plane) of a depth buffer, snapped to the boards' and the wall's
+        depths where within 5 mm of one (the floor keeps its own)."""
+        zb = np.asarray(zbuf, np.float64).reshape(self.geometry.camera.height, self.geometry.camera.width)
+        z = self.far * self.near / (self.far - (self.far - self.near) * zb)
+        for d in depths:
+            z = np.where(np.abs(z - d) < 5e-3, d, z)
+        return z.astype(np.float32)
 
     def sweep(self, scene: int, depth: float) -> np.ndarray:
         """``(K, H, W)`` float32 frames of scene ``scene`` with the object at ``depth``, rendered once then cached."""
@@ -261,7 +314,17 @@ class PyBulletSweeps:
                 self.disk_hits += 1
             else:
                 self._set_scene(*key)
-                frames = np.stack([self.render(self.geometry.cam_x(k)) for k in range(self.geometry.frames)])
+                views, truth = [], []
+                planes = [self.geometry.background_depth] + [
+                    float(depth) if o.depth is None else o.depth for o in (self.objects or [])
+                ]
+                for k in range(self.geometry.frames):
+                    views.append(self.render(self.geometry.cam_x(k)))
+                    if self.objects:
+                        truth.append(self._truth(self._last_depth, planes))
+                frames = np.stack(views)
+                if self.objects:
+                    self.truth[key] = np.stack(truth)
                 self.cache[key] = (frames * 255).round().astype(np.uint8)
                 if disk is not None:
                     atomic_write_bytes(disk, lambda f: np.save(f, self.cache[key]))
@@ -269,6 +332,14 @@ class PyBulletSweeps:
 
     def new_scene(self, depth: float, rng: np.random.Generator) -> np.ndarray:
         return self.sweep(int(rng.integers(self.n_scenes)), depth)
+
+    def new_scene_with_depth(self, depth: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """A scene's frames and per-pixel ground-truth depth (m), both ``(K, H, W)`` float32 (``data.objects``)."""
+        if not self.objects:
+            raise ValueError("the per-pixel ground truth of the PyBullet scene needs data.objects (its boards)")
+        scene = int(rng.integers(self.n_scenes))
+        frames = self.sweep(scene, depth)
+        return frames, self.truth[(scene, round(float(depth), 6))]
 
     def close(self) -> None:
         try:
@@ -297,4 +368,5 @@ def build_pybullet_source(cfg, geometry: SweepGeometry, textures: list[np.ndarra
         light_ambient=float(d.light_ambient),
         light_diffuse=float(d.light_diffuse),
         cache_dir=d.get("cache_dir"),
+        objects=parse_objects(d.get("objects")),
     )
