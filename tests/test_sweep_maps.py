@@ -189,3 +189,60 @@ def test_pybullet_boards_and_their_ground_truth_match_the_projection(small_image
     expected = np.stack([render_depth(geom.camera, planes, geom.cam_x(k)) for k in range(2)])
     assert set(np.unique(truth).tolist()) == {np.float32(1.2), np.float32(1.7), np.float32(4.0)}
     assert (truth == expected).mean() > 0.97  # the renderers agree but for a seam of a pixel at the edges
+
+
+@pytest.mark.slow
+def test_evaluation_reports_kept_metrics_and_maps(tmp_path, compose):
+    from hydra import compose as hcompose
+    from hydra import initialize_config_dir
+
+    from motionparallax.apps.evaluate import run_evaluation
+    from motionparallax.apps.train import run_training
+    from motionparallax.runtime.cli import CONF_DIR
+
+    cfg = compose(
+        [
+            "task=parallax",
+            "train.steps=40",
+            "train.log_every=20",
+            "train.progress=false",
+            "task.depth.calibration_sweeps=2",
+            "data.builtin_count=3",
+            "data.builtin_size=200",
+        ]
+    )
+    run_training(cfg, tmp_path / "run")
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        ev = hcompose(
+            "evaluate",
+            [
+                f"checkpoint={tmp_path / 'run'}",
+                "parallax.sweeps_per_depth=1",
+                "parallax.random_uniform=2",
+                "parallax.confidence_threshold=0.2",
+            ],
+        )
+        m = run_evaluation(ev, tmp_path / "ev")
+        maps = hcompose(
+            "evaluate",
+            [
+                f"checkpoint={tmp_path / 'run'}",
+                "parallax.map_scenes=1",
+                "parallax.map_step=64",
+                "data.objects=[{size:[0.6,0.5],x:-0.05,y:0.12,depth:1.2},{size:[0.7,0.6],x:0.35,y:-0.15,depth:1.7}]",
+            ],
+        )
+        mm = run_evaluation(maps, tmp_path / "maps")
+    assert m["depth_confidence_threshold"] == 0.2 and m["n_sweeps"] == {"training": 11, "random": 6}
+    for key in ("depth_kept_fraction", "depth_random_kept_fraction"):
+        assert 0.0 <= m[key] <= 1.0
+    conf = torch.tensor(m["depth_confidence"]["training"])
+    kept = conf >= 0.2
+    err = torch.tensor(m["depth_errors_m"]["training"]).abs()
+    assert m["depth_kept_fraction"] == pytest.approx(kept.float().mean().item())
+    if kept.any():
+        assert m["depth_max_abs_kept_m"] == pytest.approx(err[kept].max().item(), abs=1e-6)
+    assert [r["fraction"] for r in m["depth_sparsification"]["all"]][-1] == 1.0
+    assert (tmp_path / "ev" / "depth_sparsification.png").is_file()
+    assert mm["depthmap_scenes"] == 1 and mm["depthmap_single_points"] > 0
+    assert (tmp_path / "maps" / "depth_map.png").is_file()

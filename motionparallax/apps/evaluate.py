@@ -153,7 +153,10 @@ def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out
 
     source = build_sweep_source(tcfg)
     try:
-        attach_objects(source, tcfg.data)
+        try:
+            attach_objects(source, tcfg.data)
+        except ValueError as e:  # a malformed data.objects: one line, exit 2
+            raise ConfigError(str(e)) from None
         if getattr(source, "objects", None) is not None:
             return _evaluate_maps(cfg, tcfg, retina, coder, agent, head, source, out_dir)
         return _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir)

@@ -355,7 +355,13 @@ class PyBulletSweeps:
 
 def build_pybullet_source(cfg, geometry: SweepGeometry, textures: list[np.ndarray]) -> PyBulletSweeps:
     """The PyBullet sweep source of a ``data=pybullet`` config, its planes textured with ``textures``."""
+    from motionparallax.runtime.schema import ConfigError
+
     d = cfg.data
+    try:
+        objects = parse_objects(d.get("objects"))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     return PyBulletSweeps(
         textures,
         geometry,
@@ -368,5 +374,5 @@ def build_pybullet_source(cfg, geometry: SweepGeometry, textures: list[np.ndarra
         light_ambient=float(d.light_ambient),
         light_diffuse=float(d.light_diffuse),
         cache_dir=d.get("cache_dir"),
-        objects=parse_objects(d.get("objects")),
+        objects=objects,
     )
