@@ -27,13 +27,13 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
-from motionparallax.apps.plots import plot_ame_curve, plot_sparsification, plot_tracking
+from motionparallax.apps.plots import plot_ame_curve, plot_depth_sparsification, plot_sparsification, plot_tracking
 from motionparallax.depth import confidence as conf
 from motionparallax.depth.disparity import VergenceAgent
 from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint, load_state
 from motionparallax.runtime.cli import CONF_DIR, run_app
 from motionparallax.runtime.factory import build_vergence_env, load_trained, seed_everything
-from motionparallax.runtime.schema import check_overrides
+from motionparallax.runtime.schema import ConfigError, check_overrides
 
 
 def trial_disparities(n: int, max_disparity: float, integer: bool) -> torch.Tensor:
@@ -153,11 +153,99 @@ def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out
     t = tcfg.task
     head = DepthHead(int(t.depth.hidden))
     load_state(head, ck["depth_head"], ck, "depth head")
+    from motionparallax.sources.projection import attach_objects
+
     source = build_sweep_source(tcfg)
     try:
+        try:
+            attach_objects(source, tcfg.data)
+        except ValueError as e:  # a malformed data.objects: one line, exit 2
+            raise ConfigError(str(e)) from None
+        if getattr(source, "objects", None) is not None:
+            return _evaluate_maps(cfg, tcfg, retina, coder, agent, head, source, out_dir)
         return _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir)
     finally:  # the rig (data=serial): table stopped, port closed
         close_source(source)
+
+
+def _threshold(cfg, tcfg) -> float:
+    """The keep threshold: ``parallax.confidence_threshold``, else the checkpoint's, else the default."""
+    from motionparallax.depth.sweep_confidence import DEFAULT_THRESHOLD
+
+    value = cfg.parallax.get("confidence_threshold")
+    if value is None:
+        value = tcfg.task.depth.get("confidence_threshold")
+    value = DEFAULT_THRESHOLD if value is None else float(value)
+    if not 0.0 <= value <= 1.0:
+        raise ConfigError(f"parallax.confidence_threshold={value}: a confidence lies in [0, 1]")
+    return value
+
+
+def _evaluate_maps(cfg, tcfg, retina, coder, agent, head, source, out_dir: Path) -> dict:
+    """``data.objects``: depth maps of ``parallax.map_scenes`` multi-object sweeps (new textures each) against
+    their per-pixel ground truth (:func:`~motionparallax.depth.estimator.score_depth_map`; the boards are what is
+    nearer than the background), and ``depth_map.png`` of the first."""
+    from motionparallax.depth.estimator import DepthEstimator, score_depth_map
+
+    est = DepthEstimator(tcfg, retina, coder, agent, head, tcfg.device)
+    rng = np.random.default_rng(int(cfg.seed))
+    threshold = _threshold(cfg, tcfg)
+    step = int(cfg.parallax.map_step)
+    scores, first = [], None
+    for _ in range(int(cfg.parallax.map_scenes)):
+        frames, truth = source.new_scene_with_depth(float(tcfg.task.depth_min), rng)
+        m = est.depth_map(list(frames), step=step, threshold=threshold)
+        scores.append(score_depth_map(m, truth, source.geometry, retina.view_size, source.geometry.background_depth))
+        if first is None:
+            first = (frames[0], truth[0], m)
+    n_single = sum(s["n_single"] for s in scores)
+    n_kept = sum(s["n_kept"] for s in scores)
+    kept_single = [s["coverage"] * s["n_single"] for s in scores]
+
+    def wmean(key, weights):
+        pairs = [(s[key], wt) for s, wt in zip(scores, weights) if wt and np.isfinite(s[key])]
+        return sum(v * wt for v, wt in pairs) / sum(wt for _, wt in pairs) if pairs else float("nan")
+
+    metrics = {
+        "task": "parallax",
+        "objects": OmegaConf.to_container(tcfg.data.objects, resolve=True),
+        "depth_confidence_threshold": threshold,
+        "depthmap_step_px": step,
+        "depthmap_scenes": len(scores),
+        "depthmap_single_points": n_single,
+        "depthmap_coverage_single": sum(kept_single) / max(1, n_single),
+        "depthmap_mae_single_m": wmean("mae_m", kept_single),
+        "depthmap_max_abs_single_m": max((s["max_abs_m"] for s in scores if np.isfinite(s["max_abs_m"])), default=None),
+        "depthmap_kept_points": n_kept,
+        "depthmap_gross_fraction": wmean("gross_fraction", [s["n_kept"] for s in scores]),
+        "depthmap_mixed_kept_fraction": wmean("mixed_kept_fraction", [s["n_kept"] for s in scores]),
+        "depthmap_per_scene": scores,
+    }
+    plot_depth_map(*first, out_dir / "depth_map.png")
+    return metrics
+
+
+def plot_depth_map(frame: np.ndarray, truth: np.ndarray, dmap, path: Path) -> None:
+    """Frame 0, the true depth, the kept depth map and the confidence, side by side (Figure API, no pyplot)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(12, 3.2))
+    axes = fig.subplots(1, 4)
+    near = truth < np.nanmax(truth)  # the objects, not the background
+    lo, hi = (float(truth[near].min()), float(truth[near].max())) if near.any() else (1.0, 2.0)
+    axes[0].imshow(frame, cmap="gray")
+    im = axes[1].imshow(np.where(near, truth, np.nan), vmin=lo, vmax=hi)
+    axes[2].imshow(dmap.depth_m, vmin=lo, vmax=hi)
+    ic = axes[3].imshow(dmap.confidence, vmin=0, vmax=1)
+    for ax, title in zip(
+        axes, ("frame 0", "true depth (m, objects)", f"kept depth (≥ {dmap.threshold:g})", "confidence")
+    ):
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    fig.colorbar(im, ax=axes[2], fraction=0.046)
+    fig.colorbar(ic, ax=axes[3], fraction=0.046)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
 
 
 def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir: Path) -> dict:
@@ -165,6 +253,11 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
     from motionparallax.apps.plots import plot_depth_table, plot_error_histogram
     from motionparallax.depth.calibration import read_depths
     from motionparallax.depth.readout import fixation_errors
+    from motionparallax.depth.sweep_confidence import (
+        confidence_from_evidence,
+        kept_stats,
+        sparsification,
+    )
     from motionparallax.envs.parallax import depth_schedule
 
     t = tcfg.task
@@ -177,13 +270,22 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
     rand_depths = rand * int(p.sweeps_per_depth)
     out = {}
     for name, depths in (("training", train_depths), ("random", rand_depths)):
-        d, reading = read_depths(tcfg, retina, coder, agent, source, depths, rng)
+        d, reading, ev = read_depths(tcfg, retina, coder, agent, source, depths, rng, evidence=True)
         est = head(reading.shift.unsqueeze(-1)).squeeze(-1)
         errors = fixation_errors(reading, d, source.geometry)
-        out[name] = {"d": d, "est": est, "first_pair": errors[:, 0], "all_pairs": errors}
+        conf = confidence_from_evidence(ev, est, source.geometry, reading.clamped)
+        out[name] = {"d": d, "est": est, "first_pair": errors[:, 0], "all_pairs": errors, "conf": conf, "ev": ev}
     tr, rd = out["training"], out["random"]
     err_tr, err_rd = tr["est"] - tr["d"], rd["est"] - rd["d"]
     table, table_rand = depth_rows(tr["d"], tr["est"]), depth_rows(rd["d"], rd["est"])
+    threshold = _threshold(cfg, tcfg)
+    kept_tr = kept_stats(err_tr, tr["conf"], threshold)
+    kept_rd = kept_stats(err_rd, rd["conf"], threshold)
+    curve = {
+        "training": sparsification(err_tr, tr["conf"]),
+        "random": sparsification(err_rd, rd["conf"]),
+        "all": sparsification(torch.cat([err_tr, err_rd]), torch.cat([tr["conf"], rd["conf"]])),
+    }
     metrics = {
         "task": "parallax",
         "depth_pairs": str(t.depth.pairs),
@@ -196,14 +298,28 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
         "depth_random_mae_m": err_rd.abs().mean().item(),
         "depth_max_abs_m": torch.cat([err_tr, err_rd]).abs().max().item(),
         "depth_rmse_m": err_tr.pow(2).mean().sqrt().item(),
+        "depth_confidence_threshold": threshold,
+        "depth_kept_fraction": kept_tr["kept_fraction"],
+        "depth_mae_kept_m": kept_tr["mae_kept_m"],
+        "depth_max_abs_kept_m": kept_tr["max_abs_kept_m"],
+        "depth_random_kept_fraction": kept_rd["kept_fraction"],
+        "depth_random_mae_kept_m": kept_rd["mae_kept_m"],
+        "depth_random_max_abs_kept_m": kept_rd["max_abs_kept_m"],
+        "depth_sparsification": curve,
         "n_sweeps": {"training": len(train_depths), "random": len(rand_depths)},
         "depth_table": table,
         "depth_table_random": table_rand,
         "depth_errors_m": {"training": err_tr.tolist(), "random": err_rd.tolist()},  # per sweep, estimate − truth
+        "depth_confidence": {"training": tr["conf"].tolist(), "random": rd["conf"].tolist()},  # per sweep
+        "depth_evidence": {
+            name: {f: getattr(out[name]["ev"], f).float().tolist() for f in out[name]["ev"].FIELDS}
+            for name in ("training", "random")
+        },
     }
     plot_depth_table(table, out_dir / "depth_table.png", "Training depths (table 3.1)")
     plot_depth_table(table_rand, out_dir / "depth_table_random.png", "Random depths (table 3.2)")
     plot_error_histogram(err_tr.tolist() + err_rd.tolist(), out_dir / "depth_error_histogram.png")
+    plot_depth_sparsification(curve, threshold, kept_tr, kept_rd, out_dir / "depth_sparsification.png")
     plot_ame_curve(ck.get("history", []), out_dir / "ame_curve.png", "Training fixation AME (fig. 3.8)")
     return metrics
 
@@ -272,6 +388,10 @@ def main(cfg: DictConfig) -> float:
         "sparsification",
         "confidence",
         "abs_error_px",
+        "depth_confidence",
+        "depth_evidence",
+        "depth_sparsification",
+        "depthmap_per_scene",
     )  # in metrics.json, not on the terminal
     print(json.dumps({k: v for k, v in m.items() if k not in long}, indent=2))
-    return m["ame_px"] if "ame_px" in m else m["depth_mae_m"]
+    return m["ame_px"] if "ame_px" in m else m.get("depth_mae_m", m.get("depthmap_mae_single_m"))

@@ -89,3 +89,26 @@ def plot_sparsification(rows: list[dict], path: Path, title: str = "Vergence: er
     ax.grid(alpha=0.3)
     fig.tight_layout()
     _save(fig, path)
+
+
+def plot_depth_sparsification(curve: dict, threshold: float, kept_tr: dict, kept_rd: dict, path: Path) -> None:
+    """The depth sparsification curves (MAE and worst error of the most confident x % of the sweeps), with the
+    kept fractions at ``threshold`` marked."""
+    fig = Figure(figsize=(7, 3.5))
+    a1, a2 = fig.subplots(1, 2)
+    for name, rows in curve.items():
+        x = [100 * r["fraction"] for r in rows]
+        a1.plot(x, [100 * r["mae_m"] for r in rows], marker="o", label=name)
+        a2.plot(x, [100 * r["max_abs_m"] for r in rows], marker="o", label=name)
+    for k, ax in ((kept_tr, a1), (kept_rd, a1)):
+        ax.axvline(100 * k["kept_fraction"], color="grey", lw=0.6, ls="--")
+    a1.set_title(f"MAE of the most confident (threshold {threshold:g})", fontsize=9)
+    a2.set_title("worst error of the most confident", fontsize=9)
+    a2.set_yscale("log")
+    for ax in (a1, a2):
+        ax.set_xlabel("sweeps kept, most confident first (%)")
+        ax.set_ylabel("depth error (cm)")
+        ax.grid(alpha=0.3)
+    a1.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)
