@@ -252,3 +252,27 @@ def test_patch_map_recovers_two_depths_and_rejects_the_occluded_border():
     assert (m.grid_confidence[:, 0] == 0).mean() > 0.5
     m2 = _binocular_agent().disparity_map(left, right, step=8, disparity_range=(0, 16))
     assert m2.threshold > 0 and np.isnan(m2.disparity[:, :4]).mean() > 0.5
+
+
+@pytest.mark.parametrize(
+    "overrides,error,match",
+    [
+        (["frames=/nonexistent/dir/*.png"], "ImageError", "no file matches"),
+        (["frames=/tmp/*.png", "left=a.png", "right=b.png"], "ConfigError", "not both"),
+        ([], "ConfigError", "give left=L right=R"),
+    ],
+)
+def test_depthmap_app_modes_refuse_unclear_input(tmp_path, overrides, error, match):
+    """``mp-depthmap`` takes a stereo pair or a sweep's frames: neither, both, or a glob that matches nothing
+    is one clear error before any checkpoint is read."""
+    from hydra import compose, initialize_config_dir
+
+    from motionparallax.apps.depthmap import run_depthmap
+    from motionparallax.runtime.cli import CONF_DIR
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("depthmap", overrides=[f"checkpoint={tmp_path / 'none.pt'}", f"out={tmp_path / 'o'}", *overrides])
+    with pytest.raises(Exception, match=match) as e:
+        run_depthmap(cfg)
+    assert type(e.value).__name__ == error
+    assert not (tmp_path / "o").exists()

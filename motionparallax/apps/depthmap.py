@@ -1,4 +1,10 @@
-"""Disparity-map app: ``python -m motionparallax.apps.depthmap checkpoint=PATH left=L right=R out=DIR [gt=FILE]``.
+"""Depth-map app: ``mp-depthmap checkpoint=PATH left=L right=R out=DIR [gt=FILE]`` (vergence) or
+``mp-depthmap checkpoint=PATH frames=GLOB out=DIR [gt=FILE]`` (parallax: a lateral sweep of frames).
+
+The sweep mode runs :meth:`motionparallax.depth.estimator.DepthEstimator.depth_map` and writes ``depth.npy``,
+``confidence.npy``, ``depth.png``, ``confidence.png`` and ``summary.json``; with ``gt`` (a ``.npy`` of depths in
+metres in the first frame's pixels, NaN or ≤ 0 = unknown) it scores the map (:func:`depth_metrics`).
+The stereo mode:
 
 Runs :meth:`motionparallax.depth.disparity.VergenceAgent.disparity_map` on a rectified pair and writes
 ``disparity.npy``, ``confidence.npy`` (``H × W`` float32, NaN where there is no estimate or it was rejected),
@@ -113,7 +119,85 @@ def _save_npy(path: Path, a: np.ndarray) -> None:
     atomic_write_bytes(path, lambda f: np.save(f, a, allow_pickle=False))
 
 
+def depth_metrics(depth_m: np.ndarray, gt: np.ndarray) -> dict:
+    """Over the pixels with a ground-truth depth: ``coverage``, and over those covered the ``mae_m`` and the
+    fraction of gross errors (``gross_10cm``: off by more than 10 cm)."""
+    if depth_m.shape != gt.shape:
+        raise ImageError(f"gt is {gt.shape[1]}×{gt.shape[0]} px, the map {depth_m.shape[1]}×{depth_m.shape[0]}")
+    known = np.isfinite(gt) & (gt > 0)
+    have = known & np.isfinite(depth_m)
+    e = np.abs(depth_m[have] - gt[have])
+    n = int(known.sum())
+    return {
+        "gt_pixels": n,
+        "coverage": float(have.sum() / max(n, 1)),
+        "mae_m": float(e.mean()) if e.size else float("nan"),
+        "gross_10cm": float((e > 0.10).mean()) if e.size else float("nan"),
+    }
+
+
+def run_sweep_depthmap(cfg: DictConfig) -> dict:
+    """The parallax mode: ``frames`` (a glob of the sweep's K frames, in sweep order by name) → a depth map."""
+    import glob
+    import time
+
+    import torch
+
+    from motionparallax.depth.estimator import DepthEstimator
+
+    if cfg.left or cfg.right:
+        raise ConfigError("give either frames=GLOB (a parallax sweep) or left=L right=R (a stereo pair), not both")
+    files = sorted(glob.glob(str(cfg.frames)))
+    if not files:
+        raise ImageError(f"frames={cfg.frames}: no file matches; quote the glob, e.g. frames='sweep/*.png'")
+    step = 16 if cfg.step is None else int(cfg.step)
+    if step < 1:
+        raise ConfigError(f"step={cfg.step}: the grid step must be ≥ 1 px")
+    gt = None
+    if cfg.gt:
+        gp = Path(str(cfg.gt))
+        if gp.suffix.lower() != ".npy" or not gp.is_file():
+            raise ImageError(f"gt={cfg.gt}: give a .npy of depths in metres (the first frame's pixels)")
+        gt = np.load(gp, allow_pickle=False).astype(np.float32)
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    frames = [read_image(f) for f in files]
+    est = DepthEstimator.from_checkpoint(cfg.checkpoint, device=cfg.device)
+    t0 = time.perf_counter()
+    m = est.depth_map(frames, step=step, threshold=None if cfg.threshold is None else float(cfg.threshold))
+    seconds = time.perf_counter() - t0
+    out = Path(str(cfg.out))
+    out.mkdir(parents=True, exist_ok=True)
+    _save_npy(out / "depth.npy", m.depth_m)
+    _save_npy(out / "confidence.npy", m.confidence)
+    plot_map(m.depth_m, out / "depth.png", "depth (m)", "m", "viridis_r")
+    plot_map(m.confidence, out / "confidence.png", "confidence", "confidence", "magma")
+    summary = {
+        "checkpoint": str(cfg.checkpoint),
+        "frames": files,
+        "size": [int(m.depth_m.shape[1]), int(m.depth_m.shape[0])],
+        "step": m.step,
+        "points": int(len(m.points)),
+        "threshold": m.threshold,
+        "seconds": seconds,
+        "coverage": m.coverage,
+    }
+    if gt is not None:
+        summary["gt"] = str(cfg.gt)
+        summary["metrics"] = depth_metrics(m.depth_m, gt)
+    atomic_write_bytes(out / "summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
+    return summary
+
+
 def run_depthmap(cfg: DictConfig) -> dict:
+    if cfg.get("frames"):
+        return run_sweep_depthmap(cfg)
+    if not (cfg.left and cfg.right):
+        raise ConfigError("give left=L right=R (a stereo pair) or frames=GLOB (a parallax sweep)")
+    return run_stereo_depthmap(cfg)
+
+
+def run_stereo_depthmap(cfg: DictConfig) -> dict:
     import torch
 
     from motionparallax.depth.disparity import VergenceAgent
@@ -121,6 +205,7 @@ def run_depthmap(cfg: DictConfig) -> dict:
     rng = list(cfg.disparity_range) if cfg.disparity_range is not None else []
     if len(rng) != 2:
         raise ConfigError(f"disparity_range={cfg.disparity_range}: give [min, max] in px, e.g. [0,64]")
+    cfg.step = 8 if cfg.step is None else int(cfg.step)
     if int(cfg.step) < 1:
         raise ConfigError(f"step={cfg.step}: the grid step must be ≥ 1 px")
     if int(cfg.steps) < 1 or int(cfg.batch) < 1:

@@ -1,18 +1,21 @@
 # `mp-depthmap --help` (Hydra's help, per app; `--hydra-help` is Hydra's own).
 app_name: mp-depthmap
-header: "mp-depthmap: a dense disparity map of a rectified stereo pair, from a trained vergence checkpoint"
+header: "mp-depthmap: a dense disparity map of a stereo pair (vergence checkpoint) or depth map of a sweep (parallax)"
 footer: |-
   Every setting and its default: mp-depthmap --cfg job    Hydra's flags: mp-depthmap --hydra-help
 template: |-
   ${hydra.help.header}
 
-  The eyes fixate a grid of points (every `step` px): a scan of the coder's reconstruction error over the
-  disparity range starts each eye, the greedy policy converges from there.  Writes disparity.npy and
-  confidence.npy (H × W float32, NaN: no estimate or rejected), disparity.png and confidence.png (with a
-  colour bar, NaN in grey) and summary.json; with gt=FILE also prints coverage, bad-1.0, bad-2.0 and the
-  average error over the pixels with ground truth.
+  Stereo: every `step` px of the left image gets a disparity from the coder's patch costs over the range
+  (method=patch) or from a scan and the greedy policy (method=vergence).  Writes disparity.npy and
+  confidence.npy (H × W float32, NaN: no estimate or rejected), their PNGs (colour bar, NaN in grey) and
+  summary.json; with gt=FILE also coverage, bad-1.0, bad-2.0 and the average error.
+  Sweep: the trained eye fixates every `step` px of the first frame through the K frames at once; writes
+  depth.npy, confidence.npy, their PNGs and summary.json; with gt=DEPTHS.npy also coverage, MAE and the
+  fraction of errors over 10 cm.
 
   Usage: mp-depthmap checkpoint=PATH left=L right=R out=DIR [gt=FILE] [step=8] [disparity_range=[0,64]]
+         mp-depthmap checkpoint=PATH frames='sweep/*.png' out=DIR [gt=DEPTHS.npy] [step=16]
 
   Options
     checkpoint=PATH          a vergence .pt file or training run directory; required
