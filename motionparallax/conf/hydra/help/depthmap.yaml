@@ -18,8 +18,9 @@ template: |-
          mp-depthmap checkpoint=PATH frames='sweep/*.png' out=DIR [gt=DEPTHS.npy] [step=16]
 
   Options
-    checkpoint=PATH          a vergence .pt file or training run directory; required
-    left=FILE right=FILE     the rectified pair, same size; required
+    checkpoint=PATH          a .pt file or training run directory (vergence or parallax); required
+    left=FILE right=FILE     the rectified pair, same size; or
+    frames=GLOB              a lateral sweep's K frames (quoted glob, sweep order by name)
     out=DIR                  where the maps go (created); required
     gt=FILE                  ground-truth disparity: .npy, .pfm or PNG (16-bit: value/256; 0 or inf = unknown)
     step=8                   px between grid points
