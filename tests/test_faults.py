@@ -559,10 +559,14 @@ def _same_state(a: dict, b: dict) -> None:
 
 
 @pytest.mark.slow
-def test_ten_sigkills_resumed_with_auto_leave_no_temp_file_and_equal_an_uninterrupted_run(tmp_path, subprocess_env):
+def test_sigkills_resumed_with_auto_leave_no_temp_file_and_equal_an_uninterrupted_run(tmp_path, subprocess_env):
+    """``MP_TEST_KILLS`` SIGKILLs (default 10; the closing note's run used 20), each resumed with
+    ``train.resume=auto``: no temp file left, the final checkpoint equal to an uninterrupted run's."""
     import random
 
-    args = ["train.steps=1200", "train.log_every=25", "train.checkpoint_every=10", "seed=11", *SMALL]
+    want = int(os.environ.get("MP_TEST_KILLS", "10"))
+    steps = 120 * want
+    args = [f"train.steps={steps}", "train.log_every=25", "train.checkpoint_every=10", "seed=11", *SMALL]
     subprocess.run(
         [*TRAIN, *args, f"hydra.run.dir={tmp_path / 'full'}"],
         check=True,
@@ -574,7 +578,7 @@ def test_ten_sigkills_resumed_with_auto_leave_no_temp_file_and_equal_an_uninterr
     last = runs / "checkpoints" / "last.pt"
     rng = random.Random(1)
     kills, temps_seen, steps_at_kill = 0, 0, []
-    for _ in range(40):
+    for _ in range(3 * want):
         before = last.stat().st_ino if last.exists() else None
         proc = subprocess.Popen(
             [*TRAIN, *args, "train.resume=auto", f"hydra.run.dir={runs}"],
@@ -583,7 +587,7 @@ def test_ten_sigkills_resumed_with_auto_leave_no_temp_file_and_equal_an_uninterr
             stderr=subprocess.PIPE,
             text=True,
         )
-        if kills < 10:
+        if kills < want:
             # Once this attempt has written a checkpoint of its own, SIGKILL it at a random moment soon after
             # (mid-step, mid-write or between): no handler runs.
             deadline = time.time() + 120
@@ -604,12 +608,12 @@ def test_ten_sigkills_resumed_with_auto_leave_no_temp_file_and_equal_an_uninterr
             _, err = proc.communicate(timeout=600)
             assert proc.returncode == 0, err
             break
-    assert kills >= 10, (kills, steps_at_kill)
-    assert steps_at_kill == sorted(steps_at_kill) and steps_at_kill[-1] < 1200
+    assert kills >= want, (kills, steps_at_kill)
+    assert steps_at_kill == sorted(steps_at_kill) and steps_at_kill[-1] < steps
     assert not list(runs.rglob("*.tmp")), list(runs.rglob("*.tmp"))  # the next start removed each one
     full, resumed = load_checkpoint(tmp_path / "full"), load_checkpoint(runs)
     _same_state(full, resumed)
-    assert resumed["step"] == 1200
+    assert resumed["step"] == steps
     print(f"kills={kills} temp files seen after the kills={temps_seen} steps at the kills={steps_at_kill}")
 
 
