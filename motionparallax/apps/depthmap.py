@@ -205,8 +205,8 @@ def run_stereo_depthmap(cfg: DictConfig) -> dict:
     rng = list(cfg.disparity_range) if cfg.disparity_range is not None else []
     if len(rng) != 2:
         raise ConfigError(f"disparity_range={cfg.disparity_range}: give [min, max] in px, e.g. [0,64]")
-    cfg.step = 8 if cfg.step is None else int(cfg.step)
-    if int(cfg.step) < 1:
+    step = 8 if cfg.step is None else int(cfg.step)
+    if step < 1:
         raise ConfigError(f"step={cfg.step}: the grid step must be ≥ 1 px")
     if int(cfg.steps) < 1 or int(cfg.batch) < 1:
         raise ConfigError(f"steps={cfg.steps}, batch={cfg.batch}: both must be ≥ 1")
@@ -229,7 +229,7 @@ def run_stereo_depthmap(cfg: DictConfig) -> dict:
     if cfg.method not in ("patch", "vergence"):
         raise ConfigError(f"method={cfg.method}: give patch or vergence")
     if cfg.method == "vergence":  # a range or grid that does not fit: now (the patch method checks at once)
-        agent.grid(left.shape, int(cfg.step), (float(rng[0]), float(rng[1])))
+        agent.grid(left.shape, step, (float(rng[0]), float(rng[1])))
     bar = None
     if cfg.progress:
         from tqdm import tqdm
@@ -244,7 +244,7 @@ def run_stereo_depthmap(cfg: DictConfig) -> dict:
         m = agent.disparity_map(
             left,
             right,
-            step=int(cfg.step),
+            step=step,
             disparity_range=(float(rng[0]), float(rng[1])),
             steps=int(cfg.steps),
             threshold=None if cfg.threshold is None else float(cfg.threshold),
