@@ -25,8 +25,7 @@ import torch.nn.functional as F
 from motionparallax.coding.retina import normalize_patches, pyr_down
 from motionparallax.depth import confidence as conf
 from motionparallax.envs.vergence import encode_views
-from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint
-from motionparallax.runtime.factory import load_trained
+from motionparallax.runtime.factory import load_trained_task
 from motionparallax.sources.images import ImageError, to_grey_float
 
 ALIGN = 8  # px: grid points on multiples of this share the scan's patch lattice exactly (coarse ×8, fine stride 8)
@@ -91,13 +90,9 @@ class VergenceAgent:
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu") -> VergenceAgent:
-        ck = load_checkpoint(path, map_location=device)
-        cfg, retina, coder, agent = load_trained(ck, device)
-        if cfg.task.name != "vergence":
-            raise CheckpointError(
-                f"{ck.path}: checkpoint of task {cfg.task.name!r}, not a vergence agent; load it "
-                "with DepthEstimator.from_checkpoint"
-            )
+        _, cfg, retina, coder, agent = load_trained_task(
+            path, "vergence", "load it with DepthEstimator.from_checkpoint", device
+        )
         return cls(cfg, retina, coder, agent, device)
 
     # --- batched cores: B eyes at once ---------------------------------------------------------------

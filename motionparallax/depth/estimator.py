@@ -21,8 +21,8 @@ from motionparallax.depth.sweep_confidence import (
     q_range,
     sweep_evidence,
 )
-from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint, load_state, resolve_checkpoint_path
-from motionparallax.runtime.factory import build_geometry, load_trained
+from motionparallax.runtime.checkpoint import CheckpointError, load_state
+from motionparallax.runtime.factory import build_geometry, load_trained_task
 from motionparallax.runtime.schema import ConfigError
 from motionparallax.sources.images import ImageError, to_grey_float
 
@@ -75,16 +75,12 @@ class DepthEstimator:
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu") -> DepthEstimator:
-        ck = load_checkpoint(path, map_location=device)
-        cfg, retina, coder, agent = load_trained(ck, device)
-        if cfg.task.name != "parallax":
-            raise CheckpointError(
-                f"{resolve_checkpoint_path(path)}: a {cfg.task.name!r} checkpoint has no depth head; "
-                "train one with task=parallax"
-            )
+        ck, cfg, retina, coder, agent = load_trained_task(
+            path, "parallax", "it has no depth head: train one with task=parallax", device
+        )
         if "depth_head" not in ck:
             raise CheckpointError(
-                f"{resolve_checkpoint_path(path)}: parallax checkpoint without a depth head (saved before "
+                f"{ck.path}: parallax checkpoint without a depth head (saved before "
                 "calibration finished); use the final checkpoints/last.pt of a completed run"
             )
         head = DepthHead(int(cfg.task.depth.hidden))

@@ -22,7 +22,7 @@ from motionparallax.coding.coder import MultiScaleCoder
 from motionparallax.coding.retina import Retina, ScaleSpec
 from motionparallax.envs.parallax import ParallaxEnv, depth_schedule
 from motionparallax.envs.vergence import VergenceEnv, feature_count
-from motionparallax.runtime.checkpoint import CheckpointError, checkpoint_config, load_state
+from motionparallax.runtime.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, load_state
 from motionparallax.runtime.schema import ConfigError, validate_config
 from motionparallax.sources.image_bank import ImageBank, min_width
 from motionparallax.sources.images import builtin_images, load_folder
@@ -218,6 +218,16 @@ def load_trained(ck: dict, device="cpu", data_overrides: dict | None = None):
         ) from None
     load_state(agent, ck["agent"], ck, "agent")
     return cfg, retina, coder, agent
+
+
+def load_trained_task(path, task: str, hint: str, device="cpu"):
+    """``load_checkpoint(path)`` and :func:`load_trained`, refusing a checkpoint of another task than ``task``
+    with one :class:`CheckpointError` line that ends in ``hint``; returns ``(ck, cfg, retina, coder, agent)``."""
+    ck = load_checkpoint(path, map_location=device)
+    cfg, retina, coder, agent = load_trained(ck, device)
+    if cfg.task.name != task:
+        raise CheckpointError(f"{ck.path}: a {cfg.task.name!r} checkpoint, not a {task} one; {hint}")
+    return ck, cfg, retina, coder, agent
 
 
 def build_vergence_env(
