@@ -1,0 +1,154 @@
+"""Cue fusion: one depth from the depths and confidences of several cues (thesis, open question 4.3.2).
+
+Each cue (stereo, motion parallax, looming) gives a depth ``d_c`` and a confidence ``k_c`` in [0, 1]
+(:mod:`motionparallax.depth.confidence`, :mod:`motionparallax.depth.sweep_confidence`).  :class:`CueFusion`
+turns every confidence into a predicted error variance, ``log σ²_c = a_c + b_c · log(k_c + ε)``, and returns
+the inverse-variance weighted mean — the maximum-likelihood combination of independent Gaussian readings —
+with its variance ``1 / Σ_c σ_c⁻²``, the weights (which cue it leaned on) and a confidence of its own.  A
+missing or rejected reading (NaN depth) gets weight 0.
+
+:func:`fit_fusion` learns ``(a_c, b_c)`` from calibration data (the same sweeps that fit the cues' depth heads,
+with their known depths) by maximising a Student-t likelihood of each cue's residuals: the heavy tails keep a
+few gross mismatches (a periodic texture locked one period off) from inflating the variance of every reading.
+The fit is a convex-ish problem in ``2·C`` numbers, solved by L-BFGS in float64; it is deterministic.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+CONFIDENCE_EPS = 1e-3  # ε in log(k + ε): a confidence of 0 predicts a large but finite variance
+STUDENT_NU = 4.0  # degrees of freedom of the residuals' likelihood in fit_fusion
+
+
+@dataclass
+class FusedDepth:
+    """``depth_m`` ``(N,)``: the fused depth (NaN where no cue read); ``std_m`` ``(N,)``: its predicted error;
+    ``confidence`` ``(N,)`` in [0, 1]: ``σ_ref / (σ_ref + std_m)`` with ``σ_ref`` the median fused std of the
+    calibration data (0.5 at a typical reading); ``weights`` ``(N, C)``: each cue's share (rows sum to 1);
+    ``leaned_on`` ``(N,)``: the index of the cue with the largest weight (−1 where none read)."""
+
+    depth_m: torch.Tensor
+    std_m: torch.Tensor
+    confidence: torch.Tensor
+    weights: torch.Tensor
+    leaned_on: torch.Tensor
+
+
+class CueFusion(nn.Module):
+    """Inverse-variance fusion of ``C`` cues.  Shapes: depths and confidences ``(N, C)`` → :class:`FusedDepth`.
+
+    Args:
+        cues: the cues' names, in the order of the columns (kept with the module: :attr:`cues`).
+    """
+
+    def __init__(self, cues: Sequence[str]) -> None:
+        super().__init__()
+        if len(cues) < 1 or len(set(cues)) != len(cues):
+            raise ValueError(f"cues={list(cues)}: need one or more distinct cue names")
+        self.cues = tuple(str(c) for c in cues)
+        c = len(self.cues)
+        # Buffers, not parameters: fit_fusion sets them from calibration data; nothing trains them by gradient.
+        self.register_buffer("log_var_bias", torch.full((c,), -8.0, dtype=torch.float64))  # σ ≈ 2 cm before fitting
+        self.register_buffer("log_var_slope", torch.full((c,), -1.0, dtype=torch.float64))
+        self.register_buffer("reference_std", torch.tensor(0.02, dtype=torch.float64))
+
+    def log_variance(self, confidence: torch.Tensor) -> torch.Tensor:
+        """``(N, C)`` confidences → ``(N, C)`` predicted log error variances (m²)."""
+        k = torch.nan_to_num(confidence.to(torch.float64), nan=0.0).clamp(0.0, 1.0)
+        return self.log_var_bias + self.log_var_slope * torch.log(k + CONFIDENCE_EPS)
+
+    def _check(self, depth: torch.Tensor, confidence: torch.Tensor) -> None:
+        if depth.shape != confidence.shape or depth.dim() != 2 or depth.shape[1] != len(self.cues):
+            raise ValueError(
+                f"depths {tuple(depth.shape)} and confidences {tuple(confidence.shape)}: need both "
+                f"(N, {len(self.cues)}) with one column per cue {list(self.cues)}"
+            )
+
+    def forward(self, depth: torch.Tensor, confidence: torch.Tensor) -> FusedDepth:
+        self._check(depth, confidence)
+        d = depth.to(torch.float64)
+        valid = torch.isfinite(d)
+        precision = torch.exp(-self.log_variance(confidence)) * valid
+        total = precision.sum(-1)
+        weights = precision / total.clamp_min(1e-300).unsqueeze(-1)
+        fused = (weights * torch.nan_to_num(d, nan=0.0)).sum(-1)
+        none = ~valid.any(-1)
+        fused[none] = float("nan")
+        std = total.clamp_min(1e-300).rsqrt()
+        std[none] = float("nan")
+        conf = self.reference_std / (self.reference_std + std)
+        conf[none] = 0.0
+        leaned = weights.argmax(-1)
+        leaned[none] = -1
+        return FusedDepth(fused.float(), std.float(), conf.float(), weights.float(), leaned)
+
+
+def _student_nll(residual: torch.Tensor, log_var: torch.Tensor, nu: float) -> torch.Tensor:
+    """Negative log-likelihood (up to a constant) of residuals under Student-t with scale² = exp(log_var)."""
+    return 0.5 * log_var + 0.5 * (nu + 1.0) * torch.log1p(residual**2 * torch.exp(-log_var) / nu)
+
+
+def _fit_cue(residual: torch.Tensor, log_conf: torch.Tensor, nu: float, max_iter: int) -> torch.Tensor:
+    """``(a, b)`` of one cue: ``log σ² = a + b·log_conf`` by L-BFGS on the Student-t likelihood of ``residual``."""
+    params = torch.stack([torch.log(residual.pow(2).median().clamp_min(1e-10)), torch.zeros((), dtype=torch.float64)])
+    params.requires_grad_(True)
+    opt = torch.optim.LBFGS([params], max_iter=max_iter, line_search_fn="strong_wolfe", tolerance_grad=1e-10)
+
+    def closure():
+        opt.zero_grad()
+        with torch.enable_grad():
+            loss = _student_nll(residual, params[0] + params[1] * log_conf, nu).mean()
+            loss.backward()
+        return loss
+
+    opt.step(closure)
+    return params.detach()
+
+
+def fit_fusion(
+    fusion: CueFusion,
+    depth: torch.Tensor,
+    confidence: torch.Tensor,
+    truth: torch.Tensor,
+    *,
+    nu: float = STUDENT_NU,
+    max_iter: int = 200,
+) -> dict:
+    """Fit ``fusion``'s variance model to calibration readings ``depth``, ``confidence`` ``(N, C)`` of known depths
+    ``truth`` ``(N,)`` (m).  Each cue is fitted on its own finite readings (its own heteroscedastic Student-t
+    likelihood), then :attr:`CueFusion.reference_std` is set to the median fused std.  Returns, per cue, the
+    number of readings, the MAE and the fitted ``(a, b)``, and the fused MAE on the same data."""
+    fusion._check(depth, confidence)
+    truth = truth.reshape(-1).to(torch.float64)
+    if truth.shape[0] != depth.shape[0] or not torch.isfinite(truth).all():
+        raise ValueError(f"truth {tuple(truth.shape)}: need {depth.shape[0]} finite depths, one per row")
+    d = depth.to(torch.float64)
+    k = torch.nan_to_num(confidence.to(torch.float64), nan=0.0).clamp(0.0, 1.0)
+    report = {"cues": {}}
+    with torch.no_grad():
+        for c, name in enumerate(fusion.cues):
+            ok = torch.isfinite(d[:, c])
+            n = int(ok.sum())
+            if n < 3:
+                raise ValueError(f"cue {name!r}: {n} finite calibration readings; need at least 3 to fit its variance")
+            r = d[ok, c] - truth[ok]
+            params = _fit_cue(r, torch.log(k[ok, c] + CONFIDENCE_EPS), nu, max_iter)
+            fusion.log_var_bias[c] = params[0].detach()
+            fusion.log_var_slope[c] = params[1].detach()
+            report["cues"][name] = {
+                "readings": n,
+                "mae_m": float(r.abs().mean()),
+                "log_var_bias": float(params[0]),
+                "log_var_slope": float(params[1]),
+            }
+        fused = fusion(depth, confidence)
+        finite = torch.isfinite(fused.std_m)
+        fusion.reference_std.copy_(fused.std_m[finite].double().median())
+        report["fused_mae_m"] = float((fused.depth_m.double() - truth)[finite].abs().mean())
+        report["reference_std_m"] = float(fusion.reference_std)
+    return report

@@ -1,0 +1,111 @@
+"""Cue fusion (depth/fusion.py) on synthetic readings whose noise is known."""
+
+import math
+
+import pytest
+import torch
+
+from motionparallax.depth.fusion import CueFusion, fit_fusion
+
+
+def readings(n, sigmas, seed, conf_of_sigma=None):
+    """``n`` depths in 1–2 m read by cues with noise ``sigmas`` (each a float or an (n,) tensor)."""
+    g = torch.Generator().manual_seed(seed)
+    truth = 1.0 + torch.rand(n, generator=g, dtype=torch.float64)
+    cols, confs = [], []
+    for s in sigmas:
+        s = torch.as_tensor(s, dtype=torch.float64).expand(n)
+        cols.append(truth + s * torch.randn(n, generator=g, dtype=torch.float64))
+        confs.append(conf_of_sigma(s) if conf_of_sigma else torch.full((n,), 0.5, dtype=torch.float64))
+    return torch.stack(cols, 1), torch.stack(confs, 1), truth
+
+
+def test_fusion_recovers_the_better_cue_and_beats_both():
+    depth, conf, truth = readings(4000, [0.01, 0.04], seed=0)
+    fusion = CueFusion(["stereo", "parallax"])
+    report = fit_fusion(fusion, depth, conf, truth)
+    # The fitted variances are the known ones (Student-t scale of Gaussian data ≈ σ·0.9 at ν = 4): their ratio
+    # is what the weights use, and it is 1/16.
+    w = fusion(depth, conf).weights.mean(0)
+    assert w[0] == pytest.approx(16 / 17, abs=0.02)
+    depth2, conf2, truth2 = readings(4000, [0.01, 0.04], seed=1)  # new readings, the fit's weights
+    fused = fusion(depth2, conf2)
+    mae = lambda d: float((d.double() - truth2).abs().mean())  # noqa: E731
+    assert mae(fused.depth_m) < mae(depth2[:, 0]) < mae(depth2[:, 1])
+    assert mae(fused.depth_m) == pytest.approx(0.01 * 4 / math.sqrt(17) * math.sqrt(2 / math.pi), rel=0.06)
+    assert (fused.leaned_on == 0).all()
+    assert report["cues"]["stereo"]["mae_m"] < report["cues"]["parallax"]["mae_m"]
+
+
+def test_fusion_follows_confidence_when_a_cue_goes_blind():
+    # Cue 0's noise depends on the scene: 5 mm where its confidence is high, 20 cm where it is ~0 (a texture that
+    # cue cannot see); cue 1 always reads with 2 cm.  Fitted on one set, judged on another.
+    def noise(seed):
+        g = torch.Generator().manual_seed(seed)
+        blind = torch.rand(3000, generator=g) < 0.3
+        return torch.where(blind, 0.2, 0.005).double(), blind
+
+    s0, _ = noise(0)
+    conf = lambda s: torch.where(s > 0.1, 0.01, 0.9).double()  # noqa: E731
+    fusion = CueFusion(["looming", "parallax"])
+    g = torch.Generator().manual_seed(5)
+    truth = 1 + torch.rand(3000, generator=g, dtype=torch.float64)
+    depth = torch.stack([truth + s0 * torch.randn(3000, generator=g), truth + 0.02 * torch.randn(3000, generator=g)], 1)
+    fit_fusion(fusion, depth, torch.stack([conf(s0), torch.full_like(s0, 0.5)], 1), truth)
+
+    s1, blind = noise(1)
+    truth = 1 + torch.rand(3000, generator=g, dtype=torch.float64)
+    depth = torch.stack([truth + s1 * torch.randn(3000, generator=g), truth + 0.02 * torch.randn(3000, generator=g)], 1)
+    out = fusion(depth, torch.stack([conf(s1), torch.full_like(s1, 0.5)], 1))
+    assert (out.leaned_on[blind] == 1).float().mean() > 0.99
+    assert (out.leaned_on[~blind] == 0).float().mean() > 0.99
+    err = (out.depth_m.double() - truth).abs()
+    for cls in (blind, ~blind):  # within 10 % of the best single cue in each class, never worse overall
+        best = min(float((depth[cls, c] - truth[cls]).abs().mean()) for c in range(2))
+        assert float(err[cls].mean()) <= 1.1 * best
+    # The fused confidence is calibrated: the confident half errs less than the rest.
+    hi = out.confidence >= out.confidence.median()
+    assert err[hi].mean() < err[~hi].mean()
+
+
+def test_missing_readings_get_no_weight():
+    fusion = CueFusion(["stereo", "parallax", "looming"])
+    depth = torch.tensor([[1.0, float("nan"), 1.2], [float("nan")] * 3])
+    conf = torch.tensor([[0.5, 0.9, 0.5], [0.5, 0.5, 0.5]])
+    out = fusion(depth, conf)
+    assert out.weights[0, 1] == 0 and out.depth_m[0] == pytest.approx(1.1)
+    assert math.isnan(out.depth_m[1]) and out.leaned_on[1] == -1 and out.confidence[1] == 0
+
+
+def test_bad_shapes_and_too_few_readings_name_the_problem():
+    fusion = CueFusion(["stereo", "parallax"])
+    with pytest.raises(ValueError, match=r"need both \(N, 2\)"):
+        fusion(torch.zeros(4, 3), torch.zeros(4, 3))
+    depth = torch.tensor([[1.0, float("nan")]] * 5)
+    with pytest.raises(ValueError, match="cue 'parallax': 0 finite calibration readings"):
+        fit_fusion(fusion, depth, torch.ones(5, 2), torch.ones(5))
+    with pytest.raises(ValueError, match="distinct cue names"):
+        CueFusion(["stereo", "stereo"])
+
+
+def test_cue_conflict_set_is_reproducible_and_blinds_the_lateral_cues():
+    import numpy as np
+
+    from motionparallax.sources.cue_conflict import CLASSES, cue_conflict_set
+    from motionparallax.sources.images import builtin_images
+
+    photos = builtin_images(count=3, size=96)
+    kw = dict(per_class=2, depth_range=(1.0, 2.0), object_size=(1.0, 0.75), seed=3)
+    a, b = cue_conflict_set(photos, **kw), cue_conflict_set(photos, **kw)
+    assert [c.klass for c in a] == [k for k in CLASSES for _ in range(2)]
+    assert all(np.array_equal(x.texture, y.texture) and x.depth == y.depth for x, y in zip(a, b))
+    by = {c.klass: c for c in a}
+    hz = by["horizontal"].texture
+    assert np.abs(np.diff(hz, axis=1)).max() == 0 and hz.std(axis=0).max() > 0.05  # varies along y only
+    bars = by["bars"].texture
+    assert np.abs(np.diff(bars, axis=0)).max() == 0 and set(np.unique(bars)) == {np.float32(0.2), np.float32(0.8)}
+    assert by["low_contrast"].texture.std() < 0.12 * by["photo"].texture.std() + 0.02
+    assert by["small"].object_size[0] < 0.3
+    assert all(c.depth <= 1.1 for c in a if c.klass == "near") and all(c.depth >= 1.9 for c in a if c.klass == "far")
+    with pytest.raises(ValueError, match="unknown: choose from"):
+        cue_conflict_set(photos, **{**kw, "classes": ["stripes"]})
