@@ -330,6 +330,12 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     seed_everything(int(cfg.seed))
+    from motionparallax.apps.integrate import evaluate_integrated, is_integrated
+
+    if is_integrated(cfg.checkpoint):  # the cue-conflict evaluation of a task=integrated run
+        metrics = evaluate_integrated(cfg, out_dir)
+        atomic_write_bytes(out_dir / "metrics.json", lambda f: f.write(json.dumps(metrics, indent=2).encode()))
+        return metrics
     ck = load_checkpoint(cfg.checkpoint, map_location=cfg.device)
     overrides = OmegaConf.to_container(cfg.data, resolve=True)
     tcfg, retina, coder, agent = load_trained(ck, cfg.device, overrides)
@@ -394,4 +400,6 @@ def main(cfg: DictConfig) -> float:
         "depthmap_per_scene",
     )  # in metrics.json, not on the terminal
     print(json.dumps({k: v for k, v in m.items() if k not in long}, indent=2))
+    if "cue_depth_mae_m" in m:
+        return m["cue_depth_mae_m"]["fused"]
     return m["ame_px"] if "ame_px" in m else m.get("depth_mae_m", m.get("depthmap_mae_single_m"))

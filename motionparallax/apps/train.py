@@ -138,6 +138,14 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     naming the last good checkpoint."""
     out_dir = Path(out_dir)
     check_common(cfg)
+    if cfg.task.name == "integrated":  # composes trained cues: calibration only (motionparallax/apps/integrate.py)
+        from motionparallax.apps.integrate import compose_run
+
+        lock = take_over(out_dir, "hydra.run.dir", "mp-train")
+        try:
+            return compose_run(cfg, out_dir)
+        finally:
+            lock.release()
     lock = take_over(out_dir, "hydra.run.dir", "mp-train", ("checkpoints",))
     try:
         with quiet_disk_failures_in_threads():

@@ -26,6 +26,9 @@ parallax:              # task=parallax checkpoints: fresh sweeps of the (test) i
   map_scenes: 2        # with data.objects: depth maps of this many multi-object sweeps (new textures each) ...
   map_step: 16         # ... fixating every map_step-th px of the first frame
   confidence_threshold: null  # keep estimates of at least this confidence; null = the checkpoint's task.depth one
+integrated:            # task=integrated runs: the cue-conflict set (motionparallax/sources/cue_conflict.py) of data.images
+  per_class: 20        # scenes per class
+  classes: [photo, horizontal, bars, low_contrast, small, near, far]
 tracking:              # vergence, fig. 2.13/2.14: input disparity steps, vergence follows
   steps_per_disparity: 20
   settle_after: 10     # the settled error counts the steps from this one on within each disparity

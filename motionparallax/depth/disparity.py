@@ -127,10 +127,14 @@ class VergenceAgent:
 
     # --- one point -----------------------------------------------------------------------------------
     @torch.no_grad()
-    def converge(self, left: np.ndarray, right: np.ndarray, steps: int = 10, center=None) -> VergenceResult:
+    def converge(
+        self, left: np.ndarray, right: np.ndarray, steps: int = 10, center=None, start: float = 0.0
+    ) -> VergenceResult:
         """Run ``steps`` greedy vergence steps on two images (numpy uint8/uint16/float, grey or RGB, same size).
 
         ``center``: ``(x, y)`` of the windows' centre in the left image (default: the image centre).
+        ``start``: the vergence (px) the eye starts at — e.g. the disparity of the middle of a known depth range —
+        and the middle of the ``±data.max_vergence`` it may move over.
         """
         lg, rg = _pair(left, right)
         h, w = lg.shape
@@ -138,9 +142,10 @@ class VergenceAgent:
         cx, cy = (w / 2.0, h / 2.0) if center is None else (float(center[0]), float(center[1]))
         x0, y0 = int(round(cx - s / 2)), int(round(cy - s / 2))
         m = int(np.ceil(self.max_vergence + conf.CURVATURE_DELTA))
-        if y0 < 0 or y0 + s > h or x0 - m < 0 or x0 + s + m + 1 > w:
+        lo_x, hi_x = min(x0, x0 - start - m), max(x0 + s, x0 - start + s + m + 1)
+        if y0 < 0 or y0 + s > h or lo_x < 0 or hi_x > w:
             raise ImageError(
-                f"a {s} px window at centre ({cx:.0f}, {cy:.0f}) with ±{m} px of vergence does not fit "
+                f"a {s} px window at centre ({cx:.0f}, {cy:.0f}) with vergences {start:g} ± {m} px does not fit "
                 f"in a {w}×{h} px image: move center away from the border or use a larger image"
             )
         bank = torch.from_numpy(np.stack([lg, rg])).to(self.device)
@@ -155,10 +160,10 @@ class VergenceAgent:
             zero + 1,
             x,
             y,
-            torch.zeros(1, device=self.device),
+            torch.full((1,), float(start), device=self.device),
             steps,
-            -self.max_vergence,
-            self.max_vergence,
+            start - self.max_vergence,
+            start + self.max_vergence,
         )
         v = trace[-1]
         curv = self.curvature_at(bank, zero, x, zero + 1, x - v, y)

@@ -1,6 +1,7 @@
 """Cue fusion: one depth from the depths and confidences of several cues (thesis, open question 4.3.2).
 
-Each cue (stereo, motion parallax, looming) gives a depth ``d_c`` and a confidence ``k_c`` in [0, 1]
+Each cue (stereo, motion parallax, looming) gives a depth ``d_c`` and a confidence ``k_c ≥ 0`` (larger: more
+trustworthy, on each cue's own scale)
 (:mod:`motionparallax.depth.confidence`, :mod:`motionparallax.depth.sweep_confidence`).  :class:`CueFusion`
 turns every confidence into a predicted error variance, ``log σ²_c = a_c + b_c · log(k_c + ε)``, and returns
 the inverse-variance weighted mean — the maximum-likelihood combination of independent Gaussian readings —
@@ -59,7 +60,7 @@ class CueFusion(nn.Module):
 
     def log_variance(self, confidence: torch.Tensor) -> torch.Tensor:
         """``(N, C)`` confidences → ``(N, C)`` predicted log error variances (m²)."""
-        k = torch.nan_to_num(confidence.to(torch.float64), nan=0.0).clamp(0.0, 1.0)
+        k = torch.nan_to_num(confidence.to(torch.float64), nan=0.0).clamp_min(0.0)
         return self.log_var_bias + self.log_var_slope * torch.log(k + CONFIDENCE_EPS)
 
     def _check(self, depth: torch.Tensor, confidence: torch.Tensor) -> None:
@@ -128,7 +129,7 @@ def fit_fusion(
     if truth.shape[0] != depth.shape[0] or not torch.isfinite(truth).all():
         raise ValueError(f"truth {tuple(truth.shape)}: need {depth.shape[0]} finite depths, one per row")
     d = depth.to(torch.float64)
-    k = torch.nan_to_num(confidence.to(torch.float64), nan=0.0).clamp(0.0, 1.0)
+    k = torch.nan_to_num(confidence.to(torch.float64), nan=0.0).clamp_min(0.0)
     report = {"cues": {}}
     with torch.no_grad():
         for c, name in enumerate(fusion.cues):

@@ -86,7 +86,7 @@ def load_images(data_cfg, view: int) -> list[np.ndarray]:
     return builtin_set(data_cfg)
 
 
-TASKS = ("vergence", "parallax")
+TASKS = ("vergence", "parallax", "integrated")
 SOURCES = ("shift", "pybullet", "recorded", "serial")
 MIN_TEXTURE = 64  # px: the smallest image that may texture a parallax plane
 
@@ -94,7 +94,19 @@ MIN_TEXTURE = 64  # px: the smallest image that may texture a parallax plane
 def check_common(cfg: DictConfig) -> None:
     """Every check of a config that can be made before any work starts; raises one :class:`ConfigError`."""
     if cfg.task.name not in TASKS:
-        raise ConfigError(f"task.name={cfg.task.name!r}: choose task=vergence, task=parallax or task=parallax_thesis")
+        raise ConfigError(
+            f"task.name={cfg.task.name!r}: choose task=vergence, task=parallax, task=parallax_thesis or task=integrated"
+        )
+    if cfg.task.name == "integrated":  # composes trained cue runs: apps/integrate.py checks them when it loads them
+        for key in ("eye_baseline", "depth_min", "depth_max"):
+            v = cfg.task[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ConfigError(f"task.{key}={v!r}: must be a number > 0 (metres)")
+        if not cfg.task.depth_min < cfg.task.depth_max:
+            raise ConfigError(f"task.depth_min={cfg.task.depth_min} must be below task.depth_max={cfg.task.depth_max}")
+        if int(cfg.task.calibration.per_class) < 3:
+            raise ConfigError(f"task.calibration.per_class={cfg.task.calibration.per_class}: need at least 3 scenes")
+        return
     if not cfg.agent.actions:
         raise ConfigError("task.actions is empty: give the eye's moves in px, e.g. [-2,-1,0,1,2]")
     if cfg.task.name == "vergence" and cfg.data.source != "shift":

@@ -80,8 +80,8 @@ def _draw_plane(frame: np.ndarray, cam: Camera, plane: Plane, cam_x: float) -> N
     sx, sy = w_px / rw, h_px / rh  # residual scale (≈ 1): keeps the on-screen size exact
     left = cam.cx + ppm * (plane.center[0] - w_m / 2.0 - cam_x)  # image x of the plane's left edge
     top = cam.cy + ppm * (plane.center[1] - h_m / 2.0)
-    # Texel j (centre) lies at edge + (j + 0.5)·s in the image.
-    m = np.array([[sx, 0.0, left + 0.5 * sx - 0.5], [0.0, sy, top + 0.5 * sy - 0.5]])
+    # Texel j (centre) lies at edge + (j + 0.5)·s in the image (pixel-centre coordinates, as ``left`` and ``top``).
+    m = np.array([[sx, 0.0, left + 0.5 * sx], [0.0, sy, top + 0.5 * sy]])
     cv2.warpAffine(
         scaled, m, (cam.width, cam.height), dst=frame, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT
     )
@@ -98,13 +98,13 @@ def render(cam: Camera, planes: list[Plane], cam_x: float) -> np.ndarray:
 def render_depth(cam: Camera, planes: list[Plane], cam_x: float) -> np.ndarray:
     """The ground truth of :func:`render`: ``(H, W)`` float32 depth (m) of the nearest plane each pixel centre
     falls on (``inf`` where none), with the pixel footprint :func:`render` draws a plane with — its columns
-    ``[edge − ½, edge + width − ½)`` in pixel-centre coordinates, where ``edge`` is the projected left edge."""
+    ``[edge, edge + width)`` in pixel-centre coordinates, where ``edge`` is the projected left edge."""
     depth = np.full((cam.height, cam.width), np.inf, np.float32)
     cols, rows = np.arange(cam.width), np.arange(cam.height)
     for p in sorted(planes, key=lambda p: -p.depth):
         ppm = cam.focal_px / p.depth
-        left = cam.cx + ppm * (p.center[0] - p.size[0] / 2.0 - cam_x) - 0.5
-        top = cam.cy + ppm * (p.center[1] - p.size[1] / 2.0) - 0.5
+        left = cam.cx + ppm * (p.center[0] - p.size[0] / 2.0 - cam_x)
+        top = cam.cy + ppm * (p.center[1] - p.size[1] / 2.0)
         in_x = (cols >= left) & (cols < left + ppm * p.size[0])
         in_y = (rows >= top) & (rows < top + ppm * p.size[1])
         depth[np.ix_(in_y, in_x)] = p.depth

@@ -1,0 +1,343 @@
+"""The integrated task (``mp-train task=integrated task.cues.stereo=RUN task.cues.parallax=RUN ...``) and its
+evaluation (``mp-evaluate checkpoint=RUN`` of such a run).
+
+Training composes cues trained on their own tasks (one run each) on one body, the binocular head of
+:class:`~motionparallax.sources.binocular.HeadGeometry`, and calibrates what is new: the stereo cue's depth head
+(vergence → metres, chapter 3's network and fit) and the fusion (:func:`~motionparallax.depth.fusion.fit_fusion`),
+both on calibration scenes made of the cues' *training* images — ordinary boards and the same boards made blind for
+some cues (:data:`CALIBRATION_CLASSES`).  TensorBoard shows the fusion weights per class as the calibration set
+grows (``fusion/<class>/<cue>``, the step is the number of calibration scenes).  The run directory gets
+``integrated.pt`` (the cue checkpoints embedded, so it is one file to share), ``summary.json`` and the events.
+
+The evaluation renders the cue-conflict set (:func:`~motionparallax.sources.cue_conflict.cue_conflict_set`) from
+photographs training never saw (``data.images``) and reports ``cue_depth_mae_m`` (each cue and the fused depth),
+``class_depth_mae_m`` (the same per class), ``class_fusion_weights`` and a PNG of both.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torch.utils.tensorboard import SummaryWriter
+
+from motionparallax.depth.disparity import VergenceAgent
+from motionparallax.depth.estimator import DepthEstimator
+from motionparallax.depth.fusion import CueFusion, fit_fusion
+from motionparallax.depth.head import DepthHead, fit_depth_head
+from motionparallax.depth.integration import CUES, SWEEP_CUES, IntegratedEstimator, StereoCue, render_cases
+from motionparallax.runtime.checkpoint import (
+    FORMAT,
+    CheckpointError,
+    atomic_write_bytes,
+    checkpoint_bytes,
+    load_checkpoint,
+    resolve_checkpoint_path,
+)
+from motionparallax.runtime.factory import build_geometry, load_textures, load_trained, seed_everything
+from motionparallax.runtime.schema import ConfigError
+from motionparallax.sources.binocular import HeadGeometry
+from motionparallax.sources.cue_conflict import CLASSES, cue_conflict_set
+
+INTEGRATED_FORMAT = "motionparallax-integrated"
+CALIBRATION_CLASSES = ("photo", "horizontal", "bars", "low_contrast", "small")
+CUE_TASKS = {"stereo": "vergence", "parallax": "parallax", "looming": "looming"}
+KEEP = ("format", "version", "step", "config", "coder", "agent", "depth_head")  # what a cue needs at inference
+
+
+# --- the body and the cues ---------------------------------------------------------------------------------
+def _cue_checkpoints(cues_cfg) -> dict[str, dict]:
+    """The configured cues' checkpoints (loaded and checked), each of its cue's task."""
+    cks = {}
+    for name in CUES:
+        path = cues_cfg.get(name)
+        if path is None:
+            continue
+        ck = load_checkpoint(path)
+        task = OmegaConf.create(ck["config"]).task.name
+        if task != CUE_TASKS[name]:
+            raise ConfigError(
+                f"task.cues.{name}={path}: a {task!r} run; the {name} cue needs a task={CUE_TASKS[name]} run"
+            )
+        if name != "stereo" and "depth_head" not in ck:
+            raise ConfigError(f"task.cues.{name}={path}: no depth head (the run did not finish its calibration)")
+        cks[name] = {k: ck[k] for k in KEEP if k in ck}
+    if len(cks) < 2:
+        raise ConfigError(
+            f"task.cues gives {len(cks)} cue run(s) ({', '.join(cks) or 'none'}): fusion needs at least two of "
+            f"{', '.join(CUES)}, e.g. task.cues.stereo=RUN task.cues.parallax=RUN"
+        )
+    return cks
+
+
+def head_geometry(task_cfg, cues: dict[str, dict]) -> HeadGeometry:
+    """The head the cues were trained for: camera, frames and steps from the sweep cues' tasks (which must agree)."""
+    sweep = {n: OmegaConf.create(cues[n]["config"]).task for n in SWEEP_CUES if n in cues}
+    if not sweep:
+        raise ConfigError("task.cues: the integrated head needs a parallax or looming cue for its camera")
+    geoms = {n: build_geometry(t) for n, t in sweep.items()}
+    cams = {(g.camera.width, g.camera.height, round(g.camera.focal_px, 6), g.frames) for g in geoms.values()}
+    if len(cams) > 1:
+        raise ConfigError(f"task.cues: the sweep cues were trained with different cameras or frame counts {cams}")
+    g = next(iter(geoms.values()))
+    return HeadGeometry(
+        g.camera,
+        eye_baseline=float(task_cfg.eye_baseline),
+        lateral_step=geoms["parallax"].baseline if "parallax" in geoms else g.baseline,
+        forward_step=geoms["looming"].baseline if "looming" in geoms else g.baseline,
+        frames=g.frames,
+        object_size=tuple(g.object_size),
+        background_depth=g.background_depth,
+    )
+
+
+def _depth_range(task_cfg) -> tuple[float, float]:
+    lo, hi = float(task_cfg.depth_min), float(task_cfg.depth_max)
+    if not 0 < lo < hi:
+        raise ConfigError(f"task.depth_min={lo}, task.depth_max={hi}: need 0 < depth_min < depth_max")
+    return lo, hi
+
+
+def build_estimator(task_cfg, cues: dict[str, dict], device="cpu", fusion: CueFusion | None = None):
+    """The :class:`IntegratedEstimator` of embedded cue checkpoints (its stereo head and fusion not yet loaded)."""
+    head = head_geometry(task_cfg, cues)
+    stereo, sweeps = None, {}
+    for name, ck in cues.items():
+        cfg, retina, coder, agent = load_trained(ck, device)
+        if name == "stereo":
+            stereo = StereoCue(VergenceAgent(cfg, retina, coder, agent, device), head, _depth_range(task_cfg))
+            stereo.steps = int(task_cfg.stereo_steps)
+        else:
+            dh = DepthHead(int(cfg.task.depth.hidden))
+            dh.load_state_dict(ck["depth_head"])
+            sweeps[name] = DepthEstimator(cfg, retina, coder, agent, dh.to(device), device)
+    fusion = fusion or CueFusion([c for c in CUES if c in cues])
+    stereo_head = DepthHead(int(task_cfg.stereo_hidden)) if stereo is not None else None
+    return IntegratedEstimator(head, stereo, stereo_head, sweeps, fusion)
+
+
+# --- training: calibrate the stereo head and the fusion ------------------------------------------------------
+def _readings_table(est: IntegratedEstimator, readings: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    depth = torch.stack([readings[c][0].float() for c in est.cues], 1)
+    confidence = torch.stack([readings[c][1].float() for c in est.cues], 1)
+    return depth, confidence
+
+
+def _class_weights(est, depth, confidence, classes: list[str]) -> dict[str, dict[str, float]]:
+    w = est.fusion(depth, confidence).weights
+    out = {}
+    for klass in dict.fromkeys(classes):
+        rows = torch.tensor([c == klass for c in classes])
+        out[klass] = {cue: float(w[rows, i].mean()) for i, cue in enumerate(est.cues)}
+    return out
+
+
+def compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
+    """``mp-train task=integrated``: compose the cues, calibrate, write ``integrated.pt``; returns the summary."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    if cfg.train.threads:
+        torch.set_num_threads(int(cfg.train.threads))
+    seed_everything(int(cfg.seed))
+    t = cfg.task
+    cues = _cue_checkpoints(t.cues)
+    est = build_estimator(t, cues, cfg.device)
+    lo, hi = _depth_range(t)
+    sweep_cfg = OmegaConf.create(cues[next(n for n in SWEEP_CUES if n in cues)]["config"])
+    images = load_textures(sweep_cfg.data)  # the cues' training images: never the evaluation's photographs
+    rng = np.random.default_rng(int(cfg.seed))
+    classes = list(t.calibration.classes)
+    cases = cue_conflict_set(
+        images,
+        per_class=int(t.calibration.per_class),
+        depth_range=(lo, hi),
+        object_size=est.head.object_size,
+        seed=int(rng.integers(2**31)),
+        classes=classes,
+    )
+    views = render_cases(est.head, cases, images, rng)
+    readings = est.read_cues(views)
+    truth = torch.tensor([c.depth for c in cases], dtype=torch.float64)
+    labels = [c.klass for c in cases]
+    report = {}
+    if est.stereo is not None:  # chapter 3's fit, on the ordinary boards only: vergence → depth
+        v = readings["stereo_vergence"][0]
+        rows = torch.tensor([k == "photo" for k in labels])
+        gen = torch.Generator().manual_seed(int(cfg.seed))
+        fit = fit_depth_head(est.stereo_head, v[rows].double(), truth[rows], generator=gen)
+        report["stereo_head_test_mae_m"] = fit.mae_m.get("test")
+        with torch.no_grad():
+            readings["stereo"] = (est.stereo_head(v.float().reshape(-1, 1)).reshape(-1), readings["stereo_vergence"][1])
+    depth, confidence = _readings_table(est, readings)
+    writer = SummaryWriter(str(out_dir / "tb"))
+    n = len(cases)
+    order = torch.from_numpy(rng.permutation(n))
+    for frac in (0.25, 0.5, 0.75, 1.0):  # the fusion weights as the calibration data grows
+        part = order[: max(len(est.cues) * 3, int(round(frac * n)))]
+        fit_fusion(est.fusion, depth[part], confidence[part], truth[part])
+        for klass, ws in _class_weights(est, depth, confidence, labels).items():
+            for cue, w in ws.items():
+                writer.add_scalar(f"fusion/{klass}/{cue}", w, len(part))
+    report.update(fit_fusion(est.fusion, depth, confidence, truth))
+    report["class_fusion_weights"] = _class_weights(est, depth, confidence, labels)
+    writer.close()
+    payload = {
+        "format": INTEGRATED_FORMAT,
+        "version": 1,
+        "config": OmegaConf.to_yaml({"seed": int(cfg.seed), "task": OmegaConf.to_container(t, resolve=True)}),
+        "cues": cues,
+        "stereo_head": est.stereo_head.state_dict() if est.stereo_head is not None else None,
+        "fusion": est.fusion.state_dict(),
+        "cue_names": list(est.cues),
+    }
+    atomic_write_bytes(out_dir / "integrated.pt", lambda f: f.write(checkpoint_bytes(payload)))
+    summary = {
+        "task": "integrated",
+        "cues": list(est.cues),
+        "calibration_scenes": n,
+        "calibration": report,
+        "checkpoint": str(out_dir / "integrated.pt"),
+        "wall_time_s": time.perf_counter() - t0,
+        "objective": "fused_mae_m",
+        "fused_mae_m": report["fused_mae_m"],
+    }
+    atomic_write_bytes(out_dir / "summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
+    return summary
+
+
+# --- inference and evaluation ------------------------------------------------------------------------------------
+def is_integrated(path) -> bool:
+    """Whether ``path`` (a file or a run directory) holds an integrated run."""
+    p = Path(path)
+    return (p / "integrated.pt").is_file() if p.is_dir() else p.name == "integrated.pt" or _format_of(p) == "integrated"
+
+
+def _format_of(p: Path) -> str | None:
+    try:
+        ck = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 - not ours; load_checkpoint names the problem
+        return None
+    return "integrated" if isinstance(ck, dict) and ck.get("format") == INTEGRATED_FORMAT else None
+
+
+def load_integrated(path, device="cpu") -> tuple[DictConfig, IntegratedEstimator]:
+    """The integrated run at ``path`` (its directory or ``integrated.pt``) → ``(config, estimator)``."""
+    p = Path(path)
+    p = p / "integrated.pt" if p.is_dir() else p
+    if not p.is_file():
+        p = resolve_checkpoint_path(path)
+    try:
+        ck = torch.load(p, map_location=device, weights_only=True)
+    except Exception as e:  # noqa: BLE001
+        raise CheckpointError(f"{p}: not an integrated run ({str(e).splitlines()[0][:200]})") from None
+    if not isinstance(ck, dict) or ck.get("format") != INTEGRATED_FORMAT:
+        raise CheckpointError(f"{p}: not an integrated run (no '{INTEGRATED_FORMAT}' marker)")
+    cfg = OmegaConf.create(ck["config"])
+    cues = {n: {**c, "format": c.get("format", FORMAT)} for n, c in ck["cues"].items()}
+    fusion = CueFusion(ck["cue_names"])
+    fusion.load_state_dict(ck["fusion"])
+    est = build_estimator(cfg.task, cues, device, fusion)
+    if est.stereo_head is not None:
+        est.stereo_head.load_state_dict(ck["stereo_head"])
+    return cfg, est
+
+
+def evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
+    """The cue-conflict evaluation of an integrated run on ``cfg.data.images`` (photographs training never saw)."""
+    from motionparallax.sources.images import load_folder
+
+    tcfg, est = load_integrated(cfg.checkpoint, cfg.device)
+    if not cfg.data.get("images"):
+        raise ConfigError(
+            "the integrated evaluation needs photographs training never saw: give data.images=DIR "
+            "(scripts/make_photo_testset.py DIR makes one)"
+        )
+    photos = load_folder(cfg.data.images, 64, 64)
+    ic = cfg.integrated
+    lo, hi = _depth_range(tcfg.task)
+    rng = np.random.default_rng(int(cfg.seed))
+    cases = cue_conflict_set(
+        photos,
+        per_class=int(ic.per_class),
+        depth_range=(lo, hi),
+        object_size=est.head.object_size,
+        seed=int(cfg.seed),
+        classes=list(ic.classes),
+    )
+    t0 = time.perf_counter()
+    readings = est.read_cues(render_cases(est.head, cases, photos, rng))
+    depth, confidence = _readings_table(est, readings)
+    fused = est.fusion(depth, confidence)
+    truth = torch.tensor([c.depth for c in cases])
+    labels = [c.klass for c in cases]
+    cols = {**{c: depth[:, i] for i, c in enumerate(est.cues)}, "fused": fused.depth_m}
+
+    def mae(x, rows):
+        e = (x[rows] - truth[rows]).abs()
+        e = e[torch.isfinite(e)]
+        return float(e.mean()) if e.numel() else float("nan")
+
+    everything = torch.ones(len(cases), dtype=torch.bool)
+    metrics = {
+        "task": "integrated",
+        "checkpoint": str(cfg.checkpoint),
+        "images": str(cfg.data.images),
+        "scenes": len(cases),
+        "cue_depth_mae_m": {k: mae(v, everything) for k, v in cols.items()},
+        "class_depth_mae_m": {},
+        "class_fusion_weights": _class_weights(est, depth, confidence, labels),
+        "seconds_per_scene": (time.perf_counter() - t0) / len(cases),
+    }
+    for klass in dict.fromkeys(labels):
+        rows = torch.tensor([k == klass for k in labels])
+        metrics["class_depth_mae_m"][klass] = {k: mae(v, rows) for k, v in cols.items()}
+    best = min(metrics["cue_depth_mae_m"][c] for c in est.cues)
+    metrics["fused_vs_best_cue"] = metrics["cue_depth_mae_m"]["fused"] / best
+    metrics["fused_vs_best_cue_per_class"] = {
+        k: v["fused"] / min(v[c] for c in est.cues) for k, v in metrics["class_depth_mae_m"].items()
+    }
+    plot_classes(metrics, out_dir / "cue_integration.png")
+    return metrics
+
+
+def plot_classes(metrics: dict, path: Path) -> None:
+    """Bars: each cue's and the fused depth's MAE per class, and the fusion weights per class."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    classes = list(metrics["class_depth_mae_m"])
+    series = list(next(iter(metrics["class_depth_mae_m"].values())))
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4))
+    x = np.arange(len(classes))
+    wdt = 0.8 / len(series)
+    for i, s in enumerate(series):
+        a.bar(x + i * wdt, [100 * metrics["class_depth_mae_m"][k][s] for k in classes], wdt, label=s)
+    a.set_xticks(x + 0.4 - wdt / 2, classes, rotation=30)
+    a.set_ylabel("depth MAE (cm)")
+    a.set_yscale("log")
+    a.legend()
+    cues = [s for s in series if s != "fused"]
+    bottom = np.zeros(len(classes))
+    for c in cues:
+        w = np.array([metrics["class_fusion_weights"][k][c] for k in classes])
+        b.bar(x, w, 0.6, bottom=bottom, label=c)
+        bottom += w
+    b.set_xticks(x, classes, rotation=30)
+    b.set_ylabel("mean fusion weight")
+    b.legend()
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write_bytes(path, lambda f: f.write(buf.getvalue()))
+
+
+__all__ = ["CLASSES", "compose_run", "evaluate_integrated", "is_integrated", "load_integrated"]

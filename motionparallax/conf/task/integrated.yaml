@@ -1,0 +1,20 @@
+# Cue integration (thesis, open question 4.3.2): a binocular head on a base that steps sideways and forward.
+# Composes cues trained on their own tasks (one run each) and calibrates the stereo depth head and the fusion
+# on scenes of the cues' training images (motionparallax/apps/integrate.py); mp-evaluate runs the cue-conflict set.
+name: integrated
+cues:                 # trained runs (a run directory or a .pt); null leaves a cue out (at least two)
+  stereo: null        # a task=vergence run
+  parallax: null      # a task=parallax run: its camera, frames and lateral step are the head's
+  looming: null       # a task=looming run: its forward step is the head's
+eye_baseline: 0.065   # metres between the eyes
+depth_min: 1.0        # the depths calibrated for (and the stereo eye starts at the middle disparity of)
+depth_max: 2.0
+stereo_steps: 10      # greedy vergence steps per fixation (the estimate: the mean of the last 4)
+stereo_hidden: 10     # sigmoid units of the stereo depth head (as the parallax one, fig. 3.6)
+combine: concat       # (unused by the composition: each cue keeps its own)
+calibration:
+  per_class: 40       # calibration scenes per class, from the cues' training images
+  classes: [photo, horizontal, bars, low_contrast, small]   # see motionparallax/sources/cue_conflict.py
+train_steps: 0        # nothing is trained by gradient: the cues come trained
+num_envs: 1
+builtin_size: 640

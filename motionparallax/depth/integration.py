@@ -1,0 +1,177 @@
+"""Cue integration (thesis, open question 4.3.2): stereo, motion parallax and looming read one scene, and a fusion
+stage decides which to trust.
+
+Every cue is an agent trained by the same principle — its eye moves until the coder's reconstruction error is
+least — on its own task (``task=vergence``, ``task=parallax``, ``task=looming``).  The integrated task composes
+trained cues on one body, a binocular head on a moving base (:class:`~motionparallax.sources.binocular.HeadGeometry`):
+
+* **stereo**: the vergence agent fixates the left and right eye's views, starting at the disparity of the middle
+  of the depth range; a depth head (the chapter-3 network, fitted as there) reads depth from the vergence, and the
+  fixation's confidence is :func:`~motionparallax.depth.confidence.fixation_confidence`;
+* **parallax**, **looming**: the cue's :class:`~motionparallax.depth.estimator.DepthEstimator` (its own depth head
+  and sweep confidence) on the head's sideways and forward sweeps.
+
+:class:`~motionparallax.depth.fusion.CueFusion`, fitted on the same calibration scenes as the stereo head (their
+known depths; photographs of the training set and the same textures made blind for some cues, see
+:func:`calibration_cases`), returns one depth, its confidence and the weight of every cue.
+:class:`IntegratedEstimator` is the inference side: ``IntegratedEstimator.from_checkpoint(run).estimate(views)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from motionparallax.depth import confidence as conf
+from motionparallax.depth.disparity import VergenceAgent
+from motionparallax.depth.estimator import DepthEstimator
+from motionparallax.depth.fusion import CueFusion, FusedDepth
+from motionparallax.depth.head import DepthHead
+from motionparallax.sources.binocular import HeadGeometry
+from motionparallax.sources.cue_conflict import ConflictCase
+
+CUES = ("stereo", "parallax", "looming")
+SWEEP_CUES = {"parallax": "lateral", "looming": "forward"}  # cue → the head's views it reads
+
+
+@dataclass
+class SceneViews:
+    """What the head sees of one scene: the stereo pair and the two sweeps (``(K, H, W)`` float32)."""
+
+    left: np.ndarray
+    right: np.ndarray
+    lateral: np.ndarray
+    forward: np.ndarray
+
+    @classmethod
+    def render(cls, head: HeadGeometry, planes) -> SceneViews:
+        left, right = head.stereo(planes)
+        return cls(left, right, head.lateral(planes), head.forward(planes))
+
+
+@dataclass
+class IntegratedResult:
+    """``depth_m``, ``confidence``: the fused estimate; ``weights``: each cue's share; ``leaned_on``: the cue with the
+    largest; ``cues``: each cue's own ``(depth_m, confidence)``; ``stereo_disparity_px``: the vergence read."""
+
+    depth_m: float
+    confidence: float
+    weights: dict[str, float]
+    leaned_on: str | None
+    cues: dict[str, tuple[float, float]] = field(default_factory=dict)
+    stereo_disparity_px: float = float("nan")
+
+
+class StereoCue:
+    """A trained vergence agent on the head's two eyes: ``read(lefts, rights)`` → vergences and confidences."""
+
+    def __init__(self, agent: VergenceAgent, head: HeadGeometry, depth_range: tuple[float, float], steps: int = 10):
+        self.agent, self.head, self.steps = agent, head, int(steps)
+        lo, hi = (float(v) for v in depth_range)
+        self.start = head.camera.focal_px * head.eye_baseline * 0.5 * (1.0 / lo + 1.0 / hi)  # middle disparity
+        reach = head.disparity_px(lo) - self.start
+        if reach > agent.max_vergence:
+            raise ValueError(
+                f"stereo disparities {head.disparity_px(hi):.1f}–{head.disparity_px(lo):.1f} px over depths "
+                f"{lo}–{hi} m "
+                f"need a reach of ±{reach:.1f} px about {self.start:.1f}; the vergence agent moves ±"
+                f"{agent.max_vergence:g} px: narrow the depth range or the eye baseline"
+            )
+
+    @torch.no_grad()
+    def read(self, lefts: np.ndarray, rights: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(N, H, W)`` left and right frames → ``(N,)`` vergence (px) and confidence, windows at the image centre."""
+        a, dev = self.agent, self.agent.device
+        n, h, w = lefts.shape
+        s = a.retina.view_size
+        x0, y0 = float(round(w / 2.0 - s / 2)), int(round(h / 2.0 - s / 2))
+        bank = torch.from_numpy(np.ascontiguousarray(np.stack([lefts, rights], 1).reshape(2 * n, h, w))).to(dev)
+        lidx = torch.arange(n, device=dev) * 2
+        x = torch.full((n,), x0, device=dev)
+        y = torch.full((n,), y0, device=dev, dtype=torch.long)
+        trace = a.fixate(
+            bank, lidx, x, lidx + 1, x, y, torch.full((n,), self.start, device=dev), self.steps,
+            self.start - a.max_vergence, self.start + a.max_vergence,
+        )  # fmt: skip
+        v = trace[-conf.SETTLE_STEPS :].mean(0)
+        curv = a.curvature_at(bank, lidx, x, lidx + 1, x - v, y)
+        return v.cpu(), conf.fixation_confidence(curv, conf.settle_spread(trace)).cpu()
+
+
+class IntegratedEstimator:
+    """The composed cues, the stereo depth head and the fusion; ``head`` is the body they run on."""
+
+    def __init__(
+        self,
+        head: HeadGeometry,
+        stereo: StereoCue | None,
+        stereo_head: DepthHead | None,
+        sweeps: dict[str, DepthEstimator],
+        fusion: CueFusion,
+    ):
+        self.head, self.stereo, self.stereo_head, self.sweeps, self.fusion = head, stereo, stereo_head, sweeps, fusion
+        self.cues = fusion.cues
+
+    @torch.no_grad()
+    def read_cues(self, views: list[SceneViews]) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+        """Every cue's ``(N,)`` depths and confidences of the scenes (the stereo one also as its raw vergence under
+        the key ``"stereo_vergence"``)."""
+        out = {}
+        if self.stereo is not None:
+            v, c = self.stereo.read(np.stack([s.left for s in views]), np.stack([s.right for s in views]))
+            out["stereo_vergence"] = (v, c)
+            if self.stereo_head is not None:
+                dtype = self.stereo_head.input_mean.dtype
+                out["stereo"] = (self.stereo_head(v.to(dtype).reshape(-1, 1)).reshape(-1).float(), c)
+        for name, est in self.sweeps.items():
+            frames = torch.from_numpy(np.stack([getattr(s, SWEEP_CUES[name]) for s in views])).to(est.device)
+            out[name] = read_sweeps(est, frames)
+        return out
+
+    def fuse(self, readings: dict) -> FusedDepth:
+        depth = torch.stack([readings[c][0].float() for c in self.cues], 1)
+        confidence = torch.stack([readings[c][1].float() for c in self.cues], 1)
+        return self.fusion(depth, confidence)
+
+    @torch.no_grad()
+    def estimate(self, views: SceneViews) -> IntegratedResult:
+        readings = self.read_cues([views])
+        f = self.fuse(readings)
+        lean = int(f.leaned_on[0])
+        return IntegratedResult(
+            float(f.depth_m[0]),
+            float(f.confidence[0]),
+            {c: float(f.weights[0, i]) for i, c in enumerate(self.cues)},
+            self.cues[lean] if lean >= 0 else None,
+            {c: (float(readings[c][0][0]), float(readings[c][1][0])) for c in self.cues},
+            float(readings["stereo_vergence"][0][0]) if "stereo_vergence" in readings else float("nan"),
+        )
+
+
+@torch.no_grad()
+def read_sweeps(est: DepthEstimator, frames: torch.Tensor, chunk: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(N, K, H, W)`` sweeps → the estimator's ``(N,)`` depths and confidences, each fixated from its
+    :meth:`~DepthEstimator.default_center`."""
+    from motionparallax.depth.readout import track_sweeps
+
+    h, w = frames.shape[-2:]
+    depths, confs = [], []
+    for i in range(0, frames.shape[0], chunk):
+        part = frames[i : i + chunk]
+        centers = torch.tensor([est.default_center(w, h)] * part.shape[0], dtype=torch.float32)
+        reading = track_sweeps(part, centers, est.retina, est.coder, est.agent, **est.settings)
+        d, c, _ = est._evidence_and_confidence(part, centers, reading)
+        depths.append(d.float())
+        confs.append(c.float())
+    return torch.cat(depths), torch.cat(confs)
+
+
+def render_cases(head: HeadGeometry, cases: list[ConflictCase], backgrounds: list[np.ndarray], rng) -> list[SceneViews]:
+    """Each case's scene (its board before a random background of ``backgrounds``) as the head sees it."""
+    out = []
+    for case in cases:
+        bg = backgrounds[int(rng.integers(len(backgrounds)))]
+        out.append(SceneViews.render(head, head.scene(case.texture, bg, case.depth, case.object_size)))
+    return out

@@ -1,0 +1,141 @@
+"""The integrated task: the binocular head's views, composing cue runs, the cue-conflict evaluation."""
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from motionparallax.apps.integrate import load_integrated
+from motionparallax.apps.train import run_training
+from motionparallax.depth.integration import SceneViews
+from motionparallax.runtime.factory import ConfigError
+from motionparallax.sources.binocular import HeadGeometry
+from motionparallax.sources.projection import Camera
+
+SMALL = ["data.builtin_count=3", "data.builtin_size=200"]
+
+
+def _lines_texture(w=400, h=300):
+    """Two thin dark vertical lines on white, symmetric about the texture's centre."""
+    tex = np.ones((h, w), np.float32)
+    for x in (w // 4, w - 1 - w // 4):
+        tex[:, x - 1 : x + 2] = 0.0
+    return tex
+
+
+def _line_columns(img, row):
+    """Sub-pixel centres (intensity-weighted) of the dark lines along ``row``, left to right."""
+    dark = 1.0 - img[row]
+    cols = np.flatnonzero(dark > 0.05)
+    groups = np.split(cols, np.flatnonzero(np.diff(cols) > 3) + 1)
+    return [float((g * dark[g]).sum() / dark[g].sum()) for g in groups if g.size]
+
+
+def test_head_views_are_exact_projections():
+    head = HeadGeometry(Camera.from_fov(640, 480, 60.0))
+    f, z = head.camera.focal_px, 1.3
+    planes = head.scene(_lines_texture(), np.ones((100, 100), np.float32), z)
+    views = SceneViews.render(head, planes)
+    row = 240
+    # (tolerances: a line's centroid after resampling is good to ±0.03 px)
+    # Stereo: each line is f·B/Z further right in the left eye than in the right eye.
+    left, right = _line_columns(views.left, row), _line_columns(views.right, row)
+    assert len(left) == len(right) == 2
+    for a, b in zip(left, right):
+        assert a - b == pytest.approx(f * head.eye_baseline / z, abs=0.05)
+    # Lateral sweep: the lines move f·b/Z per frame.
+    x0, x1 = _line_columns(views.lateral[0], row), _line_columns(views.lateral[1], row)
+    assert x0[0] - x1[0] == pytest.approx(f * head.lateral_step / z, abs=0.05)
+    # Forward: the board grows by Z/(Z − b) between successive frames about the focus of expansion.
+    for k in range(head.frames - 1):
+        a, b = _line_columns(views.forward[k], row), _line_columns(views.forward[k + 1], row)
+        zk = z - k * head.forward_step
+        assert (b[1] - b[0]) / (a[1] - a[0]) == pytest.approx(zk / (zk - head.forward_step), rel=1e-3)
+        assert (a[0] + a[1]) / 2 == pytest.approx(head.camera.cx, abs=0.05)  # centred on the FOE
+    with pytest.raises(ValueError, match="reaches a plane"):
+        head.nearer(head.scene(_lines_texture(), np.ones((9, 9), np.float32), 0.3), 4)
+
+
+@pytest.fixture(scope="module")
+def cue_runs(tmp_path_factory):
+    from hydra import compose as hcompose
+    from hydra import initialize_config_dir
+
+    from motionparallax.runtime.cli import CONF_DIR
+
+    runs = {}
+    specs = {
+        "stereo": ["train.steps=20", "train.log_every=10"],
+        "parallax": ["task=parallax", "train.steps=40", "train.log_every=20", "task.depth.calibration_sweeps=2"],
+    }
+    for name, over in specs.items():
+        out = tmp_path_factory.mktemp(name)
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            cfg = hcompose("config", [*over, "train.progress=false", *SMALL])
+        run_training(cfg, out)
+        runs[name] = out
+    return runs
+
+
+@pytest.mark.slow
+def test_compose_evaluate_and_reload(cue_runs, tmp_path, small_images, subprocess_env):
+    out = tmp_path / "integ"
+    cmd = [sys.executable, "-m", "motionparallax.apps.train", "task=integrated", f"hydra.run.dir={out}"]
+    cues = [f"task.cues.stereo={cue_runs['stereo']}", f"task.cues.parallax={cue_runs['parallax']}"]
+    small = ["task.calibration.per_class=3", "task.calibration.classes=[photo,horizontal]", *SMALL]
+    r = subprocess.run([*cmd, *cues, *small], capture_output=True, text=True, env=subprocess_env, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["cues"] == ["stereo", "parallax"] and summary["calibration_scenes"] == 6
+    assert set(summary["calibration"]["class_fusion_weights"]) == {"photo", "horizontal"}
+    assert any(p.name.startswith("events") for p in (out / "tb").iterdir())
+
+    # The run is one file: the cues are embedded; it loads and estimates.
+    cfg, est = load_integrated(out / "integrated.pt")
+    assert est.cues == ("stereo", "parallax") and est.stereo_head is not None
+    planes = est.head.scene(small_images[0], small_images[1], 1.4)
+    res = est.estimate(SceneViews.render(est.head, planes))
+    assert np.isfinite(res.depth_m) and sum(res.weights.values()) == pytest.approx(1.0, abs=1e-5)
+    assert res.leaned_on in ("stereo", "parallax") and set(res.cues) == {"stereo", "parallax"}
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for i, img in enumerate(small_images):
+        cv2.imwrite(str(photos / f"p{i}.png"), (img * 255).astype(np.uint8))
+    ev = tmp_path / "ev"
+    eval_cmd = [sys.executable, "-m", "motionparallax.apps.evaluate", f"checkpoint={out}", f"data.images={photos}"]
+    eval_cmd += ["integrated.per_class=2", "integrated.classes=[photo,bars,near]", f"hydra.run.dir={ev}"]
+    r = subprocess.run(eval_cmd, capture_output=True, text=True, env=subprocess_env, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = json.loads((ev / "metrics.json").read_text())
+    assert set(m["cue_depth_mae_m"]) == {"stereo", "parallax", "fused"}
+    assert set(m["class_depth_mae_m"]) == {"photo", "bars", "near"} and m["scenes"] == 6
+    assert all(np.isfinite(v) for v in m["cue_depth_mae_m"].values())
+    assert (ev / "cue_integration.png").stat().st_size > 1000
+
+    # Without photographs the evaluation says what to give, in one line.
+    r = subprocess.run(
+        [sys.executable, "-m", "motionparallax.apps.evaluate", f"checkpoint={out}", f"hydra.run.dir={tmp_path / 'e2'}"],
+        capture_output=True,
+        text=True,
+        env=subprocess_env,
+        timeout=300,
+    )
+    assert r.returncode == 2 and "data.images=DIR" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.slow
+def test_compose_refuses_bad_cue_runs(cue_runs, tmp_path, compose):
+    from motionparallax.apps.integrate import compose_run
+
+    one = compose(["task=integrated", f"task.cues.stereo={cue_runs['stereo']}"])
+    with pytest.raises(ConfigError, match="fusion needs at least two"):
+        compose_run(one, tmp_path / "a")
+    swapped = compose(
+        ["task=integrated", f"task.cues.stereo={cue_runs['parallax']}", f"task.cues.parallax={cue_runs['stereo']}"]
+    )
+    with pytest.raises(ConfigError, match="the stereo cue needs a task=vergence run"):
+        compose_run(swapped, tmp_path / "b")
