@@ -12,8 +12,9 @@ def test_check_env_specs(build_parts, small_images, batch):
     env = make_env(build_parts, small_images, batch)
     check_env_specs(env)
     td = env.reset()
-    assert td["pooled_activity"].shape == (batch, 2 * 288)
-    assert td["reconstruction_error"].shape == (batch, 2)
+    scales = len(env.coder.coders)  # the default task's coarse, fine and finest
+    assert scales == 3 and td["pooled_activity"].shape == (batch, scales * 288)
+    assert td["reconstruction_error"].shape == (batch, scales)
 
 
 @pytest.mark.parametrize(

@@ -1,6 +1,6 @@
 # motionparallax training config. Compose with e.g. `mp-train data=shift task=vergence seed=1`.
 defaults:
-  - coder: mp       # before task: a task may choose another coder (task=parallax: coder=mp_parallax)
+  - coder: mp       # before task: a task may choose another coder (task=vergence, task=parallax: coder=mp_finest)
   - agent: nac
   - task: vergence
   - data: shift

@@ -3,7 +3,7 @@
 # beyond-the-thesis setting (sub-pixel eye steps, every pair of a sweep, a third, full-resolution coder scale);
 # task=parallax_thesis is the thesis'.
 defaults:
-  - override /coder@_global_.coder: mp_parallax
+  - override /coder@_global_.coder: mp_finest
   - _self_
 
 name: parallax

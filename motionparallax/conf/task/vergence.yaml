@@ -1,6 +1,11 @@
 # Binocular vergence (thesis chapter 2): left|right windows of one shifted image, with sub-pixel vergence
 # steps (the right window is cropped at a fractional x by linear interpolation) and continuous input
-# disparities.  task=vergence_thesis is the thesis' whole-pixel setting.
+# disparities, and a third, full-resolution coder scale (coder=mp_finest: sub-pixel errors stay visible to it).
+# task=vergence_thesis is the thesis' whole-pixel, two-scale setting.
+defaults:
+  - override /coder@_global_.coder: mp_finest
+  - _self_
+
 name: vergence
 actions: [-2, -1, -0.5, -0.25, 0, 0.25, 0.5, 1, 2]  # vergence changes in px (thesis: [-2, -1, 0, 1, 2])
 combine: concat     # pooled activity of the scales: concat (2N features) or sum (eq. 2.14, N features)
