@@ -109,3 +109,22 @@ def test_cue_conflict_set_is_reproducible_and_blinds_the_lateral_cues():
     assert all(c.depth <= 1.1 for c in a if c.klass == "near") and all(c.depth >= 1.9 for c in a if c.klass == "far")
     with pytest.raises(ValueError, match="unknown: choose from"):
         cue_conflict_set(photos, **{**kw, "classes": ["stripes"]})
+
+
+def test_fusion_learns_that_a_cue_errs_more_far_away():
+    # Cue 0 reads an image motion ∝ 1/Z with a fixed error: its depth error grows as Z²; cue 1 errs 1.5 cm anywhere.
+    def make(seed):
+        g = torch.Generator().manual_seed(seed)
+        truth = 1.0 + torch.rand(4000, generator=g, dtype=torch.float64)
+        d0 = truth + 0.004 * truth**2 * torch.randn(4000, generator=g, dtype=torch.float64)
+        d1 = truth + 0.015 * torch.randn(4000, generator=g, dtype=torch.float64)
+        return torch.stack([d0, d1], 1), torch.full((4000, 2), 0.5, dtype=torch.float64), truth
+
+    fusion = CueFusion(["stereo", "parallax"])
+    report = fit_fusion(fusion, *make(0))
+    assert report["cues"]["stereo"]["log_var_depth"] == pytest.approx(4.0, abs=0.4)
+    assert abs(report["cues"]["parallax"]["log_var_depth"]) < 0.4
+    depth, conf, truth = make(1)
+    out = fusion(depth, conf)
+    near, far = truth < 1.2, truth > 1.9
+    assert out.weights[near, 0].mean() > 0.85 and out.weights[far, 0].mean() < 0.6  # σ₀: 4–5 mm near, 14–16 mm far

@@ -195,6 +195,7 @@ def compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
         "stereo_head": est.stereo_head.state_dict() if est.stereo_head is not None else None,
         "fusion": est.fusion.state_dict(),
         "cue_names": list(est.cues),
+        "calibration": {"depth": depth, "confidence": confidence, "truth": truth, "classes": labels},  # to refit
     }
     atomic_write_bytes(out_dir / "integrated.pt", lambda f: f.write(checkpoint_bytes(payload)))
     summary = {

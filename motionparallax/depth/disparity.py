@@ -32,6 +32,7 @@ ALIGN = 8  # px: grid points on multiples of this share the scan's patch lattice
 PATCH_PENALTIES = (0.03, 0.1)  # (P1, P2) of the semi-global aggregation, in units of the coder's error
 PATCH_THRESHOLD = 0.02  # uniqueness below this is rejected (chosen on synthetic pairs: stereo_benchmark --calibrate)
 LR_TOLERANCE = 1.0  # px: the left- and right-referenced maps must agree this well
+PATCH_SCALES = ("finest", "fine")  # the patch volume codes full-resolution patches with the first of these scales
 
 
 @dataclass
@@ -251,11 +252,13 @@ class VergenceAgent:
         self, lg: np.ndarray, rg: np.ndarray, vs: np.ndarray, reference: str = "left", stride: int = ALIGN, chunk=8
     ) -> torch.Tensor:
         """The reconstruction error ``(len(vs), h, w)`` of every 8 × 8 patch of the full-resolution reference image
-        (every ``stride`` px) paired with the other image shifted by each whole-px ``v`` (edge-padded): the fine
-        scale's dictionary on unreduced patches.  ``reference="left"``: left patch at ``x`` with the right one at
-        ``x − v``; ``"right"``: right patch at ``x`` with the left one at ``x + v`` (left first, as trained)."""
+        (every ``stride`` px) paired with the other image shifted by each whole-px ``v`` (edge-padded): the
+        dictionary of the full-resolution scale (or, in a two-scale checkpoint, of the fine one) on unreduced patches.
+        ``reference="left"``: left patch at ``x`` with the right one at ``x − v``; ``"right"``: right patch at ``x``
+        with the left one at ``x + v`` (left first, as trained)."""
         dev = self.device
-        coder = self.coder.coders["fine" if "fine" in self.coder.coders else next(iter(self.coder.coders))]
+        coders = self.coder.coders
+        coder = coders[next((s for s in PATCH_SCALES if s in coders), next(iter(coders)))]
         ref, oth = (lg, rg) if reference == "left" else (rg, lg)
         sign = 1 if reference == "left" else -1
         ref_t, oth_t = torch.from_numpy(ref).to(dev), torch.from_numpy(oth).to(dev)

@@ -3,15 +3,17 @@
 Each cue (stereo, motion parallax, looming) gives a depth ``d_c`` and a confidence ``k_c ≥ 0`` (larger: more
 trustworthy, on each cue's own scale)
 (:mod:`motionparallax.depth.confidence`, :mod:`motionparallax.depth.sweep_confidence`).  :class:`CueFusion`
-turns every confidence into a predicted error variance, ``log σ²_c = a_c + b_c · log(k_c + ε)``, and returns
+turns every reading into a predicted error variance, ``log σ²_c = a_c + b_c · log(k_c + ε) + g_c · log d_c``
+(the confidence, and the depth itself: every cue here reads an image motion ∝ 1/Z, so a fixed motion error
+becomes a depth error ∝ Z², g ≈ 4), and returns
 the inverse-variance weighted mean — the maximum-likelihood combination of independent Gaussian readings —
 with its variance ``1 / Σ_c σ_c⁻²``, the weights (which cue it leaned on) and a confidence of its own.  A
 missing or rejected reading (NaN depth) gets weight 0.
 
-:func:`fit_fusion` learns ``(a_c, b_c)`` from calibration data (the same sweeps that fit the cues' depth heads,
+:func:`fit_fusion` learns ``(a_c, b_c, g_c)`` from calibration data (the same sweeps that fit the cues' depth heads,
 with their known depths) by maximising a Student-t likelihood of each cue's residuals: the heavy tails keep a
 few gross mismatches (a periodic texture locked one period off) from inflating the variance of every reading.
-The fit is a convex-ish problem in ``2·C`` numbers, solved by L-BFGS in float64; it is deterministic.
+The fit is a small problem in ``3·C`` numbers, solved by L-BFGS in float64; it is deterministic.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from torch import nn
 
 CONFIDENCE_EPS = 1e-3  # ε in log(k + ε): a confidence of 0 predicts a large but finite variance
 STUDENT_NU = 4.0  # degrees of freedom of the residuals' likelihood in fit_fusion
+DEPTH_CLAMP = (0.05, 20.0)  # m: a reading's depth enters its variance within these bounds
 
 
 @dataclass
@@ -56,12 +59,13 @@ class CueFusion(nn.Module):
         # Buffers, not parameters: fit_fusion sets them from calibration data; nothing trains them by gradient.
         self.register_buffer("log_var_bias", torch.full((c,), -8.0, dtype=torch.float64))  # σ ≈ 2 cm before fitting
         self.register_buffer("log_var_slope", torch.full((c,), -1.0, dtype=torch.float64))
+        self.register_buffer("log_var_depth", torch.zeros(c, dtype=torch.float64))
         self.register_buffer("reference_std", torch.tensor(0.02, dtype=torch.float64))
 
-    def log_variance(self, confidence: torch.Tensor) -> torch.Tensor:
-        """``(N, C)`` confidences → ``(N, C)`` predicted log error variances (m²)."""
-        k = torch.nan_to_num(confidence.to(torch.float64), nan=0.0).clamp_min(0.0)
-        return self.log_var_bias + self.log_var_slope * torch.log(k + CONFIDENCE_EPS)
+    def log_variance(self, depth: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
+        """``(N, C)`` depths (m) and confidences → ``(N, C)`` predicted log error variances (m²)."""
+        x_conf, x_depth = _inputs(depth, confidence)
+        return self.log_var_bias + self.log_var_slope * x_conf + self.log_var_depth * x_depth
 
     def _check(self, depth: torch.Tensor, confidence: torch.Tensor) -> None:
         if depth.shape != confidence.shape or depth.dim() != 2 or depth.shape[1] != len(self.cues):
@@ -74,7 +78,7 @@ class CueFusion(nn.Module):
         self._check(depth, confidence)
         d = depth.to(torch.float64)
         valid = torch.isfinite(d)
-        precision = torch.exp(-self.log_variance(confidence)) * valid
+        precision = torch.exp(-self.log_variance(depth, confidence)) * valid
         total = precision.sum(-1)
         weights = precision / total.clamp_min(1e-300).unsqueeze(-1)
         fused = (weights * torch.nan_to_num(d, nan=0.0)).sum(-1)
@@ -89,21 +93,30 @@ class CueFusion(nn.Module):
         return FusedDepth(fused.float(), std.float(), conf.float(), weights.float(), leaned)
 
 
+def _inputs(depth: torch.Tensor, confidence: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The variance model's inputs: ``log(k + ε)`` and ``log d`` (d clamped to [DEPTH_CLAMP]; NaN: 1 m)."""
+    k = torch.nan_to_num(confidence.to(torch.float64), nan=0.0).clamp_min(0.0)
+    d = torch.nan_to_num(depth.to(torch.float64), nan=1.0, posinf=1.0, neginf=1.0).clamp(*DEPTH_CLAMP)
+    return torch.log(k + CONFIDENCE_EPS), torch.log(d)
+
+
 def _student_nll(residual: torch.Tensor, log_var: torch.Tensor, nu: float) -> torch.Tensor:
     """Negative log-likelihood (up to a constant) of residuals under Student-t with scale² = exp(log_var)."""
     return 0.5 * log_var + 0.5 * (nu + 1.0) * torch.log1p(residual**2 * torch.exp(-log_var) / nu)
 
 
-def _fit_cue(residual: torch.Tensor, log_conf: torch.Tensor, nu: float, max_iter: int) -> torch.Tensor:
-    """``(a, b)`` of one cue: ``log σ² = a + b·log_conf`` by L-BFGS on the Student-t likelihood of ``residual``."""
-    params = torch.stack([torch.log(residual.pow(2).median().clamp_min(1e-10)), torch.zeros((), dtype=torch.float64)])
+def _fit_cue(residual: torch.Tensor, inputs: torch.Tensor, nu: float, max_iter: int) -> torch.Tensor:
+    """``(a, b, g)`` of one cue: ``log σ² = a + b·x_conf + g·x_depth`` (``inputs`` ``(n, 2)``) by L-BFGS on the
+    Student-t likelihood of ``residual``."""
+    start = torch.log(residual.pow(2).median().clamp_min(1e-10))
+    params = torch.stack([start, torch.zeros((), dtype=torch.float64), torch.zeros((), dtype=torch.float64)])
     params.requires_grad_(True)
     opt = torch.optim.LBFGS([params], max_iter=max_iter, line_search_fn="strong_wolfe", tolerance_grad=1e-10)
 
     def closure():
         opt.zero_grad()
         with torch.enable_grad():
-            loss = _student_nll(residual, params[0] + params[1] * log_conf, nu).mean()
+            loss = _student_nll(residual, params[0] + inputs @ params[1:], nu).mean()
             loss.backward()
         return loss
 
@@ -129,7 +142,7 @@ def fit_fusion(
     if truth.shape[0] != depth.shape[0] or not torch.isfinite(truth).all():
         raise ValueError(f"truth {tuple(truth.shape)}: need {depth.shape[0]} finite depths, one per row")
     d = depth.to(torch.float64)
-    k = torch.nan_to_num(confidence.to(torch.float64), nan=0.0).clamp_min(0.0)
+    x_conf, x_depth = _inputs(depth, confidence)
     report = {"cues": {}}
     with torch.no_grad():
         for c, name in enumerate(fusion.cues):
@@ -138,14 +151,14 @@ def fit_fusion(
             if n < 3:
                 raise ValueError(f"cue {name!r}: {n} finite calibration readings; need at least 3 to fit its variance")
             r = d[ok, c] - truth[ok]
-            params = _fit_cue(r, torch.log(k[ok, c] + CONFIDENCE_EPS), nu, max_iter)
-            fusion.log_var_bias[c] = params[0].detach()
-            fusion.log_var_slope[c] = params[1].detach()
+            params = _fit_cue(r, torch.stack([x_conf[ok, c], x_depth[ok, c]], 1), nu, max_iter)
+            fusion.log_var_bias[c], fusion.log_var_slope[c], fusion.log_var_depth[c] = params
             report["cues"][name] = {
                 "readings": n,
                 "mae_m": float(r.abs().mean()),
                 "log_var_bias": float(params[0]),
                 "log_var_slope": float(params[1]),
+                "log_var_depth": float(params[2]),
             }
         fused = fusion(depth, confidence)
         finite = torch.isfinite(fused.std_m)
