@@ -43,6 +43,7 @@ from motionparallax.runtime.factory import build_geometry, load_textures, load_t
 from motionparallax.runtime.schema import ConfigError
 from motionparallax.sources.binocular import HeadGeometry
 from motionparallax.sources.cue_conflict import CLASSES, cue_conflict_set
+from motionparallax.sources.projection import crop_to_aspect
 
 INTEGRATED_FORMAT = "motionparallax-integrated"
 CALIBRATION_CLASSES = ("photo", "horizontal", "bars", "low_contrast", "small")
@@ -121,6 +122,24 @@ def build_estimator(task_cfg, cues: dict[str, dict], device="cpu", fusion: CueFu
     return IntegratedEstimator(head, stereo, stereo_head, sweeps, fusion)
 
 
+SOURCES = ("shift", "pybullet")
+
+
+def _render(est: IntegratedEstimator, cases, backgrounds, rng, source: str):
+    """The cases' views by exact projection (``shift``) or in the PyBullet scene (``pybullet``)."""
+    if source not in SOURCES:
+        raise ConfigError(f"source={source!r}: the integrated head renders with shift or pybullet")
+    if source == "shift":
+        return render_cases(est.head, cases, backgrounds, rng)
+    from motionparallax.sources.binocular import PyBulletHead
+
+    scene = PyBulletHead(est.head)
+    try:
+        return render_cases(est.head, cases, backgrounds, rng, scene=scene)
+    finally:
+        scene.close()
+
+
 # --- training: calibrate the stereo head and the fusion ------------------------------------------------------
 def _readings_table(est: IntegratedEstimator, readings: dict) -> tuple[torch.Tensor, torch.Tensor]:
     depth = torch.stack([readings[c][0].float() for c in est.cues], 1)
@@ -135,6 +154,29 @@ def _class_weights(est, depth, confidence, classes: list[str]) -> dict[str, dict
         rows = torch.tensor([c == klass for c in classes])
         out[klass] = {cue: float(w[rows, i].mean()) for i, cue in enumerate(est.cues)}
     return out
+
+
+def calibrate_stereo(est: IntegratedEstimator, t, images, rng, seed: int) -> dict:
+    """Chapter 3's calibration for the stereo cue: ``t.calibration.stereo_per_depth`` stereo pairs of ordinary boards
+    (the training images) at each depth ``depth_min, +0.1, ..., depth_max``, the vergence read greedily, and the
+    depth head fitted by Levenberg–Marquardt with its validation stop (:func:`fit_depth_head`)."""
+    from motionparallax.envs.parallax import depth_schedule
+
+    lo, hi = _depth_range(t)
+    depths = depth_schedule(lo, hi, 0.1) * int(t.calibration.stereo_per_depth)
+    lefts, rights = [], []
+    for d in depths:
+        tex = images[int(rng.integers(len(images)))]
+        bg = images[int(rng.integers(len(images)))]
+        w, h = est.head.object_size
+        left, right = est.head.stereo(est.head.scene(crop_to_aspect(tex, w / h, rng), bg, d))
+        lefts.append(left)
+        rights.append(right)
+    v, _ = est.stereo.read(np.stack(lefts), np.stack(rights))
+    gen = torch.Generator().manual_seed(seed)
+    truth = torch.tensor(depths, dtype=torch.float64)
+    fit = fit_depth_head(est.stereo_head, v.double(), truth, generator=gen)
+    return {"stereo_calibration_pairs": len(depths), "stereo_head_test_mae_m": fit.mae_m.get("test")}
 
 
 def compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
@@ -161,17 +203,13 @@ def compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
         seed=int(rng.integers(2**31)),
         classes=classes,
     )
-    views = render_cases(est.head, cases, images, rng)
-    readings = est.read_cues(views)
+    readings = est.read_cues(_render(est, cases, images, rng, str(t.calibration.source)))
     truth = torch.tensor([c.depth for c in cases], dtype=torch.float64)
     labels = [c.klass for c in cases]
     report = {}
-    if est.stereo is not None:  # chapter 3's fit, on the ordinary boards only: vergence → depth
+    if est.stereo is not None:
+        report.update(calibrate_stereo(est, t, images, rng, int(cfg.seed)))
         v = readings["stereo_vergence"][0]
-        rows = torch.tensor([k == "photo" for k in labels])
-        gen = torch.Generator().manual_seed(int(cfg.seed))
-        fit = fit_depth_head(est.stereo_head, v[rows].double(), truth[rows], generator=gen)
-        report["stereo_head_test_mae_m"] = fit.mae_m.get("test")
         with torch.no_grad():
             readings["stereo"] = (est.stereo_head(v.float().reshape(-1, 1)).reshape(-1), readings["stereo_vergence"][1])
     depth, confidence = _readings_table(est, readings)
@@ -272,7 +310,7 @@ def evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
         classes=list(ic.classes),
     )
     t0 = time.perf_counter()
-    readings = est.read_cues(render_cases(est.head, cases, photos, rng))
+    readings = est.read_cues(_render(est, cases, photos, rng, str(ic.source)))
     depth, confidence = _readings_table(est, readings)
     fused = est.fusion(depth, confidence)
     truth = torch.tensor([c.depth for c in cases])
@@ -290,6 +328,7 @@ def evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
         "checkpoint": str(cfg.checkpoint),
         "images": str(cfg.data.images),
         "scenes": len(cases),
+        "source": str(ic.source),
         "cue_depth_mae_m": {k: mae(v, everything) for k, v in cols.items()},
         "class_depth_mae_m": {},
         "class_fusion_weights": _class_weights(est, depth, confidence, labels),

@@ -27,6 +27,7 @@ parallax:              # task=parallax checkpoints: fresh sweeps of the (test) i
   map_step: 16         # ... fixating every map_step-th px of the first frame
   confidence_threshold: null  # keep estimates of at least this confidence; null = the checkpoint's task.depth one
 integrated:            # task=integrated runs: the cue-conflict set (motionparallax/sources/cue_conflict.py) of data.images
+  source: shift        # render them by exact projection (shift) or in the PyBullet scene (pybullet)
   per_class: 20        # scenes per class
   classes: [photo, horizontal, bars, low_contrast, small, near, far]
 tracking:              # vergence, fig. 2.13/2.14: input disparity steps, vergence follows

@@ -168,10 +168,16 @@ def read_sweeps(est: DepthEstimator, frames: torch.Tensor, chunk: int = 64) -> t
     return torch.cat(depths), torch.cat(confs)
 
 
-def render_cases(head: HeadGeometry, cases: list[ConflictCase], backgrounds: list[np.ndarray], rng) -> list[SceneViews]:
-    """Each case's scene (its board before a random background of ``backgrounds``) as the head sees it."""
+def render_cases(
+    head: HeadGeometry, cases: list[ConflictCase], backgrounds: list[np.ndarray], rng, scene=None
+) -> list[SceneViews]:
+    """Each case's scene (its board before a random background of ``backgrounds``) as the head sees it: rendered by
+    exact projection, or by ``scene`` (a :class:`~motionparallax.sources.binocular.PyBulletHead`) where given."""
     out = []
     for case in cases:
         bg = backgrounds[int(rng.integers(len(backgrounds)))]
-        out.append(SceneViews.render(head, head.scene(case.texture, bg, case.depth, case.object_size)))
+        if scene is not None:
+            out.append(scene.views(case.texture, bg, case.depth, case.object_size))
+        else:
+            out.append(SceneViews.render(head, head.scene(case.texture, bg, case.depth, case.object_size)))
     return out

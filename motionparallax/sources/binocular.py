@@ -89,3 +89,96 @@ class HeadGeometry:
     def forward_depth(self, planes: list[Plane], k: int) -> np.ndarray:
         """Ground truth of :meth:`forward`'s frame ``k`` (depth from that frame's camera)."""
         return render_depth(self.camera, self.nearer(planes, k), self.object_x)
+
+
+class PyBulletHead:
+    """The same head in the PyBullet scene (:mod:`motionparallax.sources.scene`: floor, textured wall, TinyRenderer):
+    ``views(texture, bg_texture, depth, object_size)`` places a board of that texture and size ``depth`` metres
+    before the camera, the wall behind it, and renders what every cue sees.  Cameras look along +y from
+    ``eye_height``; lateral positions as :class:`HeadGeometry`, forward motion moves the camera, not the planes."""
+
+    def __init__(self, head: HeadGeometry, *, eye_height: float = 0.6, near: float = 0.05, far: float = 20.0):
+        import math
+        import tempfile
+
+        import pybullet as pb
+        import pybullet_data
+
+        from motionparallax.sources.scene import _quad
+
+        self.pb, self.head, self.eye_height = pb, head, float(eye_height)
+        self.client = pb.connect(pb.DIRECT)
+        pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self.client)
+        self._tmp = tempfile.TemporaryDirectory(prefix="mp_head_")
+        cam = head.camera
+        vfov = math.degrees(2 * math.atan(cam.height / 2.0 / cam.focal_px))
+        self._proj = pb.computeProjectionMatrixFOV(vfov, cam.width / cam.height, near, far)
+        pb.loadURDF("plane.urdf", physicsClientId=self.client)
+        zb = head.background_depth
+        wall_w = cam.width * zb / cam.focal_px + (head.frames - 1) * head.lateral_step + 2 * head.eye_baseline + 1.0
+        wall_h = 2 * max(cam.height * zb / cam.focal_px, self.eye_height + 0.5)
+        self._quad = _quad
+        self.wall = pb.createMultiBody(
+            baseMass=0,
+            baseVisualShapeIndex=_quad(pb, self.client, wall_w, wall_h),
+            basePosition=[head.object_x, zb, self.eye_height],
+            physicsClientId=self.client,
+        )
+        self.board = None
+        self._textures = {}
+
+    def _texture(self, img: np.ndarray) -> int:
+        import hashlib
+
+        import cv2
+
+        key = hashlib.sha1(np.ascontiguousarray(img, np.float32).tobytes()).hexdigest()
+        if key not in self._textures:
+            path = f"{self._tmp.name}/{key}.png"
+            cv2.imwrite(path, (np.clip(img, 0, 1) * 255).round().astype(np.uint8))
+            self._textures[key] = self.pb.loadTexture(path, physicsClientId=self.client)
+        return self._textures[key]
+
+    def _render(self, x: float, y: float) -> np.ndarray:
+        import cv2
+
+        pb, cam, h = self.pb, self.head.camera, self.eye_height
+        view = pb.computeViewMatrix([x, y, h], [x, y + 1, h], [0, 0, 1], physicsClientId=self.client)
+        _, _, rgba, _, _ = pb.getCameraImage(
+            cam.width, cam.height, view, self._proj, renderer=pb.ER_TINY_RENDERER, lightDirection=[0, -1, 0.3],
+            shadow=0, lightAmbientCoeff=0.6, lightDiffuseCoeff=0.4, lightSpecularCoeff=0.0, physicsClientId=self.client,
+        )  # fmt: skip
+        rgb = np.asarray(rgba, np.uint8).reshape(cam.height, cam.width, 4)[..., :3]
+        return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+
+    def views(self, texture: np.ndarray, bg_texture: np.ndarray, depth: float, object_size=None):
+        """The :class:`~motionparallax.depth.integration.SceneViews` of one board at ``depth`` before the wall."""
+        from motionparallax.depth.integration import SceneViews
+
+        pb, c, hd = self.pb, self.client, self.head
+        if not 0 < depth - (hd.frames - 1) * hd.forward_step and depth < hd.background_depth:
+            raise ValueError(f"board depth {depth} m: the forward motion must stay before it and the wall")
+        w, h = object_size or hd.object_size
+        if self.board is not None:
+            pb.removeBody(self.board, physicsClientId=c)
+        self.board = pb.createMultiBody(
+            baseMass=0,
+            baseVisualShapeIndex=self._quad(pb, c, float(w), float(h)),
+            basePosition=[hd.object_x, float(depth), self.eye_height],
+            physicsClientId=c,
+        )
+        for body, img in ((self.board, texture), (self.wall, bg_texture)):
+            tex = self._texture(img)
+            pb.changeVisualShape(body, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=c)
+        half = hd.eye_baseline / 2.0
+        left, right = self._render(hd.object_x - half, 0.0), self._render(hd.object_x + half, 0.0)
+        lateral = np.stack([self._render(k * hd.lateral_step, 0.0) for k in range(hd.frames)])
+        forward = np.stack([self._render(hd.object_x, k * hd.forward_step) for k in range(hd.frames)])
+        return SceneViews(left, right, lateral, forward)
+
+    def close(self) -> None:
+        try:
+            self.pb.disconnect(physicsClientId=self.client)
+        except Exception:  # noqa: BLE001 - already gone
+            pass
+        self._tmp.cleanup()

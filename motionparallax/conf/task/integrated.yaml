@@ -13,7 +13,9 @@ stereo_steps: 10      # greedy vergence steps per fixation (the estimate: the me
 stereo_hidden: 10     # sigmoid units of the stereo depth head (as the parallax one, fig. 3.6)
 combine: concat       # (unused by the composition: each cue keeps its own)
 calibration:
-  per_class: 40       # calibration scenes per class, from the cues' training images
+  source: shift       # the calibration scenes rendered by exact projection (shift) or in the PyBullet scene (pybullet)
+  per_class: 40       # fusion: calibration scenes per class, from the cues' training images
+  stereo_per_depth: 10  # stereo depth head: pairs of ordinary boards per depth 1.0, 1.1, ..., 2.0 m (as chapter 3)
   classes: [photo, horizontal, bars, low_contrast, small]   # see motionparallax/sources/cue_conflict.py
 train_steps: 0        # nothing is trained by gradient: the cues come trained
 num_envs: 1
