@@ -92,7 +92,7 @@ def head_geometry(task_cfg, cues: dict[str, dict]) -> HeadGeometry:
         lateral_step=geoms["parallax"].baseline if "parallax" in geoms else g.baseline,
         forward_step=geoms["looming"].baseline if "looming" in geoms else g.baseline,
         frames=g.frames,
-        object_size=tuple(g.object_size),
+        object_size=tuple(max(gg.object_size[i] for gg in geoms.values()) for i in (0, 1)),  # the largest board
         background_depth=g.background_depth,
     )
 
