@@ -288,16 +288,21 @@ def load_integrated(path, device="cpu") -> tuple[DictConfig, IntegratedEstimator
 
 
 def evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
-    """The cue-conflict evaluation of an integrated run on ``cfg.data.images`` (photographs training never saw)."""
-    from motionparallax.sources.images import load_folder
+    """The cue-conflict evaluation of an integrated run on ``cfg.data.images`` (photographs training never saw) or
+    on a fresh built-in set (``data.builtin_seed``, another seed than the cues were trained with)."""
+    from motionparallax.sources.images import BUILTIN_SEED, builtin_images, load_folder
 
     tcfg, est = load_integrated(cfg.checkpoint, cfg.device)
-    if not cfg.data.get("images"):
+    if cfg.data.get("images"):
+        photos, described = load_folder(cfg.data.images, 64, 64), str(cfg.data.images)
+    elif cfg.data.get("builtin_seed") is not None and int(cfg.data.builtin_seed) != BUILTIN_SEED:
+        photos = builtin_images(count=32, size=640, seed=int(cfg.data.builtin_seed))
+        described = f"built-in set, seed {int(cfg.data.builtin_seed)}"
+    else:
         raise ConfigError(
-            "the integrated evaluation needs photographs training never saw: give data.images=DIR "
-            "(scripts/make_photo_testset.py DIR makes one)"
+            "the integrated evaluation needs images training never saw: give data.images=DIR "
+            "(scripts/make_photo_testset.py DIR makes one) or a fresh built-in set, data.builtin_seed=1"
         )
-    photos = load_folder(cfg.data.images, 64, 64)
     ic = cfg.integrated
     lo, hi = _depth_range(tcfg.task)
     rng = np.random.default_rng(int(cfg.seed))
@@ -326,7 +331,7 @@ def evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
     metrics = {
         "task": "integrated",
         "checkpoint": str(cfg.checkpoint),
-        "images": str(cfg.data.images),
+        "images": described,
         "scenes": len(cases),
         "source": str(ic.source),
         "cue_depth_mae_m": {k: mae(v, everything) for k, v in cols.items()},

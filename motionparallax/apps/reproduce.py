@@ -13,7 +13,11 @@ Parts:
 * ``parallax_thesis`` — chapter 3 in the thesis' setting (``task=parallax_thesis data=pybullet``): fig. 3.8,
   fig. 3.9, tables 3.1/3.2 on fresh textures in the PyBullet scene;
 * ``parallax`` — the same with sub-pixel eye steps and whole sweeps (``task=parallax data=pybullet``);
-* ``rig`` — section 3.4 on the emulator: capture, ``task=parallax_rig data=recorded``, tables 3.3/3.4.
+* ``rig`` — section 3.4 on the emulator: capture, ``task=parallax_rig data=recorded``, tables 3.3/3.4;
+* ``stereo`` — the default, sub-pixel vergence (``task=vergence``): the stereo cue of ``integrated``;
+* ``looming`` — open question 4.3.1 (``task=looming``): tables like 3.1/3.2 for a camera stepping forward;
+* ``integrated`` — open question 4.3.2 (``task=integrated``): the seed's stereo, parallax and looming runs
+  composed, evaluated on the cue-conflict set; it runs after those (a second wave of the pool).
 
 Every number is the mean ± sample std over the seeds (std 0 with one seed).
 """
@@ -39,7 +43,8 @@ import numpy as np
 
 from motionparallax.reference import load_thesis_reference
 
-PARTS = ("vergence", "parallax_thesis", "parallax", "rig")
+PARTS = ("vergence", "parallax_thesis", "parallax", "rig", "stereo", "looming", "integrated")
+CUE_PARTS = {"stereo": "stereo", "parallax": "parallax", "looming": "looming"}  # integrated's cue → the part
 RIG_DEPTHS = [0.4, 0.45, 0.5, 0.6, 0.65, 0.7, 0.8, 0.85, 0.9, 1.0]  # captured: training 40-100 cm + table 3.4's
 
 # How each part trains and is evaluated.  Evaluation runs on images the training never saw: a fresh built-in
@@ -49,6 +54,9 @@ TRAIN = {
     "parallax_thesis": ["task=parallax_thesis", "data=pybullet"],
     "parallax": ["task=parallax", "data=pybullet"],
     "rig": ["task=parallax_rig", "data=recorded"],
+    "stereo": ["task=vergence"],
+    "looming": ["task=looming"],
+    "integrated": ["task=integrated"],  # + the seed's cue runs (plan_jobs)
 }
 EVALUATE = {
     "vergence": ["data.builtin_seed=1"],
@@ -60,6 +68,9 @@ EVALUATE = {
         "parallax.random_depths=[0.45,0.65,0.85]",
         "parallax.random_uniform=0",
     ],
+    "stereo": ["data.builtin_seed=1"],
+    "looming": ["data.builtin_seed=1"],
+    "integrated": ["data.builtin_seed=1"],  # the cue-conflict set from a fresh built-in set
 }
 # --quick: every section, finite numbers, a few minutes on 2 cores (a smoke test, not of the accuracy).
 QUICK_TRAIN = {
@@ -72,12 +83,18 @@ QUICK_TRAIN = {
     ],
     "parallax": ["train.steps=300", "train.log_every=50", "data.builtin_count=2", "task.depth.calibration_sweeps=4"],
     "rig": ["train.steps=300", "train.log_every=50", "task.depth.calibration_sweeps=4"],
+    "stereo": ["train.steps=300", "train.log_every=50"],
+    "looming": ["train.steps=300", "train.log_every=50", "data.builtin_count=2", "task.depth.calibration_sweeps=4"],
+    "integrated": ["task.calibration.per_class=3", "task.calibration.stereo_per_depth=1"],
 }
 QUICK_EVALUATE = {
     "vergence": ["trials=22", "tracking.steps_per_disparity=12"],
     "parallax_thesis": ["parallax.sweeps_per_depth=1", "parallax.random_uniform=0"],
     "parallax": ["parallax.sweeps_per_depth=1", "parallax.random_uniform=0"],
     "rig": [],
+    "stereo": ["trials=22", "tracking.steps_per_disparity=12"],
+    "looming": ["parallax.sweeps_per_depth=1", "parallax.random_uniform=0"],
+    "integrated": ["integrated.per_class=2"],
 }
 COMMON_TRAIN = ["train.progress=false", "train.threads=1"]
 # Minutes per job (train, evaluate) on this 2-core machine with two jobs at once, from the measured full run
@@ -85,15 +102,35 @@ COMMON_TRAIN = ["train.progress=false", "train.threads=1"]
 # incl. rendering and calibration 2.5-3.4 min, its first evaluation rendering the fresh textures 2.5 min, the
 # rig 60k steps on recorded sweeps 3.1 min), rounded up; quick: from a measured --quick run.
 COST_MIN = {
-    "full": {"vergence": (3.0, 0.2), "parallax_thesis": (3.5, 1.8), "parallax": (3.5, 0.5), "rig": (3.5, 0.2)},
-    "quick": {"vergence": (0.3, 0.2), "parallax_thesis": (0.6, 0.4), "parallax": (0.7, 0.4), "rig": (0.4, 0.2)},
+    "full": {
+        "vergence": (3.0, 0.2),
+        "parallax_thesis": (3.5, 1.8),
+        "parallax": (3.5, 0.5),
+        "rig": (3.5, 0.2),
+        "stereo": (3.5, 0.3),
+        "looming": (5.0, 0.5),
+        "integrated": (1.5, 1.5),
+    },
+    "quick": {
+        "vergence": (0.3, 0.2),
+        "parallax_thesis": (0.6, 0.4),
+        "parallax": (0.7, 0.4),
+        "rig": (0.4, 0.2),
+        "stereo": (0.3, 0.2),
+        "looming": (0.7, 0.4),
+        "integrated": (0.5, 0.5),
+    },
 }
-ORDER = ("parallax_thesis", "parallax", "rig", "vergence")  # longest first: a shorter makespan in the pool
+# Longest first: a shorter makespan in the pool; integrated last (its cue runs must exist).
+ORDER = ("parallax_thesis", "parallax", "looming", "rig", "vergence", "stereo", "integrated")
 TITLES = {
     "vergence": "Vergence (chapter 2, multi-scale)",
     "parallax_thesis": "Motion parallax, thesis setting (task=parallax_thesis data=pybullet)",
     "parallax": "Motion parallax, sub-pixel setting (task=parallax data=pybullet)",
     "rig": "Rig on the emulator (task=parallax_rig data=recorded)",
+    "stereo": "Sub-pixel vergence, the stereo cue (task=vergence)",
+    "looming": "Looming: a camera stepping forward (task=looming, open question 4.3.1)",
+    "integrated": "Cue integration (task=integrated, open question 4.3.2)",
 }
 
 
@@ -230,6 +267,11 @@ def plan_jobs(parts, seeds, quick: bool, root: Path, cache_dir: Path, rig_datase
                 train.append(f"data.cache_dir={cache_dir}")
             if part == "rig":
                 train.append(f"data.path={rig_dataset}")
+            if part == "integrated":
+                cues = [c for c, q in CUE_PARTS.items() if q in parts]
+                if len(cues) < 2:
+                    raise SystemExit("--parts integrated needs two or more of its cue parts: stereo, parallax, looming")
+                train += [f"task.cues.{c}={root / 'runs' / CUE_PARTS[c] / f'seed_{seed}'}" for c in cues]
             ev = list(EVALUATE[part])
             if quick:
                 train += [*QUICK_TRAIN[part], "train.checkpoint_every=100000", "train.atoms_every=100000"]
@@ -278,7 +320,8 @@ def run_job(job: dict) -> dict:
             t1 = time.perf_counter()
             res["metrics"] = run_evaluation(compose("evaluate", ev), job["eval_dir"])
             res["eval_s"] = time.perf_counter() - t1
-            res["history"] = load_checkpoint(Path(job["run_dir"]) / "checkpoints" / "last.pt")["history"]
+            last = Path(job["run_dir"]) / "checkpoints" / "last.pt"
+            res["history"] = load_checkpoint(last)["history"] if last.is_file() else []  # integrated: no training
         except BaseException as e:  # noqa: BLE001 - reported in the report, the other jobs go on
             traceback.print_exc()
             res["error"] = f"{type(e).__name__}: {e}"
@@ -370,11 +413,15 @@ def aggregate(results: list[dict], reference: dict) -> dict:
             continue
         sm = [r["summary"] for r in ok]
         mt = [r["metrics"] for r in ok]
+        if part == "integrated":
+            entry.update(aggregate_integrated(ok))
+            parts[part] = entry
+            continue
         entry["timing"]["agent_steps_per_s"] = mean_std([s["agent_steps_per_s"] for s in sm])
         entry["train_steps"] = sm[0]["steps"]
         entry["final_train_ame_px"] = mean_std([_last_ame(r["history"]) for r in ok])
         per_seed = []
-        if part == "vergence":
+        if part in ("vergence", "stereo"):
             entry["thesis"] = {
                 "fig_2_11_ame_px": figs["fig_2_11"]["value_px"],
                 "fig_2_14_max_error_px": figs["fig_2_14"]["value_px"],
@@ -404,11 +451,17 @@ def aggregate(results: list[dict], reference: dict) -> dict:
             entry["n_random_depths"] = len(mt[0]["depth_table_random"])
             entry["n_random_sweeps"] = mt[0]["n_sweeps"]["random"]
             names = ("table_3_3", "table_3_4") if part == "rig" else ("table_3_1", "table_3_2")
-            entry["tables"] = {
-                names[0]: compare_depth_table(tabs[names[0]], [m["depth_table"] for m in mt]),
-                names[1]: compare_depth_table(tabs[names[1]], [m["depth_table_random"] for m in mt]),
-            }
-            if part != "rig":
+            if part == "looming":  # no thesis numbers: ours alone, at the same depths as tables 3.1/3.2
+                entry["tables"] = {
+                    n: ours_depth_table(tabs[n], [m[k] for m in mt])
+                    for n, k in zip(names, ("depth_table", "depth_table_random"))
+                }
+            else:
+                entry["tables"] = {
+                    names[0]: compare_depth_table(tabs[names[0]], [m["depth_table"] for m in mt]),
+                    names[1]: compare_depth_table(tabs[names[1]], [m["depth_table_random"] for m in mt]),
+                }
+            if part in ("parallax_thesis", "parallax"):
                 entry["thesis"] = {"fig_3_8_ame_range_px": figs["fig_3_8"]["range_px"]}
             for r in ok:
                 m = r["metrics"]
@@ -425,6 +478,50 @@ def aggregate(results: list[dict], reference: dict) -> dict:
         entry["per_seed"] = per_seed
         parts[part] = entry
     return parts
+
+
+def ours_depth_table(ref: dict, seed_tables: list[list[dict]]) -> dict:
+    """Our depth table at the depths of the thesis' ``ref`` (mean estimate and error over seeds), no thesis
+    column: for the tasks the thesis did not measure (looming)."""
+    cmp = compare_depth_table(ref, seed_tables)
+    keep = ("depth", "ours_output", "ours_error_cm")
+    rows = [{k: r[k] for k in keep} for r in cmp["rows"]]
+    return {"unit": cmp["unit"], "rows": rows, "n_seeds": cmp["n_seeds"], "mae": {"ours_cm": cmp["mae"]["ours_cm"]}}
+
+
+def format_ours_table(tab: dict) -> str:
+    u = tab["unit"]
+    dd, od = (2, 3) if u == "m" else (0, 2)
+    rows = [[f"{r['depth']:.{dd}f}", fmt_pm(r["ours_output"], od), fmt_pm(r["ours_error_cm"])] for r in tab["rows"]]
+    rows.append(["**MAE**", "", f"**{fmt_pm(tab['mae']['ours_cm'])}**"])
+    return markdown_table([f"depth ({u})", f"ours output ({u})", "ours error (cm)"], rows)
+
+
+def aggregate_integrated(ok: list[dict]) -> dict:
+    """The integrated runs' cue-conflict numbers: per series (each cue, fused) the MAE overall and per class, and
+    the fusion's mean weights per class, each a (mean, std) over seeds."""
+    mt = [r["metrics"] for r in ok]
+    series = list(mt[0]["cue_depth_mae_m"])
+    classes = list(mt[0]["class_depth_mae_m"])
+    cues = [c for c in series if c != "fused"]
+    return {
+        "series": series,
+        "classes": classes,
+        "cue_depth_mae_m": {k: mean_std([m["cue_depth_mae_m"][k] for m in mt]) for k in series},
+        "class_depth_mae_m": {
+            c: {k: mean_std([m["class_depth_mae_m"][c][k] for m in mt]) for k in series} for c in classes
+        },
+        "class_fusion_weights": {
+            c: {k: mean_std([m["class_fusion_weights"][c][k] for m in mt]) for k in cues} for c in classes
+        },
+        "fused_vs_best_cue": mean_std([m["fused_vs_best_cue"] for m in mt]),
+        "fused_vs_best_cue_per_class": {
+            c: mean_std([m["fused_vs_best_cue_per_class"][c] for m in mt]) for c in classes
+        },
+        "per_seed": [
+            {"seed": r["seed"], **{f"{k}_mae_m": r["metrics"]["cue_depth_mae_m"][k] for k in series}} for r in ok
+        ],
+    }
 
 
 # --- figures -----------------------------------------------------------------------------------------
@@ -519,7 +616,7 @@ def make_figures(results, parts: dict, root: Path, reference: dict) -> dict:
         )
         out["fig_2_13_14"] = "figures/fig_2_13_14_tracking.png"
         plot_tracking_all(results, root / out["fig_2_13_14"], figs["fig_2_14"]["value_px"])
-    for part in ("parallax_thesis", "parallax"):
+    for part in ("parallax_thesis", "parallax", "looming"):
         if part in parts and parts[part].get("seeds"):
             out[f"fig_3_8_{part}"] = f"figures/fig_3_8_{part}_ame.png"
             plot_ame_curves(
@@ -595,6 +692,18 @@ def headline_rows(parts: dict, reference: dict) -> list[list[str]]:
                     fmt_pm(p["tables"]["table_3_2"]["mae"]["ours_cm"]),
                 ],
             ]
+    lm = parts.get("looming")
+    if lm and lm.get("seeds"):
+        rows += [
+            ["looming fixation AME, greedy (px at the window edge)", "—", fmt_pm(lm["fixation_ame_px"])],
+            ["looming depth MAE, training / random depths (cm)", "—",
+             f"{fmt_pm(_cm(lm['depth_mae_m']))} / {fmt_pm(_cm(lm['depth_random_mae_m']))}"],
+        ]  # fmt: skip
+    ig = parts.get("integrated")
+    if ig and ig.get("series"):
+        rows += [
+            [f"cue-conflict depth MAE, {k} (cm)", "—", fmt_pm(_cm(ig["cue_depth_mae_m"][k]))] for k in ig["series"]
+        ]
     r = parts.get("rig")
     if r and r.get("seeds"):
         rows += [
@@ -801,6 +910,7 @@ def write_report(root: Path, report: dict, reference: dict) -> str:
             f"![fig. 3.15]({figs['fig_3_15']})",
             "",
         ]
+    L += _open_question_sections(parts, figs)
     L += [
         "## How to read the tables",
         "",
@@ -814,6 +924,81 @@ def write_report(root: Path, report: dict, reference: dict) -> str:
     text = "\n".join(L)
     (root / "report.md").write_text(text)
     return text
+
+
+def _open_question_sections(parts: dict, figs: dict) -> list[str]:
+    """The report's sections beyond the thesis: the stereo cue, looming (4.3.1) and cue integration (4.3.2)."""
+    L = []
+    st = parts.get("stereo")
+    if st and st.get("seeds"):
+        L += [
+            f"## {TITLES['stereo']}",
+            "",
+            f"Training `mp-train task=vergence seed=S` ({st['train_steps']} steps × 4 eyes: sub-pixel actions, "
+            "continuous disparities, three coder scales); greedy on a fresh built-in set: AME "
+            f"{fmt_pm(st['ame_px'])} px ({fmt_pm(st['fixated_fraction'])} of the trials within 0.5 px), end of "
+            f"training {fmt_pm(st['final_train_ame_px'])} px.",
+            "",
+        ]
+    lm = parts.get("looming")
+    if lm and lm.get("seeds"):
+        L += [
+            f"## {TITLES['looming']}",
+            "",
+            f"Training `mp-train task=looming seed=S` ({lm['train_steps']} steps with depth calibration); "
+            "evaluation greedy on fresh textures (`data.builtin_seed=1`). The thesis has no such experiment: "
+            "our numbers alone, at the depths of its tables 3.1/3.2 (the physical limit: docs/looming.md).",
+            "",
+            f"![fixation AME over training]({figs['fig_3_8_looming']})",
+            "",
+            f"Fixation AME, greedy, first pair: {fmt_pm(lm['fixation_ame_px'])} px at the window edge.",
+            "",
+            "### Training depths (as table 3.1)",
+            "",
+            format_ours_table(lm["tables"]["table_3_1"]),
+            "",
+            "### Random depths (as table 3.2)",
+            "",
+            format_ours_table(lm["tables"]["table_3_2"]),
+            "",
+            f"Over all {lm['n_random_depths']} random depths: MAE {fmt_pm(_cm(lm['depth_random_mae_m']))} cm, "
+            f"worst sweep {fmt_pm(_cm(lm['depth_max_abs_m']), 1)} cm.",
+            "",
+        ]
+    ig = parts.get("integrated")
+    if ig and ig.get("series"):
+        cues = [c for c in ig["series"] if c != "fused"]
+        L += [
+            f"## {TITLES['integrated']}",
+            "",
+            f"`mp-train task=integrated` composes each seed's {', '.join(cues)} runs, calibrates the stereo depth "
+            "head and the fusion on scenes of training images; `mp-evaluate` renders the cue-conflict set "
+            "(`sources/cue_conflict.py`) from a fresh built-in set. Depth MAE (cm) per class, and the fusion's mean "
+            "weight on each cue:",
+            "",
+            markdown_table(
+                ["class", *ig["series"], "fused / best cue", *(f"weight {c}" for c in cues)],
+                [
+                    [
+                        c,
+                        *(fmt_pm(_cm(ig["class_depth_mae_m"][c][k])) for k in ig["series"]),
+                        fmt_pm(ig["fused_vs_best_cue_per_class"][c]),
+                        *(fmt_pm(ig["class_fusion_weights"][c][k]) for k in cues),
+                    ]
+                    for c in ig["classes"]
+                ]
+                + [
+                    [
+                        "**all**",
+                        *(f"**{fmt_pm(_cm(ig['cue_depth_mae_m'][k]))}**" for k in ig["series"]),
+                        fmt_pm(ig["fused_vs_best_cue"]),
+                        *("" for _ in cues),
+                    ]
+                ],
+            ),
+            "",
+        ]
+    return L
 
 
 def check_report(report: dict, parts) -> list[str]:
@@ -831,6 +1016,9 @@ def check_report(report: dict, parts) -> list[str]:
         "parallax_thesis": ["fig_3_8_parallax_thesis", "fig_3_9"],
         "parallax": ["fig_3_8_parallax", "fig_3_9"],
         "rig": ["fig_3_14", "fig_3_15"],
+        "stereo": [],
+        "looming": ["fig_3_8_looming"],
+        "integrated": [],
     }
     for part in parts:
         for name in need[part]:
@@ -891,7 +1079,7 @@ def main(argv: list[str] | None = None) -> int:
     results, capture_s = [], None
     ctx = get_context("spawn")
     with ProcessPoolExecutor(max_workers=max(1, args.jobs), mp_context=ctx, max_tasks_per_child=1) as pool:
-        futures = [pool.submit(run_job, j) for j in jobs if j["part"] != "rig"]
+        futures = [pool.submit(run_job, j) for j in jobs if j["part"] not in ("rig", "integrated")]
         if "rig" in args.parts:  # the dataset first (seconds), while the pool runs the other parts
             try:
                 capture_s = capture_rig_dataset(rig_ds, root / "logs" / "rig_capture.log")
@@ -910,11 +1098,13 @@ def main(argv: list[str] | None = None) -> int:
                     for j in jobs
                     if j["part"] == "rig"
                 ]
-        for fut in futures:
-            r = fut.result()
-            results.append(r)
-            status = r.get("error") or (f"train {r['train_s']:.0f} s, evaluate {r['eval_s']:.0f} s")
-            print(f"  {r['part']} seed {r['seed']}: {status}", flush=True)
+        waves = [futures, [j for j in jobs if j["part"] == "integrated"]]  # integrated composes the others' runs
+        for wave in waves:
+            for fut in [pool.submit(run_job, j) if isinstance(j, dict) else j for j in wave]:
+                r = fut.result()
+                results.append(r)
+                status = r.get("error") or (f"train {r['train_s']:.0f} s, evaluate {r['eval_s']:.0f} s")
+                print(f"  {r['part']} seed {r['seed']}: {status}", flush=True)
     wall = time.perf_counter() - t0
     run = {
         "command": " ".join(["python", "scripts/reproduce.py", *(argv if argv is not None else sys.argv[1:])]),

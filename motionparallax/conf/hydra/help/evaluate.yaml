@@ -7,7 +7,8 @@ template: |-
   ${hydra.help.header}
 
   Runs the learned policy greedily, with no learning, and writes metrics.json and the figures to the run
-  directory (outputs/evaluate/DATE/TIME, or hydra.run.dir=DIR); prints the metrics.
+  directory (outputs/evaluate/DATE/TIME, or hydra.run.dir=DIR); prints the metrics. A task=integrated run is
+  evaluated on the cue-conflict set made from data.images=DIR (or data.builtin_seed=1): integrated.*.
   Vergence: the AME over `trials` stimuli (eq. 2.16), the error per disparity, ame_curve.png (fig. 2.11) and
   tracking.png (figs. 2.13/2.14).  Parallax: the fixation AME and the depth tables 3.1/3.2, the histogram (fig. 3.9).
 

@@ -15,6 +15,8 @@ template: |-
 
   Main options (KEY=VALUE; a typo'd or unknown key is refused)
     task=vergence|parallax|parallax_thesis|parallax_rig   what is learned (default: vergence)
+    task=integrated task.cues.stereo=RUN task.cues.parallax=RUN [task.cues.looming=RUN]
+                             compose trained cue runs on one head, calibrate their fusion (docs/integration.md)
     data=shift|pybullet|recorded|serial    where the views come from (default: shift, built-in images)
     seed=0                   drives Python, NumPy, torch and every env
     train.steps=N            agent steps of each eye (default: the task's: vergence 40000, parallax 60000)
