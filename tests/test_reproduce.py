@@ -98,7 +98,7 @@ def test_comparison_table_diff_and_mae_on_fixed_numbers():
 def test_quick_reproduce_writes_every_section_with_finite_numbers(tmp_path, subprocess_env):
     out = tmp_path / "report"
     res = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--quick", "--out", str(out)],
+        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--quick", "--seeds", "0", "--out", str(out)],
         env=subprocess_env,
         capture_output=True,
         text=True,
@@ -131,9 +131,13 @@ def test_quick_reproduce_writes_every_section_with_finite_numbers(tmp_path, subp
         "### Figs. 2.13/2.14",
         "## Fig. 3.9",
         "## Rig on the emulator",
+        "## Looming",
+        "## Cue integration",
     ):
         assert heading in md, heading
     assert md.count("### Fig. 3.8") == 2 and md.count("### Table 3.1") == 2 and md.count("### Table 3.2") == 2
     assert "### Table 3.3" in md and "### Table 3.4" in md
     assert not re.search(r"\bnan\b", md, re.IGNORECASE)
     assert rep["hardware"]["cores"] >= 1 and rep["wall_s"] > 0
+    ig = rep["parts"]["integrated"]  # composed from the seed's stereo, parallax and looming runs
+    assert ig["series"] == ["stereo", "parallax", "looming", "fused"] and set(ig["classes"]) >= {"horizontal", "bars"}

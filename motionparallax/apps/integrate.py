@@ -119,7 +119,11 @@ def build_estimator(task_cfg, cues: dict[str, dict], device="cpu", fusion: CueFu
             sweeps[name] = DepthEstimator(cfg, retina, coder, agent, dh.to(device), device)
     fusion = fusion or CueFusion([c for c in CUES if c in cues])
     stereo_head = DepthHead(int(task_cfg.stereo_hidden)) if stereo is not None else None
-    return IntegratedEstimator(head, stereo, stereo_head, sweeps, fusion)
+    est = IntegratedEstimator(head, stereo, stereo_head, sweeps, fusion)
+    offset = task_cfg.get("looming_window")
+    if "looming" in sweeps and offset is not None:  # right of and below the focus of expansion
+        est.centers["looming"] = (round(head.camera.cx + float(offset[0])), round(head.camera.cy + float(offset[1])))
+    return est
 
 
 SOURCES = ("shift", "pybullet")

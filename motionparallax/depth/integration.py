@@ -113,6 +113,7 @@ class IntegratedEstimator:
     ):
         self.head, self.stereo, self.stereo_head, self.sweeps, self.fusion = head, stereo, stereo_head, sweeps, fusion
         self.cues = fusion.cues
+        self.centers: dict[str, tuple[float, float]] = {}  # a sweep cue's window in the first frame (default: its own)
 
     @torch.no_grad()
     def read_cues(self, views: list[SceneViews]) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
@@ -127,7 +128,7 @@ class IntegratedEstimator:
                 out["stereo"] = (self.stereo_head(v.to(dtype).reshape(-1, 1)).reshape(-1).float(), c)
         for name, est in self.sweeps.items():
             frames = torch.from_numpy(np.stack([getattr(s, SWEEP_CUES[name]) for s in views])).to(est.device)
-            out[name] = read_sweeps(est, frames)
+            out[name] = read_sweeps(est, frames, self.centers.get(name))
         return out
 
     def fuse(self, readings: dict) -> FusedDepth:
@@ -151,16 +152,19 @@ class IntegratedEstimator:
 
 
 @torch.no_grad()
-def read_sweeps(est: DepthEstimator, frames: torch.Tensor, chunk: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(N, K, H, W)`` sweeps → the estimator's ``(N,)`` depths and confidences, each fixated from its
-    :meth:`~DepthEstimator.default_center`."""
+def read_sweeps(
+    est: DepthEstimator, frames: torch.Tensor, center=None, chunk: int = 64
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(N, K, H, W)`` sweeps → the estimator's ``(N,)`` depths and confidences, each fixated from ``center`` (x, y)
+    of the first frame, default :meth:`~DepthEstimator.default_center`."""
     from motionparallax.depth.readout import track_sweeps
 
     h, w = frames.shape[-2:]
+    c = est.default_center(w, h) if center is None else (float(center[0]), float(center[1]))
     depths, confs = [], []
     for i in range(0, frames.shape[0], chunk):
         part = frames[i : i + chunk]
-        centers = torch.tensor([est.default_center(w, h)] * part.shape[0], dtype=torch.float32)
+        centers = torch.tensor([c] * part.shape[0], dtype=torch.float32)
         reading = track_sweeps(part, centers, est.retina, est.coder, est.agent, **est.settings)
         d, c, _ = est._evidence_and_confidence(part, centers, reading)
         depths.append(d.float())
