@@ -98,11 +98,23 @@ def test_object_texture_index_is_checked(small_images):
         ShiftSweeps(small_images, _boards_geometry(), [SceneObject((0.5, 0.5), texture=3)])
 
 
-def _evidence(spread, jitter=0.0, in_range=True):
+def _evidence(spread, jitter=0.0, in_range=True, vertex=0.0, offset=0.0, worst=0.0, joint=0.0):
     n = len(spread)
-    z = torch.zeros(n)
+
+    def full(v):
+        return torch.full((n,), float(v))
+
     return SweepEvidence(
-        torch.tensor(spread), torch.full((n,), jitter), z, z, z, z + 0.1, torch.full((n,), in_range, dtype=torch.bool)
+        pair_spread_px=torch.tensor(spread),
+        jitter_px=full(jitter),
+        sharpness=full(0.0),
+        offset_px=full(offset),
+        ambiguity=full(worst),
+        texture=full(0.1),
+        in_range=torch.full((n,), in_range, dtype=torch.bool),
+        ambiguity_median=full(min(worst, joint)),
+        ambiguity_joint=full(joint),
+        vertex_px=full(vertex),
     )
 
 
@@ -115,6 +127,34 @@ def test_confidence_falls_with_disagreement_and_is_zero_off_range():
     assert confidence_from_evidence(_evidence([0.0]), d[:1], geom, torch.tensor([True]))[0] == 0
 
 
+def test_confidence_uses_the_pairs_together_and_the_sub_pixel_minimum():
+    geom = _boards_geometry()
+    d = torch.tensor([1.5])
+    # One pair ambiguous on its own (worst 1.05) while the pairs together are unique: kept; together ambiguous: 0.
+    assert confidence_from_evidence(_evidence([0.1], worst=1.05, joint=0.8), d, geom)[0] > 0.5
+    assert confidence_from_evidence(_evidence([0.1], worst=1.05, joint=1.0), d, geom)[0] == 0
+    # Uniqueness falls off over unique_margin below 1: joint 0.95 halves the confidence of joint ≤ 0.9.
+    half = confidence_from_evidence(_evidence([0.1], joint=0.95), d, geom)[0]
+    assert half == pytest.approx(0.5 * confidence_from_evidence(_evidence([0.1], joint=0.9), d, geom)[0])
+    # The distance to the minimum counts to a fraction of a pixel (vertex_px), not on the offsets' grid.
+    base = confidence_from_evidence(_evidence([0.0], vertex=0.1, offset=0.5), d, geom)[0]
+    assert base == pytest.approx(confidence_from_evidence(_evidence([0.0], vertex=0.1, offset=0.0), d, geom)[0])
+    dd_dq = 1.5**2 / (geom.camera.focal_px * geom.baseline)
+    assert base == pytest.approx(1 / (1 + dd_dq * 0.1 / 0.01))
+    assert confidence_from_evidence(_evidence([0.0], vertex=0.4), d, geom)[0] < base
+
+
+def test_sweep_evidence_of_a_real_read(small_estimator, small_images):
+    est = small_estimator
+    res = est.estimate_detail(list(_sweep(est, small_images)))
+    ev = res.evidence
+    assert set(SweepEvidence.FIELDS) <= set(ev)
+    assert 0 <= ev["ambiguity_median"] <= ev["ambiguity"] + 1e-6  # the median pair is no worse than the worst
+    # The sub-pixel minimum lies within half a step of the offsets' lowest point (neighbours ≤ 1 px apart there).
+    assert 0 <= ev["vertex_px"] <= 3.0 and abs(ev["vertex_px"] - ev["offset_px"]) <= 0.5 + 1e-6
+    assert ev["ambiguity_joint"] >= 0
+
+
 def test_sparsification_kept_stats_and_threshold():
     err = torch.tensor([0.01, -0.02, 0.5, 0.005, -0.3])
     conf = torch.tensor([0.9, 0.8, 0.3, 0.95, 0.5])
@@ -124,6 +164,10 @@ def test_sparsification_kept_stats_and_threshold():
     assert rows[2]["mae_m"] == pytest.approx(float(err.abs().mean()))
     thr = choose_threshold(err, conf, gross_m=0.1)
     assert thr == pytest.approx(0.8)
+    # The validation protocol: round steps, and a bound on the kept MAE as well.
+    assert choose_threshold(err, conf, gross_m=0.1, step=0.05) == pytest.approx(0.55)
+    assert choose_threshold(err, conf, gross_m=0.1, mae_m=0.01, step=0.05) == pytest.approx(0.85)
+    assert choose_threshold(err, conf, gross_m=0.001, step=0.05) is None
     k = kept_stats(err, conf, thr)
     assert k["kept_fraction"] == pytest.approx(0.6) and k["max_abs_kept_m"] == pytest.approx(0.02)
 

@@ -275,6 +275,7 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
         errors = fixation_errors(reading, d, source.geometry)
         conf = confidence_from_evidence(ev, est, source.geometry, reading.clamped)
         out[name] = {"d": d, "est": est, "first_pair": errors[:, 0], "all_pairs": errors, "conf": conf, "ev": ev}
+        out[name]["clamped"] = reading.clamped.cpu()
     tr, rd = out["training"], out["random"]
     err_tr, err_rd = tr["est"] - tr["d"], rd["est"] - rd["d"]
     table, table_rand = depth_rows(tr["d"], tr["est"]), depth_rows(rd["d"], rd["est"])
@@ -311,8 +312,9 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
         "depth_table_random": table_rand,
         "depth_errors_m": {"training": err_tr.tolist(), "random": err_rd.tolist()},  # per sweep, estimate − truth
         "depth_confidence": {"training": tr["conf"].tolist(), "random": rd["conf"].tolist()},  # per sweep
-        "depth_evidence": {
+        "depth_evidence": {  # per sweep; clamped: a window had to be moved to stay in the frames (confidence 0)
             name: {f: getattr(out[name]["ev"], f).float().tolist() for f in out[name]["ev"].FIELDS}
+            | {"clamped": out[name]["clamped"].float().tolist()}
             for name in ("training", "random")
         },
     }

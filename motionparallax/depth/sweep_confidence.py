@@ -12,17 +12,23 @@ an eye that ran to the end of its range) break one of these.  :func:`sweep_evide
 * ``sharpness``: the curvature of ``e`` around the reading (a parabola fitted to ``e`` at ``±offsets`` px),
   relative to ``e`` at the reading (the median pair);
 * ``offset_px``: how far the lowest ``e`` of those offsets lies from the reading (the median pair);
+* ``vertex_px``: the same to a fraction of a pixel: the vertex of the parabola through the lowest ``e`` of the
+  offsets and its two neighbours (the median pair);
 * ``ambiguity``: ``e`` at the reading over the lowest ``e`` at least ``guard`` px away, over the scanned range of
   plausible ``q`` (≥ 1: another shift explains the pair as well — an aliased or flat texture; the worst pair);
+* ``ambiguity_median``: the same, the median over the pairs;
+* ``ambiguity_joint``: the same for the pairs together: ``e`` summed over the pairs at their readings over the
+  lowest sum at one shift at least ``guard`` px from their mean reading (one rigid object shifts by the same ``q``
+  between every two successive frames, so a wrong shift has to explain every pair);
 * ``texture``: the standard deviation of grey levels in frame 0's window;
 * ``in_range``: whether ``q`` lies within the calibrated range of the depth head (plus a margin).
 
 :func:`confidence_from_evidence` folds them into one number in ``[0, 1]``: an expected depth uncertainty
-``σ_d`` (the spread of ``q`` turned into metres through ``∂d/∂q = −d²/(f·b)``) scaled down by the sharpness and
-uniqueness of the minimum, ``confidence = 1 / (1 + σ_d / σ₀)`` times gates for ``in_range`` and a window left
-inside the frames.  Its form has no fitted parameters; the threshold that decides which estimates to keep
-(``task.depth.confidence_threshold``) was chosen on photographs that neither training nor the test set uses
-(see ``docs/sweep_maps.md``).
+``σ_d`` (the pairs' disagreement, the policy's unrest and the reading's distance to the minimum of ``e``, in px,
+turned into metres through ``∂d/∂q = −d²/(f·b)``) times the uniqueness of the sweep's minimum,
+``confidence = u / (1 + σ_d / σ₀)``, times gates for ``in_range`` and a window left inside the frames.  Its form
+has no fitted parameters; the threshold that decides which estimates to keep (``task.depth.confidence_threshold``)
+was chosen on photographs that neither training nor the test set uses (see ``docs/sweep_maps.md``).
 """
 
 from __future__ import annotations
@@ -47,8 +53,22 @@ class SweepEvidence:
     ambiguity: torch.Tensor
     texture: torch.Tensor
     in_range: torch.Tensor
+    ambiguity_median: torch.Tensor
+    ambiguity_joint: torch.Tensor
+    vertex_px: torch.Tensor
 
-    FIELDS = ("pair_spread_px", "jitter_px", "sharpness", "offset_px", "ambiguity", "texture", "in_range")
+    FIELDS = (
+        "pair_spread_px",
+        "jitter_px",
+        "sharpness",
+        "offset_px",
+        "ambiguity",
+        "texture",
+        "in_range",
+        "ambiguity_median",
+        "ambiguity_joint",
+        "vertex_px",
+    )
 
     def as_dict(self, i: int) -> dict:
         return {f: float(getattr(self, f)[i]) for f in self.FIELDS}
@@ -139,11 +159,32 @@ def sweep_evidence(
     basis = torch.stack([off.pow(2), off, torch.ones_like(off)], 1)  # (O, 3)
     coef = torch.linalg.lstsq(basis, local.reshape(-1, no).T).solution  # (3, B·P)
     sharp = (coef[0].reshape(b, p) / e0).median(1).values
-    offset = off[local.argmin(-1)].abs().median(1).values
+    best = local.argmin(-1)  # (B, P)
+    offset = off[best].abs().median(1).values
+    # The minimum to a fraction of a pixel: the vertex of the parabola through the lowest e of the offsets and its
+    # two neighbours (the lowest at an end of the offsets: that end).
+    lo_i, hi_i = (best - 1).clamp_min(0), (best + 1).clamp_max(no - 1)
+    inner = (best > 0) & (best < no - 1)
+    u0 = torch.where(inner, off[lo_i] - off[best], -torch.ones_like(off[best]))
+    u2 = torch.where(inner, off[hi_i] - off[best], torch.ones_like(off[best]))
+    e_at = [local.gather(-1, i.unsqueeze(-1)).squeeze(-1) for i in (lo_i, best, hi_i)]
+    g0, g2 = (e_at[0] - e_at[1]) / u0, (e_at[2] - e_at[1]) / u2
+    a = (g2 - g0) / (u2 - u0)
+    step = torch.where(inner & (a > 0), -(g0 - a * u0) / (2 * a.clamp_min(1e-12)), torch.zeros_like(a))
+    vertex = (off[best] + step).abs().median(1).values
     far = (grid.view(1, 1, -1) - pair_q.unsqueeze(-1)).abs() >= guard
     e_far = torch.where(far, scan, torch.full_like(scan, float("inf"))).min(-1).values
-    ambiguity = (e0 / e_far.clamp_min(1e-8)).max(1).values
-    ambiguity = torch.where(torch.isfinite(ambiguity), ambiguity, torch.zeros_like(ambiguity))
+    pair_amb = e0 / e_far.clamp_min(1e-8)  # (B, P)
+    pair_amb = torch.where(torch.isfinite(pair_amb), pair_amb, torch.zeros_like(pair_amb))
+    ambiguity = pair_amb.max(1).values
+    amb_median = pair_amb.quantile(0.5, dim=1)
+    # The pairs together: one rigid object moves by the same q between every pair of frames, so e summed over the
+    # pairs at one shift scores that shift for the whole sweep; the readings against the best shift ≥ guard px away.
+    far_joint = (grid.view(1, -1) - pair_q.mean(1, keepdim=True)).abs() >= guard  # (B, G)
+    scan_joint = scan.sum(1)
+    e_far_joint = torch.where(far_joint, scan_joint, torch.full_like(scan_joint, float("inf"))).min(-1).values
+    amb_joint = e0.sum(1) / e_far_joint.clamp_min(1e-8)
+    amb_joint = torch.where(torch.isfinite(amb_joint), amb_joint, torch.zeros_like(amb_joint))
     spread = pair_q.std(1, unbiased=False) if p > 1 else torch.zeros(b, device=dev)
     jitter = reading.trace[..., average_from:].to(dev).std(-1, unbiased=False).mean(1)
     win = retina.crop(flat, sweep * k, x0[:, 0], y0)
@@ -151,7 +192,16 @@ def sweep_evidence(
     qs = reading.shift.to(dev)
     in_range = (qs >= lo) & (qs <= hi)
     return SweepEvidence(
-        spread.cpu(), jitter.cpu(), sharp.cpu(), offset.cpu(), ambiguity.cpu(), texture.cpu(), in_range.cpu()
+        spread.cpu(),
+        jitter.cpu(),
+        sharp.cpu(),
+        offset.cpu(),
+        ambiguity.cpu(),
+        texture.cpu(),
+        in_range.cpu(),
+        amb_median.cpu(),
+        amb_joint.cpu(),
+        vertex.cpu(),
     )
 
 
@@ -172,16 +222,18 @@ def confidence_from_evidence(
     unique_margin: float = 0.1,
 ) -> torch.Tensor:
     """One confidence in ``[0, 1]`` per sweep from its :class:`SweepEvidence` and depth estimate (m):
-    ``u / (1 + σ_d/σ₀)``.  ``u = clamp((1 − ambiguity)/unique_margin, 0, 1)``: 1 when ``e`` at the reading is
-    ``unique_margin`` (10 %) below its value at any other plausible shift, 0 when some other shift explains the
-    pairs as well.  ``σ_d = |∂d/∂q|·σ_q`` with ``σ_q = √(spread² + jitter² + offset²)`` px and
-    ``|∂d/∂q| = d²/(f·b)``: the disagreement of the pairs, the policy's unrest and the distance from the reading to
-    the minimum of ``e``, in metres at the estimated depth; ``σ₀`` = 1 cm.  0 for a reading outside the calibrated
-    range or of windows that had to be moved to stay in the frames."""
+    ``u / (1 + σ_d/σ₀)``.  ``u = clamp((1 − ambiguity_joint)/unique_margin, 0, 1)``: 1 when ``e`` of the pairs
+    together at their readings is ``unique_margin`` (10 %) below its value at any other plausible shift, 0 when some
+    other shift explains the pairs as well (one pair that is ambiguous on its own, a flat stretch of its window,
+    lowers ``u`` only as far as it lowers the pairs' sum).  ``σ_d = |∂d/∂q|·σ_q`` with
+    ``σ_q = √(spread² + jitter² + vertex²)`` px and ``|∂d/∂q| = d²/(f·b)``: the disagreement of the pairs, the
+    policy's unrest and the sub-pixel distance from the reading to the minimum of ``e``, in metres at the estimated
+    depth; ``σ₀`` = 1 cm.  0 for a reading outside the calibrated range or of windows that had to be moved to stay in
+    the frames."""
     d = depth.detach().cpu().clamp_min(1e-3)
     dd_dq = d.pow(2) / (geom.camera.focal_px * geom.baseline)  # |∂d/∂q|, m per px
-    sigma_q = torch.sqrt(ev.pair_spread_px.pow(2) + ev.jitter_px.pow(2) + ev.offset_px.pow(2))
-    unique = ((1.0 - ev.ambiguity) / unique_margin).clamp(0.0, 1.0)
+    sigma_q = torch.sqrt(ev.pair_spread_px.pow(2) + ev.jitter_px.pow(2) + ev.vertex_px.pow(2))
+    unique = ((1.0 - ev.ambiguity_joint) / unique_margin).clamp(0.0, 1.0)
     conf = unique / (1.0 + dd_dq * sigma_q / sigma0_m)
     conf = torch.where(ev.in_range, conf, torch.zeros_like(conf))
     if clamped is not None:
@@ -230,11 +282,22 @@ def kept_stats(errors, confidence, threshold: float) -> dict:
     }
 
 
-def choose_threshold(errors, confidence, gross_m: float = 0.10) -> float:
-    """The lowest threshold at which no kept estimate is off by more than ``gross_m``: the rule that picked
-    ``task.depth.confidence_threshold`` on validation sweeps (never on test data)."""
+def choose_threshold(errors, confidence, gross_m: float = 0.10, mae_m: float | None = None, step: float | None = None):
+    """The lowest threshold at which no kept estimate is off by more than ``gross_m`` (and, with ``mae_m``, the
+    kept MAE is at most ``mae_m``); with ``step``, the lowest multiple of ``step`` above 0 that does (None if none
+    does).  ``task.depth.confidence_threshold`` is ``choose_threshold(err, conf, 0.10, mae_m=0.01, step=0.05)`` of
+    the validation sweeps (docs/sweep_maps.md), never of test data."""
     err = torch.as_tensor(errors, dtype=torch.float64).abs().reshape(-1)
     conf = torch.as_tensor(confidence, dtype=torch.float64).reshape(-1)
+    if step is not None:
+        for i in range(1, int(round(1.0 / step)) + 1):
+            t = round(i * step, 6)
+            keep = conf >= t
+            if keep.any() and err[keep].max() <= gross_m and (mae_m is None or err[keep].mean() <= mae_m):
+                return t
+        return None
+    if mae_m is not None:
+        raise ValueError("mae_m needs step (the thresholds to try)")
     bad = conf[err > gross_m]
     if bad.numel() == 0:
         return float(conf.min()) if conf.numel() else 0.0
