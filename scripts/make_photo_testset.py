@@ -3,6 +3,8 @@
 
 The photographs are the ones scikit-image ships inside its wheel (no download): people, animals,
 objects, a street scene, textures.  Usage: `python scripts/make_photo_testset.py outputs/photos`.
+`--validation` writes the 11 other photographs it ships instead, on which the sweep confidence's keep threshold
+is chosen (docs/sweep_maps.md): neither training nor the test set uses them.
 """
 
 import argparse
@@ -24,18 +26,32 @@ PHOTOS = [
     "gravel",
     "brick",
 ]
+VALIDATION = [
+    "cell",
+    "chessboard_GRAY",
+    "clock_motion",
+    "color",
+    "horse",
+    "hubble_deep_field",
+    "ihc",
+    "page",
+    "phantom",
+    "retina",
+    "text",
+]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path)
+    ap.add_argument("--validation", action="store_true", help="the validation photographs, not the test set")
     args = ap.parse_args()
     import skimage
 
     root = Path(skimage.__file__).parent / "data"
     args.out.mkdir(parents=True, exist_ok=True)
     n = 0
-    for name in PHOTOS:
+    for name in VALIDATION if args.validation else PHOTOS:
         src = next((p for p in root.glob(name + ".*")), None)
         if src is None:
             print(f"skip {name}: not in this scikit-image")
