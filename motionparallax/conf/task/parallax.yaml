@@ -36,5 +36,5 @@ depth:
   calibration_sweeps: 20   # greedy sweeps per training depth that make the depth data D (eq. 3.1)
   max_epochs: 1000         # Levenberg–Marquardt epochs at most
   max_fail: 6              # early stop after this many epochs without a better validation error
-  confidence_threshold: 0.1   # an estimate is kept when its confidence reaches this (depth/sweep_confidence.py); chosen
+  confidence_threshold: 0.25  # an estimate is kept when its confidence reaches this (depth/sweep_confidence.py); chosen
                               # on validation photographs that neither training nor the test set uses (docs/sweep_maps.md)
