@@ -39,7 +39,7 @@ import torch
 
 from motionparallax.envs.vergence import encode_views
 
-DEFAULT_THRESHOLD = 0.25  # the keep threshold of checkpoints whose config predates task.depth.confidence_threshold
+DEFAULT_THRESHOLD = 0.15  # the keep threshold of checkpoints whose config predates task.depth.confidence_threshold
 
 
 @dataclass

@@ -36,5 +36,6 @@ depth:
   calibration_sweeps: 20   # greedy sweeps per training depth that make the depth data D (eq. 3.1)
   max_epochs: 1000         # Levenberg–Marquardt epochs at most
   max_fail: 6              # early stop after this many epochs without a better validation error
-  confidence_threshold: 0.25  # an estimate is kept when its confidence reaches this (depth/sweep_confidence.py); chosen
-                              # on validation photographs that neither training nor the test set uses (docs/sweep_maps.md)
+  confidence_threshold: 0.15  # an estimate is kept when its confidence reaches this (depth/sweep_confidence.py); chosen
+                              # on validation photographs that neither training nor the test set uses, with the issue's
+                              # bound (kept MAE ≤ 1.5 cm, none > 10 cm); 0.25 with a 1 cm bound (docs/sweep_maps.md)
