@@ -100,6 +100,16 @@ def test_compose_evaluate_and_reload(cue_runs, tmp_path, small_images, subproces
     res = est.estimate(SceneViews.render(est.head, planes))
     assert np.isfinite(res.depth_m) and sum(res.weights.values()) == pytest.approx(1.0, abs=1e-5)
     assert res.leaned_on in ("stereo", "parallax") and set(res.cues) == {"stereo", "parallax"}
+    # Sweeps read in chunks read as in one batch.
+    import torch
+
+    from motionparallax.depth.integration import read_sweeps
+
+    sweeps = [SceneViews.render(est.head, est.head.scene(small_images[i], small_images[2], d)).lateral
+              for i, d in ((0, 1.2), (1, 1.5), (0, 1.8))]  # fmt: skip
+    frames = torch.from_numpy(np.stack(sweeps))
+    one, chunked = read_sweeps(est.sweeps["parallax"], frames), read_sweeps(est.sweeps["parallax"], frames, chunk=2)
+    assert torch.allclose(one[0], chunked[0], atol=1e-5) and torch.allclose(one[1], chunked[1], atol=1e-5)
 
     photos = tmp_path / "photos"
     photos.mkdir()
