@@ -52,9 +52,10 @@ def build_parts(compose):
     """build_parts(cfg or overrides, batch=, seed=, ...) -> Parts, built as the training builds them.
 
     The coder (and the agent, with ``agent=True``) draw from one generator (``generator``, else one seeded 0);
-    the env is the task's (vergence or parallax), on ``images`` where given, else on the config's data
+    the env is the task's (vergence, parallax or looming), on ``images`` where given, else on the config's data
     (``env=False``: none).
     """
+    from motionparallax.envs.parallax import SWEEP_TASKS
     from motionparallax.envs.vergence import feature_count
     from motionparallax.runtime.factory import (
         build_agent,
@@ -81,7 +82,7 @@ def build_parts(compose):
         coder = build_coder(cfg.coder, retina, gen)
         the_env = None
         if env:
-            build = build_parallax_env if cfg.task.name == "parallax" else build_vergence_env
+            build = build_parallax_env if cfg.task.name in SWEEP_TASKS else build_vergence_env
             the_env = build(cfg, retina, coder, batch=batch, seed=seed, images=images)
         n_features = feature_count(coder, cfg.task.combine)
         the_agent = build_agent(cfg.agent, n_features, "cpu", gen, backend=cfg.coder.backend) if agent else None

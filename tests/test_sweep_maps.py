@@ -53,9 +53,9 @@ def test_multi_object_sweep_ground_truth_depth_is_right():
             pure = np.abs(frames[k] - value) < 1e-4
             says = depth[k] == np.float32(z)
             assert says[_interior(pure)].all() and pure[_interior(says)].all()
-        # A board's columns are its projection: width f·w/Z, left edge at c + f·(X − w/2 − x_cam)/Z.
+        # A board's columns are its projection: width f·w/Z, left edge at c + f·(X − w/2 − x_cam)/Z (pixel centres).
         cols = np.flatnonzero((depth[k] == np.float32(1.2)).any(0))
-        left = geom.camera.cx + f * (geom.object_x - 0.1 - 0.2 - geom.cam_x(k)) / 1.2 - 0.5
+        left = geom.camera.cx + f * (geom.object_x - 0.1 - 0.2 - geom.cam_x(k)) / 1.2
         assert cols[0] == int(np.ceil(left)) and cols.size == pytest.approx(f * 0.4 / 1.2, abs=1)
         rows = np.flatnonzero((depth[k] == np.float32(1.2)).any(1))  # y = +0.05 m is above the eye: rows up
         assert rows.mean() == pytest.approx(geom.camera.cy - f * 0.05 / 1.2, abs=1)

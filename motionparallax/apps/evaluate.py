@@ -30,6 +30,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from motionparallax.apps.plots import plot_ame_curve, plot_depth_sparsification, plot_sparsification, plot_tracking
 from motionparallax.depth import confidence as conf
 from motionparallax.depth.disparity import VergenceAgent
+from motionparallax.envs.parallax import SWEEP_TASKS
 from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint, load_state
 from motionparallax.runtime.cli import CONF_DIR, run_app
 from motionparallax.runtime.factory import build_vergence_env, load_trained, seed_everything
@@ -207,7 +208,7 @@ def _evaluate_maps(cfg, tcfg, retina, coder, agent, head, source, out_dir: Path)
         return sum(v * wt for v, wt in pairs) / sum(wt for _, wt in pairs) if pairs else float("nan")
 
     metrics = {
-        "task": "parallax",
+        "task": str(tcfg.task.name),
         "objects": OmegaConf.to_container(tcfg.data.objects, resolve=True),
         "depth_confidence_threshold": threshold,
         "depthmap_step_px": step,
@@ -287,7 +288,7 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
         "all": sparsification(torch.cat([err_tr, err_rd]), torch.cat([tr["conf"], rd["conf"]])),
     }
     metrics = {
-        "task": "parallax",
+        "task": str(t.name),
         "depth_pairs": str(t.depth.pairs),
         "actions": list(tcfg.agent.actions),
         "fixation_ame_px": torch.cat([tr["first_pair"], rd["first_pair"]]).mean().item(),
@@ -337,7 +338,7 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
         raise CheckpointError(
             f"{cfg.checkpoint}: a {tcfg.task.name!r} checkpoint, but task={cfg.task.name} was asked for"
         )
-    if tcfg.task.name == "parallax":
+    if tcfg.task.name in SWEEP_TASKS:
         metrics = evaluate_parallax(cfg, ck, tcfg, retina, coder, agent, out_dir)
         metrics.update(
             {"checkpoint": str(cfg.checkpoint), "trained_steps": ck["step"], "images": data_description(tcfg.data)}

@@ -41,6 +41,7 @@ from tqdm import tqdm  # noqa: E402
 from motionparallax import accel  # noqa: E402
 from motionparallax.apps.plots import error_histogram_figure, plot_error_histogram  # noqa: E402
 from motionparallax.depth.calibration import calibrate_depth  # noqa: E402
+from motionparallax.envs.parallax import SWEEP_TASKS  # noqa: E402
 from motionparallax.envs.vergence import feature_count  # noqa: E402
 from motionparallax.runtime.checkpoint import (  # noqa: E402
     CheckpointError,
@@ -223,7 +224,7 @@ def hparam_values(cfg: DictConfig) -> dict:
 def hparam_metrics(cfg: DictConfig) -> list[str]:
     """The scalar tags the HParams dashboard shows as each run's metrics (written by :func:`write_final_metrics`)."""
     tags = [f"summary/{k}" for k in OBJECTIVES.values()]
-    if cfg.task.name == "parallax":
+    if cfg.task.name in SWEEP_TASKS:
         tags += ["depth/mae_test_m", "depth/calibration_fixation_ame_px"]
     return tags
 
@@ -595,7 +596,7 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
                 "renders_per_s": source.renders / max(source.render_seconds, 1e-9),
             }
         )
-    if cfg.task.name == "parallax":
+    if cfg.task.name in SWEEP_TASKS:
         checkpoints.save(steps, td, log, "last.pt")  # the agent is safe before calibration starts
         ck_extra, fit_summary = calibrate(cfg, out_dir, retina, coder, agent, env, calib_seed, writer, steps * B)
         extra.update(ck_extra)

@@ -1,4 +1,4 @@
-"""Depth calibration after parallax training: the depth data ``D`` (eq. 3.1) and the fitted depth head.
+"""Depth calibration after parallax or looming training: the depth data ``D`` (eq. 3.1) and the fitted depth head.
 
 The trained agent runs greedily (no learning) through ``task.depth.calibration_sweeps`` fresh sweeps at
 each training depth, rendered by the training sweep source; each sweep's reading ``q`` (see
@@ -23,9 +23,10 @@ from motionparallax.runtime.factory import parallax_shifts
 
 
 def sweep_settings(cfg, geom) -> dict:
-    """The keyword arguments of :func:`track_sweeps` that a parallax config implies."""
+    """The keyword arguments of :func:`track_sweeps` that a parallax or looming config implies."""
     start, max_shift = parallax_shifts(cfg.task, geom)
     return {
+        "geometry": geom,
         "combine": cfg.task.combine,
         "actions": list(cfg.agent.actions),
         "start_shift": start,
@@ -47,12 +48,14 @@ def read_depths(
     from motionparallax.depth.sweep_confidence import SweepEvidence, q_range, sweep_evidence
 
     kw = sweep_settings(cfg, source.geometry)
+    min_radius = float(cfg.task.get("min_radius") or 0.0)
     parts, evs = [], []
     depths = [float(d) for d in depths]
     if getattr(source, "physical", False):
         depths.sort()
     for i in range(0, len(depths), chunk):
-        frames, centers = render_sweeps(source, depths[i : i + chunk], retina.view_size, kw["max_shift"], rng)
+        part = depths[i : i + chunk]
+        frames, centers = render_sweeps(source, part, retina.view_size, kw["max_shift"], rng, min_radius)
         frames = frames.to(cfg.device)
         parts.append(track_sweeps(frames, centers, retina, coder, agent, **kw))
         if evidence:
@@ -67,6 +70,7 @@ def read_depths(
                     max_shift=kw["max_shift"],
                     q_range=q_range(cfg.task, source.geometry),
                     average_from=kw["average_from"],
+                    geometry=source.geometry,
                 )
             )
     if evidence:

@@ -21,6 +21,7 @@ from motionparallax.depth.sweep_confidence import (
     q_range,
     sweep_evidence,
 )
+from motionparallax.envs.parallax import SWEEP_TASKS, carry, scaled_reach
 from motionparallax.runtime.checkpoint import CheckpointError, load_state
 from motionparallax.runtime.factory import build_geometry, load_trained_task
 from motionparallax.runtime.schema import ConfigError
@@ -65,7 +66,7 @@ class SweepDepthMap:
 
 
 class DepthEstimator:
-    """A trained parallax agent and its depth head, run greedily with no learning."""
+    """A trained parallax or looming agent and its depth head, run greedily with no learning."""
 
     def __init__(self, cfg, retina, coder, agent, head: DepthHead, device="cpu") -> None:
         self.cfg, self.retina, self.coder, self.agent, self.head = cfg, retina, coder, agent, head
@@ -76,11 +77,11 @@ class DepthEstimator:
     @classmethod
     def from_checkpoint(cls, path, device="cpu") -> DepthEstimator:
         ck, cfg, retina, coder, agent = load_trained_task(
-            path, "parallax", "it has no depth head: train one with task=parallax", device
+            path, SWEEP_TASKS, "it has no depth head: train one with task=parallax or task=looming", device
         )
         if "depth_head" not in ck:
             raise CheckpointError(
-                f"{ck.path}: parallax checkpoint without a depth head (saved before "
+                f"{ck.path}: {cfg.task.name} checkpoint without a depth head (saved before "
                 "calibration finished); use the final checkpoints/last.pt of a completed run"
             )
         head = DepthHead(int(cfg.task.depth.hidden))
@@ -110,6 +111,7 @@ class DepthEstimator:
             q_range=q_range(self.cfg.task, self.geometry),
             average_from=s["average_from"],
             sweep=sweep,
+            geometry=self.geometry,
         )
         depth = self.head(reading.shift.reshape(-1, 1).to(self.device)).reshape(-1).cpu()
         conf = confidence_from_evidence(ev, depth, self.geometry, reading.clamped)
@@ -141,8 +143,12 @@ class DepthEstimator:
 
     def default_center(self, width: int, height: int) -> tuple[float, float]:
         """Frame 0's window centre such that, tracking at the start shift, the sweep's middle frame is looked at
-        in its centre (the object is assumed there)."""
+        in its centre (the object is assumed there); forward (looming), on the object about the focus of expansion,
+        right of it at ``task.min_radius`` plus a quarter of the window (the first frame's row of the focus)."""
         cam = self.geometry.camera
+        if self.geometry.forward:
+            r = float(self.cfg.task.get("min_radius") or 0.0) + self.retina.view_size / 4.0
+            return float(round(cam.cx + r)), float(round(cam.cy))
         return cam.cx + (self.frames - 1) / 2.0 * self.settings["start_shift"], cam.cy
 
     @torch.no_grad()
@@ -186,6 +192,12 @@ class DepthEstimator:
         ys = np.arange(height // step) * step + (step - 1) / 2.0
         gx, gy = np.meshgrid(xs, ys)
         pts = np.stack([gx.ravel(), gy.ravel()], 1)
+        if self.geometry.forward:  # the windows, scaled about the focus, stay in the frames for the whole sweep
+            g, d = self.geometry, float(self.cfg.task.depth_min)
+            (ax, ay), (rx, ry) = g.focus, scaled_reach(g, self.retina.view_size, self.settings["max_shift"])
+            grow = d / (d - (self.frames - 2) * g.baseline)  # to the last pair's first frame, at the nearest depth
+            fits = (np.abs(pts[:, 0] - ax) * grow <= rx) & (np.abs(pts[:, 1] - ay) * grow <= ry)
+            return pts, fits
         y0 = np.round(pts[:, 1]) - half
         fits = (
             (y0 >= 0)
@@ -254,17 +266,21 @@ def single_object_points(truth: np.ndarray, points: np.ndarray, geom, view: int)
         z[i] = truth[0, yi, xi]
         if not np.isfinite(z[i]):
             continue
-        q = geom.camera.shift_px(geom.baseline, float(z[i]))
-        ok = yi - half >= 0 and yi + half <= h
+        cx, cy, ok = float(x), float(yi), True
         for t in range(k):
+            c, r = int(round(cx)), int(round(cy))
+            # truth[t] holds distances from the camera of frame t: forward, z − t·b
+            zt = z[i] - geom.cam_z(t)
+            ok = (
+                r - half >= 0
+                and r + half <= h
+                and c - half >= 0
+                and c + half <= w
+                and bool(np.isclose(truth[t, r - half : r + half, c - half : c + half], zt, atol=1e-5).all())
+            )
             if not ok:
                 break
-            c = int(round(x - t * q))
-            ok = (
-                c - half >= 0
-                and c + half <= w
-                and bool((truth[t, yi - half : yi + half, c - half : c + half] == z[i]).all())
-            )
+            cx, cy = carry(geom, cx, cy, float(geom.target(float(z[i]), t)))
         single[i] = ok
     return z, single
 

@@ -1,4 +1,4 @@
-"""Greedy fixation through whole sweeps: the eye rotations ``q`` that a trained parallax agent settles on.
+"""Greedy fixation through whole sweeps: the eye states ``q`` that a trained parallax or looming agent settles on.
 
 Used alike by the calibration after training (the depth data ``D``, eq. 3.1), the evaluation app and
 :class:`~motionparallax.depth.estimator.DepthEstimator`, so that the depth head always reads ``q`` measured the
@@ -20,11 +20,12 @@ import torch
 
 from motionparallax.coding.coder import MultiScaleCoder
 from motionparallax.coding.retina import Retina
-from motionparallax.envs.parallax import window_range
+from motionparallax.envs.parallax import carry, first_view, scaled_reach, second_view, window_range
 from motionparallax.envs.vergence import encode_views
-from motionparallax.sources.projection import SweepGeometry
+from motionparallax.sources.projection import Camera, SweepGeometry
 
 PAIRS = ("all", "one")
+LATERAL = SweepGeometry(Camera(1, 1, 1.0))  # what a sweep without a geometry is read as: sideways shifts
 
 
 @dataclass
@@ -32,15 +33,18 @@ class SweepReading:
     """``shift``: ``(B,)`` the sweep's reading of ``q`` (px); ``pair_shift``: ``(B, n_pairs)`` each pair's
     reading; ``trace``: ``(B, n_pairs, iterations + 1)`` q before and after each action; ``pair_x``:
     ``(B, n_pairs)`` the centre column of frame ``t``'s window in pair ``t``; ``clamped``: ``(B,)`` whether a
-    window had to be moved to stay inside the frames (its reading is then not of the point asked for)."""
+    window had to be moved to stay inside the frames (its reading is then not of the point asked for);
+    ``pair_y``: ``(B, n_pairs)`` the centre row (forward motion moves it too).  Forward, ``pair_shift`` and
+    ``shift`` are pair 0's equivalents (:meth:`SweepGeometry.to_first`), ``trace`` the eye's own states."""
 
     shift: torch.Tensor
     pair_shift: torch.Tensor
     trace: torch.Tensor
     pair_x: torch.Tensor | None = None
     clamped: torch.Tensor | None = None
+    pair_y: torch.Tensor | None = None
 
-    FIELDS = ("shift", "pair_shift", "trace", "pair_x", "clamped")
+    FIELDS = ("shift", "pair_shift", "trace", "pair_x", "clamped", "pair_y")
 
     @classmethod
     def cat(cls, parts: list[SweepReading]) -> SweepReading:
@@ -63,12 +67,16 @@ def track_sweeps(
     iterations: int,
     average_from: int,
     pairs: str = "all",
+    geometry: SweepGeometry | None = None,
     sweep: torch.Tensor | None = None,
 ) -> SweepReading:
     """Run the greedy agent on ``frames`` ``(B, K, H, W)`` (grey float) with frame 0's windows centred at
     ``centers`` ``(B, 2)`` = (x, y) px; returns a :class:`SweepReading`.  With ``sweep`` (``(B,)`` long), the
     frames are ``(N, K, H, W)`` and eye ``i`` reads sweep ``sweep[i]``: many points of one sweep share its frames
-    (a depth map) instead of each holding a copy."""
+    (a depth map) instead of each holding a copy.  ``geometry``: the sweep's (``None``: sideways); forward, the
+    second window is scaled (:func:`~motionparallax.envs.parallax.second_view`), the windows follow the expansion
+    from pair to pair, and each pair's reading is turned into pair 0's (:meth:`SweepGeometry.to_first`) before
+    they are averaged, so that the sweep's reading is of its first pair whichever pairs it came from."""
     if pairs not in PAIRS:
         raise ValueError(f"task.depth.pairs={pairs!r}: choose one of {PAIRS}")
     if not 1 <= average_from <= iterations:
@@ -81,74 +89,111 @@ def track_sweeps(
     b = int(sweep.numel())
     if centers.shape[0] != b:
         raise ValueError(f"{centers.shape[0]} window centres for {b} eyes")
+    geom = geometry if geometry is not None else LATERAL
     s = retina.view_size
     half = s // 2
     acts = torch.as_tensor(list(actions), dtype=torch.float32, device=dev)
     flat = frames.reshape(n * k, h, w)
     base = sweep * k
     cx = centers[:, 0].to(dev, torch.float32).clone()
-    y0 = (centers[:, 1].to(dev, torch.float32).round() - half).long()
-    if (y0 < 0).any() or (y0 + s > h).any():
-        raise ValueError(f"window centre rows must leave {half} px above and below in a {h} px high frame")
+    cy = centers[:, 1].to(dev, torch.float32).clone()
+    if geom.forward:
+        (ax, ay), (rx, ry) = geom.focus, scaled_reach(geom, s, max_shift)
+        lo_x, hi_x, lo_y, hi_y = ax - rx, ax + rx, ay - ry, ay + ry
+        if not (rx >= 0 and ry >= 0):
+            raise ValueError(
+                f"{w}×{h} px frames leave no room for {s} px windows scaled up to {geom.scale(max_shift):.3f}"
+            )
+        if (cy < lo_y).any() or (cy > hi_y).any():
+            raise ValueError(
+                f"window centre rows must lie within {ry:.0f} px of the focus of expansion (row {ay:g}) in a {h} px "
+                "high frame, so that the scaled windows stay inside it"
+            )
+    else:
+        lo_x, hi_x = half + max_shift, w - half - 1
+        y0 = cy.round() - half
+        if (y0 < 0).any() or (y0 + s > h).any():
+            raise ValueError(f"window centre rows must leave {half} px above and below in a {h} px high frame")
     n_pairs = k - 1 if pairs == "all" else 1
     q = torch.full((b,), float(start_shift), device=dev)
-    readings, traces, xs = [], [], []
+    readings, traces, xs, ys = [], [], [], []
     clamped = torch.zeros(b, dtype=torch.bool, device=dev)
     for t in range(n_pairs):
         # Keep both windows inside the frames (the reading of a window that left the frame is meaningless).
-        inside = cx.clamp(half + max_shift, w - half - 1)
+        inside = cx.clamp(lo_x, hi_x)
         clamped |= (inside - cx).abs() > 1e-3
         cx = inside
+        if geom.forward:
+            inside = cy.clamp(lo_y, hi_y)
+            clamped |= (inside - cy).abs() > 1e-3
+            cy = inside
         xs.append(cx.clone())
-        x0 = cx - half
-        first = retina.crop(flat, base + t, x0, y0)
+        ys.append(cy.clone())
+        first = first_view(geom, retina, flat, base + t, cx, cy)
         tr = [q.clone()]
         for _ in range(iterations):
-            second = retina.crop(flat, base + t + 1, x0 - q, y0)
+            second = second_view(geom, retina, flat, base + t, cx, cy, q)
             pooled, _ = encode_views(retina, coder, combine, first, second)
             a = agent.gibbs(agent.scaler(pooled)).argmax(-1)
             q = (q + acts[a]).clamp(0.0, max_shift)
             tr.append(q.clone())
         tr = torch.stack(tr, -1)
         traces.append(tr)
-        readings.append(tr[:, average_from:].mean(-1))
-        cx = cx - q  # the eye carries its fixation into the next pair
+        readings.append(geom.to_first(tr[:, average_from:].mean(-1), t))
+        cx, cy = carry(geom, cx, cy, q)  # the eye carries its fixation into the next pair
     pair_shift = torch.stack(readings, 1)
-    return SweepReading(pair_shift.mean(1), pair_shift, torch.stack(traces, 1), torch.stack(xs, 1), clamped)
+    return SweepReading(
+        pair_shift.mean(1), pair_shift, torch.stack(traces, 1), torch.stack(xs, 1), clamped, torch.stack(ys, 1)
+    )
 
 
 def fixation_errors(reading: SweepReading, depths: torch.Tensor, geom: SweepGeometry) -> torch.Tensor:
-    """``|q − f·b/d|`` after the last action of every pair (eq. 2.16), ``(B, n_pairs)``."""
-    target = torch.tensor([geom.camera.shift_px(geom.baseline, float(d)) for d in depths.tolist()])
-    return (reading.trace[..., -1] - target.unsqueeze(-1)).abs()
+    """``|q − q*|`` after the last action of every pair (eq. 2.16), ``(B, n_pairs)``, with ``q*`` the pair's target
+    (:meth:`SweepGeometry.target`: ``f·b/d`` sideways, px at the window's reference edge forward)."""
+    p = reading.trace.shape[1]
+    target = torch.tensor([[float(geom.target(float(d), t)) for t in range(p)] for d in depths.tolist()])
+    return (reading.trace[..., -1] - target.reshape(-1, p)).abs()
 
 
 def sweep_center_range(
-    geom: SweepGeometry, depth: float, view: int, max_shift: float
+    geom: SweepGeometry, depth: float, view: int, max_shift: float, min_radius: float = 0.0
 ) -> tuple[tuple[int, int], tuple[int, int]]:
-    """Ranges of frame 0's window centre from which ideal tracking (``c_t = c_0 − t·f·b/d``) keeps every
-    window of the sweep on the object and inside the frames."""
-    q = geom.camera.shift_px(geom.baseline, depth)
-    u_lo, u_hi = -np.inf, np.inf
+    """Ranges of frame 0's window centre from which ideal tracking keeps every window of the sweep on the object
+    and inside the frames: sideways ``c_t = c_0 − t·f·b/d``; forward ``c_t − a = (c_0 − a)·d/(d − t·b)`` about the
+    focus ``a``, the right side at least ``min_radius`` px from it (mirror for the left)."""
+    u_lo, u_hi, v_lo, v_hi = -np.inf, np.inf, -np.inf, np.inf
+    ax, ay = geom.focus
     for t in range(geom.frames - 1):
-        (ul, uh), (vl, vh) = window_range(geom, depth, t, view, 0.0, max_shift)
-        u_lo, u_hi = max(u_lo, ul + t * q), min(u_hi, uh + t * q)
-    if u_lo > u_hi or vl > vh:
+        (ul, uh), (vl, vh) = window_range(geom, depth, t, view, 0.0, max_shift, min_radius if t == 0 else 0.0)
+        if geom.forward:  # c_0 − a = (c_t − a)·(d − t·b)/d
+            g = (depth - t * geom.baseline) / depth
+            u_lo, u_hi = max(u_lo, ax + (ul - ax) * g), min(u_hi, ax + (uh - ax) * g)
+            v_lo, v_hi = max(v_lo, ay + (vl - ay) * g), min(v_hi, ay + (vh - ay) * g)
+        else:
+            q = geom.target(depth)
+            u_lo, u_hi = max(u_lo, ul + t * q), min(u_hi, uh + t * q)
+            v_lo, v_hi = vl, vh
+    u_lo, u_hi, v_lo, v_hi = int(np.ceil(u_lo)), int(np.floor(u_hi)), int(np.ceil(v_lo)), int(np.floor(v_hi))
+    if u_lo > u_hi or v_lo > v_hi:
         raise ValueError(
             f"at depth {depth} m no window position keeps the {view} px windows on the object through "
             f"the sweep: enlarge task.object_size or narrow the depths"
         )
-    return (int(np.ceil(u_lo)), int(np.floor(u_hi))), (vl, vh)
+    return (u_lo, u_hi), (v_lo, v_hi)
 
 
 def render_sweeps(
-    source, depths, view: int, max_shift: float, rng: np.random.Generator
+    source, depths, view: int, max_shift: float, rng: np.random.Generator, min_radius: float = 0.0
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One sweep per depth, each a new scene of ``source``: frames ``(B, K, H, W)`` and frame-0 window centres
-    ``(B, 2)`` drawn where the whole sweep stays on the object."""
+    ``(B, 2)`` drawn where the whole sweep stays on the object (forward: left or right of the focus, at random)."""
     frames, centers = [], []
+    geom = source.geometry
     for d in depths:
         frames.append(torch.from_numpy(np.ascontiguousarray(source.new_scene(float(d), rng))))
-        (ul, uh), (vl, vh) = sweep_center_range(source.geometry, float(d), view, max_shift)
-        centers.append([int(rng.integers(ul, uh + 1)), int(rng.integers(vl, vh + 1))])
+        (ul, uh), (vl, vh) = sweep_center_range(geom, float(d), view, max_shift, min_radius)
+        u = int(rng.integers(ul, uh + 1))
+        if geom.forward and rng.integers(2):
+            u = geom.camera.width - u
+        centers.append([u, int(rng.integers(vl, vh + 1))])
     return torch.stack(frames), torch.tensor(centers, dtype=torch.float32)

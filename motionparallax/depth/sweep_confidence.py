@@ -31,6 +31,8 @@ from dataclasses import dataclass
 
 import torch
 
+from motionparallax.depth.readout import LATERAL
+from motionparallax.envs.parallax import first_view, second_view
 from motionparallax.envs.vergence import encode_views
 
 DEFAULT_THRESHOLD = 0.1  # the keep threshold of checkpoints whose config predates task.depth.confidence_threshold
@@ -62,26 +64,29 @@ class SweepEvidence:
 def reconstruction_errors(
     flat: torch.Tensor,
     first_index: torch.Tensor,
-    x0: torch.Tensor,
-    y0: torch.Tensor,
+    cx: torch.Tensor,
+    cy: torch.Tensor,
     shifts: torch.Tensor,
     retina,
     coder,
     combine: str,
     chunk: int = 2048,
+    geometry=None,
 ) -> torch.Tensor:
-    """``e(q)`` summed over scales for windows ``(M,)`` of frames ``first_index`` (at ``x0``, ``y0``) against frame
-    ``first_index + 1`` shifted by each of ``shifts`` ``(M, Q)``; returns ``(M, Q)``."""
+    """``e(q)`` summed over scales for windows ``(M,)`` of frames ``first_index`` (centred at ``cx``, ``cy``) against
+    frame ``first_index + 1`` at each eye state of ``shifts`` ``(M, Q)`` (shifted; scaled about the focus of
+    expansion when ``geometry`` moves forward); returns ``(M, Q)``."""
+    geom = geometry if geometry is not None else LATERAL
     m, nq = shifts.shape
     idx = first_index.repeat_interleave(nq)
-    xs = x0.repeat_interleave(nq)
-    ys = y0.repeat_interleave(nq)
+    xs = cx.repeat_interleave(nq)
+    ys = cy.repeat_interleave(nq)
     qs = shifts.reshape(-1)
     out = []
     for i in range(0, idx.numel(), chunk):
         sl = slice(i, i + chunk)
-        first = retina.crop(flat, idx[sl], xs[sl], ys[sl])
-        second = retina.crop(flat, idx[sl] + 1, xs[sl] - qs[sl], ys[sl])
+        first = first_view(geom, retina, flat, idx[sl], xs[sl], ys[sl])
+        second = second_view(geom, retina, flat, idx[sl], xs[sl], ys[sl], qs[sl])
         _, err = encode_views(retina, coder, combine, first, second)
         out.append(err.sum(-1))
     return torch.cat(out).reshape(m, nq)
@@ -100,38 +105,45 @@ def sweep_evidence(
     q_range: tuple[float, float],
     average_from: int,
     sweep: torch.Tensor | None = None,
+    geometry=None,
     offsets=(-3.0, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 3.0),
     guard: float = 3.0,
     scan_step: float = 2.0,
     margin: float = 4.0,
 ) -> SweepEvidence:
     """The evidence of :class:`SweepEvidence` for ``reading`` (a :class:`SweepReading` of ``frames``/``centers``
-    as :func:`track_sweeps` was given them); ``q_range``: the ``q`` of the depth head's farthest and nearest
-    calibrated depths (px)."""
+    as :func:`track_sweeps` was given them, with the same ``geometry``); ``q_range``: the ``q`` of the depth head's
+    farthest and nearest calibrated depths (px; forward, of the first pair: a pair ``t``'s offsets and scan are
+    taken about its own state, :meth:`~motionparallax.sources.projection.SweepGeometry.from_first`)."""
+    geom = geometry if geometry is not None else LATERAL
     n, k, h, w = frames.shape
     dev = frames.device
     if sweep is None:
         sweep = torch.arange(n, device=dev)
     sweep = sweep.to(dev, torch.long)
     b = int(sweep.numel())
-    s = retina.view_size
-    half = s // 2
-    pair_q = reading.pair_shift.to(dev)  # (B, P)
+    pair_q = reading.pair_shift.to(dev)  # (B, P), pair 0's equivalents
     p = pair_q.shape[1]
+    own_q = torch.stack([geom.from_first(pair_q[:, t], t) for t in range(p)], 1)  # each pair's own state
     flat = frames.reshape(n * k, h, w)
-    y0 = (centers[:, 1].to(dev, torch.float32).round() - half).long()
-    x0 = reading.pair_x.to(dev) - half  # (B, P)
+    cx = reading.pair_x.to(dev)  # (B, P)
+    if reading.pair_y is not None:
+        cy = reading.pair_y.to(dev)
+    else:
+        cy = centers[:, 1:2].to(dev, torch.float32).expand(-1, p)
     first_index = (sweep.unsqueeze(1) * k + torch.arange(p, device=dev)).reshape(-1)
     lo, hi = float(q_range[0]) - margin, float(q_range[1]) + margin
-    grid = torch.arange(max(lo, 0.0), min(hi, max_shift) + 1e-6, scan_step, device=dev)
-    q = pair_q.reshape(-1, 1)
+    grid = torch.arange(max(lo, 0.0), min(hi, max_shift) + 1e-6, scan_step, device=dev)  # pair 0's q
+    scan_t = torch.stack([geom.from_first(grid, t) for t in range(p)], 0)  # (P, G): the grid as pair t's q
+    q = own_q.reshape(-1, 1)
     off = torch.as_tensor(list(offsets), dtype=torch.float32, device=dev)
     if not (off == 0).any():
         raise ValueError("offsets must contain 0 (the reading itself)")
     no = off.numel()
-    shifts = torch.cat([(q + off).clamp(0, max_shift), grid.expand(q.shape[0], -1)], 1)
+    scan_q = scan_t.unsqueeze(0).expand(b, -1, -1).reshape(b * p, -1).clamp(0, max_shift)
+    shifts = torch.cat([(q + off).clamp(0, max_shift), scan_q], 1)
     e = reconstruction_errors(
-        flat, first_index, x0.reshape(-1), y0.repeat_interleave(p), shifts, retina, coder, combine
+        flat, first_index, cx.reshape(-1), cy.reshape(-1), shifts, retina, coder, combine, geometry=geom
     ).reshape(b, p, -1)
     local, scan = e[..., :no], e[..., no:]
     e0 = local[..., int((off == 0).nonzero()[0])].clamp_min(1e-8)
@@ -146,7 +158,7 @@ def sweep_evidence(
     ambiguity = torch.where(torch.isfinite(ambiguity), ambiguity, torch.zeros_like(ambiguity))
     spread = pair_q.std(1, unbiased=False) if p > 1 else torch.zeros(b, device=dev)
     jitter = reading.trace[..., average_from:].to(dev).std(-1, unbiased=False).mean(1)
-    win = retina.crop(flat, sweep * k, x0[:, 0], y0)
+    win = first_view(geom, retina, flat, sweep * k, cx[:, 0], cy[:, 0])
     texture = win.reshape(b, -1).std(-1)
     qs = reading.shift.to(dev)
     in_range = (qs >= lo) & (qs <= hi)
@@ -156,11 +168,9 @@ def sweep_evidence(
 
 
 def q_range(task_cfg, geom) -> tuple[float, float]:
-    """``f·b/d`` at the task's farthest and nearest training depths: the range the depth head was calibrated on."""
-    cam = geom.camera
-    return cam.shift_px(geom.baseline, float(task_cfg.depth_max)), cam.shift_px(
-        geom.baseline, float(task_cfg.depth_min)
-    )
+    """The first pair's ``q*`` (``f·b/d``; forward ``R·b/(d − b)``) at the task's farthest and nearest training
+    depths: the range the depth head was calibrated on."""
+    return float(geom.target(float(task_cfg.depth_max))), float(geom.target(float(task_cfg.depth_min)))
 
 
 def confidence_from_evidence(
@@ -175,11 +185,11 @@ def confidence_from_evidence(
     ``u / (1 + σ_d/σ₀)``.  ``u = clamp((1 − ambiguity)/unique_margin, 0, 1)``: 1 when ``e`` at the reading is
     ``unique_margin`` (10 %) below its value at any other plausible shift, 0 when some other shift explains the
     pairs as well.  ``σ_d = |∂d/∂q|·σ_q`` with ``σ_q = √(spread² + jitter² + offset²)`` px and
-    ``|∂d/∂q| = d²/(f·b)``: the disagreement of the pairs, the policy's unrest and the distance from the reading to
-    the minimum of ``e``, in metres at the estimated depth; ``σ₀`` = 1 cm.  0 for a reading outside the calibrated
-    range or of windows that had to be moved to stay in the frames."""
+    ``|∂d/∂q| = d²/(f·b)`` (forward: ``(d − b)²/(R·b)``): the disagreement of the pairs, the policy's unrest and
+    the distance from the reading to the minimum of ``e``, in metres at the estimated depth; ``σ₀`` = 1 cm.  0 for
+    a reading outside the calibrated range or of windows that had to be moved to stay in the frames."""
     d = depth.detach().cpu().clamp_min(1e-3)
-    dd_dq = d.pow(2) / (geom.camera.focal_px * geom.baseline)  # |∂d/∂q|, m per px
+    dd_dq = geom.depth_per_px(d)  # |∂d/∂q|, m per px
     sigma_q = torch.sqrt(ev.pair_spread_px.pow(2) + ev.jitter_px.pow(2) + ev.offset_px.pow(2))
     unique = ((1.0 - ev.ambiguity) / unique_margin).clamp(0.0, 1.0)
     conf = unique / (1.0 + dd_dq * sigma_q / sigma0_m)

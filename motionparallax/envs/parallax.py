@@ -15,6 +15,15 @@ each new depth brings a new scene (object and background textures drawn from the
 starts at ``q = start_shift`` (the middle of the range of ``q*``) plus a uniform jitter, so that with the
 default actions every depth is reachable within a pair.  The last step of a pair is flagged
 ``truncated``.
+
+Looming (``task=looming``) is this env on a sweep whose camera steps forward (``SweepGeometry(motion="forward")``):
+the object grows by ``s* = Z_t/(Z_t − b)`` about the focus of expansion between frames ``t`` and ``t+1``, and the
+eye's ``q`` scales frame ``t+1``'s window by ``1 + q/R`` about the focus (``R = task.edge_radius``: ``q`` is the
+px by which the scaled window moves a point at its reference edge), so ``q* = R·b/(Z_t − b)``.  One env serves
+both: the schedule, the learning, the observation and the reward are the same and only the geometry of the second
+window differs (:func:`second_view`), so a second class would repeat all of it.  Forward, the windows sit off the
+focus (at least ``min_radius`` px to its left or right), where the expansion also moves them as a whole, which the
+coder sees better than the growth of a window about its own centre.
 """
 
 from __future__ import annotations
@@ -26,7 +35,10 @@ from torchrl.envs import EnvBase
 from motionparallax.coding.coder import MultiScaleCoder
 from motionparallax.coding.retina import Retina
 from motionparallax.envs.vergence import ActiveCodingMixin
+from motionparallax.sources.image_bank import crop_scaled_views
 from motionparallax.sources.projection import SweepGeometry
+
+SWEEP_TASKS = ("parallax", "looming")  # the tasks whose eye reads depth from a sweep (sideways, forward)
 
 
 def depth_schedule(depth_min: float, depth_max: float, depth_step: float) -> list[float]:
@@ -39,18 +51,77 @@ def depth_schedule(depth_min: float, depth_max: float, depth_step: float) -> lis
     return [round(depth_min + i * depth_step, 10) for i in range(n)]
 
 
-def window_range(geom: SweepGeometry, depth: float, t: int, view: int, q_lo: float, q_hi: float):
+def scaled_reach(geom: SweepGeometry, view: int, q_hi: float) -> tuple[float, float]:
+    """Forward motion: how far ``(x, y)`` px from the focus of expansion a window's centre may lie such that the
+    window, scaled by up to ``1 + q_hi/R`` about the focus, stays inside the frame (on either side)."""
+    s = max(float(geom.scale(q_hi)), 1.0)
+    ax, ay = geom.focus
+    return ax / s - view / 2.0, ay / s - view / 2.0
+
+
+def window_range(
+    geom: SweepGeometry, depth: float, t: int, view: int, q_lo: float, q_hi: float, min_radius: float = 0.0
+):
     """Integer ranges ``(u_lo, u_hi), (v_lo, v_hi)`` of the centre of frame ``t``'s window such that it lies on
-    the object, and frame ``t+1``'s window (at ``u − q`` for any ``q`` in ``[q_lo, q_hi]``) inside the frame."""
+    the object, and frame ``t+1``'s window (sideways: at ``u − q``; forward: scaled by ``1 + q/R`` about the focus of
+    expansion) for any ``q`` in ``[q_lo, q_hi]`` inside the frame.  Forward, the range is that of the right side,
+    at least ``min_radius`` px from the focus (mirror ``u`` to ``W − u`` for the left side, which is alike)."""
     cam = geom.camera
     half = view / 2.0
     left, right = geom.object_span_x(depth, t)
-    top, bottom = geom.object_span_y(depth)
-    u_lo = max(left + half, half, half + q_hi)
-    u_hi = min(right - half, cam.width - half - 1, cam.width - half - 1 + q_lo)
-    v_lo = max(top + half, half)
-    v_hi = min(bottom - half, cam.height - half)
+    top, bottom = geom.object_span_y(depth, t)
+    if geom.forward:
+        (ax, ay), (rx, ry) = geom.focus, scaled_reach(geom, view, q_hi)
+        u_lo, u_hi = max(left + half, ax + min_radius), min(right - half, ax + rx)
+        v_lo, v_hi = max(top + half, ay - ry), min(bottom - half, ay + ry)
+    else:
+        u_lo = max(left + half, half, half + q_hi)
+        u_hi = min(right - half, cam.width - half - 1, cam.width - half - 1 + q_lo)
+        v_lo = max(top + half, half)
+        v_hi = min(bottom - half, cam.height - half)
     return (int(np.ceil(u_lo)), int(np.floor(u_hi))), (int(np.ceil(v_lo)), int(np.floor(v_hi)))
+
+
+def outward(geom: SweepGeometry, view: torch.Tensor, cx, cy) -> torch.Tensor:
+    """Forward motion: the ``(B, S, S)`` views of windows at ``(cx, cy)`` mirrored into the lower right quadrant of
+    the focus of expansion (left of it: flipped left–right; above it: upside down), so that the expansion always
+    points right and down in the view.  Without this a window's residual expansion and contraction on opposite
+    sides of the focus look alike (content moving right means "scale up" on the right, "scale down" on the left),
+    and a policy that sees only the views cannot tell which way to turn.  The flips are exact (no resampling)."""
+    (ax, ay) = geom.focus
+    left = (cx.to(view.device) - 0.5 < ax).view(-1, 1, 1)  # the window's centre lies at c − ½ (crop_views' layout)
+    above = (cy.to(view.device) - 0.5 < ay).view(-1, 1, 1)
+    view = torch.where(left, view.flip(-1), view)
+    return torch.where(above, view.flip(-2), view)
+
+
+def first_view(geom: SweepGeometry, retina: Retina, flat: torch.Tensor, index, cx, cy) -> torch.Tensor:
+    """``(B, S, S)``: the window of frames ``index`` (of ``flat``, ``(n, H, W)``) at ``(cx, cy)`` (float ``(B,)``;
+    sideways the row is rounded; forward both are interpolated and the view is turned :func:`outward`)."""
+    half = retina.view_size // 2
+    if geom.forward:
+        view = crop_scaled_views(flat, index, cx, cy, torch.ones_like(cx), geom.focus, retina.view_size)
+        return outward(geom, view, cx, cy)
+    return retina.crop(flat, index, cx - half, (cy.round() - half).long())
+
+
+def second_view(geom: SweepGeometry, retina: Retina, flat: torch.Tensor, index, cx, cy, q) -> torch.Tensor:
+    """``(B, S, S)``: the window of frames ``index + 1`` that eye state ``q`` (px, ``(B,)``) picks for frame
+    ``index``'s window at ``(cx, cy)``: shifted by ``−q`` (sideways), scaled by ``1 + q/R`` about the focus of
+    expansion (forward; bilinear, turned :func:`outward` as the first)."""
+    half = retina.view_size // 2
+    if geom.forward:
+        view = crop_scaled_views(flat, index + 1, cx, cy, geom.scale(q), geom.focus, retina.view_size)
+        return outward(geom, view, cx, cy)
+    return retina.crop(flat, index + 1, cx - half - q, (cy.round() - half).long())
+
+
+def carry(geom: SweepGeometry, cx, cy, q):
+    """Where the eye's window lies in frame ``t+1`` after fixating with ``q``: the next pair's first window."""
+    if geom.forward:
+        (ax, ay), s = geom.focus, geom.scale(q)
+        return ax + s * (cx - ax), ay + s * (cy - ay)
+    return cx - q, cy
 
 
 class ParallaxEnv(ActiveCodingMixin, EnvBase):
@@ -74,6 +145,7 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
             ``start_shift`` (plus the jitter): the starting error ``q − q*`` is then distributed symmetrically
             about zero, so the coder, learning from it, is not taught a preferred sign of disparity.
         max_shift: ``q`` is clipped to ``[0, max_shift]``.
+        min_radius: forward motion: the windows' centres lie at least this many px left or right of the focus.
         combine, learn_coder, batch_size, device, seed: as :class:`~motionparallax.envs.vergence.VergenceEnv`.
     """
 
@@ -91,6 +163,7 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
         start_jitter: float = 2.0,
         max_shift: float = 64.0,
         start_at_random_depth: bool = False,
+        min_radius: float = 0.0,
         combine: str = "concat",
         learn_coder: bool = True,
         batch_size=(1,),
@@ -108,18 +181,20 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
         self.pairs_per_depth, self.pair_period = int(pairs_per_depth), int(pair_period)
         self.start_shift, self.start_jitter, self.max_shift = float(start_shift), float(start_jitter), float(max_shift)
         self.start_at_random_depth = bool(start_at_random_depth)
+        self.min_radius = float(min_radius)
         self.combine, self.learn_coder = combine, bool(learn_coder)
         self.view = retina.view_size
         self._ranges = {}
         for d in self.depths:  # every window position this env can need must fit: fail now, not mid-run
             for t in range(geometry.frames - 1):
-                (ul, uh), (vl, vh) = window_range(geometry, d, t, self.view, 0.0, self.max_shift)
+                (ul, uh), (vl, vh) = window_range(geometry, d, t, self.view, 0.0, self.max_shift, self.min_radius)
                 if ul > uh or vl > vh:
                     raise ValueError(
                         f"at depth {d} m, frame {t}: no position of the {self.view} px window lies on the object and "
-                        f"leaves room for shifts up to {self.max_shift:.1f} px in a {geometry.camera.width}×"
-                        f"{geometry.camera.height} px frame; "
+                        f"leaves room for eye states up to {self.max_shift:.1f} px in a {geometry.camera.width}×"
+                        f"{geometry.camera.height} px frame{' off the focus' if geometry.forward else ''}; "
                         "enlarge task.object_size or the camera, or narrow the depths"
+                        + (" or lower task.min_radius" if geometry.forward else "")
                     )
                 self._ranges[(d, t)] = ((ul, uh), (vl, vh))
 
@@ -178,12 +253,15 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
                 self._new_scene(i)
             t = self._randint(0, self.geometry.frames - 2)
             (ul, uh), (vl, vh) = self._ranges[(d, t)]
-            self._pair[i], self._u[i], self._v[i] = t, self._randint(ul, uh), self._randint(vl, vh)
-            self._target[i] = self.geometry.camera.shift_px(self.geometry.baseline, d)
+            u = self._randint(ul, uh)
+            if self.geometry.forward and self._randint(0, 1):
+                u = self.geometry.camera.width - u  # the mirror image about the focus: the left side
+            self._pair[i], self._u[i], self._v[i] = t, u, self._randint(vl, vh)
+            self._target[i] = self.geometry.target(d, t)
             start = self.start_shift
             if self.start_at_random_depth:
                 other = self.depths[self._randint(0, len(self.depths) - 1)]
-                start = self.geometry.camera.shift_px(self.geometry.baseline, other)
+                start = self.geometry.target(other, t)
             jitter = (2 * torch.rand((), generator=self.rng).item() - 1) * self.start_jitter
             self._shift[i] = min(max(start + jitter, 0.0), self.max_shift)
             self._iteration[i] = 0
@@ -210,16 +288,13 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
         self._started = bool(state["started"])
 
     def views(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The current ``(B, S, S)`` windows of frame ``t`` (centred at ``u``) and frame ``t+1`` (at ``u − q``)."""
-        k = self.geometry.frames
+        """The current ``(B, S, S)`` windows of frame ``t`` (at ``u``) and frame ``t+1`` (at ``u − q`` sideways,
+        scaled by ``1 + q/R`` about the focus of expansion forward)."""
+        k, g = self.geometry.frames, self.geometry
         flat = self._frames.view(-1, *self._frames.shape[2:])
         idx = torch.arange(self.batch_size[0], device=self.device) * k + self._pair
-        half = self.view // 2
-        x0 = (self._u - half).float()
-        y0 = self._v - half
-        first = self.retina.crop(flat, idx, x0, y0)  # retina.view_size = self.view
-        second = self.retina.crop(flat, idx + 1, x0 - self._shift, y0)
-        return first, second
+        u, v = self._u.float(), self._v.float()
+        return first_view(g, self.retina, flat, idx, u, v), second_view(g, self.retina, flat, idx, u, v, self._shift)
 
     def observe_arrays(self, learn: bool) -> dict[str, torch.Tensor]:
         first, second = self.views()

@@ -20,7 +20,7 @@ from motionparallax.agent.nac import NaturalActorCriticLoss
 from motionparallax.agent.policy import GibbsPolicy, make_agent
 from motionparallax.coding.coder import MultiScaleCoder
 from motionparallax.coding.retina import Retina, ScaleSpec
-from motionparallax.envs.parallax import ParallaxEnv, depth_schedule
+from motionparallax.envs.parallax import SWEEP_TASKS, ParallaxEnv, depth_schedule
 from motionparallax.envs.vergence import VergenceEnv, feature_count
 from motionparallax.runtime.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, load_state
 from motionparallax.runtime.schema import ConfigError, validate_config
@@ -86,7 +86,7 @@ def load_images(data_cfg, view: int) -> list[np.ndarray]:
     return builtin_set(data_cfg)
 
 
-TASKS = ("vergence", "parallax")
+TASKS = ("vergence", *SWEEP_TASKS)
 SOURCES = ("shift", "pybullet", "recorded", "serial")
 MIN_TEXTURE = 64  # px: the smallest image that may texture a parallax plane
 
@@ -94,13 +94,20 @@ MIN_TEXTURE = 64  # px: the smallest image that may texture a parallax plane
 def check_common(cfg: DictConfig) -> None:
     """Every check of a config that can be made before any work starts; raises one :class:`ConfigError`."""
     if cfg.task.name not in TASKS:
-        raise ConfigError(f"task.name={cfg.task.name!r}: choose task=vergence, task=parallax or task=parallax_thesis")
+        raise ConfigError(
+            f"task.name={cfg.task.name!r}: choose task=vergence, task=parallax, task=parallax_thesis or task=looming"
+        )
     if not cfg.agent.actions:
         raise ConfigError("task.actions is empty: give the eye's moves in px, e.g. [-2,-1,0,1,2]")
     if cfg.task.name == "vergence" and cfg.data.source != "shift":
         raise ConfigError(
             f"task=vergence needs data=shift (data.source={cfg.data.source!r} renders parallax sweeps): "
             "use task=parallax with it"
+        )
+    if cfg.task.name == "looming" and cfg.data.source not in ("shift", "pybullet"):
+        raise ConfigError(
+            f"task=looming needs data=shift or data=pybullet (data.source={cfg.data.source!r} has sideways sweeps "
+            "only): use task=parallax with it"
         )
     validate_config(cfg)  # types and ranges of every key; what follows relates keys to each other
     if cfg.data.source not in SOURCES:
@@ -123,7 +130,7 @@ def check_common(cfg: DictConfig) -> None:
         raise ConfigError(
             f"task.ame_iteration={cfg.task.ame_iteration} must lie in [1, task.{period_key}={cfg.task[period_key]}]"
         )
-    if cfg.task.name == "parallax":
+    if cfg.task.name in SWEEP_TASKS:
         if not 1 <= cfg.task.depth.average_from <= cfg.task.ame_iteration:
             raise ConfigError(
                 f"task.depth.average_from={cfg.task.depth.average_from} must lie in "
@@ -132,6 +139,7 @@ def check_common(cfg: DictConfig) -> None:
         try:
             geom = build_geometry(cfg.task)
             depth_schedule(float(cfg.task.depth_min), float(cfg.task.depth_max), float(cfg.task.depth_step))
+            geom.check_depth(float(cfg.task.depth_min))
         except ValueError as e:
             raise ConfigError(str(e)) from e
         if not cfg.task.depth_max < geom.background_depth:
@@ -220,13 +228,15 @@ def load_trained(ck: dict, device="cpu", data_overrides: dict | None = None):
     return cfg, retina, coder, agent
 
 
-def load_trained_task(path, task: str, hint: str, device="cpu"):
-    """``load_checkpoint(path)`` and :func:`load_trained`, refusing a checkpoint of another task than ``task``
-    with one :class:`CheckpointError` line that ends in ``hint``; returns ``(ck, cfg, retina, coder, agent)``."""
+def load_trained_task(path, task, hint: str, device="cpu"):
+    """``load_checkpoint(path)`` and :func:`load_trained`, refusing a checkpoint of another task than ``task`` (a
+    name or a tuple of names) with one :class:`CheckpointError` line that ends in ``hint``; returns
+    ``(ck, cfg, retina, coder, agent)``."""
     ck = load_checkpoint(path, map_location=device)
     cfg, retina, coder, agent = load_trained(ck, device)
-    if cfg.task.name != task:
-        raise CheckpointError(f"{ck.path}: a {cfg.task.name!r} checkpoint, not a {task} one; {hint}")
+    tasks = (task,) if isinstance(task, str) else tuple(task)
+    if cfg.task.name not in tasks:
+        raise CheckpointError(f"{ck.path}: a {cfg.task.name!r} checkpoint, not a {' or '.join(tasks)} one; {hint}")
     return ck, cfg, retina, coder, agent
 
 
@@ -266,8 +276,8 @@ def build_vergence_env(
 
 # --- parallax -------------------------------------------------------------------------------------
 def build_geometry(task_cfg) -> SweepGeometry:
-    """The camera and sweep of ``task=parallax``: ``task.camera`` (width, height, focal_px or hfov_deg), frames,
-    baseline, object size and background depth."""
+    """The camera and sweep of ``task=parallax`` and ``task=looming``: ``task.camera`` (width, height, focal_px or
+    hfov_deg), frames, baseline, object size, background depth and (looming) ``motion`` and ``edge_radius``."""
     c = task_cfg.camera
     cam = (
         Camera(int(c.width), int(c.height), float(c.focal_px))
@@ -280,20 +290,24 @@ def build_geometry(task_cfg) -> SweepGeometry:
         baseline=float(task_cfg.baseline),
         object_size=tuple(float(x) for x in task_cfg.object_size),
         background_depth=float(task_cfg.background_depth),
+        motion=str(task_cfg.get("motion") or "lateral"),
+        edge_radius=float(task_cfg.get("edge_radius") or 256.0),
     )
 
 
 def parallax_shifts(task_cfg, geom: SweepGeometry) -> tuple[float, float]:
-    """``(start_shift, max_shift)`` in px: from the config, or (null) the middle of the range of ``f·b/d`` over the
-    training depths and ``f·b/depth_min + 8``."""
-    near = geom.camera.shift_px(geom.baseline, float(task_cfg.depth_min))
-    far = geom.camera.shift_px(geom.baseline, float(task_cfg.depth_max))
+    """``(start_shift, max_shift)`` in px: from the config, or (null) the middle of the range of the first pair's
+    target ``q*`` (``f·b/d``; forward ``R·b/(d − b)``) over the training depths and the largest target of any pair
+    (at ``depth_min``; forward in the sweep's last pair) ``+ 8``."""
+    near = geom.target(float(task_cfg.depth_min))
+    far = geom.target(float(task_cfg.depth_max))
+    reach = geom.target(float(task_cfg.depth_min), geom.frames - 2)
     start = float(task_cfg.start_shift) if task_cfg.start_shift is not None else (near + far) / 2.0
-    max_shift = float(task_cfg.max_shift) if task_cfg.max_shift is not None else near + 8.0
+    max_shift = float(task_cfg.max_shift) if task_cfg.max_shift is not None else reach + 8.0
     if not 0 <= start <= max_shift:
         raise ConfigError(f"task.start_shift={start:.1f} px must lie in [0, task.max_shift={max_shift:.1f}]")
-    if max_shift < near:
-        raise ConfigError(f"task.max_shift={max_shift:.1f} px cannot reach f·b/depth_min = {near:.1f} px: raise it")
+    if max_shift < reach:
+        raise ConfigError(f"task.max_shift={max_shift:.1f} px cannot reach q* = {reach:.1f} px at depth_min: raise it")
     return start, max_shift
 
 
@@ -363,6 +377,7 @@ def build_parallax_env(
             start_jitter=float(t.start_jitter),
             max_shift=max_shift,
             start_at_random_depth=bool(t.get("start_at_random_depth", False)),
+            min_radius=float(t.get("min_radius") or 0.0),
             combine=t.combine,
             learn_coder=learn_coder,
             batch_size=[batch],
@@ -387,6 +402,6 @@ def build_env(
     cfg: DictConfig, retina: Retina, coder: MultiScaleCoder, *, batch: int, seed: int, learn_coder: bool = True
 ):
     """The training env of ``cfg.task``."""
-    if cfg.task.name == "parallax":
+    if cfg.task.name in SWEEP_TASKS:
         return build_parallax_env(cfg, retina, coder, batch=batch, seed=seed, learn_coder=learn_coder)
     return build_vergence_env(cfg, retina, coder, batch=batch, seed=seed, learn_coder=learn_coder)

@@ -19,6 +19,8 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig
 
+from motionparallax.envs.parallax import SWEEP_TASKS
+
 DISK_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO)
 GiB = 2**30
 
@@ -61,7 +63,7 @@ def memory_estimate(cfg: DictConfig) -> tuple[int, int]:
         atom_dim = 2 * patch * patch
         per_eye += 4 * n_patches * (4 * int(cfg.coder.n_atoms) + 4 * atom_dim) + 4 * 2 * window * window
     bank = 0
-    if cfg.task.name == "parallax":
+    if cfg.task.name in SWEEP_TASKS:
         c = cfg.task.camera
         per_eye += 4 * int(cfg.task.frames) * int(c.width) * int(c.height)
     if not cfg.data.get("images") and "builtin_count" in cfg.data:  # a folder: sized when it is read

@@ -20,7 +20,9 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from motionparallax.accel import BACKENDS
 from motionparallax.agent.features import SCALINGS, TRANSFORMS
+from motionparallax.envs.parallax import SWEEP_TASKS
 from motionparallax.envs.vergence import COMBINE
+from motionparallax.sources.projection import MOTIONS
 from motionparallax.sources.rig.emulator import FAULTS
 
 
@@ -113,6 +115,9 @@ PARALLAX = {
     "task.start_jitter": NONNEG_FLOAT,
     "task.start_at_random_depth": Rule("bool"),
     "task.max_shift": Rule("float", _pos, "> 0", nullable=True),
+    "task.motion": Rule("choice", choices=MOTIONS, nullable=True),  # null or absent: lateral (parallax)
+    "task.edge_radius": Rule("float", _pos, "> 0", nullable=True),
+    "task.min_radius": Rule("float", _nonneg, "≥ 0", nullable=True),
     "task.object_size": Rule("floats", lambda a: len(a) == 2 and min(a) > 0, "[width, height] in metres, both > 0"),
     "task.depth.pairs": Rule("choice", choices=("all", "one")),
     "task.depth.average_from": POS_INT,
@@ -198,7 +203,7 @@ def validate_config(cfg: DictConfig) -> None:
     """Raise :class:`ConfigError` for the first value of the wrong type or out of range."""
     rules = dict(COMMON)
     task = OmegaConf.select(cfg, "task.name")
-    rules.update(VERGENCE if task == "vergence" else PARALLAX if task == "parallax" else {})
+    rules.update(VERGENCE if task == "vergence" else PARALLAX if task in SWEEP_TASKS else {})
     source = OmegaConf.select(cfg, "data.source")
     if source in ("shift", "pybullet"):
         rules.update(IMAGES)

@@ -102,3 +102,37 @@ def crop_views(
     rows = y0.long().view(-1, 1) + torch.arange(size, device=images.device)  # (B, size)
     block = segments[index.view(-1, 1), rows, xf.long().view(-1, 1)]  # (B, size, size + 1)
     return torch.lerp(block[..., :size], block[..., 1:], frac)
+
+
+def crop_scaled_views(
+    images: torch.Tensor,
+    index: torch.Tensor,
+    cx: torch.Tensor,
+    cy: torch.Tensor,
+    scale: torch.Tensor,
+    about: tuple[float, float],
+    size: int,
+) -> torch.Tensor:
+    """``(B, size, size)`` views resampled bilinearly from a bank of grey images, scaled about a point.
+
+    View pixel ``j`` (``0 … size−1``, along each axis) is read at ``a + s·(c − size/2 + j − a)``: the window at
+    ``c`` (as :func:`crop_views` places one: its pixels ``c − size/2 … c + size/2 − 1``) scaled by ``s`` about ``a``
+    (the looming task's focus of expansion).  With ``s = 1`` and integer ``c`` it is the plain crop.  Samples
+    outside the image read its border.  ``cx``, ``cy``, ``scale``: ``(B,)`` float; ``about``: ``(x, y)`` px.  No
+    antialiasing: the scales this is used for stay within 0.8–1.25, where bilinear resampling loses little.
+    """
+    n, h, w = images.shape
+    dev, dt = images.device, images.dtype
+    d = torch.arange(size, device=dev, dtype=torch.float32) - size / 2.0
+    s = scale.to(dev, torch.float32).view(-1, 1)
+    ax, ay = float(about[0]), float(about[1])
+    xs = ax + s * (cx.to(dev, torch.float32).view(-1, 1) + d - ax)  # (B, size)
+    ys = ay + s * (cy.to(dev, torch.float32).view(-1, 1) + d - ay)
+    xs, ys = xs.clamp(0, w - 1), ys.clamp(0, h - 1)
+    x0, y0 = xs.floor().clamp(max=w - 2).long(), ys.floor().clamp(max=h - 2).long()
+    fx, fy = (xs - x0).to(dt), (ys - y0).to(dt)
+    i = index.to(dev).long().view(-1, 1, 1)
+    r, c = y0.unsqueeze(2), x0.unsqueeze(1)  # (B, size, 1), (B, 1, size)
+    top = torch.lerp(images[i, r, c], images[i, r, c + 1], fx.unsqueeze(1))
+    bottom = torch.lerp(images[i, r + 1, c], images[i, r + 1, c + 1], fx.unsqueeze(1))
+    return torch.lerp(top, bottom, fy.unsqueeze(2))

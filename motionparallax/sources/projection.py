@@ -1,11 +1,13 @@
-"""Exact pinhole projection of textured fronto-parallel planes: the shift source of the parallax task.
+"""Exact pinhole projection of textured fronto-parallel planes: the shift source of the parallax and looming tasks.
 
-A camera of focal length ``f`` px translates sideways; a plane at depth ``Z`` facing it is, in the image,
-its texture scaled by ``f/Z`` and translated by ``−f·x_cam/Z``.  So a scene of an object plane in front
+A camera of focal length ``f`` px translates sideways (parallax) or forward along its optical axis (looming); a
+plane at depth ``Z`` facing it is, in the image, its texture scaled by ``f/(Z − z_cam)`` and translated by
+``−f·x_cam/(Z − z_cam)``.  So a scene of an object plane in front
 of a farther background plane is rendered exactly (up to the bilinear interpolation of sub-pixel
 positions and the anti-aliasing of the scaled texture) with OpenCV: ``cv2.resize`` (INTER_AREA when
 shrinking) to the plane's on-screen size, then ``cv2.warpAffine`` with the residual scale and the
-sub-pixel translation.  Between two frames ``b`` metres apart the object moves by exactly ``f·b/Z`` px.
+sub-pixel translation.  Between two frames ``b`` metres apart the object moves by exactly ``f·b/Z`` px
+(sideways) or grows by exactly ``s = Z/(Z − b)`` about the principal point (forward).
 
 Coordinates: pixel column ``i`` (centre at integer ``i``) sees ``X = x_cam + (i − c_x)·Z/f`` with the
 principal point ``c = ((W−1)/2, (H−1)/2)``; ``X`` grows to the right, ``Y`` downwards.
@@ -68,11 +70,17 @@ class Plane:
     depth: float
 
 
-def _draw_plane(frame: np.ndarray, cam: Camera, plane: Plane, cam_x: float) -> None:
-    """Composite ``plane`` onto ``frame`` in place (opaque, nearest plane drawn last)."""
+MOTIONS = ("lateral", "forward")  # how the camera steps between frames: sideways (parallax) or forward (looming)
+
+
+def _draw_plane(frame: np.ndarray, cam: Camera, plane: Plane, cam_x: float, cam_z: float = 0.0) -> None:
+    """Composite ``plane`` onto ``frame`` in place (opaque, nearest plane drawn last); the camera at
+    ``(cam_x, cam_z)``: a plane at depth ``Z`` is ``Z − cam_z`` in front of it."""
     tex = plane.texture
     w_m, h_m = plane.size
-    ppm = cam.focal_px / plane.depth  # px per metre on this plane
+    if not plane.depth - cam_z > 0:
+        return  # behind the camera
+    ppm = cam.focal_px / (plane.depth - cam_z)  # px per metre on this plane
     w_px, h_px = w_m * ppm, h_m * ppm
     rw, rh = max(1, int(round(w_px))), max(1, int(round(h_px)))
     shrink = rw < tex.shape[1] or rh < tex.shape[0]
@@ -80,34 +88,40 @@ def _draw_plane(frame: np.ndarray, cam: Camera, plane: Plane, cam_x: float) -> N
     sx, sy = w_px / rw, h_px / rh  # residual scale (≈ 1): keeps the on-screen size exact
     left = cam.cx + ppm * (plane.center[0] - w_m / 2.0 - cam_x)  # image x of the plane's left edge
     top = cam.cy + ppm * (plane.center[1] - h_m / 2.0)
-    # Texel j (centre) lies at edge + (j + 0.5)·s in the image.
-    m = np.array([[sx, 0.0, left + 0.5 * sx - 0.5], [0.0, sy, top + 0.5 * sy - 0.5]])
+    # Texel j (centre) lies at edge + (j + 0.5)·s in the image, pixel centres at integers (column i sees
+    # X = x_cam + (i − c_x)·Z/f): the projection is about the principal point exactly, which forward motion needs
+    # (the image expands about it).
+    m = np.array([[sx, 0.0, left + 0.5 * sx], [0.0, sy, top + 0.5 * sy]])
     cv2.warpAffine(
         scaled, m, (cam.width, cam.height), dst=frame, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_TRANSPARENT
     )
 
 
-def render(cam: Camera, planes: list[Plane], cam_x: float) -> np.ndarray:
-    """One grey ``(H, W)`` float32 frame of ``planes`` (drawn far to near) seen from lateral position ``cam_x``."""
+def render(cam: Camera, planes: list[Plane], cam_x: float, cam_z: float = 0.0) -> np.ndarray:
+    """One grey ``(H, W)`` float32 frame of ``planes`` (drawn far to near) seen from lateral position ``cam_x``
+    and forward position ``cam_z``."""
     frame = np.zeros((cam.height, cam.width), np.float32)
     for p in sorted(planes, key=lambda p: -p.depth):
-        _draw_plane(frame, cam, p, cam_x)
+        _draw_plane(frame, cam, p, cam_x, cam_z)
     return frame
 
 
-def render_depth(cam: Camera, planes: list[Plane], cam_x: float) -> np.ndarray:
+def render_depth(cam: Camera, planes: list[Plane], cam_x: float, cam_z: float = 0.0) -> np.ndarray:
     """The ground truth of :func:`render`: ``(H, W)`` float32 depth (m) of the nearest plane each pixel centre
     falls on (``inf`` where none), with the pixel footprint :func:`render` draws a plane with — its columns
-    ``[edge − ½, edge + width − ½)`` in pixel-centre coordinates, where ``edge`` is the projected left edge."""
+    ``[edge, edge + width)`` in pixel-centre coordinates, where ``edge`` is the projected left edge.  The
+    depth is the distance from the camera, ``Z − cam_z``."""
     depth = np.full((cam.height, cam.width), np.inf, np.float32)
     cols, rows = np.arange(cam.width), np.arange(cam.height)
     for p in sorted(planes, key=lambda p: -p.depth):
-        ppm = cam.focal_px / p.depth
-        left = cam.cx + ppm * (p.center[0] - p.size[0] / 2.0 - cam_x) - 0.5
-        top = cam.cy + ppm * (p.center[1] - p.size[1] / 2.0) - 0.5
+        if not p.depth - cam_z > 0:
+            continue
+        ppm = cam.focal_px / (p.depth - cam_z)
+        left = cam.cx + ppm * (p.center[0] - p.size[0] / 2.0 - cam_x)
+        top = cam.cy + ppm * (p.center[1] - p.size[1] / 2.0)
         in_x = (cols >= left) & (cols < left + ppm * p.size[0])
         in_y = (rows >= top) & (rows < top + ppm * p.size[1])
-        depth[np.ix_(in_y, in_x)] = p.depth
+        depth[np.ix_(in_y, in_x)] = p.depth - cam_z
     return depth
 
 
@@ -175,48 +189,122 @@ def crop_to_aspect(img: np.ndarray, aspect: float, rng: np.random.Generator) -> 
 
 @dataclass(frozen=True)
 class SweepGeometry:
-    """A parallax sweep: ``frames`` views at lateral positions ``k·baseline``; the object plane (``object_size``
-    metres) is centred on the sweep's middle, the background plane lies at ``background_depth``."""
+    """A sweep of ``frames`` views ``baseline`` metres apart.  ``motion="lateral"`` (parallax): the camera steps
+    sideways, frame ``k`` at ``x = k·b``, and the object plane (``object_size`` metres) is centred on the sweep's
+    middle.  ``motion="forward"`` (looming): the camera steps along its optical axis, frame ``k`` at ``z = k·b``, so
+    a plane at depth ``Z`` is seen at ``Z − k·b``, and the object is centred on the focus of expansion (the
+    principal point).  The background plane lies at ``background_depth``.
+
+    The eye's state ``q`` (px) and its target: sideways, the shift of frame ``t+1``'s window, target ``f·b/Z``;
+    forward, the scale ``s = 1 + q/R`` of frame ``t+1``'s window about the focus of expansion, written as the px
+    by which it moves a point ``R = edge_radius`` px from the focus (the window's edge), target
+    ``R·(s* − 1) = R·b/(Z_t − b)`` with ``Z_t = Z − t·b`` the object's distance at frame ``t``.
+    """
 
     camera: Camera
     frames: int = 5
     baseline: float = 0.10
     object_size: tuple[float, float] = (1.0, 0.75)
     background_depth: float = 4.0
+    motion: str = "lateral"
+    edge_radius: float = 256.0
 
     def __post_init__(self) -> None:
         if self.frames < 2:
             raise ValueError(f"task.frames={self.frames}: a sweep needs at least 2 frames")
         if not self.baseline > 0:
             raise ValueError(f"task.baseline={self.baseline} must be > 0 (metres between frames)")
+        if self.motion not in MOTIONS:
+            raise ValueError(f"task.motion={self.motion!r}: choose one of {MOTIONS}")
+        if not self.edge_radius > 0:
+            raise ValueError(f"task.edge_radius={self.edge_radius} must be > 0 px")
+
+    @property
+    def forward(self) -> bool:
+        return self.motion == "forward"
+
+    @property
+    def travel(self) -> float:
+        """How far the camera moves over the sweep (m)."""
+        return (self.frames - 1) * self.baseline
 
     @property
     def object_x(self) -> float:
-        return (self.frames - 1) * self.baseline / 2.0
+        return 0.0 if self.forward else self.travel / 2.0
+
+    @property
+    def focus(self) -> tuple[float, float]:
+        """The focus of expansion of forward motion: the principal point (px)."""
+        return self.camera.cx, self.camera.cy
 
     def cam_x(self, k: int) -> float:
-        return k * self.baseline
+        return 0.0 if self.forward else k * self.baseline
 
-    def scene(self, obj_tex: np.ndarray, bg_tex: np.ndarray, depth: float) -> list[Plane]:
-        """The two planes of a scene with the object at ``depth``."""
+    def cam_z(self, k: int) -> float:
+        return k * self.baseline if self.forward else 0.0
+
+    def check_depth(self, depth: float) -> None:
+        """Raise ``ValueError`` if an object at ``depth`` cannot be swept (behind the background, or reached by the
+        forward-moving camera)."""
         if not depth < self.background_depth:
             raise ValueError(f"object depth {depth} m must be nearer than the background at {self.background_depth} m")
-        cam = self.camera
-        zb = self.background_depth
-        need_w = cam.width * zb / cam.focal_px + (self.frames - 1) * self.baseline
-        need_h = cam.height * zb / cam.focal_px
-        bg = Plane(bg_tex, cover_size(bg_tex, need_w * 1.05, need_h * 1.05), (self.object_x, 0.0), zb)
-        return [bg, Plane(obj_tex, tuple(self.object_size), (self.object_x, 0.0), float(depth))]
+        if self.forward and not depth - self.travel > self.baseline:
+            raise ValueError(
+                f"object depth {depth} m: the camera moves {self.travel:g} m forward over the sweep; the object "
+                f"must stay more than one step ({self.baseline:g} m) ahead of it — need depth > "
+                f"{self.travel + self.baseline:g} m"
+            )
+
+    # --- the eye's state q and its target -------------------------------------------------------
+    def target(self, depth, t: int = 0):
+        """The ``q`` that fixates the object at ``depth`` (m, at frame 0) in the pair ``(t, t+1)``: ``f·b/Z``
+        sideways, ``R·b/(Z − t·b − b)`` forward (float or tensor)."""
+        if self.forward:
+            return self.edge_radius * self.baseline / (depth - (t + 1) * self.baseline)
+        return self.camera.focal_px * self.baseline / depth
+
+    def scale(self, q):
+        """The scale of frame ``t+1``'s window that eye state ``q`` means (forward motion)."""
+        return 1.0 + q / self.edge_radius
+
+    def to_first(self, q, t: int):
+        """Pair ``t``'s ``q`` as the ``q`` of pair 0 of the same object (forward: ``q·R/(R + t·q)``, exact for a
+        fronto-parallel object; sideways the pairs agree and ``q`` is returned as it is)."""
+        if not self.forward or t == 0:
+            return q
+        return q * self.edge_radius / (self.edge_radius + t * q)
+
+    def from_first(self, q0, t: int):
+        """The inverse of :meth:`to_first`: pair 0's ``q`` as pair ``t``'s."""
+        if not self.forward or t == 0:
+            return q0
+        return q0 * self.edge_radius / (self.edge_radius - t * q0)
+
+    def depth_per_px(self, depth):
+        """``|∂d/∂q|`` of pair 0 (m per px) at ``depth``: ``d²/(f·b)`` sideways, ``(d − b)²/(R·b)`` forward."""
+        if self.forward:
+            return (depth - self.baseline) ** 2 / (self.edge_radius * self.baseline)
+        return depth**2 / (self.camera.focal_px * self.baseline)
+
+    # --- rendering -------------------------------------------------------------------------------
+    def scene(self, obj_tex: np.ndarray, bg_tex: np.ndarray, depth: float) -> list[Plane]:
+        """The two planes of a scene with the object at ``depth``."""
+        self.check_depth(depth)
+        return [self.background(bg_tex), Plane(obj_tex, tuple(self.object_size), (self.object_x, 0.0), float(depth))]
+
+    def render_frames(self, planes: list[Plane]) -> np.ndarray:
+        """``(frames, H, W)`` float32: ``planes`` from every camera position of the sweep."""
+        return np.stack([render(self.camera, planes, self.cam_x(k), self.cam_z(k)) for k in range(self.frames)])
 
     def render_sweep(self, obj_tex: np.ndarray, bg_tex: np.ndarray, depth: float) -> np.ndarray:
         """``(frames, H, W)`` float32: the sweep of a scene with the object at ``depth``."""
-        planes = self.scene(obj_tex, bg_tex, depth)
-        return np.stack([render(self.camera, planes, self.cam_x(k)) for k in range(self.frames)])
+        return self.render_frames(self.scene(obj_tex, bg_tex, depth))
 
     def background(self, bg_tex: np.ndarray) -> Plane:
         """The background plane, large enough to fill every frame of the sweep."""
         cam, zb = self.camera, self.background_depth
-        need_w = cam.width * zb / cam.focal_px + (self.frames - 1) * self.baseline
+        lateral = 0.0 if self.forward else self.travel
+        need_w = cam.width * zb / cam.focal_px + lateral
         need_h = cam.height * zb / cam.focal_px
         return Plane(bg_tex, cover_size(bg_tex, need_w * 1.05, need_h * 1.05), (self.object_x, 0.0), zb)
 
@@ -225,8 +313,7 @@ class SweepGeometry:
         planes = []
         for o, tex in zip(objects, textures):
             z = float(depth) if o.depth is None else o.depth
-            if not z < self.background_depth:
-                raise ValueError(f"object depth {z} m must be nearer than the background at {self.background_depth} m")
+            self.check_depth(z)
             planes.append(Plane(tex, o.size, (self.object_x + o.x, -o.y), z))
         return planes
 
@@ -234,20 +321,21 @@ class SweepGeometry:
         """``(frames, H, W)`` float32 frames and their per-pixel ground-truth depth (:func:`render_depth`)."""
         ks = range(self.frames)
         return (
-            np.stack([render(self.camera, planes, self.cam_x(k)) for k in ks]),
-            np.stack([render_depth(self.camera, planes, self.cam_x(k)) for k in ks]),
+            self.render_frames(planes),
+            np.stack([render_depth(self.camera, planes, self.cam_x(k), self.cam_z(k)) for k in ks]),
         )
 
     def object_span_x(self, depth: float, k: int) -> tuple[float, float]:
         """Image columns ``(left, right)`` of the object's edges in frame ``k``."""
         half = self.object_size[0] / 2.0
+        z = depth - self.cam_z(k)
         return (
-            self.camera.project_x(self.object_x - half, depth, self.cam_x(k)),
-            self.camera.project_x(self.object_x + half, depth, self.cam_x(k)),
+            self.camera.project_x(self.object_x - half, z, self.cam_x(k)),
+            self.camera.project_x(self.object_x + half, z, self.cam_x(k)),
         )
 
-    def object_span_y(self, depth: float) -> tuple[float, float]:
-        ppm = self.camera.focal_px / depth
+    def object_span_y(self, depth: float, k: int = 0) -> tuple[float, float]:
+        ppm = self.camera.focal_px / (depth - self.cam_z(k))
         return self.camera.cy - ppm * self.object_size[1] / 2.0, self.camera.cy + ppm * self.object_size[1] / 2.0
 
 

@@ -7,8 +7,9 @@ box of ``task.object_size`` (w × h) and ``data.object_thickness`` depth whose f
 texture (a quad with its own UVs, so the whole image is mapped onto it), or the user's URDF/OBJ model.
 The camera is at ``data.eye_height``, looks straight ahead (+y), and has the intrinsics of ``task.camera``
 (PyBullet's projection takes the vertical field of view, computed from the focal length).  It moves
-``task.baseline`` to the right per frame (+x).  The depth of the object is the distance from the camera
-plane to its front face.
+``task.baseline`` to the right per frame (+x), or, for ``task=looming`` (``task.motion=forward``), towards the
+object along its optical axis (+y), the object then centred on the axis.  The depth of the object is the
+distance from the (first frame's) camera plane to its front face.
 
 Rendering is slow (~0.1 s a 640×480 frame here), so every (scene, depth) sweep is rendered once and
 cached as uint8; the eye's rotation stays a window shift, as in the thesis.
@@ -214,6 +215,7 @@ class PyBulletSweeps:
                     thickness,
                     str(model),
                     scale,
+                    *(("forward",) if g.forward else ()),  # lateral sweeps keep their cached hashes
                 )
             ).encode()
         )
@@ -265,12 +267,13 @@ class PyBulletSweeps:
             physicsClientId=c,
         )
 
-    def render(self, cam_x: float) -> np.ndarray:
-        """One grey ``(H, W)`` float32 frame in [0, 1] from lateral position ``cam_x`` (the current scene)."""
+    def render(self, cam_x: float, cam_z: float = 0.0) -> np.ndarray:
+        """One grey ``(H, W)`` float32 frame in [0, 1] from lateral position ``cam_x`` and forward position
+        ``cam_z`` (the current scene)."""
         import time
 
         pb, cam, h = self.pb, self.geometry.camera, self.eye_height
-        view = pb.computeViewMatrix([cam_x, 0, h], [cam_x, 1, h], [0, 0, 1], physicsClientId=self.client)
+        view = pb.computeViewMatrix([cam_x, cam_z, h], [cam_x, cam_z + 1, h], [0, 0, 1], physicsClientId=self.client)
         t0 = time.perf_counter()
         _, _, rgba, zbuf, _ = pb.getCameraImage(
             cam.width,
@@ -308,6 +311,7 @@ class PyBulletSweeps:
                 raise ValueError(
                     f"object depth {depth} m must be nearer than the wall at {self.geometry.background_depth} m"
                 )
+            self.geometry.check_depth(float(depth))
             disk = self._disk_path(*key)
             if disk is not None and disk.is_file():
                 self.cache[key] = np.load(disk)
@@ -318,10 +322,11 @@ class PyBulletSweeps:
                 planes = [self.geometry.background_depth] + [
                     float(depth) if o.depth is None else o.depth for o in (self.objects or [])
                 ]
-                for k in range(self.geometry.frames):
-                    views.append(self.render(self.geometry.cam_x(k)))
-                    if self.objects:
-                        truth.append(self._truth(self._last_depth, planes))
+                g = self.geometry
+                for k in range(g.frames):
+                    views.append(self.render(g.cam_x(k), g.cam_z(k)))
+                    if self.objects:  # distances from frame k's camera
+                        truth.append(self._truth(self._last_depth, [z - g.cam_z(k) for z in planes]))
                 frames = np.stack(views)
                 if self.objects:
                     self.truth[key] = np.stack(truth)

@@ -1,0 +1,20 @@
+# Looming: one camera steps forward along its optical axis (task.frames frames task.baseline apart); a
+# fronto-parallel object centred on the focus of expansion (the principal point) grows by s* = Z_t/(Z_t − b)
+# between frames t and t+1 (Z_t = Z − t·b).  The eye scales frame t+1's window about the focus by s = 1 + q/R:
+# q is the px by which that moves a point R = edge_radius px from the focus (the reference window edge), so
+# q* = R·b/(Z_t − b): 28.4 px at 1 m, 13.5 px at 2 m for the first pair.  The depth head reads the sweep's q,
+# each pair's turned into the first pair's (q₀ = q·R/(R + t·q)).  See docs/looming.md.
+# Physical limit (first pair, ∂Z/∂q = (Z − b)²/(R·b)): 3.2 cm per px at 1 m, 14.1 cm per px at 2 m, i.e. an
+# edge error of 0.1 px is 0.32 cm at 1 m and 1.41 cm at 2 m, 0.5 px is 1.6 and 7.1 cm (lateral parallax with
+# f = 554 px: 1.8 and 7.2 cm per px).
+defaults:
+  - parallax
+  - _self_
+
+name: looming
+motion: forward            # the camera steps along its optical axis (parallax: lateral)
+edge_radius: 256           # R, px: q is the scale's motion at R px from the focus of expansion
+min_radius: 96             # window centres lie at least this far left or right of the focus (their expansion then
+                           # also moves them, a signal the coder reads better than growth about the window's centre)
+object_size: [2.0, 1.5]    # metres; at 2 m it spans 554 × 416 px, room for windows off the focus
+actions: [-2, -1, -0.5, -0.25, 0, 0.25, 0.5, 1, 2]   # changes of q in px at the reference edge

@@ -1,0 +1,254 @@
+"""The looming task: forward projection, the scaled window, the env, calibration and DepthEstimator."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from motionparallax import DepthEstimator
+from motionparallax.apps.train import run_training
+from motionparallax.runtime.checkpoint import CheckpointError
+from motionparallax.runtime.cli import CONF_DIR
+from motionparallax.runtime.factory import ConfigError, build_geometry, check_common
+from motionparallax.sources.image_bank import crop_scaled_views, crop_views
+from motionparallax.sources.images import ImageError
+from motionparallax.sources.projection import Camera, Plane, ShiftSweeps, SweepGeometry
+
+SMALL = ["data.builtin_count=3", "data.builtin_size=200"]
+
+
+def blob_texture(n=7, size=700, sigma=8.0):
+    """A texture of n × n Gaussian blobs on a grid; returns it and the blobs' texel centres."""
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float64)
+    centres = [(size * (i + 0.5) / n, size * (j + 0.5) / n) for i in range(n) for j in range(n)]
+    tex = np.zeros((size, size))
+    for cx, cy in centres:
+        tex += np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * sigma**2))
+    return tex.astype(np.float32), centres
+
+
+def blob_positions(frame, guesses, radius=14):
+    """Intensity centroids of the blobs near ``guesses`` (x, y) in ``frame`` (the window re-centred twice)."""
+    out = []
+    for gx, gy in guesses:
+        for _ in range(3):
+            x0, y0 = int(round(gx)) - radius, int(round(gy)) - radius
+            patch = frame[y0 : y0 + 2 * radius + 1, x0 : x0 + 2 * radius + 1].astype(np.float64)
+            ys, xs = np.mgrid[0 : patch.shape[0], 0 : patch.shape[1]]
+            gx, gy = x0 + (patch * xs).sum() / patch.sum(), y0 + (patch * ys).sum() / patch.sum()
+        out.append((gx, gy))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("depth", [1.0, 1.55, 2.0])
+def test_forward_projection_scales_a_plane_by_z_over_z_minus_b(depth):
+    """A fronto-parallel plane rendered from frames k and k+1 (the camera 10 cm forward) is the same image scaled by
+    Z_k/(Z_k − b) about the principal point: measured from 49 blob centroids, within 0.1 % (and no drift)."""
+    cam = Camera.from_fov(640, 480, 60)
+    geom = SweepGeometry(cam, frames=5, baseline=0.1, object_size=(1.0, 1.0), motion="forward")
+    tex, centres = blob_texture()
+    plane = Plane(tex, (1.0, 1.0), (0.0, 0.0), depth)
+    frames = geom.render_frames([plane])
+    a = np.array(geom.focus)
+    for k in (0, 3):
+        zk = depth - k * geom.baseline
+        ppm = cam.focal_px / zk
+        # texel u (centre) of the 700-texel, 1 m plane lies at X = (u + ½)/700 − ½ m
+        guess = [a + ppm * ((np.array(c) + 0.5) / 700 - 0.5) for c in centres]
+        guess = [g for g in guess if 30 < g[0] < 610 and 30 < g[1] < 450]
+        s_true = zk / (zk - geom.baseline)
+        p0 = blob_positions(frames[k], guess)
+        p1 = blob_positions(frames[k + 1], [a + s_true * (g - a) for g in guess])
+        r0, r1 = (p0 - a).ravel(), (p1 - a).ravel()
+        s = float(r0 @ r1 / (r0 @ r0))  # least squares p1 − a = s·(p0 − a)
+        assert len(guess) >= 15
+        assert abs(s / s_true - 1) < 1e-3, (depth, k, s, s_true)
+        # a pure scaling about the focus: what is left is the resampling's error (measured ≤ 0.12 px, at 0.7 m where
+        # the texture is enlarged; mean ≤ 0.05 px there), no drift of the focus
+        assert np.abs(r1 - s * r0).max() < 0.2 and abs((p1 - a - s * (p0 - a)).mean(0)).max() < 0.08
+
+
+def test_forward_sweep_needs_the_object_ahead_of_the_camera(compose):
+    with pytest.raises(ConfigError, match="more than one step"):
+        check_common(compose(["task=looming", "task.depth_min=0.45"]))
+    with pytest.raises(ConfigError, match="task.motion"):
+        check_common(compose(["task=looming", "task.motion=sideways"]))
+    with pytest.raises(ConfigError, match="data=shift or data=pybullet"):
+        check_common(compose(["task=looming", "data=recorded"]))
+
+
+def test_scaled_crop_is_the_plain_crop_at_scale_one_and_matches_the_expanded_frame():
+    rng = np.random.default_rng(0)
+    img = torch.from_numpy(rng.random((2, 120, 160)).astype(np.float32))
+    idx = torch.tensor([0, 1])
+    cx, cy = torch.tensor([50.0, 90.0]), torch.tensor([40.0, 70.0])
+    plain = crop_views(img, idx, cx - 16, (cy - 16).long(), 32)
+    torch.testing.assert_close(crop_scaled_views(img, idx, cx, cy, torch.ones(2), (79.5, 59.5), 32), plain)
+    # A frame expanded by s about a (cv2, independently) and read at s: the first frame's window again.
+    import cv2
+
+    s, a = 1.1, (79.5, 59.5)
+    smooth = cv2.GaussianBlur(img[0].numpy(), (0, 0), 2.0)
+    m = np.array([[s, 0, a[0] * (1 - s)], [0, s, a[1] * (1 - s)]])
+    grown = cv2.warpAffine(smooth, m, (160, 120), flags=cv2.INTER_CUBIC)
+    bank = torch.from_numpy(np.stack([smooth, grown]))
+    w0 = crop_views(bank, torch.tensor([0]), torch.tensor([34.0]), torch.tensor([24]), 32)
+    w1 = crop_scaled_views(
+        bank, torch.tensor([1]), torch.tensor([50.0]), torch.tensor([40.0]), torch.tensor([s]), a, 32
+    )
+    wrong = crop_scaled_views(
+        bank, torch.tensor([1]), torch.tensor([50.0]), torch.tensor([40.0]), torch.tensor([1.0]), a, 32
+    )
+    assert (w1 - w0).abs().mean() < 0.2 * (wrong - w0).abs().mean()
+
+
+def make_env(build_parts, small_images, batch=1, *over):
+    parts = build_parts(["task=looming", *over], batch=batch, images=small_images)
+    return parts.cfg, parts.env
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_check_env_specs(build_parts, small_images, batch):
+    cfg, env = make_env(build_parts, small_images, batch)
+    assert env.geometry.forward and cfg.task.name == "looming"
+    check_env_specs(env)
+    td = env.reset()
+    assert td["pooled_activity"].shape == (batch, len(cfg.coder.scales) * 288)
+
+
+def test_targets_windows_and_fixation(build_parts, small_images):
+    """q* = R·b/(Z_t − b) per pair; windows lie off the focus, on both sides; at q* both windows see the same
+    content, 2 px off they do not."""
+    cfg, env = make_env(build_parts, small_images, 32)
+    g = env.geometry
+    assert g.target(1.0, 0) == pytest.approx(256 * 0.1 / 0.9) and g.target(2.0, 3) == pytest.approx(256 * 0.1 / 1.6)
+    env.reset()
+    for _ in range(3):
+        expect = torch.tensor([g.target(float(d), int(t)) for d, t in zip(env._depth, env._pair)])
+        torch.testing.assert_close(env._target, expect)
+        assert ((env._u.float() - g.focus[0]).abs() >= cfg.task.min_radius).all()
+        env._shift = env._target.clone()
+        a, b = env.views()
+        env._shift = env._target + 2.0
+        a2, b2 = env.views()
+        assert ((a - b).abs().mean((1, 2)) < 0.5 * (a2 - b2).abs().mean((1, 2))).all()
+        env._begin(torch.ones(32, dtype=torch.bool))
+    left = (env._u.float() < g.focus[0]).float().mean()
+    assert 0.15 < left < 0.85
+
+
+def test_views_face_outward_from_the_focus(build_parts, small_images):
+    """Windows mirrored about the focus see mirrored content; turned outward, their views are the same, at every
+    eye state, so one policy serves both sides (without the flip, content moving right means "scale up" on the
+    right of the focus and "scale down" on its left)."""
+    from motionparallax.envs.parallax import first_view, second_view
+
+    _, env = make_env(build_parts, small_images, 1)
+    g = env.geometry
+    frames = torch.from_numpy(ShiftSweeps(small_images, g).new_scene(1.3, np.random.default_rng(1)))
+    sym = (frames + frames.flip(-1) + frames.flip(-2) + frames.flip(-1).flip(-2)) / 4  # mirror-symmetric about a
+    w, h = g.camera.width, g.camera.height
+    cx = torch.tensor([430.0, w - 430.0, 430.0, w - 430.0])
+    cy = torch.tensor([300.0, 300.0, h - 300.0, h - 300.0])
+    idx = torch.zeros(4, dtype=torch.long)
+    first = first_view(g, env.retina, sym, idx, cx, cy)
+    for q in (10.0, 25.0):
+        second = second_view(g, env.retina, sym, idx, cx, cy, torch.full((4,), q))
+        for i in range(1, 4):
+            torch.testing.assert_close(first[i], first[0], atol=1e-5, rtol=0)
+            torch.testing.assert_close(second[i], second[0], atol=1e-5, rtol=0)
+    raw = crop_scaled_views(sym, idx, cx, cy, torch.ones(4), g.focus, 128)  # as cropped: mirror images
+    assert (raw[1] - raw[0]).abs().max() > 0.05 and (raw[1].flip(-1) - raw[0]).abs().max() < 1e-5
+
+
+def test_pair_readings_turn_into_the_first_pairs():
+    g = SweepGeometry(Camera.from_fov(640, 480, 60), motion="forward", edge_radius=256.0)
+    for d in (1.0, 1.37, 2.0):
+        for t in range(4):
+            assert g.to_first(g.target(d, t), t) == pytest.approx(g.target(d, 0), rel=1e-9)
+            assert g.from_first(g.target(d, 0), t) == pytest.approx(g.target(d, t), rel=1e-9)
+    lateral = SweepGeometry(Camera.from_fov(640, 480, 60))
+    assert lateral.to_first(41.0, 3) == 41.0 and lateral.target(1.0) == pytest.approx(55.4256, abs=1e-3)
+
+
+@pytest.fixture(scope="module")
+def looming_run(tmp_path_factory):
+    from hydra import compose as hcompose
+    from hydra import initialize_config_dir
+
+    out = tmp_path_factory.mktemp("loom")
+    with initialize_config_dir(config_dir=str(Path(CONF_DIR)), version_base="1.3"):
+        cfg = hcompose(
+            "config",
+            [
+                "task=looming",
+                "train.steps=60",
+                "train.log_every=20",
+                "train.progress=false",
+                "task.depth.calibration_sweeps=2",
+                *SMALL,
+            ],
+        )
+    summary = run_training(cfg, out)
+    return out, summary
+
+
+def test_checkpoint_round_trip_through_depth_estimator(looming_run, small_images):
+    from motionparallax.depth.head import DepthHead
+    from motionparallax.depth.readout import render_sweeps
+    from motionparallax.runtime.checkpoint import load_checkpoint
+
+    run, summary = looming_run
+    ck = load_checkpoint(run)
+    assert ck["depth_data"].shape == (2, 22) and "calibration_fixation_ame_px" in summary["depth_fit"]
+    est = DepthEstimator.from_checkpoint(run)
+    assert est.geometry.forward
+    frames, centers = render_sweeps(
+        ShiftSweeps(small_images, est.geometry), [1.4], 128, est.settings["max_shift"], np.random.default_rng(0), 96
+    )
+    sweep = [(f.numpy() * 255).round().astype(np.uint8) for f in frames[0]]
+    res = est.estimate_detail(sweep, center=centers[0].tolist())
+    assert len(res.pair_shifts_px) == 4 and len(res.trace_px[0]) == 15
+    head = DepthHead()
+    head.load_state_dict(ck["depth_head"])
+    assert res.shift_px == pytest.approx(float(np.mean(res.pair_shifts_px)), abs=1e-4)
+    assert res.depth_m == pytest.approx(head(torch.tensor([[res.shift_px]])).item(), abs=1e-5)
+    g = est.geometry
+    for t, (trace, q0) in enumerate(zip(res.trace_px, res.pair_shifts_px)):  # pair t's mean q, as pair 0's
+        assert q0 == pytest.approx(g.to_first(float(np.mean(trace[10:])), t), abs=1e-4)
+    assert 0.0 <= res.confidence <= 1.0 and set(res.evidence) >= {"pair_spread_px", "ambiguity"}
+    assert np.isfinite(est.estimate(sweep))  # the default window: right of the focus
+    with pytest.raises(ImageError, match="exactly 5"):
+        est.estimate(sweep[:4])
+    with pytest.raises(ImageError, match="camera is 640×480"):
+        est.estimate([f[:240, :320] for f in sweep])
+
+
+def test_a_looming_checkpoint_is_not_a_vergence_one(looming_run):
+    from motionparallax.depth.disparity import VergenceAgent
+
+    with pytest.raises(CheckpointError, match="'looming' checkpoint"):
+        VergenceAgent.from_checkpoint(looming_run[0])
+
+
+@pytest.mark.slow
+def test_evaluate_reports_the_parallax_keys(looming_run, tmp_path, compose):
+    from motionparallax.apps.evaluate import run_evaluation
+
+    run, _ = looming_run
+    cfg = compose([f"checkpoint={run}", "parallax.sweeps_per_depth=1", "parallax.random_uniform=0"], name="evaluate")
+    metrics = run_evaluation(cfg, tmp_path)
+    assert metrics["task"] == "looming"
+    for key in ("fixation_ame_px", "depth_mae_m", "depth_random_mae_m", "depth_max_abs_m", "depth_kept_fraction"):
+        assert np.isfinite(metrics[key]), key
+    assert len(metrics["depth_table"]) == 11 and len(metrics["depth_table_random"]) == 4
+    assert json.loads((tmp_path / "metrics.json").read_text())["task"] == "looming"
+
+
+def test_geometry_from_config(compose):
+    g = build_geometry(compose(["task=looming"]).task)
+    assert (g.motion, g.edge_radius, g.object_size) == ("forward", 256.0, (2.0, 1.5))
+    assert build_geometry(compose(["task=parallax"]).task).motion == "lateral"
