@@ -227,6 +227,23 @@ def test_checkpoint_round_trip_through_depth_estimator(looming_run, small_images
         est.estimate([f[:240, :320] for f in sweep])
 
 
+@pytest.mark.slow
+def test_depth_map_of_a_looming_sweep(looming_run, small_images):
+    from motionparallax.depth.readout import render_sweeps
+
+    est = DepthEstimator.from_checkpoint(looming_run[0])
+    frames, _ = render_sweeps(
+        ShiftSweeps(small_images, est.geometry), [1.4], 128, est.settings["max_shift"], np.random.default_rng(0), 96
+    )
+    sweep = [f.numpy() for f in frames[0]]
+    m = est.depth_map(sweep, step=48, threshold=0.0)  # every grid point whose windows stay in the frames
+    assert m.depth_m.shape == (480, 640) and 0.1 < np.isfinite(m.depth_m).mean() < 0.9
+    inside = np.isfinite(m.point_depth_m)
+    off = np.abs(m.points - np.array(est.geometry.focus))
+    near_focus = (off[:, 0] < 100) & (off[:, 1] < 80)
+    assert inside[near_focus].all() and not inside.all()
+
+
 def test_a_looming_checkpoint_is_not_a_vergence_one(looming_run):
     from motionparallax.depth.disparity import VergenceAgent
 
@@ -252,3 +269,30 @@ def test_geometry_from_config(compose):
     g = build_geometry(compose(["task=looming"]).task)
     assert (g.motion, g.edge_radius, g.object_size) == ("forward", 256.0, (2.0, 1.5))
     assert build_geometry(compose(["task=parallax"]).task).motion == "lateral"
+
+
+def test_pybullet_camera_moving_forward_expands_the_image_about_the_principal_point():
+    """The PyBullet scene, camera stepping 10 cm forward: its board grows by Z/(Z − b) (0.1 %) about the principal
+    point (0.15 px; TinyRenderer's own axis lies half a pixel off, which the scene's frustum corrects)."""
+    from motionparallax.sources.scene import PyBulletSweeps
+
+    tex, centres = blob_texture()
+    cam = Camera.from_fov(640, 480, 60)
+    geom = SweepGeometry(cam, frames=2, baseline=0.1, object_size=(1.0, 1.0), motion="forward")
+    src = PyBulletSweeps([tex, np.full((64, 64), 0.3, np.float32)], geom)
+    try:
+        depth = 1.5
+        frames = src.sweep(0, depth)
+    finally:
+        src.close()
+    a, ppm = np.array(geom.focus), cam.focal_px / depth
+    guess = [a + ppm * ((np.array(c) + 0.5) / 700 - 0.5) for c in centres]
+    guess = [g for g in guess if 30 < g[0] < 610 and 30 < g[1] < 450]
+    s_true = depth / (depth - 0.1)
+    p0 = blob_positions(frames[0], guess)
+    p1 = blob_positions(frames[1], [a + s_true * (g - a) for g in guess])
+    n = len(p0)
+    design = np.concatenate([np.c_[p0[:, 0], np.ones(n), np.zeros(n)], np.c_[p0[:, 1], np.zeros(n), np.ones(n)]])
+    s, tx, ty = np.linalg.lstsq(design, np.r_[p1[:, 0], p1[:, 1]], rcond=None)[0]  # p1 = s·p0 + t
+    assert n >= 25 and abs(s / s_true - 1) < 1e-3
+    np.testing.assert_allclose([tx / (1 - s), ty / (1 - s)], a, atol=0.15)  # the fixed point of the expansion

@@ -1,7 +1,7 @@
 # Evaluation app: `python -m motionparallax.apps.evaluate checkpoint=PATH [data.images=DIR]`.
 defaults:
   - coder: null        # (only so that a task's choice of coder composes; the checkpoint's coder is used)
-  - task: null         # optional task=vergence|parallax: checked against the checkpoint's task
+  - task: null         # optional task=vergence|parallax|looming: checked against the checkpoint's task
   - override hydra/help: evaluate   # mp-evaluate --help
   - _self_
 

@@ -110,6 +110,21 @@ class PyBulletSweeps:
         self._proj = pb.computeProjectionMatrixFOV(
             math.degrees(2 * math.atan(cam.height / 2.0 / cam.focal_px)), cam.width / cam.height, self.near, self.far
         )
+        if geometry.forward:
+            # TinyRenderer's symmetric frustum puts the optical axis at pixel (W/2, H/2 − 1), half a pixel right of
+            # and above the principal point ((W − 1)/2, (H − 1)/2) that the shift source and the looming task's
+            # focus of expansion use (measured: the image expands about (320.0, 239.0) at 640 × 480).  Forward
+            # motion expands the image about the axis, so the frustum is moved by that half pixel (lateral sweeps,
+            # where it is a constant shift of every frame, keep the symmetric one and their cached renders).
+            k = self.near / cam.focal_px
+            self._proj = pb.computeProjectionMatrix(
+                (-cam.width / 2 + 0.5) * k,
+                (cam.width / 2 + 0.5) * k,
+                (-cam.height / 2 + 0.5) * k,
+                (cam.height / 2 + 0.5) * k,
+                self.near,
+                self.far,
+            )
         pb.loadURDF("plane.urdf", physicsClientId=self.client)
         # The wall covers the view from every camera position of the sweep.
         zb = geometry.background_depth
@@ -367,6 +382,11 @@ def build_pybullet_source(cfg, geometry: SweepGeometry, textures: list[np.ndarra
         objects = parse_objects(d.get("objects"))
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    if objects is None and float(d.eye_height) < geometry.object_size[1] / 2:
+        raise ConfigError(
+            f"data.eye_height={d.eye_height}: the {geometry.object_size[1]:g} m high object, centred at the eye's "
+            f"height, would reach below the floor; give data.eye_height ≥ {geometry.object_size[1] / 2:g}"
+        )
     return PyBulletSweeps(
         textures,
         geometry,

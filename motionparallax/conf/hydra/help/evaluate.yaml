@@ -20,7 +20,7 @@ template: |-
     data.images=DIR          a folder of images the agent never saw (null: as in training)
     data.builtin_seed=N      or a fresh built-in set (training's is 20150101)
     parallax.sweeps_per_depth=10   parallax: fresh sweeps per depth
-    task=vergence|parallax   optional: checked against the checkpoint's task
+    task=vergence|parallax|looming   optional: checked against the checkpoint's task
     threads=1 device=cpu
 
   Examples

@@ -14,7 +14,7 @@ template: |-
          mp-train -m KEY=A,B [KEY=...]     a sweep: one run per combination (multirun/DATE/TIME/N_KEY=A,...)
 
   Main options (KEY=VALUE; a typo'd or unknown key is refused)
-    task=vergence|parallax|parallax_thesis|parallax_rig   what is learned (default: vergence)
+    task=vergence|parallax|parallax_thesis|parallax_rig|looming   what is learned (default: vergence)
     data=shift|pybullet|recorded|serial    where the views come from (default: shift, built-in images)
     seed=0                   drives Python, NumPy, torch and every env
     train.steps=N            agent steps of each eye (default: the task's: vergence 40000, parallax 60000)
