@@ -78,6 +78,9 @@ def test_forward_sweep_needs_the_object_ahead_of_the_camera(compose):
         check_common(compose(["task=looming", "task.motion=sideways"]))
     with pytest.raises(ConfigError, match="data=shift or data=pybullet"):
         check_common(compose(["task=looming", "data=recorded"]))
+    with pytest.raises(ConfigError, match="below the floor"):  # the 1.5 m board at the default 0.6 m eye height
+        check_common(compose(["task=looming", "data=pybullet"]))
+    check_common(compose(["task=looming", "data=pybullet", "data.eye_height=1.0"]))
 
 
 def test_scaled_crop_is_the_plain_crop_at_scale_one_and_matches_the_expanded_frame():

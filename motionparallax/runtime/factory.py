@@ -142,6 +142,12 @@ def check_common(cfg: DictConfig) -> None:
             geom.check_depth(float(cfg.task.depth_min))
         except ValueError as e:
             raise ConfigError(str(e)) from e
+        half_height = geom.object_size[1] / 2
+        if cfg.data.source == "pybullet" and not cfg.data.get("objects") and float(cfg.data.eye_height) < half_height:
+            raise ConfigError(
+                f"data.eye_height={cfg.data.eye_height}: the {geom.object_size[1]:g} m high object, centred at the "
+                f"eye's height, would reach below the floor; give data.eye_height ≥ {half_height:g}"
+            )
         if not cfg.task.depth_max < geom.background_depth:
             raise ConfigError(
                 f"task.depth_max={cfg.task.depth_max} must be nearer than task.background_depth={geom.background_depth}"

@@ -382,11 +382,6 @@ def build_pybullet_source(cfg, geometry: SweepGeometry, textures: list[np.ndarra
         objects = parse_objects(d.get("objects"))
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    if objects is None and float(d.eye_height) < geometry.object_size[1] / 2:
-        raise ConfigError(
-            f"data.eye_height={d.eye_height}: the {geometry.object_size[1]:g} m high object, centred at the eye's "
-            f"height, would reach below the floor; give data.eye_height ≥ {geometry.object_size[1] / 2:g}"
-        )
     return PyBulletSweeps(
         textures,
         geometry,
