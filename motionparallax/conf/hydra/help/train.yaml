@@ -14,7 +14,7 @@ template: |-
          mp-train -m KEY=A,B [KEY=...]     a sweep: one run per combination (multirun/DATE/TIME/N_KEY=A,...)
 
   Main options (KEY=VALUE; a typo'd or unknown key is refused)
-    task=vergence|parallax|parallax_thesis|parallax_rig   what is learned (default: vergence)
+    task=vergence|parallax|parallax_thesis|parallax_rig|looming   what is learned (default: vergence)
     task=integrated task.cues.stereo=RUN task.cues.parallax=RUN [task.cues.looming=RUN]
                              compose trained cue runs on one head, calibrate their fusion (docs/integration.md)
     data=shift|pybullet|recorded|serial    where the views come from (default: shift, built-in images)
