@@ -160,15 +160,15 @@ def read_sweeps(
     from motionparallax.depth.readout import track_sweeps
 
     h, w = frames.shape[-2:]
-    c = est.default_center(w, h) if center is None else (float(center[0]), float(center[1]))
+    xy = est.default_center(w, h) if center is None else (float(center[0]), float(center[1]))
     depths, confs = [], []
     for i in range(0, frames.shape[0], chunk):
         part = frames[i : i + chunk]
-        centers = torch.tensor([c] * part.shape[0], dtype=torch.float32)
+        centers = torch.tensor([xy] * part.shape[0], dtype=torch.float32)
         reading = track_sweeps(part, centers, est.retina, est.coder, est.agent, **est.settings)
-        d, c, _ = est._evidence_and_confidence(part, centers, reading)
+        d, k, _ = est._evidence_and_confidence(part, centers, reading)
         depths.append(d.float())
-        confs.append(c.float())
+        confs.append(k.float())
     return torch.cat(depths), torch.cat(confs)
 
 
