@@ -6,14 +6,15 @@ least — on its own task (``task=vergence``, ``task=parallax``, ``task=looming`
 trained cues on one body, a binocular head on a moving base (:class:`~motionparallax.sources.binocular.HeadGeometry`):
 
 * **stereo**: the vergence agent fixates the left and right eye's views, starting at the disparity of the middle
-  of the depth range; a depth head (the chapter-3 network, fitted as there) reads depth from the vergence, and the
-  fixation's confidence is :func:`~motionparallax.depth.confidence.fixation_confidence`;
+  of the depth range; a depth head (the chapter-3 network, fitted as there) reads depth from the vergence; the
+  confidence is :func:`~motionparallax.depth.confidence.fixation_confidence` times the uniqueness of the settled
+  vergence over the eye's reach (:meth:`StereoCue.uniqueness`: 0 where a periodic texture has another minimum);
 * **parallax**, **looming**: the cue's :class:`~motionparallax.depth.estimator.DepthEstimator` (its own depth head
   and sweep confidence) on the head's sideways and forward sweeps.
 
-:class:`~motionparallax.depth.fusion.CueFusion`, fitted on the same calibration scenes as the stereo head (their
-known depths; photographs of the training set and the same textures made blind for some cues, see
-:func:`calibration_cases`), returns one depth, its confidence and the weight of every cue.
+:class:`~motionparallax.depth.fusion.CueFusion`, fitted on calibration scenes of known depth (the cues' training
+images, ordinary and made blind for some cues: :mod:`motionparallax.sources.cue_conflict`), returns one depth, its
+confidence and the weight of every cue.
 :class:`IntegratedEstimator` is the inference side: ``IntegratedEstimator.from_checkpoint(run).estimate(views)``.
 """
 
@@ -97,7 +98,21 @@ class StereoCue:
         )  # fmt: skip
         v = trace[-conf.SETTLE_STEPS :].mean(0)
         curv = a.curvature_at(bank, lidx, x, lidx + 1, x - v, y)
-        return v.cpu(), conf.fixation_confidence(curv, conf.settle_spread(trace)).cpu()
+        fixation = conf.fixation_confidence(curv, conf.settle_spread(trace))
+        return v.cpu(), (fixation * self.uniqueness(bank, lidx, x, y, v)).cpu()
+
+    def uniqueness(self, bank, lidx, x, y, v, guard: float = 3.0, margin: float = 0.1) -> torch.Tensor:
+        """How much better the settled vergence ``v`` explains the pair than any other of the reach (whole px, at
+        least ``guard`` px away): ``clamp((1 − e(v)/e_far)/margin, 0, 1)``, the sweep confidence's form.  A periodic
+        texture, locked one period off, has another minimum as deep: 0."""
+        a = self.agent
+        grid = torch.arange(-a.max_vergence, a.max_vergence + 1e-6, 1.0, device=v.device) + self.start
+        vs = torch.cat([v.unsqueeze(0), grid.unsqueeze(1).expand(-1, v.numel())])  # (1 + G, N)
+        e = torch.stack([a.errors_at(bank, lidx, x, lidx + 1, x - row, y) for row in vs])  # one vergence at a time
+        far = (grid.unsqueeze(1) - v.unsqueeze(0)).abs() >= guard
+        e_far = torch.where(far, e[1:], torch.full_like(e[1:], float("inf"))).min(0).values
+        ambiguity = torch.nan_to_num(e[0] / e_far.clamp_min(1e-8), nan=1.0, posinf=1.0)
+        return ((1.0 - ambiguity) / margin).clamp(0.0, 1.0)
 
 
 class IntegratedEstimator:
