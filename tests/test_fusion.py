@@ -128,3 +128,12 @@ def test_fusion_learns_that_a_cue_errs_more_far_away():
     out = fusion(depth, conf)
     near, far = truth < 1.2, truth > 1.9
     assert out.weights[near, 0].mean() > 0.85 and out.weights[far, 0].mean() < 0.6  # σ₀: 4–5 mm near, 14–16 mm far
+
+
+def test_a_rejected_reading_has_no_weight_while_another_cue_reads():
+    fusion = CueFusion(["stereo", "looming"])
+    depth = torch.tensor([[3.0, 1.5], [3.0, 1.5]])
+    conf = torch.tensor([[0.0, 0.2], [0.0, 0.0]])  # row 0: stereo rejected itself; row 1: both did
+    out = fusion(depth, conf)
+    assert out.weights[0].tolist() == [0.0, 1.0] and out.depth_m[0] == pytest.approx(1.5)
+    assert out.weights[1].sum() == pytest.approx(1.0) and 1.5 < out.depth_m[1] < 3.0  # the variance model decides

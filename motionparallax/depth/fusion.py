@@ -8,7 +8,8 @@ turns every reading into a predicted error variance, ``log σ²_c = a_c + b_c ·
 becomes a depth error ∝ Z², g ≈ 4), and returns
 the inverse-variance weighted mean — the maximum-likelihood combination of independent Gaussian readings —
 with its variance ``1 / Σ_c σ_c⁻²``, the weights (which cue it leaned on) and a confidence of its own.  A
-missing or rejected reading (NaN depth) gets weight 0.
+missing reading (NaN depth) gets weight 0, and so does a rejected one (confidence exactly 0: the cue's own gates)
+while another cue reads with some confidence.
 
 :func:`fit_fusion` learns ``(a_c, b_c, g_c)`` from calibration data (the same sweeps that fit the cues' depth heads,
 with their known depths) by maximising a Student-t likelihood of each cue's residuals: the heavy tails keep a
@@ -78,6 +79,11 @@ class CueFusion(nn.Module):
         self._check(depth, confidence)
         d = depth.to(torch.float64)
         valid = torch.isfinite(d)
+        # A confidence of exactly 0 is a cue's own rejection (an ambiguous match, a reading outside its calibrated
+        # range): no weight while another cue reads with some confidence; the variance model only where none does.
+        rejected = valid & ~(torch.nan_to_num(confidence.to(torch.float64), nan=0.0) > 0)
+        some = (valid & ~rejected).any(-1, keepdim=True)
+        valid = valid & ~(rejected & some)
         precision = torch.exp(-self.log_variance(depth, confidence)) * valid
         total = precision.sum(-1)
         weights = precision / total.clamp_min(1e-300).unsqueeze(-1)
