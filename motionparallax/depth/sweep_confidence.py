@@ -18,11 +18,11 @@ an eye that ran to the end of its range) break one of these.  :func:`sweep_evide
 * ``in_range``: whether ``q`` lies within the calibrated range of the depth head (plus a margin).
 
 :func:`confidence_from_evidence` folds them into one number in ``[0, 1]``: an expected depth uncertainty
-``σ_d`` (the spread of ``q`` turned into metres through ``∂d/∂q = −d²/(f·b)``) scaled down by the sharpness and
-uniqueness of the minimum, ``confidence = 1 / (1 + σ_d / σ₀)`` times gates for ``in_range`` and a window left
-inside the frames.  Its form has no fitted parameters; the threshold that decides which estimates to keep
-(``task.depth.confidence_threshold``) was chosen on photographs that neither training nor the test set uses
-(see ``docs/sweep_maps.md``).
+``σ_d`` (the spread of ``q`` turned into metres through ``∂d/∂q = −d²/(f·b)``; looming: ``−(d − b)²/(R·b)``)
+scaled down by the sharpness and uniqueness of the minimum, ``confidence = 1 / (1 + σ_d / σ₀)`` times gates for
+``in_range`` and a window left inside the frames.  Its form has no fitted parameters; the threshold that decides
+which estimates to keep (``task.depth.confidence_threshold``) was chosen on photographs that neither training nor
+the test set uses (see ``docs/sweep_maps.md``).
 """
 
 from __future__ import annotations
