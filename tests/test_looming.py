@@ -209,9 +209,8 @@ def test_checkpoint_round_trip_through_depth_estimator(looming_run, small_images
     assert ck["depth_data"].shape == (2, 22) and "calibration_fixation_ame_px" in summary["depth_fit"]
     est = DepthEstimator.from_checkpoint(run)
     assert est.geometry.forward
-    frames, centers = render_sweeps(
-        ShiftSweeps(small_images, est.geometry), [1.4], 128, est.settings["max_shift"], np.random.default_rng(0), 96
-    )
+    source, rng = ShiftSweeps(small_images, est.geometry), np.random.default_rng(0)
+    frames, centers = render_sweeps(source, [1.4], 128, est.settings["max_shift"], rng, est.cfg.task.min_radius)
     sweep = [(f.numpy() * 255).round().astype(np.uint8) for f in frames[0]]
     res = est.estimate_detail(sweep, center=centers[0].tolist())
     assert len(res.pair_shifts_px) == 4 and len(res.trace_px[0]) == 15
@@ -223,7 +222,8 @@ def test_checkpoint_round_trip_through_depth_estimator(looming_run, small_images
     for t, (trace, q0) in enumerate(zip(res.trace_px, res.pair_shifts_px)):  # pair t's mean q, as pair 0's
         assert q0 == pytest.approx(g.to_first(float(np.mean(trace[10:])), t), abs=1e-4)
     assert 0.0 <= res.confidence <= 1.0 and set(res.evidence) >= {"pair_spread_px", "ambiguity"}
-    assert np.isfinite(est.estimate(sweep))  # the default window: right of the focus
+    u, v = est.default_center(640, 480)  # right of the focus, where the nearest depth's sweep stays in the frames
+    assert u - g.focus[0] >= est.cfg.task.min_radius and abs(v - g.focus[1]) <= 1 and np.isfinite(est.estimate(sweep))
     with pytest.raises(ImageError, match="exactly 5"):
         est.estimate(sweep[:4])
     with pytest.raises(ImageError, match="camera is 640×480"):
@@ -235,9 +235,8 @@ def test_depth_map_of_a_looming_sweep(looming_run, small_images):
     from motionparallax.depth.readout import render_sweeps
 
     est = DepthEstimator.from_checkpoint(looming_run[0])
-    frames, _ = render_sweeps(
-        ShiftSweeps(small_images, est.geometry), [1.4], 128, est.settings["max_shift"], np.random.default_rng(0), 96
-    )
+    source, rng = ShiftSweeps(small_images, est.geometry), np.random.default_rng(0)
+    frames, _ = render_sweeps(source, [1.4], 128, est.settings["max_shift"], rng, est.cfg.task.min_radius)
     sweep = [f.numpy() for f in frames[0]]
     m = est.depth_map(sweep, step=48, threshold=0.0)  # every grid point whose windows stay in the frames
     assert m.depth_m.shape == (480, 640) and 0.1 < np.isfinite(m.depth_m).mean() < 0.9

@@ -14,7 +14,7 @@ import torch
 
 from motionparallax.depth.calibration import sweep_settings
 from motionparallax.depth.head import DepthHead
-from motionparallax.depth.readout import track_sweeps
+from motionparallax.depth.readout import sweep_center_range, track_sweeps
 from motionparallax.depth.sweep_confidence import (
     DEFAULT_THRESHOLD,
     confidence_from_evidence,
@@ -143,12 +143,18 @@ class DepthEstimator:
 
     def default_center(self, width: int, height: int) -> tuple[float, float]:
         """Frame 0's window centre such that, tracking at the start shift, the sweep's middle frame is looked at
-        in its centre (the object is assumed there); forward (looming), on the object about the focus of expansion,
-        right of it at ``task.min_radius`` plus a quarter of the window (the first frame's row of the focus)."""
+        in its centre (the object is assumed there); forward (looming), right of the focus of expansion, in the
+        middle of the positions from which a sweep of the nearest training depth keeps its windows in the frames."""
         cam = self.geometry.camera
         if self.geometry.forward:
-            r = float(self.cfg.task.get("min_radius") or 0.0) + self.retina.view_size / 4.0
-            return float(round(cam.cx + r)), float(round(cam.cy))
+            (ul, uh), (vl, vh) = sweep_center_range(
+                self.geometry,
+                float(self.cfg.task.depth_min),
+                self.retina.view_size,
+                self.settings["max_shift"],
+                float(self.cfg.task.get("min_radius") or 0.0),
+            )
+            return float((ul + uh) // 2), float((vl + vh) // 2)
         return cam.cx + (self.frames - 1) / 2.0 * self.settings["start_shift"], cam.cy
 
     @torch.no_grad()

@@ -14,7 +14,8 @@ defaults:
 name: looming
 motion: forward            # the camera steps along its optical axis (parallax: lateral)
 edge_radius: 256           # R, px: q is the scale's motion at R px from the focus of expansion
-min_radius: 96             # window centres lie at least this far left or right of the focus (their expansion then
-                           # also moves them, a signal the coder reads better than growth about the window's centre)
+min_radius: 128            # window centres lie at least this far left or right of the focus (their expansion then
+                           # also moves them, a signal the coder reads better than growth about the window's centre;
+                           # 3 seeds on photographs: depth MAE 2.3 / 2.8 cm at 128 px, 2.7 / 3.4 cm at 96 px)
 object_size: [2.0, 1.5]    # metres; at 2 m it spans 554 × 416 px, room for windows off the focus
 actions: [-2, -1, -0.5, -0.25, 0, 0.25, 0.5, 1, 2]   # changes of q in px at the reference edge
