@@ -25,8 +25,8 @@ an eye that ran to the end of its range) break one of these.  :func:`sweep_evide
 
 :func:`confidence_from_evidence` folds them into one number in ``[0, 1]``: an expected depth uncertainty
 ``σ_d`` (the pairs' disagreement, the policy's unrest and the reading's distance to the minimum of ``e``, in px,
-turned into metres through ``∂d/∂q = −d²/(f·b)``) times the uniqueness of the sweep's minimum,
-``confidence = u / (1 + σ_d / σ₀)``, times gates for ``in_range`` and a window left inside the frames.  Its form
+turned into metres through ``∂d/∂q = −d²/(f·b)``; looming: ``−(d − b)²/(R·b)``) times the uniqueness of the
+sweep's minimum, ``confidence = u / (1 + σ_d / σ₀)``, times gates for ``in_range`` and a window left inside the frames.  Its form
 has no fitted parameters; the threshold that decides which estimates to keep (``task.depth.confidence_threshold``)
 was chosen on photographs that neither training nor the test set uses (see ``docs/sweep_maps.md``).
 """
@@ -238,8 +238,8 @@ def confidence_from_evidence(
     lowers ``u`` only as far as it lowers the pairs' sum).  ``σ_d = |∂d/∂q|·σ_q`` with
     ``σ_q = √(spread² + jitter² + vertex²)`` px and ``|∂d/∂q| = d²/(f·b)`` (forward: ``(d − b)²/(R·b)``): the
     disagreement of the pairs, the policy's unrest and the sub-pixel distance from the reading to the minimum of
-    ``e``, in metres at the estimated depth; ``σ₀`` = 1 cm.  0 for a reading outside the calibrated range or of windows that had to be moved to stay in
-    the frames."""
+    ``e``, in metres at the estimated depth; ``σ₀`` = 1 cm.  0 for a reading outside the calibrated range or of
+    windows that had to be moved to stay in the frames."""
     d = depth.detach().cpu().clamp_min(1e-3)
     dd_dq = geom.depth_per_px(d)  # |∂d/∂q|, m per px
     sigma_q = torch.sqrt(ev.pair_spread_px.pow(2) + ev.jitter_px.pow(2) + ev.vertex_px.pow(2))
