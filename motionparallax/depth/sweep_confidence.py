@@ -26,9 +26,10 @@ an eye that ran to the end of its range) break one of these.  :func:`sweep_evide
 :func:`confidence_from_evidence` folds them into one number in ``[0, 1]``: an expected depth uncertainty
 ``σ_d`` (the pairs' disagreement, the policy's unrest and the reading's distance to the minimum of ``e``, in px,
 turned into metres through ``∂d/∂q = −d²/(f·b)``; looming: ``−(d − b)²/(R·b)``) times the uniqueness of the
-sweep's minimum, ``confidence = u / (1 + σ_d / σ₀)``, times gates for ``in_range`` and a window left inside the frames.  Its form
-has no fitted parameters; the threshold that decides which estimates to keep (``task.depth.confidence_threshold``)
-was chosen on photographs that neither training nor the test set uses (see ``docs/sweep_maps.md``).
+sweep's minimum, ``confidence = u / (1 + σ_d / σ₀)``, times gates for ``in_range`` and a window left inside the
+frames.  Its form has no fitted parameters; the threshold that decides which estimates to keep
+(``task.depth.confidence_threshold``) was chosen on photographs that neither training nor the test set uses (see
+``docs/sweep_maps.md``).
 """
 
 from __future__ import annotations
