@@ -137,3 +137,14 @@ def test_a_rejected_reading_has_no_weight_while_another_cue_reads():
     out = fusion(depth, conf)
     assert out.weights[0].tolist() == [0.0, 1.0] and out.depth_m[0] == pytest.approx(1.5)
     assert out.weights[1].sum() == pytest.approx(1.0) and 1.5 < out.depth_m[1] < 3.0  # the variance model decides
+
+
+def test_a_confident_gross_error_is_outvoted_by_two_agreeing_cues():
+    fusion = CueFusion(["stereo", "parallax", "looming"])
+    fusion.log_var_bias.fill_(2 * math.log(0.01))  # every reading predicted to err by 1 cm
+    fusion.log_var_slope.zero_()
+    depth = torch.tensor([[1.40, 1.50, 1.51], [1.50, 1.49, 1.51], [1.40, 1.50, float("nan")]])
+    out = fusion(depth, torch.full((3, 3), 0.5))
+    assert out.weights[0, 0] == 0 and out.depth_m[0] == pytest.approx(1.505, abs=1e-4)  # stereo 10 σ off: out
+    assert (out.weights[1] > 0.3).all()  # agreement: all three kept
+    assert out.weights[2, :2].tolist() == pytest.approx([0.5, 0.5])  # two cues: no vote, the variances decide

@@ -9,7 +9,9 @@ becomes a depth error ∝ Z², g ≈ 4), and returns
 the inverse-variance weighted mean — the maximum-likelihood combination of independent Gaussian readings —
 with its variance ``1 / Σ_c σ_c⁻²``, the weights (which cue it leaned on) and a confidence of its own.  A
 missing reading (NaN depth) gets weight 0, and so does a rejected one (confidence exactly 0: the cue's own gates)
-while another cue reads with some confidence.
+while another cue reads with some confidence; with three or more cues, one that disagrees with the fusion of the
+others by more than ``OUTLIER_Z`` of their combined predicted std is left out (a confident gross error: a
+vergence that ran off, a sweep locked one texture period off).
 
 :func:`fit_fusion` learns ``(a_c, b_c, g_c)`` from calibration data (the same sweeps that fit the cues' depth heads,
 with their known depths) by maximising a Student-t likelihood of each cue's residuals: the heavy tails keep a
@@ -27,6 +29,7 @@ from torch import nn
 
 CONFIDENCE_EPS = 1e-3  # ε in log(k + ε): a confidence of 0 predicts a large but finite variance
 STUDENT_NU = 4.0  # degrees of freedom of the residuals' likelihood in fit_fusion
+OUTLIER_Z = 4.0  # a cue this many combined stds from the fusion of the others is left out (three or more cues)
 DEPTH_CLAMP = (0.05, 20.0)  # m: a reading's depth enters its variance within these bounds
 
 
@@ -62,6 +65,7 @@ class CueFusion(nn.Module):
         self.register_buffer("log_var_slope", torch.full((c,), -1.0, dtype=torch.float64))
         self.register_buffer("log_var_depth", torch.zeros(c, dtype=torch.float64))
         self.register_buffer("reference_std", torch.tensor(0.02, dtype=torch.float64))
+        self.outlier_z = OUTLIER_Z
 
     def log_variance(self, depth: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
         """``(N, C)`` depths (m) and confidences → ``(N, C)`` predicted log error variances (m²)."""
@@ -75,6 +79,23 @@ class CueFusion(nn.Module):
                 f"(N, {len(self.cues)}) with one column per cue {list(self.cues)}"
             )
 
+    def _drop_outliers(self, d: torch.Tensor, precision: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """Where three or more cues read, the one that disagrees most with the fusion of the others, if by more than
+        :data:`OUTLIER_Z` of their combined predicted std, is left out — repeatedly while three or more remain.
+        (With two, the disagreement says one is wrong but not which: the variance model decides.)"""
+        valid = valid.clone()
+        for _ in range(d.shape[1] - 2):
+            p = precision * valid
+            tot = p.sum(-1, keepdim=True)
+            rest = (tot - p).clamp_min(1e-300)  # the others' precision, each cue left out in turn
+            loo = ((p * d).sum(-1, keepdim=True) - p * d) / rest
+            z = (d - loo).abs() / (1.0 / precision.clamp_min(1e-300) + 1.0 / rest).sqrt()
+            z = torch.where(valid, z, torch.full_like(z, -1.0))
+            worst = z.argmax(-1, keepdim=True)
+            drop = (valid.sum(-1, keepdim=True) >= 3) & (z.gather(-1, worst) > self.outlier_z)
+            valid = valid & ~(drop & (torch.arange(d.shape[1], device=d.device) == worst))
+        return valid
+
     def forward(self, depth: torch.Tensor, confidence: torch.Tensor) -> FusedDepth:
         self._check(depth, confidence)
         d = depth.to(torch.float64)
@@ -84,7 +105,9 @@ class CueFusion(nn.Module):
         rejected = valid & ~(torch.nan_to_num(confidence.to(torch.float64), nan=0.0) > 0)
         some = (valid & ~rejected).any(-1, keepdim=True)
         valid = valid & ~(rejected & some)
-        precision = torch.exp(-self.log_variance(depth, confidence)) * valid
+        base = torch.exp(-self.log_variance(depth, confidence))
+        valid = self._drop_outliers(torch.nan_to_num(d, nan=0.0), base, valid)
+        precision = base * valid
         total = precision.sum(-1)
         weights = precision / total.clamp_min(1e-300).unsqueeze(-1)
         fused = (weights * torch.nan_to_num(d, nan=0.0)).sum(-1)
