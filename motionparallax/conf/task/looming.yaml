@@ -6,7 +6,8 @@
 # each pair's turned into the first pair's (q₀ = q·R/(R + t·q)).  See docs/looming.md.
 # Physical limit (first pair, ∂Z/∂q = (Z − b)²/(R·b)): 3.2 cm per px at 1 m, 14.1 cm per px at 2 m, i.e. an
 # edge error of 0.1 px is 0.32 cm at 1 m and 1.41 cm at 2 m, 0.5 px is 1.6 and 7.1 cm (lateral parallax with
-# f = 554 px: 1.8 and 7.2 cm per px).
+# f = 554 px: 1.8 and 7.2 cm per px).  Reached (3 seeds, 11 unseen photographs, docs/looming.md): fixation
+# 0.63–1.00 px at R, depth MAE 1.6–3.0 cm at the training depths and 2.4–3.1 cm at random ones.
 defaults:
   - parallax
   - _self_
