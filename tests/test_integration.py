@@ -149,3 +149,46 @@ def test_compose_refuses_bad_cue_runs(cue_runs, tmp_path, compose):
     )
     with pytest.raises(ConfigError, match="the stereo cue needs a task=vergence run"):
         compose_run(swapped, tmp_path / "b")
+    missing = compose(["task=integrated", f"task.cues.stereo={tmp_path / 'nope'}"])
+    with pytest.raises(ConfigError, match=r"^task.cues.stereo=.*nope"):
+        compose_run(missing, tmp_path / "c")
+    both = [f"task.cues.stereo={cue_runs['stereo']}", f"task.cues.parallax={cue_runs['parallax']}"]
+    stripes = compose(["task=integrated", *both, "task.calibration.classes=[stripes]", *SMALL])
+    with pytest.raises(ConfigError, match="stripes.*unknown: choose from"):
+        compose_run(stripes, tmp_path / "d")
+
+
+def test_pybullet_head_expands_about_the_principal_point_and_refuses_a_board_behind_the_wall():
+    from motionparallax.sources.binocular import PyBulletHead
+
+    head = HeadGeometry(Camera.from_fov(320, 240, 60.0), object_size=(1.0, 0.75))
+    scene = PyBulletHead(head)
+    try:
+        with pytest.raises(ValueError, match="board depth 5"):
+            scene.views(_lines_texture(), np.ones((9, 9), np.float32), 5.0)  # behind the 4 m wall
+        with pytest.raises(ValueError, match="board depth 0.3"):
+            scene.views(_lines_texture(), np.ones((9, 9), np.float32), 0.3)  # the forward motion would reach it
+        v = scene.views(_lines_texture(), np.ones((64, 64), np.float32), 1.2)
+        row = 120
+        for k in (0, 2):  # the two lines stay symmetric about the principal point as the camera moves forward
+            a = _line_columns(v.forward[k], row)
+            assert len(a) == 2 and (a[0] + a[1]) / 2 == pytest.approx(head.camera.cx, abs=0.3)
+        left, right = _line_columns(v.left, row), _line_columns(v.right, row)
+        assert left[0] - right[0] == pytest.approx(head.disparity_px(1.2), abs=0.3)
+    finally:
+        scene.close()
+
+
+def test_a_damaged_integrated_run_is_one_clear_error(tmp_path):
+    import torch
+
+    from motionparallax.apps.integrate import INTEGRATED_FORMAT
+    from motionparallax.runtime.checkpoint import CheckpointError
+
+    path = tmp_path / "integrated.pt"
+    torch.save({"format": INTEGRATED_FORMAT, "version": 1, "config": "task: {}"}, path)
+    with pytest.raises(CheckpointError, match="damaged integrated run .*compose it again"):
+        load_integrated(tmp_path)
+    torch.save({"format": "something else"}, path)
+    with pytest.raises(CheckpointError, match="not an integrated run"):
+        load_integrated(path)

@@ -34,6 +34,7 @@ from motionparallax.depth.integration import CUES, SWEEP_CUES, IntegratedEstimat
 from motionparallax.runtime.checkpoint import (
     FORMAT,
     CheckpointError,
+    _first_line,
     atomic_write_bytes,
     checkpoint_bytes,
     load_checkpoint,
@@ -59,7 +60,10 @@ def _cue_checkpoints(cues_cfg) -> dict[str, dict]:
         path = cues_cfg.get(name)
         if path is None:
             continue
-        ck = load_checkpoint(path)
+        try:
+            ck = load_checkpoint(path)
+        except CheckpointError as e:
+            raise ConfigError(f"task.cues.{name}={path}: {e}") from None
         task = OmegaConf.create(ck["config"]).task.name
         if task != CUE_TASKS[name]:
             raise ConfigError(
@@ -145,12 +149,6 @@ def _render(est: IntegratedEstimator, cases, backgrounds, rng, source: str):
 
 
 # --- training: calibrate the stereo head and the fusion ------------------------------------------------------
-def _readings_table(est: IntegratedEstimator, readings: dict) -> tuple[torch.Tensor, torch.Tensor]:
-    depth = torch.stack([readings[c][0].float() for c in est.cues], 1)
-    confidence = torch.stack([readings[c][1].float() for c in est.cues], 1)
-    return depth, confidence
-
-
 def _class_weights(est, depth, confidence, classes: list[str]) -> dict[str, dict[str, float]]:
     w = est.fusion(depth, confidence).weights
     out = {}
@@ -185,6 +183,15 @@ def calibrate_stereo(est: IntegratedEstimator, t, images, rng, seed: int) -> dic
 
 def compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
     """``mp-train task=integrated``: compose the cues, calibrate, write ``integrated.pt``; returns the summary."""
+    try:
+        return _compose_run(cfg, out_dir)
+    except ValueError as e:  # a setting the parts refuse (classes, counts, a depth range the head cannot reach)
+        if isinstance(e, (ConfigError, CheckpointError)):
+            raise
+        raise ConfigError(f"task=integrated: {e}") from None
+
+
+def _compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -207,16 +214,11 @@ def compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
         seed=int(rng.integers(2**31)),
         classes=classes,
     )
+    report = calibrate_stereo(est, t, images, rng, int(cfg.seed)) if est.stereo is not None else {}
     readings = est.read_cues(_render(est, cases, images, rng, str(t.calibration.source)))
     truth = torch.tensor([c.depth for c in cases], dtype=torch.float64)
     labels = [c.klass for c in cases]
-    report = {}
-    if est.stereo is not None:
-        report.update(calibrate_stereo(est, t, images, rng, int(cfg.seed)))
-        v = readings["stereo_vergence"][0]
-        with torch.no_grad():
-            readings["stereo"] = (est.stereo_head(v.float().reshape(-1, 1)).reshape(-1), readings["stereo_vergence"][1])
-    depth, confidence = _readings_table(est, readings)
+    depth, confidence = est.table(readings)
     writer = SummaryWriter(str(out_dir / "tb"))
     n = len(cases)
     order = torch.from_numpy(rng.permutation(n))
@@ -278,22 +280,41 @@ def load_integrated(path, device="cpu") -> tuple[DictConfig, IntegratedEstimator
     try:
         ck = torch.load(p, map_location=device, weights_only=True)
     except Exception as e:  # noqa: BLE001
-        raise CheckpointError(f"{p}: not an integrated run ({str(e).splitlines()[0][:200]})") from None
+        raise CheckpointError(f"{p}: not an integrated run ({_first_line(e)})") from None
     if not isinstance(ck, dict) or ck.get("format") != INTEGRATED_FORMAT:
         raise CheckpointError(f"{p}: not an integrated run (no '{INTEGRATED_FORMAT}' marker)")
-    cfg = OmegaConf.create(ck["config"])
-    cues = {n: {**c, "format": c.get("format", FORMAT)} for n, c in ck["cues"].items()}
-    fusion = CueFusion(ck["cue_names"])
-    fusion.load_state_dict(ck["fusion"])
-    est = build_estimator(cfg.task, cues, device, fusion)
-    if est.stereo_head is not None:
-        est.stereo_head.load_state_dict(ck["stereo_head"])
+    if ck.get("version") != 1:
+        raise CheckpointError(f"{p}: integrated run version {ck.get('version')} is not supported (this reads 1)")
+    try:
+        cfg = OmegaConf.create(ck["config"])
+        cues = {n: {**c, "format": c.get("format", FORMAT)} for n, c in ck["cues"].items()}
+        fusion = CueFusion(ck["cue_names"])
+        fusion.load_state_dict(ck["fusion"])
+        est = build_estimator(cfg.task, cues, device, fusion)
+        if est.stereo_head is not None:
+            est.stereo_head.load_state_dict(ck["stereo_head"])
+    except CheckpointError:
+        raise
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
+        msg = " ".join(str(e).split())[:200]
+        raise CheckpointError(
+            f"{p}: damaged integrated run ({type(e).__name__}: {msg}); compose it again with mp-train task=integrated"
+        ) from None
     return cfg, est
 
 
 def evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
     """The cue-conflict evaluation of an integrated run on ``cfg.data.images`` (photographs training never saw) or
     on a fresh built-in set (``data.builtin_seed``, another seed than the cues were trained with)."""
+    try:
+        return _evaluate_integrated(cfg, out_dir)
+    except ValueError as e:
+        if isinstance(e, (ConfigError, CheckpointError)):
+            raise
+        raise ConfigError(f"integrated evaluation: {e}") from None
+
+
+def _evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
     from motionparallax.sources.images import BUILTIN_SEED, builtin_images, load_folder
 
     tcfg, est = load_integrated(cfg.checkpoint, cfg.device)
@@ -315,12 +336,12 @@ def evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
         per_class=int(ic.per_class),
         depth_range=(lo, hi),
         object_size=est.head.object_size,
-        seed=int(cfg.seed),
+        seed=int(rng.integers(2**31)),  # not the backgrounds' stream
         classes=list(ic.classes),
     )
     t0 = time.perf_counter()
     readings = est.read_cues(_render(est, cases, photos, rng, str(ic.source)))
-    depth, confidence = _readings_table(est, readings)
+    depth, confidence = est.table(readings)
     fused = est.fusion(depth, confidence)
     truth = torch.tensor([c.depth for c in cases])
     labels = [c.klass for c in cases]
@@ -357,14 +378,12 @@ def evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
 
 def plot_classes(metrics: dict, path: Path) -> None:
     """Bars: each cue's and the fused depth's MAE per class, and the fusion weights per class."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     classes = list(metrics["class_depth_mae_m"])
     series = list(next(iter(metrics["class_depth_mae_m"].values())))
-    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4))
+    fig = Figure(figsize=(12, 4))
+    a, b = fig.subplots(1, 2)
     x = np.arange(len(classes))
     wdt = 0.8 / len(series)
     for i, s in enumerate(series):
@@ -385,7 +404,6 @@ def plot_classes(metrics: dict, path: Path) -> None:
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
     atomic_write_bytes(path, lambda f: f.write(buf.getvalue()))
 
 

@@ -15,7 +15,8 @@ trained cues on one body, a binocular head on a moving base (:class:`~motionpara
 :class:`~motionparallax.depth.fusion.CueFusion`, fitted on calibration scenes of known depth (the cues' training
 images, ordinary and made blind for some cues: :mod:`motionparallax.sources.cue_conflict`), returns one depth, its
 confidence and the weight of every cue.
-:class:`IntegratedEstimator` is the inference side: ``IntegratedEstimator.from_checkpoint(run).estimate(views)``.
+:class:`IntegratedEstimator` is the inference side: ``load_integrated(run)`` (:mod:`motionparallax.apps.integrate`)
+gives one, ``estimate(views)`` fuses one scene.
 """
 
 from __future__ import annotations
@@ -146,10 +147,14 @@ class IntegratedEstimator:
             out[name] = read_sweeps(est, frames, self.centers.get(name))
         return out
 
-    def fuse(self, readings: dict) -> FusedDepth:
+    def table(self, readings: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`read_cues`' readings as the fusion's ``(N, C)`` depths and confidences, in :attr:`cues` order."""
         depth = torch.stack([readings[c][0].float() for c in self.cues], 1)
         confidence = torch.stack([readings[c][1].float() for c in self.cues], 1)
-        return self.fusion(depth, confidence)
+        return depth, confidence
+
+    def fuse(self, readings: dict) -> FusedDepth:
+        return self.fusion(*self.table(readings))
 
     @torch.no_grad()
     def estimate(self, views: SceneViews) -> IntegratedResult:

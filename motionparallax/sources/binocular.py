@@ -98,26 +98,23 @@ class PyBulletHead:
     ``eye_height``; lateral positions as :class:`HeadGeometry`, forward motion moves the camera, not the planes."""
 
     def __init__(self, head: HeadGeometry, *, eye_height: float = 0.6, near: float = 0.05, far: float = 20.0):
-        import math
         import tempfile
 
         import pybullet as pb
         import pybullet_data
 
-        from motionparallax.sources.scene import _quad
+        from motionparallax.sources.scene import _quad, projection_matrix
 
         self.pb, self.head, self.eye_height = pb, head, float(eye_height)
         self.client = pb.connect(pb.DIRECT)
         pb.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self.client)
         self._tmp = tempfile.TemporaryDirectory(prefix="mp_head_")
         cam = head.camera
-        vfov = math.degrees(2 * math.atan(cam.height / 2.0 / cam.focal_px))
-        self._proj = pb.computeProjectionMatrixFOV(vfov, cam.width / cam.height, near, far)
+        self._proj = projection_matrix(pb, cam, near, far)  # on the principal point: the forward views expand about it
         pb.loadURDF("plane.urdf", physicsClientId=self.client)
         zb = head.background_depth
         wall_w = cam.width * zb / cam.focal_px + (head.frames - 1) * head.lateral_step + 2 * head.eye_baseline + 1.0
         wall_h = 2 * max(cam.height * zb / cam.focal_px, self.eye_height + 0.5)
-        self._quad = _quad
         self.wall = pb.createMultiBody(
             baseMass=0,
             baseVisualShapeIndex=_quad(pb, self.client, wall_w, wall_h),
@@ -125,7 +122,15 @@ class PyBulletHead:
             physicsClientId=self.client,
         )
         self.board = None
-        self._textures = {}
+        self._textures, self._shapes = {}, {}
+
+    def _board_shape(self, w: float, h: float) -> int:
+        """One visual quad per board size, made once."""
+        from motionparallax.sources.scene import _quad
+
+        if (w, h) not in self._shapes:
+            self._shapes[(w, h)] = _quad(self.pb, self.client, w, h)
+        return self._shapes[(w, h)]
 
     def _texture(self, img: np.ndarray) -> int:
         import hashlib
@@ -156,14 +161,14 @@ class PyBulletHead:
         from motionparallax.depth.integration import SceneViews
 
         pb, c, hd = self.pb, self.client, self.head
-        if not 0 < depth - (hd.frames - 1) * hd.forward_step and depth < hd.background_depth:
+        if not (0 < depth - (hd.frames - 1) * hd.forward_step and depth < hd.background_depth):
             raise ValueError(f"board depth {depth} m: the forward motion must stay before it and the wall")
         w, h = object_size or hd.object_size
         if self.board is not None:
             pb.removeBody(self.board, physicsClientId=c)
         self.board = pb.createMultiBody(
             baseMass=0,
-            baseVisualShapeIndex=self._quad(pb, c, float(w), float(h)),
+            baseVisualShapeIndex=self._board_shape(float(w), float(h)),
             basePosition=[hd.object_x, float(depth), self.eye_height],
             physicsClientId=c,
         )

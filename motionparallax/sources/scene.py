@@ -29,6 +29,26 @@ from motionparallax.runtime.checkpoint import atomic_write_bytes
 from motionparallax.sources.projection import SceneObject, SweepGeometry, crop_to_aspect, parse_objects
 
 
+def projection_matrix(pb, cam, near: float, far: float, on_principal_point: bool = True):
+    """PyBullet's projection for ``cam``.  TinyRenderer's symmetric frustum puts the optical axis at pixel
+    (W/2, H/2 − 1), half a pixel right of and above the principal point ((W − 1)/2, (H − 1)/2) that the shift
+    source and the looming task's focus of expansion use (measured: the image expands about (320.0, 239.0) at
+    640 × 480); ``on_principal_point`` moves the frustum by that half pixel, which forward motion needs (it expands
+    the image about the axis)."""
+    if not on_principal_point:
+        vfov = math.degrees(2 * math.atan(cam.height / 2.0 / cam.focal_px))
+        return pb.computeProjectionMatrixFOV(vfov, cam.width / cam.height, near, far)
+    k = near / cam.focal_px
+    return pb.computeProjectionMatrix(
+        (-cam.width / 2 + 0.5) * k,
+        (cam.width / 2 + 0.5) * k,
+        (-cam.height / 2 + 0.5) * k,
+        (cam.height / 2 + 0.5) * k,
+        near,
+        far,
+    )
+
+
 def _quad(pb, client: int, width: float, height: float) -> int:
     """A visual quad in the x–z plane facing −y, with UVs spanning the whole texture (upright)."""
     v = [
@@ -107,24 +127,8 @@ class PyBulletSweeps:
         self.render_seconds = 0.0
         self.disk_hits = 0
         cam = geometry.camera
-        self._proj = pb.computeProjectionMatrixFOV(
-            math.degrees(2 * math.atan(cam.height / 2.0 / cam.focal_px)), cam.width / cam.height, self.near, self.far
-        )
-        if geometry.forward:
-            # TinyRenderer's symmetric frustum puts the optical axis at pixel (W/2, H/2 − 1), half a pixel right of
-            # and above the principal point ((W − 1)/2, (H − 1)/2) that the shift source and the looming task's
-            # focus of expansion use (measured: the image expands about (320.0, 239.0) at 640 × 480).  Forward
-            # motion expands the image about the axis, so the frustum is moved by that half pixel (lateral sweeps,
-            # where it is a constant shift of every frame, keep the symmetric one and their cached renders).
-            k = self.near / cam.focal_px
-            self._proj = pb.computeProjectionMatrix(
-                (-cam.width / 2 + 0.5) * k,
-                (cam.width / 2 + 0.5) * k,
-                (-cam.height / 2 + 0.5) * k,
-                (cam.height / 2 + 0.5) * k,
-                self.near,
-                self.far,
-            )
+        # Lateral sweeps keep the symmetric frustum (a constant half-pixel shift of every frame) and their cache.
+        self._proj = projection_matrix(pb, cam, self.near, self.far, on_principal_point=geometry.forward)
         pb.loadURDF("plane.urdf", physicsClientId=self.client)
         # The wall covers the view from every camera position of the sweep.
         zb = geometry.background_depth
