@@ -441,6 +441,9 @@ def test_a_signal_during_capture_ends_in_one_line(tmp_path, subprocess_env, sig,
         time.sleep(0.1)
     time.sleep(0.5)
     proc.send_signal(sig)
+    # Keep the prompt's input open until the app has ended: communicate() closes it at once, and on a busy machine
+    # the app could read that end of input before it handles the signal.
+    proc.wait(timeout=60)
     stdout, err = proc.communicate(timeout=60)
     one_line_error(
         subprocess.CompletedProcess(proc.args, proc.returncode, stdout, err), rc, f"interrupted by {sig.name}"

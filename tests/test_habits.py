@@ -32,7 +32,7 @@ def _env(**extra):
 @pytest.mark.parametrize(
     "app, words",
     [
-        ("train", ["mp-train: learn active depth perception", "train.resume=PATH|auto", "task: parallax", "Examples"]),
+        ("train", ["mp-train: learn active depth perception", "train.resume=PATH|auto", "parallax_thesis", "Examples"]),
         ("evaluate", ["mp-evaluate: how well a trained checkpoint", "checkpoint=PATH", "Examples"]),
         ("infer", ["mp-infer: the depth of the object", "frames='DIR/*.png'", "Example"]),
         ("capture", ["capture: record sweeps on the rig", "emulate=true", "Examples"]),
