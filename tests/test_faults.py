@@ -6,6 +6,7 @@ SIGINT/SIGTERM during start-up and capture, the rig on another port on resume, a
 that stops delivering frames; and the SIGKILL loop: ≥ 10 kills, each resumed with ``train.resume=auto``.
 """
 
+import contextlib
 import json
 import os
 import shutil
@@ -441,9 +442,10 @@ def test_a_signal_during_capture_ends_in_one_line(tmp_path, subprocess_env, sig,
         time.sleep(0.1)
     time.sleep(0.5)
     proc.send_signal(sig)
-    # Keep the prompt's input open until the app has ended: communicate() closes it at once, and on a busy machine
-    # the app could read that end of input before it handles the signal.
-    proc.wait(timeout=60)
+    # Give the app time to handle the signal before its input closes: communicate() closes it at once, and on a
+    # busy machine the app could read that end of input first.  (Then close it: the emulator's cleanup needs it.)
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(timeout=10)
     stdout, err = proc.communicate(timeout=60)
     one_line_error(
         subprocess.CompletedProcess(proc.args, proc.returncode, stdout, err), rc, f"interrupted by {sig.name}"
