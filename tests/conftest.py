@@ -1,4 +1,5 @@
 import os
+import signal
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -96,3 +97,10 @@ def subprocess_env():
     env = dict(os.environ)
     env["OMP_NUM_THREADS"] = "1"
     return env
+
+
+def default_signals() -> None:
+    """``preexec_fn`` of an app started to receive signals: SIGINT back to its default. A shell's background job
+    (``cmd &``, CI runners, nohup) starts its children with SIGINT ignored, and Python keeps an inherited
+    SIG_IGN, so a test's SIGINT would never reach the app."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import default_signals
 
 from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint, remove_stale_temps
 from motionparallax.runtime.rundir import RunDirError, RunLock, check_writable
@@ -127,6 +128,7 @@ def test_two_trainings_into_one_directory_the_second_is_refused(tmp_path, subpro
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=default_signals,
     )
     try:
         deadline = time.time() + 120
@@ -288,6 +290,7 @@ def test_disk_full_during_training_ends_in_one_line_naming_the_last_good_checkpo
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
+            preexec_fn=default_signals,
         )
         deadline = time.time() + 120
         while not (runs / "checkpoints" / "last.pt").exists() and time.time() < deadline:
@@ -400,6 +403,7 @@ def test_a_signal_during_start_up_ends_in_one_line(tmp_path, subprocess_env, sig
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=default_signals,
     )
     time.sleep(delay)  # importing torch (0.5 s), or Hydra composing / the env building (3 s)
     if proc.poll() is not None or (tmp_path / "tb").exists():
@@ -434,6 +438,7 @@ def test_a_signal_during_capture_ends_in_one_line(tmp_path, subprocess_env, sig,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=default_signals,
     )
     proc.stdin.write("\n")  # the first depth: confirmed; the second waits at the prompt
     proc.stdin.flush()
@@ -471,6 +476,7 @@ def test_sigterm_during_evaluation_ends_in_one_line(tmp_path, trained, subproces
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=default_signals,
     )
     time.sleep(8)
     proc.send_signal(signal.SIGTERM)
@@ -591,6 +597,7 @@ def test_sigkills_resumed_with_auto_leave_no_temp_file_and_equal_an_uninterrupte
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
+            preexec_fn=default_signals,
         )
         if kills < want:
             # Once this attempt has written a checkpoint of its own, SIGKILL it at a random moment soon after

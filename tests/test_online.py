@@ -27,6 +27,7 @@ from motionparallax.sources.rig import RigEmulator, RigError
 from motionparallax.sources.rig.online import open_serial_source
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from conftest import default_signals
 from test_projection import measure_shift  # noqa: E402
 
 CONF = Path(CONF_DIR)
@@ -227,6 +228,7 @@ def test_interrupted_training_stops_the_table_and_writes_its_checkpoint(tmp_path
         stderr=subprocess.PIPE,
         text=True,
         env=subprocess_env,
+        preexec_fn=default_signals,
     )
     try:
         deadline = time.monotonic() + 60

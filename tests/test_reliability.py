@@ -8,6 +8,7 @@ import time
 
 import pytest
 import torch
+from conftest import default_signals
 
 from motionparallax.accel import operators as native_step
 from motionparallax.apps.train import run_training
@@ -36,6 +37,7 @@ def test_signal_finishes_the_step_writes_a_checkpoint_and_exits_cleanly(tmp_path
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=default_signals,
     )
     deadline = time.time() + 120
     while not list((run / "tb").glob("events.*")) and time.time() < deadline:  # training has started
@@ -178,6 +180,7 @@ def test_sigkill_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_p
             env=subprocess_env,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
+            preexec_fn=default_signals,
         )
         if kills < 3:
             # Once this run has written a checkpoint of its own, SIGKILL it at a random moment soon after
