@@ -103,7 +103,7 @@ class PyBulletHead:
         import pybullet as pb
         import pybullet_data
 
-        from motionparallax.sources.scene import _quad, projection_matrix
+        from motionparallax.sources.scene import projection_matrix, wall
 
         self.pb, self.head, self.eye_height = pb, head, float(eye_height)
         self.client = pb.connect(pb.DIRECT)
@@ -112,15 +112,8 @@ class PyBulletHead:
         cam = head.camera
         self._proj = projection_matrix(pb, cam, near, far)  # on the principal point: the forward views expand about it
         pb.loadURDF("plane.urdf", physicsClientId=self.client)
-        zb = head.background_depth
-        wall_w = cam.width * zb / cam.focal_px + (head.frames - 1) * head.lateral_step + 2 * head.eye_baseline + 1.0
-        wall_h = 2 * max(cam.height * zb / cam.focal_px, self.eye_height + 0.5)
-        self.wall = pb.createMultiBody(
-            baseMass=0,
-            baseVisualShapeIndex=_quad(pb, self.client, wall_w, wall_h),
-            basePosition=[head.object_x, zb, self.eye_height],
-            physicsClientId=self.client,
-        )
+        travel = (head.frames - 1) * head.lateral_step + 2 * head.eye_baseline  # the sweep and the stereo eyes
+        self.wall = wall(pb, self.client, cam, head.background_depth, travel, head.object_x, self.eye_height)
         self.board = None
         self._textures, self._shapes = {}, {}
 

@@ -49,6 +49,19 @@ def projection_matrix(pb, cam, near: float, far: float, on_principal_point: bool
     )
 
 
+def wall(pb, client: int, cam, depth: float, travel: float, x: float, eye_height: float) -> int:
+    """The textured background wall at ``depth``, centred at ``x`` and eye height, wide enough for every view of a
+    camera that moves ``travel`` metres sideways."""
+    width = cam.width * depth / cam.focal_px + travel + 1.0
+    height = 2 * max(cam.height * depth / cam.focal_px, eye_height + 0.5)
+    return pb.createMultiBody(
+        baseMass=0,
+        baseVisualShapeIndex=_quad(pb, client, width, height),
+        basePosition=[x, depth, eye_height],
+        physicsClientId=client,
+    )
+
+
 def _quad(pb, client: int, width: float, height: float) -> int:
     """A visual quad in the x–z plane facing −y, with UVs spanning the whole texture (upright)."""
     v = [
@@ -131,15 +144,8 @@ class PyBulletSweeps:
         self._proj = projection_matrix(pb, cam, self.near, self.far, on_principal_point=geometry.forward)
         pb.loadURDF("plane.urdf", physicsClientId=self.client)
         # The wall covers the view from every camera position of the sweep.
-        zb = geometry.background_depth
-        wall_w = cam.width * zb / cam.focal_px + (geometry.frames - 1) * geometry.baseline + 1.0
-        wall_h = 2 * max(cam.height * zb / cam.focal_px, self.eye_height + 0.5)
-        self.wall = pb.createMultiBody(
-            baseMass=0,
-            baseVisualShapeIndex=_quad(pb, self.client, wall_w, wall_h),
-            basePosition=[geometry.object_x, zb, self.eye_height],
-            physicsClientId=self.client,
-        )
+        travel = (geometry.frames - 1) * geometry.baseline
+        self.wall = wall(pb, self.client, cam, geometry.background_depth, travel, geometry.object_x, self.eye_height)
         w, h = geometry.object_size
         self.object_model = object_model
         self.objects = objects
