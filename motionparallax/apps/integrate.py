@@ -40,10 +40,17 @@ from motionparallax.runtime.checkpoint import (
     load_checkpoint,
     resolve_checkpoint_path,
 )
-from motionparallax.runtime.factory import build_geometry, load_textures, load_trained, seed_everything
+from motionparallax.runtime.factory import (
+    build_geometry,
+    load_textures,
+    load_trained,
+    perturbation,
+    seed_everything,
+)
 from motionparallax.runtime.schema import ConfigError
 from motionparallax.sources.binocular import HeadGeometry
 from motionparallax.sources.cue_conflict import CLASSES, cue_conflict_set
+from motionparallax.sources.perturb import Perturbation
 from motionparallax.sources.projection import crop_to_aspect
 
 INTEGRATED_FORMAT = "motionparallax-integrated"
@@ -124,10 +131,51 @@ def build_estimator(task_cfg, cues: dict[str, dict], device="cpu", fusion: CueFu
     fusion = fusion or CueFusion([c for c in CUES if c in cues])
     stereo_head = DepthHead(int(task_cfg.stereo_hidden)) if stereo is not None else None
     est = IntegratedEstimator(head, stereo, stereo_head, sweeps, fusion)
+    est.depth_range = _depth_range(task_cfg)
+    est.sweep_configs = {n: cues[n]["config"] for n in sweeps}
     offset = task_cfg.get("looming_window")
     if "looming" in sweeps and offset is not None:  # right of and below the focus of expansion
         est.centers["looming"] = (round(head.camera.cx + float(offset[0])), round(head.camera.cy + float(offset[1])))
     return est
+
+
+def reload_cue(est: IntegratedEstimator, name: str, ck: dict, device="cpu") -> None:
+    """Put a cue's newer coder and policy (a continued training run's ``ck``) into ``est``, keeping its depth head
+    and its eye's resting point."""
+    cfg, retina, coder, agent = load_trained(ck, device)
+    if name == "stereo":
+        est.stereo.agent = VergenceAgent(cfg, retina, coder, agent, device)
+        return
+    old = est.sweeps[name]
+    new = DepthEstimator(cfg, retina, coder, agent, old.head, device)
+    new.settings["start_shift"] = old.settings["start_shift"]
+    est.sweeps[name] = new
+
+
+def eye_starts(est: IntegratedEstimator) -> dict[str, float]:
+    """Where every cue's eye starts (the stereo vergence, a sweep's first shift), px."""
+    out = {n: float(e.settings["start_shift"]) for n, e in est.sweeps.items()}
+    if est.stereo is not None:
+        out["stereo"] = float(est.stereo.start)
+    return out
+
+
+def integrated_checkpoint(est: IntegratedEstimator, cues: dict, cfg: DictConfig, body=None) -> dict:
+    """The ``integrated.pt`` payload of ``est`` (its cue checkpoints ``cues``, config ``cfg``, the body's change)."""
+    keep = OmegaConf.create(integrated_config(cfg))
+    if body is not None:
+        keep.perturb = body.as_dict()
+    return {
+        "format": INTEGRATED_FORMAT,
+        "version": 1,
+        "config": OmegaConf.to_yaml(keep),
+        "cues": cues,
+        "stereo_head": est.stereo_head.state_dict() if est.stereo_head is not None else None,
+        "fusion": est.fusion.state_dict(),
+        "cue_names": list(est.cues),
+        "sweep_heads": {n: e.head.state_dict() for n, e in est.sweeps.items()},
+        "starts": eye_starts(est),
+    }
 
 
 SOURCES = ("shift", "pybullet")
@@ -138,14 +186,21 @@ def _render(est: IntegratedEstimator, cases, backgrounds, rng, source: str):
     if source not in SOURCES:
         raise ConfigError(f"source={source!r}: the integrated head renders with shift or pybullet")
     if source == "shift":
-        return render_cases(est.head, cases, backgrounds, rng)
+        return render_cases(est.world, cases, backgrounds, rng, body=est.body)
     from motionparallax.sources.binocular import PyBulletHead
 
-    scene = PyBulletHead(est.head)
+    scene = PyBulletHead(est.world)
     try:
-        return render_cases(est.head, cases, backgrounds, rng, scene=scene)
+        return render_cases(est.world, cases, backgrounds, rng, scene=scene, body=est.body)
     finally:
         scene.close()
+
+
+def integrated_config(cfg: DictConfig) -> str:
+    """What an integrated run keeps of its config: the seed, the task and the body's change."""
+    keep = {"seed": int(cfg.seed), "task": OmegaConf.to_container(cfg.task, resolve=True)}
+    keep["perturb"] = perturbation(cfg).as_dict()
+    return OmegaConf.to_yaml(keep)
 
 
 # --- training: calibrate the stereo head and the fusion ------------------------------------------------------
@@ -171,9 +226,9 @@ def calibrate_stereo(est: IntegratedEstimator, t, images, rng, seed: int) -> dic
         tex = images[int(rng.integers(len(images)))]
         bg = images[int(rng.integers(len(images)))]
         w, h = est.head.object_size
-        left, right = est.head.stereo(est.head.scene(crop_to_aspect(tex, w / h, rng), bg, d))
-        lefts.append(left)
-        rights.append(right)
+        views = est.render(est.world.scene(crop_to_aspect(tex, w / h, rng), bg, d))
+        lefts.append(views.left)
+        rights.append(views.right)
     v, _ = est.stereo.read(np.stack(lefts), np.stack(rights))
     gen = torch.Generator().manual_seed(seed)
     truth = torch.tensor(depths, dtype=torch.float64)
@@ -201,6 +256,7 @@ def _compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
     t = cfg.task
     cues = _cue_checkpoints(t.cues)
     est = build_estimator(t, cues, cfg.device)
+    est.body = perturbation(cfg)  # a body changed from the cues' config (the eyes' defect): calibrated as it is
     lo, hi = _depth_range(t)
     sweep_cfg = OmegaConf.create(cues[next(n for n in SWEEP_CUES if n in cues)]["config"])
     images = load_textures(sweep_cfg.data)  # the cues' training images: never the evaluation's photographs
@@ -231,16 +287,8 @@ def _compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
     report.update(fit_fusion(est.fusion, depth, confidence, truth))
     report["class_fusion_weights"] = _class_weights(est, depth, confidence, labels)
     writer.close()
-    payload = {
-        "format": INTEGRATED_FORMAT,
-        "version": 1,
-        "config": OmegaConf.to_yaml({"seed": int(cfg.seed), "task": OmegaConf.to_container(t, resolve=True)}),
-        "cues": cues,
-        "stereo_head": est.stereo_head.state_dict() if est.stereo_head is not None else None,
-        "fusion": est.fusion.state_dict(),
-        "cue_names": list(est.cues),
-        "calibration": {"depth": depth, "confidence": confidence, "truth": truth, "classes": labels},  # to refit
-    }
+    payload = integrated_checkpoint(est, cues, cfg)
+    payload["calibration"] = {"depth": depth, "confidence": confidence, "truth": truth, "classes": labels}  # to refit
     atomic_write_bytes(out_dir / "integrated.pt", lambda f: f.write(checkpoint_bytes(payload)))
     summary = {
         "task": "integrated",
@@ -293,6 +341,16 @@ def load_integrated(path, device="cpu") -> tuple[DictConfig, IntegratedEstimator
         est = build_estimator(cfg.task, cues, device, fusion)
         if est.stereo_head is not None:
             est.stereo_head.load_state_dict(ck["stereo_head"])
+        for name, state in (ck.get("sweep_heads") or {}).items():  # a self-calibration's refitted heads
+            head = DepthHead(int(OmegaConf.create(cues[name]["config"]).task.depth.hidden))
+            head.load_state_dict({k: v.float() for k, v in state.items()})
+            est.sweeps[name].head = head.to(device)
+        for name, state in (ck.get("starts") or {}).items():  # eyes' resting points a self-calibration moved
+            if name == "stereo":
+                est.stereo.start = float(state)
+            else:
+                est.sweeps[name].settings["start_shift"] = float(state)
+        est.body = Perturbation.of(cfg)
     except CheckpointError:
         raise
     except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:

@@ -39,6 +39,7 @@ from torch.utils.tensorboard.summary import hparams  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from motionparallax import accel  # noqa: E402
+from motionparallax.apps.integrate import is_integrated  # noqa: E402
 from motionparallax.apps.plots import error_histogram_figure, plot_error_histogram  # noqa: E402
 from motionparallax.depth.calibration import calibrate_depth  # noqa: E402
 from motionparallax.envs.parallax import SWEEP_TASKS  # noqa: E402
@@ -79,6 +80,7 @@ from motionparallax.runtime.resume import (  # noqa: E402
 )
 from motionparallax.runtime.rundir import take_over  # noqa: E402
 from motionparallax.runtime.schema import check_overrides  # noqa: E402
+from motionparallax.sources.perturb import Perturbation  # noqa: E402
 
 
 def atoms_image(dictionary: torch.Tensor, patch: int) -> torch.Tensor:
@@ -139,6 +141,15 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict:
     naming the last good checkpoint."""
     out_dir = Path(out_dir)
     check_common(cfg)
+    resume = cfg.train.get("resume")
+    if resume and str(resume) != "auto" and is_integrated(str(resume)):  # a changed body: apps/selfcal.py
+        from motionparallax.apps.selfcal import selfcal_run
+
+        lock = take_over(out_dir, "hydra.run.dir", "mp-train")
+        try:
+            return selfcal_run(cfg, out_dir)
+        finally:
+            lock.release()
     if cfg.task.name == "integrated":  # composes trained cues: calibration only (motionparallax/apps/integrate.py)
         from motionparallax.apps.integrate import compose_run
 
@@ -197,7 +208,7 @@ def load_resume(cfg: DictConfig, out_dir: Path, device) -> tuple[dict | None, Pa
     if path is None:  # auto, and nothing to resume: a fresh start
         return None, None
     ck = load_checkpoint(path, map_location=device)
-    if "run_state" not in ck:
+    if "run_state" not in ck and changed_body(ck, cfg) is None:  # a changed body starts its world afresh
         raise ConfigError(
             f"train.resume={asked}: this checkpoint holds no run state (written by an "
             "older version); it can be evaluated but not resumed"
@@ -209,6 +220,16 @@ def load_resume(cfg: DictConfig, out_dir: Path, device) -> tuple[dict | None, Pa
             "only " + ", ".join(RESUME_FREE) + " may change. Differences: " + "; ".join(diffs)
         )
     return ck, path
+
+
+def changed_body(resume: dict | None, cfg: DictConfig) -> dict | None:
+    """Where ``cfg`` resumes a checkpoint of another body (``perturb=``): the change, as the run records it."""
+    if resume is None:
+        return None
+    before, after = Perturbation.of(checkpoint_config(resume)), Perturbation.of(cfg)
+    if before == after:
+        return None
+    return {"step": int(resume["step"]), "before": before.as_dict(), "after": after.as_dict()}
 
 
 HPARAMS_SKIPPED = ("train.resume", "train.progress")  # bookkeeping, not a hyperparameter
@@ -531,9 +552,22 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
         dynamic_ncols=True,
     )
     log = TrainLog(cfg, writer, retina, coder, history, bar)
+    body_change = changed_body(resume, cfg)
     if resume is None:
         td = env.reset()
         agent.scaler.update(td["pooled_activity"])
+    elif body_change is not None:  # the learnt state goes on; the world (env) starts afresh, as the body changed
+        load_state(coder, resume["coder"], resume, "coder")
+        load_state(agent, resume["agent"], resume, "agent")
+        if resume.get("optimizer") is not None:  # (plain SGD: no state; a cue embedded in an integrated run has none)
+            load_state(optim, resume["optimizer"], resume, "optimizer")
+        history.extend(resume.get("history", []))
+        extra.update({k: resume[k] for k in ("depth_head", "depth_data") if k in resume})  # the stale head
+        extra["body_changes"] = [*resume.get("body_changes", []), body_change]
+        td = env.reset()
+        start = int(resume["step"]) + 1
+        checkpoints.last_good = str(resume_path)
+        writer.add_text("body_change", json.dumps(body_change), start - 1)
     else:  # everything as it was after step resume["step"], so the run goes on as if never stopped
         load_state(coder, resume["coder"], resume, "coder")
         load_state(agent, resume["agent"], resume, "agent")
@@ -547,6 +581,7 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
                 f"({type(e).__name__}: {' '.join(str(e).split())[:200]})"
             ) from None
         log.trials.extend(past_trials)
+        extra.update({k: resume[k] for k in ("depth_head", "depth_data", "body_changes") if k in resume})
         start = int(resume["step"]) + 1
         checkpoints.last_good = str(resume_path)
     checkpoints.check_disk(start - 1, td, log, steps, int(cfg.train.checkpoint_every))
@@ -586,6 +621,8 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
         started_at,
         (resume_path, resume["step"]) if resume is not None else None,
     )
+    if extra.get("body_changes"):
+        summary["body_changes"] = extra["body_changes"]
     source = getattr(env, "source", None)
     rig = source.stats() if hasattr(source, "stats") else None  # the rig, online: what the table did while learning
     if rig is not None:
@@ -604,7 +641,7 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
                 "renders_per_s": source.renders / max(source.render_seconds, 1e-9),
             }
         )
-    if cfg.task.name in SWEEP_TASKS:
+    if cfg.task.name in SWEEP_TASKS and (cfg.train.get("calibrate", True) or "depth_head" not in extra):
         checkpoints.save(steps, td, log, "last.pt")  # the agent is safe before calibration starts
         ck_extra, fit_summary = calibrate(cfg, out_dir, retina, coder, agent, env, calib_seed, writer, steps * B)
         extra.update(ck_extra)

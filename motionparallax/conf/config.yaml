@@ -4,6 +4,7 @@ defaults:
   - agent: nac
   - task: vergence
   - data: shift
+  - perturb: none   # a change of the body (perturb=lateral_step|focal|eye_baseline|blur|misalign, perturb.value=V)
   - override hydra/help: train   # mp-train --help
   - _self_
 
@@ -16,17 +17,31 @@ train:
   log_every: 250         # TensorBoard scalars every so many steps
   atoms_every: 5000      # dictionary atoms as images
   checkpoint_every: 10000
-  resume: null           # a checkpoint or run dir to continue from, bit for bit (same config but train.steps etc.);
+  resume: null           # a checkpoint or run dir to continue from, bit for bit (same config but train.steps etc.;
+                         # with another perturb=: the run goes on with the changed body from the checkpoint's step);
                          # auto: this run directory's latest checkpoint if it has one, else a fresh start — so a
                          # job that is requeued (SLURM) or simply run again with the same hydra.run.dir continues
   fused: true           # the step on plain tensors (motionparallax/fused.py); false: TorchRL's env.step/loss/backward
   threads: 1             # torch intra-op threads: 1 = one core per job of a parallel sweep; for a single run use every
                          # core (train.threads=2 here: at B ≤ 4 the two scales then run side by side, 1.4× faster)
   progress: true         # tqdm progress bar
+  calibrate: true        # parallax, looming: fit the depth head on known depths after training; false keeps the
+                         # resumed checkpoint's head (a run continued on a changed body: the stale head)
   objective: final       # what the app returns to a sweeper (Optuna minimises it), from the logged training AME:
                          # final: the last value (train_ame_px); mean: the mean over the run (train_ame_mean_px),
                          # low when it falls early and stays low; tail: the mean over the last objective_tail of it
   objective_tail: 0.5    # the fraction of the logged points that `tail` averages
+
+selfcal:                 # mp-train train.resume=<integrated run> perturb=NAME perturb.value=V train.steps=N: the cues
+                         # continue N agent steps each on the changed body, recalibrating without ground truth
+                         # (motionparallax/apps/selfcal.py, docs/selfcal.md)
+  every: 5000            # agent steps of every cue between recalibration rounds (and points of the recovery curves)
+  recalibrate: true      # false: the depth heads stay as they were at the change (the stale control)
+  scenes: 80             # unlabelled scenes a round reads (the cues' training images), each from both ends of the
+                         # head's forward travel
+  tolerance: 0.1         # a cue whose motion gain (its depth change over the known travel) is within this of 1 is valid
+  eval_scenes: 60        # labelled scenes of the recovery curves (only the report reads their depths)
+  eval_images: null      # photographs training never saw, for the recovery curves; null: the built-in set, seed 1
 
 hydra:
   run:

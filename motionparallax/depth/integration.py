@@ -33,6 +33,7 @@ from motionparallax.depth.fusion import CueFusion, FusedDepth
 from motionparallax.depth.head import DepthHead
 from motionparallax.sources.binocular import HeadGeometry
 from motionparallax.sources.cue_conflict import ConflictCase
+from motionparallax.sources.perturb import Perturbation
 
 CUES = ("stereo", "parallax", "looming")
 SWEEP_CUES = {"parallax": "lateral", "looming": "forward"}  # cue → the head's views it reads
@@ -130,11 +131,24 @@ class IntegratedEstimator:
         self.head, self.stereo, self.stereo_head, self.sweeps, self.fusion = head, stereo, stereo_head, sweeps, fusion
         self.cues = fusion.cues
         self.centers: dict[str, tuple[float, float]] = {}  # a sweep cue's window in the first frame (default: its own)
+        self.body = Perturbation()  # the change of the body since the cues were trained (perturb=): the world's
+
+    @property
+    def world(self) -> HeadGeometry:
+        """The head as it now is (:attr:`head` changed by :attr:`body`): what renders the scenes it sees."""
+        return self.body.head(self.head)
+
+    def render(self, planes) -> SceneViews:
+        """One scene as this head now sees it: the changed body, the right eye's defect."""
+        views = SceneViews.render(self.world, planes)
+        views.right = self.body.right_eye(views.right)
+        return views
 
     @torch.no_grad()
     def read_cues(self, views: list[SceneViews]) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
         """Every cue's ``(N,)`` depths and confidences of the scenes (the stereo one also as its raw vergence under
-        the key ``"stereo_vergence"``)."""
+        the key ``"stereo_vergence"``, a sweep cue's :class:`~motionparallax.depth.readout.SweepReading` under
+        ``"<cue>_reading"``)."""
         out = {}
         if self.stereo is not None:
             v, c = self.stereo.read(np.stack([s.left for s in views]), np.stack([s.right for s in views]))
@@ -144,7 +158,9 @@ class IntegratedEstimator:
                 out["stereo"] = (self.stereo_head(v.to(dtype).reshape(-1, 1)).reshape(-1).float(), c)
         for name, est in self.sweeps.items():
             frames = torch.from_numpy(np.stack([getattr(s, SWEEP_CUES[name]) for s in views])).to(est.device)
-            out[name] = read_sweeps(est, frames, self.centers.get(name))
+            d, k, reading = read_sweeps(est, frames, self.centers.get(name), detail=True)
+            out[name] = (d, k)
+            out[f"{name}_reading"] = reading  # the eye's readings (SweepReading): what the depth head reads
         return out
 
     def table(self, readings: dict) -> tuple[torch.Tensor, torch.Tensor]:
@@ -172,16 +188,15 @@ class IntegratedEstimator:
 
 
 @torch.no_grad()
-def read_sweeps(
-    est: DepthEstimator, frames: torch.Tensor, center=None, chunk: int = 64
-) -> tuple[torch.Tensor, torch.Tensor]:
+def read_sweeps(est: DepthEstimator, frames: torch.Tensor, center=None, chunk: int = 64, detail: bool = False):
     """``(N, K, H, W)`` sweeps → the estimator's ``(N,)`` depths and confidences, each fixated from ``center`` (x, y)
-    of the first frame, default :meth:`~DepthEstimator.default_center`."""
-    from motionparallax.depth.readout import track_sweeps
+    of the first frame, default :meth:`~DepthEstimator.default_center`; ``detail``: and the eye's
+    :class:`~motionparallax.depth.readout.SweepReading`."""
+    from motionparallax.depth.readout import SweepReading, track_sweeps
 
     h, w = frames.shape[-2:]
     xy = est.default_center(w, h) if center is None else (float(center[0]), float(center[1]))
-    depths, confs = [], []
+    depths, confs, readings = [], [], []
     for i in range(0, frames.shape[0], chunk):
         part = frames[i : i + chunk]
         centers = torch.tensor([xy] * part.shape[0], dtype=torch.float32)
@@ -189,19 +204,34 @@ def read_sweeps(
         d, k, _ = est._evidence_and_confidence(part, centers, reading)
         depths.append(d.float())
         confs.append(k.float())
+        readings.append(reading)
+    if detail:
+        return torch.cat(depths), torch.cat(confs), SweepReading.cat(readings)
     return torch.cat(depths), torch.cat(confs)
 
 
 def render_cases(
-    head: HeadGeometry, cases: list[ConflictCase], backgrounds: list[np.ndarray], rng, scene=None
+    head: HeadGeometry,
+    cases: list[ConflictCase],
+    backgrounds: list[np.ndarray],
+    rng,
+    scene=None,
+    body: Perturbation | None = None,
+    nearer: int = 0,
 ) -> list[SceneViews]:
     """Each case's scene (its board before a random background of ``backgrounds``) as the head sees it: rendered by
-    exact projection, or by ``scene`` (a :class:`~motionparallax.sources.binocular.PyBulletHead`) where given."""
+    exact projection, or by ``scene`` (a :class:`~motionparallax.sources.binocular.PyBulletHead`) where given.
+    ``head`` is the body as it is (``body`` then gives the right eye's defect); ``nearer``: seen after that many
+    forward steps (exact projection only)."""
     out = []
     for case in cases:
         bg = backgrounds[int(rng.integers(len(backgrounds)))]
         if scene is not None:
-            out.append(scene.views(case.texture, bg, case.depth, case.object_size))
+            views = scene.views(case.texture, bg, case.depth, case.object_size)
         else:
-            out.append(SceneViews.render(head, head.scene(case.texture, bg, case.depth, case.object_size)))
+            planes = head.nearer(head.scene(case.texture, bg, case.depth, case.object_size), nearer)
+            views = SceneViews.render(head, planes)
+        if body is not None:
+            views.right = body.right_eye(views.right)
+        out.append(views)
     return out

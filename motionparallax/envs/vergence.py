@@ -180,6 +180,8 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         batch_size: ``[B]``.
         device: torch device.
         seed: seeds the env's own ``torch.Generator``.
+        right_offset: the right eye sees bank image ``index + right_offset`` (0: the left eye's image): a bank of
+            ``n`` stimuli followed by their ``n`` right-eye versions (a blurred or misaligned eye) has ``n``.
     """
 
     def __init__(
@@ -199,6 +201,7 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         batch_size=(1,),
         device="cpu",
         seed: int | None = None,
+        right_offset: int = 0,
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         self._check_common(retina, coder, actions, combine)
@@ -209,6 +212,10 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         if bank.margin < max_disparity + max_vergence:
             raise ValueError("image bank margin must cover max_disparity + max_vergence")
         self.bank, self.retina, self.coder = bank, retina, coder
+        if not 0 <= right_offset < len(bank) or (right_offset and len(bank) != 2 * right_offset):
+            raise ValueError(f"right_offset={right_offset}: a bank of {len(bank)} images holds 0 or n of 2n")
+        self.right_offset = int(right_offset)
+        self.stimuli = len(bank) - self.right_offset  # the images stimuli are drawn from
         self.actions = torch.as_tensor(list(actions), dtype=torch.float32, device=self.device)
         self.max_disparity, self.integer_disparity = float(max_disparity), bool(integer_disparity)
         self.max_vergence, self.stimulus_period = float(max_vergence), int(stimulus_period)
@@ -251,7 +258,7 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         if m == 0:
             return
         dev = self.device
-        img = torch.randint(len(self.bank), (m,), generator=self.rng, device=dev)
+        img = torch.randint(self.stimuli, (m,), generator=self.rng, device=dev)
         x0, y0 = self.bank.sample_origins(img, self.random_center, self.rng)
         if self.override_disparity is not None:
             d = self.override_disparity.to(dev, torch.float32)[idx]
@@ -269,7 +276,8 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         retinal = self._disparity - self._vergence
         two = lambda t: torch.cat([t, t])  # noqa: E731  the left views, then the right ones, in one crop
         x = two(self._x0).to(self.bank.images.dtype) + torch.cat([torch.zeros_like(retinal), retinal])  # as bank.crop
-        views = self.retina.crop(self.bank.images, two(self._index), x, two(self._y0), out=self._views)
+        index = torch.cat([self._index, self._index + self.right_offset])
+        views = self.retina.crop(self.bank.images, index, x, two(self._y0), out=self._views)
         self._views = views  # reused next step: the views live only inside this call
         pooled, errors = self.encode(views, None, learn)
         return self._observation(pooled, errors, retinal)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from motionparallax import accel
 from motionparallax.agent.nac import NaturalActorCriticLoss
@@ -26,6 +26,7 @@ from motionparallax.runtime.checkpoint import CheckpointError, checkpoint_config
 from motionparallax.runtime.schema import ConfigError, validate_config
 from motionparallax.sources.image_bank import ImageBank, min_width
 from motionparallax.sources.images import builtin_images, load_folder
+from motionparallax.sources.perturb import Perturbation, PerturbationError
 from motionparallax.sources.projection import Camera, ShiftSweeps, SweepGeometry
 
 
@@ -91,6 +92,21 @@ SOURCES = ("shift", "pybullet", "recorded", "serial")
 MIN_TEXTURE = 64  # px: the smallest image that may texture a parallax plane
 
 
+def perturbation(cfg) -> Perturbation:
+    """``cfg.perturb`` as a :class:`~motionparallax.sources.perturb.Perturbation` (a config without one: none)."""
+    try:
+        p = Perturbation.of(cfg)
+    except (PerturbationError, TypeError, ValueError) as e:
+        raise ConfigError(str(e)) from None
+    source = OmegaConf.select(cfg, "data.source")
+    if p.active and cfg.task.name != "vergence" and source in ("serial", "recorded"):
+        raise ConfigError(
+            f"perturb={p.name}: data={source} is a real camera and table, whose body cannot be changed in "
+            "software; perturb a simulated one (data=shift or data=pybullet)"
+        )
+    return p
+
+
 def check_common(cfg: DictConfig) -> None:
     """Every check of a config that can be made before any work starts; raises one :class:`ConfigError`."""
     if cfg.task.name not in TASKS:
@@ -98,6 +114,7 @@ def check_common(cfg: DictConfig) -> None:
             f"task.name={cfg.task.name!r}: choose task=vergence, task=parallax, task=parallax_thesis, task=looming or "
             "task=integrated"
         )
+    perturbation(cfg)  # a change of the body that names no change or an impossible size
     if cfg.task.name == "integrated":  # composes trained cue runs: apps/integrate.py checks them when it loads them
         for key in ("eye_baseline", "depth_min", "depth_max"):
             v = cfg.task[key]
@@ -271,6 +288,11 @@ def build_vergence_env(
     d = cfg.data
     if images is None:
         images = load_images(d, retina.view_size)
+    body = perturbation(cfg)
+    right_offset = 0
+    if body.eye_defect:  # the right eye sees its own copy of every image (blurred, moved down): index + n
+        right_offset = len(images)
+        images = list(images) + [body.right_eye(im) for im in images]
     bank = ImageBank(images, retina.view_size, shift_margin(d), device=cfg.device)
     env = VergenceEnv(
         bank,
@@ -287,7 +309,10 @@ def build_vergence_env(
         batch_size=[batch],
         device=cfg.device,
         seed=seed,
+        right_offset=right_offset,
     )
+    if right_offset:  # the native step crops both eyes from one image: the reference env, on the fused step
+        return env
     return accel.accelerate(env, backend_of(cfg))
 
 
@@ -339,7 +364,7 @@ def build_sweep_source(cfg: DictConfig, images: list[np.ndarray] | None = None):
     """The parallax sweep source of ``cfg.data.source``: ``shift`` (exact projection of image planes),
     ``pybullet`` (a rendered 3-D scene), ``recorded`` (a captured dataset) or ``serial`` (the rig, live: the
     table moves; give it back with :func:`close_source`)."""
-    geom = build_geometry(cfg.task)
+    geom = perturbation(cfg).sweep(build_geometry(cfg.task))  # the world's camera and step (perturb=)
     if cfg.data.source == "serial":
         from motionparallax.sources.rig.online import open_serial_source
 

@@ -4,7 +4,8 @@
 policy acts on next, the loop's accumulators and every RNG (Python, NumPy, torch); ``restore_run_state``
 puts them back; ``latest_checkpoint`` is what ``train.resume=auto`` resumes.  ``config_differences``
 compares the checkpoint's config with the new one: only the run-length and bookkeeping keys in
-``RESUME_FREE`` may differ.
+``RESUME_FREE`` may differ, and ``perturb.*`` — a change of the body, with which the run continues on the changed
+body rather than bit for bit (``motionparallax/apps/train.py``).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ RESUME_FREE = (
     "train.atoms_every",
     "train.objective",
     "train.objective_tail",
+    "train.calibrate",
     "data.url",
     "data.camera",
     "data.camera_timeout",
@@ -104,7 +106,7 @@ def config_differences(old, new) -> list[str]:
     a, b = _flat(old), _flat(new)
     diffs = []
     for k in sorted(set(a) | set(b)):
-        if k in RESUME_FREE:
+        if k in RESUME_FREE or k.startswith("perturb."):
             continue
         if a.get(k, "<absent>") != b.get(k, "<absent>"):
             diffs.append(f"{k}: {a.get(k, '<absent>')!r} → {b.get(k, '<absent>')!r}")

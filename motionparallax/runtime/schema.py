@@ -64,6 +64,7 @@ COMMON = {
     "train.threads": NONNEG_INT,
     "train.progress": Rule("bool"),
     "train.fused": Rule("bool"),
+    "train.calibrate": Rule("bool"),
     "train.objective": Rule("choice", choices=("final", "mean", "tail")),
     "train.objective_tail": Rule("float", lambda x: 0 < x <= 1, "in (0, 1]"),
     "coder.n_atoms": POS_INT,

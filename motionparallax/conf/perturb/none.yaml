@@ -1,0 +1,3 @@
+# The body as it was trained: no change.
+name: none
+value: null

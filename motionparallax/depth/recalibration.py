@@ -1,0 +1,184 @@
+"""Self-calibration without ground truth: after the body changes, the cues that stay valid teach the others.
+
+No depth is ever read here.  What the head knows is its own motion: the forward sweep it makes for looming carries
+it ``travel = (K − 1)·forward_step`` metres nearer every scene, so any cue's depth of a scene seen from the sweep's
+start and from its end must differ by exactly ``travel``.  A cue whose depth head no longer fits the body reads a
+changed depth scale (``f·b`` changed under it) and fails that test: its **motion gain**, the median over scenes of
+``(d_start − d_end) / travel``, leaves 1.  This tells the valid cues from the stale ones even where two stale cues
+agree with each other against the one valid cue (a new lens scales stereo and parallax alike; only looming keeps
+its scale) — agreement alone would then trust the wrong two.
+
+One round (:meth:`Recalibrator.round`) on unlabelled scenes, each looked at from both ends of the forward travel:
+
+1. every cue reads every look (its depth, its confidence, its raw eye reading: vergence or sweep shift);
+2. the eyes' resting points move to the middle of what they now settle on (the stereo start, the sweeps' start
+   shift), so a changed disparity range stays within their reach;
+3. each cue's motion gain; the cues within ``tolerance`` of 1 are valid;
+4. the reference depth of a look is the fusion of the valid cues only (the others' confidence set to 0);
+5. each invalid cue's depth head is refitted on its own readings against the reference (the chapter-3 network and
+   Levenberg–Marquardt fit) — on the looks of every round since the change — and so is its variance model in the
+   fusion.
+
+Where no cue passes, nothing is refitted and the round says so.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from motionparallax.depth.fusion import STUDENT_NU, _fit_cue, _inputs
+from motionparallax.depth.head import fit_depth_head
+
+MIN_CONFIDENCE = 0.0  # a look counts towards a cue's motion gain where the cue's confidence exceeds this at both ends
+# (0: wherever the cue does not reject its own reading; the stereo confidences are small numbers, ~0.01–0.05)
+MIN_LOOKS = 8  # fewer confident looks than this: the cue's gain is unknown (NaN), and it is not trusted
+
+
+@dataclass
+class RoundReport:
+    """One round's outcome: each cue's motion gain and confident looks, which cues taught (``valid``) and which were
+    refitted,
+    the eyes' new resting points, and the refitted heads' fit errors against the reference (m)."""
+
+    gains: dict[str, float]
+    looks: dict[str, int]
+    valid: list[str]
+    refit: list[str]
+    starts: dict[str, float] = field(default_factory=dict)
+    refit_mae_m: dict[str, float] = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {
+            "gains": self.gains,
+            "looks": self.looks,
+            "valid": self.valid,
+            "refit": self.refit,
+            "starts": self.starts,
+            "refit_mae_m": self.refit_mae_m,
+        }
+
+
+def raw_reading(readings: dict, cue: str) -> torch.Tensor:
+    """A cue's eye reading, what its depth head reads: the stereo vergence (px), a sweep's shift (px)."""
+    if cue == "stereo":
+        return readings["stereo_vergence"][0].double()
+    return readings[f"{cue}_reading"].shift.double()
+
+
+def motion_gains(start: dict, end: dict, cues, travel: float) -> tuple[dict[str, float], dict[str, int]]:
+    """Each cue's median ``(d_start − d_end) / travel`` over the looks it is confident of at both ends."""
+    gains, looks = {}, {}
+    for c in cues:
+        (d0, k0), (d1, k1) = start[c], end[c]
+        ok = (k0 > MIN_CONFIDENCE) & (k1 > MIN_CONFIDENCE) & torch.isfinite(d0) & torch.isfinite(d1)
+        looks[c] = int(ok.sum())
+        gains[c] = float(((d0 - d1)[ok] / travel).median()) if looks[c] >= MIN_LOOKS else float("nan")
+    return gains, looks
+
+
+def resting_point(values: torch.Tensor) -> float:
+    """The middle of the 5th to 95th percentile of where an eye settled: its new start."""
+    v = values[torch.isfinite(values)].double()
+    lo, hi = torch.quantile(v, 0.05), torch.quantile(v, 0.95)
+    return float(0.5 * (lo + hi))
+
+
+def settle_starts(est, start: dict, end: dict, min_move: float = 2.0) -> dict[str, float]:
+    """Move each eye's start to the middle of its settled readings where that is ``min_move`` px or more away."""
+    moved = {}
+    for c in est.cues:
+        both = torch.cat([raw_reading(start, c), raw_reading(end, c)])
+        if both.numel() < MIN_LOOKS:
+            continue
+        new = resting_point(both)
+        if c == "stereo":
+            if abs(new - est.stereo.start) >= min_move:
+                est.stereo.start = new
+                moved[c] = new
+        else:
+            s = est.sweeps[c].settings
+            new = float(np.clip(new, 0.0, s["max_shift"]))
+            if abs(new - s["start_shift"]) >= min_move:
+                s["start_shift"] = new
+                moved[c] = new
+    return moved
+
+
+def cue_head(est, cue: str):
+    return est.stereo_head if cue == "stereo" else est.sweeps[cue].head
+
+
+@torch.no_grad()
+def reference_depth(est, readings: dict, valid: list[str]) -> torch.Tensor:
+    """The fusion of the ``valid`` cues only, ``(N,)`` (NaN where none of them is confident)."""
+    depth, conf = est.table(readings)
+    keep = torch.tensor([c in valid for c in est.cues])
+    conf = torch.where(keep.unsqueeze(0), conf, torch.zeros_like(conf))
+    fused = est.fusion(depth, conf)
+    return torch.where(fused.confidence > 0, fused.depth_m, torch.full_like(fused.depth_m, float("nan")))
+
+
+class Recalibrator:
+    """Rounds of recalibration after one change of the body (see the module's docstring).
+
+    A cue that fails the motion test becomes a **student**: from then on its head is refitted every round on all
+    the looks gathered since the change (its reading then, against the reference then), so the reference's
+    scene-to-scene noise averages out as the data grow; the **teachers** are the cues that pass and were never
+    students — a refitted cue passes the test too, but teaching itself would only keep its own errors.
+    """
+
+    def __init__(self, est, travel: float, *, tolerance: float = 0.1, generator=None, max_epochs=1000, max_fail=6):
+        self.est, self.travel, self.tolerance = est, float(travel), float(tolerance)
+        self.generator, self.max_epochs, self.max_fail = generator, int(max_epochs), int(max_fail)
+        self.students: list[str] = []
+        self.data: dict[str, list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]] = {}  # (reading, ref, conf)
+
+    def round(self, read_looks) -> RoundReport:
+        """One round on ``read_looks() → (start, end)`` (:meth:`IntegratedEstimator.read_cues` of the scenes from
+        the forward travel's two ends); refits the students' heads in place."""
+        est = self.est
+        start, end = read_looks()
+        starts = settle_starts(est, start, end)
+        if starts:  # the eyes start elsewhere now: read again from there
+            start, end = read_looks()
+        gains, looks = motion_gains(start, end, est.cues, self.travel)
+        valid = [c for c in est.cues if np.isfinite(gains[c]) and abs(gains[c] - 1.0) <= self.tolerance]
+        for c in est.cues:
+            if c not in valid and c not in self.students:
+                self.students.append(c)
+        teachers = [c for c in valid if c not in self.students]
+        report = RoundReport(gains, looks, teachers, [], starts)
+        if not teachers:
+            return report
+        refs = torch.cat([reference_depth(est, start, teachers), reference_depth(est, end, teachers)]).double()
+        for c in self.students:
+            q = torch.cat([raw_reading(start, c), raw_reading(end, c)])
+            conf = torch.cat([start[c][1], end[c][1]]).double()
+            self.data.setdefault(c, []).append((q, refs, conf))
+            q, ref, conf = (torch.cat(x) for x in zip(*self.data[c]))
+            ok = torch.isfinite(ref) & torch.isfinite(q)
+            if int(ok.sum()) < MIN_LOOKS:
+                continue
+            head = cue_head(est, c)
+            fit_depth_head(head, q[ok], ref[ok], max_epochs=self.max_epochs, max_fail=self.max_fail,
+                           generator=self.generator)  # fmt: skip
+            with torch.no_grad():
+                d = head(q[ok].to(head.input_mean.dtype).reshape(-1, 1)).reshape(-1).double()
+            residual = d - ref[ok]
+            report.refit_mae_m[c] = float(residual.abs().mean())
+            refit_variance(est.fusion, c, residual, d, conf[ok])
+            report.refit.append(c)
+        return report
+
+
+def refit_variance(fusion, cue: str, residual: torch.Tensor, depth: torch.Tensor, confidence: torch.Tensor) -> None:
+    """A refitted cue's variance model (fusion's ``log σ² = a + b·log k + g·log d``) fitted on its residuals against the
+    reference, as :func:`~motionparallax.depth.fusion.fit_fusion` fits it on known depths."""
+    i = fusion.cues.index(cue)
+    x_conf, x_depth = _inputs(depth.reshape(-1), confidence.reshape(-1))
+    params = _fit_cue(residual.double(), torch.stack([x_conf, x_depth], 1), STUDENT_NU, 200)
+    with torch.no_grad():
+        fusion.log_var_bias[i], fusion.log_var_slope[i], fusion.log_var_depth[i] = params

@@ -1,0 +1,190 @@
+"""Self-calibration: changes of the body (perturb=), resuming onto a changed body, the motion test and the
+ground-truth-free recalibration run."""
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from motionparallax.apps.train import run_training
+from motionparallax.depth.recalibration import motion_gains
+from motionparallax.runtime.checkpoint import load_checkpoint
+from motionparallax.sources.binocular import HeadGeometry
+from motionparallax.sources.perturb import Perturbation, PerturbationError
+from motionparallax.sources.projection import Camera, SweepGeometry
+
+SMALL = ["data.builtin_count=3", "data.builtin_size=200", "train.progress=false"]
+
+
+def _compose(overrides):
+    from hydra import compose, initialize_config_dir
+
+    from motionparallax.runtime.cli import CONF_DIR
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose("config", overrides)
+
+
+def test_perturbations_change_the_world_not_the_names():
+    cam = Camera.from_fov(640, 480, 60.0)
+    lateral, forward = SweepGeometry(cam), SweepGeometry(cam, motion="forward")
+    step = Perturbation("lateral_step", 0.07)
+    assert step.sweep(lateral).baseline == 0.07 and step.sweep(forward).baseline == 0.10  # forward steps stay
+    lens = Perturbation("focal", 0.8)
+    assert lens.sweep(forward).camera.focal_px == pytest.approx(0.8 * cam.focal_px)
+    head = HeadGeometry(cam)
+    assert Perturbation("eye_baseline", 0.08).head(head).eye_baseline == 0.08
+    assert step.head(head).lateral_step == 0.07 and step.head(head).forward_step == 0.10
+    assert lens.head(head).disparity_px(1.0) == pytest.approx(0.8 * head.disparity_px(1.0))
+    assert Perturbation().head(head) == head and not Perturbation().active
+
+    rng = np.random.default_rng(0)
+    img = rng.random((60, 80)).astype(np.float32)
+    blurred = Perturbation("blur", 2.0).right_eye(img)
+    assert blurred.shape == img.shape and blurred.std() < 0.5 * img.std()
+    low = Perturbation("misalign", 1.0).right_eye(img)
+    np.testing.assert_allclose(low[11:50], img[10:49], atol=1e-5)  # the content one row lower
+    assert Perturbation("lateral_step", 0.07).right_eye(img) is img
+
+    for name, value in (("focal", -1.0), ("blur", 0.0), ("lateral_step", None), ("squint", 1.0)):
+        with pytest.raises(PerturbationError, match="perturb"):
+            Perturbation(name, value)
+
+
+def test_bad_perturbation_is_one_line(subprocess_env, tmp_path):
+    cmd = [sys.executable, "-m", "motionparallax.apps.train", "perturb=focal", "perturb.value=-2"]
+    r = subprocess.run([*cmd, f"hydra.run.dir={tmp_path}"], capture_output=True, text=True, env=subprocess_env,
+                       timeout=120)  # fmt: skip
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "perturb.value=-2.0: perturb=focal needs the factor on the focal length" in r.stderr.strip().splitlines()[-1]
+
+
+def test_right_eye_defect_reaches_the_right_views_only():
+    from motionparallax.runtime.factory import build_coder, build_retina, build_vergence_env
+
+    cfg = _compose([*SMALL, "perturb=misalign", "perturb.value=1", "coder=mp"])
+    retina = build_retina(cfg.coder)
+    coder = build_coder(cfg.coder, retina, torch.Generator().manual_seed(0))
+    env = build_vergence_env(cfg, retina, coder, batch=3, seed=0, learn_coder=False)
+    assert env.right_offset == 3 and env.stimuli == 3 and len(env.bank) == 6
+    env.override_disparity = torch.zeros(3)
+    env.reset()
+    assert int(env._index.max()) < 3  # stimuli are drawn from the left eye's images only
+    body = Perturbation("misalign", 1.0)
+    for i in range(3):
+        k, x, y = int(env._index[i]), int(env._x0[i]), int(env._y0[i])
+        s = env.bank.view
+        left = env.bank.images[k, y : y + s, x : x + s]
+        right = torch.from_numpy(body.right_eye(env.bank.images[k].numpy()))[y : y + s, x : x + s]
+        assert torch.equal(env.bank.images[k + 3, y : y + s, x : x + s], right) and not torch.equal(left, right)
+
+
+def test_resume_onto_a_changed_body(tmp_path):
+    first = tmp_path / "before"
+    run_training(_compose([*SMALL, "train.steps=20", "train.log_every=10"]), first)
+    after = tmp_path / "after"
+    cfg = _compose([*SMALL, "train.steps=40", "train.log_every=10", f"train.resume={first}", "perturb=blur"])
+    summary = run_training(cfg, after)
+    assert summary["steps"] == 40 and summary["body_changes"] == [
+        {"step": 20, "before": {"name": "none", "value": None}, "after": {"name": "blur", "value": 2.0}}
+    ]
+    ck = load_checkpoint(after / "checkpoints" / "last.pt")
+    assert ck["step"] == 40 and "perturb" in ck["config"] and ck["body_changes"][0]["after"]["name"] == "blur"
+    # A change of anything else is still refused, and the changed run resumes bit for bit as any run.
+    from motionparallax.runtime.schema import ConfigError
+
+    with pytest.raises(ConfigError, match="agent.alpha"):
+        run_training(_compose([*SMALL, "train.steps=40", f"train.resume={first}", "agent.alpha=0.5"]), tmp_path / "x")
+    again = _compose([*SMALL, "train.steps=50", "train.log_every=10", f"train.resume={after}", "perturb=blur"])
+    assert run_training(again, tmp_path / "again")["resumed_from"]["step"] == 40
+
+
+def test_motion_gain_tells_a_scaled_cue():
+    rng = np.random.default_rng(0)
+    z = torch.from_numpy(rng.uniform(1.4, 2.0, 50))
+    noise = lambda: torch.from_numpy(rng.normal(0, 0.01, 50))  # noqa: E731
+    one = torch.ones(50)
+    start = {"good": (z + noise(), one), "scaled": (1.25 * z + noise(), one), "blind": (z, torch.zeros(50))}
+    end = {"good": (z - 0.4 + noise(), one), "scaled": (1.25 * (z - 0.4) + noise(), one), "blind": (z - 0.4, one)}
+    gains, looks = motion_gains(start, end, ["good", "scaled", "blind"], 0.4)
+    assert gains["good"] == pytest.approx(1.0, abs=0.05) and gains["scaled"] == pytest.approx(1.25, abs=0.05)
+    assert np.isnan(gains["blind"]) and looks == {"good": 50, "scaled": 50, "blind": 0}
+
+
+@pytest.fixture(scope="module")
+def integrated_run(tmp_path_factory):
+    runs = {}
+    for name, over in {
+        "stereo": ["train.steps=20", "train.log_every=10"],
+        "parallax": ["task=parallax", "train.steps=40", "train.log_every=20", "task.depth.calibration_sweeps=2"],
+    }.items():
+        runs[name] = tmp_path_factory.mktemp(name)
+        run_training(_compose([*over, *SMALL]), runs[name])
+    out = tmp_path_factory.mktemp("integrated")
+    cues = [f"task.cues.stereo={runs['stereo']}", f"task.cues.parallax={runs['parallax']}"]
+    small = ["task.calibration.per_class=3", "task.calibration.classes=[photo]", "task.calibration.stereo_per_depth=2"]
+    run_training(_compose(["task=integrated", *cues, *small, *SMALL]), out)
+    return out
+
+
+SELFCAL = ["train.steps=20", "selfcal.every=10", "selfcal.scenes=10", "selfcal.eval_scenes=4", *SMALL]
+
+
+@pytest.mark.slow
+def test_selfcal_run_reads_no_ground_truth(integrated_run, tmp_path, monkeypatch):
+    from motionparallax.apps import selfcal
+    from motionparallax.apps.integrate import load_integrated
+
+    over = [f"train.resume={integrated_run}", "perturb=eye_baseline", "perturb.value=0.08", *SELFCAL]
+    out = tmp_path / "sc"
+    summary = run_training(_compose(over), out)
+    assert summary["selfcal"] and summary["steps_after_change"] == 20
+    assert summary["body_change"]["after"] == {"name": "eye_baseline", "value": 0.08}
+    rec = json.loads((out / "recovery.json").read_text())
+    assert [r["step"] for r in rec["rows"]] == [0, 10, 20]
+    assert set(rec["rows"][-1]["round"]["gains"]) == {"stereo", "parallax"}
+    assert (out / "recovery.png").stat().st_size > 1000
+    for cue in ("stereo", "parallax"):  # each cue's own training went on, 20 steps past its end
+        ck = load_checkpoint(out / "cues" / cue / "checkpoints" / "last.pt")
+        assert ck["body_changes"][0]["after"]["name"] == "eye_baseline"
+        assert ck["step"] == load_checkpoint(out / "cues" / cue / "before_change.pt")["step"] + 20
+    # and no cue's head was fitted on known depths on the way: the parallax checkpoint keeps the one it had
+    old = load_checkpoint(out / "cues" / "parallax" / "before_change.pt")["depth_head"]
+    new = load_checkpoint(out / "cues" / "parallax" / "checkpoints" / "last.pt")["depth_head"]
+    assert all(torch.equal(old[k], new[k]) for k in old)
+    cfg, est = load_integrated(out)
+    assert est.body == Perturbation("eye_baseline", 0.08) and est.world.eye_baseline == 0.08
+    assert est.head.eye_baseline == 0.065  # what the agent was built for; the world is what changed
+
+    # Every depth the run could read replaced by NaN: the same heads, fusion and eyes; only the report is lost.
+    real = selfcal.make_looks
+
+    def blind(*args, **kwargs):
+        looks = real(*args, **kwargs)
+        return replace(looks, depth_m=np.full_like(looks.depth_m, np.nan))
+
+    monkeypatch.setattr(selfcal, "make_looks", blind)
+    out2 = tmp_path / "sc_blind"
+    summary2 = run_training(_compose(over), out2)
+    assert np.isnan(summary2["final"]["depth_mae_m"]["fused"])
+    a = torch.load(out / "integrated.pt", weights_only=True)
+    b = torch.load(out2 / "integrated.pt", weights_only=True)
+    assert a["starts"] == b["starts"]
+    for key in ("stereo_head", "fusion"):
+        assert all(torch.equal(a[key][k], b[key][k]) for k in a[key]), key
+    for k, v in a["sweep_heads"]["parallax"].items():
+        assert torch.equal(v, b["sweep_heads"]["parallax"][k])
+
+
+def test_selfcal_refuses_no_change(integrated_run, tmp_path):
+    from motionparallax.runtime.schema import ConfigError
+
+    with pytest.raises(ConfigError, match="name the change"):
+        run_training(_compose([f"train.resume={integrated_run}", *SELFCAL]), tmp_path / "x")
+    with pytest.raises(ConfigError, match="selfcal.every=0"):
+        over = [f"train.resume={integrated_run}", "perturb=blur", *SELFCAL, "selfcal.every=0"]
+        run_training(_compose(over), tmp_path / "y")
