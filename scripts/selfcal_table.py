@@ -68,7 +68,11 @@ def main(argv=None) -> int:
     for row in rows:
         ref = starts.get((row["change"]["name"], row["seed"]))
         if ref is not None:
-            m = evaluate_run(ref, row["settings"], row["seed"])
+            try:
+                m = evaluate_run(ref, row["settings"], row["seed"])
+            except ValueError as e:  # CheckpointError, ConfigError: one line
+                print(f"error: --from-start {ref}: {e}", file=sys.stderr)
+                return 2
             row["from_start"] = {"run": str(ref), "fixation_px": m["fixation_px"],
                                  "mae_cm": {k: 100 * v for k, v in m["depth_mae_m"].items()}}  # fmt: skip
     print("| change | seed | cue | fixation px: before → changed → after | MAE cm: before → changed → after "

@@ -64,23 +64,30 @@ def test_bad_perturbation_is_one_line(subprocess_env, tmp_path):
 
 
 def test_right_eye_defect_reaches_the_right_views_only():
-    from motionparallax.runtime.factory import build_coder, build_retina, build_vergence_env
+    from motionparallax import accel
+    from motionparallax.envs.vergence import feature_count
+    from motionparallax.runtime.factory import build_agent, build_coder, build_env, build_retina
 
     cfg = _compose([*SMALL, "perturb=misalign", "perturb.value=1", "coder=mp"])
     retina = build_retina(cfg.coder)
     coder = build_coder(cfg.coder, retina, torch.Generator().manual_seed(0))
-    env = build_vergence_env(cfg, retina, coder, batch=3, seed=0, learn_coder=False)
+    env = build_env(cfg, retina, coder, batch=3, seed=0, learn_coder=False)
+    agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), "cpu", torch.Generator().manual_seed(0))
+    accel.select_step(cfg, env, agent)  # the training path: whatever implementation it picks must see the defect
     assert env.right_offset == 3 and env.stimuli == 3 and len(env.bank) == 6
+    assert getattr(env, "step_args", lambda: None)() is None  # not the one-call native step (one image per pair)
     env.override_disparity = torch.zeros(3)
     env.reset()
     assert int(env._index.max()) < 3  # stimuli are drawn from the left eye's images only
     body = Perturbation("misalign", 1.0)
+    s = env.bank.view
     for i in range(3):
         k, x, y = int(env._index[i]), int(env._x0[i]), int(env._y0[i])
-        s = env.bank.view
         left = env.bank.images[k, y : y + s, x : x + s]
         right = torch.from_numpy(body.right_eye(env.bank.images[k].numpy()))[y : y + s, x : x + s]
         assert torch.equal(env.bank.images[k + 3, y : y + s, x : x + s], right) and not torch.equal(left, right)
+        # what the eyes were shown on the training path: the left crop of the image, the right of its copy
+        assert torch.allclose(env._views[i], left) and torch.allclose(env._views[3 + i], right)
 
 
 def test_resume_onto_a_changed_body(tmp_path):
@@ -97,7 +104,9 @@ def test_resume_onto_a_changed_body(tmp_path):
     # A change of anything else is still refused, and the changed run resumes bit for bit as any run.
     from motionparallax.runtime.schema import ConfigError
 
-    with pytest.raises(ConfigError, match="agent.alpha"):
+    (first / ".hydra").mkdir()
+    (first / ".hydra" / "overrides.yaml").write_text("- train.steps=20\n- data.builtin_count=3\n")
+    with pytest.raises(ConfigError, match="agent.alpha.*made with: train.steps=20 data.builtin_count=3 — repeat"):
         run_training(_compose([*SMALL, "train.steps=40", f"train.resume={first}", "agent.alpha=0.5"]), tmp_path / "x")
     again = _compose([*SMALL, "train.steps=50", "train.log_every=10", f"train.resume={after}", "perturb=blur"])
     assert run_training(again, tmp_path / "again")["resumed_from"]["step"] == 40
@@ -138,7 +147,17 @@ SELFCAL = ["train.steps=20", "selfcal.every=10", "selfcal.scenes=10", "selfcal.e
 def test_selfcal_run_reads_no_ground_truth(integrated_run, tmp_path, monkeypatch):
     from motionparallax.apps import selfcal
     from motionparallax.apps.integrate import load_integrated
+    from motionparallax.depth import recalibration
 
+    # Cues this small (20–40 training steps) read depth too poorly for the motion test to decide anything; the
+    # decision is tested above, so here it is fixed — stereo fails, parallax teaches — and the rest runs for real.
+    real_gains = recalibration.motion_gains
+
+    def fixed_gains(start, end, cues, travel):
+        gains, looks = real_gains(start, end, cues, travel)
+        return {c: 0.7 if c == "stereo" else 1.0 for c in gains}, looks
+
+    monkeypatch.setattr(recalibration, "motion_gains", fixed_gains)
     over = [f"train.resume={integrated_run}", "perturb=eye_baseline", "perturb.value=0.08", *SELFCAL]
     out = tmp_path / "sc"
     summary = run_training(_compose(over), out)
@@ -146,6 +165,8 @@ def test_selfcal_run_reads_no_ground_truth(integrated_run, tmp_path, monkeypatch
     assert summary["body_change"]["after"] == {"name": "eye_baseline", "value": 0.08}
     rec = json.loads((out / "recovery.json").read_text())
     assert [r["step"] for r in rec["rows"]] == [0, 10, 20]
+    refits = [c for r in rec["rows"][1:] for c in r["round"]["refit"]]
+    assert refits == ["stereo", "stereo"] and rec["rows"][1]["round"]["valid"] == ["parallax"]
     assert set(rec["rows"][-1]["round"]["gains"]) == {"stereo", "parallax"}
     assert (out / "recovery.png").stat().st_size > 1000
     for cue in ("stereo", "parallax"):  # each cue's own training went on, 20 steps past its end
@@ -173,6 +194,12 @@ def test_selfcal_run_reads_no_ground_truth(integrated_run, tmp_path, monkeypatch
     assert np.isnan(summary2["final"]["depth_mae_m"]["fused"])
     a = torch.load(out / "integrated.pt", weights_only=True)
     b = torch.load(out2 / "integrated.pt", weights_only=True)
+    orig = torch.load(integrated_run / "integrated.pt", weights_only=True)
+    heads = {"stereo": (a["stereo_head"], orig["stereo_head"])}
+    heads["parallax"] = (a["sweep_heads"]["parallax"], orig["cues"]["parallax"]["depth_head"])
+    for c in set(refits):  # a refitted head is another head than the run started with
+        new, old = heads[c]
+        assert not all(torch.allclose(new[k].double(), old[k].double()) for k in new), c
     assert a["starts"] == b["starts"]
     for key in ("stereo_head", "fusion"):
         assert all(torch.equal(a[key][k], b[key][k]) for k in a[key]), key

@@ -273,8 +273,8 @@ class NativeVergenceEnv(VergenceEnv):
 
     def _coding(self) -> ops.CodingArgs | None:
         coding = getattr(self.coder, "coding", None)
-        if coding is None or self.bank.images.device.type != "cpu":
-            return None
+        if coding is None or self.bank.images.device.type != "cpu" or self.right_offset:
+            return None  # (the native crop takes both eyes from one image: a right eye of its own runs in torch)
         return coding(self.retina, self.combine)
 
     def step_args(self) -> ops.EnvArgs | None:

@@ -33,7 +33,7 @@ from motionparallax.depth.disparity import VergenceAgent
 from motionparallax.envs.parallax import SWEEP_TASKS
 from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint, load_state
 from motionparallax.runtime.cli import CONF_DIR, run_app
-from motionparallax.runtime.factory import build_vergence_env, load_trained, seed_everything
+from motionparallax.runtime.factory import build_geometry, build_vergence_env, load_trained, seed_everything
 from motionparallax.runtime.schema import ConfigError, check_overrides
 
 
@@ -262,6 +262,7 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
     from motionparallax.envs.parallax import depth_schedule
 
     t = tcfg.task
+    belief = build_geometry(t)
     rng = np.random.default_rng(int(cfg.seed))
     p = cfg.parallax
     train_depths = depth_schedule(float(t.depth_min), float(t.depth_max), float(t.depth_step)) * int(p.sweeps_per_depth)
@@ -274,7 +275,7 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
         d, reading, ev = read_depths(tcfg, retina, coder, agent, source, depths, rng, evidence=True)
         est = head(reading.shift.unsqueeze(-1)).squeeze(-1)
         errors = fixation_errors(reading, d, source.geometry)
-        conf = confidence_from_evidence(ev, est, source.geometry, reading.clamped)
+        conf = confidence_from_evidence(ev, est, belief, reading.clamped)  # the agent's own geometry
         out[name] = {"d": d, "est": est, "first_pair": errors[:, 0], "all_pairs": errors, "conf": conf, "ev": ev}
         out[name]["clamped"] = reading.clamped.cpu()
     tr, rd = out["training"], out["random"]

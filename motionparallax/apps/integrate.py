@@ -257,6 +257,14 @@ def _compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
     cues = _cue_checkpoints(t.cues)
     est = build_estimator(t, cues, cfg.device)
     est.body = perturbation(cfg)  # a body changed from the cues' config (the eyes' defect): calibrated as it is
+    for name, ck in cues.items():  # a cue trained on a changed body belongs on that body
+        trained_on = Perturbation.of(OmegaConf.create(ck["config"]))
+        if trained_on.active and trained_on != est.body:
+            raise ConfigError(
+                f"task.cues.{name} was trained with perturb={trained_on} but the head is composed with "
+                f"perturb={est.body}: compose on the cue's body, perturb={trained_on.name} "
+                f"perturb.value={trained_on.value:g}"
+            )
     lo, hi = _depth_range(t)
     sweep_cfg = OmegaConf.create(cues[next(n for n in SWEEP_CUES if n in cues)]["config"])
     images = load_textures(sweep_cfg.data)  # the cues' training images: never the evaluation's photographs

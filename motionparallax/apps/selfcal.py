@@ -41,7 +41,7 @@ from motionparallax.runtime.schema import ConfigError
 from motionparallax.sources.cue_conflict import cue_conflict_set
 from motionparallax.sources.perturb import Perturbation
 
-DEFAULTS = {"every": 5000, "recalibrate": True, "scenes": 80, "tolerance": 0.1, "eval_scenes": 60, "eval_images": None}
+DEFAULTS = {"every": 5000, "recalibrate": True, "scenes": 60, "tolerance": 0.1, "eval_scenes": 60, "eval_images": None}
 
 
 @dataclass
@@ -71,9 +71,10 @@ def selfcal_settings(cfg: DictConfig) -> dict:
 
 
 # --- the cues keep learning ------------------------------------------------------------------------------------
-def continue_cue(ck_path: Path, body: Perturbation, steps: int, out_dir: Path, threads: int) -> dict:
+def continue_cue(ck_path: Path, body: Perturbation, steps: int, out_dir: Path) -> tuple[dict, str | None]:
     """Continue the cue checkpoint at ``ck_path`` on ``body`` until step ``steps`` (its coder and policy learning as
-    on its own task; its depth head kept, not refitted on known depths); returns the new checkpoint."""
+    on its own task, with its own threads and device; its depth head kept, not refitted on known depths); returns
+    the new checkpoint and the signal that interrupted the chunk (None: it ran to the end)."""
     from motionparallax.apps.train import run_training
     from motionparallax.runtime.checkpoint import load_checkpoint
 
@@ -86,8 +87,8 @@ def continue_cue(ck_path: Path, body: Perturbation, steps: int, out_dir: Path, t
         cfg.train.calibrate = False
         cfg.train.progress = False
         cfg.train.checkpoint_every = max(int(steps), 1)
-    run_training(cfg, out_dir)
-    return load_checkpoint(out_dir / "checkpoints" / "last.pt")
+    summary = run_training(cfg, out_dir)
+    return load_checkpoint(out_dir / "checkpoints" / "last.pt"), summary.get("interrupted")
 
 
 # --- scenes ------------------------------------------------------------------------------------------------------
@@ -232,8 +233,7 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
 
     t0 = time.perf_counter()
     out_dir.mkdir(parents=True, exist_ok=True)
-    threads = int(cfg.train.threads or 1)
-    torch.set_num_threads(threads)
+    torch.set_num_threads(int(cfg.train.threads or 1))  # the readings; each cue trains with its own threads
     run = Path(str(cfg.train.resume))
     run_cfg, est = load_integrated(run, cfg.device)
     body = perturbation(cfg)
@@ -292,15 +292,19 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
         cue_paths[name] = d / "before_change.pt"
         save_checkpoint(cue_paths[name], c)
     step0 = {n: int(c["step"]) for n, c in cues.items()}
-    done = 0
-    while done < steps_after:
+    done, interrupted = 0, None
+    while done < steps_after and interrupted is None:
         done = min(done + every, steps_after)
         for name in cues:
-            new = continue_cue(cue_paths[name], body, step0[name] + done, out_dir / "cues" / name, threads)
+            new, interrupted = continue_cue(cue_paths[name], body, step0[name] + done, out_dir / "cues" / name)
+            if interrupted:  # SIGINT/SIGTERM: the cue saved its state; stop here, report what was done
+                break
             cue_paths[name] = out_dir / "cues" / name / "checkpoints" / "last.pt"
             cues[name] = {k: new[k] for k in ("format", "version", "step", "config", "coder", "agent", "depth_head")
                           if k in new}  # fmt: skip
             reload_cue(est, name, cues[name], cfg.device)
+        if interrupted:
+            break
         report = None
         if settings["recalibrate"]:
             looks = make_looks(est, images, int(settings["scenes"]), est.head.frames - 1, rng, labelled=False)
@@ -313,7 +317,9 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
     title = f"{body} after {run.name}"
     plot_recovery(rows, before, out_dir / "recovery.png", title)
     payload = integrated_checkpoint(est, cues, run_cfg, body)
-    payload["body_changes"] = [{"before": before_body.as_dict(), "after": body.as_dict(), "steps_after": done}]
+    payload["body_changes"] = [
+        {"before": before_body.as_dict(), "after": body.as_dict(), "steps_after": rows[-1]["step"]}
+    ]
     atomic_write_bytes(out_dir / "integrated.pt", lambda f: f.write(checkpoint_bytes(payload)))
     recovery = {"before": before, "rows": rows, "eval_images": described, "settings": settings}
     atomic_write_bytes(out_dir / "recovery.json", lambda f: f.write(json.dumps(recovery, indent=2).encode()))
@@ -324,7 +330,7 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
         "resumed_from": str(run),
         "seed": seed,
         "body_change": {"before": before_body.as_dict(), "after": body.as_dict()},
-        "steps_after_change": done,
+        "steps_after_change": rows[-1]["step"],
         "recalibrate": bool(settings["recalibrate"]),
         "before": before,
         "after_change": {k: rows[0][k] for k in ("fixation_px", "depth_mae_m")},
@@ -335,6 +341,8 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
         "objective": "fused_mae_m",
         "fused_mae_m": final["depth_mae_m"]["fused"],
     }
+    if interrupted:
+        summary.update({"interrupted": interrupted, "planned_steps_after_change": steps_after})
     atomic_write_bytes(out_dir / "summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
     return summary
 

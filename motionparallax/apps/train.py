@@ -215,11 +215,28 @@ def load_resume(cfg: DictConfig, out_dir: Path, device) -> tuple[dict | None, Pa
         )
     diffs = config_differences(checkpoint_config(ck), cfg)
     if diffs:
+        made = run_overrides(path)
         raise ConfigError(
             f"train.resume={asked}: the checkpoint was trained with another config; "
-            "only " + ", ".join(RESUME_FREE) + " may change. Differences: " + "; ".join(diffs)
+            "only "
+            + ", ".join(RESUME_FREE)
+            + " (and perturb=) may change. Differences: "
+            + "; ".join(diffs)
+            + (f". The run was made with: {' '.join(made)} — repeat those" if made else "")
         )
     return ck, path
+
+
+def run_overrides(checkpoint: Path) -> list[str]:
+    """The command-line overrides of the run a checkpoint belongs to (its ``.hydra/overrides.yaml``), if recorded."""
+    for run_dir in (checkpoint, checkpoint.parent, checkpoint.parent.parent):
+        f = run_dir / ".hydra" / "overrides.yaml"
+        if f.is_file():
+            try:
+                return [str(o) for o in OmegaConf.load(f) if not str(o).startswith(("train.resume", "hydra."))]
+            except Exception:  # noqa: BLE001 - a damaged record only loses the hint
+                return []
+    return []
 
 
 def changed_body(resume: dict | None, cfg: DictConfig) -> dict | None:
@@ -581,7 +598,8 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
                 f"({type(e).__name__}: {' '.join(str(e).split())[:200]})"
             ) from None
         log.trials.extend(past_trials)
-        extra.update({k: resume[k] for k in ("depth_head", "depth_data", "body_changes") if k in resume})
+        if "body_changes" in resume:  # a run on a changed body keeps its (stale) head until it is recalibrated
+            extra.update({k: resume[k] for k in ("depth_head", "depth_data", "body_changes") if k in resume})
         start = int(resume["step"]) + 1
         checkpoints.last_good = str(resume_path)
     checkpoints.check_disk(start - 1, td, log, steps, int(cfg.train.checkpoint_every))

@@ -19,7 +19,7 @@ import torch
 from motionparallax.depth.head import DepthHead, fit_depth_head
 from motionparallax.depth.readout import SweepReading, fixation_errors, render_sweeps, track_sweeps
 from motionparallax.envs.parallax import depth_schedule
-from motionparallax.runtime.factory import parallax_shifts
+from motionparallax.runtime.factory import build_geometry, parallax_shifts
 
 
 def sweep_settings(cfg, geom) -> dict:
@@ -47,7 +47,8 @@ def read_depths(
     :class:`~motionparallax.depth.sweep_confidence.SweepEvidence`."""
     from motionparallax.depth.sweep_confidence import SweepEvidence, q_range, sweep_evidence
 
-    kw = sweep_settings(cfg, source.geometry)
+    belief = build_geometry(cfg.task)  # the agent reads as it was built; the source renders the body as it is
+    kw = sweep_settings(cfg, belief)
     min_radius = float(cfg.task.get("min_radius") or 0.0)
     parts, evs = [], []
     depths = [float(d) for d in depths]
@@ -68,9 +69,9 @@ def read_depths(
                     coder,
                     combine=kw["combine"],
                     max_shift=kw["max_shift"],
-                    q_range=q_range(cfg.task, source.geometry),
+                    q_range=q_range(cfg.task, belief),
                     average_from=kw["average_from"],
-                    geometry=source.geometry,
+                    geometry=belief,
                 )
             )
     if evidence:

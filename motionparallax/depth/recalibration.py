@@ -115,7 +115,7 @@ def cue_head(est, cue: str):
 def reference_depth(est, readings: dict, valid: list[str]) -> torch.Tensor:
     """The fusion of the ``valid`` cues only, ``(N,)`` (NaN where none of them is confident)."""
     depth, conf = est.table(readings)
-    keep = torch.tensor([c in valid for c in est.cues])
+    keep = torch.tensor([c in valid for c in est.cues], device=conf.device)
     conf = torch.where(keep.unsqueeze(0), conf, torch.zeros_like(conf))
     fused = est.fusion(depth, conf)
     return torch.where(fused.confidence > 0, fused.depth_m, torch.full_like(fused.depth_m, float("nan")))

@@ -406,7 +406,7 @@ def build_parallax_env(
     if own:
         source = build_sweep_source(cfg, images)
     try:
-        start, max_shift = parallax_shifts(t, source.geometry)
+        start, max_shift = parallax_shifts(t, build_geometry(t))  # the agent's: the body it was built for
         return ParallaxEnv(
             source,
             retina,

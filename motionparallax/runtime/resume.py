@@ -4,8 +4,8 @@
 policy acts on next, the loop's accumulators and every RNG (Python, NumPy, torch); ``restore_run_state``
 puts them back; ``latest_checkpoint`` is what ``train.resume=auto`` resumes.  ``config_differences``
 compares the checkpoint's config with the new one: only the run-length and bookkeeping keys in
-``RESUME_FREE`` may differ, and ``perturb.*`` — a change of the body, with which the run continues on the changed
-body rather than bit for bit (``motionparallax/apps/train.py``).
+``RESUME_FREE`` may differ, ``selfcal.*`` (read only by a self-calibration run) and ``perturb.*`` — a change of the
+body, with which the run continues on the changed body rather than bit for bit (``motionparallax/apps/train.py``).
 """
 
 from __future__ import annotations
@@ -106,7 +106,7 @@ def config_differences(old, new) -> list[str]:
     a, b = _flat(old), _flat(new)
     diffs = []
     for k in sorted(set(a) | set(b)):
-        if k in RESUME_FREE or k.startswith("perturb."):
+        if k in RESUME_FREE or k.startswith(("perturb.", "selfcal.")):
             continue
         if a.get(k, "<absent>") != b.get(k, "<absent>"):
             diffs.append(f"{k}: {a.get(k, '<absent>')!r} → {b.get(k, '<absent>')!r}")

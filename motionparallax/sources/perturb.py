@@ -66,7 +66,12 @@ class Perturbation:
         if node is None:
             return cls()
         value = node.get("value")
-        return cls(str(node.get("name", "none")), None if value is None else float(value))
+        if value is not None:
+            try:
+                value = float(value)
+            except (TypeError, ValueError):
+                raise PerturbationError(f"perturb.value={value!r}: a number, e.g. perturb.value=0.8") from None
+        return cls(str(node.get("name", "none")), value)
 
     @property
     def active(self) -> bool:
