@@ -210,6 +210,16 @@ def test_selfcal_run_reads_no_ground_truth(integrated_run, tmp_path, monkeypatch
 def test_selfcal_refuses_no_change(integrated_run, tmp_path):
     from motionparallax.runtime.schema import ConfigError
 
+    # A cue trained on a changed body is composed on that body, or refused in one line.
+    blurred = tmp_path / "blurred"
+    run_training(_compose([*SMALL, "train.steps=10", "train.log_every=10", "perturb=blur"]), blurred)
+    ck = torch.load(integrated_run / "integrated.pt", weights_only=True)
+    parallax = tmp_path / "parallax.pt"
+    torch.save(ck["cues"]["parallax"], parallax)
+    compose = ["task=integrated", f"task.cues.stereo={blurred}", f"task.cues.parallax={parallax}", *SMALL]
+    with pytest.raises(ConfigError, match="trained with perturb=blur=2 .* compose on the cue's body, perturb=blur"):
+        run_training(_compose(compose), tmp_path / "i")
+
     with pytest.raises(ConfigError, match="name the change"):
         run_training(_compose([f"train.resume={integrated_run}", *SELFCAL]), tmp_path / "x")
     with pytest.raises(ConfigError, match="selfcal.every=0"):
