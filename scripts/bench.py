@@ -5,6 +5,7 @@ single-agent NumPy implementation of the same step and the machine's own fp32 GE
     python scripts/bench.py                         # B in 1 16 64 256 1024 on the CPU
     python scripts/bench.py --device cuda --B 1 1024 16384 65536
     python scripts/bench.py --B 256 --threads 1 --out bench.json
+    python scripts/bench.py --task parallax --B 1 4 16   # or --task looming: the sweep tasks' training loop
 
 Threads (``--threads auto``, the default): every core, for every B — at B ≤ 4 the native step runs the
 coarse and the fine scale side by side on two threads (``train.threads=2``), above that every thread
@@ -269,8 +270,11 @@ def compute_floor_us(threads: int, steps: int = 2000) -> float | None:
     return (time.perf_counter() - t) / steps * 1e6
 
 
-def bench_ours(batch: int, steps: int, threads: int, device: str, backend: str, fused: bool = True) -> dict:
+def bench_ours(
+    batch: int, steps: int, threads: int, device: str, backend: str, fused: bool = True, task: str = "vergence"
+) -> dict:
     overrides = [
+        f"task={task}",
         f"train.num_envs={batch}",
         f"train.steps={steps}",
         "train.progress=false",
@@ -281,6 +285,8 @@ def bench_ours(batch: int, steps: int, threads: int, device: str, backend: str, 
         f"coder.backend={backend}",
         f"train.fused={str(fused).lower()}",
     ]
+    if task != "vergence":  # the depth calibration after the loop is not timed; keep it short
+        overrides += ["task.depth.calibration_sweeps=1", "task.depth.max_epochs=5"]
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose("config", overrides=overrides)
     with tempfile.TemporaryDirectory() as out:
@@ -312,6 +318,12 @@ def main(argv: list[str] | None = None) -> int:
         help="also time these B with train.fused=false (TorchRL's env.step, the loss and backward)",
     )
     ap.add_argument("--backend", default="auto", choices=("auto", "native", "torch"), help="coder.backend for ours")
+    ap.add_argument(
+        "--task",
+        default="vergence",
+        choices=("vergence", "parallax", "looming"),
+        help="the training task timed (the FLOP count and the NumPy loop are vergence's)",
+    )
     ap.add_argument("--out", default=None, help="JSON file (default outputs/bench/bench-<time>.json)")
     args = ap.parse_args(argv)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
@@ -343,10 +355,12 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for b in args.B:
         steps = int(min(args.max_steps, max(args.min_steps, args.agent_steps // b)))
-        r = bench_ours(b, steps, threads_for(b), args.device, args.backend)
+        r = bench_ours(b, steps, threads_for(b), args.device, args.backend, task=args.task)
         r["threads"] = threads_for(b)
-        r["flops_per_agent_step"] = flops_per_agent_step(b)["total"]
-        r["gflops"] = r["agent_steps_per_s"] * r["flops_per_agent_step"] / 1e9
+        r["task"] = args.task
+        counted = args.task == "vergence"  # the FLOP count is of vergence's step
+        r["flops_per_agent_step"] = flops_per_agent_step(b)["total"] if counted else None
+        r["gflops"] = r["agent_steps_per_s"] * r["flops_per_agent_step"] / 1e9 if counted else None
         rows.append(r)
         print(
             f"B={b:6d}: {r['agent_steps_per_s']:10.0f} agent-steps/s ({steps} steps, {r['wall_s']:.1f} s)", flush=True
@@ -354,7 +368,7 @@ def main(argv: list[str] | None = None) -> int:
     torchrl_rows = []
     for b in args.torchrl_B:
         steps = int(min(args.max_steps, max(args.min_steps, args.agent_steps // b)))
-        r = bench_ours(b, steps, threads_for(b), args.device, args.backend, fused=False)
+        r = bench_ours(b, steps, threads_for(b), args.device, args.backend, fused=False, task=args.task)
         r["threads"] = threads_for(b)
         torchrl_rows.append(r)
         print(f"B={b:6d}, train.fused=false: {r['agent_steps_per_s']:10.0f} agent-steps/s", flush=True)
@@ -373,6 +387,7 @@ def main(argv: list[str] | None = None) -> int:
     peak = gemm.get("cuda", gemm["cpu"]) if args.device.startswith("cuda") else gemm["cpu"]
     result = {
         "time": datetime.now(UTC).isoformat(timespec="seconds"),
+        "task": args.task,
         "device": args.device,
         "hardware": hw,
         "gemm_gflops": gemm,
@@ -398,9 +413,12 @@ def main(argv: list[str] | None = None) -> int:
     print("| B | threads | agent-steps/s | steps/s | MFLOP/agent-step | GFLOP/s | % of GEMM rate |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
+        flops = "" if r["gflops"] is None else f"{r['flops_per_agent_step'] / 1e6:.1f}"
+        rate = "" if r["gflops"] is None else f"{r['gflops']:.1f}"
+        share = "" if r["gflops"] is None else f"{100 * r['gflops'] / peak:.1f} %"
         print(
             f"| {r['B']} | {r['threads']} | {r['agent_steps_per_s']:.0f} | {r['steps_per_s']:.1f} | "
-            f"{r['flops_per_agent_step'] / 1e6:.1f} | {r['gflops']:.1f} | {100 * r['gflops'] / peak:.1f} % |"
+            f"{flops} | {rate} | {share} |"
         )
     for r in torchrl_rows:
         print(

@@ -151,3 +151,22 @@ def test_bench_script_runs_and_writes_its_table(tmp_path, subprocess_env):
     assert data["b1_compute_floor_threads"] == data["hardware"]["cpu_count"]
     assert [r["fused"] for r in data["ours"]] == [True, True] and data["ours_torchrl_step"][0]["fused"] is False
     assert "| NumPy, 1 agent |" in res.stdout and "`train.fused=false`" in res.stdout
+
+
+@pytest.mark.slow
+def test_bench_script_times_a_sweep_task(tmp_path, subprocess_env):
+    """``--task parallax``: the same JSON layout, the parallax loop at each B (no FLOP count: vergence's only)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = tmp_path / "bench.json"
+    script = Path(__file__).resolve().parent.parent / "scripts" / "bench.py"
+    cmd = [sys.executable, str(script), "--task", "parallax", "--B", "2", "--agent-steps", "8", "--min-steps", "4"]
+    cmd += ["--numpy-steps", "0", "--torchrl-B", "--out", str(out)]
+    res = subprocess.run(cmd, env=subprocess_env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    data = json.loads(out.read_text())
+    assert data["task"] == "parallax" and [(r["B"], r["task"]) for r in data["ours"]] == [(2, "parallax")]
+    assert data["ours"][0]["agent_steps_per_s"] > 0 and data["ours"][0]["gflops"] is None
