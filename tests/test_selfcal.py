@@ -119,9 +119,15 @@ def test_motion_gain_tells_a_scaled_cue():
     one = torch.ones(50)
     start = {"good": (z + noise(), one), "scaled": (1.25 * z + noise(), one), "blind": (z, torch.zeros(50))}
     end = {"good": (z - 0.4 + noise(), one), "scaled": (1.25 * (z - 0.4) + noise(), one), "blind": (z - 0.4, one)}
-    gains, looks = motion_gains(start, end, ["good", "scaled", "blind"], 0.4)
+    # a stale head that saturates at 2 m: the far half barely moves, the near half too much — overall about 1
+    saturated = lambda d: torch.where(d <= 1.6, 1.25 * d, 2.0 + 0.5 * (d - 1.6))  # noqa: E731
+    start["saturated"], end["saturated"] = (saturated(z), one), (saturated(z - 0.4), one)
+    cues = ["good", "scaled", "blind", "saturated"]
+    gains, looks = motion_gains(start, end, cues, 0.4)
     assert gains["good"] == pytest.approx(1.0, abs=0.05) and gains["scaled"] == pytest.approx(1.25, abs=0.05)
-    assert np.isnan(gains["blind"]) and looks == {"good": 50, "scaled": 50, "blind": 0}
+    assert np.isnan(gains["blind"]) and looks == {"good": 50, "scaled": 50, "blind": 0, "saturated": 50}
+    overall = float(((saturated(z) - saturated(z - 0.4)) / 0.4).median())
+    assert abs(overall - 1.0) < 0.1 < abs(gains["saturated"] - 1.0)  # the halves tell what the whole hides
 
 
 @pytest.fixture(scope="module")

@@ -4,9 +4,10 @@ No depth is ever read here.  What the head knows is its own motion: the forward 
 it ``travel = (K − 1)·forward_step`` metres nearer every scene, so any cue's depth of a scene seen from the sweep's
 start and from its end must differ by exactly ``travel``.  A cue whose depth head no longer fits the body reads a
 changed depth scale (``f·b`` changed under it) and fails that test: its **motion gain**, the median over scenes of
-``(d_start − d_end) / travel``, leaves 1.  This tells the valid cues from the stale ones even where two stale cues
-agree with each other against the one valid cue (a new lens scales stereo and parallax alike; only looming keeps
-its scale) — agreement alone would then trust the wrong two.
+``(d_start − d_end) / travel`` — over the nearer and the farther half of the scenes separately, since a stale head
+read beyond its fitted range saturates and its two halves can average out to 1 — leaves 1.  This tells the valid
+cues from the stale ones even where two stale cues agree with each other against the one valid cue (a new lens
+scales stereo and parallax alike; only looming keeps its scale) — agreement alone would then trust the wrong two.
 
 One round (:meth:`Recalibrator.round`) on unlabelled scenes, each looked at from both ends of the forward travel:
 
@@ -69,13 +70,23 @@ def raw_reading(readings: dict, cue: str) -> torch.Tensor:
 
 
 def motion_gains(start: dict, end: dict, cues, travel: float) -> tuple[dict[str, float], dict[str, int]]:
-    """Each cue's median ``(d_start − d_end) / travel`` over the looks it is confident of at both ends."""
+    """Each cue's motion gain: the median ``(d_start − d_end) / travel`` over the looks it is confident of at both
+    ends, taken separately over the nearer and the farther half of them (by the cue's own start reading) and
+    reported as the half farther from 1.  A head read beyond the range it was fitted on saturates: its far half
+    then barely moves while its near half moves too much, and the two can average out to 1."""
     gains, looks = {}, {}
     for c in cues:
         (d0, k0), (d1, k1) = start[c], end[c]
         ok = (k0 > MIN_CONFIDENCE) & (k1 > MIN_CONFIDENCE) & torch.isfinite(d0) & torch.isfinite(d1)
         looks[c] = int(ok.sum())
-        gains[c] = float(((d0 - d1)[ok] / travel).median()) if looks[c] >= MIN_LOOKS else float("nan")
+        if looks[c] < MIN_LOOKS:
+            gains[c] = float("nan")
+            continue
+        g = (d0 - d1)[ok] / travel
+        order = torch.argsort(d0[ok])
+        half = order.numel() // 2
+        near, far = float(g[order[:half]].median()), float(g[order[half:]].median())
+        gains[c] = near if abs(near - 1.0) >= abs(far - 1.0) else far
     return gains, looks
 
 
