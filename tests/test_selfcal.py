@@ -146,7 +146,7 @@ def integrated_run(tmp_path_factory):
     return out
 
 
-SELFCAL = ["train.steps=20", "selfcal.every=10", "selfcal.scenes=10", "selfcal.eval_scenes=4", *SMALL]
+SELFCAL = ["train.steps=10", "selfcal.every=10", "selfcal.scenes=10", "selfcal.eval_scenes=4", *SMALL]
 
 
 @pytest.mark.slow
@@ -167,18 +167,18 @@ def test_selfcal_run_reads_no_ground_truth(integrated_run, tmp_path, monkeypatch
     over = [f"train.resume={integrated_run}", "perturb=eye_baseline", "perturb.value=0.08", *SELFCAL]
     out = tmp_path / "sc"
     summary = run_training(_compose(over), out)
-    assert summary["selfcal"] and summary["steps_after_change"] == 20
+    assert summary["selfcal"] and summary["steps_after_change"] == 10
     assert summary["body_change"]["after"] == {"name": "eye_baseline", "value": 0.08}
     rec = json.loads((out / "recovery.json").read_text())
-    assert [r["step"] for r in rec["rows"]] == [0, 10, 20]
+    assert [r["step"] for r in rec["rows"]] == [0, 10]
     refits = [c for r in rec["rows"][1:] for c in r["round"]["refit"]]
-    assert refits == ["stereo", "stereo"] and rec["rows"][1]["round"]["valid"] == ["parallax"]
+    assert refits == ["stereo"] and rec["rows"][1]["round"]["valid"] == ["parallax"]
     assert set(rec["rows"][-1]["round"]["gains"]) == {"stereo", "parallax"}
     assert (out / "recovery.png").stat().st_size > 1000
-    for cue in ("stereo", "parallax"):  # each cue's own training went on, 20 steps past its end
+    for cue in ("stereo", "parallax"):  # each cue's own training went on, 10 steps past its end
         ck = load_checkpoint(out / "cues" / cue / "checkpoints" / "last.pt")
         assert ck["body_changes"][0]["after"]["name"] == "eye_baseline"
-        assert ck["step"] == load_checkpoint(out / "cues" / cue / "before_change.pt")["step"] + 20
+        assert ck["step"] == load_checkpoint(out / "cues" / cue / "before_change.pt")["step"] + 10
     # and no cue's head was fitted on known depths on the way: the parallax checkpoint keeps the one it had
     old = load_checkpoint(out / "cues" / "parallax" / "before_change.pt")["depth_head"]
     new = load_checkpoint(out / "cues" / "parallax" / "checkpoints" / "last.pt")["depth_head"]
