@@ -200,10 +200,11 @@ def _eval_images(settings: dict):
     return builtin_images(count=32, size=640, seed=1), "built-in set, seed 1"
 
 
-def evaluation_looks(est, settings: dict, seed: int) -> Looks:
-    """The recovery curves' labelled scenes: ``eval_scenes`` boards of the evaluation photographs, drawn from ``seed``
-    alone, so that runs of one seed — before, after the change, trained on the new body — see the same boards."""
-    photos, _ = _eval_images(settings)
+def evaluation_looks(est, settings: dict, seed: int, photos=None) -> Looks:
+    """The recovery curves' labelled scenes: ``eval_scenes`` boards of the evaluation photographs (``photos``, default
+    :func:`_eval_images`), drawn from ``seed`` alone, so that runs of one seed — before, after the change, trained on
+    the new body — see the same boards."""
+    photos = _eval_images(settings)[0] if photos is None else photos
     return make_looks(est, photos, int(settings["eval_scenes"]), 0, np.random.default_rng([seed, 11]))
 
 
@@ -259,17 +260,17 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
     gen = torch.Generator().manual_seed(seed)
     sweep_cfg = OmegaConf.create(est.sweep_configs[next(iter(est.sweeps))])
     images = load_textures(sweep_cfg.data)  # the cues' training images: unlabelled recalibration scenes
-    described = _eval_images(settings)[1]
+    photos, described = _eval_images(settings)  # read once: the boards before and after the change
     ck = torch.load(run / "integrated.pt" if run.is_dir() else run, map_location="cpu", weights_only=True)
     if ck.get("format") != INTEGRATED_FORMAT:
         raise ConfigError(f"train.resume={run}: not an integrated run")
     cues = {n: dict(c) for n, c in ck["cues"].items()}
 
     # The level before the change, on the unchanged body; then the body changes.
-    eval_looks = evaluation_looks(est, settings, seed)
+    eval_looks = evaluation_looks(est, settings, seed, photos)
     before = recovery_metrics(est, eval_looks.start, eval_looks.depth_m)
     est.body = body
-    eval_looks = evaluation_looks(est, settings, seed)  # the same boards, seen by the changed body
+    eval_looks = evaluation_looks(est, settings, seed, photos)  # the same boards, seen by the changed body
     stale = {c: copy.deepcopy(cue_head(est, c)) for c in est.cues}
     stale["fusion"] = copy.deepcopy(est.fusion)
     writer = SummaryWriter(str(out_dir / "tb"))
