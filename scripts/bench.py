@@ -270,8 +270,49 @@ def compute_floor_us(threads: int, steps: int = 2000) -> float | None:
     return (time.perf_counter() - t) / steps * 1e6
 
 
+def profiled_training(cfg, out: str) -> tuple[dict, dict]:
+    """``run_training`` with the native operators' clocks on (``operators.profile``) from the start to the end of
+    its loop (the run's summary is made right after the loop, before any depth calibration): its summary and
+    the seconds of each part.  The set-up's first views (one coding call) are in the parts too."""
+    import motionparallax.apps.train as train_app
+
+    parts: dict = {}
+    made = train_app.run_summary
+
+    def summary_after_loop(*args, **kwargs):
+        parts.update(operators.profile(False))
+        return made(*args, **kwargs)
+
+    operators.profile(True)
+    train_app.run_summary = summary_after_loop
+    try:
+        summary = run_training(cfg, out)
+    finally:
+        train_app.run_summary = made
+        operators.profile(False)
+    return summary, parts
+
+
+def breakdown(r: dict) -> dict:
+    """µs per agent-step of each native part (thread time), of the operator calls (wall) and of the rest of the
+    loop (Python: the env's and agent's argument lists, bookkeeping, logging), from a profiled run ``r``."""
+    n = r["steps"] * r["B"]
+    us = {k: v / n * 1e6 for k, v in r["parts"].items()}
+    us["python"] = max(r["wall_s"] - r["parts"]["operators"], 0.0) / n * 1e6
+    us["loop"] = r["wall_s"] / n * 1e6
+    return us
+
+
 def bench_ours(
-    batch: int, steps: int, threads: int, device: str, backend: str, fused: bool = True, task: str = "vergence"
+    batch: int,
+    steps: int,
+    threads: int,
+    device: str,
+    backend: str,
+    fused: bool = True,
+    task: str = "vergence",
+    profile: bool = False,
+    extra: tuple[str, ...] = (),
 ) -> dict:
     overrides = [
         f"task={task}",
@@ -287,10 +328,15 @@ def bench_ours(
     ]
     if task != "vergence":  # the depth calibration after the loop is not timed; keep it short
         overrides += ["task.depth.calibration_sweeps=1", "task.depth.max_epochs=5"]
+    overrides += list(extra)
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose("config", overrides=overrides)
+    parts = None
     with tempfile.TemporaryDirectory() as out:
-        summary = run_training(cfg, out)
+        if profile and device == "cpu" and operators.load():
+            summary, parts = profiled_training(cfg, out)
+        else:
+            summary = run_training(cfg, out)
     return {
         "B": batch,
         "fused": fused,
@@ -298,7 +344,133 @@ def bench_ours(
         "wall_s": summary["wall_time_s"],
         "agent_steps_per_s": summary["agent_steps_per_s"],
         "steps_per_s": summary["agent_steps_per_s"] / batch,
+        **({"parts": parts} if parts is not None else {}),
     }
+
+
+# How the cost grows: each axis varied from the default vergence step at one B (the others as the default).
+# Patches: both scales' windows 1, 1.25 and 1.5 times as large, so 81, 169 and 289 patches a scale.
+GROWTH = {
+    "B": [(f"{b}", b, ()) for b in (1, 4, 16, 64, 256, 1024)],
+    "atoms": [(f"{n}", 64, (f"coder.n_atoms={n}",)) for n in (288, 576)],
+    "patches": [
+        (f"{p}", 64, (f"coder.scales.coarse.window={w}", f"coder.scales.fine.window={f}"))
+        for p, w, f in ((81, 128, 80), (169, 160, 112), (289, 192, 144))
+    ],
+    "image px": [(f"{n}²", 64, (f"data.builtin_size={n}",)) for n in (320, 640, 1280)],
+}
+
+
+def bench_growth(args, threads: int) -> list[dict]:
+    """The training loop's cost along each axis of :data:`GROWTH`, profiled (µs per agent-step per part)."""
+    rows = []
+    for axis, cases in GROWTH.items():
+        for label, b, extra in cases:
+            steps = int(min(args.max_steps, max(args.min_steps, args.agent_steps // b)))
+            r = bench_ours(b, steps, threads, "cpu", args.backend, profile=True, extra=extra)
+            r.update(axis=axis, value=label, threads=threads, overrides=list(extra))
+            if "parts" in r:
+                r["us_per_agent_step"] = breakdown(r)
+            rows.append(r)
+            print(f"{axis} = {label} (B = {b}): {r['agent_steps_per_s']:.0f} agent-steps/s", flush=True)
+    print("\n| axis | value | B | agent-steps/s | µs per agent-step | × the first | coder µs (picks, correlations) |")
+    print("|---|---|---|---|---|---|---|")
+    first = {}
+    for r in rows:
+        us = 1e6 / r["agent_steps_per_s"]
+        base = first.setdefault(r["axis"], us)
+        parts = r.get("us_per_agent_step", {})
+        coder = f"{parts['picks']:.0f}, {parts['correlations']:.0f}" if parts else ""
+        print(
+            f"| {r['axis']} | {r['value']} | {r['B']} | {r['agent_steps_per_s']:.0f} | {us:.0f} | {us / base:.2f} | "
+            f"{coder} |"
+        )
+    return rows
+
+
+def quick_checkpoint(task: str, out: Path, threads: int) -> Path:
+    """A short training run of ``task`` (the map's time does not depend on how well it learned)."""
+    over = [f"task={task}", "train.steps=300", "train.progress=false", f"train.threads={threads}"]
+    if task != "vergence":
+        over += ["task.depth.calibration_sweeps=1", "task.depth.max_epochs=5"]
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=over)
+    run_training(cfg, out)
+    return out
+
+
+def bench_maps(args, threads: int) -> dict:
+    """Seconds for the stereo disparity map of the motorcycle pair (741 × 500 after the dataset's crop is
+    loaded, step 8, range 0–64) and the depth map of a 640 × 480 five-frame sweep (step 16), each once after a
+    warm-up call, with the checkpoints given or short runs trained here."""
+    from skimage import data as skdata
+
+    from motionparallax.depth.disparity import VergenceAgent
+    from motionparallax.depth.estimator import DepthEstimator
+    from motionparallax.sources.projection import ShiftSweeps
+
+    torch.set_num_threads(threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        verg = args.vergence_checkpoint or quick_checkpoint("vergence", Path(tmp) / "v", threads)
+        par = args.parallax_checkpoint or quick_checkpoint("parallax", Path(tmp) / "p", threads)
+        agent = VergenceAgent.from_checkpoint(verg)
+        est = DepthEstimator.from_checkpoint(par)
+    left, right, _ = skdata.stereo_motorcycle()
+    out = {"threads": threads, "stereo_shape": list(left.shape[:2])}
+    agent.disparity_map(left[:200, :200], right[:200, :200], step=32, disparity_range=(0, 16))  # warm-up
+    t = time.perf_counter()
+    m = agent.disparity_map(left, right, step=8, disparity_range=(0, 64))
+    out["stereo_map_s"] = time.perf_counter() - t
+    out["stereo_points"] = int(m.grid_disparity.size)
+    frames = list(ShiftSweeps(builtin_images(8, 640), est.geometry).new_scene(1.5, np.random.default_rng(0)))
+    est.depth_map(frames, step=64)  # warm-up
+    t = time.perf_counter()
+    sm = est.depth_map(frames, step=16)
+    out["sweep_map_s"] = time.perf_counter() - t
+    out["sweep_shape"] = list(frames[0].shape[:2])
+    out["sweep_points"] = int(len(sm.points))
+    print(
+        f"stereo map {out['stereo_shape'][1]}×{out['stereo_shape'][0]}, step 8, range 0–64: "
+        f"{out['stereo_map_s']:.2f} s ({out['stereo_points']} points); sweep map {out['sweep_shape'][1]}×"
+        f"{out['sweep_shape'][0]}, 5 frames, step 16: {out['sweep_map_s']:.2f} s ({out['sweep_points']} points); "
+        f"{threads} thread(s)",
+        flush=True,
+    )
+    return out
+
+
+def print_breakdown(rows: list[dict], task: str) -> None:
+    """The profiled rows as a table: µs per agent-step of each part, and for vergence the correlations' GFLOP/s
+    against the count (``2PDN`` per patch set, the first view of a stimulus once more) and ns per pick."""
+    parts = [p for p in operators.PROFILE_PARTS if p != "operators"]
+    print("\nµs per agent-step (native parts: thread time, two threads' parts add up; Python: the loop's wall")
+    print("time outside the operator calls)\n")
+    extra = " corr. GFLOP/s | ns a pick |" if task == "vergence" else ""
+    print("| B | loop | " + " | ".join(parts) + " | Python |" + extra)
+    print("|---" * (len(parts) + 3 + (2 if extra else 0)) + "|")
+    patches = sum(((w // d - PATCH) // s + 1) ** 2 for w, d, s in SCALES)  # patches per view pair, all scales
+    for r in rows:
+        us = r.get("us_per_agent_step")
+        if us is None:
+            continue
+        cells = [f"{us[p]:.1f}" for p in parts]
+        tail = ""
+        if extra:
+            corr = 2 * patches * 2 * PATCH * PATCH * N_ATOMS * 1.1  # per agent-step, the 10th-step first views
+            picks = patches * K * 1.1
+            gflops = corr / (us["correlations"] * 1e3) if us["correlations"] else float("nan")
+            tail = f" {gflops:.0f} | {us['picks'] * 1e3 / picks:.0f} |"
+        print(f"| {r['B']} | {us['loop']:.1f} | " + " | ".join(cells) + f" | {us['python']:.1f} |" + tail)
+
+
+def write_json(result: dict, path: str | None) -> Path:
+    """``result`` to ``path`` (default ``outputs/bench/bench-<time>.json``), atomically."""
+    out = Path(path or f"outputs/bench/bench-{datetime.now():%Y%m%d-%H%M%S}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, out)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -324,6 +496,20 @@ def main(argv: list[str] | None = None) -> int:
         choices=("vergence", "parallax", "looming"),
         help="the training task timed (the FLOP count and the NumPy loop are vergence's)",
     )
+    ap.add_argument(
+        "--profile",
+        action="store_true",
+        help="also time the native step's parts (crop, pyramid, patches, GEMMs, picks, learning, Gram rows, "
+        "agent) and the Python between them, per B",
+    )
+    ap.add_argument(
+        "--growth",
+        action="store_true",
+        help="only the cost-growth table: B, atoms (288, 576), patches a scale (81, 169, 289) and image size",
+    )
+    ap.add_argument("--maps", action="store_true", help="only the depth maps' time (stereo and sweep)")
+    ap.add_argument("--vergence-checkpoint", default=None, help="--maps: a vergence run (default: 300 steps here)")
+    ap.add_argument("--parallax-checkpoint", default=None, help="--maps: a parallax run (default: 300 steps here)")
     ap.add_argument("--out", default=None, help="JSON file (default outputs/bench/bench-<time>.json)")
     args = ap.parse_args(argv)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
@@ -349,14 +535,28 @@ def main(argv: list[str] | None = None) -> int:
     }
     if args.device.startswith("cuda"):
         hw["gpu"] = torch.cuda.get_device_name(args.device)
+    if args.growth or args.maps:
+        result = {
+            "time": datetime.now(UTC).isoformat(timespec="seconds"),
+            "hardware": hw,
+            "command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])]),
+        }
+        if args.growth:
+            result["growth"] = bench_growth(args, threads_for(1))
+        if args.maps:
+            result["maps"] = bench_maps(args, threads_for(1))
+        write_json(result, args.out)
+        return 0
     gemm = {"cpu": gemm_rate(cores, "cpu")}
     if args.device.startswith("cuda"):
         gemm["cuda"] = gemm_rate(cores, args.device, n=8192, reps=20)
     rows = []
     for b in args.B:
         steps = int(min(args.max_steps, max(args.min_steps, args.agent_steps // b)))
-        r = bench_ours(b, steps, threads_for(b), args.device, args.backend, task=args.task)
+        r = bench_ours(b, steps, threads_for(b), args.device, args.backend, task=args.task, profile=args.profile)
         r["threads"] = threads_for(b)
+        if "parts" in r:
+            r["us_per_agent_step"] = breakdown(r)
         r["task"] = args.task
         counted = args.task == "vergence"  # the FLOP count is of vergence's step
         r["flops_per_agent_step"] = flops_per_agent_step(b)["total"] if counted else None
@@ -403,11 +603,7 @@ def main(argv: list[str] | None = None) -> int:
     b1 = next((r for r in rows if r["B"] == 1), None)
     if ref and b1:
         result["speedup_B1_vs_numpy"] = b1["agent_steps_per_s"] / ref["agent_steps_per_s"]
-    out = Path(args.out or f"outputs/bench/bench-{datetime.now():%Y%m%d-%H%M%S}.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, out)
+    out = write_json(result, args.out)
 
     print(f"\n{args.device}, {cores} cores; fp32 GEMM {peak:.0f} GFLOP/s on all of them\n")
     print("| B | threads | agent-steps/s | steps/s | MFLOP/agent-step | GFLOP/s | % of GEMM rate |")
@@ -438,6 +634,8 @@ def main(argv: list[str] | None = None) -> int:
             f"B = 1 compute floor {floor:.0f} µs a step = at most {1e6 / floor:.0f} steps/s, "
             f"{1e6 / floor / ref['agent_steps_per_s']:.2f}× the NumPy loop"
         )
+    if any("us_per_agent_step" in r for r in rows):
+        print_breakdown(rows, args.task)
     print(f"best: B = {best['B']}, {best['agent_steps_per_s']:.0f} agent-steps/s; JSON: {out}")
     return 0
 

@@ -236,3 +236,92 @@ def test_one_native_vergence_step_equals_the_python_fused_step(build_parts, comp
     for k in d0:
         torch.testing.assert_close(d0[k], d1[k], atol=1e-4, rtol=1e-4, msg=k)
     assert np.isfinite(r0.numpy()).all()
+
+
+PARALLAX = [
+    "task=parallax",
+    "task.camera.width=320",
+    "task.camera.height=240",
+    "task.object_size=[1.6,1.2]",
+    "task.pair_period=6",
+    "task.pairs_per_depth=2",
+    "data.builtin_count=3",
+    "data.builtin_size=256",
+]
+
+
+def _parallax_run(build_parts, compose, envs: int, backend: str, one_call: bool, steps: int):
+    """``steps`` training steps of sideways parallax from one seed: actions, rewards, the last observation, env
+    state, coder and agent weights; ``one_call=False`` takes the native step's Python transition."""
+    cfg = compose([*PARALLAX, f"train.num_envs={envs}", f"coder.backend={backend}"])
+    _, _, coder, env, agent, _ = build_parts(cfg, batch=envs, seed=1, agent=True)
+    torch.manual_seed(3)
+    obs = env.reset_arrays(torch.ones(envs, dtype=torch.bool))
+    agent.scaler.update(obs["pooled_activity"])
+    step = accel.select_step(cfg, env, agent)
+    if backend == "torch":
+        assert type(step) is FusedStep
+    else:
+        assert type(step) is NativeStep
+        assert (step.env_args(obs["pooled_activity"]) is not None) is True  # pair_step can run for this env
+        if not one_call:
+            step.env_args = lambda pooled: None
+    actions, rewards = [], []
+    for t in range(steps):  # a pair ends every 6 steps, a scene every 12
+        agent.loss.set_step_scale(1.0 / (1.0 + t / 10.0))
+        out, obs, diag = step.step(obs, update_stats=True)
+        actions.append(out["action"].clone())
+        rewards.append(out["next"]["reward"].clone())
+    return torch.stack(actions), torch.stack(rewards), obs, env.get_state(), coder.state_dict(), agent.state_dict()
+
+
+def _flat(state, prefix=""):
+    """A (nested) state dict's tensors by dotted name."""
+    out = {}
+    for k, v in state.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        elif isinstance(v, torch.Tensor):
+            out[prefix + k] = v
+    return out
+
+
+@pytest.mark.parametrize("envs", [1, 3])
+def test_one_native_parallax_step_is_the_python_step(build_parts, compose, envs):
+    """Sideways parallax through ``pair_step`` (frame t and t + 1 as the pair) and through the native step's
+    Python transition (the env's ``step_arrays``, the same operators called one by one) give the same actions,
+    observations, env state and weights, bit for bit, over pair and scene changes; and both match the
+    reference modules alone (``coder.backend=torch``) to float rounding."""
+    one = _parallax_run(build_parts, compose, envs, "auto", True, 20)
+    split = _parallax_run(build_parts, compose, envs, "auto", False, 20)
+    ref = _parallax_run(build_parts, compose, envs, "torch", False, 20)
+    (a0, r0, o0, e0, c0, g0), (a1, r1, o1, e1, c1, g1) = one, split
+    assert torch.equal(a0, a1) and torch.equal(r0, r1)
+    assert o0.keys() == o1.keys()
+    for k in o0:
+        assert torch.equal(o0[k], o1[k]), k
+    for k in e0:
+        if isinstance(e0[k], torch.Tensor):
+            assert torch.equal(e0[k], e1[k]), k
+    for sd0, sd1 in ((c0, c1), (g0, g1)):
+        flat0, flat1 = _flat(sd0), _flat(sd1)
+        assert flat0.keys() == flat1.keys()
+        for k in flat0:
+            assert torch.equal(flat0[k], flat1[k]), k
+    a2, r2, o2, e2, c2, g2 = ref
+    assert torch.equal(a0, a2)
+    torch.testing.assert_close(r0, r2, atol=1e-5, rtol=1e-4)
+    for k in ("_shift", "_iteration", "_u", "_v", "_pair"):
+        torch.testing.assert_close(e0[k], e2[k], msg=k)
+    for k in c0:
+        torch.testing.assert_close(c0[k], c2[k], atol=1e-4, rtol=1e-4, msg=k)
+
+
+def test_forward_motion_keeps_the_python_transition(build_parts, compose):
+    """Looming's windows are scaled about the focus of expansion, which ``pair_step`` does not crop: no one-call
+    step for it (the native step's Python transition runs)."""
+    cfg = compose(["task=looming", "data.builtin_count=2", "data.builtin_size=256"])
+    _, _, _, env, agent, _ = build_parts(cfg, seed=1, agent=True)
+    obs = env.reset_arrays(torch.ones(1, dtype=torch.bool))
+    step = accel.select_step(cfg, env, agent)
+    assert type(step) is NativeStep and step.env_args(obs["pooled_activity"]) is None

@@ -8,7 +8,7 @@ This package holds the faster implementations of the same interfaces and registe
     :mod:`.operators`   the training step's parts as torch operators (``csrc/step.cpp``)
     :mod:`.modules`     the reference classes' native subclasses (``NativeSparseCoder``, ``NativeRetina``, …)
     :mod:`.fused`       the training step on plain tensors (:class:`~.fused.FusedStep`, the modules' methods only)
-    :mod:`.step`        the native step (:class:`~.step.NativeStep`: the one-call ``vergence_step``)
+    :mod:`.step`        the native step (:class:`~.step.NativeStep`: the one-call ``pair_step``)
     :mod:`.build_cache` the private compiler cache (also the rig emulator's)
 
 :func:`implementation` names the class that implements a reference class for a backend, :func:`accelerate`
@@ -36,6 +36,7 @@ _NATIVE_CLASSES = (
     "NativeFeatureScaler",
     "NativeNaturalActorCriticLoss",
     "NativeVergenceEnv",
+    "NativeParallaxEnv",
 )
 
 
@@ -60,6 +61,7 @@ def registry() -> dict[type, type]:
     from motionparallax.agent.nac import NaturalActorCriticLoss
     from motionparallax.coding.coder import MultiScaleCoder, SparseCoder
     from motionparallax.coding.retina import Retina
+    from motionparallax.envs.parallax import ParallaxEnv
     from motionparallax.envs.vergence import VergenceEnv
 
     return {
@@ -69,6 +71,7 @@ def registry() -> dict[type, type]:
         FeatureScaler: m.NativeFeatureScaler,
         NaturalActorCriticLoss: m.NativeNaturalActorCriticLoss,
         VergenceEnv: m.NativeVergenceEnv,
+        ParallaxEnv: m.NativeParallaxEnv,
     }
 
 
@@ -125,8 +128,9 @@ def select_step(cfg, env, agent):
     ``env.step_and_maybe_reset``, the policy and the loss's backward), else a
     :class:`~motionparallax.accel.fused.FusedStep` (``coder.backend=torch``, a device other than the CPU, or
     where the native operators cannot be built) or a :class:`~motionparallax.accel.step.NativeStep` (the native
-    draw, and for the vergence env the whole step in one operator call).  Raises TypeError for an env without
-    the plain-tensor step, RuntimeError for ``coder.backend=native`` where the native step cannot be built."""
+    draw, and for vergence and sideways parallax the whole step in one operator call).  Raises TypeError for an
+    env without the plain-tensor step, RuntimeError for ``coder.backend=native`` where the native step cannot be
+    built."""
     import torch
 
     backend = check_backend(str(cfg.coder.get("backend", "auto")))

@@ -11,6 +11,7 @@ the kernel or the operators built), calling the reference method elsewhere:
     NativeNaturalActorCriticLoss  the NAC recurrences in one operator call
     NativeVergenceEnv             the shift source's crops and coding in one call; the env's part of the
                                   one-call training step (:mod:`motionparallax.accel.step`)
+    NativeParallaxEnv             sideways parallax's part of the same one-call step (frame t, frame t + 1)
 
 They add no parameters, buffers or constructor arguments, so their ``state_dict`` is the reference class's
 and :func:`motionparallax.accel.accelerate` can give an existing module its native class in place.  Their
@@ -30,6 +31,7 @@ from motionparallax.agent.nac import NaturalActorCriticLoss
 from motionparallax.coding.coder import _EPS, MultiScaleCoder, SparseCode, SparseCoder
 from motionparallax.coding.coder import matching_pursuit as torch_pursuit
 from motionparallax.coding.retina import Retina
+from motionparallax.envs.parallax import ParallaxEnv
 from motionparallax.envs.vergence import ActiveCodingMixin, VergenceEnv
 from motionparallax.sources.image_bank import crop_views as torch_crop_views
 
@@ -291,6 +293,36 @@ class NativeVergenceEnv(VergenceEnv):
         coding = self._coding()
         return None if coding is None else ops.EnvArgs(self, coding)
 
+    def pair_args(self) -> list:
+        """``pair_step``'s env arguments (:class:`~motionparallax.accel.operators.EnvArgs`): both views from image
+        ``index``, the second at ``x0 + disparity − vergence``."""
+        return [
+            self.bank.images,
+            self._index,
+            self._index,
+            self._x0,
+            self._y0,
+            self._disparity,
+            self._vergence,
+            self._iteration,
+            self.actions,
+            -self.max_vergence,
+            self.max_vergence,
+            self._period,
+            self.bank.view,
+        ]
+
+    def pair_observation(self, pooled, errors, base, state, shift, iteration) -> dict[str, torch.Tensor]:
+        """The observation :meth:`observe_arrays` makes, from ``pair_step``'s outputs."""
+        return {
+            "pooled_activity": pooled,
+            "reconstruction_error": errors,
+            "disparity": base,
+            "vergence": state,
+            "retinal_disparity": shift,
+            "iteration": iteration,
+        }
+
     def observe_arrays(self, learn: bool) -> dict[str, torch.Tensor]:
         coding = self._coding()
         if coding is None:
@@ -298,3 +330,70 @@ class NativeVergenceEnv(VergenceEnv):
         retinal = self._disparity - self._vergence  # crop and code in one native call
         pooled, errors = ops.code_shifted_pairs(self.bank, self._index, self._x0, self._y0, retinal, coding, learn)
         return self._observation(pooled, errors, retinal)
+
+
+class NativeParallaxEnv(ParallaxEnv):
+    """:class:`~motionparallax.envs.parallax.ParallaxEnv` that offers sideways parallax's part of the one-call
+    training step (:meth:`step_args`): frame ``t``'s window at ``u`` and frame ``t + 1``'s at ``u − q`` are
+    the pair ``pair_step`` crops (the crop of :meth:`views`: whole-pixel rows, the second window's column
+    interpolated) and codes with the operators the Python step calls, so both steps compute the same numbers."""
+
+    backend = "auto"
+
+    def step_args(self) -> ops.EnvArgs | None:
+        """The env's part of ``pair_step``'s arguments, or None where it cannot run (then the step calls
+        :meth:`step_arrays`): forward motion (scaled windows), frames off the CPU, a coder the operator cannot
+        run, or a subclass that moves, observes or steps otherwise."""
+        cls = type(self)
+        if (
+            self.geometry.forward
+            or self._frames.device.type != "cpu"
+            or cls._move is not ParallaxEnv._move
+            or cls.observe_arrays is not ParallaxEnv.observe_arrays
+            or cls.views is not ParallaxEnv.views
+            or cls.step_arrays is not ActiveCodingMixin.step_arrays
+        ):
+            return None
+        coding = getattr(self.coder, "coding", None)
+        if coding is None or not self._frames.is_contiguous():
+            return None
+        coding = coding(self.retina, self.combine)
+        return None if coding is None else ops.EnvArgs(self, coding)
+
+    def pair_args(self) -> list:
+        """Frame ``t`` (``index``) and ``t + 1`` of each eye's sweep, the first window's corner ``(u − S/2,
+        v − S/2)``, base 0 and the state ``q`` (the second window at ``u − S/2 − q``), clipped to
+        ``[0, max_shift]``."""
+        k, half = self.geometry.frames, self.view // 2
+        flat = self._frames.view(-1, *self._frames.shape[2:])
+        index = torch.arange(self.batch_size[0], device=self.device) * k + self._pair
+        zero = self.__dict__.get("_zero_base")
+        if zero is None or zero.shape != self._shift.shape:
+            zero = self.__dict__["_zero_base"] = torch.zeros_like(self._shift)
+        return [
+            flat,
+            index,
+            index + 1,
+            self._u - half,
+            self._v - half,
+            zero,
+            self._shift,
+            self._iteration,
+            self.actions,
+            0.0,
+            self.max_shift,
+            self._period,
+            self.view,
+        ]
+
+    def pair_observation(self, pooled, errors, base, state, shift, iteration) -> dict[str, torch.Tensor]:
+        """The observation :meth:`observe_arrays` makes, from ``pair_step``'s outputs."""
+        return {
+            "pooled_activity": pooled,
+            "reconstruction_error": errors,
+            "depth": self._depth.unsqueeze(-1).clone(),
+            "target_shift": self._target.unsqueeze(-1).clone(),
+            "shift": state,
+            "retinal_disparity": (self._target - self._shift).unsqueeze(-1),
+            "iteration": iteration,
+        }

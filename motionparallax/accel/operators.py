@@ -9,8 +9,8 @@ Python modules spell it with (README "Speed"), so the step's parts are also writ
     stats_update    the feature statistics' running mean and variance
 
 registered as ``torch.ops.motionparallax.*``, plus ``code_shifted_pairs`` (the shift source's crops and
-``code_views`` in one call) and ``vergence_step`` (a whole training step of the vergence task).  They do
-what :mod:`motionparallax.coding.retina`, :mod:`~motionparallax.coding.coder`,
+``code_views`` in one call) and ``pair_step`` (a whole training step of the vergence task or of sideways
+parallax).  They do what :mod:`motionparallax.coding.retina`, :mod:`~motionparallax.coding.coder`,
 :mod:`~motionparallax.agent.features` and :mod:`~motionparallax.agent.nac` do, which stay the reference
 (``tests/test_native_step.py`` compares them); the accelerated modules of :mod:`motionparallax.accel.modules`
 and the native step (:mod:`motionparallax.accel.step`) call them where they can run — float32 on the CPU —
@@ -196,7 +196,7 @@ def _scaling(scaler) -> tuple:
 
 @dataclass
 class AgentArgs:
-    """The agent's part of ``vergence_step``'s arguments (:meth:`of`): the feature scaler's statistics and
+    """The agent's part of ``pair_step``'s arguments (:meth:`of`): the feature scaler's statistics and
     settings, θ, w, v and Ĵ (the modules' own tensors, updated in place) and, read at each call
     (:meth:`flat`), the step sizes α, β, ξ with the schedule's scale and the weight decay."""
 
@@ -253,29 +253,17 @@ class AgentArgs:
 
 @dataclass
 class EnvArgs:
-    """The vergence env's part of ``vergence_step``'s arguments: its bank, stimuli and eyes (read at each call:
-    the env replaces its state tensors on reset, the operator moves the vergence and the iteration in place),
-    actions, clip, period and view, and its coder's :class:`CodingArgs`."""
+    """An env's part of ``pair_step``'s arguments: what its ``pair_args()`` returns at each call (the env replaces
+    its state tensors on reset; the operator moves the eye state and the iteration in place) — images, the two
+    views' image indices, the first view's corner, the base the state is taken from (the second view lies at
+    ``x0 + base − state``), the state, the iteration, actions, the state's clip, the period and the view size —
+    and its coder's :class:`CodingArgs`."""
 
     env: object
     coding: CodingArgs
 
     def flat(self) -> list:
-        e = self.env
-        return [
-            e.bank.images,
-            e._index,
-            e._x0,
-            e._y0,
-            e._disparity,
-            e._vergence,
-            e._iteration,
-            e.actions,
-            e.max_vergence,
-            e._period,
-            e.bank.view,
-            *self.coding.flat(e.learn_coder),
-        ]
+        return [*self.env.pair_args(), *self.coding.flat(self.env.learn_coder)]
 
 
 def code_shifted_pairs(
@@ -367,13 +355,26 @@ def stats_update(scaler, pooled: torch.Tensor) -> None:
     )
 
 
-def vergence_step(pooled: torch.Tensor, agent: AgentArgs, env: EnvArgs, update_stats: bool) -> list[torch.Tensor]:
-    """``torch.ops.motionparallax.vergence_step``: one whole training step of the vergence task from the
-    ``(B, F)`` pooled activity the policy acts on (see ``csrc/step.cpp`` and
+def pair_step(pooled: torch.Tensor, agent: AgentArgs, env: EnvArgs, update_stats: bool) -> list[torch.Tensor]:
+    """``torch.ops.motionparallax.pair_step``: one whole training step of a task whose views are a pair (vergence,
+    sideways parallax) from the ``(B, F)`` pooled activity the policy acts on (see ``csrc/step.cpp`` and
     :meth:`motionparallax.accel.step.NativeStep.step`); with ``update_stats`` the feature statistics also take
-    the next pooled activity.  Returns (action, pooled, errors, reward, disparity, vergence, retinal
-    disparity, iteration, done, terminated, truncated, td_error, avg_reward, entropy, natural_gradient_norm)."""
+    the next pooled activity.  Returns (action, pooled, errors, reward, base, state, shift, iteration, done,
+    terminated, truncated, td_error, avg_reward, entropy, natural_gradient_norm), the (B, 1) ones after the move."""
     scaler = agent.scaler
-    return _ops().vergence_step(
+    return _ops().pair_step(
         pooled.contiguous(), *agent.flat(), *env.flat(), scaler.count, scaler.rate, bool(update_stats)
     )
+
+
+PROFILE_PARTS = ("crop", "pyramid", "patches", "correlations", "picks", "learning", "gram", "agent", "operators")
+
+
+def profile(on: bool) -> dict[str, float]:
+    """The seconds each part of the native operators took since the last call, and the clock turned ``on`` or
+    off from now (``scripts/bench.py --profile``).  Parts: the views' crop, the Gaussian pyramid, the patches,
+    the correlation GEMMs, matching pursuit's picks, the dictionary's learning step, the Gram rows, the
+    agent (features, policy, NAC, statistics) — thread time: scales coded side by side add up — and
+    ``operators``, the wall time of the operator calls (what a step spends outside them is Python)."""
+    seconds = _ops().profile(bool(on)).tolist()
+    return dict(zip(PROFILE_PARTS, seconds, strict=True))

@@ -1,12 +1,14 @@
 """The native training step: :class:`~motionparallax.accel.fused.FusedStep` with the policy's draw in one
-operator call and, for the vergence env on the CPU, the whole step in one call of ``vergence_step``.
+operator call and, for the tasks whose views are a pair — vergence (two eyes) and sideways parallax (two
+frames) — on the CPU, the whole step in one call of ``pair_step``.
 
-``vergence_step`` (:mod:`motionparallax.accel.operators`, ``csrc/step.cpp``) does policy, move, crop, code,
-learn, reward, NAC update and feature statistics with the same draws and arithmetic as the modules, to float
+``pair_step`` (:mod:`motionparallax.accel.operators`, ``csrc/step.cpp``) does policy, move, crop, code, learn,
+reward, NAC update and feature statistics with the same draws and arithmetic as the modules, to float
 rounding (``tests/test_native_step.py``), without a Python call per part.  Its arguments are the agent's
 :class:`~motionparallax.accel.operators.AgentArgs` (kept while the agent's tensors are the same) and the env's
-:class:`~motionparallax.accel.operators.EnvArgs` (:meth:`NativeVergenceEnv.step_args`); where either cannot
-be had — another env, a GPU, a subclass with its own step — the fused step's transition runs instead.
+:class:`~motionparallax.accel.operators.EnvArgs` (``step_args()`` of :class:`NativeVergenceEnv` and
+:class:`NativeParallaxEnv`: what the pair is, read from the env's own state); where either cannot be had —
+forward motion, a GPU, a subclass with its own step — the fused step's transition runs instead.
 """
 
 from __future__ import annotations
@@ -46,20 +48,10 @@ class NativeStep(FusedStep):
         if env_args is None:
             return super().transition(pooled, update_stats)
         stats_here = update_stats and self.agent.scaler.tracks_stats  # policy … NAC update in one native call
-        (action, p, err, reward, disp, verg, ret, it, done, term, trunc, td_error, avg_reward, entropy, ng_norm) = (
-            ops.vergence_step(pooled, self.agent_args(), env_args, stats_here)
+        (action, p, err, reward, base, state, shift, it, done, term, trunc, td_error, avg_reward, entropy, ng_norm) = (
+            ops.pair_step(pooled, self.agent_args(), env_args, stats_here)
         )
-        nxt = {
-            "pooled_activity": p,
-            "reconstruction_error": err,
-            "disparity": disp,
-            "vergence": verg,
-            "retinal_disparity": ret,
-            "iteration": it,
-            "reward": reward,
-            "done": done,
-            "terminated": term,
-            "truncated": trunc,
-        }
+        nxt = self.env.pair_observation(p, err, base, state, shift, it)
+        nxt.update({"reward": reward, "done": done, "terminated": term, "truncated": trunc})
         diag = {"td_error": td_error, "avg_reward": avg_reward, "entropy": entropy, "natural_gradient_norm": ng_norm}
         return action, nxt, diag, stats_here

@@ -73,9 +73,13 @@ class Plane:
 MOTIONS = ("lateral", "forward")  # how the camera steps between frames: sideways (parallax) or forward (looming)
 
 
-def _draw_plane(frame: np.ndarray, cam: Camera, plane: Plane, cam_x: float, cam_z: float = 0.0) -> None:
+def _draw_plane(
+    frame: np.ndarray, cam: Camera, plane: Plane, cam_x: float, cam_z: float = 0.0, resized: dict | None = None
+) -> None:
     """Composite ``plane`` onto ``frame`` in place (opaque, nearest plane drawn last); the camera at
-    ``(cam_x, cam_z)``: a plane at depth ``Z`` is ``Z − cam_z`` in front of it."""
+    ``(cam_x, cam_z)``: a plane at depth ``Z`` is ``Z − cam_z`` in front of it.  ``resized`` keeps the texture
+    resized to each on-screen size already drawn (the frames of a sideways sweep see a plane at one size: one
+    resize instead of one a frame, the same pixels)."""
     tex = plane.texture
     w_m, h_m = plane.size
     if not plane.depth - cam_z > 0:
@@ -84,7 +88,12 @@ def _draw_plane(frame: np.ndarray, cam: Camera, plane: Plane, cam_x: float, cam_
     w_px, h_px = w_m * ppm, h_m * ppm
     rw, rh = max(1, int(round(w_px))), max(1, int(round(h_px)))
     shrink = rw < tex.shape[1] or rh < tex.shape[0]
-    scaled = cv2.resize(tex, (rw, rh), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    key = (id(plane), rw, rh)
+    scaled = resized.get(key) if resized is not None else None
+    if scaled is None:
+        scaled = cv2.resize(tex, (rw, rh), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+        if resized is not None:
+            resized[key] = scaled
     sx, sy = w_px / rw, h_px / rh  # residual scale (≈ 1): keeps the on-screen size exact
     left = cam.cx + ppm * (plane.center[0] - w_m / 2.0 - cam_x)  # image x of the plane's left edge
     top = cam.cy + ppm * (plane.center[1] - h_m / 2.0)
@@ -97,12 +106,14 @@ def _draw_plane(frame: np.ndarray, cam: Camera, plane: Plane, cam_x: float, cam_
     )
 
 
-def render(cam: Camera, planes: list[Plane], cam_x: float, cam_z: float = 0.0) -> np.ndarray:
+def render(
+    cam: Camera, planes: list[Plane], cam_x: float, cam_z: float = 0.0, resized: dict | None = None
+) -> np.ndarray:
     """One grey ``(H, W)`` float32 frame of ``planes`` (drawn far to near) seen from lateral position ``cam_x``
-    and forward position ``cam_z``."""
+    and forward position ``cam_z`` (``resized``: the textures' resized copies, shared by a sweep's frames)."""
     frame = np.zeros((cam.height, cam.width), np.float32)
     for p in sorted(planes, key=lambda p: -p.depth):
-        _draw_plane(frame, cam, p, cam_x, cam_z)
+        _draw_plane(frame, cam, p, cam_x, cam_z, resized)
     return frame
 
 
@@ -294,7 +305,10 @@ class SweepGeometry:
 
     def render_frames(self, planes: list[Plane]) -> np.ndarray:
         """``(frames, H, W)`` float32: ``planes`` from every camera position of the sweep."""
-        return np.stack([render(self.camera, planes, self.cam_x(k), self.cam_z(k)) for k in range(self.frames)])
+        resized: dict = {}  # (plane, size) → resized texture, for the frames that see a plane at one size
+        return np.stack(
+            [render(self.camera, planes, self.cam_x(k), self.cam_z(k), resized) for k in range(self.frames)]
+        )
 
     def render_sweep(self, obj_tex: np.ndarray, bg_tex: np.ndarray, depth: float) -> np.ndarray:
         """``(frames, H, W)`` float32: the sweep of a scene with the object at ``depth``."""

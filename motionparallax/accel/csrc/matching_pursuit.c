@@ -89,11 +89,41 @@ typedef struct {
     int n, d, k;
 } job_t;
 
-static float sumsq(const float *v, int n) {
+/* Σ a_i·b_i over 2·W partial sums, added in a fixed order at the end (a serial float sum waits ~4 cycles an
+ * element: over a patch's 128 entries that is more than a pick costs), so the result does not depend on
+ * where or on which thread the call is made. */
+static inline float dot(const float *a, const float *b, int n) {
+    vf s0 = {}, s1 = {};
+    int i = 0;
+    for (; i + 2 * W <= n; i += 2 * W) {
+        s0 += loadf(a + i) * loadf(b + i);
+        s1 += loadf(a + i + W) * loadf(b + i + W);
+    }
+    for (; i + W <= n; i += W) s0 += loadf(a + i) * loadf(b + i);
+    s0 += s1;
     float s = 0.0f;
-    for (int i = 0; i < n; ++i) s += v[i] * v[i];
+    for (int e = 0; e < W; ++e) s += s0[e];
+    for (; i < n; ++i) s += a[i] * b[i];
     return s;
 }
+
+/* Σ v_i, the same way. */
+static inline float sum(const float *v, int n) {
+    vf s0 = {}, s1 = {};
+    int i = 0;
+    for (; i + 2 * W <= n; i += 2 * W) {
+        s0 += loadf(v + i);
+        s1 += loadf(v + i + W);
+    }
+    for (; i + W <= n; i += W) s0 += loadf(v + i);
+    s0 += s1;
+    float s = 0.0f;
+    for (int e = 0; e < W; ++e) s += s0[e];
+    for (; i < n; ++i) s += v[i];
+    return s;
+}
+
+static inline float sumsq(const float *v, int n) { return dot(v, v, n); }
 
 #define MAX_D 4096
 
@@ -270,12 +300,8 @@ int mp_step_atoms(float *dict, const float *grad, int N, int D, float scale, flo
         int any = 0;
         for (int i = 0; i < D; ++i) any |= g[i] != 0.0f;
         if (!any) continue;
-        float ss = 0.0f;
-        for (int i = 0; i < D; ++i) {
-            row[i] += scale * g[i];
-            ss += row[i] * row[i];
-        }
-        float norm = sqrtf(ss);
+        for (int i = 0; i < D; ++i) row[i] += scale * g[i];
+        float norm = sqrtf(sumsq(row, D));
         const float inv = 1.0f / (norm > eps ? norm : eps);
         for (int i = 0; i < D; ++i) row[i] *= inv;
         if (changed) changed[n_changed] = (int32_t)n;
@@ -307,16 +333,10 @@ typedef struct {
 
 static void normalise_into(float *dst, const float *img, int r, int p, float eps) {
     const int n = p * p;
-    float mean = 0.0f;
-    for (int y = 0; y < p; ++y)
-        for (int x = 0; x < p; ++x) mean += dst[y * p + x] = img[(long)y * r + x];
-    mean /= (float)n;
-    float ss = 0.0f;
-    for (int i = 0; i < n; ++i) {
-        dst[i] -= mean;
-        ss += dst[i] * dst[i];
-    }
-    const float inv = 1.0f / (sqrtf(ss) + eps);
+    for (int y = 0; y < p; ++y) memcpy(dst + y * p, img + (long)y * r, sizeof(float) * (size_t)p);
+    const float mean = sum(dst, n) / (float)n;
+    for (int i = 0; i < n; ++i) dst[i] -= mean;
+    const float inv = 1.0f / (sqrtf(sumsq(dst, n)) + eps);
     for (int i = 0; i < n; ++i) dst[i] *= inv;
 }
 

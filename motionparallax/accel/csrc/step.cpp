@@ -22,6 +22,7 @@
 #include <exception>
 #include <functional>
 #include <mutex>
+#include <optional>
 #include <thread>
 #include <vector>
 
@@ -111,6 +112,43 @@ class Helper {
     std::condition_variable cv_;
 };
 
+// ---- where the time goes (scripts/bench.py --profile) ----
+// Off unless the profile operator turns it on; then each part reads the clock on entry and exit (~20 ns a
+// read, ~15 parts a step) and adds its nanoseconds to its counter.  The parts of scales that run side by
+// side on the helper add up to more than the wall time: they are thread time.  kOps is the wall time of
+// the top-level operator calls (the rest of a training step is Python).
+enum Part { kCrop, kPyramid, kPatches, kCorrelations, kPicks, kLearn, kGram, kAgent, kOps, kParts };
+std::atomic<bool> g_timing{false};
+std::atomic<int64_t> g_ns[kParts];
+thread_local int g_depth[kParts];
+
+// A part's time on this thread; a span inside a span of the same part (an operator that calls another, a
+// function called from two places) adds nothing, so no time is counted twice.
+struct Span {
+    const int part;
+    const bool on;
+    std::chrono::steady_clock::time_point t0;
+    explicit Span(int p) : part(p), on(g_depth[p]++ == 0 && g_timing.load(std::memory_order_relaxed)) {
+        if (on) t0 = std::chrono::steady_clock::now();
+    }
+    ~Span() {
+        --g_depth[part];
+        if (on)
+            g_ns[part].fetch_add(
+                std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now() - t0).count(),
+                std::memory_order_relaxed);
+    }
+};
+
+// profile(on): the seconds each part took since the last call (float64, kParts), and timing on or off.
+at::Tensor profile(bool on) {
+    at::Tensor out = at::empty({kParts}, at::TensorOptions().dtype(at::kDouble));
+    double *o = out.data_ptr<double>();
+    for (int i = 0; i < kParts; ++i) o[i] = static_cast<double>(g_ns[i].exchange(0)) * 1e-9;
+    g_timing.store(on);
+    return out;
+}
+
 constexpr double kEps = 1e-8;  // coder.py / retina.py _EPS
 constexpr int64_t kChunkRows = 2048;  // native.CHUNK_ROWS
 
@@ -189,6 +227,7 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
                                               at::TensorList grams, at::IntArrayRef windows, at::IntArrayRef strides,
                                               int64_t patch, int64_t k, at::ArrayRef<double> lrs, bool learn,
                                               bool concat) {
+    Span op(kOps);
     check_f32(views, "views");
     TORCH_CHECK(views.dim() == 3 && views.size(0) % 2 == 0 && views.size(1) == views.size(2),
                 "views must be (2B, S, S)");
@@ -223,6 +262,8 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
                     "scale sizes do not fit together");
         const int64_t off = (S - w) / 2;
         at::Tensor reduced;
+        {
+        Span time(kPyramid);
         if (B <= 4) {  // few views: the banded pass (a fifth of the dense products' work, one thread)
             reduced = ws.get(0, {2 * B, r, r}, views.options());
             pyramid(views.data_ptr<float>(), A.data_ptr<float>(), reduced.data_ptr<float>(), 2 * B, S, off, w, r,
@@ -231,10 +272,14 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
             at::Tensor win = views.narrow(1, off, w).narrow(2, off, w);
             reduced = at::matmul(at::matmul(A, win), A.t()).contiguous();
         }
+        }
         const int64_t per_side = (r - patch) / strides[s] + 1, P = per_side * per_side, M = B * P;
         at::Tensor x = ws.get(2, {M, D}, views.options());
-        mp_patches(reduced.data_ptr<float>(), x.data_ptr<float>(), B, static_cast<int>(r), static_cast<int>(patch),
-                   static_cast<int>(strides[s]), static_cast<float>(kEps), threads);
+        {
+            Span time(kPatches);
+            mp_patches(reduced.data_ptr<float>(), x.data_ptr<float>(), B, static_cast<int>(r),
+                       static_cast<int>(patch), static_cast<int>(strides[s]), static_cast<float>(kEps), threads);
+        }
         // The correlations a chunk of whole eyes (≥ 2048 rows) at a time, into one buffer that stays in cache.
         const int64_t chunk = std::min(M, std::max<int64_t>(P, kChunkRows / P * P));
         at::Tensor corr = ws.get(3, {chunk, N}, views.options());
@@ -246,7 +291,11 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
         for (int64_t r0 = 0; r0 < M && got > 0; r0 += chunk) {
             const int64_t rows = std::min(chunk, M - r0);
             at::Tensor c = corr.narrow(0, 0, rows);
-            at::mm_out(c, x.narrow(0, r0, rows), dict.t());
+            {
+                Span time(kCorrelations);
+                at::mm_out(c, x.narrow(0, r0, rows), dict.t());
+            }
+            Span time(kPicks);
             got = mp_encode(c.data_ptr<float>(), gram.data_ptr<float>(), dict.data_ptr<float>(),
                             x.data_ptr<float>() + r0 * D, support.data_ptr<int32_t>() + r0 * k,
                             value.data_ptr<float>() + r0 * k, xsq.data_ptr<float>() + r0, rsq.data_ptr<float>() + r0,
@@ -261,6 +310,7 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
             err_out[b * n_scales + s] = static_cast<float>(e / static_cast<double>(P));
         }
         if (learn) {
+            std::optional<Span> time(std::in_place, kLearn);
             const int gt = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, M / 256)));
             const float step = static_cast<float>(2.0 * lrs[s] / static_cast<double>(M));
             at::Tensor grad = ws.get(9, {N, D}, views.options());
@@ -280,6 +330,8 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
                 n = mp_step_atoms(dict.data_ptr<float>(), grad.data_ptr<float>(), static_cast<int>(N),
                                   static_cast<int>(D), step, static_cast<float>(kEps), changed.data_ptr<int32_t>());
             }
+            time.reset();
+            Span gram_time(kGram);
             refresh_gram(dict, gram, changed, n, ws);
         }
     };
@@ -315,45 +367,62 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
     return {pooled, errors};
 }
 
-// The binocular pair of the shift source (envs/vergence.py): for each of the B eyes the left view at
-// (x0, y0) of image index and the right view at x0 + shift (sub-pixel in x, linearly interpolated),
-// cropped from the (n, H, W) bank, then coded as code_views does.
-std::tuple<at::Tensor, at::Tensor> code_shifted_pairs(const at::Tensor &images, const at::Tensor &index,
-                                                      const at::Tensor &x0, const at::Tensor &y0, const at::Tensor &shift,
-                                                      int64_t view, at::TensorList pyramids, at::TensorList dicts,
-                                                      at::TensorList grams, at::IntArrayRef windows,
-                                                      at::IntArrayRef strides, int64_t patch, int64_t k,
-                                                      at::ArrayRef<double> lrs, bool learn, bool concat) {
+// A pair of views of each of the B eyes, cropped from the (n, H, W) bank and coded as code_views does: the
+// first at (x0, y0) of image index, the second at x0 + shift of image second_index (sub-pixel in x, linearly
+// interpolated).  The shift source's binocular pair (envs/vergence.py) takes both from one image; sideways
+// parallax (envs/parallax.py) takes frame t and frame t + 1 of a sweep, shifted by −q.
+std::tuple<at::Tensor, at::Tensor> code_pairs(const at::Tensor &images, const at::Tensor &index,
+                                              const at::Tensor &second_index, const at::Tensor &x0,
+                                              const at::Tensor &y0, const at::Tensor &shift, int64_t view,
+                                              at::TensorList pyramids, at::TensorList dicts, at::TensorList grams,
+                                              at::IntArrayRef windows, at::IntArrayRef strides, int64_t patch,
+                                              int64_t k, at::ArrayRef<double> lrs, bool learn, bool concat) {
+    Span op(kOps);
     check_f32(images, "image bank");
     check_f32(shift, "shift");
     TORCH_CHECK(images.dim() == 3, "the image bank must be (n, H, W)");
-    for (auto *t : {&index, &x0, &y0})
+    for (auto *t : {&index, &second_index, &x0, &y0})
         TORCH_CHECK(t->device().is_cpu() && t->scalar_type() == at::kLong && t->is_contiguous(),
-                    "index, x0 and y0 must be contiguous int64 CPU tensors");
+                    "index, second_index, x0 and y0 must be contiguous int64 CPU tensors");
     const int64_t B = index.numel();
-    TORCH_CHECK(x0.numel() == B && y0.numel() == B && shift.numel() == B, "one index, x0, y0 and shift per eye");
+    TORCH_CHECK(second_index.numel() == B && x0.numel() == B && y0.numel() == B && shift.numel() == B,
+                "one index, second index, x0, y0 and shift per eye");
     static thread_local std::vector<int64_t> idx, col, row;
     static thread_local std::vector<float> frac;
     idx.resize(2 * B); col.resize(2 * B); row.resize(2 * B); frac.resize(2 * B);
-    const int64_t *ip = index.data_ptr<int64_t>(), *xp = x0.data_ptr<int64_t>(), *yp = y0.data_ptr<int64_t>();
+    const int64_t *ip = index.data_ptr<int64_t>(), *jp = second_index.data_ptr<int64_t>();
+    const int64_t *xp = x0.data_ptr<int64_t>(), *yp = y0.data_ptr<int64_t>();
     const float *sp = shift.data_ptr<float>();
     for (int64_t v = 0; v < 2 * B; ++v) {  // as image_bank.crop: x = float(x0) + shift, split at its floor
         const int64_t b = v % B;
         const float x = static_cast<float>(xp[b]) + (v < B ? 0.0f : sp[b]);
         const float xf = std::floor(x);
-        idx[v] = ip[b];
+        idx[v] = v < B ? ip[b] : jp[b];
         col[v] = static_cast<int64_t>(xf);
         row[v] = yp[b];
         frac[v] = x - xf;
     }
     static thread_local Workspace ws;
     at::Tensor views = ws.get(0, {2 * B, view, view}, images.options());
+    std::optional<Span> crop_time(std::in_place, kCrop);
     const int got = mp_crop(images.data_ptr<float>(), idx.data(), col.data(), row.data(), frac.data(),
                             views.data_ptr<float>(), 2 * B, images.size(0), images.size(1), images.size(2),
                             static_cast<int>(view), at::get_num_threads());
     TORCH_CHECK_INDEX(got > 0, "a ", view, " px view leaves the ", images.size(0), " × ", images.size(1), " × ",
                       images.size(2), " image bank");
+    crop_time.reset();
     return code_views(views, pyramids, dicts, grams, windows, strides, patch, k, lrs, learn, concat);
+}
+
+// The shift source's binocular pairs: code_pairs with both views from image index.
+std::tuple<at::Tensor, at::Tensor> code_shifted_pairs(const at::Tensor &images, const at::Tensor &index,
+                                                      const at::Tensor &x0, const at::Tensor &y0, const at::Tensor &shift,
+                                                      int64_t view, at::TensorList pyramids, at::TensorList dicts,
+                                                      at::TensorList grams, at::IntArrayRef windows,
+                                                      at::IntArrayRef strides, int64_t patch, int64_t k,
+                                                      at::ArrayRef<double> lrs, bool learn, bool concat) {
+    return code_pairs(images, index, index, x0, y0, shift, view, pyramids, dicts, grams, windows, strides, patch, k,
+                      lrs, learn, concat);
 }
 
 
@@ -365,6 +434,7 @@ enum Scaling { kStandardizeL2 = 0, kStandardize = 1, kRmsL2 = 2, kL2 = 3, kNone 
 // pooled (B, F) → features (B, F + [bias ≠ 0]) as FeatureScaler.forward.
 at::Tensor scale_features(const at::Tensor &pooled, const at::Tensor &mean, const at::Tensor &var, int64_t scaling,
                           bool sqrt_transform, double gain, double bias, double eps) {
+    Span op(kOps), time(kAgent);
     check_f32(pooled, "pooled activity");
     check_f32(mean, "feature mean");
     check_f32(var, "feature variance");
@@ -422,6 +492,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> draw_policy(const at::Tensor &poo
                                                            const at::Tensor &var, const at::Tensor &theta,
                                                            int64_t scaling, bool sqrt_transform, double gain,
                                                            double bias, double eps) {
+    Span time(kAgent);
     at::Tensor f = scale_features(pooled, mean, var, scaling, sqrt_transform, gain, bias, eps);
     check_f32(theta, "theta");
     TORCH_CHECK(theta.dim() == 2 && theta.size(1) == f.size(1), "theta must be (A, F)");
@@ -453,6 +524,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> draw_policy(const at::Tensor &poo
 std::tuple<at::Tensor, at::Tensor> policy_sample(const at::Tensor &pooled, const at::Tensor &mean, const at::Tensor &var,
                                                  const at::Tensor &theta, int64_t scaling, bool sqrt_transform,
                                                  double gain, double bias, double eps) {
+    Span op(kOps);
     auto [action, f, pi] = draw_policy(pooled, mean, var, theta, scaling, sqrt_transform, gain, bias, eps);
     return {action, f};
 }
@@ -470,6 +542,7 @@ at::Tensor nac_update(const at::Tensor &f_t, const at::Tensor &action, const at:
                       bool sqrt_transform, double gain, double bias, double eps, const at::Tensor &theta,
                       const at::Tensor &w, const at::Tensor &v, const at::Tensor &javg, double alpha, double beta,
                       double xi, double weight_decay) {
+    Span op(kOps), time(kAgent);
     const at::Tensor f_next = scale_features(next_pooled, mean, var, scaling, sqrt_transform, gain, bias, eps);
     return nac_core(f_t, action, f_next, reward, theta, w, v, javg, alpha, beta, xi, weight_decay);
 }
@@ -477,6 +550,7 @@ at::Tensor nac_update(const at::Tensor &f_t, const at::Tensor &action, const at:
 at::Tensor nac_core(const at::Tensor &f_t, const at::Tensor &action, const at::Tensor &f_next, const at::Tensor &reward,
                     const at::Tensor &theta, const at::Tensor &w, const at::Tensor &v, const at::Tensor &javg,
                     double alpha, double beta, double xi, double weight_decay, const float *policy) {
+    Span time(kAgent);
     for (auto *t : {&f_t, &reward, &theta, &w, &v, &javg}) check_f32(*t, "NAC tensors");
     TORCH_CHECK(action.device().is_cpu() && action.scalar_type() == at::kLong && action.is_contiguous(),
                 "action must be contiguous int64");
@@ -547,6 +621,7 @@ at::Tensor nac_core(const at::Tensor &f_t, const at::Tensor &action, const at::T
 // max(1/count, rate)); returns nothing, in place.
 void stats_update(const at::Tensor &pooled, const at::Tensor &mean, const at::Tensor &var, const at::Tensor &count,
                   bool sqrt_transform, double rate) {
+    Span op(kOps), time(kAgent);
     check_f32(pooled, "pooled activity");
     check_f32(mean, "feature mean");
     check_f32(var, "feature variance");
@@ -581,27 +656,31 @@ void stats_update(const at::Tensor &pooled, const at::Tensor &mean, const at::Te
 }
 
 
-// One whole training step of the vergence task on the shift source (fused.py; envs/vergence.py): draw each
-// eye's action from the Gibbs policy at its pooled activity, turn the eyes (vergence += actions[a], clipped
-// to ±max_vergence; iteration += 1, both in place), crop, code and learn from the new views
-// (code_shifted_pairs at shift = disparity − vergence), reward −Σ_scales e (eq. 2.15), the truncation flag
-// (iteration ≥ period) and the natural actor-critic's update.  Returns (action (B,), next pooled activity
-// (B, F), reconstruction errors (B, scales), reward (B, 1), disparity, vergence, retinal disparity and
-// iteration after the move (B, 1) each, done, terminated and truncated (B, 1) bool, the NAC diagnostics
-// td_error, avg_reward, entropy, natural_gradient_norm (0-d)).  With update_stats, and no stimulus ended,
-// the feature statistics also take the next pooled activity (FeatureScaler.update).
-std::vector<at::Tensor> vergence_step(
+// One whole training step of a task whose views are a pair (fused.py): vergence on the shift source
+// (envs/vergence.py: both views of one image, the eye state the vergence, base the input disparity) and
+// sideways motion parallax (envs/parallax.py: frame t and frame t + 1 of a sweep, the eye state q, base 0).
+// Draw each eye's action from the Gibbs policy at its pooled activity, turn the eyes (state += actions[a],
+// clipped to [min_state, max_state]; iteration += 1, both in place), crop, code and learn from the new views
+// (code_pairs at shift = base − state), reward −Σ_scales e (eq. 2.15), the truncation flag (iteration ≥
+// period) and the natural actor-critic's update.  Returns (action (B,), next pooled activity (B, F),
+// reconstruction errors (B, scales), reward (B, 1), base, state, shift and iteration after the move (B, 1)
+// each, done, terminated and truncated (B, 1) bool, the NAC diagnostics td_error, avg_reward, entropy,
+// natural_gradient_norm (0-d)).  With update_stats, and no stimulus ended, the feature statistics also take
+// the next pooled activity (FeatureScaler.update).
+std::vector<at::Tensor> pair_step(
     const at::Tensor &pooled, const at::Tensor &mean, const at::Tensor &var, int64_t scaling, bool sqrt_transform,
     double gain, double bias, double eps, const at::Tensor &theta, const at::Tensor &w, const at::Tensor &v,
     const at::Tensor &javg, double alpha, double beta, double xi, double weight_decay, const at::Tensor &images,
-    const at::Tensor &index, const at::Tensor &x0, const at::Tensor &y0, const at::Tensor &disparity,
-    const at::Tensor &vergence, const at::Tensor &iteration, const at::Tensor &actions, double max_vergence,
-    int64_t period, int64_t view, at::TensorList pyramids, at::TensorList dicts, at::TensorList grams,
+    const at::Tensor &index, const at::Tensor &second_index, const at::Tensor &x0, const at::Tensor &y0,
+    const at::Tensor &disparity, const at::Tensor &vergence, const at::Tensor &iteration, const at::Tensor &actions,
+    double min_state, double max_state, int64_t period, int64_t view, at::TensorList pyramids, at::TensorList dicts, at::TensorList grams,
     at::IntArrayRef windows, at::IntArrayRef strides, int64_t patch, int64_t k, at::ArrayRef<double> lrs, bool learn,
     bool concat, const at::Tensor &count, double stats_rate, bool update_stats) {
+    Span op(kOps);
+    std::optional<Span> agent_time(std::in_place, kAgent);
     auto [action, f, pi] = draw_policy(pooled, mean, var, theta, scaling, sqrt_transform, gain, bias, eps);
-    check_f32(disparity, "disparity");
-    check_f32(vergence, "vergence");
+    check_f32(disparity, "base");
+    check_f32(vergence, "eye state");
     check_f32(actions, "actions");
     TORCH_CHECK(iteration.scalar_type() == at::kLong && iteration.is_contiguous(), "iteration must be contiguous int64");
     const int64_t B = action.size(0), A = actions.numel();
@@ -610,7 +689,7 @@ std::vector<at::Tensor> vergence_step(
     float *verg = vergence.data_ptr<float>();
     int64_t *it = iteration.data_ptr<int64_t>();
     const float *acts = actions.data_ptr<float>(), *disp = disparity.data_ptr<float>();
-    const float lo = static_cast<float>(-max_vergence), hi = static_cast<float>(max_vergence);
+    const float lo = static_cast<float>(min_state), hi = static_cast<float>(max_state);
     at::Tensor retinal = at::empty({B, 1}, pooled.options());
     float *ret = retinal.data_ptr<float>();
     for (int64_t b = 0; b < B; ++b) {
@@ -621,9 +700,11 @@ std::vector<at::Tensor> vergence_step(
     }
     vergence.unsafeGetTensorImpl()->bump_version();
     iteration.unsafeGetTensorImpl()->bump_version();
-    auto [next_pooled, errors] = code_shifted_pairs(images, index, x0, y0, retinal, view, pyramids, dicts, grams,
-                                                    windows, strides, patch, k, lrs, learn, concat);
+    agent_time.reset();
+    auto [next_pooled, errors] = code_pairs(images, index, second_index, x0, y0, retinal, view, pyramids, dicts,
+                                            grams, windows, strides, patch, k, lrs, learn, concat);
     const int64_t n_scales = errors.size(1);
+    agent_time.emplace(kAgent);
     at::Tensor reward = at::empty({B, 1}, pooled.options());
     at::Tensor done = at::empty({B, 1}, pooled.options().dtype(at::kBool));
     const float *e = errors.data_ptr<float>();
@@ -659,13 +740,13 @@ TORCH_LIBRARY(motionparallax, m) {
     m.def("code_shifted_pairs(Tensor images, Tensor index, Tensor x0, Tensor y0, Tensor shift, int view, "
           "Tensor[] pyramids, Tensor(a!)[] dicts, Tensor(b!)[] grams, int[] windows, int[] strides, int patch, int k, "
           "float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)", TORCH_FN(code_shifted_pairs));
-    m.def("vergence_step(Tensor pooled, Tensor(j!) mean, Tensor(k!) var, int scaling, bool sqrt_transform, float gain, "
+    m.def("pair_step(Tensor pooled, Tensor(j!) mean, Tensor(k!) var, int scaling, bool sqrt_transform, float gain, "
           "float bias, float eps, Tensor(a!) theta, Tensor(b!) w, Tensor(c!) v, Tensor(d!) avg_reward, float alpha, "
-          "float beta, float xi, float weight_decay, Tensor images, Tensor index, Tensor x0, Tensor y0, "
-          "Tensor disparity, Tensor(e!) vergence, Tensor(f!) iteration, Tensor actions, float max_vergence, "
-          "int period, int view, Tensor[] pyramids, Tensor(g!)[] dicts, Tensor(h!)[] grams, int[] windows, "
+          "float beta, float xi, float weight_decay, Tensor images, Tensor index, Tensor second_index, Tensor x0, "
+          "Tensor y0, Tensor base, Tensor(e!) state, Tensor(f!) iteration, Tensor actions, float min_state, "
+          "float max_state, int period, int view, Tensor[] pyramids, Tensor(g!)[] dicts, Tensor(h!)[] grams, int[] windows, "
           "int[] strides, int patch, int k, float[] lrs, bool learn, bool concat, Tensor(i!) count, float stats_rate, "
-          "bool update_stats) -> Tensor[]", TORCH_FN(vergence_step));
+          "bool update_stats) -> Tensor[]", TORCH_FN(pair_step));
     m.def("scale_features(Tensor pooled, Tensor mean, Tensor var, int scaling, bool sqrt_transform, float gain, "
           "float bias, float eps) -> Tensor", TORCH_FN(scale_features));
     m.def("policy_sample(Tensor pooled, Tensor mean, Tensor var, Tensor theta, int scaling, bool sqrt_transform, "
@@ -676,4 +757,5 @@ TORCH_LIBRARY(motionparallax, m) {
           TORCH_FN(nac_update));
     m.def("stats_update(Tensor pooled, Tensor(a!) mean, Tensor(b!) var, Tensor(c!) count, bool sqrt_transform, "
           "float rate) -> ()", TORCH_FN(stats_update));
+    m.def("profile(bool on) -> Tensor", TORCH_FN(profile));
 }
