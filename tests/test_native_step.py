@@ -85,6 +85,32 @@ def test_code_views_on_two_threads_equals_one():
         torch.set_num_threads(before)
 
 
+def test_profile_times_each_part_once_and_only_when_on():
+    """``operators.profile``: off, coding adds nothing; on, every part of coding and learning gets time, and on one
+    thread at B > 4 (the scales one after the other) the parts add up to no more than the operator's wall time."""
+    retina, _, coder = _models()
+    coding = ops.CodingArgs.of(retina, coder, "concat")
+    views = _views(8)
+    ops.profile(False)
+    ops.code_views(views, coding, True)
+    assert all(v == 0.0 for v in ops.profile(True).values())
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for _ in range(3):
+            ops.code_views(views, coding, True)
+    finally:
+        torch.set_num_threads(before)
+    parts = ops.profile(False)
+    assert set(parts) == set(ops.PROFILE_PARTS)
+    for k in ("pyramid", "patches", "correlations", "picks", "learning", "gram", "operators"):
+        assert parts[k] > 0.0, k
+    assert parts["crop"] == 0.0 and parts["agent"] == 0.0  # code_views neither crops nor acts
+    assert sum(v for k, v in parts.items() if k != "operators") <= parts["operators"] * 1.001
+    ops.code_views(views, coding, True)
+    assert all(v == 0.0 for v in ops.profile(False).values())
+
+
 def test_code_shifted_pairs_crops_as_the_image_bank_and_refuses_views_outside(small_images):
     retina, _, a = _models()
     b = MultiScaleCoder(list(retina.scales))
@@ -250,10 +276,11 @@ PARALLAX = [
 ]
 
 
-def _parallax_run(build_parts, compose, envs: int, backend: str, one_call: bool, steps: int):
+def _parallax_run(build_parts, compose, envs: int, backend: str, one_call: bool, steps: int, extra=()):
     """``steps`` training steps of sideways parallax from one seed: actions, rewards, the last observation, env
-    state, coder and agent weights; ``one_call=False`` takes the native step's Python transition."""
-    cfg = compose([*PARALLAX, f"train.num_envs={envs}", f"coder.backend={backend}"])
+    state, coder and agent weights; ``one_call=False`` takes the native step's Python transition.  Mid-pair (after
+    step 8) the env's state is restored from a copy of itself, as a resume does: new tensors from then on."""
+    cfg = compose([*PARALLAX, f"train.num_envs={envs}", f"coder.backend={backend}", *extra])
     _, _, coder, env, agent, _ = build_parts(cfg, batch=envs, seed=1, agent=True)
     torch.manual_seed(3)
     obs = env.reset_arrays(torch.ones(envs, dtype=torch.bool))
@@ -266,13 +293,18 @@ def _parallax_run(build_parts, compose, envs: int, backend: str, one_call: bool,
         assert (step.env_args(obs["pooled_activity"]) is not None) is True  # pair_step can run for this env
         if not one_call:
             step.env_args = lambda pooled: None
-    actions, rewards = [], []
+    actions, rewards, shifts = [], [], []
     for t in range(steps):  # a pair ends every 6 steps, a scene every 12
         agent.loss.set_step_scale(1.0 / (1.0 + t / 10.0))
         out, obs, diag = step.step(obs, update_stats=True)
         actions.append(out["action"].clone())
         rewards.append(out["next"]["reward"].clone())
-    return torch.stack(actions), torch.stack(rewards), obs, env.get_state(), coder.state_dict(), agent.state_dict()
+        shifts.append(out["next"]["shift"].clone())
+        if t == 8:
+            env.set_state(env.get_state())
+    state = env.get_state()
+    state["shifts"], state["max_shift"] = torch.stack(shifts), env.max_shift
+    return torch.stack(actions), torch.stack(rewards), obs, state, coder.state_dict(), agent.state_dict()
 
 
 def _flat(state, prefix=""):
@@ -286,15 +318,30 @@ def _flat(state, prefix=""):
     return out
 
 
-@pytest.mark.parametrize("envs", [1, 3])
-def test_one_native_parallax_step_is_the_python_step(build_parts, compose, envs):
+# Where training pairs start: at random depths (the default), and at 1 px and 35 px with no jitter, where the eye
+# state runs into its clip at 0 and at max_shift (f·b/depth_min + 8 = 35.7 px with this camera).
+STARTS = {
+    "random": (),
+    "at 0": ("task.start_at_random_depth=false", "task.start_shift=1.0", "task.start_jitter=0"),
+    "at max": ("task.start_at_random_depth=false", "task.start_shift=35.0", "task.start_jitter=0"),
+}
+
+
+@pytest.mark.parametrize("envs,start", [(1, "random"), (3, "random"), (1, "at 0"), (3, "at max")])
+def test_one_native_parallax_step_is_the_python_step(build_parts, compose, envs, start):
     """Sideways parallax through ``pair_step`` (frame t and t + 1 as the pair) and through the native step's
     Python transition (the env's ``step_arrays``, the same operators called one by one) give the same actions,
-    observations, env state and weights, bit for bit, over pair and scene changes; and both match the
-    reference modules alone (``coder.backend=torch``) to float rounding."""
-    one = _parallax_run(build_parts, compose, envs, "auto", True, 20)
-    split = _parallax_run(build_parts, compose, envs, "auto", False, 20)
-    ref = _parallax_run(build_parts, compose, envs, "torch", False, 20)
+    observations, env state and weights, bit for bit, over pair and scene changes, a restored state and the eye
+    state's clip; and both match the reference modules alone (``coder.backend=torch``) to float rounding."""
+    extra = STARTS[start]
+    one = _parallax_run(build_parts, compose, envs, "auto", True, 20, extra)
+    split = _parallax_run(build_parts, compose, envs, "auto", False, 20, extra)
+    ref = _parallax_run(build_parts, compose, envs, "torch", False, 20, extra)
+    shifts = one[3]["shifts"]
+    if start == "at 0":
+        assert shifts.min() == 0.0  # the clip was reached
+    if start == "at max":
+        assert shifts.max() == pytest.approx(one[3]["max_shift"])
     (a0, r0, o0, e0, c0, g0), (a1, r1, o1, e1, c1, g1) = one, split
     assert torch.equal(a0, a1) and torch.equal(r0, r1)
     assert o0.keys() == o1.keys()

@@ -81,3 +81,19 @@ def test_render_is_deterministic_and_in_range(textures):
     assert a.min() >= 0.0 and a.max() <= 1.0
     with pytest.raises(ValueError, match="nearer than the background"):
         geom.render_sweep(textures[0], textures[1], 5.0)
+
+
+@pytest.mark.parametrize("motion", ["lateral", "forward"])
+def test_a_sweep_resizes_each_plane_once_with_the_same_pixels(textures, motion, monkeypatch):
+    """A sweep's frames share each plane's resized texture where its on-screen size is the same (sideways: every
+    frame), and the frames are those of rendering each frame on its own."""
+    from motionparallax.sources import projection
+
+    geom = SweepGeometry(Camera.from_fov(320, 240, 60), motion=motion)
+    planes = geom.scene(textures[0], textures[1], 1.5)
+    alone = np.stack([projection.render(geom.camera, planes, geom.cam_x(k), geom.cam_z(k)) for k in range(5)])
+    calls = []
+    real = projection.cv2.resize
+    monkeypatch.setattr(projection.cv2, "resize", lambda *a, **k: calls.append(1) or real(*a, **k))
+    np.testing.assert_array_equal(geom.render_frames(planes), alone)
+    assert len(calls) == (2 if motion == "lateral" else 2 * 5)  # object and background: once each, or once a frame

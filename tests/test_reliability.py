@@ -71,14 +71,14 @@ def test_fault_mid_run_keeps_the_last_good_checkpoint(tmp_path, compose, monkeyp
         return torch.full_like(reward, float("nan")) if calls["n"] == 12 else reward
 
     if path == "native":
-        real_native = native_step.vergence_step
+        real_native = native_step.pair_step
 
         def poisoned_native(*args):
             out = real_native(*args)
             out[3] = poison(out[3])  # the reward
             return out
 
-        monkeypatch.setattr(native_step, "vergence_step", poisoned_native)
+        monkeypatch.setattr(native_step, "pair_step", poisoned_native)
     else:  # a subclass or patch of step_arrays takes the Python step (the native one would not call it)
         real_step = VergenceEnv.step_arrays
 

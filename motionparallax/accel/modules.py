@@ -280,7 +280,7 @@ class NativeVergenceEnv(VergenceEnv):
         return coding(self.retina, self.combine)
 
     def step_args(self) -> ops.EnvArgs | None:
-        """The env's part of the arguments of ``vergence_step`` (:mod:`motionparallax.accel.step`), or None where
+        """The env's part of the arguments of ``pair_step`` (:mod:`motionparallax.accel.step`), or None where
         it cannot run (then the step calls :meth:`step_arrays`): not for a subclass that moves, observes or
         steps otherwise (it keeps its own Python methods)."""
         cls = type(self)

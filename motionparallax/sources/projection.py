@@ -89,11 +89,13 @@ def _draw_plane(
     rw, rh = max(1, int(round(w_px))), max(1, int(round(h_px)))
     shrink = rw < tex.shape[1] or rh < tex.shape[0]
     key = (id(plane), rw, rh)
-    scaled = resized.get(key) if resized is not None else None
-    if scaled is None:
+    kept = resized.get(key) if resized is not None else None
+    if kept is not None and kept[0] is plane:  # (the plane itself kept too: an id is never taken for another)
+        scaled = kept[1]
+    else:
         scaled = cv2.resize(tex, (rw, rh), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
         if resized is not None:
-            resized[key] = scaled
+            resized[key] = (plane, scaled)
     sx, sy = w_px / rw, h_px / rh  # residual scale (≈ 1): keeps the on-screen size exact
     left = cam.cx + ppm * (plane.center[0] - w_m / 2.0 - cam_x)  # image x of the plane's left edge
     top = cam.cy + ppm * (plane.center[1] - h_m / 2.0)
