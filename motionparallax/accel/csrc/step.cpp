@@ -264,19 +264,27 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
         at::Tensor reduced;
         {
         Span time(kPyramid);
-        // The banded pass (a fifth of the dense products' work): measured faster than retina.reduce's two batched
-        // GEMMs at every B (2 threads: 27 against 58–126 µs an agent-step at B = 16–1024), the views split over
-        // the threads where there are several and enough views.
-        reduced = ws.get(0, {2 * B, r, r}, views.options());
-        const float *vp = views.data_ptr<float>(), *ap = A.data_ptr<float>();
-        float *rp = reduced.data_ptr<float>();
-        if (threads > 1 && B >= 4) {
-            at::parallel_for(0, 2 * B, 1, [&](int64_t v0, int64_t v1) {
-                std::vector<float> tmp(static_cast<size_t>(r * w));
-                pyramid(vp + v0 * S * S, ap, rp + v0 * r * r, v1 - v0, S, off, w, r, tmp.data());
-            });
+        // The banded pass (the views split over the threads where there are several) visits only each row's
+        // taps: 1 a row at full resolution, 5 at one level down, 27 at three (128 px → 16).  Its inner loops are
+        // plain C, so retina.reduce's two batched GEMMs on every thread win where the band is wide and the batch
+        // large: the three-scale pyramid measured 58 (dense) against 78 µs an agent-step (banded) at B = 1024 on
+        // two threads, and 126 against 70 at B = 16 (bench --profile).  So: banded up to 64 eyes, and above for
+        // the narrow scales (fewer than 8 columns a row: one or two levels); dense for the wide ones there.
+        if (B <= 64 || w < 8 * r) {
+            reduced = ws.get(0, {2 * B, r, r}, views.options());
+            const float *vp = views.data_ptr<float>(), *ap = A.data_ptr<float>();
+            float *rp = reduced.data_ptr<float>();
+            if (threads > 1 && B >= 4) {
+                at::parallel_for(0, 2 * B, 1, [&](int64_t v0, int64_t v1) {
+                    std::vector<float> tmp(static_cast<size_t>(r * w));
+                    pyramid(vp + v0 * S * S, ap, rp + v0 * r * r, v1 - v0, S, off, w, r, tmp.data());
+                });
+            } else {
+                pyramid(vp, ap, rp, 2 * B, S, off, w, r, ws.get(1, {r, w}, views.options()).data_ptr<float>());
+            }
         } else {
-            pyramid(vp, ap, rp, 2 * B, S, off, w, r, ws.get(1, {r, w}, views.options()).data_ptr<float>());
+            at::Tensor win = views.narrow(1, off, w).narrow(2, off, w);
+            reduced = at::matmul(at::matmul(A, win), A.t()).contiguous();
         }
         }
         const int64_t per_side = (r - patch) / strides[s] + 1, P = per_side * per_side, M = B * P;
