@@ -6,6 +6,9 @@ single-agent NumPy implementation of the same step and the machine's own fp32 GE
     python scripts/bench.py --device cuda --B 1 1024 16384 65536
     python scripts/bench.py --B 256 --threads 1 --out bench.json
     python scripts/bench.py --task parallax --B 1 4 16   # or --task looming: the sweep tasks' training loop
+    python scripts/bench.py --profile               # also each native part's µs per agent-step, and the Python
+    python scripts/bench.py --growth                # the cost over B, atoms, patches a scale and image size
+    python scripts/bench.py --maps                  # the stereo map and the sweep map, seconds each
 
 Threads (``--threads auto``, the default): every core, for every B — at B ≤ 4 the native step runs the
 coarse and the fine scale side by side on two threads (``train.threads=2``), above that every thread
