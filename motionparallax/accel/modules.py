@@ -312,16 +312,9 @@ class NativeVergenceEnv(VergenceEnv):
             self.bank.view,
         ]
 
-    def pair_observation(self, pooled, errors, base, state, shift, iteration) -> dict[str, torch.Tensor]:
-        """The observation :meth:`observe_arrays` makes, from ``pair_step``'s outputs."""
-        return {
-            "pooled_activity": pooled,
-            "reconstruction_error": errors,
-            "disparity": base,
-            "vergence": state,
-            "retinal_disparity": shift,
-            "iteration": iteration,
-        }
+    def pair_observation(self, pooled, errors, shift) -> dict[str, torch.Tensor]:
+        """The observation :meth:`observe_arrays` makes, from ``pair_step``'s outputs (the env's state moved)."""
+        return self._observation(pooled, errors, shift.view(-1))
 
     def observe_arrays(self, learn: bool) -> dict[str, torch.Tensor]:
         coding = self._coding()
@@ -386,14 +379,6 @@ class NativeParallaxEnv(ParallaxEnv):
             self.view,
         ]
 
-    def pair_observation(self, pooled, errors, base, state, shift, iteration) -> dict[str, torch.Tensor]:
-        """The observation :meth:`observe_arrays` makes, from ``pair_step``'s outputs."""
-        return {
-            "pooled_activity": pooled,
-            "reconstruction_error": errors,
-            "depth": self._depth.unsqueeze(-1).clone(),
-            "target_shift": self._target.unsqueeze(-1).clone(),
-            "shift": state,
-            "retinal_disparity": (self._target - self._shift).unsqueeze(-1),
-            "iteration": iteration,
-        }
+    def pair_observation(self, pooled, errors, shift) -> dict[str, torch.Tensor]:
+        """The observation :meth:`observe_arrays` makes, from ``pair_step``'s outputs (the env's state moved)."""
+        return self._observation(pooled, errors)

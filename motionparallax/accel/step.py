@@ -48,10 +48,10 @@ class NativeStep(FusedStep):
         if env_args is None:
             return super().transition(pooled, update_stats)
         stats_here = update_stats and self.agent.scaler.tracks_stats  # policy … NAC update in one native call
-        (action, p, err, reward, base, state, shift, it, done, term, trunc, td_error, avg_reward, entropy, ng_norm) = (
+        (action, p, err, reward, _, _, shift, _, done, term, trunc, td_error, avg_reward, entropy, ng_norm) = (
             ops.pair_step(pooled, self.agent_args(), env_args, stats_here)
         )
-        nxt = self.env.pair_observation(p, err, base, state, shift, it)
+        nxt = self.env.pair_observation(p, err, shift)  # the env's own observation of its moved state
         nxt.update({"reward": reward, "done": done, "terminated": term, "truncated": trunc})
         diag = {"td_error": td_error, "avg_reward": avg_reward, "entropy": entropy, "natural_gradient_norm": ng_norm}
         return action, nxt, diag, stats_here

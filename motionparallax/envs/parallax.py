@@ -299,6 +299,9 @@ class ParallaxEnv(ActiveCodingMixin, EnvBase):
     def observe_arrays(self, learn: bool) -> dict[str, torch.Tensor]:
         first, second = self.views()
         pooled, errors = self.encode(first, second, learn)
+        return self._observation(pooled, errors)
+
+    def _observation(self, pooled: torch.Tensor, errors: torch.Tensor) -> dict[str, torch.Tensor]:
         return {
             "pooled_activity": pooled,
             "reconstruction_error": errors,

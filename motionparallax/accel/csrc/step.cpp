@@ -116,7 +116,7 @@ class Helper {
 // Off unless the profile operator turns it on; then each part reads the clock on entry and exit (~20 ns a
 // read, ~15 parts a step) and adds its nanoseconds to its counter.  The parts of scales that run side by
 // side on the helper add up to more than the wall time: they are thread time.  kOps is the wall time of
-// the top-level operator calls (the rest of a training step is Python).
+// the top-level operator calls (the rest of a training step is Python).  In the order of operators.PROFILE_PARTS.
 enum Part { kCrop, kPyramid, kPatches, kCorrelations, kPicks, kLearn, kGram, kAgent, kOps, kParts };
 std::atomic<bool> g_timing{false};
 std::atomic<int64_t> g_ns[kParts];
