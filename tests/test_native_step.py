@@ -205,13 +205,24 @@ def test_stats_update_equals_the_torch_update(scaling, transform, b):
         torch.testing.assert_close(a.var, t.var, atol=1e-6, rtol=1e-5)
 
 
-@pytest.mark.parametrize("envs,coder_cfg,steps", [(1, "mp_finest", 23), (3, "mp", 23), (3, "mp_finest", 14)])
-def test_one_native_vergence_step_equals_the_python_fused_step(build_parts, compose, envs, coder_cfg, steps):
+@pytest.mark.parametrize(
+    "envs,coder_cfg,steps,body",
+    [
+        (1, "mp_finest", 23, ()),
+        (3, "mp", 23, ()),
+        (3, "mp_finest", 14, ()),
+        (3, "mp", 23, ("perturb=misalign", "perturb.value=1")),
+        (1, "mp", 23, ("perturb=blur", "perturb.value=2")),
+    ],
+)
+def test_one_native_vergence_step_equals_the_python_fused_step(build_parts, compose, envs, coder_cfg, steps, body):
     """From one state, the one-call native step and the fused step on the reference modules alone
     (``coder.backend=torch``: no native code at all) take the same actions, reach the same env state,
-    observation and weights — over steps where stimuli end too.  (With three eyes on three scales a near tie of
-    two atoms' correlations at the finest scale flips one pick by float32 rounding at step 16 of this seed; from
-    then on the runs differ by a few 1e-2 in some features, as any two summation orders would: 14 steps there.)"""
+    observation and weights — over steps where stimuli end too; with a right eye of its own (misaligned,
+    blurred: its views come from the bank's copies of the images) as well.  (With three eyes on three scales a
+    near tie of two atoms' correlations at the finest scale flips one pick by float32 rounding at step 16 of this
+    seed; from then on the runs differ by a few 1e-2 in some features, as any two summation orders would: 14
+    steps there.)"""
     runs = []
     for native in (True, False):
         cfg = compose(
@@ -221,9 +232,11 @@ def test_one_native_vergence_step_equals_the_python_fused_step(build_parts, comp
                 "data.builtin_count=3",
                 "data.builtin_size=200",
                 f"coder.backend={'auto' if native else 'torch'}",
+                *body,
             ]
         )
         _, _, coder, env, agent, _ = build_parts(cfg, batch=envs, seed=1, agent=True)
+        assert env.right_offset == (3 if body else 0)
         torch.manual_seed(3)
         obs = env.reset_arrays(torch.ones(envs, dtype=torch.bool))
         agent.scaler.update(obs["pooled_activity"])

@@ -65,7 +65,7 @@ def test_bad_perturbation_is_one_line(subprocess_env, tmp_path):
 
 def test_right_eye_defect_reaches_the_right_views_only():
     from motionparallax import accel
-    from motionparallax.envs.vergence import feature_count
+    from motionparallax.envs.vergence import encode_views, feature_count
     from motionparallax.runtime.factory import build_agent, build_coder, build_env, build_retina
 
     cfg = _compose([*SMALL, "perturb=misalign", "perturb.value=1", "coder=mp"])
@@ -75,7 +75,6 @@ def test_right_eye_defect_reaches_the_right_views_only():
     agent = build_agent(cfg.agent, feature_count(coder, cfg.task.combine), "cpu", torch.Generator().manual_seed(0))
     accel.select_step(cfg, env, agent)  # the training path: whatever implementation it picks must see the defect
     assert env.right_offset == 3 and env.stimuli == 3 and len(env.bank) == 6
-    assert getattr(env, "step_args", lambda: None)() is None  # not the one-call native step (one image per pair)
     env.override_disparity = torch.zeros(3)
     env.reset()
     assert int(env._index.max()) < 3  # stimuli are drawn from the left eye's images only
@@ -86,8 +85,17 @@ def test_right_eye_defect_reaches_the_right_views_only():
         left = env.bank.images[k, y : y + s, x : x + s]
         right = torch.from_numpy(body.right_eye(env.bank.images[k].numpy()))[y : y + s, x : x + s]
         assert torch.equal(env.bank.images[k + 3, y : y + s, x : x + s], right) and not torch.equal(left, right)
-        # what the eyes were shown on the training path: the left crop of the image, the right of its copy
-        assert torch.allclose(env._views[i], left) and torch.allclose(env._views[3 + i], right)
+    # what the eyes were shown on the training path (the native one-call step where it runs): the left crop of
+    # the image, the right of its copy — the pooled activity and errors of exactly those views
+    seen = env.observe_arrays(learn=False)
+    idx, x0, y0 = env._index, env._x0, env._y0
+    views = retina.crop(env.bank.images, torch.cat([idx, idx + 3]), torch.cat([x0, x0]).float(), torch.cat([y0, y0]))
+    pooled, errors = encode_views(retina, coder, cfg.task.combine, views.contiguous(), None)
+    torch.testing.assert_close(seen["pooled_activity"], pooled, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(seen["reconstruction_error"], errors, atol=1e-5, rtol=1e-4)
+    same = retina.crop(env.bank.images, torch.cat([idx, idx]), torch.cat([x0, x0]).float(), torch.cat([y0, y0]))
+    _, errors_same = encode_views(retina, coder, cfg.task.combine, same.contiguous(), None)
+    assert (errors - errors_same).abs().max() > 1e-3  # the copy's views differ from the left eye's image's
 
 
 def test_resume_onto_a_changed_body(tmp_path):

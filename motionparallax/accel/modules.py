@@ -268,15 +268,15 @@ class NativeNaturalActorCriticLoss(NaturalActorCriticLoss):
 
 class NativeVergenceEnv(VergenceEnv):
     """:class:`~motionparallax.envs.vergence.VergenceEnv` whose observation crops the binocular pairs and codes
-    them in one operator call (``code_shifted_pairs``) where its coder can (:meth:`NativeMultiScaleCoder.coding`)
+    them in one operator call (``code_pairs``) where its coder can (:meth:`NativeMultiScaleCoder.coding`)
     and the bank is on the CPU, and which offers its part of the one-call training step (:meth:`step_args`)."""
 
     backend = "auto"
 
     def _coding(self) -> ops.CodingArgs | None:
         coding = getattr(self.coder, "coding", None)
-        if coding is None or self.bank.images.device.type != "cpu" or self.right_offset:
-            return None  # (the native crop takes both eyes from one image: a right eye of its own runs in torch)
+        if coding is None or self.bank.images.device.type != "cpu":
+            return None
         return coding(self.retina, self.combine)
 
     def step_args(self) -> ops.EnvArgs | None:
@@ -293,13 +293,18 @@ class NativeVergenceEnv(VergenceEnv):
         coding = self._coding()
         return None if coding is None else ops.EnvArgs(self, coding)
 
+    def _right_index(self) -> torch.Tensor:
+        """The right eye's images: the left eye's, or their copies ``right_offset`` on (a blurred or misaligned
+        eye)."""
+        return self._index + self.right_offset if self.right_offset else self._index
+
     def pair_args(self) -> list:
-        """``pair_step``'s env arguments (:class:`~motionparallax.accel.operators.EnvArgs`): both views from image
-        ``index``, the second at ``x0 + disparity − vergence``."""
+        """``pair_step``'s env arguments (:class:`~motionparallax.accel.operators.EnvArgs`): the views from image
+        ``index`` and the right eye's image of it, the second at ``x0 + disparity − vergence``."""
         return [
             self.bank.images,
             self._index,
-            self._index,
+            self._right_index(),
             self._x0,
             self._y0,
             self._disparity,
@@ -321,7 +326,9 @@ class NativeVergenceEnv(VergenceEnv):
         if coding is None:
             return super().observe_arrays(learn)
         retinal = self._disparity - self._vergence  # crop and code in one native call
-        pooled, errors = ops.code_shifted_pairs(self.bank, self._index, self._x0, self._y0, retinal, coding, learn)
+        pooled, errors = ops.code_shifted_pairs(
+            self.bank, self._index, self._x0, self._y0, retinal, coding, learn, self._right_index()
+        )
         return self._observation(pooled, errors, retinal)
 
 

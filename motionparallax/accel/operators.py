@@ -8,7 +8,7 @@ Python modules spell it with (README "Speed"), so the step's parts are also writ
     nac_update      the natural actor-critic recurrences (table 2.1)
     stats_update    the feature statistics' running mean and variance
 
-registered as ``torch.ops.motionparallax.*``, plus ``code_shifted_pairs`` (the shift source's crops and
+registered as ``torch.ops.motionparallax.*``, plus ``code_pairs`` (the shift source's crops and
 ``code_views`` in one call) and ``pair_step`` (a whole training step of the vergence task or of sideways
 parallax).  They do what :mod:`motionparallax.coding.retina`, :mod:`~motionparallax.coding.coder`,
 :mod:`~motionparallax.agent.features` and :mod:`~motionparallax.agent.nac` do, which stay the reference
@@ -267,13 +267,22 @@ class EnvArgs:
 
 
 def code_shifted_pairs(
-    bank, index: torch.Tensor, x0: torch.Tensor, y0: torch.Tensor, shift: torch.Tensor, coding: CodingArgs, learn: bool
+    bank,
+    index: torch.Tensor,
+    x0: torch.Tensor,
+    y0: torch.Tensor,
+    shift: torch.Tensor,
+    coding: CodingArgs,
+    learn: bool,
+    second_index: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`code_views` of the B binocular pairs of the shift source, cropped in the same call: the left
-    views at ``(x0, y0)`` of ``bank`` image ``index``, the right ones at ``x0 + shift`` (``(B,)`` each; the
-    crop of :meth:`ImageBank.crop`).  Raises IndexError when a view leaves the bank."""
-    return _ops().code_shifted_pairs(
-        bank.images, index, x0, y0, shift.to(torch.float32), bank.view, *coding.flat(learn)
+    views at ``(x0, y0)`` of ``bank`` image ``index``, the right ones at ``x0 + shift`` of image
+    ``second_index`` (default ``index``; the right eye's own copy of each image for a blurred or misaligned eye)
+    (``(B,)`` each; the crop of :meth:`ImageBank.crop`).  Raises IndexError when a view leaves the bank."""
+    second = index if second_index is None else second_index
+    return _ops().code_pairs(
+        bank.images, index, second, x0, y0, shift.to(torch.float32), bank.view, *coding.flat(learn)
     )
 
 

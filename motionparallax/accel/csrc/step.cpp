@@ -383,8 +383,9 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
 
 // A pair of views of each of the B eyes, cropped from the (n, H, W) bank and coded as code_views does: the
 // first at (x0, y0) of image index, the second at x0 + shift of image second_index (sub-pixel in x, linearly
-// interpolated).  The shift source's binocular pair (envs/vergence.py) takes both from one image; sideways
-// parallax (envs/parallax.py) takes frame t and frame t + 1 of a sweep, shifted by −q.
+// interpolated).  The shift source's binocular pair (envs/vergence.py) takes both from one image (the second
+// from the right eye's own copy of it for a blurred or misaligned eye); sideways parallax (envs/parallax.py)
+// takes frame t and frame t + 1 of a sweep, shifted by −q.
 std::tuple<at::Tensor, at::Tensor> code_pairs(const at::Tensor &images, const at::Tensor &index,
                                               const at::Tensor &second_index, const at::Tensor &x0,
                                               const at::Tensor &y0, const at::Tensor &shift, int64_t view,
@@ -428,16 +429,6 @@ std::tuple<at::Tensor, at::Tensor> code_pairs(const at::Tensor &images, const at
     return code_views(views, pyramids, dicts, grams, windows, strides, patch, k, lrs, learn, concat);
 }
 
-// The shift source's binocular pairs: code_pairs with both views from image index.
-std::tuple<at::Tensor, at::Tensor> code_shifted_pairs(const at::Tensor &images, const at::Tensor &index,
-                                                      const at::Tensor &x0, const at::Tensor &y0, const at::Tensor &shift,
-                                                      int64_t view, at::TensorList pyramids, at::TensorList dicts,
-                                                      at::TensorList grams, at::IntArrayRef windows,
-                                                      at::IntArrayRef strides, int64_t patch, int64_t k,
-                                                      at::ArrayRef<double> lrs, bool learn, bool concat) {
-    return code_pairs(images, index, index, x0, y0, shift, view, pyramids, dicts, grams, windows, strides, patch, k,
-                      lrs, learn, concat);
-}
 
 
 // ---- the agent (features.py, agent.py, nac.py): vectors of a few hundred floats, plain loops ----
@@ -751,9 +742,9 @@ TORCH_LIBRARY(motionparallax, m) {
     m.def("code_views(Tensor views, Tensor[] pyramids, Tensor(a!)[] dicts, Tensor(b!)[] grams, int[] windows, int[] strides, "
           "int patch, int k, float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)");
     m.impl("code_views", c10::DispatchKey::CPU, TORCH_FN(code_views));
-    m.def("code_shifted_pairs(Tensor images, Tensor index, Tensor x0, Tensor y0, Tensor shift, int view, "
+    m.def("code_pairs(Tensor images, Tensor index, Tensor second_index, Tensor x0, Tensor y0, Tensor shift, int view, "
           "Tensor[] pyramids, Tensor(a!)[] dicts, Tensor(b!)[] grams, int[] windows, int[] strides, int patch, int k, "
-          "float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)", TORCH_FN(code_shifted_pairs));
+          "float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)", TORCH_FN(code_pairs));
     m.def("pair_step(Tensor pooled, Tensor(j!) mean, Tensor(k!) var, int scaling, bool sqrt_transform, float gain, "
           "float bias, float eps, Tensor(a!) theta, Tensor(b!) w, Tensor(c!) v, Tensor(d!) avg_reward, float alpha, "
           "float beta, float xi, float weight_decay, Tensor images, Tensor index, Tensor second_index, Tensor x0, "
