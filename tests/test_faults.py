@@ -417,6 +417,23 @@ def test_a_signal_during_start_up_ends_in_one_line(tmp_path, subprocess_env, sig
     ]
 
 
+@pytest.mark.parametrize(
+    "name,raised,rc", [("SIGINT", "KeyboardInterrupt", 130), ("SIGTERM", 'Interrupted("SIGTERM")', 143)]
+)
+def test_an_interrupt_inside_string_code_still_exits_with_its_code(tmp_path, subprocess_env, name, raised, rc):
+    """A signal that lands while code made from a string runs (a dataclass or namedtuple being made) leaves a
+    flag in CPython that made ``python -m`` die by SIGINT (rc −2) after printing the one line: the start-up
+    test flaked on it.  Raised there on purpose, under ``-m`` as the apps run: the line and 130 / 143."""
+    (tmp_path / "interrupted_app.py").write_text(
+        "from motionparallax.runtime.signals import Interrupted, exit_on_signals\n"
+        "with exit_on_signals():\n"
+        f"    exec('raise {raised}', {{'Interrupted': Interrupted}})\n"
+    )
+    env = {**subprocess_env, "PYTHONPATH": os.pathsep.join([str(tmp_path), subprocess_env.get("PYTHONPATH", "")])}
+    res = run([sys.executable, "-m", "interrupted_app"], env, timeout=60)
+    one_line_error(res, rc, f"interrupted by {name}")
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(shutil.which("g++") is None, reason="the emulator compiles the firmware with g++")
 @pytest.mark.parametrize("sig,rc", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])

@@ -47,6 +47,11 @@ def interrupt_exit(e: KeyboardInterrupt) -> None:
     except Exception:  # noqa: BLE001 - a closed pipe: the line below still goes to stderr
         pass
     print(_message(name), file=sys.stderr)
+    # CPython keeps a flag when a KeyboardInterrupt ended code run from a string (exec/eval: dataclasses and
+    # namedtuples are made that way), caught or not; under `python -m` the interpreter then kills itself with
+    # SIGINT after it exits, whatever code sys.exit asked for (rc −2 instead of 130/143).  Running a string
+    # clears the flag.
+    exec("")
     sys.exit(128 + int(getattr(signal, name, signal.SIGINT)))
 
 
