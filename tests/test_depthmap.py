@@ -250,8 +250,74 @@ def test_patch_map_recovers_two_depths_and_rejects_the_occluded_border():
     assert np.median(ok) < 0.3 and (ok > 1).mean() < 0.05
     # the left border cells (x − d < 0: not seen by the right eye) fail the left-right check
     assert (m.grid_confidence[:, 0] == 0).mean() > 0.5
+    # the cells whose 16 px support straddles the depth edge (a 7 px jump) are rejected, those far from it are not
+    near_edge = np.abs(m.grid_x + 0.5 - 80) < 8
+    assert (m.grid_confidence[:, near_edge] == 0).all()
+    far = (np.abs(m.grid_x - 80) > 28) & (m.grid_x > 24)
+    assert (m.grid_confidence[1:-1, far] > 0).mean() > 0.9
+    m3 = _binocular_agent().patch_map(left, right, step=8, disparity_range=(0, 16), threshold=0.0, edge_jump=None)
+    assert (m3.grid_confidence[:, near_edge] > 0).mean() > 0.5
     m2 = _binocular_agent().disparity_map(left, right, step=8, disparity_range=(0, 16))
     assert m2.threshold > 0 and np.isnan(m2.disparity[:, :4]).mean() > 0.5
+
+
+def test_depth_edges_flag_the_cells_within_the_radius_of_a_jump():
+    from motionparallax.depth.disparity import depth_edges
+
+    d = np.full((5, 9), 10.0)
+    d[:, 5:] = 20.0  # a depth edge between columns 4 and 5
+    d[:, 7] += 2.0  # a slope of 2 px: under the jump
+    e = depth_edges(d, 2, 3.0)
+    assert e[:, 3:7].all() and not e[:, :3].any()  # two cells either side of the edge
+    assert not e[:, 7:].any()  # the 2 px slope is no edge; the right border is edge-padded, not wrapped
+    assert not depth_edges(d, 2, 15.0).any() and not depth_edges(np.full((3, 3), 4.0), 1, 0.5).any()
+
+
+def test_box_of_n_patches():
+    from motionparallax.depth.disparity import box
+
+    c = torch.arange(16.0).view(1, 4, 4)
+    b = box(c, 3)
+    assert b.shape == c.shape and b[0, 0, 0].item() == pytest.approx(c[0, :3, :3].mean().item())
+    assert b[0, 3, 3].item() == pytest.approx(15.0)  # edge-padded
+    assert torch.equal(box(c, 1), c)
+
+
+def test_interpolation_is_bilinear_between_kept_cells_and_never_across_an_edge():
+    from motionparallax.depth.disparity import _interpolate
+
+    xs, ys = np.array([4.0, 8.0, 12.0, 16.0]), np.array([4.0, 8.0, 12.0])
+    gd = np.tile(np.array([1.0, 1.5, 2.0, 9.0], np.float32), (3, 1))  # a slope, then a jump
+    kept = np.ones_like(gd, bool)
+    kept[2, 0] = False
+    gc = kept.astype(np.float32)
+    near, _ = _dense(gd, gc, xs, ys, (16, 20), 4, 0.5, extend=True)
+    d = _interpolate(gd, kept, xs, ys, near, 1.0)
+    assert d[5, 6] == pytest.approx(1.25) and d[4, 10] == pytest.approx(1.75)  # between agreeing cells
+    assert d[5, 14] == near[5, 14] and d[5, 14] in (2.0, 9.0)  # 2 | 9: no blend across the jump
+    assert d[9, 5] == near[9, 5] == 1.0  # next to the rejected cell: its nearest cell's estimate, not 1.06
+    assert np.isnan(d[12, 3])  # the rejected cell's own pixels stay empty
+
+
+def test_patch_map_interpolation_follows_a_slanted_plane():
+    import cv2
+
+    rng = np.random.default_rng(5)
+    h, w = 96, 192
+    tex = cv2.GaussianBlur(rng.uniform(0, 1, (h, w + 60)).astype(np.float32), (0, 0), 1.5)
+    xs = np.arange(w, dtype=np.float64)
+    gt = np.broadcast_to((4.0 + 0.05 * xs)[None], (h, w))  # d = 4 … 13.6 px
+    left = tex[:, 30 : 30 + w]
+    src = (xs + 4.0) / (1 - 0.05)  # right(x − d(x)) = left(x)
+    right = np.stack([np.interp(src + 30, np.arange(w + 60), tex[y]) for y in range(h)]).astype(np.float32)
+    agent = _binocular_agent()
+    err = {}
+    for interp in (True, False):
+        m = agent.patch_map(left, right, step=8, disparity_range=(0, 20), threshold=0.0, interpolate=interp)
+        err[interp] = np.abs(m.disparity - gt)[:, 24:-8]
+    assert m.info["lattice"] == 4 and m.info["support"] == 16 and m.grid_x[1] - m.grid_x[0] == 4
+    assert np.nanmean(err[True]) < 0.15 and np.nanmean(err[True]) < 0.85 * np.nanmean(err[False])
+    assert m.info["not_edge"] == 1.0  # a plane has no depth edge
 
 
 @pytest.mark.parametrize(

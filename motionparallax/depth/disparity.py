@@ -29,10 +29,12 @@ from motionparallax.runtime.factory import load_trained_task
 from motionparallax.sources.images import ImageError, to_grey_float
 
 ALIGN = 8  # px: grid points on multiples of this share the scan's patch lattice exactly (coarse ×8, fine stride 8)
-PATCH_PENALTIES = (0.03, 0.1)  # (P1, P2) of the semi-global aggregation, in units of the coder's error
+PATCH_PENALTIES = (0.015, 0.05)  # (P1, P2) of the semi-global aggregation, in units of the coder's error
 PATCH_THRESHOLD = 0.02  # uniqueness below this is rejected (chosen on synthetic pairs: stereo_benchmark --calibrate)
 LR_TOLERANCE = 1.0  # px: the left- and right-referenced maps must agree this well
-PATCH_SCALES = ("finest", "fine")  # the patch volume codes full-resolution patches with the first of these scales
+EDGE_JUMP = 3.0  # px: a cell with a neighbour (within one step) this much nearer or farther straddles a depth edge
+INTERP_TOLERANCE = 1.0  # px: pixels are interpolated between four kept cells that agree this well, else nearest
+PATCH_SCALES = ("coarse", "fine", "finest")  # the patch volume codes full-resolution patches with the first of these
 
 
 @dataclass
@@ -53,9 +55,11 @@ class VergenceResult:
 class DisparityMap:
     """A dense disparity map in the left image's pixels.
 
-    ``disparity``, ``confidence``: ``(H, W)`` float32, each pixel its grid cell's estimate, NaN where there is none
+    ``disparity``, ``confidence``: ``(H, W)`` float32, each pixel its grid cell's estimate (``method="patch"``: the
+    bilinear interpolation of the four cells around it where they are kept and agree), NaN where there is none
     or it was rejected (``confidence < threshold``; ``confidence`` stays set where only the threshold rejected).
-    ``grid_x``, ``grid_y``: the grid points (px); ``grid_disparity``, ``grid_confidence``, ``grid_scan``:
+    ``grid_x``, ``grid_y``: the grid points (px; ``method="patch"``: the cell centres, every ``info["lattice"]``
+    px); ``grid_disparity``, ``grid_confidence``, ``grid_scan``:
     ``(len(grid_y), len(grid_x))`` per point (all of them, before rejection; ``grid_scan``: where the scan
     started the eye).  ``seconds``: the wall time of the map; ``info``: its settings."""
 
@@ -253,7 +257,8 @@ class VergenceAgent:
     ) -> torch.Tensor:
         """The reconstruction error ``(len(vs), h, w)`` of every 8 × 8 patch of the full-resolution reference image
         (every ``stride`` px) paired with the other image shifted by each whole-px ``v`` (edge-padded): the
-        dictionary of the full-resolution scale (or, in a two-scale checkpoint, of the fine one) on unreduced patches.
+        dictionary of the first scale of :data:`PATCH_SCALES` the checkpoint has (the coarse one: its atoms, learnt on
+        ×8-reduced patches, are smooth, and its error varies smoothly with the shift) on unreduced patches.
         ``reference="left"``: left patch at ``x`` with the right one at ``x − v``; ``"right"``: right patch at ``x``
         with the left one at ``x + v`` (left first, as trained)."""
         dev = self.device
@@ -290,8 +295,15 @@ class VergenceAgent:
         threshold: float | None = None,
         penalties=PATCH_PENALTIES,
         lr_tolerance: float = LR_TOLERANCE,
+        edge_jump: float | None = EDGE_JUMP,
+        interpolate: bool = True,
     ) -> DisparityMap:
-        """A disparity map from the coder's patch cost volume (see :meth:`disparity_map`, ``method="patch"``)."""
+        """A disparity map from the coder's patch cost volume (see :meth:`disparity_map`, ``method="patch"``).
+
+        The cells lie on a lattice of ``step / 2`` px (``step`` when it is odd), each with a ``patch + step`` px
+        support; ``edge_jump``: a cell whose estimate differs by more than this (px) from one within ``step`` px is
+        rejected (confidence 0; None: no such test); ``interpolate``: pixels between four kept cells that agree
+        within :data:`INTERP_TOLERANCE` take their bilinear interpolation, the others their nearest cell's estimate."""
         t0 = time.perf_counter()
         lg, rg = _pair(left, right)
         h, w = lg.shape
@@ -312,24 +324,31 @@ class VergenceAgent:
                 f"disparity_range=({lo:g}, {hi:g}) spans {hi - lo:g} px: with {p + step} px cells it does not fit "
                 f"in a {w} px wide image"
             )
+        lattice = step // 2 if step % 2 == 0 else step
+        n_box = step // lattice + 1  # patches per side of a cell's support: p + step px
         vs = np.arange(math.floor(lo), math.ceil(hi) + 1)
         p1, p2 = (float(x) for x in penalties)
         maps = {}
         for ref in ("left", "right"):
-            cost = box2(self.patch_volume(lg, rg, vs, ref, step))
+            cost = box(self.patch_volume(lg, rg, vs, ref, lattice), n_box)
             if p2 > 0:
                 cost = semi_global(cost, p1, p2)
             maps[ref] = winner(cost, vs)
         d_left, uniq = (t.cpu().numpy().astype(np.float32) for t in maps["left"])
         d_right = maps["right"][0].cpu().numpy()
-        centre = (step + p - 1) / 2.0  # of a 2 × 2 block of patches
-        xs = step * np.arange(d_left.shape[1]) + centre
-        ys = step * np.arange(d_left.shape[0]) + centre
-        agree = left_right_agree(d_left, d_right, xs, step, lr_tolerance)
-        gc = np.where(agree, uniq, 0.0).astype(np.float32)
+        centre = (lattice * (n_box - 1) + p - 1) / 2.0  # of an n_box × n_box block of patches
+        xs = lattice * np.arange(d_left.shape[1]) + centre
+        ys = lattice * np.arange(d_left.shape[0]) + centre
+        agree = left_right_agree(d_left, d_right, xs, lattice, lr_tolerance)
+        keep = agree.copy()
+        if edge_jump is not None:
+            keep &= ~depth_edges(d_left, n_box - 1, float(edge_jump))
+        gc = np.where(keep, uniq, 0.0).astype(np.float32)
         if threshold is None:
             threshold = PATCH_THRESHOLD
-        disp, cmap = _dense(d_left, gc, xs, ys, (h, w), step, float(threshold), extend=True)
+        disp, cmap = _dense(d_left, gc, xs, ys, (h, w), lattice, float(threshold), extend=True)
+        if interpolate:
+            disp = _interpolate(d_left, gc >= threshold, xs, ys, disp, INTERP_TOLERANCE)
         return DisparityMap(
             disp,
             cmap,
@@ -343,11 +362,16 @@ class VergenceAgent:
             {
                 "method": "patch",
                 "step": step,
+                "lattice": lattice,
+                "support": p + lattice * (n_box - 1),
                 "disparity_range": [lo, hi],
                 "points": int(d_left.size),
                 "scan_vergences": int(len(vs)),
                 "penalties": [p1, p2],
                 "left_right_agree": float(agree.mean()),
+                "edge_jump": None if edge_jump is None else float(edge_jump),
+                "not_edge": float(keep.sum() / max(agree.sum(), 1)),
+                "interpolate": bool(interpolate),
             },
         )
 
@@ -460,10 +484,29 @@ class VergenceAgent:
 # --- the patch cost volume (method="patch") ------------------------------------------------------------
 
 
+def box(cost: torch.Tensor, n: int) -> torch.Tensor:
+    """``(V, h, w)`` → the mean of each ``n × n`` block of neighbouring lattice cells (the last rows/columns
+    edge-padded): 8 px patches every 4 px, ``n = 3``, become a 16 px support every 4 px."""
+    if n <= 1:
+        return cost
+    return F.avg_pool2d(F.pad(cost[None], (0, n - 1, 0, n - 1), mode="replicate"), n, stride=1)[0]
+
+
 def box2(cost: torch.Tensor) -> torch.Tensor:
-    """``(V, h, w)`` → the mean of each 2 × 2 block of neighbouring lattice cells (the last row/column edge-padded):
-    8 px patches every 8 px become a 16 px support every 8 px."""
-    return F.avg_pool2d(F.pad(cost[None], (0, 1, 0, 1), mode="replicate"), 2, stride=1)[0]
+    """:func:`box` with ``n = 2``: 8 px patches every 8 px become a 16 px support every 8 px."""
+    return box(cost, 2)
+
+
+def depth_edges(d: np.ndarray, radius: int, jump: float) -> np.ndarray:
+    """Where a ``(h, w)`` map of cell estimates has a cell within ``radius`` cells (a square; the border
+    edge-padded) whose estimate differs by more than ``jump``: the cell's support may straddle a depth edge."""
+    h, w = d.shape
+    pad = np.pad(d, radius, mode="edge")
+    out = np.zeros((h, w), bool)
+    for dy in range(2 * radius + 1):
+        for dx in range(2 * radius + 1):
+            out |= np.abs(pad[dy : dy + h, dx : dx + w] - d) > jump
+    return out
 
 
 def semi_global(cost: torch.Tensor, p1: float, p2: float) -> torch.Tensor:
@@ -544,3 +587,33 @@ def _dense(
     d[out], c[out] = np.nan, np.nan
     d[~(c >= threshold)] = np.nan
     return d.astype(np.float32), c.astype(np.float32)
+
+
+def _interpolate(
+    gd: np.ndarray, kept: np.ndarray, xs: np.ndarray, ys: np.ndarray, nearest: np.ndarray, tol: float
+) -> np.ndarray:
+    """Bilinear interpolation of the cell estimates ``gd`` (on the lattice of cell centres ``xs``, ``ys``) to the
+    pixels lying between four ``kept`` cells that agree within ``tol`` px; the other pixels keep ``nearest`` (the
+    nearest cell's estimate, NaN where rejected).  Never across a rejected cell or a depth edge."""
+    h, w = nearest.shape
+
+    def frac(grid, n):
+        if len(grid) < 2:
+            return np.zeros(n, int), np.zeros(n, np.float32)
+        f = np.clip((np.arange(n) - grid[0]) / (grid[1] - grid[0]), 0.0, len(grid) - 1 - 1e-6)
+        i = np.floor(f).astype(int)
+        return i, (f - i).astype(np.float32)
+
+    (ix, ax), (iy, ay) = frac(xs, w), frac(ys, h)
+    if len(xs) < 2 or len(ys) < 2:
+        return nearest
+    g = np.where(kept, gd, np.nan).astype(np.float32)
+    c00, c01 = g[iy][:, ix], g[iy][:, ix + 1]
+    c10, c11 = g[iy + 1][:, ix], g[iy + 1][:, ix + 1]
+    corners = np.stack([c00, c01, c10, c11])
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(corners).all(0) & (corners.max(0) - corners.min(0) <= tol)
+    top = c00 * (1 - ax)[None] + c01 * ax[None]
+    bottom = c10 * (1 - ax)[None] + c11 * ax[None]
+    inter = top * (1 - ay)[:, None] + bottom * ay[:, None]
+    return np.where(ok & np.isfinite(nearest), inter, nearest).astype(np.float32)
