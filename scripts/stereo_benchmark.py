@@ -58,9 +58,10 @@ def synthetic_pair(image: np.ndarray, seed: int = 0, n_rects: int = 8, d_range=(
     return grey, right, gt
 
 
-def calibrate(agent, step: int, rng_range, target_bad2: float = 0.05, seeds=(0, 1)) -> dict:
+def calibrate(agent, step: int, rng_range, target_bad2: float = 0.05, target_avg: float = 0.5, seeds=(0, 1)) -> dict:
     """The lowest uniqueness threshold whose bad-2.0 on synthetic pairs (:func:`synthetic_pair` of scikit-image's
-    ``astronaut`` and ``coffee``, never the benchmark pair) is at most ``target_bad2``."""
+    ``astronaut`` and ``coffee``, never the benchmark pair) is at most ``target_bad2`` and whose average error is at
+    most ``target_avg`` px (the issue's targets; threshold 0 keeps every estimate, the left-right failures too)."""
     pairs = [synthetic_pair(img, s) for s in seeds for img in (skdata.astronaut(), skdata.coffee())]
     maps = [
         (agent.disparity_map(lft, rgt, step=step, disparity_range=rng_range, threshold=0.0), gt)
@@ -85,7 +86,7 @@ def calibrate(agent, step: int, rng_range, target_bad2: float = 0.05, seeds=(0, 
             f"calibration threshold {th:<5} "
             + " ".join(f"{k} {rows[-1][k]:.3f}" for k in ("coverage", "bad_2", "avg_error_px"))
         )
-    good = [r for r in rows if r["bad_2"] <= target_bad2]
+    good = [r for r in rows if r["bad_2"] <= target_bad2 and r["avg_error_px"] <= target_avg]
     return {"rows": rows, "threshold": (good[0] if good else rows[-1])["threshold"]}
 
 
@@ -153,8 +154,9 @@ def main() -> None:
     allc = m.grid_disparity  # reuse the grid: no second run
     from motionparallax.depth.disparity import _dense
 
+    spacing = int(m.info.get("lattice", args.step))  # the patch method's cells lie every step / 2 px
     keep_all, _ = _dense(
-        allc, m.grid_confidence, m.grid_x, m.grid_y, gt.shape, args.step, -np.inf, extend=args.method == "patch"
+        allc, m.grid_confidence, m.grid_x, m.grid_y, gt.shape, spacing, -np.inf, extend=args.method == "patch"
     )
     maps[f"{ours}, no rejection"] = (keep_all, m.seconds)
     maps.update(opencv_maps(left, right, int(np.ceil(args.range[1] / 16.0)) * 16))
