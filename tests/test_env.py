@@ -70,24 +70,3 @@ def test_seeded_envs_repeat(build_parts, small_images):
     torch.manual_seed(0)
     rb = b.rollout(12)
     torch.testing.assert_close(ra["next", "reward"], rb["next", "reward"])
-
-
-@pytest.mark.parametrize("whole", [False, True])
-def test_linear_disparity_density_draws_far_stimuli_more_often(build_parts, small_images, whole):
-    """``data.disparity_density=linear``: |d| has density ∝ |d| on [0, max] (P(|d| > 6) = 0.64 at max 10, 0.40
-    uniform), both signs alike; whole px with the thesis' task; the evaluation's override still wins."""
-    task = "vergence_thesis" if whole else "vergence"
-    draws = {}
-    for density in ("uniform", "linear"):
-        env = build_parts([f"task={task}", f"data.disparity_density={density}"], batch=4000, images=small_images).env
-        env.reset()
-        draws[density] = env._disparity.clone()
-    d = draws["linear"]
-    assert d.abs().max() <= 10 and abs(float((d > 0).float().mean()) - 0.5) < 0.03
-    far = float((d.abs() > 6).float().mean())
-    assert abs(far - (0.64 if not whole else 0.5775)) < 0.03, far  # whole px: |d| ≥ 6.5 before rounding
-    assert abs(float((draws["uniform"].abs() > 6).float().mean()) - (0.4 if not whole else 4 * 2 / 21)) < 0.03
-    assert torch.equal(d, d.round()) == whole
-    env.override_disparity = torch.linspace(-3, 3, 4000)
-    env.reset()
-    assert torch.equal(env._disparity, torch.linspace(-3, 3, 4000))

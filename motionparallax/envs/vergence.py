@@ -28,7 +28,6 @@ from motionparallax.coding.retina import Retina
 from motionparallax.sources.image_bank import ImageBank
 
 COMBINE = ("concat", "sum")
-DENSITIES = ("uniform", "linear")  # of the input disparities the stimuli draw
 
 
 def combine_pooled(pooled: list[torch.Tensor], how: str) -> torch.Tensor:
@@ -173,9 +172,6 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         actions: the vergence changes in px that action indices map to (thesis: −2..2).
         max_disparity: input disparities are drawn from ``[−max_disparity, max_disparity]``.
         integer_disparity: draw whole-pixel disparities (thesis) instead of continuous ones.
-        disparity_density: ``"uniform"`` (thesis) or ``"linear"``: density ∝ ``|d|``, so stimuli that start far
-            from fixation are as common as the eye's first steps are rare (rounded to whole px with
-            ``integer_disparity``).
         max_vergence: the vergence is clipped to ``[−max_vergence, max_vergence]``.
         stimulus_period: actions per stimulus (thesis: 10).
         random_center: window at a random position of the image (else the centre, as the thesis).
@@ -197,7 +193,6 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         actions=(-2, -1, 0, 1, 2),
         max_disparity: float = 10.0,
         integer_disparity: bool = True,
-        disparity_density: str = "uniform",
         max_vergence: float = 16.0,
         stimulus_period: int = 10,
         random_center: bool = True,
@@ -214,8 +209,6 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
             raise ValueError(f"task.stimulus_period={stimulus_period} must be ≥ 1")
         if bank.view != retina.view_size:
             raise ValueError(f"image bank crops {bank.view} px views, the retina needs {retina.view_size}")
-        if disparity_density not in DENSITIES:
-            raise ValueError(f"data.disparity_density={disparity_density!r}: choose one of {DENSITIES}")
         if bank.margin < max_disparity + max_vergence:
             raise ValueError("image bank margin must cover max_disparity + max_vergence")
         self.bank, self.retina, self.coder = bank, retina, coder
@@ -225,7 +218,6 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         self.stimuli = len(bank) - self.right_offset  # the images stimuli are drawn from
         self.actions = torch.as_tensor(list(actions), dtype=torch.float32, device=self.device)
         self.max_disparity, self.integer_disparity = float(max_disparity), bool(integer_disparity)
-        self.disparity_density = disparity_density
         self.max_vergence, self.stimulus_period = float(max_vergence), int(stimulus_period)
         self.random_center, self.combine, self.learn_coder = bool(random_center), combine, bool(learn_coder)
         self.override_disparity: torch.Tensor | None = None  # evaluation can set the next disparities
@@ -270,11 +262,6 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         x0, y0 = self.bank.sample_origins(img, self.random_center, self.rng)
         if self.override_disparity is not None:
             d = self.override_disparity.to(dev, torch.float32)[idx]
-        elif self.disparity_density == "linear":  # |d| = max·√u has density ∝ |d|; the sign a fair coin
-            u = torch.rand(2, m, generator=self.rng, device=dev)
-            d = torch.where(u[0] < 0.5, -1.0, 1.0) * self.max_disparity * u[1].sqrt()
-            if self.integer_disparity:
-                d = d.round()
         elif self.integer_disparity:
             md = int(self.max_disparity)
             d = torch.randint(-md, md + 1, (m,), generator=self.rng, device=dev).float()

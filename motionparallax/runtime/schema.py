@@ -21,7 +21,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from motionparallax.accel import BACKENDS
 from motionparallax.agent.features import SCALINGS, TRANSFORMS
 from motionparallax.envs.parallax import SWEEP_TASKS
-from motionparallax.envs.vergence import COMBINE, DENSITIES
+from motionparallax.envs.vergence import COMBINE
 from motionparallax.sources.projection import MOTIONS
 from motionparallax.sources.rig.emulator import FAULTS
 
@@ -99,7 +99,6 @@ VERGENCE = {
     "data.max_disparity": NONNEG_FLOAT,
     "data.max_vergence": NONNEG_FLOAT,
     "data.integer_disparity": Rule("bool"),
-    "data.disparity_density": Rule("choice", choices=DENSITIES),
     "data.random_center": Rule("bool"),
 }
 PARALLAX = {

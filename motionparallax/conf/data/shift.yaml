@@ -7,8 +7,6 @@ builtin_size: ${task.builtin_size}  # their side in px: the task's choice (verge
 max_disparity: 10       # input disparities in [-max, max] px
 integer_disparity: ${oc.select:task.integer_disparity,true}  # whole-pixel disparities (the thesis); false = continuous;
                         # the default: the task's choice (task=vergence false, task=vergence_thesis true)
-disparity_density: uniform  # of the training stimuli's disparities: uniform (the thesis) or linear (density ∝ |d|:
-                        # more stimuli far from fixation); the evaluation's trials are evenly spaced either way
 max_vergence: 16        # the vergence is clipped to [-max, max] px
 random_center: true     # windows at random positions (false: the image centre, as the thesis)
 objects: null           # several boards before the background instead of the task's one object, e.g.
