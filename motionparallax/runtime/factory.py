@@ -301,7 +301,6 @@ def build_vergence_env(
         actions=list(cfg.agent.actions),
         max_disparity=float(d.max_disparity),
         integer_disparity=bool(d.integer_disparity),
-        disparity_density=str(d.get("disparity_density", "uniform")),  # (a checkpoint from before it: uniform)
         max_vergence=float(d.max_vergence),
         stimulus_period=int(stimulus_period or cfg.task.stimulus_period),
         random_center=bool(d.random_center),
