@@ -268,18 +268,23 @@ class VergenceAgent:
         sign = 1 if reference == "left" else -1
         ref_t, oth_t = torch.from_numpy(ref).to(dev), torch.from_numpy(oth).to(dev)
         p = self.retina.patch
-        w = ref_t.shape[1]
 
-        def cut(img):  # (V, H, W) → (V, P, p²) normalised, and the lattice's shape
-            cols = F.unfold(img.unsqueeze(1), kernel_size=p, stride=stride)
-            return normalize_patches(cols.transpose(1, 2)), (img.shape[1] - p) // stride + 1, (w - p) // stride + 1
+        def cut(img, sx):  # (H, W) → (rows, cols, p²) normalised patches every `stride` rows, `sx` columns
+            cols = F.unfold(img[None, None], kernel_size=p, stride=(stride, sx))[0]
+            return normalize_patches(cols.T).view((img.shape[0] - p) // stride + 1, -1, p * p)
 
-        rp, hp, wp = cut(ref_t[None])
+        rp = cut(ref_t, stride)
+        hp, wp = rp.shape[:2]
+        rp = rp.reshape(1, hp * wp, p * p)
+        # The other image's patches at every column, cut once: edge-padded by the range, so that the patch at
+        # lattice column x − sign·v is the one the shifted, edge-padded image has at x.
+        pad = int(np.abs(vs).max()) if len(vs) else 0
+        other = cut(F.pad(oth_t[None], (pad, pad), mode="replicate")[0], 1)  # (hp, w + 2·pad − p + 1, p²)
+        x0 = stride * torch.arange(wp, device=dev) + pad
         out = []
         for c0 in range(0, len(vs), chunk):
             vv = torch.as_tensor(vs[c0 : c0 + chunk], device=dev).long()
-            cols = (torch.arange(w, device=dev)[None] - sign * vv[:, None]).clamp(0, w - 1)
-            op, _, _ = cut(oth_t[:, cols].permute(1, 0, 2))
+            op = other[:, x0[None] - sign * vv[:, None]].permute(1, 0, 2, 3).reshape(len(vv), hp * wp, p * p)
             both = (rp.expand(len(vv), -1, -1), op) if sign > 0 else (op, rp.expand(len(vv), -1, -1))
             x = torch.cat(both, -1)
             out.append(coder(x.reshape(-1, 1, x.shape[-1])).error.view(len(vv), hp, wp))
