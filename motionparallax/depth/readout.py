@@ -20,7 +20,7 @@ import torch
 
 from motionparallax.coding.coder import MultiScaleCoder
 from motionparallax.coding.retina import Retina
-from motionparallax.envs.parallax import carry, first_view, scaled_reach, second_view, window_range
+from motionparallax.envs.parallax import carry, first_view, pair_buffer, scaled_reach, second_view, window_range
 from motionparallax.envs.vergence import encode_views
 from motionparallax.sources.projection import Camera, SweepGeometry
 
@@ -129,11 +129,12 @@ def track_sweeps(
             cy = inside
         xs.append(cx.clone())
         ys.append(cy.clone())
-        first = first_view(geom, retina, flat, base + t, cx, cy)
+        pair = pair_buffer(retina, b, flat)  # first views, then second views: coded as one stacked pair
+        first_view(geom, retina, flat, base + t, cx, cy, out=pair[:b])
         tr = [q.clone()]
         for _ in range(iterations):
-            second = second_view(geom, retina, flat, base + t, cx, cy, q)
-            pooled, _ = encode_views(retina, coder, combine, first, second)
+            second_view(geom, retina, flat, base + t, cx, cy, q, out=pair[b:])
+            pooled, _ = encode_views(retina, coder, combine, pair, None)
             a = agent.gibbs(agent.scaler(pooled)).argmax(-1)
             q = (q + acts[a]).clamp(0.0, max_shift)
             tr.append(q.clone())

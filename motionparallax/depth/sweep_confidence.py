@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import torch
 
 from motionparallax.depth.readout import LATERAL
-from motionparallax.envs.parallax import first_view, second_view
+from motionparallax.envs.parallax import first_view, pair_buffer, second_view
 from motionparallax.envs.vergence import encode_views
 
 DEFAULT_THRESHOLD = 0.15  # the keep threshold of checkpoints whose config predates task.depth.confidence_threshold
@@ -104,11 +104,14 @@ def reconstruction_errors(
     ys = cy.repeat_interleave(nq)
     qs = shifts.reshape(-1)
     out = []
+    buf = pair_buffer(retina, min(chunk, idx.numel()), flat)
     for i in range(0, idx.numel(), chunk):
         sl = slice(i, i + chunk)
-        first = first_view(geom, retina, flat, idx[sl], xs[sl], ys[sl])
-        second = second_view(geom, retina, flat, idx[sl], xs[sl], ys[sl], qs[sl])
-        _, err = encode_views(retina, coder, combine, first, second)
+        n = len(idx[sl])
+        pair = buf if n == len(buf) // 2 else pair_buffer(retina, n, flat)
+        first_view(geom, retina, flat, idx[sl], xs[sl], ys[sl], out=pair[:n])
+        second_view(geom, retina, flat, idx[sl], xs[sl], ys[sl], qs[sl], out=pair[n:])
+        _, err = encode_views(retina, coder, combine, pair, None)
         out.append(err.sum(-1))
     return torch.cat(out).reshape(m, nq)
 

@@ -95,25 +95,39 @@ def outward(geom: SweepGeometry, view: torch.Tensor, cx, cy) -> torch.Tensor:
     return torch.where(above, view.flip(-2), view)
 
 
-def first_view(geom: SweepGeometry, retina: Retina, flat: torch.Tensor, index, cx, cy) -> torch.Tensor:
+def first_view(geom: SweepGeometry, retina: Retina, flat: torch.Tensor, index, cx, cy, out=None) -> torch.Tensor:
     """``(B, S, S)``: the window of frames ``index`` (of ``flat``, ``(n, H, W)``) at ``(cx, cy)`` (float ``(B,)``;
-    sideways the row is rounded; forward both are interpolated and the view is turned :func:`outward`)."""
+    sideways the row is rounded; forward both are interpolated and the view is turned :func:`outward`); written
+    into ``out`` (contiguous ``(B, S, S)``) where given."""
     half = retina.view_size // 2
     if geom.forward:
         view = crop_scaled_views(flat, index, cx, cy, torch.ones_like(cx), geom.focus, retina.view_size)
-        return outward(geom, view, cx, cy)
-    return retina.crop(flat, index, cx - half, (cy.round() - half).long())
+        return _into(outward(geom, view, cx, cy), out)
+    return _into(retina.crop(flat, index, cx - half, (cy.round() - half).long(), out=out), out)
 
 
-def second_view(geom: SweepGeometry, retina: Retina, flat: torch.Tensor, index, cx, cy, q) -> torch.Tensor:
+def second_view(geom: SweepGeometry, retina: Retina, flat: torch.Tensor, index, cx, cy, q, out=None) -> torch.Tensor:
     """``(B, S, S)``: the window of frames ``index + 1`` that eye state ``q`` (px, ``(B,)``) picks for frame
     ``index``'s window at ``(cx, cy)``: shifted by ``−q`` (sideways), scaled by ``1 + q/R`` about the focus of
-    expansion (forward; bilinear, turned :func:`outward` as the first)."""
+    expansion (forward; bilinear, turned :func:`outward` as the first); into ``out`` where given."""
     half = retina.view_size // 2
     if geom.forward:
         view = crop_scaled_views(flat, index + 1, cx, cy, geom.scale(q), geom.focus, retina.view_size)
-        return outward(geom, view, cx, cy)
-    return retina.crop(flat, index + 1, cx - half - q, (cy.round() - half).long())
+        return _into(outward(geom, view, cx, cy), out)
+    return _into(retina.crop(flat, index + 1, cx - half - q, (cy.round() - half).long(), out=out), out)
+
+
+def pair_buffer(retina: Retina, b: int, like: torch.Tensor) -> torch.Tensor:
+    """``(2B, S, S)``: room for B first views, then their B second views, coded in one call as the stacked pair
+    (:func:`~motionparallax.envs.vergence.encode_views` with ``right=None``) without joining two tensors."""
+    return like.new_empty(2 * b, retina.view_size, retina.view_size)
+
+
+def _into(view: torch.Tensor, out: torch.Tensor | None) -> torch.Tensor:
+    """``view`` in ``out`` (a crop may have written there already, or ignored it)."""
+    if out is None or (view.data_ptr() == out.data_ptr() and view.shape == out.shape):
+        return view
+    return out.copy_(view)
 
 
 def carry(geom: SweepGeometry, cx, cy, q):
