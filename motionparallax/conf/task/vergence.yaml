@@ -15,5 +15,7 @@ num_envs: 4         # default train.num_envs: 4 eyes average each update (B = 1 
 builtin_size: 320   # side of the built-in images (px): 128 px windows at random places
 builtin_count: 128  # built-in images to train on (32 before session 10: the policy generalised worse to photographs,
                     # docs/depthmaps.md)
+feature_transform: sqrt  # the policy reads the square root of the pooled activity (agent.feature_transform;
+                    # none before session 10, docs/depthmaps.md)
 integer_disparity: false  # continuous input disparities in ±data.max_disparity (data.integer_disparity follows it)
 ame_iteration: 9    # AME (eq. 2.16) is read after this many actions of a stimulus
