@@ -199,7 +199,7 @@ def test_semi_global_fills_a_flat_row_from_its_neighbours():
 
 
 def test_left_right_check_rejects_disagreeing_cells():
-    from motionparallax.depth.disparity import box2, left_right_agree
+    from motionparallax.depth.disparity import box, left_right_agree
 
     centers = 8 * np.arange(6) + 7.5
     dl = np.full((1, 6), 16.0)
@@ -207,7 +207,7 @@ def test_left_right_check_rejects_disagreeing_cells():
     dr[0, 1] = 3.0  # the right map's cell that the left cell at x = 31.5 (→ 15.5) lands on
     ok = left_right_agree(dl, dr, centers, 8, 1.0)
     assert ok.tolist() == [[False, False, True, False, True, True]]  # x − 16 < 0: outside the right image
-    b = box2(torch.arange(6.0).view(1, 2, 3))
+    b = box(torch.arange(6.0).view(1, 2, 3), 2)
     assert b.shape == (1, 2, 3) and b[0, 0, 0].item() == pytest.approx((0 + 1 + 3 + 4) / 4)
 
 

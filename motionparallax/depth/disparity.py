@@ -497,11 +497,6 @@ def box(cost: torch.Tensor, n: int) -> torch.Tensor:
     return F.avg_pool2d(F.pad(cost[None], (0, n - 1, 0, n - 1), mode="replicate"), n, stride=1)[0]
 
 
-def box2(cost: torch.Tensor) -> torch.Tensor:
-    """:func:`box` with ``n = 2``: 8 px patches every 8 px become a 16 px support every 8 px."""
-    return box(cost, 2)
-
-
 def depth_edges(d: np.ndarray, radius: int, jump: float) -> np.ndarray:
     """Where a ``(h, w)`` map of cell estimates has a cell within ``radius`` cells (a square; the border
     edge-padded) whose estimate differs by more than ``jump``: the cell's support may straddle a depth edge."""

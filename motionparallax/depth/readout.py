@@ -118,6 +118,7 @@ def track_sweeps(
     q = torch.full((b,), float(start_shift), device=dev)
     readings, traces, xs, ys = [], [], [], []
     clamped = torch.zeros(b, dtype=torch.bool, device=dev)
+    pair = pair_buffer(retina, b, flat)  # first views, then second views: coded as one stacked pair
     for t in range(n_pairs):
         # Keep both windows inside the frames (the reading of a window that left the frame is meaningless).
         inside = cx.clamp(lo_x, hi_x)
@@ -129,7 +130,6 @@ def track_sweeps(
             cy = inside
         xs.append(cx.clone())
         ys.append(cy.clone())
-        pair = pair_buffer(retina, b, flat)  # first views, then second views: coded as one stacked pair
         first_view(geom, retina, flat, base + t, cx, cy, out=pair[:b])
         tr = [q.clone()]
         for _ in range(iterations):

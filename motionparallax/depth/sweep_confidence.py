@@ -108,7 +108,7 @@ def reconstruction_errors(
     for i in range(0, idx.numel(), chunk):
         sl = slice(i, i + chunk)
         n = len(idx[sl])
-        pair = buf if n == len(buf) // 2 else pair_buffer(retina, n, flat)
+        pair = buf[: 2 * n]  # the last chunk: the buffer's first 2n views, still first views then second ones
         first_view(geom, retina, flat, idx[sl], xs[sl], ys[sl], out=pair[:n])
         second_view(geom, retina, flat, idx[sl], xs[sl], ys[sl], qs[sl], out=pair[n:])
         _, err = encode_views(retina, coder, combine, pair, None)
