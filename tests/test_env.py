@@ -70,3 +70,23 @@ def test_seeded_envs_repeat(build_parts, small_images):
     torch.manual_seed(0)
     rb = b.rollout(12)
     torch.testing.assert_close(ra["next", "reward"], rb["next", "reward"])
+
+
+def test_a_move_in_px_steps_the_eyes_as_the_action_that_makes_it(build_parts, small_images):
+    """``step_moves`` (the evaluation's eye, agent.readout=mean) with the action set's moves is ``env.step`` of the
+    actions, bit for bit; with a move between the set's, the vergence sums the moves."""
+    a = make_env(build_parts, small_images, batch=3)
+    b = make_env(build_parts, small_images, batch=3)
+    a.learn_coder = b.learn_coder = False
+    ta = a.reset()
+    b.reset()
+    idx = torch.tensor([0, 4, 7])
+    for _ in range(3):
+        ta["action"] = idx
+        na = a.step(ta)["next"]
+        nb = b.step_moves(b.actions[idx])
+        for k in ("pooled_activity", "reconstruction_error", "vergence", "retinal_disparity", "reward"):
+            assert torch.equal(na[k], nb[k]), k
+        ta = na
+    moved = b.step_moves(torch.tensor([0.1, -0.3, 0.05]))
+    torch.testing.assert_close(moved["vergence"][:, 0], nb["vergence"][:, 0] + torch.tensor([0.1, -0.3, 0.05]))

@@ -106,3 +106,18 @@ def test_policy_samples_by_default_and_is_greedy_only_when_asked():
     assert (counts > 300).all(), counts  # uniform π: about 400 each
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         assert policy(td)["action"].unique().numel() == 1
+
+
+def test_the_mode_readout_is_the_most_probable_move_and_the_mean_the_expected_one():
+    from motionparallax.agent.policy import greedy_move
+
+    moves = torch.tensor([-0.5, 0.0, 0.5, 2.0])
+    # π = (0.4, 0.2, 0.4 − ε, ε): the mode jumps a half pixel, the mean stays nearly put (the near-fixation case)
+    p = torch.tensor([[0.4, 0.2, 0.39, 0.01], [0.0, 0.0, 0.0, 1.0]]).clamp_min(1e-12)
+    logits = p.log() + 3.0  # any offset: π is the softmax
+    assert greedy_move(logits, moves, "mode").tolist() == [-0.5, 2.0]
+    mean = greedy_move(logits, moves, "mean")
+    torch.testing.assert_close(mean, (p / p.sum(-1, keepdim=True)) @ moves)
+    assert abs(mean[0].item()) < 0.03 and mean[1].item() == pytest.approx(2.0)
+    with pytest.raises(ValueError, match="agent.readout='median'"):
+        greedy_move(logits, moves, "median")

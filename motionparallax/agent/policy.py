@@ -32,6 +32,25 @@ class GibbsPolicy(nn.Module):
         return features @ self.weight.T
 
 
+READOUTS = ("mode", "mean")
+
+
+def greedy_move(logits: torch.Tensor, moves: torch.Tensor, readout: str = "mode") -> torch.Tensor:
+    """The eye's move (px) when it acts without exploring: ``(*B, A)`` logits and the ``(A,)`` moves of the action
+    set → ``(*B,)``.
+
+    ``mode``: the most probable action's move (the thesis' greedy policy).  ``mean``: the policy's expected move
+    ``Σ_a π(a|s) m_a``, a sub-pixel move between the action set's.  Where the pooled activity cannot tell on which
+    side of fixation the eye is (within ~0.5 px), the mode moves a whole action one way and the next step back,
+    and the eye oscillates about the target; the mean of a nearly even π there stays put.
+    """
+    if readout == "mode":
+        return moves[logits.argmax(-1)]
+    if readout == "mean":
+        return torch.softmax(logits, -1) @ moves.to(logits.dtype)
+    raise ValueError(f"agent.readout={readout!r}: choose one of {', '.join(READOUTS)}")
+
+
 class LinearCritic(nn.Module):
     """``V(s) = vᵀ f_s``. Shape: ``(*B, F)`` → ``(*B, 1)``; ``weight`` is ``v`` as a ``(1, F)`` matrix."""
 

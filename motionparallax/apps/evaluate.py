@@ -1,9 +1,10 @@
 """Evaluation app: ``python -m motionparallax.apps.evaluate checkpoint=PATH [data.images=DIR]``.
 
-Runs the learned policy greedily (the most probable action), with no learning of the coder, the policy
-or the feature statistics, over ``trials`` stimuli at once: each trial is one image, window and input
-disparity, the vergence starts at 0, and the error is read after ``task.ame_iteration`` actions
-(eq. 2.16).  Disparities cover the range evenly so that the error per disparity is meaningful.
+Runs the learned policy without exploring (``agent.readout``, or ``readout=`` here: the most probable action, or
+the policy's expected move), with no learning of the coder, the policy or the feature statistics, over
+``trials`` stimuli at once: each trial is one image, window and input disparity, the vergence starts at 0, and
+the error is read after ``task.ame_iteration`` actions (eq. 2.16).  Disparities cover the range evenly so that
+the error per disparity is meaningful.
 Every trial also gets a confidence (:mod:`motionparallax.depth.confidence`); the sparsification curve (the AME
 of the most confident 10 %, ..., 100 %) and the threshold that keeps half go to ``metrics.json`` and
 ``sparsification.png``.  Writes ``metrics.json``, ``ame_curve.png`` (the training AME, fig. 2.11),
@@ -25,8 +26,9 @@ import numpy as np
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
-from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+from tensordict import TensorDict
 
+from motionparallax.agent.policy import READOUTS
 from motionparallax.apps.plots import plot_ame_curve, plot_depth_sparsification, plot_sparsification, plot_tracking
 from motionparallax.depth import confidence as conf
 from motionparallax.depth.disparity import VergenceAgent
@@ -44,6 +46,13 @@ def trial_disparities(n: int, max_disparity: float, integer: bool) -> torch.Tens
     return torch.linspace(-max_disparity, max_disparity, n)
 
 
+def act(env, agent, td):
+    """One step of eyes that do not explore: the agent's move (``agent.readout``: the most probable action's, or the
+    policy's expected move) from the observation ``td``; returns the next observation."""
+    move = agent.move(td["pooled_activity"])
+    return TensorDict(env.step_moves(move), batch_size=env.batch_size, device=env.device)
+
+
 @torch.no_grad()
 def greedy_trials(cfg, retina, coder, agent, *, trials: int, seed: int) -> dict:
     """AME of the greedy policy over ``trials`` fresh stimuli; returns metrics."""
@@ -52,15 +61,13 @@ def greedy_trials(cfg, retina, coder, agent, *, trials: int, seed: int) -> dict:
     env.override_disparity = disp
     it = int(cfg.task.ame_iteration)
     curve, trace = [], []
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.reset()
+    td = env.reset()
+    curve.append(td["retinal_disparity"].abs().mean().item())
+    trace.append(td["vergence"].reshape(-1).clone())
+    for _ in range(it):
+        td = act(env, agent, td)
         curve.append(td["retinal_disparity"].abs().mean().item())
         trace.append(td["vergence"].reshape(-1).clone())
-        for _ in range(it):
-            agent.policy(td)
-            td = step_mdp(env.step(td))
-            curve.append(td["retinal_disparity"].abs().mean().item())
-            trace.append(td["vergence"].reshape(-1).clone())
     err = td["retinal_disparity"].reshape(-1).abs().cpu()
     trace_t = torch.stack(trace)
     # each fixation's confidence (motionparallax.depth.confidence): e(v) around where the eye settled, and settling
@@ -82,6 +89,7 @@ def greedy_trials(cfg, retina, coder, agent, *, trials: int, seed: int) -> dict:
         "ame_px": err.mean().item(),
         "n_trials": trials,
         "ame_iteration": it,
+        "readout": agent.readout,
         "max_abs_error_px": err.max().item(),
         "fixated_fraction": (err <= 0.5).float().mean().item(),
         "mae_per_disparity_px": per,
@@ -101,15 +109,13 @@ def tracking_test(cfg, retina, coder, agent, *, disparities, steps_per_disparity
     env = build_vergence_env(cfg, retina, coder, batch=1, seed=seed, learn_coder=False, stimulus_period=10**9)
     env.override_disparity = torch.tensor([float(disparities[0])])
     dis, ver = [], []
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        env.reset()
-        for d in disparities:
-            td = env.set_disparity(float(d))
-            for _ in range(steps_per_disparity):
-                agent.policy(td)
-                td = step_mdp(env.step(td))
-                dis.append(float(d))
-                ver.append(td["vergence"].item())
+    env.reset()
+    for d in disparities:
+        td = env.set_disparity(float(d))
+        for _ in range(steps_per_disparity):
+            td = act(env, agent, td)
+            dis.append(float(d))
+            ver.append(td["vergence"].item())
     return {"disparity": dis, "vergence": ver}
 
 
@@ -293,6 +299,7 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
         "task": str(t.name),
         "depth_pairs": str(t.depth.pairs),
         "actions": list(tcfg.agent.actions),
+        "readout": agent.readout,
         "fixation_ame_px": torch.cat([tr["first_pair"], rd["first_pair"]]).mean().item(),
         "fixation_ame_all_pairs_px": torch.cat([tr["all_pairs"].reshape(-1), rd["all_pairs"].reshape(-1)])
         .mean()
@@ -343,6 +350,10 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
     ck = load_checkpoint(cfg.checkpoint, map_location=cfg.device)
     overrides = OmegaConf.to_container(cfg.data, resolve=True)
     tcfg, retina, coder, agent = load_trained(ck, cfg.device, overrides)
+    if cfg.get("readout") is not None:
+        if str(cfg.readout) not in READOUTS:
+            raise ConfigError(f"readout={cfg.readout}: choose one of {', '.join(READOUTS)} (or null: the checkpoint's)")
+        agent.readout = str(cfg.readout)
     if cfg.get("task") and cfg.task.name != tcfg.task.name:
         raise CheckpointError(
             f"{cfg.checkpoint}: a {tcfg.task.name!r} checkpoint, but task={cfg.task.name} was asked for"

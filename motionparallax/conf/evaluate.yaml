@@ -10,6 +10,8 @@ trials: 100            # stimuli, run greedily in one batch, no learning (eq. 2.
 seed: 12345            # draws the images and window positions of the trials
 device: cpu
 threads: 1
+readout: null          # how the eye acts: mode (the most probable action) | mean (the expected move); null = the
+                       # checkpoint's agent.readout
 data:                  # null = as in the checkpoint's training config
   images: null         # a folder of images the agent never saw
   builtin_seed: null   # or a fresh built-in set: a seed other than training's (20150101)

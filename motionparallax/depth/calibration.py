@@ -28,7 +28,6 @@ def sweep_settings(cfg, geom) -> dict:
     return {
         "geometry": geom,
         "combine": cfg.task.combine,
-        "actions": list(cfg.agent.actions),
         "start_shift": start,
         "max_shift": max_shift,
         "iterations": int(cfg.task.ame_iteration),

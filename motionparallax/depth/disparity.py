@@ -86,11 +86,10 @@ def _pair(left, right) -> tuple[np.ndarray, np.ndarray]:
 
 
 class VergenceAgent:
-    """A trained vergence agent, run greedily with no learning."""
+    """A trained vergence agent, run with no learning and no exploration (its ``agent.readout``)."""
 
     def __init__(self, cfg, retina, coder, agent, device="cpu") -> None:
         self.cfg, self.retina, self.coder, self.agent, self.device = cfg, retina, coder, agent, torch.device(device)
-        self.actions = torch.tensor(list(cfg.agent.actions), dtype=torch.float32, device=self.device)
         self.max_vergence = float(cfg.data.max_vergence)
 
     @classmethod
@@ -117,16 +116,15 @@ class VergenceAgent:
         return conf.curvature(e[0], e[1], e[2], delta)
 
     def fixate(self, bank, lidx, lx, ridx, rx, y, v0, steps: int, lo: float, hi: float) -> torch.Tensor:
-        """``steps`` greedy actions of ``B`` eyes; the right window sits at ``rx − v``.  Returns the ``(steps + 1, B)``
-        vergence traces, starting with ``v0``; the vergence is clipped to ``[lo, hi]``."""
+        """``steps`` moves of ``B`` eyes that do not explore (``agent.readout``); the right window sits at ``rx − v``.
+        Returns the ``(steps + 1, B)`` vergence traces, starting with ``v0``, clipped to ``[lo, hi]``."""
         v = v0.to(torch.float32).clone()
         lview = self.retina.crop(bank, lidx, lx, y).contiguous()
         trace = [v.clone()]
         for _ in range(steps):
             rview = self.retina.crop(bank, ridx, rx - v, y).contiguous()
             pooled, _ = encode_views(self.retina, self.coder, self.cfg.task.combine, lview, rview)
-            a = self.agent.gibbs(self.agent.scaler(pooled)).argmax(-1)
-            v = (v + self.actions[a]).clamp(lo, hi)
+            v = (v + self.agent.move(pooled)).clamp(lo, hi)
             trace.append(v.clone())
         return torch.stack(trace)
 

@@ -3,7 +3,8 @@
 Used alike by the calibration after training (the depth data ``D``, eq. 3.1), the evaluation app and
 :class:`~motionparallax.depth.estimator.DepthEstimator`, so that the depth head always reads ``q`` measured the
 same way.  For each pair of successive frames ``(t, t+1)`` the window of frame ``t`` is centred at
-``c_t`` and that of frame ``t+1`` at ``c_t − q``; the agent runs ``iterations`` greedy actions, and
+``c_t`` and that of frame ``t+1`` at ``c_t − q``; the agent runs ``iterations`` moves without exploring
+(``agent.readout``: the most probable action's, or the policy's expected move), and
 the pair's reading is the mean of ``q`` over actions ``average_from..iterations`` (``average_from =
 iterations`` is the thesis' single reading at the 14th iteration).  With ``pairs="all"`` the eye
 tracks the object through the sweep — pair ``t+1`` starts where pair ``t`` ended, ``c_{t+1} = c_t − q_t``
@@ -61,7 +62,6 @@ def track_sweeps(
     agent,
     *,
     combine: str,
-    actions,
     start_shift: float,
     max_shift: float,
     iterations: int,
@@ -92,7 +92,6 @@ def track_sweeps(
     geom = geometry if geometry is not None else LATERAL
     s = retina.view_size
     half = s // 2
-    acts = torch.as_tensor(list(actions), dtype=torch.float32, device=dev)
     flat = frames.reshape(n * k, h, w)
     base = sweep * k
     cx = centers[:, 0].to(dev, torch.float32).clone()
@@ -135,8 +134,7 @@ def track_sweeps(
         for _ in range(iterations):
             second_view(geom, retina, flat, base + t, cx, cy, q, out=pair[b:])
             pooled, _ = encode_views(retina, coder, combine, pair, None)
-            a = agent.gibbs(agent.scaler(pooled)).argmax(-1)
-            q = (q + acts[a]).clamp(0.0, max_shift)
+            q = (q + agent.move(pooled)).clamp(0.0, max_shift)
             tr.append(q.clone())
         tr = torch.stack(tr, -1)
         traces.append(tr)

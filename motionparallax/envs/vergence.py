@@ -141,7 +141,13 @@ class ActiveCodingMixin:
     def step_arrays(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
         """Turn the eyes by the actions' moves (``(B,)`` indices), code the new views (the coder learns) and
         return the next observation, the reward (eq. 2.15) and the done flags (the core of ``_step``)."""
-        self._move(self.actions[action.reshape(self.batch_size).long()])
+        return self.step_moves(self.actions[action.reshape(self.batch_size).long()])
+
+    def step_moves(self, move: torch.Tensor) -> dict[str, torch.Tensor]:
+        """:meth:`step_arrays` with the eyes' moves in px (``(B,)`` floats) instead of action indices: the step of an
+        eye that makes the policy's expected move (``agent.readout=mean``, evaluation), which lies between the
+        action set's."""
+        self._move(move.reshape(self.batch_size).to(self.actions.dtype))
         self._iteration = self._iteration + 1
         out = self.observe_arrays(learn=self.learn_coder)
         out["reward"] = -out["reconstruction_error"].sum(-1, keepdim=True)  # eq. 2.15

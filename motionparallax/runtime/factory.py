@@ -17,7 +17,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from motionparallax import accel
 from motionparallax.agent.nac import NaturalActorCriticLoss
-from motionparallax.agent.policy import GibbsPolicy, make_agent
+from motionparallax.agent.policy import READOUTS, GibbsPolicy, greedy_move, make_agent
 from motionparallax.coding.coder import MultiScaleCoder
 from motionparallax.coding.retina import Retina, ScaleSpec
 from motionparallax.envs.parallax import SWEEP_TASKS, ParallaxEnv, depth_schedule
@@ -193,6 +193,12 @@ class Agent:
     policy: torch.nn.Module
     critic: torch.nn.Module
     loss: NaturalActorCriticLoss
+    moves: torch.Tensor  # (A,) px: the action set's moves (``agent.actions``)
+    readout: str = "mode"  # how the eye acts without exploring: ``agent.readout`` (:func:`greedy_move`)
+
+    def move(self, pooled: torch.Tensor) -> torch.Tensor:
+        """The eye's move (px) from the pooled activity ``(*B, F)`` without exploring: ``(*B,)``."""
+        return greedy_move(self.gibbs(self.scaler(pooled)), self.moves, self.readout)
 
     def state_dict(self) -> dict:
         return {"loss": self.loss.state_dict()}  # holds scaler, actor and critic as submodules
@@ -227,7 +233,11 @@ def build_agent(
         weight_decay=float(agent_cfg.weight_decay),
     )
     loss.to(device)
-    return accel.accelerate(Agent(scaler, gibbs, policy.to(device), critic, loss), backend)
+    readout = str(agent_cfg.get("readout", "mode"))  # checkpoints from before agent.readout: the thesis' mode
+    if readout not in READOUTS:
+        raise ConfigError(f"agent.readout={readout!r}: choose one of {', '.join(READOUTS)}")
+    moves = torch.tensor([float(a) for a in agent_cfg.actions], dtype=torch.float32, device=device)
+    return accel.accelerate(Agent(scaler, gibbs, policy.to(device), critic, loss, moves, readout), backend)
 
 
 def load_trained(ck: dict, device="cpu", data_overrides: dict | None = None):

@@ -20,6 +20,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from motionparallax.accel import BACKENDS
 from motionparallax.agent.features import SCALINGS, TRANSFORMS
+from motionparallax.agent.policy import READOUTS
 from motionparallax.envs.parallax import SWEEP_TASKS
 from motionparallax.envs.vergence import COMBINE
 from motionparallax.sources.projection import MOTIONS
@@ -85,6 +86,7 @@ COMMON = {
     "agent.feature_bias": Rule("float"),
     "agent.anneal_steps": ANNEAL,
     "agent.init_std": NONNEG_FLOAT,
+    "agent.readout": Rule("choice", choices=READOUTS),
     "task.combine": Rule("choice", choices=COMBINE),
     "task.ame_iteration": POS_INT,
 }

@@ -13,3 +13,6 @@ feature_gain: 0.5           # standardised features are scaled by gain/sqrt(F), 
 feature_bias: 0.0           # a constant feature of this value (0 = none): per-action biases for the actor
 anneal_steps: 10000         # τ: α, β, ξ scaled by 1/(1 + t/τ) — converge, then stay converged; null = constant (the thesis)
 init_std: 0.01              # initial random weights of v and θ
+readout: ${oc.select:task.readout,mode}  # how the eye acts when it does not explore (evaluation, inference):
+                            # mode (the most probable action, the thesis) | mean (the policy's expected move,
+                            # sub-pixel); the task's choice, else mode

@@ -19,3 +19,5 @@ feature_transform: sqrt  # the policy reads the square root of the pooled activi
                     # none before session 10, docs/depthmaps.md)
 integer_disparity: false  # continuous input disparities in ±data.max_disparity (data.integer_disparity follows it)
 ame_iteration: 9    # AME (eq. 2.16) is read after this many actions of a stimulus
+readout: mean       # without exploring the eye makes the policy's expected move (agent.readout; the most probable
+                    # action before session 11, which oscillates ±0.5 px about fixation, docs/depthmaps.md)
