@@ -12,6 +12,7 @@ from motionparallax.apps.evaluate import run_evaluation
 from motionparallax.apps.train import run_training
 from motionparallax.depth.disparity import VergenceAgent
 from motionparallax.runtime.checkpoint import CheckpointError, load_checkpoint
+from motionparallax.runtime.schema import ConfigError
 
 
 def test_config_composes_with_groups(compose):
@@ -155,6 +156,16 @@ def test_evaluation_on_user_folder_and_inference(tmp_path, compose, small_images
     )
     m = run_evaluation(ev, tmp_path / "ev")
     assert m["images"] == str(folder) and m["n_trials"] == 21
+    assert m["readout"] == "mean"  # task=vergence: the eye makes the policy's expected move
+    ev.readout = "mode"  # the thesis' most probable action, same trials: whole action moves from a vergence of 0
+    mode = run_evaluation(ev, tmp_path / "ev_mode")
+    assert mode["readout"] == "mode" and mode["abs_error_px"] != m["abs_error_px"]
+    on_grid = [abs(4 * v - round(4 * v)) < 1e-4 for v in mode["tracking"]["vergence"]]
+    assert all(on_grid)  # sums of the action set's moves, multiples of 0.25 px (the clip at ±16 too)
+    assert not all(abs(4 * v - round(4 * v)) < 1e-4 for v in m["tracking"]["vergence"])  # expected moves: between
+    ev.readout = "median"
+    with pytest.raises(ConfigError, match="readout=median: choose one of mode, mean"):
+        run_evaluation(ev, tmp_path / "ev_bad")
 
     agent = VergenceAgent.from_checkpoint(tmp_path / "run")
     img = (small_images[0] * 255).astype(np.uint8)
