@@ -7,7 +7,7 @@
 # Physical limit (first pair, ∂Z/∂q = (Z − b)²/(R·b)): 3.2 cm per px at 1 m, 14.1 cm per px at 2 m, i.e. an
 # edge error of 0.1 px is 0.32 cm at 1 m and 1.41 cm at 2 m, 0.5 px is 1.6 and 7.1 cm (lateral parallax with
 # f = 554 px: 1.8 and 7.2 cm per px).  Reached (3 seeds, 11 unseen photographs, docs/looming.md): fixation
-# 0.63–1.00 px at R, depth MAE 1.6–3.0 cm at the training depths and 2.4–3.1 cm at random ones.
+# 0.41/0.50/0.92 px at R, depth MAE 2.7/1.3/3.2 cm at the training depths and 2.3/2.3/3.3 cm at random ones.
 defaults:
   - parallax
   - _self_
@@ -20,3 +20,5 @@ min_radius: 128            # window centres lie at least this far left or right 
                            # 3 seeds on photographs: depth MAE 2.3 / 2.8 cm at 128 px, 2.7 / 3.4 cm at 96 px)
 object_size: [2.0, 1.5]    # metres; at 2 m it spans 554 × 416 px, room for windows off the focus
 actions: [-2, -1, -0.5, -0.25, 0, 0.25, 0.5, 1, 2]   # changes of q in px at the reference edge
+readout: mean              # without exploring the eye makes the policy's expected move (agent.readout; the mode
+                           # before session 11: fixation on fresh textures 0.53/0.55/0.79 → 0.33/0.38/0.70 px)
