@@ -269,9 +269,11 @@ def test_one_native_vergence_step_equals_the_python_fused_step(build_parts, comp
         torch.testing.assert_close(o0[k], o1[k], atol=5e-4, rtol=1e-4, msg=k)
     for k in ("_index", "_x0", "_y0", "_disparity", "_vergence", "_iteration"):
         assert torch.equal(e0[k], e1[k]), k
-    for sd0, sd1 in ((c0, c1), (g0, g1)):
+    # The feature statistics average the observations, so they may differ as much (5e-4: on an AMD EPYC the
+    # misaligned-eye case's scaler mean differs by 2.3e-4 in 2 of 576 features after 23 steps; 1e-4 on a Xeon).
+    for sd0, sd1, atol in ((c0, c1, 1e-4), (g0, g1, 5e-4)):
         for k in sd0:
-            torch.testing.assert_close(sd0[k], sd1[k], atol=1e-4, rtol=1e-4, msg=lambda m, k=k: f"{k}: {m}")
+            torch.testing.assert_close(sd0[k], sd1[k], atol=atol, rtol=1e-4, msg=lambda m, k=k: f"{k}: {m}")
     for k in d0:
         torch.testing.assert_close(d0[k], d1[k], atol=1e-4, rtol=1e-4, msg=k)
     assert np.isfinite(r0.numpy()).all()
