@@ -9,6 +9,7 @@ import time
 import pytest
 import torch
 from conftest import default_signals
+from omegaconf import OmegaConf
 
 from motionparallax.accel import operators as native_step
 from motionparallax.apps.train import run_training
@@ -201,3 +202,23 @@ def test_sigkill_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_p
     assert kills == 3
     _same_state(load_checkpoint(tmp_path / "full"), load_checkpoint(latest))
     assert load_checkpoint(latest)["step"] == 1500
+
+
+def test_a_checkpoint_from_before_agent_readout_loads_resumes_and_continues_as_it_did(tmp_path, compose):
+    """A run written before ``agent.readout`` existed (its config lacks the key) evaluates with the most probable
+    action, as it did, and resumes under today's config (vergence now defaults to the expected move)."""
+    from motionparallax.runtime.checkpoint import checkpoint_config
+    from motionparallax.runtime.factory import load_trained
+
+    run_training(compose(["train.steps=10", "train.checkpoint_every=5", *SMALL]), tmp_path / "a")
+    ck = torch.load(tmp_path / "a" / "checkpoints" / "last.pt", weights_only=True)
+    old = OmegaConf.create(ck["config"])
+    assert old.agent.readout == "mean"
+    del old.agent["readout"]
+    ck["config"] = OmegaConf.to_container(old)
+    torch.save(ck, tmp_path / "old.pt")
+    loaded = load_checkpoint(tmp_path / "old.pt")
+    assert checkpoint_config(loaded).agent.readout == "mode"
+    assert load_trained(loaded)[3].readout == "mode"
+    run_training(compose(["train.steps=20", f"train.resume={tmp_path / 'old.pt'}", *SMALL]), tmp_path / "b")
+    assert load_checkpoint(tmp_path / "b").get("step") == 20

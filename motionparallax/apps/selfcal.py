@@ -76,10 +76,10 @@ def continue_cue(ck_path: Path, body: Perturbation, steps: int, out_dir: Path) -
     on its own task, with its own threads and device; its depth head kept, not refitted on known depths); returns
     the new checkpoint and the signal that interrupted the chunk (None: it ran to the end)."""
     from motionparallax.apps.train import run_training
-    from motionparallax.runtime.checkpoint import load_checkpoint
+    from motionparallax.runtime.checkpoint import checkpoint_config, load_checkpoint
 
     ck = load_checkpoint(ck_path)
-    cfg = OmegaConf.create(ck["config"])
+    cfg = checkpoint_config(ck)
     with open_dict(cfg):
         cfg.perturb = body.as_dict()
         cfg.train.resume = str(ck_path)

@@ -21,7 +21,7 @@ import tempfile
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 FORMAT = "motionparallax-checkpoint"
 VERSION = 1
@@ -182,6 +182,20 @@ def checkpoint_config(ck: dict) -> DictConfig:
         raise CheckpointError(f"{where}: damaged checkpoint: its config does not parse ({_first_line(e)})") from None
     if not isinstance(cfg, DictConfig) or any(k not in cfg for k in ("coder", "agent", "task", "data")):
         raise CheckpointError(f"{where}: damaged checkpoint: its config lacks coder, agent, task or data")
+    return upgrade_config(cfg)
+
+
+# Keys added after checkpoints were written, with the value that keeps such a checkpoint's behaviour.
+ADDED_KEYS = {"agent.readout": "mode"}  # session 11; before it, the eye always made the most probable action
+
+
+def upgrade_config(cfg: DictConfig) -> DictConfig:
+    """``cfg`` (a checkpoint's config) with every :data:`ADDED_KEYS` key it lacks set to its old behaviour, so that an
+    older run evaluates, resumes and continues as it did."""
+    for key, value in ADDED_KEYS.items():
+        if OmegaConf.select(cfg, key, default=None) is None:
+            with open_dict(cfg):
+                OmegaConf.update(cfg, key, value, force_add=True)
     return cfg
 
 

@@ -18,8 +18,9 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-# Keys a resumed run may change: how long it runs, how often it logs/saves, where it resumes from, and where
-# the rig's hardware is (the table's port or URL, the camera's index, how long a frame may take).
+# Keys a resumed run may change: how long it runs, how often it logs/saves, where it resumes from, how the eye is
+# read when it does not explore, and where the rig's hardware is (the table's port or URL, the camera's index, how
+# long a frame may take).
 RESUME_FREE = (
     "train.steps",
     "train.resume",
@@ -32,6 +33,7 @@ RESUME_FREE = (
     "data.url",
     "data.camera",
     "data.camera_timeout",
+    "agent.readout",  # how the eye acts when it does not explore: not what it learns
 )
 
 
