@@ -233,7 +233,7 @@ def build_agent(
         weight_decay=float(agent_cfg.weight_decay),
     )
     loss.to(device)
-    readout = str(agent_cfg.get("readout", "mode"))  # checkpoints from before agent.readout: the thesis' mode
+    readout = str(agent_cfg.readout)  # a checkpoint from before the key: checkpoint.ADDED_KEYS fills in mode
     if readout not in READOUTS:
         raise ConfigError(f"agent.readout={readout!r}: choose one of {', '.join(READOUTS)}")
     moves = torch.tensor([float(a) for a in agent_cfg.actions], dtype=torch.float32, device=device)
