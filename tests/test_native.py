@@ -48,6 +48,19 @@ def test_native_matching_pursuit_makes_the_same_picks(k):
         assert (b.kernel.support >= 0).sum(-1).lt(k).any()
 
 
+def test_given_correlations_code_as_the_coder_computes_them():
+    """A caller that has ``x Φᵀ`` (the disparity map's cost volume sums its halves') gets the same code."""
+    x = patches(2, 50, 128, seed=4)
+    for coder in coder_pair():
+        atoms = coder.dictionary
+        halves = x[..., :64] @ atoms[:, :64].T + x[..., 64:] @ atoms[:, 64:].T
+        a, b = coder(x), coder(x, corr=halves.clone())
+        assert torch.equal(a.pooled != 0, b.pooled != 0)
+        torch.testing.assert_close(b.error, a.error, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="corr must be float32 CPU"):
+        native.encode(x.reshape(-1, 128), atoms, 10, coder.gram, 1, corr=halves.reshape(-1, 288)[:5])
+
+
 def test_nan_propagates_to_the_error_as_in_torch():
     x = patches(2, 9, 128, seed=8)
     ref, nat = coder_pair()

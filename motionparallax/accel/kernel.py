@@ -179,11 +179,19 @@ def _lib_or_raise() -> ctypes.CDLL:
 CHUNK_ROWS = 2048  # rows whose correlations are computed and pursued together (≈ 2.4 MB for N = 288)
 
 
-def encode(x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor, group: int) -> NativeCode:
+def encode(
+    x: torch.Tensor,
+    dictionary: torch.Tensor,
+    k: int,
+    gram: torch.Tensor,
+    group: int,
+    corr: torch.Tensor | None = None,
+) -> NativeCode:
     """Matching pursuit of the ``(M, D)`` rows of ``x`` over ``(N, D)`` atoms, rows pooled in groups of ``group``.
 
     The correlations are GEMMs (torch), a chunk of rows at a time into one reused buffer that stays in
-    cache; the ``k`` picks run in the C kernel, on as many threads as torch's intra-op pool has.
+    cache; the ``k`` picks run in the C kernel, on as many threads as torch's intra-op pool has.  ``corr``:
+    the ``(M, N)`` correlations ``x Φᵀ`` where the caller has them (no GEMM then; overwritten by the picks).
     """
     lib = _lib_or_raise()
     x, dictionary, gram = x.contiguous(), dictionary.contiguous(), gram.contiguous()
@@ -207,12 +215,21 @@ def encode(x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor
     xsq, rsq = x.new_empty(m), x.new_empty(m)
     pooled = x.new_empty(m // group, n)
     rows = max(group, CHUNK_ROWS // group * group)
-    corr = x.new_empty(min(rows, m), n)
+    given = corr is not None
+    if given:
+        if corr.shape != (m, n) or corr.dtype != torch.float32 or corr.device.type != "cpu":
+            raise ValueError(f"native.encode: corr must be float32 CPU ({m}, {n}); got {tuple(corr.shape)}")
+        corr = corr.contiguous()
+    else:
+        corr = x.new_empty(min(rows, m), n)
     threads = torch.get_num_threads()
     for r0 in range(0, m, rows):
         r1 = min(m, r0 + rows)
-        c = corr[: r1 - r0]
-        torch.mm(x[r0:r1], dictionary.T, out=c)
+        if given:
+            c = corr[r0:r1]
+        else:
+            c = corr[: r1 - r0]
+            torch.mm(x[r0:r1], dictionary.T, out=c)
         got = lib.mp_encode(
             c.data_ptr(),
             gram.data_ptr(),

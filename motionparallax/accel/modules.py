@@ -143,11 +143,12 @@ class NativeSparseCoder(SparseCoder):
 
     backend = "auto"
 
-    def forward(self, x: torch.Tensor) -> SparseCode:
+    def forward(self, x: torch.Tensor, corr: torch.Tensor | None = None) -> SparseCode:
         if x.shape[-1] != self.atom_dim or not _kernel_runs(x, self.dictionary, self.backend):
-            return super().forward(x)
+            return super().forward(x, corr)
         lead, p = x.shape[:-2], x.shape[-2]
-        nc = kernel.encode(x.reshape(-1, self.atom_dim), self.dictionary, self.k, self.gram, group=p)
+        flat_corr = None if corr is None else corr.reshape(-1, self.n_atoms)
+        nc = kernel.encode(x.reshape(-1, self.atom_dim), self.dictionary, self.k, self.gram, group=p, corr=flat_corr)
         error = (nc.residual_energy / (nc.signal_energy + _EPS)).reshape(*lead, p).mean(-1)
         return NativeSparseCode(error, nc.pooled.reshape(*lead, self.n_atoms), nc, tuple(x.shape))
 

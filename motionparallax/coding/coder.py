@@ -62,7 +62,11 @@ class SparseCode:
 
 
 def matching_pursuit(
-    x: torch.Tensor, dictionary: torch.Tensor, k: int, gram: torch.Tensor | None = None
+    x: torch.Tensor,
+    dictionary: torch.Tensor,
+    k: int,
+    gram: torch.Tensor | None = None,
+    corr: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Matching pursuit with ``k`` picks, batched over every leading dim of ``x`` (whole-tensor ops; any device).
 
@@ -71,6 +75,8 @@ def matching_pursuit(
         dictionary: ``(N, D)`` unit-norm atoms.
         k: number of picks.
         gram: ``(N, N)`` ``ΦΦᵀ``; computed when not given.
+        corr: ``(..., N)`` ``x Φᵀ`` where the caller has it already (a cost volume whose patches share one half
+            across shifts computes it from the halves); used as the pursuit's working buffer, so overwritten.
 
     Returns:
         ``(coefficients (..., N), residual (..., D))``.
@@ -79,7 +85,7 @@ def matching_pursuit(
         gram = dictionary @ dictionary.T
     lead = x.shape[:-1]
     flat = x.reshape(-1, x.shape[-1])
-    corr = flat @ dictionary.T  # (M, N)
+    corr = flat @ dictionary.T if corr is None else corr.reshape(flat.shape[0], -1)  # (M, N)
     coef = torch.zeros_like(corr)
     mag = torch.empty_like(corr)
     rows = torch.empty_like(corr)
@@ -134,10 +140,11 @@ class SparseCoder(nn.Module):
         self.gram = self.dictionary @ self.dictionary.T
         return out
 
-    def forward(self, x: torch.Tensor) -> SparseCode:
+    def forward(self, x: torch.Tensor, corr: torch.Tensor | None = None) -> SparseCode:
+        """The code of ``x``; ``corr``: ``x Φᵀ`` if the caller has it (overwritten, see :func:`matching_pursuit`)."""
         if x.shape[-1] != self.atom_dim:
             raise ValueError(f"patch vectors have dimension {x.shape[-1]}, the coder expects {self.atom_dim}")
-        coef, residual = matching_pursuit(x, self.dictionary, self.k, self.gram)
+        coef, residual = matching_pursuit(x, self.dictionary, self.k, self.gram, corr)
         return SparseCode(coef, residual, reconstruction_error(x, residual))
 
     @torch.no_grad()

@@ -251,7 +251,7 @@ class VergenceAgent:
 
     @torch.no_grad()
     def patch_volume(
-        self, lg: np.ndarray, rg: np.ndarray, vs: np.ndarray, reference: str = "left", stride: int = ALIGN, chunk=8
+        self, lg: np.ndarray, rg: np.ndarray, vs: np.ndarray, reference: str = "left", stride: int = ALIGN, chunk=8192
     ) -> torch.Tensor:
         """The reconstruction error ``(len(vs), h, w)`` of every 8 × 8 patch of the full-resolution reference image
         (every ``stride`` px) paired with the other image shifted by each whole-px ``v`` (edge-padded): the
@@ -278,15 +278,35 @@ class VergenceAgent:
         # lattice column x − sign·v is the one the shifted, edge-padded image has at x.
         pad = int(np.abs(vs).max()) if len(vs) else 0
         other = cut(F.pad(oth_t[None], (pad, pad), mode="replicate")[0], 1)  # (hp, w + 2·pad − p + 1, p²)
-        x0 = stride * torch.arange(wp, device=dev) + pad
-        out = []
-        for c0 in range(0, len(vs), chunk):
-            vv = torch.as_tensor(vs[c0 : c0 + chunk], device=dev).long()
-            op = other[:, x0[None] - sign * vv[:, None]].permute(1, 0, 2, 3).reshape(len(vv), hp * wp, p * p)
-            both = (rp.expand(len(vv), -1, -1), op) if sign > 0 else (op, rp.expand(len(vv), -1, -1))
-            x = torch.cat(both, -1)
-            out.append(coder(x.reshape(-1, 1, x.shape[-1])).error.view(len(vv), hp, wp))
-        return torch.cat(out)
+        # A patch's correlations with the atoms are the sums of its halves' with the atoms' halves: the reference
+        # half's once, the other image's once at every column; a shift then only selects columns — the lattice
+        # column j sees the other image's column stride·j + pad − sign·v, a strided view (no GEMM, no gather).
+        half = p * p
+        atoms = coder.dictionary
+        n_atoms = atoms.shape[0]
+        ref_atoms, oth_atoms = (atoms[:, :half], atoms[:, half:]) if sign > 0 else (atoms[:, half:], atoms[:, :half])
+        rp = rp.view(hp, wp, half)
+        c_ref = (rp.reshape(-1, half) @ ref_atoms.T).view(hp, wp, n_atoms)
+        c_oth = (other.reshape(-1, half) @ oth_atoms.T).view(hp, other.shape[1], n_atoms)
+        parts = (slice(0, half), slice(half, 2 * half))
+        ref_part, oth_part = parts if sign > 0 else parts[::-1]
+        # One shift and a band of lattice rows (≈ chunk patches) a call: its correlations stay in cache for the picks.
+        band = max(1, chunk // wp)
+        out = torch.empty(len(vs), hp, wp, device=dev)
+        x = torch.empty(band, wp, 2 * half, device=dev)
+        corr = torch.empty(band, wp, n_atoms, device=dev)
+        for i, v in enumerate(int(v) for v in vs):
+            first = pad - sign * v
+            cols = slice(first, first + stride * (wp - 1) + 1, stride)
+            for r0 in range(0, hp, band):
+                r1 = min(hp, r0 + band)
+                xb, cb = x[: r1 - r0], corr[: r1 - r0]
+                xb[..., ref_part] = rp[r0:r1]
+                xb[..., oth_part] = other[r0:r1, cols]
+                torch.add(c_oth[r0:r1, cols], c_ref[r0:r1], out=cb)
+                code = coder(xb.view(-1, 1, 2 * half), corr=cb.view(-1, 1, n_atoms))
+                out[i, r0:r1] = code.error.view(r1 - r0, wp)
+        return out
 
     @torch.no_grad()
     def patch_map(
