@@ -58,7 +58,11 @@ def test_array_conversion_errors():
         to_grey_float(np.zeros((4, 4, 2), np.uint8))
     with pytest.raises(ImageError, match="NaN"):
         to_grey_float(np.full((4, 4), np.nan, np.float32))
-    with pytest.raises(ImageError, match=r"\[0, 1\]"):
+    with pytest.raises(ImageError, match=r"\[0, 1\], got \[3, 3\]; scale them"):
         to_grey_float(np.full((4, 4), 3.0))
+    with pytest.raises(ImageError, match=r"got \[0, 1.001\]"):  # the message shows what is out of range
+        to_grey_float(np.array([[0.0, 1.001]], np.float32))
+    # A rendered frame's interpolation rounding (1.0000001) is not a wrong scale: accepted, clipped.
+    assert to_grey_float(np.array([[-1e-7, 1.0000001]], np.float32)).tolist() == [[0.0, 1.0]]
     with pytest.raises(ImageError, match="unsupported pixel type"):
         to_grey_float(np.zeros((4, 4), np.int64))

@@ -22,6 +22,9 @@ class ImageError(ValueError):
     """A user image or folder that cannot be used; the message names the file and the fix."""
 
 
+FLOAT_SLACK = 1e-5  # float images may overshoot [0, 1] by this much (interpolation rounding); they are clipped
+
+
 def to_grey_float(img: np.ndarray, name: str = "image") -> np.ndarray:
     """Grey, RGB, RGBA, 8- or 16-bit, or float arrays → ``(H, W)`` float32 in [0, 1]."""
     a = np.asarray(img)
@@ -41,8 +44,12 @@ def to_grey_float(img: np.ndarray, name: str = "image") -> np.ndarray:
         f = a.astype(np.float32)
         if not np.isfinite(f).all():
             raise ImageError(f"{name}: contains NaN or inf values")
-        if f.size and (f.min() < 0.0 or f.max() > 1.0):
-            raise ImageError(f"{name}: float image values must lie in [0, 1], got [{f.min():.3g}, {f.max():.3g}]")
+        if f.size and (f.min() < -FLOAT_SLACK or f.max() > 1.0 + FLOAT_SLACK):
+            raise ImageError(
+                f"{name}: float image values must lie in [0, 1], got [{f.min():.6g}, {f.max():.6g}]; "
+                "scale them (e.g. divide by 255) or pass uint8"
+            )
+        f = np.clip(f, 0.0, 1.0)  # rounding of an interpolation (1.0000001) is not a wrong scale
     else:
         raise ImageError(f"{name}: unsupported pixel type {a.dtype}; use uint8, uint16 or float in [0, 1]")
     if f.ndim == 3:  # luminance, ITU-R BT.601 weights as OpenCV's RGB2GRAY
