@@ -222,3 +222,20 @@ def test_a_checkpoint_from_before_agent_readout_loads_resumes_and_continues_as_i
     assert load_trained(loaded)[3].readout == "mode"
     run_training(compose(["train.steps=20", f"train.resume={tmp_path / 'old.pt'}", *SMALL]), tmp_path / "b")
     assert load_checkpoint(tmp_path / "b").get("step") == 20
+
+
+def test_a_sweep_checkpoint_from_before_depth_refine_reads_where_the_eye_stopped(compose):
+    """A parallax run's config from before ``task.depth.refine`` gets ``none`` (its head was fitted on unrefined
+    readings); a vergence config, which has no ``task.depth``, gains nothing."""
+    from motionparallax.depth.calibration import sweep_settings
+    from motionparallax.runtime.checkpoint import upgrade_config
+    from motionparallax.runtime.factory import build_geometry
+
+    cfg = OmegaConf.create(OmegaConf.to_container(compose(["task=parallax"]), resolve=True))  # as a checkpoint holds it
+    assert cfg.task.depth.refine == "joint"
+    del cfg.task.depth["refine"]
+    old = upgrade_config(cfg)
+    assert old.task.depth.refine == "none"
+    assert sweep_settings(old, build_geometry(old.task))["refine"] == "none"
+    vergence = upgrade_config(OmegaConf.create(OmegaConf.to_container(compose([]), resolve=True)))
+    assert "depth" not in vergence.task and vergence.agent.readout == "mean"

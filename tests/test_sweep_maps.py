@@ -7,6 +7,7 @@ import torch
 
 from motionparallax.depth.estimator import DepthEstimator, sweep_depth_map
 from motionparallax.depth.head import DepthHead
+from motionparallax.depth.readout import VERTEX_OFFSETS, SweepReading, parabola_vertex, refine_reading, track_sweeps
 from motionparallax.depth.sweep_confidence import (
     SweepEvidence,
     choose_threshold,
@@ -155,6 +156,70 @@ def test_sweep_evidence_of_a_real_read(small_estimator, small_images):
     assert ev["ambiguity_joint"] >= 0
 
 
+def test_parabola_vertex_finds_the_sub_pixel_minimum():
+    off = torch.tensor(VERTEX_OFFSETS)
+    e = torch.stack([(off - 0.3) ** 2 + 1.0, (off + 1.6) ** 2, off.abs() * 0 + 2.0 - off])  # in, in, at the end
+    v = parabola_vertex(e, off)
+    assert v[0].item() == pytest.approx(0.3, abs=1e-5) and v[1].item() == pytest.approx(-1.6, abs=1e-5)
+    assert v[2].item() == 3.0  # the lowest sample at an end of the offsets: that end
+
+
+def _fixating_coder(est):
+    """``est``'s coder with binocular atoms (both halves alike): a pair is reconstructed best where its two
+    windows show the same, as a coder that learned from a fixating eye does."""
+    with torch.no_grad():
+        for c in est.coder.coders.values():
+            h = c.atom_dim // 2
+            c.dictionary[:, h:] = c.dictionary[:, :h]
+            c.normalize_atoms()
+    return est
+
+
+def _reading_at(est, frames, q, center):
+    """A reading of ``frames`` whose eye tracked the object (true shift ``q*``) but stopped at ``q`` in every pair."""
+    p = frames.shape[1] - 1
+    q = torch.as_tensor(q, dtype=torch.float32).reshape(1, -1).expand(1, p)
+    qstar = est.geometry.target(1.5)
+    x = torch.tensor([[center[0] - t * qstar for t in range(p)]])
+    y = torch.full((1, p), float(center[1]))
+    trace = q.unsqueeze(-1).expand(1, p, 5).clone()
+    return SweepReading(q.mean(1), q.clone(), trace, x, torch.zeros(1, dtype=torch.bool), y)
+
+
+@pytest.mark.parametrize("mode", ["pair", "joint"])
+def test_refine_moves_the_reading_to_the_coders_minimum(small_estimator, small_images, mode):
+    est = _fixating_coder(small_estimator)
+    stack = est._stack(list(_sweep(est, small_images)))
+    qstar = float(est.geometry.target(1.5))
+    center = est.default_center(320, 240)
+    s = est.settings
+    kw = {"combine": s["combine"], "max_shift": s["max_shift"], "geometry": est.geometry}
+    for stopped in (qstar + 1.3, qstar - 0.7, [qstar + 1.0, qstar - 0.5, qstar + 2.0, qstar]):
+        reading = _reading_at(est, stack, stopped, center)
+        before = (reading.pair_shift - qstar).abs().max().item()
+        out = refine_reading(stack, reading, est.retina, est.coder, mode=mode, **kw)
+        assert (out.pair_shift - qstar).abs().max().item() < min(0.25, before)
+        assert out.shift.item() == pytest.approx(out.pair_shift.mean().item())
+        assert torch.equal(out.trace, reading.trace) and torch.equal(out.pair_x, reading.pair_x)  # where the eye went
+    assert refine_reading(stack, reading, est.retina, est.coder, mode="none", **kw) is reading
+    with pytest.raises(ValueError, match="task.depth.refine='vertex'"):
+        refine_reading(stack, reading, est.retina, est.coder, mode="vertex", **kw)
+
+
+def test_track_sweeps_refines_as_configured(small_estimator, small_images):
+    est = _fixating_coder(small_estimator)
+    stack = est._stack(list(_sweep(est, small_images)))
+    centers = torch.tensor([est.default_center(320, 240)])
+    s = dict(est.settings)
+    plain = track_sweeps(stack, centers, est.retina, est.coder, est.agent, **(s | {"refine": "none"}))
+    refined = track_sweeps(stack, centers, est.retina, est.coder, est.agent, **(s | {"refine": "pair"}))
+    kw = {"combine": s["combine"], "max_shift": s["max_shift"], "geometry": est.geometry}
+    again = refine_reading(stack, plain, est.retina, est.coder, mode="pair", **kw)
+    assert torch.equal(refined.pair_shift, again.pair_shift) and torch.equal(refined.trace, plain.trace)
+    with pytest.raises(ValueError, match="choose one of"):
+        track_sweeps(stack, centers, est.retina, est.coder, est.agent, **(s | {"refine": "vertex"}))
+
+
 def test_sparsification_kept_stats_and_threshold():
     err = torch.tensor([0.01, -0.02, 0.5, 0.005, -0.3])
     conf = torch.tensor([0.9, 0.8, 0.3, 0.95, 0.5])
@@ -193,12 +258,29 @@ def test_depth_map_is_one_batched_read_of_the_grid(small_estimator, small_images
     i = int(np.flatnonzero(has)[0])
     x, y = m.points[i]
     assert m.depth_m[int(y), int(x)] == m.point_depth_m[i]
+    assert est.settings["refine"] == "joint"  # task=parallax refines a sweep's reading, a map's it does not:
+    est.settings["refine"] = "none"
     single = est.estimate_detail(frames, center=(float(x), float(y)))
     assert single.depth_m == pytest.approx(float(m.point_depth_m[i]), abs=1e-4)
     assert single.confidence == pytest.approx(float(m.point_confidence[i]), abs=1e-4)
     # A threshold above every confidence rejects every pixel, but the confidences stay.
     strict = est.depth_map(frames, step=64, threshold=1.01)
     assert np.isnan(strict.depth_m).all() and np.isfinite(strict.confidence).sum() == np.isfinite(m.confidence).sum()
+
+
+def test_a_map_keeps_points_at_its_own_threshold(small_estimator, small_images):
+    from omegaconf import open_dict
+
+    est = small_estimator
+    frames = list(_sweep(est, small_images))
+    with open_dict(est.cfg):
+        est.cfg.task.depth.map_threshold = None
+        assert est.map_threshold == est.threshold  # null: the sweeps' threshold
+        est.cfg.task.depth.map_threshold = 0.99
+    m = est.depth_map(frames, step=64)
+    assert m.threshold == 0.99 and est.threshold != 0.99
+    kept = np.isfinite(m.point_depth_m) & (m.point_confidence >= 0.99)
+    assert np.isfinite(m.depth_m).sum() == 64 * 64 * kept.sum()
 
 
 def test_depth_map_refuses_bad_input(small_estimator, small_images):
@@ -273,6 +355,7 @@ def test_evaluation_reports_kept_metrics_and_maps(tmp_path, compose):
                 f"checkpoint={tmp_path / 'run'}",
                 "parallax.map_scenes=1",
                 "parallax.map_step=64",
+                "parallax.map_threshold=0.3",
                 "data.objects=[{size:[0.6,0.5],x:-0.05,y:0.12,depth:1.2},{size:[0.7,0.6],x:0.35,y:-0.15,depth:1.7}]",
             ],
         )
@@ -288,5 +371,5 @@ def test_evaluation_reports_kept_metrics_and_maps(tmp_path, compose):
         assert m["depth_max_abs_kept_m"] == pytest.approx(err[kept].max().item(), abs=1e-6)
     assert [r["fraction"] for r in m["depth_sparsification"]["all"]][-1] == 1.0
     assert (tmp_path / "ev" / "depth_sparsification.png").is_file()
-    assert mm["depthmap_scenes"] == 1 and mm["depthmap_single_points"] > 0
+    assert mm["depthmap_scenes"] == 1 and mm["depthmap_single_points"] > 0 and mm["depthmap_threshold"] == 0.3
     assert (tmp_path / "maps" / "depth_map.png").is_file()

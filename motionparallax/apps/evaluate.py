@@ -196,7 +196,10 @@ def _evaluate_maps(cfg, tcfg, retina, coder, agent, head, source, out_dir: Path)
 
     est = DepthEstimator(tcfg, retina, coder, agent, head, tcfg.device)
     rng = np.random.default_rng(int(cfg.seed))
-    threshold = _threshold(cfg, tcfg)
+    threshold = cfg.parallax.get("map_threshold")
+    threshold = est.map_threshold if threshold is None else float(threshold)
+    if not 0.0 <= threshold <= 1.0:
+        raise ConfigError(f"parallax.map_threshold={threshold}: a confidence lies in [0, 1]")
     step = int(cfg.parallax.map_step)
     scores, first = [], None
     for _ in range(int(cfg.parallax.map_scenes)):
@@ -216,7 +219,7 @@ def _evaluate_maps(cfg, tcfg, retina, coder, agent, head, source, out_dir: Path)
     metrics = {
         "task": str(tcfg.task.name),
         "objects": OmegaConf.to_container(tcfg.data.objects, resolve=True),
-        "depth_confidence_threshold": threshold,
+        "depthmap_threshold": threshold,
         "depthmap_step_px": step,
         "depthmap_scenes": len(scores),
         "depthmap_single_points": n_single,

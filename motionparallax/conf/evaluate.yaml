@@ -28,6 +28,7 @@ parallax:              # task=parallax checkpoints: fresh sweeps of the (test) i
   map_scenes: 2        # with data.objects: depth maps of this many multi-object sweeps (new textures each) ...
   map_step: 16         # ... fixating every map_step-th px of the first frame
   confidence_threshold: null  # keep estimates of at least this confidence; null = the checkpoint's task.depth one
+  map_threshold: null  # with data.objects: keep map points of at least this confidence; null = the checkpoint's
 integrated:            # task=integrated runs: the cue-conflict set (motionparallax/sources/cue_conflict.py) of data.images
   source: shift        # render them by exact projection (shift) or in the PyBullet scene (pybullet)
   per_class: 20        # scenes per class

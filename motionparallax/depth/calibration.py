@@ -33,6 +33,7 @@ def sweep_settings(cfg, geom) -> dict:
         "iterations": int(cfg.task.ame_iteration),
         "average_from": int(cfg.task.depth.average_from),
         "pairs": str(cfg.task.depth.pairs),
+        "refine": str(cfg.task.depth.refine),  # a checkpoint from before the key: checkpoint.ADDED_KEYS fills in none
     }
 
 

@@ -98,6 +98,14 @@ class DepthEstimator:
         value = self.cfg.task.depth.get("confidence_threshold")
         return DEFAULT_THRESHOLD if value is None else float(value)
 
+    @property
+    def map_threshold(self) -> float:
+        """The confidence a depth map's point needs (``task.depth.map_threshold``; null: :attr:`threshold`).  A map
+        point's windows may mix objects at different depths, which the sweep of one object never does, so its
+        threshold is chosen on validation maps of its own (docs/sweep_maps.md)."""
+        value = self.cfg.task.depth.get("map_threshold")
+        return self.threshold if value is None else float(value)
+
     def _evidence_and_confidence(self, stack, centers, reading, sweep=None):
         s = self.settings
         ev = sweep_evidence(
@@ -216,11 +224,11 @@ class DepthEstimator:
     @torch.no_grad()
     def depth_map(self, frames, step: int = 16, threshold: float | None = None) -> SweepDepthMap:
         """Depth of every ``step``-th point of the first frame: the eye fixates all the grid's points through the
-        sweep at once (one batched :func:`track_sweeps` over points sharing the frames), each reading gets its
-        confidence, and every pixel takes its cell's estimate (NaN: no estimate, or one below ``threshold``,
-        default :attr:`threshold`).  Points whose windows cannot stay in the frames through the sweep (the left
-        part of the first frame, which the sweep's later frames no longer see, and a window's half at the top
-        and bottom) have no estimate."""
+        sweep at once (one batched :func:`track_sweeps` over points sharing the frames; the readings are not
+        refined), each reading gets its confidence, and every pixel takes its cell's estimate (NaN: no estimate,
+        or one below ``threshold``, default :attr:`map_threshold`).  Points whose windows cannot stay in the frames
+        through the sweep (the left part of the first frame, which the sweep's later frames no longer see, and a
+        window's half at the top and bottom) have no estimate."""
         stack = self._stack(frames)
         h, w = stack.shape[-2:]
         pts, fits = self.grid_points(w, h, step)
@@ -229,11 +237,15 @@ class DepthEstimator:
                 f"step={step}: no grid point of the {w}×{h} px frames leaves room for the "
                 f"{self.retina.view_size} px windows through the sweep; use a smaller step"
             )
-        thr = self.threshold if threshold is None else float(threshold)
+        thr = self.map_threshold if threshold is None else float(threshold)
         sel = np.flatnonzero(fits)
         centers = torch.from_numpy(pts[sel]).float()
         sweep = torch.zeros(len(sel), dtype=torch.long)
-        reading = track_sweeps(stack, centers, self.retina, self.coder, self.agent, sweep=sweep, **self.settings)
+        # A map reads where the eye stopped (no task.depth.refine): a window that mixes two depths has an error
+        # minimum for each, and moving the reading onto the nearer one made such points confident — on validation
+        # maps 4–10 % of the kept points off by > 10 cm, against 0.2 % unrefined (docs/sweep_maps.md).
+        settings = self.settings | {"refine": "none"}
+        reading = track_sweeps(stack, centers, self.retina, self.coder, self.agent, sweep=sweep, **settings)
         depth, conf, _ = self._evidence_and_confidence(stack, centers, reading, sweep)
         point_depth = np.full(len(pts), np.nan, np.float32)
         point_conf = np.full(len(pts), np.nan, np.float32)

@@ -9,7 +9,8 @@ the pair's reading is the mean of ``q`` over actions ``average_from..iterations`
 iterations`` is the thesis' single reading at the 14th iteration).  With ``pairs="all"`` the eye
 tracks the object through the sweep — pair ``t+1`` starts where pair ``t`` ended, ``c_{t+1} = c_t − q_t``
 — and the sweep's reading is the mean over its ``K − 1`` pairs; with ``pairs="one"`` only the first pair
-is used.
+is used.  ``task.depth.refine`` (``pair`` or ``joint``) then moves each reading to the minimum of the coder's
+reconstruction error next to it (:func:`refine_reading`); the trace keeps where the eye itself went.
 """
 
 from __future__ import annotations
@@ -27,6 +28,27 @@ from motionparallax.sources.projection import Camera, SweepGeometry
 
 PAIRS = ("all", "one")
 LATERAL = SweepGeometry(Camera(1, 1, 1.0))  # what a sweep without a geometry is read as: sideways shifts
+
+
+REFINES = ("none", "pair", "joint")
+VERTEX_OFFSETS = (-3.0, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 3.0)  # px about a reading where e(q) is probed
+
+
+def parabola_vertex(e: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """The minimum of ``e`` ``(..., O)`` sampled at ``offsets`` ``(O,)`` (ascending, px) to a fraction of a pixel:
+    the vertex of the parabola through the lowest sample and its two neighbours; the lowest sample itself where it
+    is an end of the offsets or the three do not open upwards.  Returns the signed offset ``(...)``."""
+    no = offsets.numel()
+    best = e.argmin(-1)
+    lo_i, hi_i = (best - 1).clamp_min(0), (best + 1).clamp_max(no - 1)
+    inner = (best > 0) & (best < no - 1)
+    u0 = torch.where(inner, offsets[lo_i] - offsets[best], -torch.ones_like(offsets[best]))
+    u2 = torch.where(inner, offsets[hi_i] - offsets[best], torch.ones_like(offsets[best]))
+    e_at = [e.gather(-1, i.unsqueeze(-1)).squeeze(-1) for i in (lo_i, best, hi_i)]
+    g0, g2 = (e_at[0] - e_at[1]) / u0, (e_at[2] - e_at[1]) / u2
+    a = (g2 - g0) / (u2 - u0)
+    step = torch.where(inner & (a > 0), -(g0 - a * u0) / (2 * a.clamp_min(1e-12)), torch.zeros_like(a))
+    return offsets[best] + step
 
 
 @dataclass
@@ -69,6 +91,7 @@ def track_sweeps(
     pairs: str = "all",
     geometry: SweepGeometry | None = None,
     sweep: torch.Tensor | None = None,
+    refine: str = "none",
 ) -> SweepReading:
     """Run the greedy agent on ``frames`` ``(B, K, H, W)`` (grey float) with frame 0's windows centred at
     ``centers`` ``(B, 2)`` = (x, y) px; returns a :class:`SweepReading`.  With ``sweep`` (``(B,)`` long), the
@@ -76,9 +99,12 @@ def track_sweeps(
     (a depth map) instead of each holding a copy.  ``geometry``: the sweep's (``None``: sideways); forward, the
     second window is scaled (:func:`~motionparallax.envs.parallax.second_view`), the windows follow the expansion
     from pair to pair, and each pair's reading is turned into pair 0's (:meth:`SweepGeometry.to_first`) before
-    they are averaged, so that the sweep's reading is of its first pair whichever pairs it came from."""
+    they are averaged, so that the sweep's reading is of its first pair whichever pairs it came from.  ``refine``:
+    the readings moved to the minimum of the coder's error near them (:func:`refine_reading`)."""
     if pairs not in PAIRS:
         raise ValueError(f"task.depth.pairs={pairs!r}: choose one of {PAIRS}")
+    if refine not in REFINES:
+        raise ValueError(f"task.depth.refine={refine!r}: choose one of {REFINES}")
     if not 1 <= average_from <= iterations:
         raise ValueError(f"task.depth.average_from={average_from} must lie in [1, ame_iteration={iterations}]")
     n, k, h, w = frames.shape
@@ -141,9 +167,110 @@ def track_sweeps(
         readings.append(geom.to_first(tr[:, average_from:].mean(-1), t))
         cx, cy = carry(geom, cx, cy, q)  # the eye carries its fixation into the next pair
     pair_shift = torch.stack(readings, 1)
-    return SweepReading(
+    reading = SweepReading(
         pair_shift.mean(1), pair_shift, torch.stack(traces, 1), torch.stack(xs, 1), clamped, torch.stack(ys, 1)
     )
+    kw = {"combine": combine, "max_shift": max_shift, "mode": refine, "geometry": geom, "sweep": sweep}
+    return refine_reading(frames, reading, retina, coder, **kw)
+
+
+@torch.no_grad()
+def refine_reading(
+    frames: torch.Tensor,
+    reading: SweepReading,
+    retina: Retina,
+    coder: MultiScaleCoder,
+    *,
+    combine: str,
+    max_shift: float,
+    mode: str = "pair",
+    geometry: SweepGeometry | None = None,
+    sweep: torch.Tensor | None = None,
+    offsets=VERTEX_OFFSETS,
+) -> SweepReading:
+    """``reading`` with each pair's ``q`` moved to the nearest minimum of the coder's reconstruction error: ``e(q)``
+    probed at ``q + offsets`` (no learning), the vertex of the parabola through its lowest value and their
+    neighbours (:func:`parabola_vertex`).  ``mode="pair"``: each pair on its own; ``"joint"``: one shift for the
+    sweep, the vertex of ``e`` summed over its pairs about their mean reading (a rigid object shifts alike in every
+    pair; forward, pair 0's equivalents).  The eye's trace and windows are unchanged: this refines what the depth
+    head reads, not where the eye went; ``mode="none"`` returns ``reading`` itself.
+
+    Why: the greedy eye stops where the policy no longer prefers a side, which on textures unlike the training
+    set's can be 0.5–1 px off the minimum of ``e`` (the sweep evidence's ``vertex_px``); at 2 m a pixel is 7 cm
+    of depth.  The minimum of the cost the agent itself was trained on is the better reading; the head is fitted on
+    refined readings too (calibration goes through :func:`track_sweeps` with the same ``refine``).  Depth maps do
+    not refine (:meth:`~motionparallax.depth.estimator.DepthEstimator.depth_map`)."""
+    if mode not in REFINES:
+        raise ValueError(f"task.depth.refine={mode!r}: choose one of {REFINES}")
+    if mode == "none":
+        return reading
+    geom = geometry if geometry is not None else LATERAL
+    n, k, h, w = frames.shape
+    dev = frames.device
+    if sweep is None:
+        sweep = torch.arange(n, device=dev)
+    sweep = sweep.to(dev, torch.long)
+    b = int(sweep.numel())
+    pair_q = reading.pair_shift.to(dev)  # (B, P), pair 0's equivalents
+    p = pair_q.shape[1]
+    off = torch.as_tensor(list(offsets), dtype=torch.float32, device=dev)
+    base = pair_q if mode == "pair" else pair_q.mean(1, keepdim=True).expand(-1, p)
+    # probe each pair in its own state: pair t's q for pair 0's base + offset
+    shifts = torch.stack([geom.from_first(base[:, t : t + 1] + off, t) for t in range(p)], 1)  # (B, P, O)
+    first_index = (sweep.unsqueeze(1) * k + torch.arange(p, device=dev)).reshape(-1)
+    e = reconstruction_errors(
+        frames.reshape(n * k, h, w),
+        first_index,
+        reading.pair_x.to(dev).reshape(-1),
+        reading.pair_y.to(dev).reshape(-1),
+        shifts.clamp(0.0, max_shift).reshape(b * p, -1),
+        retina,
+        coder,
+        combine,
+        geometry=geom,
+    ).reshape(b, p, -1)
+    if mode == "pair":  # each pair's vertex is in its own state's px: back to pair 0's equivalents
+        moved = parabola_vertex(e, off)
+        refined = torch.stack([geom.to_first(geom.from_first(base[:, t], t) + moved[:, t], t) for t in range(p)], 1)
+    else:
+        refined = (base[:, 0] + parabola_vertex(e.sum(1), off)).unsqueeze(1).expand(-1, p)
+    refined = refined.clamp(0.0, max_shift).to(reading.pair_shift.device, reading.pair_shift.dtype).contiguous()
+    return SweepReading(refined.mean(1), refined, reading.trace, reading.pair_x, reading.clamped, reading.pair_y)
+
+
+@torch.no_grad()
+def reconstruction_errors(
+    flat: torch.Tensor,
+    first_index: torch.Tensor,
+    cx: torch.Tensor,
+    cy: torch.Tensor,
+    shifts: torch.Tensor,
+    retina,
+    coder,
+    combine: str,
+    chunk: int = 2048,
+    geometry=None,
+) -> torch.Tensor:
+    """``e(q)`` summed over scales for windows ``(M,)`` of frames ``first_index`` (centred at ``cx``, ``cy``) against
+    frame ``first_index + 1`` at each eye state of ``shifts`` ``(M, Q)`` (shifted; scaled about the focus of
+    expansion when ``geometry`` moves forward); returns ``(M, Q)``."""
+    geom = geometry if geometry is not None else LATERAL
+    m, nq = shifts.shape
+    idx = first_index.repeat_interleave(nq)
+    xs = cx.repeat_interleave(nq)
+    ys = cy.repeat_interleave(nq)
+    qs = shifts.reshape(-1)
+    out = []
+    buf = pair_buffer(retina, min(chunk, idx.numel()), flat)
+    for i in range(0, idx.numel(), chunk):
+        sl = slice(i, i + chunk)
+        n = len(idx[sl])
+        pair = buf[: 2 * n]  # the last chunk: the buffer's first 2n views, still first views then second ones
+        first_view(geom, retina, flat, idx[sl], xs[sl], ys[sl], out=pair[:n])
+        second_view(geom, retina, flat, idx[sl], xs[sl], ys[sl], qs[sl], out=pair[n:])
+        _, err = encode_views(retina, coder, combine, pair, None)
+        out.append(err.sum(-1))
+    return torch.cat(out).reshape(m, nq)
 
 
 def fixation_errors(reading: SweepReading, depths: torch.Tensor, geom: SweepGeometry) -> torch.Tensor:

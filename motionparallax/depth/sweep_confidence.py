@@ -38,9 +38,8 @@ from dataclasses import dataclass
 
 import torch
 
-from motionparallax.depth.readout import LATERAL
-from motionparallax.envs.parallax import first_view, pair_buffer, second_view
-from motionparallax.envs.vergence import encode_views
+from motionparallax.depth.readout import LATERAL, VERTEX_OFFSETS, parabola_vertex, reconstruction_errors
+from motionparallax.envs.parallax import first_view
 
 DEFAULT_THRESHOLD = 0.15  # the keep threshold of checkpoints whose config predates task.depth.confidence_threshold
 
@@ -82,41 +81,6 @@ class SweepEvidence:
 
 
 @torch.no_grad()
-def reconstruction_errors(
-    flat: torch.Tensor,
-    first_index: torch.Tensor,
-    cx: torch.Tensor,
-    cy: torch.Tensor,
-    shifts: torch.Tensor,
-    retina,
-    coder,
-    combine: str,
-    chunk: int = 2048,
-    geometry=None,
-) -> torch.Tensor:
-    """``e(q)`` summed over scales for windows ``(M,)`` of frames ``first_index`` (centred at ``cx``, ``cy``) against
-    frame ``first_index + 1`` at each eye state of ``shifts`` ``(M, Q)`` (shifted; scaled about the focus of
-    expansion when ``geometry`` moves forward); returns ``(M, Q)``."""
-    geom = geometry if geometry is not None else LATERAL
-    m, nq = shifts.shape
-    idx = first_index.repeat_interleave(nq)
-    xs = cx.repeat_interleave(nq)
-    ys = cy.repeat_interleave(nq)
-    qs = shifts.reshape(-1)
-    out = []
-    buf = pair_buffer(retina, min(chunk, idx.numel()), flat)
-    for i in range(0, idx.numel(), chunk):
-        sl = slice(i, i + chunk)
-        n = len(idx[sl])
-        pair = buf[: 2 * n]  # the last chunk: the buffer's first 2n views, still first views then second ones
-        first_view(geom, retina, flat, idx[sl], xs[sl], ys[sl], out=pair[:n])
-        second_view(geom, retina, flat, idx[sl], xs[sl], ys[sl], qs[sl], out=pair[n:])
-        _, err = encode_views(retina, coder, combine, pair, None)
-        out.append(err.sum(-1))
-    return torch.cat(out).reshape(m, nq)
-
-
-@torch.no_grad()
 def sweep_evidence(
     frames: torch.Tensor,
     centers: torch.Tensor,
@@ -130,7 +94,7 @@ def sweep_evidence(
     average_from: int,
     sweep: torch.Tensor | None = None,
     geometry=None,
-    offsets=(-3.0, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 3.0),
+    offsets=VERTEX_OFFSETS,
     guard: float = 3.0,
     scan_step: float = 2.0,
     margin: float = 4.0,
@@ -177,17 +141,8 @@ def sweep_evidence(
     sharp = (coef[0].reshape(b, p) / e0).median(1).values
     best = local.argmin(-1)  # (B, P)
     offset = off[best].abs().median(1).values
-    # The minimum to a fraction of a pixel: the vertex of the parabola through the lowest e of the offsets and its
-    # two neighbours (the lowest at an end of the offsets: that end).
-    lo_i, hi_i = (best - 1).clamp_min(0), (best + 1).clamp_max(no - 1)
-    inner = (best > 0) & (best < no - 1)
-    u0 = torch.where(inner, off[lo_i] - off[best], -torch.ones_like(off[best]))
-    u2 = torch.where(inner, off[hi_i] - off[best], torch.ones_like(off[best]))
-    e_at = [local.gather(-1, i.unsqueeze(-1)).squeeze(-1) for i in (lo_i, best, hi_i)]
-    g0, g2 = (e_at[0] - e_at[1]) / u0, (e_at[2] - e_at[1]) / u2
-    a = (g2 - g0) / (u2 - u0)
-    step = torch.where(inner & (a > 0), -(g0 - a * u0) / (2 * a.clamp_min(1e-12)), torch.zeros_like(a))
-    vertex = (off[best] + step).abs().median(1).values
+    # The minimum to a fraction of a pixel: the vertex of the parabola through the lowest e and its neighbours.
+    vertex = parabola_vertex(local, off).abs().median(1).values
     far = (grid.view(1, 1, -1) - pair_q.unsqueeze(-1)).abs() >= guard
     e_far = torch.where(far, scan, torch.full_like(scan, float("inf"))).min(-1).values
     pair_amb = e0 / e_far.clamp_min(1e-8)  # (B, P)

@@ -186,13 +186,19 @@ def checkpoint_config(ck: dict) -> DictConfig:
 
 
 # Keys added after checkpoints were written, with the value that keeps such a checkpoint's behaviour.
-ADDED_KEYS = {"agent.readout": "mode"}  # session 11; before it, the eye always made the most probable action
+ADDED_KEYS = {
+    "agent.readout": "mode",  # session 11; before it, the eye always made the most probable action
+    "task.depth.refine": "none",  # session 12; before it, the depth head read where the eye stopped
+}
 
 
 def upgrade_config(cfg: DictConfig) -> DictConfig:
     """``cfg`` (a checkpoint's config) with every :data:`ADDED_KEYS` key it lacks set to its old behaviour, so that an
-    older run evaluates, resumes and continues as it did."""
+    older run evaluates, resumes and continues as it did (a key whose section the task has not, such as
+    ``task.depth`` of a vergence task, is left out)."""
     for key, value in ADDED_KEYS.items():
+        if OmegaConf.select(cfg, key.rpartition(".")[0], default=None) is None:
+            continue
         if OmegaConf.select(cfg, key, default=None) is None:
             with open_dict(cfg):
                 OmegaConf.update(cfg, key, value, force_add=True)

@@ -21,6 +21,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from motionparallax.accel import BACKENDS
 from motionparallax.agent.features import SCALINGS, TRANSFORMS
 from motionparallax.agent.policy import READOUTS
+from motionparallax.depth.readout import REFINES
 from motionparallax.envs.parallax import SWEEP_TASKS
 from motionparallax.envs.vergence import COMBINE
 from motionparallax.sources.projection import MOTIONS
@@ -123,6 +124,8 @@ PARALLAX = {
     "task.min_radius": Rule("float", _nonneg, "≥ 0", nullable=True),
     "task.object_size": Rule("floats", lambda a: len(a) == 2 and min(a) > 0, "[width, height] in metres, both > 0"),
     "task.depth.pairs": Rule("choice", choices=("all", "one")),
+    "task.depth.refine": Rule("choice", choices=REFINES),
+    "task.depth.map_threshold": Rule("float", lambda x: 0 <= x <= 1, "in [0, 1]", nullable=True),
     "task.depth.average_from": POS_INT,
     "task.depth.hidden": POS_INT,
     "task.depth.calibration_sweeps": POS_INT,

@@ -20,5 +20,9 @@ min_radius: 128            # window centres lie at least this far left or right 
                            # 3 seeds on photographs: depth MAE 2.3 / 2.8 cm at 128 px, 2.7 / 3.4 cm at 96 px)
 object_size: [2.0, 1.5]    # metres; at 2 m it spans 554 × 416 px, room for windows off the focus
 actions: [-2, -1, -0.5, -0.25, 0, 0.25, 0.5, 1, 2]   # changes of q in px at the reference edge
+depth:
+  refine: none             # looming reads where the eye stopped (task.depth.refine; parallax refines since session 12)
+  confidence_threshold: 0.15
+  map_threshold: null      # maps keep at confidence_threshold
 readout: mean              # without exploring the eye makes the policy's expected move (agent.readout; the mode
                            # before session 11: fixation on fresh textures 0.53/0.55/0.79 → 0.33/0.38/0.70 px)

@@ -32,10 +32,15 @@ builtin_size: 640          # built-in textures (px): ~1:1 on the object at 1.15 
 depth:
   pairs: all               # all: track through the whole sweep, average q over its K−1 pairs; one: first pair only (thesis)
   average_from: 10         # q averaged over actions average_from..ame_iteration of a pair (= ame_iteration: one reading, thesis)
+  refine: joint            # the head reads q at the minimum of the coder's error next to where the eye stopped, the pairs
+                           # together (pair: each on its own; none: where the eye stopped, as before session 12); chosen
+                           # on validation photographs (docs/sweep_maps.md); depth maps read where the eye stopped
   hidden: 10               # sigmoid units of the depth head (fig. 3.6)
   calibration_sweeps: 20   # greedy sweeps per training depth that make the depth data D (eq. 3.1)
   max_epochs: 1000         # Levenberg–Marquardt epochs at most
   max_fail: 6              # early stop after this many epochs without a better validation error
-  confidence_threshold: 0.15  # an estimate is kept when its confidence reaches this (depth/sweep_confidence.py); chosen
-                              # on validation photographs that neither training nor the test set uses, with the issue's
-                              # bound (kept MAE ≤ 1.5 cm, none > 10 cm); 0.25 with a 1 cm bound (docs/sweep_maps.md)
+  confidence_threshold: 0.10  # an estimate is kept when its confidence reaches this (depth/sweep_confidence.py); chosen
+                              # on validation photographs that neither training nor the test set uses, shift and scene
+                              # (kept MAE ≤ 1.5 cm, none > 10 cm; docs/sweep_maps.md); 0.15 for unrefined readings
+  map_threshold: 0.20      # a depth map's points (their windows may mix depths): chosen on validation maps of two
+                           # boards (kept points off by > 10 cm ≤ 2 %); null: confidence_threshold

@@ -9,3 +9,6 @@ actions: [-2, -1, 0, 1, 2]
 depth:
   pairs: one
   average_from: 14
+  refine: none             # the thesis reads q where the eye stopped
+  confidence_threshold: 0.15  # the rule of docs/sweep_maps.md for unrefined readings
+  map_threshold: null      # maps keep at confidence_threshold
