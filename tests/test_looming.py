@@ -230,6 +230,45 @@ def test_checkpoint_round_trip_through_depth_estimator(looming_run, small_images
         est.estimate([f[:240, :320] for f in sweep])
 
 
+@pytest.mark.parametrize("mode", ["pair", "joint"])
+def test_refine_of_a_looming_sweep_finds_each_pairs_scale(looming_run, small_images, mode):
+    """Forward, each pair is probed in its own state and its vertex turned back into pair 0's q: with binocular
+    atoms (a coder that saw fixated pairs) the refined readings of an eye stopped 1 px off land on q*."""
+    from motionparallax.depth.readout import SweepReading, refine_reading, render_sweeps
+    from motionparallax.envs.parallax import carry
+
+    est = DepthEstimator.from_checkpoint(looming_run[0])
+    with torch.no_grad():
+        for c in est.coder.coders.values():
+            c.dictionary[:, c.atom_dim // 2 :] = c.dictionary[:, : c.atom_dim // 2]
+            c.normalize_atoms()
+    g, s = est.geometry, est.settings
+    source, rng = ShiftSweeps(small_images, g), np.random.default_rng(0)
+    frames, centers = render_sweeps(source, [1.4], 128, s["max_shift"], rng, est.cfg.task.min_radius)
+    cx, cy = (float(v) for v in centers[0])
+    xs, ys, own = [], [], []
+    for t in range(4):  # the windows of an eye that tracks at the true scale
+        xs.append(cx)
+        ys.append(cy)
+        own.append(g.target(1.4, t) + (1.0 if t % 2 else -1.0))  # but stops 1 px off, alternately
+        cx, cy = carry(g, cx, cy, g.target(1.4, t))
+    q0 = torch.tensor([[g.to_first(q, t) for t, q in enumerate(own)]], dtype=torch.float32)
+    reading = SweepReading(
+        q0.mean(1),
+        q0,
+        q0.unsqueeze(-1).expand(1, 4, 15),
+        torch.tensor([xs]),
+        torch.zeros(1, dtype=torch.bool),
+        torch.tensor([ys]),
+    )
+    out = refine_reading(
+        frames, reading, est.retina, est.coder, combine=s["combine"], max_shift=s["max_shift"], mode=mode, geometry=g
+    )
+    target = g.target(1.4, 0)
+    assert (q0 - target).abs().min().item() > 0.5
+    assert (out.pair_shift - target).abs().max().item() < 0.3
+
+
 @pytest.mark.slow
 def test_depth_map_of_a_looming_sweep(looming_run, small_images):
     from motionparallax.depth.readout import render_sweeps
