@@ -229,6 +229,38 @@ def _binocular_agent(n_atoms=288, seed=0):
     return VergenceAgent(cfg, Retina(), coder, None)
 
 
+@pytest.mark.parametrize("reference", ["left", "right"])
+def test_patch_volume_is_the_coders_error_of_each_shifted_pair(reference):
+    """The volume sums its halves' correlations and takes strided views of them; it must equal coding every pair
+    as it is built directly: the reference patch at x, the other image (edge-padded) shifted by v, left first."""
+    import torch.nn.functional as F
+
+    from motionparallax.coding.retina import normalize_patches
+
+    agent = _binocular_agent()
+    rng = np.random.default_rng(5)
+    lg, rg = (rng.uniform(0, 1, (40, 72)).astype(np.float32) for _ in range(2))
+    vs = np.arange(-3, 6)
+    stride, p = 4, 8
+    vol = agent.patch_volume(lg, rg, vs, reference, stride, chunk=40)  # bands of a few rows: the band loop runs
+    ref, oth = (lg, rg) if reference == "left" else (rg, lg)
+    sign = 1 if reference == "left" else -1
+    coder = agent.coder.coders["fine"]
+    for i, v in enumerate(vs):
+        pad = int(np.abs(vs).max())
+        shifted = F.pad(torch.from_numpy(oth)[None], (pad, pad), mode="replicate")[0][:, pad - sign * v :][
+            :, : lg.shape[1]
+        ]
+
+        def cut(img):
+            return normalize_patches(F.unfold(img[None, None], kernel_size=p, stride=stride)[0].T)
+
+        rp, op = cut(torch.from_numpy(ref)), cut(shifted.contiguous())
+        x = torch.cat([rp, op] if sign > 0 else [op, rp], -1)
+        direct = coder(x.reshape(-1, 1, 128)).error.view(vol.shape[1:])
+        torch.testing.assert_close(vol[i], direct, atol=1e-5, rtol=0)
+
+
 def test_patch_map_recovers_two_depths_and_rejects_the_occluded_border():
     rng = np.random.default_rng(3)
     h, w = 96, 160

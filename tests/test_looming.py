@@ -266,7 +266,7 @@ def test_refine_of_a_looming_sweep_finds_each_pairs_scale(looming_run, small_ima
     )
     target = g.target(1.4, 0)
     assert (q0 - target).abs().min().item() > 0.5
-    assert (out.pair_shift - target).abs().max().item() < 0.3
+    assert (out.pair_shift - target).abs().max().item() < 0.12
 
 
 @pytest.mark.slow

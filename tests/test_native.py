@@ -57,6 +57,8 @@ def test_given_correlations_code_as_the_coder_computes_them():
         a, b = coder(x), coder(x, corr=halves.clone())
         assert torch.equal(a.pooled != 0, b.pooled != 0)
         torch.testing.assert_close(b.error, a.error, atol=1e-6, rtol=0)
+        wrong = coder(x, corr=halves.flip(-1).contiguous())  # the picks follow the correlations given
+        assert not torch.equal(wrong.pooled != 0, a.pooled != 0)
     with pytest.raises(ValueError, match="corr must be float32 CPU"):
         native.encode(x.reshape(-1, 128), atoms, 10, coder.gram, 1, corr=halves.reshape(-1, 288)[:5])
 

@@ -237,5 +237,11 @@ def test_a_sweep_checkpoint_from_before_depth_refine_reads_where_the_eye_stopped
     old = upgrade_config(cfg)
     assert old.task.depth.refine == "none"
     assert sweep_settings(old, build_geometry(old.task))["refine"] == "none"
+    # and it resumes under today's config: how the head reads and keeps is not what the run learns
+    from motionparallax.runtime.resume import config_differences
+
+    del old.task.depth["map_threshold"]
+    old.task.depth.confidence_threshold = 0.15
+    assert config_differences(upgrade_config(old), compose(["task=parallax"])) == []
     vergence = upgrade_config(OmegaConf.create(OmegaConf.to_container(compose([]), resolve=True)))
     assert "depth" not in vergence.task and vergence.agent.readout == "mean"

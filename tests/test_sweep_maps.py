@@ -275,12 +275,15 @@ def test_a_map_keeps_points_at_its_own_threshold(small_estimator, small_images):
     frames = list(_sweep(est, small_images))
     with open_dict(est.cfg):
         est.cfg.task.depth.map_threshold = None
-        assert est.map_threshold == est.threshold  # null: the sweeps' threshold
-        est.cfg.task.depth.map_threshold = 0.99
+        assert est.map_threshold == est.threshold == 0.1  # null: the sweeps' threshold
+        strict = est.depth_map(frames, step=64)
+        est.cfg.task.depth.map_threshold = 0.0
     m = est.depth_map(frames, step=64)
-    assert m.threshold == 0.99 and est.threshold != 0.99
-    kept = np.isfinite(m.point_depth_m) & (m.point_confidence >= 0.99)
-    assert np.isfinite(m.depth_m).sum() == 64 * 64 * kept.sum()
+    has = np.isfinite(m.point_depth_m)
+    assert m.threshold == 0.0 and strict.threshold == 0.1 and has.any()
+    assert np.isfinite(m.depth_m).sum() == 64 * 64 * has.sum()  # every estimate kept at the map's own 0
+    below = has & (m.point_confidence < 0.1)
+    assert below.any() and np.isfinite(strict.depth_m).sum() == 64 * 64 * (has & ~below).sum()
 
 
 def test_depth_map_refuses_bad_input(small_estimator, small_images):

@@ -215,7 +215,7 @@ def refine_reading(
     p = pair_q.shape[1]
     off = torch.as_tensor(list(offsets), dtype=torch.float32, device=dev)
     base = pair_q if mode == "pair" else pair_q.mean(1, keepdim=True).expand(-1, p)
-    # probe each pair in its own state: pair t's q for pair 0's base + offset
+    # probe each pair in its own state: pair t's q for pair 0's base + offset (forward: not a constant offset)
     shifts = torch.stack([geom.from_first(base[:, t : t + 1] + off, t) for t in range(p)], 1)  # (B, P, O)
     first_index = (sweep.unsqueeze(1) * k + torch.arange(p, device=dev)).reshape(-1)
     e = reconstruction_errors(
@@ -229,9 +229,8 @@ def refine_reading(
         combine,
         geometry=geom,
     ).reshape(b, p, -1)
-    if mode == "pair":  # each pair's vertex is in its own state's px: back to pair 0's equivalents
-        moved = parabola_vertex(e, off)
-        refined = torch.stack([geom.to_first(geom.from_first(base[:, t], t) + moved[:, t], t) for t in range(p)], 1)
+    if mode == "pair":  # the offsets, and so the vertex, are in pair 0's px (each pair probed at its equivalents)
+        refined = base + parabola_vertex(e, off)
     else:
         refined = (base[:, 0] + parabola_vertex(e.sum(1), off)).unsqueeze(1).expand(-1, p)
     refined = refined.clamp(0.0, max_shift).to(reading.pair_shift.device, reading.pair_shift.dtype).contiguous()
