@@ -51,6 +51,15 @@ def parabola_vertex(e: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
     return offsets[best] + step
 
 
+def eyes_of(frames: torch.Tensor, sweep: torch.Tensor | None) -> tuple[torch.Tensor, int]:
+    """Which sweep of ``frames`` ``(N, K, H, W)`` each eye reads, as a long tensor on the frames' device (``None``:
+    eye ``i`` reads sweep ``i``), and the number of eyes."""
+    if sweep is None:
+        sweep = torch.arange(frames.shape[0], device=frames.device)
+    sweep = sweep.to(frames.device, torch.long)
+    return sweep, int(sweep.numel())
+
+
 @dataclass
 class SweepReading:
     """``shift``: ``(B,)`` the sweep's reading of ``q`` (px); ``pair_shift``: ``(B, n_pairs)`` each pair's
@@ -109,10 +118,7 @@ def track_sweeps(
         raise ValueError(f"task.depth.average_from={average_from} must lie in [1, ame_iteration={iterations}]")
     n, k, h, w = frames.shape
     dev = frames.device
-    if sweep is None:
-        sweep = torch.arange(n, device=dev)
-    sweep = sweep.to(dev, torch.long)
-    b = int(sweep.numel())
+    sweep, b = eyes_of(frames, sweep)
     if centers.shape[0] != b:
         raise ValueError(f"{centers.shape[0]} window centres for {b} eyes")
     geom = geometry if geometry is not None else LATERAL
@@ -207,10 +213,7 @@ def refine_reading(
     geom = geometry if geometry is not None else LATERAL
     n, k, h, w = frames.shape
     dev = frames.device
-    if sweep is None:
-        sweep = torch.arange(n, device=dev)
-    sweep = sweep.to(dev, torch.long)
-    b = int(sweep.numel())
+    sweep, b = eyes_of(frames, sweep)
     pair_q = reading.pair_shift.to(dev)  # (B, P), pair 0's equivalents
     p = pair_q.shape[1]
     off = torch.as_tensor(list(offsets), dtype=torch.float32, device=dev)

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import torch
 
-from motionparallax.depth.readout import LATERAL, VERTEX_OFFSETS, parabola_vertex, reconstruction_errors
+from motionparallax.depth.readout import LATERAL, VERTEX_OFFSETS, eyes_of, parabola_vertex, reconstruction_errors
 from motionparallax.envs.parallax import first_view
 
 DEFAULT_THRESHOLD = 0.15  # the keep threshold of checkpoints whose config predates task.depth.confidence_threshold
@@ -106,10 +106,7 @@ def sweep_evidence(
     geom = geometry if geometry is not None else LATERAL
     n, k, h, w = frames.shape
     dev = frames.device
-    if sweep is None:
-        sweep = torch.arange(n, device=dev)
-    sweep = sweep.to(dev, torch.long)
-    b = int(sweep.numel())
+    sweep, b = eyes_of(frames, sweep)
     pair_q = reading.pair_shift.to(dev)  # (B, P), pair 0's equivalents
     p = pair_q.shape[1]
     own_q = torch.stack([geom.from_first(pair_q[:, t], t) for t in range(p)], 1)  # each pair's own state
