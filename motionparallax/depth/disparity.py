@@ -258,7 +258,7 @@ class VergenceAgent:
         dictionary of the first scale of :data:`PATCH_SCALES` the checkpoint has (the coarse one: its atoms, learnt on
         ×8-reduced patches, are smooth, and its error varies smoothly with the shift) on unreduced patches.
         ``reference="left"``: left patch at ``x`` with the right one at ``x − v``; ``"right"``: right patch at ``x``
-        with the left one at ``x + v`` (left first, as trained)."""
+        with the left one at ``x + v`` (left first, as trained).  ``chunk``: patches coded a call."""
         dev = self.device
         coders = self.coder.coders
         coder = coders[next((s for s in PATCH_SCALES if s in coders), next(iter(coders)))]
@@ -271,9 +271,8 @@ class VergenceAgent:
             cols = F.unfold(img[None, None], kernel_size=p, stride=(stride, sx))[0]
             return normalize_patches(cols.T).view((img.shape[0] - p) // stride + 1, -1, p * p)
 
-        rp = cut(ref_t, stride)
+        rp = cut(ref_t, stride)  # (hp, wp, p²)
         hp, wp = rp.shape[:2]
-        rp = rp.reshape(1, hp * wp, p * p)
         # The other image's patches at every column, cut once: edge-padded by the range, so that the patch at
         # lattice column x − sign·v is the one the shifted, edge-padded image has at x.
         pad = int(np.abs(vs).max()) if len(vs) else 0
@@ -285,7 +284,6 @@ class VergenceAgent:
         atoms = coder.dictionary
         n_atoms = atoms.shape[0]
         ref_atoms, oth_atoms = (atoms[:, :half], atoms[:, half:]) if sign > 0 else (atoms[:, half:], atoms[:, :half])
-        rp = rp.view(hp, wp, half)
         c_ref = (rp.reshape(-1, half) @ ref_atoms.T).view(hp, wp, n_atoms)
         c_oth = (other.reshape(-1, half) @ oth_atoms.T).view(hp, other.shape[1], n_atoms)
         parts = (slice(0, half), slice(half, 2 * half))
