@@ -175,16 +175,12 @@ def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out
         close_source(source)
 
 
-def _threshold(cfg, tcfg) -> float:
-    """The keep threshold: ``parallax.confidence_threshold``, else the checkpoint's, else the default."""
-    from motionparallax.depth.sweep_confidence import DEFAULT_THRESHOLD
-
-    value = cfg.parallax.get("confidence_threshold")
-    if value is None:
-        value = tcfg.task.depth.get("confidence_threshold")
-    value = DEFAULT_THRESHOLD if value is None else float(value)
+def _threshold(cfg, key: str, checkpoints: float) -> float:
+    """A keep threshold: ``parallax.<key>`` where given, else the checkpoint's (``checkpoints``)."""
+    value = cfg.parallax.get(key)
+    value = checkpoints if value is None else float(value)
     if not 0.0 <= value <= 1.0:
-        raise ConfigError(f"parallax.confidence_threshold={value}: a confidence lies in [0, 1]")
+        raise ConfigError(f"parallax.{key}={value}: a confidence lies in [0, 1]")
     return value
 
 
@@ -196,10 +192,7 @@ def _evaluate_maps(cfg, tcfg, retina, coder, agent, head, source, out_dir: Path)
 
     est = DepthEstimator(tcfg, retina, coder, agent, head, tcfg.device)
     rng = np.random.default_rng(int(cfg.seed))
-    threshold = cfg.parallax.get("map_threshold")
-    threshold = est.map_threshold if threshold is None else float(threshold)
-    if not 0.0 <= threshold <= 1.0:
-        raise ConfigError(f"parallax.map_threshold={threshold}: a confidence lies in [0, 1]")
+    threshold = _threshold(cfg, "map_threshold", est.map_threshold)
     step = int(cfg.parallax.map_step)
     scores, first = [], None
     for _ in range(int(cfg.parallax.map_scenes)):
@@ -267,6 +260,7 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
         confidence_from_evidence,
         kept_stats,
         sparsification,
+        sweep_threshold,
     )
     from motionparallax.envs.parallax import depth_schedule
 
@@ -290,7 +284,7 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
     tr, rd = out["training"], out["random"]
     err_tr, err_rd = tr["est"] - tr["d"], rd["est"] - rd["d"]
     table, table_rand = depth_rows(tr["d"], tr["est"]), depth_rows(rd["d"], rd["est"])
-    threshold = _threshold(cfg, tcfg)
+    threshold = _threshold(cfg, "confidence_threshold", sweep_threshold(tcfg))
     kept_tr = kept_stats(err_tr, tr["conf"], threshold)
     kept_rd = kept_stats(err_rd, rd["conf"], threshold)
     curve = {

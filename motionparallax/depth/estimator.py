@@ -16,10 +16,10 @@ from motionparallax.depth.calibration import sweep_settings
 from motionparallax.depth.head import DepthHead
 from motionparallax.depth.readout import sweep_center_range, track_sweeps
 from motionparallax.depth.sweep_confidence import (
-    DEFAULT_THRESHOLD,
     confidence_from_evidence,
     q_range,
     sweep_evidence,
+    sweep_threshold,
 )
 from motionparallax.envs.parallax import SWEEP_TASKS, carry, scaled_reach
 from motionparallax.runtime.checkpoint import CheckpointError, load_state
@@ -95,8 +95,7 @@ class DepthEstimator:
     @property
     def threshold(self) -> float:
         """The confidence an estimate needs to be kept (``task.depth.confidence_threshold``)."""
-        value = self.cfg.task.depth.get("confidence_threshold")
-        return DEFAULT_THRESHOLD if value is None else float(value)
+        return sweep_threshold(self.cfg)
 
     @property
     def map_threshold(self) -> float:

@@ -44,6 +44,12 @@ from motionparallax.envs.parallax import first_view
 DEFAULT_THRESHOLD = 0.15  # the keep threshold of checkpoints whose config predates task.depth.confidence_threshold
 
 
+def sweep_threshold(cfg) -> float:
+    """The confidence a sweep's estimate needs to be kept: ``task.depth.confidence_threshold`` of ``cfg``."""
+    value = cfg.task.depth.get("confidence_threshold")
+    return DEFAULT_THRESHOLD if value is None else float(value)
+
+
 @dataclass
 class SweepEvidence:
     """Per sweep, ``(B,)`` each: see the module docstring."""
