@@ -205,8 +205,9 @@ def test_sigkill_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_p
 
 
 def test_a_checkpoint_from_before_agent_readout_loads_resumes_and_continues_as_it_did(tmp_path, compose):
-    """A run written before ``agent.readout`` existed (its config lacks the key) evaluates with the most probable
-    action, as it did, and resumes under today's config (vergence now defaults to the expected move)."""
+    """A run written before ``agent.readout`` and ``task.readout`` existed (its config lacks both) evaluates with the
+    most probable action, as it did, and resumes under today's config (vergence now defaults to the expected
+    move)."""
     from motionparallax.runtime.checkpoint import checkpoint_config
     from motionparallax.runtime.factory import load_trained
 
@@ -215,6 +216,7 @@ def test_a_checkpoint_from_before_agent_readout_loads_resumes_and_continues_as_i
     old = OmegaConf.create(ck["config"])
     assert old.agent.readout == "mean"
     del old.agent["readout"]
+    del old.task["readout"]
     ck["config"] = OmegaConf.to_container(old)
     torch.save(ck, tmp_path / "old.pt")
     loaded = load_checkpoint(tmp_path / "old.pt")

@@ -34,6 +34,7 @@ RESUME_FREE = (
     "data.camera",
     "data.camera_timeout",
     "agent.readout",  # how the eye acts when it does not explore: not what it learns
+    "task.readout",  # the task's default for agent.readout (a run from before the key lacks it)
     "task.depth.refine",  # how the depth head reads a sweep, and which sweeps and map points it keeps: read
     "task.depth.confidence_threshold",  # after training, never by it
     "task.depth.map_threshold",
