@@ -125,6 +125,19 @@ def test_compose_evaluate_and_reload(cue_runs, tmp_path, small_images, subproces
     assert set(m["class_depth_mae_m"]) == {"photo", "bars", "near"} and m["scenes"] == 6
     assert all(np.isfinite(v) for v in m["cue_depth_mae_m"].values())
     assert (ev / "cue_integration.png").stat().st_size > 1000
+    # Every scene's readings are kept: the per-class MAE recomputed from them is the reported one.
+    import csv
+
+    rows = list(csv.DictReader((ev / "scene_readings.csv").open()))
+    assert len(rows) == 6 and [r["class"] for r in rows].count("bars") == 2
+    for klass, cols in m["class_depth_mae_m"].items():
+        for col, reported in cols.items():
+            key = "fused_depth_m" if col == "fused" else f"{col}_depth_m"
+            err = [abs(float(r[key]) - float(r["depth_m"])) for r in rows if r["class"] == klass]
+            err = [e for e in err if np.isfinite(e)]
+            assert np.mean(err) == pytest.approx(reported, rel=1e-4, abs=1e-6)
+        ws = [sum(float(r[f"weight_{c}"]) for c in ("stereo", "parallax")) for r in rows if r["class"] == klass]
+        assert ws == pytest.approx([1.0] * len(ws), abs=1e-5)
 
     # Without photographs the evaluation says what to give, in one line.
     r = subprocess.run(

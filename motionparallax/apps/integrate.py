@@ -11,7 +11,8 @@ grows (``fusion/<class>/<cue>``, the step is the number of calibration scenes). 
 
 The evaluation renders the cue-conflict set (:func:`~motionparallax.sources.cue_conflict.cue_conflict_set`) from
 photographs training never saw (``data.images``) and reports ``cue_depth_mae_m`` (each cue and the fused depth),
-``class_depth_mae_m`` (the same per class), ``class_fusion_weights`` and a PNG of both.
+``class_depth_mae_m`` (the same per class), ``class_fusion_weights``, a PNG of both and ``scene_readings.csv``
+(every scene's class, depth, cues' readings and fusion).
 """
 
 from __future__ import annotations
@@ -439,7 +440,28 @@ def _evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
         k: v["fused"] / min(v[c] for c in est.cues) for k, v in metrics["class_depth_mae_m"].items()
     }
     plot_classes(metrics, out_dir / "cue_integration.png")
+    write_scene_readings(out_dir / "scene_readings.csv", est.cues, labels, truth, depth, confidence, fused)
     return metrics
+
+
+def write_scene_readings(path: Path, cues, labels, truth, depth, confidence, fused) -> None:
+    """One row per scene: its class and true depth, each cue's depth and confidence, the fused depth, its std
+    and the weights (NaN: no reading), so that a fusion can be studied without reading the cues again."""
+    import csv
+
+    head = ["class", "depth_m", *(f"{c}_{k}" for c in cues for k in ("depth_m", "confidence"))]
+    head += ["fused_depth_m", "fused_std_m", *(f"weight_{c}" for c in cues)]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(head)
+    for i, klass in enumerate(labels):
+        row = [klass, f"{float(truth[i]):.6g}"]
+        for j in range(len(cues)):
+            row += [f"{float(depth[i, j]):.6g}", f"{float(confidence[i, j]):.6g}"]
+        row += [f"{float(fused.depth_m[i]):.6g}", f"{float(fused.std_m[i]):.6g}"]
+        row += [f"{float(fused.weights[i, j]):.6g}" for j in range(len(cues))]
+        w.writerow(row)
+    atomic_write_bytes(path, lambda f: f.write(buf.getvalue().encode()))
 
 
 def plot_classes(metrics: dict, path: Path) -> None:
