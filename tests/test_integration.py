@@ -135,8 +135,9 @@ def test_compose_evaluate_and_reload(cue_runs, tmp_path, small_images, subproces
             key = "fused_depth_m" if col == "fused" else f"{col}_depth_m"
             err = [abs(float(r[key]) - float(r["depth_m"])) for r in rows if r["class"] == klass]
             err = [e for e in err if np.isfinite(e)]
-            assert np.mean(err) == pytest.approx(reported, rel=1e-4, abs=1e-6)
-        ws = [sum(float(r[f"weight_{c}"]) for c in ("stereo", "parallax")) for r in rows if r["class"] == klass]
+            assert (np.mean(err) if err else float("nan")) == pytest.approx(reported, rel=1e-5, abs=1e-7, nan_ok=True)
+        read = [r for r in rows if r["class"] == klass and np.isfinite(float(r["fused_depth_m"]))]
+        ws = [sum(float(r[f"weight_{c}"]) for c in ("stereo", "parallax")) for r in read]
         assert ws == pytest.approx([1.0] * len(ws), abs=1e-5)
 
     # Without photographs the evaluation says what to give, in one line.

@@ -204,10 +204,10 @@ def test_sigkill_at_random_moments_then_resume_equals_an_uninterrupted_run(tmp_p
     assert load_checkpoint(latest)["step"] == 1500
 
 
-def test_a_checkpoint_from_before_agent_readout_loads_resumes_and_continues_as_it_did(tmp_path, compose):
+def test_a_checkpoint_from_before_agent_readout_loads_as_it_did_and_resumes_under_todays_config(tmp_path, compose):
     """A run written before ``agent.readout`` and ``task.readout`` existed (its config lacks both) evaluates with the
     most probable action, as it did, and resumes under today's config (vergence now defaults to the expected
-    move)."""
+    move), which the resumed run then carries."""
     from motionparallax.runtime.checkpoint import checkpoint_config
     from motionparallax.runtime.factory import load_trained
 
@@ -224,6 +224,7 @@ def test_a_checkpoint_from_before_agent_readout_loads_resumes_and_continues_as_i
     assert load_trained(loaded)[3].readout == "mode"
     run_training(compose(["train.steps=20", f"train.resume={tmp_path / 'old.pt'}", *SMALL]), tmp_path / "b")
     assert load_checkpoint(tmp_path / "b").get("step") == 20
+    assert load_trained(load_checkpoint(tmp_path / "b"))[3].readout == "mean"  # today's config: the resumed run's
 
 
 def test_a_sweep_checkpoint_from_before_depth_refine_reads_where_the_eye_stopped(compose):

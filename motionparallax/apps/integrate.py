@@ -446,20 +446,23 @@ def _evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
 
 def write_scene_readings(path: Path, cues, labels, truth, depth, confidence, fused) -> None:
     """One row per scene: its class and true depth, each cue's depth and confidence, the fused depth, its std
-    and the weights (NaN: no reading), so that a fusion can be studied without reading the cues again."""
+    and the weights (NaN where the cue, or for the fusion every cue, gave no reading), float32 exact (``.9g``).
+    With the run's fitted fusion (``integrated.pt``) a fusion can be studied without reading the cues again."""
     import csv
 
+    num = lambda x: f"{float(x):.9g}"  # noqa: E731 - every float32 round-trips
     head = ["class", "depth_m", *(f"{c}_{k}" for c in cues for k in ("depth_m", "confidence"))]
     head += ["fused_depth_m", "fused_std_m", *(f"weight_{c}" for c in cues)]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(head)
     for i, klass in enumerate(labels):
-        row = [klass, f"{float(truth[i]):.6g}"]
+        none = not torch.isfinite(fused.depth_m[i])  # no cue read: no weights either
+        row = [klass, num(truth[i])]
         for j in range(len(cues)):
-            row += [f"{float(depth[i, j]):.6g}", f"{float(confidence[i, j]):.6g}"]
-        row += [f"{float(fused.depth_m[i]):.6g}", f"{float(fused.std_m[i]):.6g}"]
-        row += [f"{float(fused.weights[i, j]):.6g}" for j in range(len(cues))]
+            row += [num(depth[i, j]), num(confidence[i, j])]
+        row += [num(fused.depth_m[i]), num(fused.std_m[i])]
+        row += [num("nan" if none else fused.weights[i, j]) for j in range(len(cues))]
         w.writerow(row)
     atomic_write_bytes(path, lambda f: f.write(buf.getvalue().encode()))
 

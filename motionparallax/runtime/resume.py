@@ -33,8 +33,8 @@ RESUME_FREE = (
     "data.url",
     "data.camera",
     "data.camera_timeout",
-    "agent.readout",  # how the eye acts when it does not explore: not what it learns
-    "task.readout",  # the task's default for agent.readout (a run from before the key lacks it)
+    "agent.readout",  # how the eye acts when it does not explore (and so in the calibration at a run's end):
+    "task.readout",  # not what it learns. task.readout is only agent.readout's default (old runs lack it)
     "task.depth.refine",  # how the depth head reads a sweep, and which sweeps and map points it keeps: read
     "task.depth.confidence_threshold",  # after training, never by it
     "task.depth.map_threshold",
