@@ -211,33 +211,55 @@ def refine_reading(
     if mode == "none":
         return reading
     geom = geometry if geometry is not None else LATERAL
-    n, k, h, w = frames.shape
     dev = frames.device
-    sweep, b = eyes_of(frames, sweep)
     pair_q = reading.pair_shift.to(dev)  # (B, P), pair 0's equivalents
     p = pair_q.shape[1]
     off = torch.as_tensor(list(offsets), dtype=torch.float32, device=dev)
     base = pair_q if mode == "pair" else pair_q.mean(1, keepdim=True).expand(-1, p)
     # probe each pair in its own state: pair t's q for pair 0's base + offset (forward: not a constant offset)
     shifts = torch.stack([geom.from_first(base[:, t : t + 1] + off, t) for t in range(p)], 1)  # (B, P, O)
-    first_index = (sweep.unsqueeze(1) * k + torch.arange(p, device=dev)).reshape(-1)
-    e = reconstruction_errors(
-        frames.reshape(n * k, h, w),
-        first_index,
-        reading.pair_x.to(dev).reshape(-1),
-        reading.pair_y.to(dev).reshape(-1),
-        shifts.clamp(0.0, max_shift).reshape(b * p, -1),
-        retina,
-        coder,
-        combine,
-        geometry=geom,
-    ).reshape(b, p, -1)
+    e = pair_errors(frames, reading, shifts.clamp(0.0, max_shift), retina, coder, combine, geometry=geom, sweep=sweep)
     if mode == "pair":  # the offsets, and so the vertex, are in pair 0's px (each pair probed at its equivalents)
         refined = base + parabola_vertex(e, off)
     else:
         refined = (base[:, 0] + parabola_vertex(e.sum(1), off)).unsqueeze(1).expand(-1, p)
     refined = refined.clamp(0.0, max_shift).to(reading.pair_shift.device, reading.pair_shift.dtype).contiguous()
     return SweepReading(refined.mean(1), refined, reading.trace, reading.pair_x, reading.clamped, reading.pair_y)
+
+
+@torch.no_grad()
+def pair_errors(
+    frames: torch.Tensor,
+    reading: SweepReading,
+    shifts: torch.Tensor,
+    retina,
+    coder,
+    combine: str,
+    *,
+    geometry=None,
+    sweep: torch.Tensor | None = None,
+    centers: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``e(q)`` of every pair of every sweep ``(B, P, Q)``: pair ``t``'s window of frame ``t`` where ``reading`` put
+    it (``pair_x``, ``pair_y``; a reading without ``pair_y``: the rows of ``centers``) against frame ``t+1`` at
+    each of the pair's own eye states ``shifts`` ``(B, P, Q)`` (:func:`reconstruction_errors`)."""
+    n, k, h, w = frames.shape
+    dev = frames.device
+    sweep, b = eyes_of(frames, sweep)
+    p = shifts.shape[1]
+    cy = reading.pair_y if reading.pair_y is not None else centers[:, 1:2].to(torch.float32).expand(-1, p)
+    first_index = (sweep.unsqueeze(1) * k + torch.arange(p, device=dev)).reshape(-1)
+    return reconstruction_errors(
+        frames.reshape(n * k, h, w),
+        first_index,
+        reading.pair_x.to(dev).reshape(-1),
+        cy.to(dev).reshape(-1),
+        shifts.reshape(b * p, -1),
+        retina,
+        coder,
+        combine,
+        geometry=geometry,
+    ).reshape(b, p, -1)
 
 
 @torch.no_grad()

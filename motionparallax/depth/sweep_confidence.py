@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import torch
 
-from motionparallax.depth.readout import LATERAL, VERTEX_OFFSETS, eyes_of, parabola_vertex, reconstruction_errors
+from motionparallax.depth.readout import LATERAL, VERTEX_OFFSETS, eyes_of, pair_errors, parabola_vertex
 from motionparallax.envs.parallax import first_view
 
 DEFAULT_THRESHOLD = 0.15  # the keep threshold of checkpoints whose config predates task.depth.confidence_threshold
@@ -122,7 +122,6 @@ def sweep_evidence(
         cy = reading.pair_y.to(dev)
     else:
         cy = centers[:, 1:2].to(dev, torch.float32).expand(-1, p)
-    first_index = (sweep.unsqueeze(1) * k + torch.arange(p, device=dev)).reshape(-1)
     lo, hi = float(q_range[0]) - margin, float(q_range[1]) + margin
     grid = torch.arange(max(lo, 0.0), min(hi, max_shift) + 1e-6, scan_step, device=dev)  # pair 0's q
     scan_t = torch.stack([geom.from_first(grid, t) for t in range(p)], 0)  # (P, G): the grid as pair t's q
@@ -132,10 +131,8 @@ def sweep_evidence(
         raise ValueError("offsets must contain 0 (the reading itself)")
     no = off.numel()
     scan_q = scan_t.unsqueeze(0).expand(b, -1, -1).reshape(b * p, -1).clamp(0, max_shift)
-    shifts = torch.cat([(q + off).clamp(0, max_shift), scan_q], 1)
-    e = reconstruction_errors(
-        flat, first_index, cx.reshape(-1), cy.reshape(-1), shifts, retina, coder, combine, geometry=geom
-    ).reshape(b, p, -1)
+    shifts = torch.cat([(q + off).clamp(0, max_shift), scan_q], 1).reshape(b, p, -1)
+    e = pair_errors(frames, reading, shifts, retina, coder, combine, geometry=geom, sweep=sweep, centers=centers)
     local, scan = e[..., :no], e[..., no:]
     e0 = local[..., int((off == 0).nonzero()[0])].clamp_min(1e-8)
     # Least-squares parabola e ≈ a·δ² + c·δ + e_c over the offsets: a/e0 is the sharpness of the minimum.
