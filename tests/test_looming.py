@@ -219,7 +219,12 @@ def test_checkpoint_round_trip_through_depth_estimator(looming_run, small_images
     assert res.shift_px == pytest.approx(float(np.mean(res.pair_shifts_px)), abs=1e-4)
     assert res.depth_m == pytest.approx(head(torch.tensor([[res.shift_px]])).item(), abs=1e-5)
     g = est.geometry
-    for t, (trace, q0) in enumerate(zip(res.trace_px, res.pair_shifts_px)):  # pair t's mean q, as pair 0's
+    assert est.settings["refine"] == "joint"  # the task's default: one refined scale for the sweep, in pair 0's px
+    eye = np.mean([g.to_first(float(np.mean(trace[10:])), t) for t, trace in enumerate(res.trace_px)])
+    assert np.ptp(res.pair_shifts_px) < 1e-4 and abs(res.shift_px - eye) <= 3.0 + 1e-4  # within the probed offsets
+    est.settings["refine"] = "none"  # unrefined, each pair reads its mean q over actions 10–14, as pair 0's
+    raw = est.estimate_detail(sweep, center=centers[0].tolist())
+    for t, (trace, q0) in enumerate(zip(raw.trace_px, raw.pair_shifts_px)):
         assert q0 == pytest.approx(g.to_first(float(np.mean(trace[10:])), t), abs=1e-4)
     assert 0.0 <= res.confidence <= 1.0 and set(res.evidence) >= {"pair_spread_px", "ambiguity"}
     u, v = est.default_center(640, 480)  # right of the focus, where the nearest depth's sweep stays in the frames

@@ -7,7 +7,7 @@
 # Physical limit (first pair, ∂Z/∂q = (Z − b)²/(R·b)): 3.2 cm per px at 1 m, 14.1 cm per px at 2 m, i.e. an
 # edge error of 0.1 px is 0.32 cm at 1 m and 1.41 cm at 2 m, 0.5 px is 1.6 and 7.1 cm (lateral parallax with
 # f = 554 px: 1.8 and 7.2 cm per px).  Reached (3 seeds, 11 unseen photographs, docs/looming.md): fixation
-# 0.41/0.50/0.92 px at R, depth MAE 2.7/1.3/3.2 cm at the training depths and 2.3/2.3/3.3 cm at random ones.
+# 0.50/0.47/0.83 px at R, depth MAE 1.4/0.5/1.4 cm at the training depths and 1.3/1.4/1.6 cm at random ones.
 defaults:
   - parallax
   - _self_
@@ -21,7 +21,9 @@ min_radius: 128            # window centres lie at least this far left or right 
 object_size: [2.0, 1.5]    # metres; at 2 m it spans 554 × 416 px, room for windows off the focus
 actions: [-2, -1, -0.5, -0.25, 0, 0.25, 0.5, 1, 2]   # changes of q in px at the reference edge
 depth:
-  refine: none             # looming reads where the eye stopped (task.depth.refine; parallax refines since session 12)
+  refine: joint            # the reading moved to the minimum of the coder's error next to where the eye stopped, one
+                           # scale for the sweep (task.depth.refine; since session 14; 3 seeds on unseen photographs:
+                           # depth MAE 2.9/2.0/3.2 → 1.4/0.5/1.4 cm at the training depths, docs/looming.md)
   confidence_threshold: 0.15
   map_threshold: null      # maps keep at confidence_threshold
 readout: mean              # without exploring the eye makes the policy's expected move (agent.readout; the mode
