@@ -206,3 +206,22 @@ def test_a_damaged_integrated_run_is_one_clear_error(tmp_path):
     torch.save({"format": "something else"}, path)
     with pytest.raises(CheckpointError, match="not an integrated run"):
         load_integrated(path)
+
+
+def test_the_default_looming_window_keeps_its_sweep_in_the_frames_at_the_nearest_depth(compose):
+    """The integrated head's looming window (``task.looming_window``) follows the expansion through the sweep; at the
+    nearest depth its last pair must stay where the scaled windows fit in the frame, or every reading there is a
+    clamped one that the cue rejects (at 96 px below the focus it reached 137 px at 1.0 m against a limit of 136)."""
+    from motionparallax.depth.calibration import sweep_settings
+    from motionparallax.envs.parallax import scaled_reach
+    from motionparallax.runtime.factory import build_geometry, build_retina
+
+    head = compose(["task=integrated"]).task
+    looming = compose(["task=looming"])
+    geom = build_geometry(looming.task)
+    view = build_retina(looming.coder).view_size
+    rx, ry = scaled_reach(geom, view, sweep_settings(looming, geom)["max_shift"])
+    d = float(head.depth_min)
+    grow = d / (d - (geom.frames - 2) * geom.baseline)  # the last pair's window: c − a grows as Z₀/Z_t
+    dx, dy = (float(v) for v in head.looming_window)
+    assert dx * grow <= rx and dy * grow <= ry - 10  # 10 px to spare for the eye's own error in carrying it
