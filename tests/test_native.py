@@ -13,6 +13,7 @@ from motionparallax.accel import kernel as native
 from motionparallax.accel.modules import NativeRetina, NativeSparseCode, NativeSparseCoder, crop_views, matching_pursuit
 from motionparallax.coding.coder import MultiScaleCoder, SparseCoder
 from motionparallax.coding.retina import Retina, normalize_patches
+from motionparallax.sources.image_bank import crop_scaled_views
 
 pytestmark = pytest.mark.skipif(
     native.load() is None, reason=f"native kernel unavailable: {native.unavailable_reason()}"
@@ -144,6 +145,28 @@ def test_native_retina_and_crop_match_torch():
     )
     with pytest.raises(IndexError, match="leaves"):
         crop_views(bank, idx, torch.tensor([2.0, 0.0, 38.0]), y0, 32)  # 38 + 33 > 70
+
+
+def test_native_scaled_crop_matches_torch_and_the_plain_crop():
+    """The kernel's scaled crop (looming's second window) samples where torch's does, to the last bit of the
+    coordinates: the values agree to float rounding, inside, across the border (clamped samples) and for windows
+    scaled up and down about a focus; scale 1 at an integer centre is the plain crop exactly."""
+    g = torch.Generator().manual_seed(6)
+    retina = NativeRetina()
+    s = retina.view_size
+    bank = torch.rand(3, 2 * s + 30, 2 * s + 60, generator=g)
+    idx = torch.tensor([0, 2, 1, 1, 0, 2])
+    cx = torch.tensor([s + 5.0, 2 * s + 40.3, s + 30.0, s + 30.5, 3.0, s + 0.25])
+    cy = torch.tensor([s / 2 + 1, s + 0.7, s + 10.0, s + 14.5, 0.0, 2 * s + 29.0])
+    scale = torch.tensor([1.0, 1.2, 0.8, 1.05, 1.3, 0.97])
+    about = (s + 29.5, s + 14.5)
+    want = crop_scaled_views(bank, idx, cx, cy, scale, about, s)
+    got = retina.crop_scaled(bank, idx, cx, cy, scale, about)
+    torch.testing.assert_close(got, want, atol=2e-7, rtol=0)
+    x0, y0 = int(cx[0]) - s // 2, int(cy[0]) - s // 2
+    assert torch.equal(got[0], bank[0, y0 : y0 + s, x0 : x0 + s])
+    with pytest.raises(IndexError, match="outside"):
+        retina.crop_scaled(bank, torch.tensor([3]), cx[:1], cy[:1], scale[:1], about)
 
 
 def test_backend_native_refuses_what_it_cannot_run_and_auto_falls_back():

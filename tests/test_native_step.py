@@ -291,11 +291,21 @@ PARALLAX = [
 ]
 
 
-def _parallax_run(build_parts, compose, envs: int, backend: str, one_call: bool, steps: int, extra=()):
-    """``steps`` training steps of sideways parallax from one seed: actions, rewards, the last observation, env
-    state, coder and agent weights; ``one_call=False`` takes the native step's Python transition.  Mid-pair (after
-    step 8) the env's state is restored from a copy of itself, as a resume does: new tensors from then on."""
-    cfg = compose([*PARALLAX, f"train.num_envs={envs}", f"coder.backend={backend}", *extra])
+LOOMING = [
+    "task=looming",
+    "task.pair_period=6",
+    "task.pairs_per_depth=2",
+    "data.builtin_count=3",
+    "data.builtin_size=256",
+]
+
+
+def _parallax_run(build_parts, compose, envs: int, backend: str, one_call: bool, steps: int, extra=(), task=PARALLAX):
+    """``steps`` training steps of sideways parallax (or of ``task``) from one seed: actions, rewards, the last
+    observation, env state, coder and agent weights; ``one_call=False`` takes the native step's Python transition.
+    Mid-pair (after step 8) the env's state is restored from a copy of itself, as a resume does: new tensors from
+    then on."""
+    cfg = compose([*task, f"train.num_envs={envs}", f"coder.backend={backend}", *extra])
     _, _, coder, env, agent, _ = build_parts(cfg, batch=envs, seed=1, agent=True)
     torch.manual_seed(3)
     obs = env.reset_arrays(torch.ones(envs, dtype=torch.bool))
@@ -379,11 +389,50 @@ def test_one_native_parallax_step_is_the_python_step(build_parts, compose, envs,
         torch.testing.assert_close(c0[k], c2[k], atol=1e-4, rtol=1e-4, msg=k)
 
 
-def test_forward_motion_keeps_the_python_transition(build_parts, compose):
-    """Looming's windows are scaled about the focus of expansion, which ``pair_step`` does not crop: no one-call
-    step for it (the native step's Python transition runs)."""
-    cfg = compose(["task=looming", "data.builtin_count=2", "data.builtin_size=256"])
-    _, _, _, env, agent, _ = build_parts(cfg, seed=1, agent=True)
-    obs = env.reset_arrays(torch.ones(1, dtype=torch.bool))
+@pytest.mark.parametrize("envs", [1, 3])
+def test_one_native_looming_step_is_the_python_step(build_parts, compose, envs):
+    """Looming through ``pair_step`` (frame t + 1's window scaled about the focus of expansion, both turned outward,
+    in the operator) and through the native step's Python transition (the retina's scaled crop by the kernel, then
+    ``outward``) give the same actions, observations, env state and weights bit for bit, over pair and scene changes
+    and a restored state, with windows on both sides of the focus; both match the reference modules alone (torch's
+    bilinear crop) to float rounding."""
+    one = _parallax_run(build_parts, compose, envs, "auto", True, 20, task=LOOMING)
+    split = _parallax_run(build_parts, compose, envs, "auto", False, 20, task=LOOMING)
+    ref = _parallax_run(build_parts, compose, envs, "torch", False, 20, task=LOOMING)
+    (a0, r0, o0, e0, c0, g0), (a1, r1, o1, e1, c1, g1) = one, split
+    assert torch.equal(a0, a1) and torch.equal(r0, r1)
+    for k in o0:
+        assert torch.equal(o0[k], o1[k]), k
+    for k in e0:
+        if isinstance(e0[k], torch.Tensor):
+            assert torch.equal(e0[k], e1[k]), k
+    for sd0, sd1 in ((c0, c1), (g0, g1)):
+        flat0, flat1 = _flat(sd0), _flat(sd1)
+        assert flat0.keys() == flat1.keys()
+        for k in flat0:
+            assert torch.equal(flat0[k], flat1[k]), k
+    a2, r2, o2, e2, c2, g2 = ref
+    assert torch.equal(a0, a2)
+    torch.testing.assert_close(r0, r2, atol=1e-5, rtol=1e-4)
+    for k in ("_shift", "_iteration", "_u", "_v", "_pair"):
+        torch.testing.assert_close(e0[k], e2[k], msg=k)
+    # torch's bilinear crop and the kernel's round the last bit of a sample differently (their samples lie at the
+    # same coordinates), and where two atoms' correlations tie within that, a patch's pick can go the other way:
+    # with 3 eyes 28 atoms of one scale differ by up to 1.6e-4 after 20 steps (1e-7 elsewhere, and with one eye).
+    for k in c0:
+        torch.testing.assert_close(c0[k], c2[k], atol=5e-4, rtol=1e-4, msg=k)
+
+
+def test_looming_step_runs_in_one_call_and_sees_both_sides(build_parts, compose):
+    """The looming env offers ``pair_step`` its arguments (the focus and ``R`` as ``forward``), and its training
+    pairs lie left and right of the focus (the operator's outward turn is exercised both ways)."""
+    cfg = compose([*LOOMING, "train.num_envs=8"])
+    _, _, _, env, agent, _ = build_parts(cfg, batch=8, seed=1, agent=True)
+    obs = env.reset_arrays(torch.ones(8, dtype=torch.bool))
     step = accel.select_step(cfg, env, agent)
-    assert type(step) is NativeStep and step.env_args(obs["pooled_activity"]) is None
+    args = step.env_args(obs["pooled_activity"])
+    assert type(step) is NativeStep and args is not None
+    geom = env.geometry
+    assert env.pair_args()[-1] == [*geom.focus, float(geom.edge_radius)]
+    left = env._u.float() - 0.5 < geom.focus[0]
+    assert left.any() and (~left).any()

@@ -116,6 +116,9 @@ def load() -> ctypes.CDLL | None:
     lib.mp_patches.restype = i
     lib.mp_crop.argtypes = [p] * 6 + [L, L, L, L, i, i]
     lib.mp_crop.restype = i
+    f = ctypes.c_float
+    lib.mp_crop_scaled.argtypes = [p] * 6 + [f, f, p, L, L, L, L, i, i]
+    lib.mp_crop_scaled.restype = i
     _lib = lib
     return _lib
 
@@ -378,6 +381,50 @@ def crop(
         < 0
     ):
         raise IndexError(f"a {size} px view leaves the {n} × {h} × {w} image bank")
+    return out
+
+
+def crop_scaled(
+    images: torch.Tensor,
+    index: torch.Tensor,
+    cx: torch.Tensor,
+    cy: torch.Tensor,
+    scale: torch.Tensor,
+    about: tuple[float, float],
+    size: int,
+    out: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``(V, size, size)`` windows of the ``(n, H, W)`` bank centred at ``(cx, cy)`` (float, ``(V,)``) and scaled by
+    ``scale`` about ``about`` (bilinear; samples outside an image read its border): what
+    :func:`~motionparallax.sources.image_bank.crop_scaled_views` makes, to float rounding; written into ``out``
+    when given (a reused buffer).  Raises IndexError for an index outside the bank."""
+    lib = _lib_or_raise()
+    n, h, w = images.shape
+    index = index.reshape(-1).to(torch.int64).contiguous()
+    cx, cy, scale = (t.reshape(-1).to(torch.float32).contiguous() for t in (cx, cy, scale))
+    v = index.numel()
+    images = images.contiguous()
+    if out is None or out.shape != (v, size, size) or out.dtype != torch.float32 or not out.is_contiguous():
+        out = images.new_empty(v, size, size)
+    got = lib.mp_crop_scaled(
+        images.data_ptr(),
+        index.data_ptr(),
+        cx.data_ptr(),
+        cy.data_ptr(),
+        scale.data_ptr(),
+        None,
+        float(about[0]),
+        float(about[1]),
+        out.data_ptr(),
+        v,
+        n,
+        h,
+        w,
+        int(size),
+        torch.get_num_threads(),
+    )
+    if got < 0:
+        raise IndexError(f"an image index lies outside the {n} × {h} × {w} bank, or {size} px views are too large")
     return out
 
 

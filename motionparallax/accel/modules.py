@@ -4,7 +4,8 @@ Each class here subclasses a reference class of :mod:`motionparallax.coding`, :m
 :mod:`motionparallax.envs` and overrides only the methods it runs natively, where it can (float32 on the CPU,
 the kernel or the operators built), calling the reference method elsewhere:
 
-    NativeRetina                  patches cut and normalised in one kernel pass; crops by the kernel
+    NativeRetina                  patches cut and normalised in one kernel pass; crops (shifted, scaled) by
+                                  the kernel
     NativeSparseCoder             matching pursuit and its learning step in the C kernel (sparse codes)
     NativeMultiScaleCoder         retina → coder → learning step in one operator call (``code_views``)
     NativeFeatureScaler           the running statistics' update in one operator call
@@ -106,6 +107,20 @@ class NativeRetina(Retina):
         out: torch.Tensor | None = None,
     ) -> torch.Tensor:
         return crop_views(images, index, x0, y0, self.view_size, out)
+
+    def crop_scaled(
+        self,
+        images: torch.Tensor,
+        index: torch.Tensor,
+        cx: torch.Tensor,
+        cy: torch.Tensor,
+        scale: torch.Tensor,
+        about: tuple[float, float],
+        out: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        if kernel.supports(images, images) and kernel.load() is not None:
+            return kernel.crop_scaled(images, index, cx, cy, scale, about, self.view_size, out)
+        return super().crop_scaled(images, index, cx, cy, scale, about, out)
 
 
 class NativeSparseCode(SparseCode):
@@ -316,6 +331,7 @@ class NativeVergenceEnv(VergenceEnv):
             self.max_vergence,
             self._period,
             self.bank.view,
+            [],
         ]
 
     def pair_observation(self, pooled, errors, shift) -> dict[str, torch.Tensor]:
@@ -334,20 +350,21 @@ class NativeVergenceEnv(VergenceEnv):
 
 
 class NativeParallaxEnv(ParallaxEnv):
-    """:class:`~motionparallax.envs.parallax.ParallaxEnv` that offers sideways parallax's part of the one-call
-    training step (:meth:`step_args`): frame ``t``'s window at ``u`` and frame ``t + 1``'s at ``u − q`` are
-    the pair ``pair_step`` crops (the crop of :meth:`views`: whole-pixel rows, the second window's column
-    interpolated) and codes with the operators the Python step calls, so both steps compute the same numbers."""
+    """:class:`~motionparallax.envs.parallax.ParallaxEnv` that offers its part of the one-call training step
+    (:meth:`step_args`): sideways, frame ``t``'s window at ``u`` and frame ``t + 1``'s at ``u − q`` (the crop of
+    :meth:`views`: whole-pixel rows, the second window's column interpolated); forward (looming), frame ``t + 1``'s
+    window scaled by ``1 + q/R`` about the focus of expansion and both turned outward.  ``pair_step`` crops and
+    codes them with the operators the Python step calls, so both steps compute the same numbers."""
 
     backend = "auto"
 
     def step_args(self) -> ops.EnvArgs | None:
         """The env's part of ``pair_step``'s arguments, or None where it cannot run (then the step calls
-        :meth:`step_arrays`): forward motion (scaled windows), frames off the CPU, a coder the operator cannot
-        run, or a subclass that moves, observes or steps otherwise."""
+        :meth:`step_arrays`): frames off the CPU, a coder the operator cannot run, a retina without the kernel's
+        scaled crop (forward), or a subclass that moves, observes or steps otherwise."""
         cls = type(self)
         if (
-            self.geometry.forward
+            (self.geometry.forward and not isinstance(self.retina, NativeRetina))
             or self._frames.device.type != "cpu"
             or cls._move is not ParallaxEnv._move
             or cls.observe_arrays is not ParallaxEnv.observe_arrays
@@ -363,8 +380,8 @@ class NativeParallaxEnv(ParallaxEnv):
 
     def pair_args(self) -> list:
         """Frame ``t`` (``index``) and ``t + 1`` of each eye's sweep, the first window's corner ``(u − S/2,
-        v − S/2)``, base 0 and the state ``q`` (the second window at ``u − S/2 − q``), clipped to
-        ``[0, max_shift]``."""
+        v − S/2)``, base 0 and the state ``q`` (the second window at ``u − S/2 − q``; forward, scaled by ``1 + q/R``
+        about the focus), clipped to ``[0, max_shift]``."""
         k, half = self.geometry.frames, self.view // 2
         flat = self._frames.view(-1, *self._frames.shape[2:])
         index = torch.arange(self.batch_size[0], device=self.device) * k + self._pair
@@ -385,6 +402,7 @@ class NativeParallaxEnv(ParallaxEnv):
             self.max_shift,
             self._period,
             self.view,
+            [*self.geometry.focus, float(self.geometry.edge_radius)] if self.geometry.forward else [],
         ]
 
     def pair_observation(self, pooled, errors, shift) -> dict[str, torch.Tensor]:

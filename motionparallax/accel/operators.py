@@ -256,8 +256,9 @@ class EnvArgs:
     """An env's part of ``pair_step``'s arguments: what its ``pair_args()`` returns at each call (the env replaces
     its state tensors on reset; the operator moves the eye state and the iteration in place) — images, the two
     views' image indices, the first view's corner, the base the state is taken from (the second view lies at
-    ``x0 + base − state``), the state, the iteration, actions, the state's clip, the period and the view size —
-    and its coder's :class:`CodingArgs`."""
+    ``x0 + base − state``), the state, the iteration, actions, the state's clip, the period, the view size and
+    ``forward`` (``[]``; forward motion ``[focus x, focus y, R]``: the second view scaled by ``1 + state/R`` about
+    the focus, both turned outward) — and its coder's :class:`CodingArgs`."""
 
     env: object
     coding: CodingArgs
@@ -282,7 +283,7 @@ def code_shifted_pairs(
     (``(B,)`` each; the crop of :meth:`ImageBank.crop`).  Raises IndexError when a view leaves the bank."""
     second = index if second_index is None else second_index
     return _ops().code_pairs(
-        bank.images, index, second, x0, y0, shift.to(torch.float32), bank.view, *coding.flat(learn)
+        bank.images, index, second, x0, y0, shift.to(torch.float32), bank.view, [], *coding.flat(learn)
     )
 
 
@@ -366,7 +367,7 @@ def stats_update(scaler, pooled: torch.Tensor) -> None:
 
 def pair_step(pooled: torch.Tensor, agent: AgentArgs, env: EnvArgs, update_stats: bool) -> list[torch.Tensor]:
     """``torch.ops.motionparallax.pair_step``: one whole training step of a task whose views are a pair (vergence,
-    sideways parallax) from the ``(B, F)`` pooled activity the policy acts on (see ``csrc/step.cpp`` and
+    sideways parallax, looming) from the ``(B, F)`` pooled activity the policy acts on (see ``csrc/step.cpp`` and
     :meth:`motionparallax.accel.step.NativeStep.step`); with ``update_stats`` the feature statistics also take
     the next pooled activity.  Returns (action, pooled, errors, reward, base, state, shift, iteration, done,
     terminated, truncated, td_error, avg_reward, entropy, natural_gradient_norm), the (B, 1) ones after the move."""

@@ -1,6 +1,6 @@
 """The native training step: :class:`~motionparallax.accel.fused.FusedStep` with the policy's draw in one
-operator call and, for the tasks whose views are a pair — vergence (two eyes) and sideways parallax (two
-frames) — on the CPU, the whole step in one call of ``pair_step``.
+operator call and, for the tasks whose views are a pair — vergence (two eyes), sideways parallax and looming
+(two frames of a sweep) — on the CPU, the whole step in one call of ``pair_step``.
 
 ``pair_step`` (:mod:`motionparallax.accel.operators`, ``csrc/step.cpp``) does policy, move, crop, code, learn,
 reward, NAC update and feature statistics with the same draws and arithmetic as the modules, to float
@@ -8,7 +8,7 @@ rounding (``tests/test_native_step.py``), without a Python call per part.  Its a
 :class:`~motionparallax.accel.operators.AgentArgs` (kept while the agent's tensors are the same) and the env's
 :class:`~motionparallax.accel.operators.EnvArgs` (``step_args()`` of :class:`NativeVergenceEnv` and
 :class:`NativeParallaxEnv`: what the pair is, read from the env's own state); where either cannot be had —
-forward motion, a GPU, a subclass with its own step — the fused step's transition runs instead.
+a GPU, a subclass with its own step — the fused step's transition runs instead.
 """
 
 from __future__ import annotations

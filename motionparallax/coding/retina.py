@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from motionparallax.sources.image_bank import crop_views
+from motionparallax.sources.image_bank import crop_scaled_views, crop_views
 
 _EPS = 1e-8
 
@@ -180,6 +180,21 @@ class Retina(nn.Module):
         ``(x0, y0)`` (``x0`` float, sub-pixel) of images ``index``; ``out``: a buffer an implementation may
         reuse (this one ignores it)."""
         return crop_views(images, index, x0, y0, self.view_size, out)
+
+    def crop_scaled(
+        self,
+        images: torch.Tensor,
+        index: torch.Tensor,
+        cx: torch.Tensor,
+        cy: torch.Tensor,
+        scale: torch.Tensor,
+        about: tuple[float, float],
+        out: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The retina's ``(V, S, S)`` views centred at ``(cx, cy)`` (float ``(V,)``) of images ``index``, scaled by
+        ``scale`` about ``about`` (forward motion's second window): :func:`crop_scaled_views`; ``out``: a buffer an
+        implementation may reuse (this one ignores it)."""
+        return crop_scaled_views(images, index, cx, cy, scale, about, self.view_size)
 
     def forward(self, left: torch.Tensor, right: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """``left``, ``right``: ``(B, S, S)`` views; or ``left`` alone, ``(2B, S, S)``: the B left views

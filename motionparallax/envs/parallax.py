@@ -35,7 +35,6 @@ from torchrl.envs import EnvBase
 from motionparallax.coding.coder import MultiScaleCoder
 from motionparallax.coding.retina import Retina
 from motionparallax.envs.vergence import ActiveCodingMixin
-from motionparallax.sources.image_bank import crop_scaled_views
 from motionparallax.sources.projection import SweepGeometry
 
 SWEEP_TASKS = ("parallax", "looming")  # the tasks whose eye reads depth from a sweep (sideways, forward)
@@ -101,7 +100,7 @@ def first_view(geom: SweepGeometry, retina: Retina, flat: torch.Tensor, index, c
     into ``out`` (contiguous ``(B, S, S)``) where given."""
     half = retina.view_size // 2
     if geom.forward:
-        view = crop_scaled_views(flat, index, cx, cy, torch.ones_like(cx), geom.focus, retina.view_size)
+        view = retina.crop_scaled(flat, index, cx, cy, torch.ones_like(cx), geom.focus, out=out)
         return _into(outward(geom, view, cx, cy), out)
     return _into(retina.crop(flat, index, cx - half, (cy.round() - half).long(), out=out), out)
 
@@ -112,7 +111,7 @@ def second_view(geom: SweepGeometry, retina: Retina, flat: torch.Tensor, index, 
     expansion (forward; bilinear, turned :func:`outward` as the first); into ``out`` where given."""
     half = retina.view_size // 2
     if geom.forward:
-        view = crop_scaled_views(flat, index + 1, cx, cy, geom.scale(q), geom.focus, retina.view_size)
+        view = retina.crop_scaled(flat, index + 1, cx, cy, geom.scale(q), geom.focus, out=out)
         return _into(outward(geom, view, cx, cy), out)
     return _into(retina.crop(flat, index + 1, cx - half - q, (cy.round() - half).long(), out=out), out)
 

@@ -412,3 +412,90 @@ int mp_crop(const float *bank, const int64_t *index, const int64_t *col, const i
     run_jobs(crop_rows, jobs, sizeof(crop_job_t), threads);
     return threads;
 }
+
+/* ---- views scaled about a point (forward motion): image_bank.crop_scaled_views, bilinear ---- */
+
+#define MAX_VIEW 1024
+
+typedef struct {
+    const float *bank;                 /* (n, H, W) */
+    const int64_t *index;              /* (V,) image of each view */
+    const float *cx, *cy, *scale;      /* (V,) the window's centre and its scale about (ax, ay) */
+    const uint8_t *flip;               /* (V,) or NULL: bit 0 mirrors the view left-right, bit 1 upside down */
+    float ax, ay;
+    float *out;                        /* (V, size, size) */
+    long v0, v1, h, w;
+    int size;
+} crop_scaled_job_t;
+
+/* Sample j (0 … size−1) of one axis of a window centred at c, scaled by s about a: at a + s·(c − size/2 + j − a),
+ * clamped to [0, extent − 1]; its whole pixel (at most extent − 2) and the fraction towards the next.  Each operation
+ * rounded on its own, in torch's order (no fused multiply-add), so the samples lie where torch's crop puts them. */
+#if defined(__GNUC__) && !defined(__clang__)
+__attribute__((optimize("fp-contract=off")))
+#endif
+static void scaled_axis(float c, float s, float a, int size, long extent, long *pix, float *frac) {
+#ifdef __clang__
+#pragma STDC FP_CONTRACT OFF
+#endif
+    const float half = (float)size / 2.0f;
+    for (int j = 0; j < size; ++j) {
+        const float d = (float)j - half;
+        const float u = c + d;
+        const float v = u - a;
+        const float m = s * v;
+        float x = a + m;
+        x = x < 0.0f ? 0.0f : (x > (float)(extent - 1) ? (float)(extent - 1) : x);
+        float f = floorf(x);
+        if (f > (float)(extent - 2)) f = (float)(extent - 2);
+        pix[j] = (long)f;
+        frac[j] = x - f;
+    }
+}
+
+static void *crop_scaled_rows(void *arg) {
+    const crop_scaled_job_t *J = (const crop_scaled_job_t *)arg;
+    const int S = J->size;
+    long xi[MAX_VIEW], yi[MAX_VIEW];
+    float fx[MAX_VIEW], fy[MAX_VIEW];
+    for (long v = J->v0; v < J->v1; ++v) {
+        scaled_axis(J->cx[v], J->scale[v], J->ax, S, J->w, xi, fx);
+        scaled_axis(J->cy[v], J->scale[v], J->ay, S, J->h, yi, fy);
+        const float *img = J->bank + J->index[v] * J->h * J->w;
+        const int flip = J->flip ? J->flip[v] : 0;
+        float *dst = J->out + v * (long)S * S;
+        for (int y = 0; y < S; ++y) {
+            const float *r0 = img + yi[y] * J->w, *r1 = r0 + J->w;
+            const float g = fy[y];
+            float *row = dst + (long)((flip & 2) ? S - 1 - y : y) * S;
+            for (int x = 0; x < S; ++x) {
+                const long c = xi[x];
+                const float f = fx[x];
+                const float top = r0[c] + f * (r0[c + 1] - r0[c]);
+                const float bottom = r1[c] + f * (r1[c + 1] - r1[c]);
+                row[(flip & 1) ? S - 1 - x : x] = top + g * (bottom - top);
+            }
+        }
+    }
+    return 0;
+}
+
+/* (V, size, size) views of the bank as image_bank.crop_scaled_views makes them (samples outside the image read its
+ * border), each mirrored as flip[v] says (NULL: none).  Returns the threads used, or −1 where an index leaves the
+ * bank, the bank is smaller than 2 × 2 or size exceeds MAX_VIEW. */
+int mp_crop_scaled(const float *bank, const int64_t *index, const float *cx, const float *cy, const float *scale,
+                   const uint8_t *flip, float ax, float ay, float *out, long V, long n, long H, long Wd, int size,
+                   int threads) {
+    if (size < 1 || size > MAX_VIEW || H < 2 || Wd < 2) return -1;
+    for (long v = 0; v < V; ++v)
+        if (index[v] < 0 || index[v] >= n) return -1;
+    threads = clamp_threads(threads, V, 8);
+    crop_scaled_job_t jobs[MAX_THREADS];
+    const long per = (V + threads - 1) / threads;
+    for (int t = 0; t < threads; ++t) {
+        long v0 = t * per < V ? t * per : V, v1 = v0 + per < V ? v0 + per : V;
+        jobs[t] = (crop_scaled_job_t){bank, index, cx, cy, scale, flip, ax, ay, out, v0, v1, H, Wd, size};
+    }
+    run_jobs(crop_scaled_rows, jobs, sizeof(crop_scaled_job_t), threads);
+    return threads;
+}

@@ -38,6 +38,9 @@ void mp_gram_rows(float *gram, const float *rows, const int32_t *idx, int C, int
 int mp_patches(const float *img, float *out, long B, int R, int p, int stride, float eps, int threads);
 int mp_crop(const float *bank, const int64_t *index, const int64_t *col, const int64_t *row, const float *frac,
             float *out, long V, long n, long H, long Wd, int size, int threads);
+int mp_crop_scaled(const float *bank, const int64_t *index, const float *cx, const float *cy, const float *scale,
+                   const uint8_t *flip, float ax, float ay, float *out, long V, long n, long H, long Wd, int size,
+                   int threads);
 }
 
 extern "C" int MKL_Set_Num_Threads_Local(int) __attribute__((weak));  // MKL's C entry, where torch has it
@@ -385,13 +388,17 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
 // first at (x0, y0) of image index, the second at x0 + shift of image second_index (sub-pixel in x, linearly
 // interpolated).  The shift source's binocular pair (envs/vergence.py) takes both from one image (the second
 // from the right eye's own copy of it for a blurred or misaligned eye); sideways parallax (envs/parallax.py)
-// takes frame t and frame t + 1 of a sweep, shifted by −q.
+// takes frame t and frame t + 1 of a sweep, shifted by −q.  With forward = (ax, ay, R), forward motion
+// (looming): both windows are centred at (x0 + view/2, y0 + view/2), the second scaled by 1 − shift/R = 1 + q/R
+// about the focus of expansion (ax, ay) (image_bank.crop_scaled_views, by the kernel's mp_crop_scaled), and both
+// turned outward as envs/parallax.outward turns them (mirrored left-right left of the focus, upside down above).
 std::tuple<at::Tensor, at::Tensor> code_pairs(const at::Tensor &images, const at::Tensor &index,
                                               const at::Tensor &second_index, const at::Tensor &x0,
                                               const at::Tensor &y0, const at::Tensor &shift, int64_t view,
-                                              at::TensorList pyramids, at::TensorList dicts, at::TensorList grams,
-                                              at::IntArrayRef windows, at::IntArrayRef strides, int64_t patch,
-                                              int64_t k, at::ArrayRef<double> lrs, bool learn, bool concat) {
+                                              at::ArrayRef<double> forward, at::TensorList pyramids,
+                                              at::TensorList dicts, at::TensorList grams, at::IntArrayRef windows,
+                                              at::IntArrayRef strides, int64_t patch, int64_t k,
+                                              at::ArrayRef<double> lrs, bool learn, bool concat) {
     Span op(kOps);
     check_f32(images, "image bank");
     check_f32(shift, "shift");
@@ -402,12 +409,40 @@ std::tuple<at::Tensor, at::Tensor> code_pairs(const at::Tensor &images, const at
     const int64_t B = index.numel();
     TORCH_CHECK(second_index.numel() == B && x0.numel() == B && y0.numel() == B && shift.numel() == B,
                 "one index, second index, x0, y0 and shift per eye");
+    TORCH_CHECK(forward.empty() || forward.size() == 3, "forward is () or (focus x, focus y, edge radius)");
     static thread_local std::vector<int64_t> idx, col, row;
     static thread_local std::vector<float> frac;
     idx.resize(2 * B); col.resize(2 * B); row.resize(2 * B); frac.resize(2 * B);
     const int64_t *ip = index.data_ptr<int64_t>(), *jp = second_index.data_ptr<int64_t>();
     const int64_t *xp = x0.data_ptr<int64_t>(), *yp = y0.data_ptr<int64_t>();
     const float *sp = shift.data_ptr<float>();
+    static thread_local Workspace ws;
+    at::Tensor views = ws.get(0, {2 * B, view, view}, images.options());
+    if (!forward.empty()) {
+        static thread_local std::vector<float> cx, cy, scale;
+        static thread_local std::vector<uint8_t> flip;
+        cx.resize(2 * B); cy.resize(2 * B); scale.resize(2 * B); flip.resize(2 * B);
+        const float ax = static_cast<float>(forward[0]), ay = static_cast<float>(forward[1]);
+        const float radius = static_cast<float>(forward[2]);
+        const int64_t half = view / 2;
+        for (int64_t v = 0; v < 2 * B; ++v) {
+            const int64_t b = v % B;
+            idx[v] = v < B ? ip[b] : jp[b];
+            cx[v] = static_cast<float>(xp[b] + half);
+            cy[v] = static_cast<float>(yp[b] + half);
+            const float q = -sp[b];  // shift = base − state with base 0: exactly −q
+            scale[v] = v < B ? 1.0f : 1.0f + q / radius;  // SweepGeometry.scale
+            flip[v] = static_cast<uint8_t>((cx[v] - 0.5f < ax ? 1 : 0) | (cy[v] - 0.5f < ay ? 2 : 0));  // outward
+        }
+        std::optional<Span> crop_time(std::in_place, kCrop);
+        const int got = mp_crop_scaled(images.data_ptr<float>(), idx.data(), cx.data(), cy.data(), scale.data(),
+                                       flip.data(), ax, ay, views.data_ptr<float>(), 2 * B, images.size(0),
+                                       images.size(1), images.size(2), static_cast<int>(view), at::get_num_threads());
+        TORCH_CHECK_INDEX(got > 0, "a ", view, " px view cannot be cut from the ", images.size(0), " × ",
+                          images.size(1), " × ", images.size(2), " image bank");
+        crop_time.reset();
+        return code_views(views, pyramids, dicts, grams, windows, strides, patch, k, lrs, learn, concat);
+    }
     for (int64_t v = 0; v < 2 * B; ++v) {  // as image_bank.crop: x = float(x0) + shift, split at its floor
         const int64_t b = v % B;
         const float x = static_cast<float>(xp[b]) + (v < B ? 0.0f : sp[b]);
@@ -417,8 +452,6 @@ std::tuple<at::Tensor, at::Tensor> code_pairs(const at::Tensor &images, const at
         row[v] = yp[b];
         frac[v] = x - xf;
     }
-    static thread_local Workspace ws;
-    at::Tensor views = ws.get(0, {2 * B, view, view}, images.options());
     std::optional<Span> crop_time(std::in_place, kCrop);
     const int got = mp_crop(images.data_ptr<float>(), idx.data(), col.data(), row.data(), frac.data(),
                             views.data_ptr<float>(), 2 * B, images.size(0), images.size(1), images.size(2),
@@ -662,8 +695,9 @@ void stats_update(const at::Tensor &pooled, const at::Tensor &mean, const at::Te
 
 
 // One whole training step of a task whose views are a pair (fused.py): vergence on the shift source
-// (envs/vergence.py: both views of one image, the eye state the vergence, base the input disparity) and
-// sideways motion parallax (envs/parallax.py: frame t and frame t + 1 of a sweep, the eye state q, base 0).
+// (envs/vergence.py: both views of one image, the eye state the vergence, base the input disparity), sideways
+// motion parallax (envs/parallax.py: frame t and frame t + 1 of a sweep, the eye state q, base 0) and, with
+// forward = (focus x, focus y, R), looming (the same sweep's frames, frame t + 1's window scaled by 1 + q/R).
 // Draw each eye's action from the Gibbs policy at its pooled activity, turn the eyes (state += actions[a],
 // clipped to [min_state, max_state]; iteration += 1, both in place), crop, code and learn from the new views
 // (code_pairs at shift = base − state), reward −Σ_scales e (eq. 2.15), the truncation flag (iteration ≥
@@ -678,7 +712,8 @@ std::vector<at::Tensor> pair_step(
     const at::Tensor &javg, double alpha, double beta, double xi, double weight_decay, const at::Tensor &images,
     const at::Tensor &index, const at::Tensor &second_index, const at::Tensor &x0, const at::Tensor &y0,
     const at::Tensor &disparity, const at::Tensor &vergence, const at::Tensor &iteration, const at::Tensor &actions,
-    double min_state, double max_state, int64_t period, int64_t view, at::TensorList pyramids, at::TensorList dicts, at::TensorList grams,
+    double min_state, double max_state, int64_t period, int64_t view, at::ArrayRef<double> forward,
+    at::TensorList pyramids, at::TensorList dicts, at::TensorList grams,
     at::IntArrayRef windows, at::IntArrayRef strides, int64_t patch, int64_t k, at::ArrayRef<double> lrs, bool learn,
     bool concat, const at::Tensor &count, double stats_rate, bool update_stats) {
     Span op(kOps);
@@ -706,8 +741,8 @@ std::vector<at::Tensor> pair_step(
     vergence.unsafeGetTensorImpl()->bump_version();
     iteration.unsafeGetTensorImpl()->bump_version();
     agent_time.reset();
-    auto [next_pooled, errors] = code_pairs(images, index, second_index, x0, y0, retinal, view, pyramids, dicts,
-                                            grams, windows, strides, patch, k, lrs, learn, concat);
+    auto [next_pooled, errors] = code_pairs(images, index, second_index, x0, y0, retinal, view, forward, pyramids,
+                                            dicts, grams, windows, strides, patch, k, lrs, learn, concat);
     const int64_t n_scales = errors.size(1);
     agent_time.emplace(kAgent);
     at::Tensor reward = at::empty({B, 1}, pooled.options());
@@ -743,13 +778,13 @@ TORCH_LIBRARY(motionparallax, m) {
           "int patch, int k, float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)");
     m.impl("code_views", c10::DispatchKey::CPU, TORCH_FN(code_views));
     m.def("code_pairs(Tensor images, Tensor index, Tensor second_index, Tensor x0, Tensor y0, Tensor shift, int view, "
-          "Tensor[] pyramids, Tensor(a!)[] dicts, Tensor(b!)[] grams, int[] windows, int[] strides, int patch, int k, "
+          "float[] forward, Tensor[] pyramids, Tensor(a!)[] dicts, Tensor(b!)[] grams, int[] windows, int[] strides, int patch, int k, "
           "float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)", TORCH_FN(code_pairs));
     m.def("pair_step(Tensor pooled, Tensor(j!) mean, Tensor(k!) var, int scaling, bool sqrt_transform, float gain, "
           "float bias, float eps, Tensor(a!) theta, Tensor(b!) w, Tensor(c!) v, Tensor(d!) avg_reward, float alpha, "
           "float beta, float xi, float weight_decay, Tensor images, Tensor index, Tensor second_index, Tensor x0, "
           "Tensor y0, Tensor base, Tensor(e!) state, Tensor(f!) iteration, Tensor actions, float min_state, "
-          "float max_state, int period, int view, Tensor[] pyramids, Tensor(g!)[] dicts, Tensor(h!)[] grams, int[] windows, "
+          "float max_state, int period, int view, float[] forward, Tensor[] pyramids, Tensor(g!)[] dicts, Tensor(h!)[] grams, int[] windows, "
           "int[] strides, int patch, int k, float[] lrs, bool learn, bool concat, Tensor(i!) count, float stats_rate, "
           "bool update_stats) -> Tensor[]", TORCH_FN(pair_step));
     m.def("scale_features(Tensor pooled, Tensor mean, Tensor var, int scaling, bool sqrt_transform, float gain, "
