@@ -352,6 +352,32 @@ STARTS = {
 }
 
 
+def _same_sweep_runs(one, split, ref, coder_atol: float) -> None:
+    """``one`` (through ``pair_step``) and ``split`` (the Python transition) equal bit for bit: actions, rewards,
+    observations, env state, coder and agent; ``ref`` (the reference modules) the same actions and the rest to
+    float rounding, the dictionaries to ``coder_atol``."""
+    (a0, r0, o0, e0, c0, g0), (a1, r1, o1, e1, c1, g1) = one, split
+    assert torch.equal(a0, a1) and torch.equal(r0, r1)
+    assert o0.keys() == o1.keys()
+    for k in o0:
+        assert torch.equal(o0[k], o1[k]), k
+    for k in e0:
+        if isinstance(e0[k], torch.Tensor):
+            assert torch.equal(e0[k], e1[k]), k
+    for sd0, sd1 in ((c0, c1), (g0, g1)):
+        flat0, flat1 = _flat(sd0), _flat(sd1)
+        assert flat0.keys() == flat1.keys()
+        for k in flat0:
+            assert torch.equal(flat0[k], flat1[k]), k
+    a2, r2, _, e2, c2, _ = ref
+    assert torch.equal(a0, a2)
+    torch.testing.assert_close(r0, r2, atol=1e-5, rtol=1e-4)
+    for k in ("_shift", "_iteration", "_u", "_v", "_pair"):
+        torch.testing.assert_close(e0[k], e2[k], msg=k)
+    for k in c0:
+        torch.testing.assert_close(c0[k], c2[k], atol=coder_atol, rtol=1e-4, msg=k)
+
+
 @pytest.mark.parametrize("envs,start", [(1, "random"), (3, "random"), (1, "at 0"), (3, "at max")])
 def test_one_native_parallax_step_is_the_python_step(build_parts, compose, envs, start):
     """Sideways parallax through ``pair_step`` (frame t and t + 1 as the pair) and through the native step's
@@ -367,26 +393,7 @@ def test_one_native_parallax_step_is_the_python_step(build_parts, compose, envs,
         assert shifts.min() == 0.0  # the clip was reached
     if start == "at max":
         assert shifts.max() == pytest.approx(one[3]["max_shift"])
-    (a0, r0, o0, e0, c0, g0), (a1, r1, o1, e1, c1, g1) = one, split
-    assert torch.equal(a0, a1) and torch.equal(r0, r1)
-    assert o0.keys() == o1.keys()
-    for k in o0:
-        assert torch.equal(o0[k], o1[k]), k
-    for k in e0:
-        if isinstance(e0[k], torch.Tensor):
-            assert torch.equal(e0[k], e1[k]), k
-    for sd0, sd1 in ((c0, c1), (g0, g1)):
-        flat0, flat1 = _flat(sd0), _flat(sd1)
-        assert flat0.keys() == flat1.keys()
-        for k in flat0:
-            assert torch.equal(flat0[k], flat1[k]), k
-    a2, r2, o2, e2, c2, g2 = ref
-    assert torch.equal(a0, a2)
-    torch.testing.assert_close(r0, r2, atol=1e-5, rtol=1e-4)
-    for k in ("_shift", "_iteration", "_u", "_v", "_pair"):
-        torch.testing.assert_close(e0[k], e2[k], msg=k)
-    for k in c0:
-        torch.testing.assert_close(c0[k], c2[k], atol=1e-4, rtol=1e-4, msg=k)
+    _same_sweep_runs(one, split, ref, coder_atol=1e-4)
 
 
 @pytest.mark.parametrize("envs", [1, 3])
@@ -399,28 +406,10 @@ def test_one_native_looming_step_is_the_python_step(build_parts, compose, envs):
     one = _parallax_run(build_parts, compose, envs, "auto", True, 20, task=LOOMING)
     split = _parallax_run(build_parts, compose, envs, "auto", False, 20, task=LOOMING)
     ref = _parallax_run(build_parts, compose, envs, "torch", False, 20, task=LOOMING)
-    (a0, r0, o0, e0, c0, g0), (a1, r1, o1, e1, c1, g1) = one, split
-    assert torch.equal(a0, a1) and torch.equal(r0, r1)
-    for k in o0:
-        assert torch.equal(o0[k], o1[k]), k
-    for k in e0:
-        if isinstance(e0[k], torch.Tensor):
-            assert torch.equal(e0[k], e1[k]), k
-    for sd0, sd1 in ((c0, c1), (g0, g1)):
-        flat0, flat1 = _flat(sd0), _flat(sd1)
-        assert flat0.keys() == flat1.keys()
-        for k in flat0:
-            assert torch.equal(flat0[k], flat1[k]), k
-    a2, r2, o2, e2, c2, g2 = ref
-    assert torch.equal(a0, a2)
-    torch.testing.assert_close(r0, r2, atol=1e-5, rtol=1e-4)
-    for k in ("_shift", "_iteration", "_u", "_v", "_pair"):
-        torch.testing.assert_close(e0[k], e2[k], msg=k)
     # torch's bilinear crop and the kernel's round the last bit of a sample differently (their samples lie at the
     # same coordinates), and where two atoms' correlations tie within that, a patch's pick can go the other way:
     # with 3 eyes 28 atoms of one scale differ by up to 1.6e-4 after 20 steps (1e-7 elsewhere, and with one eye).
-    for k in c0:
-        torch.testing.assert_close(c0[k], c2[k], atol=5e-4, rtol=1e-4, msg=k)
+    _same_sweep_runs(one, split, ref, coder_atol=5e-4)
 
 
 def test_looming_step_runs_in_one_call_and_sees_both_sides(build_parts, compose):
