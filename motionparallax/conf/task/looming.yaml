@@ -7,7 +7,7 @@
 # Physical limit (first pair, ∂Z/∂q = (Z − b)²/(R·b)): 3.2 cm per px at 1 m, 14.1 cm per px at 2 m, i.e. an
 # edge error of 0.1 px is 0.32 cm at 1 m and 1.41 cm at 2 m, 0.5 px is 1.6 and 7.1 cm (lateral parallax with
 # f = 554 px: 1.8 and 7.2 cm per px).  Reached (3 seeds, 11 unseen photographs, docs/looming.md): fixation
-# 0.50/0.47/0.83 px at R, depth MAE 1.4/0.5/1.4 cm at the training depths and 1.3/1.4/1.6 cm at random ones.
+# 0.59/0.42/0.92 px at R, depth MAE 1.3/0.5/1.3 cm at the training depths and 2.3/0.9/1.6 cm at random ones.
 defaults:
   - parallax
   - _self_
