@@ -142,6 +142,49 @@ def test_code_shifted_pairs_crops_as_the_image_bank_and_refuses_views_outside(sm
         )
 
 
+def test_code_pairs_forward_crops_scales_and_turns_outward_as_the_python_views():
+    """``code_pairs`` with ``forward = (focus x, focus y, R)`` codes what the looming env's Python views are: frame t's
+    window and frame t + 1's scaled by ``1 + q/R`` about the focus (the kernel's crop, as ``NativeRetina.crop_scaled``
+    makes it), both turned :func:`outward`, for windows in all four quadrants about the focus (both mirrorings, and
+    neither); bit for bit."""
+    from types import SimpleNamespace
+
+    from motionparallax.accel.modules import NativeRetina
+    from motionparallax.envs.parallax import outward
+
+    retina, _, a = _models()
+    b = MultiScaleCoder(list(retina.scales))
+    b.load_state_dict(a.state_dict())
+    g = torch.Generator().manual_seed(7)
+    images = torch.rand(4, 320, 420, generator=g)
+    focus, radius, half = (209.5, 159.5), 256.0, retina.view_size // 2
+    cx, cy = torch.tensor([150.0, 270.0, 150.0, 270.0]), torch.tensor([100.0, 100.0, 220.0, 220.0])
+    q = torch.tensor([12.0, 3.5, 20.25, 0.0])
+    index = torch.tensor([0, 2, 1, 2])
+    native = NativeRetina()
+    geom = SimpleNamespace(focus=focus)
+    plain = native.crop_scaled(images, index, cx, cy, torch.ones(4), focus)
+    first = outward(geom, plain, cx, cy)
+    second = outward(geom, native.crop_scaled(images, index + 1, cx, cy, 1.0 + q / radius, focus), cx, cy)
+    flipped = [not torch.equal(o, v) for o, v in zip(first, plain)]
+    assert flipped == [True, True, True, False]  # left and above, above, left; the lower right one as it is
+    want = ops.code_views(torch.cat([first, second]).contiguous(), ops.CodingArgs.of(retina, b, "concat"), True)
+    got = ops._ops().code_pairs(
+        images,
+        index,
+        index + 1,
+        (cx - half).long(),
+        (cy - half).long(),
+        -q,
+        retina.view_size,
+        [*focus, radius],
+        *ops.CodingArgs.of(retina, a, "concat").flat(True),
+    )
+    assert all(torch.equal(x, y) for x, y in zip(got, want))
+    for ca, cb in zip(a.coders.values(), b.coders.values()):
+        assert torch.equal(ca.dictionary, cb.dictionary)
+
+
 def test_scalings_have_one_source():
     assert ops.SCALINGS is features.SCALINGS
 
@@ -300,7 +343,7 @@ LOOMING = [
 ]
 
 
-def _parallax_run(build_parts, compose, envs: int, backend: str, one_call: bool, steps: int, extra=(), task=PARALLAX):
+def _sweep_run(build_parts, compose, envs: int, backend: str, one_call: bool, steps: int, extra=(), task=PARALLAX):
     """``steps`` training steps of sideways parallax (or of ``task``) from one seed: actions, rewards, the last
     observation, env state, coder and agent weights; ``one_call=False`` takes the native step's Python transition.
     Mid-pair (after step 8) the env's state is restored from a copy of itself, as a resume does: new tensors from
@@ -385,9 +428,9 @@ def test_one_native_parallax_step_is_the_python_step(build_parts, compose, envs,
     observations, env state and weights, bit for bit, over pair and scene changes, a restored state and the eye
     state's clip; and both match the reference modules alone (``coder.backend=torch``) to float rounding."""
     extra = STARTS[start]
-    one = _parallax_run(build_parts, compose, envs, "auto", True, 20, extra)
-    split = _parallax_run(build_parts, compose, envs, "auto", False, 20, extra)
-    ref = _parallax_run(build_parts, compose, envs, "torch", False, 20, extra)
+    one = _sweep_run(build_parts, compose, envs, "auto", True, 20, extra)
+    split = _sweep_run(build_parts, compose, envs, "auto", False, 20, extra)
+    ref = _sweep_run(build_parts, compose, envs, "torch", False, 20, extra)
     shifts = one[3]["shifts"]
     if start == "at 0":
         assert shifts.min() == 0.0  # the clip was reached
@@ -401,11 +444,10 @@ def test_one_native_looming_step_is_the_python_step(build_parts, compose, envs):
     """Looming through ``pair_step`` (frame t + 1's window scaled about the focus of expansion, both turned outward,
     in the operator) and through the native step's Python transition (the retina's scaled crop by the kernel, then
     ``outward``) give the same actions, observations, env state and weights bit for bit, over pair and scene changes
-    and a restored state, with windows on both sides of the focus; both match the reference modules alone (torch's
-    bilinear crop) to float rounding."""
-    one = _parallax_run(build_parts, compose, envs, "auto", True, 20, task=LOOMING)
-    split = _parallax_run(build_parts, compose, envs, "auto", False, 20, task=LOOMING)
-    ref = _parallax_run(build_parts, compose, envs, "torch", False, 20, task=LOOMING)
+    and a restored state; both match the reference modules alone (torch's bilinear crop) to float rounding."""
+    one = _sweep_run(build_parts, compose, envs, "auto", True, 20, task=LOOMING)
+    split = _sweep_run(build_parts, compose, envs, "auto", False, 20, task=LOOMING)
+    ref = _sweep_run(build_parts, compose, envs, "torch", False, 20, task=LOOMING)
     # torch's bilinear crop and the kernel's round the last bit of a sample differently (their samples lie at the
     # same coordinates), and where two atoms' correlations tie within that, a patch's pick can go the other way:
     # with 3 eyes 28 atoms of one scale differ by up to 1.6e-4 after 20 steps (1e-7 elsewhere, and with one eye).
@@ -413,8 +455,8 @@ def test_one_native_looming_step_is_the_python_step(build_parts, compose, envs):
 
 
 def test_looming_step_runs_in_one_call_and_sees_both_sides(build_parts, compose):
-    """The looming env offers ``pair_step`` its arguments (the focus and ``R`` as ``forward``), and its training
-    pairs lie left and right of the focus (the operator's outward turn is exercised both ways)."""
+    """The looming env offers ``pair_step`` its arguments, and its training pairs lie left and right of the focus
+    (so a training run takes both of the operator's turns)."""
     cfg = compose([*LOOMING, "train.num_envs=8"])
     _, _, _, env, agent, _ = build_parts(cfg, batch=8, seed=1, agent=True)
     obs = env.reset_arrays(torch.ones(8, dtype=torch.bool))
@@ -422,6 +464,5 @@ def test_looming_step_runs_in_one_call_and_sees_both_sides(build_parts, compose)
     args = step.env_args(obs["pooled_activity"])
     assert type(step) is NativeStep and args is not None
     geom = env.geometry
-    assert env.pair_args()[-1] == [*geom.focus, float(geom.edge_radius)]
     left = env._u.float() - 0.5 < geom.focus[0]
     assert left.any() and (~left).any()

@@ -128,7 +128,7 @@ def select_step(cfg, env, agent):
     ``env.step_and_maybe_reset``, the policy and the loss's backward), else a
     :class:`~motionparallax.accel.fused.FusedStep` (``coder.backend=torch``, a device other than the CPU, or
     where the native operators cannot be built) or a :class:`~motionparallax.accel.step.NativeStep` (the native
-    draw, and for vergence and sideways parallax the whole step in one operator call).  Raises TypeError for an
+    draw, and for vergence, sideways parallax and looming the whole step in one operator call).  Raises TypeError for an
     env without the plain-tensor step, RuntimeError for ``coder.backend=native`` where the native step cannot be
     built."""
     import torch

@@ -15,7 +15,7 @@ TorchRL path, e.g. for an env of your own that has only ``_step``/``_reset``.
 
 :class:`FusedStep` calls only the modules' methods (which may be the accelerated ones); it calls no native
 operator itself.  The native step, :class:`motionparallax.accel.step.NativeStep`, draws the action natively
-and, for vergence and sideways parallax on the CPU, runs the first four lines as one operator call;
+and, for vergence, sideways parallax and looming on the CPU, runs the first four lines as one operator call;
 :func:`motionparallax.accel.select_step` picks one of them for a config.
 """
 

@@ -116,8 +116,7 @@ def load() -> ctypes.CDLL | None:
     lib.mp_patches.restype = i
     lib.mp_crop.argtypes = [p] * 6 + [L, L, L, L, i, i]
     lib.mp_crop.restype = i
-    f = ctypes.c_float
-    lib.mp_crop_scaled.argtypes = [p] * 6 + [f, f, p, L, L, L, L, i, i]
+    lib.mp_crop_scaled.argtypes = [p] * 6 + [ctypes.c_float, ctypes.c_float, p, L, L, L, L, i, i]
     lib.mp_crop_scaled.restype = i
     _lib = lib
     return _lib
@@ -129,6 +128,7 @@ def unavailable_reason() -> str | None:
 
 
 MAX_DIM = 4096  # the kernel keeps a row's residual (D floats) on its stack
+MAX_VIEW = 1024  # the scaled crop keeps a view's sample positions on its stack (MAX_VIEW in the C source)
 
 
 def supports(x: torch.Tensor, dictionary: torch.Tensor) -> bool:
@@ -403,6 +403,8 @@ def crop_scaled(
     index = index.reshape(-1).to(torch.int64).contiguous()
     cx, cy, scale = (t.reshape(-1).to(torch.float32).contiguous() for t in (cx, cy, scale))
     v = index.numel()
+    if not cx.numel() == cy.numel() == scale.numel() == v:
+        raise ValueError(f"{v} views need {v} centres and scales, not {cx.numel()}, {cy.numel()} and {scale.numel()}")
     images = images.contiguous()
     if out is None or out.shape != (v, size, size) or out.dtype != torch.float32 or not out.is_contiguous():
         out = images.new_empty(v, size, size)

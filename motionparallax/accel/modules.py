@@ -12,7 +12,8 @@ the kernel or the operators built), calling the reference method elsewhere:
     NativeNaturalActorCriticLoss  the NAC recurrences in one operator call
     NativeVergenceEnv             the shift source's crops and coding in one call; the env's part of the
                                   one-call training step (:mod:`motionparallax.accel.step`)
-    NativeParallaxEnv             sideways parallax's part of the same one-call step (frame t, frame t + 1)
+    NativeParallaxEnv             sideways parallax's and looming's part of the same one-call step (frame t,
+                                  frame t + 1)
 
 They add no parameters, buffers or constructor arguments, so their ``state_dict`` is the reference class's
 and :func:`motionparallax.accel.accelerate` can give an existing module its native class in place.  Their
@@ -118,7 +119,13 @@ class NativeRetina(Retina):
         about: tuple[float, float],
         out: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        if kernel.supports(images, images) and kernel.load() is not None:
+        if (
+            images.device.type == "cpu"
+            and images.dtype == torch.float32
+            and not images.requires_grad
+            and self.view_size <= kernel.MAX_VIEW
+            and kernel.load() is not None
+        ):
             return kernel.crop_scaled(images, index, cx, cy, scale, about, self.view_size, out)
         return super().crop_scaled(images, index, cx, cy, scale, about, out)
 
@@ -360,12 +367,12 @@ class NativeParallaxEnv(ParallaxEnv):
 
     def step_args(self) -> ops.EnvArgs | None:
         """The env's part of ``pair_step``'s arguments, or None where it cannot run (then the step calls
-        :meth:`step_arrays`): frames off the CPU, a coder the operator cannot run, a retina without the kernel's
-        scaled crop (forward), or a subclass that moves, observes or steps otherwise."""
+        :meth:`step_arrays`): frames off the CPU, a coder the operator cannot run (which includes a retina other
+        than :class:`NativeRetina`, whose scaled crop the operator's is), or a subclass that moves, observes or steps
+        otherwise."""
         cls = type(self)
         if (
-            (self.geometry.forward and not isinstance(self.retina, NativeRetina))
-            or self._frames.device.type != "cpu"
+            self._frames.device.type != "cpu"
             or cls._move is not ParallaxEnv._move
             or cls.observe_arrays is not ParallaxEnv.observe_arrays
             or cls.views is not ParallaxEnv.views

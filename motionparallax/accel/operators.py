@@ -9,8 +9,8 @@ Python modules spell it with (README "Speed"), so the step's parts are also writ
     stats_update    the feature statistics' running mean and variance
 
 registered as ``torch.ops.motionparallax.*``, plus ``code_pairs`` (the shift source's crops and
-``code_views`` in one call) and ``pair_step`` (a whole training step of the vergence task or of sideways
-parallax).  They do what :mod:`motionparallax.coding.retina`, :mod:`~motionparallax.coding.coder`,
+``code_views`` in one call) and ``pair_step`` (a whole training step of the vergence task, of sideways
+parallax or of looming).  They do what :mod:`motionparallax.coding.retina`, :mod:`~motionparallax.coding.coder`,
 :mod:`~motionparallax.agent.features` and :mod:`~motionparallax.agent.nac` do, which stay the reference
 (``tests/test_native_step.py`` compares them); the accelerated modules of :mod:`motionparallax.accel.modules`
 and the native step (:mod:`motionparallax.accel.step`) call them where they can run — float32 on the CPU —

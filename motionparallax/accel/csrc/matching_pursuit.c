@@ -445,7 +445,7 @@ static void scaled_axis(float c, float s, float a, int size, long extent, long *
         const float v = u - a;
         const float m = s * v;
         float x = a + m;
-        x = x < 0.0f ? 0.0f : (x > (float)(extent - 1) ? (float)(extent - 1) : x);
+        x = x >= 0.0f ? (x > (float)(extent - 1) ? (float)(extent - 1) : x) : 0.0f; /* NaN: 0, never out of bounds */
         float f = floorf(x);
         if (f > (float)(extent - 2)) f = (float)(extent - 2);
         pix[j] = (long)f;

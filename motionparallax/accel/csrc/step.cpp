@@ -438,8 +438,8 @@ std::tuple<at::Tensor, at::Tensor> code_pairs(const at::Tensor &images, const at
         const int got = mp_crop_scaled(images.data_ptr<float>(), idx.data(), cx.data(), cy.data(), scale.data(),
                                        flip.data(), ax, ay, views.data_ptr<float>(), 2 * B, images.size(0),
                                        images.size(1), images.size(2), static_cast<int>(view), at::get_num_threads());
-        TORCH_CHECK_INDEX(got > 0, "a ", view, " px view cannot be cut from the ", images.size(0), " × ",
-                          images.size(1), " × ", images.size(2), " image bank");
+        TORCH_CHECK_INDEX(got > 0, "an image index lies outside the ", images.size(0), " × ", images.size(1), " × ",
+                          images.size(2), " image bank, or ", view, " px views are larger than the kernel's 1024");
         crop_time.reset();
         return code_views(views, pyramids, dicts, grams, windows, strides, patch, k, lrs, learn, concat);
     }

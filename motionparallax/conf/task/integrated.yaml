@@ -10,8 +10,9 @@ eye_baseline: 0.065   # metres between the eyes
 depth_min: 1.0        # the depths calibrated for (and the stereo eye starts at the middle disparity of)
 depth_max: 2.0
 looming_window: [128, 80]  # the looming cue's window centre, px right of and below the focus of expansion: off
-                      # its row and column, so it sees the expansion along x and y (horizontal structure: 39 → 4.5 cm
-                      # on 12 scenes, ordinary photos 1.1 → 1.5 cm, against the task's default [128, 0]); null: default.
+                      # its row and column, so it sees the expansion along x and y (at [128, 96], horizontal
+                      # structure: 39 → 4.5 cm on 12 scenes, ordinary photos 1.1 → 1.5 cm, against the task's
+                      # default [128, 0]); null: default.
                       # 80, not 96 (session 14): at 1.0 m the sweep carries the window to 1.43× its offset, and 96 px
                       # crossed the 136 px within which the scaled windows fit the frame (docs/integration.md)
 stereo_steps: 10      # greedy vergence steps per fixation (the estimate: the mean of the last 4)

@@ -6,8 +6,9 @@
 # each pair's turned into the first pair's (q₀ = q·R/(R + t·q)).  See docs/looming.md.
 # Physical limit (first pair, ∂Z/∂q = (Z − b)²/(R·b)): 3.2 cm per px at 1 m, 14.1 cm per px at 2 m, i.e. an
 # edge error of 0.1 px is 0.32 cm at 1 m and 1.41 cm at 2 m, 0.5 px is 1.6 and 7.1 cm (lateral parallax with
-# f = 554 px: 1.8 and 7.2 cm per px).  Reached (3 seeds, 11 unseen photographs, docs/looming.md): fixation
-# 0.59/0.42/0.92 px at R, depth MAE 1.3/0.5/1.3 cm at the training depths and 2.3/0.9/1.6 cm at random ones.
+# f = 554 px: 1.8 and 7.2 cm per px).  Reached (3 seeds trained on the native step, 11 unseen photographs,
+# docs/looming.md): fixation 0.59/0.42/0.92 px at R, depth MAE 1.3/0.5/1.3 cm at the training depths and
+# 2.3/0.9/1.6 cm at random ones.
 defaults:
   - parallax
   - _self_
@@ -22,7 +23,7 @@ object_size: [2.0, 1.5]    # metres; at 2 m it spans 554 × 416 px, room for win
 actions: [-2, -1, -0.5, -0.25, 0, 0.25, 0.5, 1, 2]   # changes of q in px at the reference edge
 depth:
   refine: joint            # the reading moved to the minimum of the coder's error next to where the eye stopped, one
-                           # scale for the sweep (task.depth.refine; since session 14; 3 seeds on unseen photographs:
+                           # scale for the sweep (task.depth.refine; since session 14; 3 seeds on unseen photographs, runs of the Python step:
                            # depth MAE 2.9/2.0/3.2 → 1.4/0.5/1.4 cm at the training depths, docs/looming.md)
   confidence_threshold: 0.15
   map_threshold: null      # maps keep at confidence_threshold
