@@ -166,6 +166,10 @@ def test_evaluation_on_user_folder_and_inference(tmp_path, compose, small_images
     ev.readout = "median"
     with pytest.raises(ConfigError, match="readout=median: choose one of mode, mean"):
         run_evaluation(ev, tmp_path / "ev_bad")
+    ev.readout = None  # a fresh built-in set of another size than training's (runs trained on different counts)
+    ev.data = {"images": None, "builtin_seed": 1, "builtin_count": 2}
+    fresh = run_evaluation(ev, tmp_path / "ev_fresh")
+    assert fresh["images"] == "built-in: 2 textures, seed 1" and fresh["abs_error_px"] != m["abs_error_px"]
 
     agent = VergenceAgent.from_checkpoint(tmp_path / "run")
     img = (small_images[0] * 255).astype(np.uint8)

@@ -125,7 +125,9 @@ def data_description(data) -> str:
         return f"recorded:{data.path}"
     if data.get("source") == "serial":
         return "serial:emulator" if data.emulate else f"serial:{data.url}"
-    return str(data.images) if data.get("images") else "built-in"
+    if data.get("images"):
+        return str(data.images)
+    return f"built-in: {data.get('builtin_count')} textures, seed {data.get('builtin_seed')}"
 
 
 def depth_rows(depths: torch.Tensor, estimates: torch.Tensor) -> list[dict]:
@@ -317,6 +319,8 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
         "depth_table": table,
         "depth_table_random": table_rand,
         "depth_errors_m": {"training": err_tr.tolist(), "random": err_rd.tolist()},  # per sweep, estimate − truth
+        "fixation_errors_px": {"training": tr["first_pair"].tolist(), "random": rd["first_pair"].tolist()},  # per sweep
+        "sweep_depths_m": {"training": tr["d"].tolist(), "random": rd["d"].tolist()},  # the true depth of each sweep
         "depth_confidence": {"training": tr["conf"].tolist(), "random": rd["conf"].tolist()},  # per sweep
         "depth_evidence": {  # per sweep; clamped: a window had to be moved to stay in the frames (confidence 0)
             name: {f: getattr(out[name]["ev"], f).float().tolist() for f in out[name]["ev"].FIELDS}
@@ -403,6 +407,8 @@ def main(cfg: DictConfig) -> float:
         "mean_abs_error_by_iteration_px",
         "tracking",
         "depth_errors_m",
+        "fixation_errors_px",
+        "sweep_depths_m",
         "sparsification",
         "confidence",
         "abs_error_px",

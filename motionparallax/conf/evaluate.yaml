@@ -15,6 +15,7 @@ readout: null          # how the eye acts: mode (the most probable action) | mea
 data:                  # null = as in the checkpoint's training config
   images: null         # a folder of images the agent never saw
   builtin_seed: null   # or a fresh built-in set: a seed other than training's (20150101)
+  builtin_count: null  # how many built-in textures (null = training's): compare runs trained on different counts
   random_center: null
   max_disparity: null
   url: null            # data=serial checkpoints: the rig's port (null: training's), the camera,
