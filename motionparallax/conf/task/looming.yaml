@@ -7,8 +7,8 @@
 # Physical limit (first pair, ∂Z/∂q = (Z − b)²/(R·b)): 3.2 cm per px at 1 m, 14.1 cm per px at 2 m, i.e. an
 # edge error of 0.1 px is 0.32 cm at 1 m and 1.41 cm at 2 m, 0.5 px is 1.6 and 7.1 cm (lateral parallax with
 # f = 554 px: 1.8 and 7.2 cm per px).  Reached (3 seeds trained on the native step, 11 unseen photographs,
-# docs/looming.md): fixation 0.59/0.42/0.92 px at R, depth MAE 1.3/0.5/1.3 cm at the training depths and
-# 2.3/0.9/1.6 cm at random ones.
+# docs/looming.md): fixation 0.28/0.40/0.41 px at R, depth MAE 0.50/0.41/0.40 cm at the training depths and
+# 0.54/0.95/0.43 cm at random ones.
 defaults:
   - parallax
   - _self_
@@ -20,6 +20,10 @@ min_radius: 128            # window centres lie at least this far left or right 
                            # also moves them, a signal the coder reads better than growth about the window's centre;
                            # 3 seeds on photographs: depth MAE 2.3 / 2.8 cm at 128 px, 2.7 / 3.4 cm at 96 px)
 object_size: [2.0, 1.5]    # metres; at 2 m it spans 554 × 416 px, room for windows off the focus
+builtin_count: 128         # built-in textures to train on (data.builtin_count follows) and the policy reads the square
+feature_transform: sqrt    # root of the pooled activity (agent.feature_transform), as task=vergence; 32 and none
+                           # before session 15: 3 seeds on unseen photographs, fixation 0.59/0.42/0.92 → 0.28/0.40/0.41
+                           # px, depth MAE 1.3/0.5/1.3 → 0.5/0.4/0.4 cm (docs/looming.md)
 actions: [-2, -1, -0.5, -0.25, 0, 0.25, 0.5, 1, 2]   # changes of q in px at the reference edge
 depth:
   refine: joint            # the reading moved to the minimum of the coder's error next to where the eye stopped, one
