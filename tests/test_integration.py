@@ -225,3 +225,20 @@ def test_the_default_looming_window_keeps_its_sweep_in_the_frames_at_the_nearest
     grow = d / (d - (geom.frames - 2) * geom.baseline)  # the last pair's window: c − a grows as Z₀/Z_t
     dx, dy = (float(v) for v in head.looming_window)
     assert dx * grow <= rx and dy * grow <= ry - 10  # 10 px to spare for the eye's own error in carrying it
+
+
+def test_the_fusion_can_calibrate_on_textures_no_cue_trained_on(compose):
+    from motionparallax.apps.integrate import calibration_textures
+    from motionparallax.sources.images import BUILTIN_SEED, builtin_images
+
+    t = compose(["task=integrated", "task.builtin_size=96"]).task
+    training = builtin_images(count=4, size=96)
+    assert calibration_textures(t, training) is training  # the default: the cues' own training images
+    t.calibration.builtin_seed = 3
+    fresh = calibration_textures(t, training)
+    assert len(fresh) == 32 and fresh[0].shape == (96, 96)
+    assert not any(np.array_equal(f, g) for f in fresh for g in builtin_images(count=32, size=96))
+    assert np.array_equal(fresh[5], calibration_textures(t, training)[5])  # one seed, one set
+    t.calibration.builtin_seed = BUILTIN_SEED
+    with pytest.raises(ConfigError, match="training set's own seed"):
+        calibration_textures(t, training)

@@ -51,6 +51,7 @@ from motionparallax.runtime.factory import (
 from motionparallax.runtime.schema import ConfigError
 from motionparallax.sources.binocular import HeadGeometry
 from motionparallax.sources.cue_conflict import CLASSES, cue_conflict_set
+from motionparallax.sources.images import BUILTIN_SEED, builtin_images
 from motionparallax.sources.perturb import Perturbation
 from motionparallax.sources.projection import crop_to_aspect
 
@@ -237,6 +238,20 @@ def calibrate_stereo(est: IntegratedEstimator, t, images, rng, seed: int) -> dic
     return {"stereo_calibration_pairs": len(depths), "stereo_head_test_mae_m": fit.mae_m.get("test")}
 
 
+def calibration_textures(t, images: list[np.ndarray]) -> list[np.ndarray]:
+    """The textures of the fusion's calibration scenes: the cues' training ``images``, or with
+    ``task.calibration.builtin_seed`` a fresh built-in set of 32 that none of the cues trained on."""
+    seed = t.calibration.get("builtin_seed")
+    if seed is None:
+        return images
+    if int(seed) == BUILTIN_SEED:
+        raise ConfigError(
+            f"task.calibration.builtin_seed={seed} is the training set's own seed: give another, or null for the cues' "
+            "training images"
+        )
+    return builtin_images(count=32, size=int(t.builtin_size), seed=int(seed))
+
+
 def compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
     """``mp-train task=integrated``: compose the cues, calibrate, write ``integrated.pt``; returns the summary."""
     try:
@@ -271,8 +286,9 @@ def _compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
     images = load_textures(sweep_cfg.data)  # the cues' training images: never the evaluation's photographs
     rng = np.random.default_rng(int(cfg.seed))
     classes = list(t.calibration.classes)
+    fusion_images = calibration_textures(t, images)
     cases = cue_conflict_set(
-        images,
+        fusion_images,
         per_class=int(t.calibration.per_class),
         depth_range=(lo, hi),
         object_size=est.head.object_size,
@@ -280,7 +296,7 @@ def _compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
         classes=classes,
     )
     report = calibrate_stereo(est, t, images, rng, int(cfg.seed)) if est.stereo is not None else {}
-    readings = est.read_cues(_render(est, cases, images, rng, str(t.calibration.source)))
+    readings = est.read_cues(_render(est, cases, fusion_images, rng, str(t.calibration.source)))
     truth = torch.tensor([c.depth for c in cases], dtype=torch.float64)
     labels = [c.klass for c in cases]
     depth, confidence = est.table(readings)
@@ -382,7 +398,7 @@ def evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
 
 
 def _evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
-    from motionparallax.sources.images import BUILTIN_SEED, builtin_images, load_folder
+    from motionparallax.sources.images import load_folder
 
     tcfg, est = load_integrated(cfg.checkpoint, cfg.device)
     if cfg.data.get("images"):

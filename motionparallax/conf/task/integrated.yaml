@@ -21,6 +21,9 @@ combine: concat       # (unused by the composition: each cue keeps its own)
 calibration:
   source: shift       # the calibration scenes rendered by exact projection (shift) or in the PyBullet scene (pybullet)
   per_class: 40       # fusion: calibration scenes per class, from the cues' training images
+  builtin_seed: null  # fusion: null draws those scenes from the cues' training images; a seed, from a fresh built-in
+                      # set of 32 (task.builtin_size px) that none of the cues trained on, so that each cue's
+                      # predicted variance is of textures it has not seen (the stereo head keeps the training images)
   stereo_per_depth: 10  # stereo depth head: pairs of ordinary boards per depth 1.0, 1.1, ..., 2.0 m (as chapter 3)
   classes: [photo, horizontal, bars, low_contrast, small]   # see motionparallax/sources/cue_conflict.py
 train_steps: 0        # nothing is trained by gradient: the cues come trained
