@@ -168,8 +168,11 @@ def test_evaluation_on_user_folder_and_inference(tmp_path, compose, small_images
         run_evaluation(ev, tmp_path / "ev_bad")
     ev.readout = None  # a fresh built-in set of another size than training's (runs trained on different counts)
     ev.data = {"images": None, "builtin_seed": 1, "builtin_count": 2}
-    fresh = run_evaluation(ev, tmp_path / "ev_fresh")
-    assert fresh["images"] == "built-in: 2 textures, seed 1" and fresh["abs_error_px"] != m["abs_error_px"]
+    two = run_evaluation(ev, tmp_path / "ev_fresh2")
+    ev.data.builtin_count = None  # training's count (3)
+    three = run_evaluation(ev, tmp_path / "ev_fresh3")
+    assert two["images"] == "built-in: 2 textures, seed 1" and three["images"] == "built-in: 3 textures, seed 1"
+    assert two["abs_error_px"] != three["abs_error_px"]  # the same seed's trials over another set of images
 
     agent = VergenceAgent.from_checkpoint(tmp_path / "run")
     img = (small_images[0] * 255).astype(np.uint8)

@@ -239,6 +239,51 @@ def test_the_fusion_can_calibrate_on_textures_no_cue_trained_on(compose):
     assert len(fresh) == 32 and fresh[0].shape == (96, 96)
     assert not any(np.array_equal(f, g) for f in fresh for g in builtin_images(count=32, size=96))
     assert np.array_equal(fresh[5], calibration_textures(t, training)[5])  # one seed, one set
+    with pytest.raises(ConfigError, match="builtin_seed=3 is the built-in set a cue was trained on"):
+        calibration_textures(t, training, trained_seeds=(BUILTIN_SEED, 3))
     t.calibration.builtin_seed = BUILTIN_SEED
-    with pytest.raises(ConfigError, match="training set's own seed"):
+    with pytest.raises(ConfigError, match="a cue was trained on"):
         calibration_textures(t, training)
+
+
+@pytest.mark.slow
+def test_composition_draws_the_fusion_scenes_from_the_fresh_set_and_the_stereo_pairs_from_training(
+    cue_runs, tmp_path, compose, monkeypatch
+):
+    """With task.calibration.builtin_seed the fusion's scenes (their boards and their backgrounds) come from the fresh
+    set; the stereo head is still calibrated on the cues' training images."""
+    import motionparallax.apps.integrate as integ
+    from motionparallax.sources.images import builtin_images
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def cases(images, **kw):
+        seen["cases"] = images
+        return real_cases(images, **kw)
+
+    def stereo(est, t, images, rng, seed):
+        seen["stereo"] = images
+        return {}
+
+    def render(est, cases, backgrounds, rng, source):
+        seen["backgrounds"] = backgrounds
+        raise Stop
+
+    real_cases = integ.cue_conflict_set
+    monkeypatch.setattr(integ, "cue_conflict_set", cases)
+    monkeypatch.setattr(integ, "calibrate_stereo", stereo)
+    monkeypatch.setattr(integ, "_render", render)
+    both = [f"task.cues.stereo={cue_runs['stereo']}", f"task.cues.parallax={cue_runs['parallax']}"]
+    over = ["task=integrated", *both, "task.calibration.per_class=1", "task.calibration.classes=[photo]", *SMALL]
+    with pytest.raises(Stop):
+        integ.compose_run(compose([*over, "task.calibration.builtin_seed=3", "task.builtin_size=200"]), tmp_path)
+    fresh = builtin_images(count=32, size=200, seed=3)
+    assert seen["cases"] is seen["backgrounds"] and len(seen["cases"]) == 32
+    assert all(np.array_equal(a, b) for a, b in zip(seen["cases"], fresh))
+    assert len(seen["stereo"]) == 3  # the cues' training set (data.builtin_count=3)
+    with pytest.raises(Stop):
+        integ.compose_run(compose(over), tmp_path / "default")
+    assert seen["cases"] is seen["stereo"] is seen["backgrounds"]

@@ -309,18 +309,21 @@ def test_evaluate_reports_the_parallax_keys(looming_run, tmp_path, compose):
         assert np.isfinite(metrics[key]), key
     assert len(metrics["depth_table"]) == 11 and len(metrics["depth_table_random"]) == 4
     assert json.loads((tmp_path / "metrics.json").read_text())["task"] == "looming"
-    # per sweep: the first pair's fixation error (their mean is the AME) and the depth the sweep was rendered at
+    # per sweep: the first pair's signed fixation error (the AME is their mean size) and the depth it was rendered at
     fix, depths = metrics["fixation_errors_px"], metrics["sweep_depths_m"]
-    every = fix["training"] + fix["random"]
+    every = np.array(fix["training"] + fix["random"])
     assert len(fix["training"]) == len(depths["training"]) == 11 and len(fix["random"]) == len(depths["random"]) == 4
-    assert min(every) >= 0 and np.mean(every) == pytest.approx(metrics["fixation_ame_px"], rel=1e-6)
+    assert np.abs(every).mean() == pytest.approx(metrics["fixation_ame_px"], rel=1e-6)
     assert sorted(depths["random"]) == pytest.approx([1.25, 1.53, 1.77, 1.92])
     errors = np.array(metrics["depth_errors_m"]["training"])
     assert errors.tolist() == pytest.approx([r["error_m"] for r in metrics["depth_table"]], abs=1e-6)
 
 
 def test_geometry_from_config(compose):
-    g = build_geometry(compose(["task=looming"]).task)
+    cfg = compose(["task=looming"])
+    # the textures and features chosen in session 15 (docs/looming.md), as task=vergence's
+    assert (cfg.data.builtin_count, cfg.agent.feature_transform) == (128, "sqrt")
+    g = build_geometry(cfg.task)
     assert (g.motion, g.edge_radius, g.object_size) == ("forward", 256.0, (2.0, 1.5))
     assert build_geometry(compose(["task=parallax"]).task).motion == "lateral"
 

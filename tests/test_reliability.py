@@ -248,3 +248,19 @@ def test_a_sweep_checkpoint_from_before_depth_refine_reads_where_the_eye_stopped
     assert config_differences(upgrade_config(old), compose(["task=parallax"])) == []
     vergence = upgrade_config(OmegaConf.create(OmegaConf.to_container(compose([]), resolve=True)))
     assert "depth" not in vergence.task and vergence.agent.readout == "mean"
+
+
+def test_a_looming_run_from_before_its_texture_defaults_resumes_with_them_given(compose):
+    """Session 15 gave task=looming task.builtin_count and task.feature_transform (128, sqrt). A run written before
+    lacks both keys and holds 32 and none where they lead (data.builtin_count, agent.feature_transform): it resumes
+    when those are given back, and today's defaults are named as the differences."""
+    from motionparallax.runtime.resume import config_differences
+
+    old = OmegaConf.create(OmegaConf.to_container(compose(["task=looming"]), resolve=True))
+    del old.task["builtin_count"], old.task["feature_transform"]
+    old.data.builtin_count, old.agent.feature_transform = 32, "none"
+    assert (
+        config_differences(old, compose(["task=looming", "task.builtin_count=32", "task.feature_transform=none"])) == []
+    )
+    diffs = config_differences(old, compose(["task=looming"]))
+    assert diffs == ["agent.feature_transform: 'none' → 'sqrt'", "data.builtin_count: 32 → 128"]

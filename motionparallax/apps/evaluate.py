@@ -37,6 +37,7 @@ from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_byte
 from motionparallax.runtime.cli import CONF_DIR, run_app
 from motionparallax.runtime.factory import build_geometry, build_vergence_env, load_trained, seed_everything
 from motionparallax.runtime.schema import ConfigError, check_overrides
+from motionparallax.sources.images import BUILTIN_SEED
 
 
 def trial_disparities(n: int, max_disparity: float, integer: bool) -> torch.Tensor:
@@ -127,7 +128,8 @@ def data_description(data) -> str:
         return "serial:emulator" if data.emulate else f"serial:{data.url}"
     if data.get("images"):
         return str(data.images)
-    return f"built-in: {data.get('builtin_count')} textures, seed {data.get('builtin_seed')}"
+    scene = "pybullet, " if data.get("source") == "pybullet" else ""
+    return f"{scene}built-in: {data.get('builtin_count')} textures, seed {data.get('builtin_seed') or BUILTIN_SEED}"
 
 
 def depth_rows(depths: torch.Tensor, estimates: torch.Tensor) -> list[dict]:
@@ -279,9 +281,11 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
     for name, depths in (("training", train_depths), ("random", rand_depths)):
         d, reading, ev = read_depths(tcfg, retina, coder, agent, source, depths, rng, evidence=True)
         est = head(reading.shift.unsqueeze(-1)).squeeze(-1)
-        errors = fixation_errors(reading, d, source.geometry)
+        signed = fixation_errors(reading, d, source.geometry, signed=True)
+        errors = signed.abs()
         conf = confidence_from_evidence(ev, est, belief, reading.clamped)  # the agent's own geometry
         out[name] = {"d": d, "est": est, "first_pair": errors[:, 0], "all_pairs": errors, "conf": conf, "ev": ev}
+        out[name]["first_pair_signed"] = signed[:, 0]
         out[name]["clamped"] = reading.clamped.cpu()
     tr, rd = out["training"], out["random"]
     err_tr, err_rd = tr["est"] - tr["d"], rd["est"] - rd["d"]
@@ -319,7 +323,9 @@ def _evaluate_sweeps(cfg, ck, tcfg, retina, coder, agent, head, source, out_dir:
         "depth_table": table,
         "depth_table_random": table_rand,
         "depth_errors_m": {"training": err_tr.tolist(), "random": err_rd.tolist()},  # per sweep, estimate − truth
-        "fixation_errors_px": {"training": tr["first_pair"].tolist(), "random": rd["first_pair"].tolist()},  # per sweep
+        "fixation_errors_px": {  # per sweep, the first pair's q − q* (> 0: past the target); fixation_ame_px: their |·|
+            name: out[name]["first_pair_signed"].tolist() for name in ("training", "random")
+        },
         "sweep_depths_m": {"training": tr["d"].tolist(), "random": rd["d"].tolist()},  # the true depth of each sweep
         "depth_confidence": {"training": tr["conf"].tolist(), "random": rd["conf"].tolist()},  # per sweep
         "depth_evidence": {  # per sweep; clamped: a window had to be moved to stay in the frames (confidence 0)

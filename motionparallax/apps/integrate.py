@@ -238,16 +238,17 @@ def calibrate_stereo(est: IntegratedEstimator, t, images, rng, seed: int) -> dic
     return {"stereo_calibration_pairs": len(depths), "stereo_head_test_mae_m": fit.mae_m.get("test")}
 
 
-def calibration_textures(t, images: list[np.ndarray]) -> list[np.ndarray]:
+def calibration_textures(t, images: list[np.ndarray], trained_seeds=(BUILTIN_SEED,)) -> list[np.ndarray]:
     """The textures of the fusion's calibration scenes: the cues' training ``images``, or with
-    ``task.calibration.builtin_seed`` a fresh built-in set of 32 that none of the cues trained on."""
+    ``task.calibration.builtin_seed`` a fresh built-in set of 32 that none of the cues trained on (``trained_seeds``:
+    the built-in seeds the cues were trained with)."""
     seed = t.calibration.get("builtin_seed")
     if seed is None:
         return images
-    if int(seed) == BUILTIN_SEED:
+    if int(seed) in {int(s) for s in trained_seeds}:
         raise ConfigError(
-            f"task.calibration.builtin_seed={seed} is the training set's own seed: give another, or null for the cues' "
-            "training images"
+            f"task.calibration.builtin_seed={seed} is the built-in set a cue was trained on: give another seed, or "
+            "null for the cues' training images"
         )
     return builtin_images(count=32, size=int(t.builtin_size), seed=int(seed))
 
@@ -286,7 +287,8 @@ def _compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
     images = load_textures(sweep_cfg.data)  # the cues' training images: never the evaluation's photographs
     rng = np.random.default_rng(int(cfg.seed))
     classes = list(t.calibration.classes)
-    fusion_images = calibration_textures(t, images)
+    trained = {int(OmegaConf.create(ck["config"]).data.get("builtin_seed") or BUILTIN_SEED) for ck in cues.values()}
+    fusion_images = calibration_textures(t, images, trained)
     cases = cue_conflict_set(
         fusion_images,
         per_class=int(t.calibration.per_class),
@@ -404,8 +406,16 @@ def _evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
     if cfg.data.get("images"):
         photos, described = load_folder(cfg.data.images, 64, 64), str(cfg.data.images)
     elif cfg.data.get("builtin_seed") is not None and int(cfg.data.builtin_seed) != BUILTIN_SEED:
-        photos = builtin_images(count=32, size=640, seed=int(cfg.data.builtin_seed))
-        described = f"built-in set, seed {int(cfg.data.builtin_seed)}"
+        seed = int(cfg.data.builtin_seed)
+        calibrated = tcfg.task.get("calibration", {}).get("builtin_seed")
+        if calibrated is not None and int(calibrated) == seed:
+            raise ConfigError(
+                f"data.builtin_seed={seed} is the built-in set the fusion was calibrated on "
+                "(task.calibration.builtin_seed): give another seed, or data.images=DIR"
+            )
+        count = int(cfg.data.get("builtin_count") or 32)
+        photos = builtin_images(count=count, size=int(tcfg.task.builtin_size), seed=seed)
+        described = f"built-in: {count} textures, seed {seed}"
     else:
         raise ConfigError(
             "the integrated evaluation needs images training never saw: give data.images=DIR "

@@ -297,12 +297,16 @@ def reconstruction_errors(
     return torch.cat(out).reshape(m, nq)
 
 
-def fixation_errors(reading: SweepReading, depths: torch.Tensor, geom: SweepGeometry) -> torch.Tensor:
+def fixation_errors(
+    reading: SweepReading, depths: torch.Tensor, geom: SweepGeometry, signed: bool = False
+) -> torch.Tensor:
     """``|q − q*|`` after the last action of every pair (eq. 2.16), ``(B, n_pairs)``, with ``q*`` the pair's target
-    (:meth:`SweepGeometry.target`: ``f·b/d`` sideways, px at the window's reference edge forward)."""
+    (:meth:`SweepGeometry.target`: ``f·b/d`` sideways, px at the window's reference edge forward); ``signed``:
+    ``q − q*`` (> 0: the eye went past the target)."""
     p = reading.trace.shape[1]
     target = torch.tensor([[float(geom.target(float(d), t)) for t in range(p)] for d in depths.tolist()])
-    return (reading.trace[..., -1] - target.reshape(-1, p)).abs()
+    error = reading.trace[..., -1] - target.reshape(-1, p)
+    return error if signed else error.abs()
 
 
 def sweep_center_range(

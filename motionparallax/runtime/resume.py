@@ -107,12 +107,24 @@ def _flat(cfg) -> dict:
     return out
 
 
+# Keys whose only role is to give another key its default (``${oc.select:task.X,...}``); that key is compared itself.
+# A run written before its task had one lacks it, and resumes as long as the key it feeds is unchanged.
+FORWARDING = {
+    "task.builtin_count": "data.builtin_count",
+    "task.feature_transform": "agent.feature_transform",
+    "task.integer_disparity": "data.integer_disparity",
+}
+
+
 def config_differences(old, new) -> list[str]:
-    """``key: old → new`` for every key that differs, except :data:`RESUME_FREE`."""
+    """``key: old → new`` for every key that differs, except :data:`RESUME_FREE` and a :data:`FORWARDING` key that one
+    side lacks."""
     a, b = _flat(old), _flat(new)
     diffs = []
     for k in sorted(set(a) | set(b)):
         if k in RESUME_FREE or k.startswith(("perturb.", "selfcal.")):
+            continue
+        if k in FORWARDING and (k not in a or k not in b):
             continue
         if a.get(k, "<absent>") != b.get(k, "<absent>"):
             diffs.append(f"{k}: {a.get(k, '<absent>')!r} → {b.get(k, '<absent>')!r}")

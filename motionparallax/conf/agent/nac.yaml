@@ -5,7 +5,7 @@ beta: 0.01                  # actor step
 xi: 0.01                    # average-reward step
 weight_decay: 0.01          # λ in θ ← θ(1 − βλ) + βw; 0 = the thesis' plain update
 feature_transform: ${oc.select:task.feature_transform,none}  # none | sqrt of the pooled activity: the task's choice
-                            # (vergence sqrt), else none
+                            # (vergence, looming sqrt), else none
 feature_scaling: standardize # standardize (running mean/var) | standardize_l2 | rms_l2 | l2 | none
 feature_rate: 0.001         # EMA rate of the running statistics
 feature_stats: all          # all: every view the policy acts on; onset: only each stimulus' first view

@@ -1,7 +1,7 @@
 # Shift source: the right eye sees the image shifted by the input disparity (thesis section 2.2).
 source: shift
 images: null            # folder of PNG/JPEG/TIFF images; null = the built-in procedural set
-builtin_count: ${oc.select:task.builtin_count,32}  # images in the built-in set: the task's choice (vergence 128), else 32
+builtin_count: ${oc.select:task.builtin_count,32}  # images in the built-in set: the task's choice (vergence, looming 128), else 32
 builtin_seed: 20150101  # the built-in set's own seed (another value: a fresh set of the same kind, e.g. to test on)
 builtin_size: ${task.builtin_size}  # their side in px: the task's choice (vergence 320, parallax 640)
 max_disparity: 10       # input disparities in [-max, max] px

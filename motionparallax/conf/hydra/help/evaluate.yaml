@@ -20,6 +20,7 @@ template: |-
     seed=12345               draws the trials' images, windows and depths
     data.images=DIR          a folder of images the agent never saw (null: as in training)
     data.builtin_seed=N      or a fresh built-in set (training's is 20150101)
+    data.builtin_count=N     ... of N textures (default: as many as training's)
     parallax.sweeps_per_depth=10   parallax: fresh sweeps per depth
     task=vergence|parallax|looming   optional: checked against the checkpoint's task
     threads=1 device=cpu
