@@ -64,6 +64,35 @@ def test_code_views_equals_retina_coder_and_learning_step(b, combine):
             assert (phi[picked] != before[s][picked]).any(1).all()
 
 
+@pytest.mark.parametrize("combine", ["concat", "sum"])
+def test_code_shared_codes_the_stacked_pairs(combine):
+    """Pairs sharing first views (uneven counts, a first view with none, one split across two groups of ~2048
+    patches) code as code_views codes the same pairs stacked — to float rounding, since the first half's
+    correlations are added, not part of one GEMM — and the fallback of encode_shared gives the same."""
+    from motionparallax.envs.vergence import encode_shared
+
+    retina, ref, nat = _models()
+    g = torch.Generator().manual_seed(5)
+    first = torch.rand(7, 128, 128, generator=g)
+    counts = torch.tensor([1, 27, 0, 3, 27, 2, 30])  # 90 pairs: four groups of 25 pairs of 81 patches
+    which = torch.repeat_interleave(torch.arange(7), counts)
+    second = torch.rand(len(which), 128, 128, generator=g)
+    coding = ops.CodingArgs.of(retina, nat, combine)
+    pooled, errors = ops.code_shared(first, second, which, coding)
+    want_pooled, want_errors = ops.code_views(torch.cat([first[which], second]).contiguous(), coding, False)
+    assert pooled.shape == want_pooled.shape and errors.shape == want_errors.shape == (90, 2)
+    torch.testing.assert_close(errors, want_errors, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(pooled, want_pooled, atol=2e-4, rtol=1e-4)
+    ref_pooled, ref_errors = encode_shared(retina, ref, combine, first, second, which)  # the modules' path
+    torch.testing.assert_close(errors, ref_errors, atol=1e-5, rtol=1e-4)
+    # torch's GEMM rounds otherwise than the operator's sum of halves: a near-tie pick can go to the other atom
+    # (here in one pair of 90), and the pooled activity of that pair differs
+    off = ~torch.isclose(pooled, ref_pooled, atol=2e-4, rtol=1e-4)
+    assert off.float().mean() < 1e-3 and off.any(1).float().mean() <= 0.02
+    with pytest.raises(RuntimeError, match="non-decreasing"):
+        ops.code_shared(first, second, which.flip(0).contiguous(), coding)
+
+
 def test_code_views_on_two_threads_equals_one():
     """With two threads the scales run side by side (B ≤ 4); the numbers are the same bits."""
     retina, _, a = _models()

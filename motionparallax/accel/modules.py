@@ -236,6 +236,20 @@ class NativeMultiScaleCoder(MultiScaleCoder):
             return ops.code_views(views, coding, learn)
         return None
 
+    def code_shared(
+        self, retina, first: torch.Tensor, second: torch.Tensor, which: torch.Tensor, combine: str
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        coding = self.coding(retina, combine)
+        if coding is None:
+            return None
+        s = retina.view_size
+        if not all(
+            v.dim() == 3 and v.shape[-1] == v.shape[-2] == s and v.dtype == torch.float32 and v.is_contiguous()
+            for v in (first, second)
+        ):
+            return None
+        return ops.code_shared(first, second, which.to(torch.long).contiguous(), coding)
+
 
 class NativeFeatureScaler(FeatureScaler):
     """:class:`~motionparallax.agent.features.FeatureScaler` whose :meth:`update` of ``(B, F)`` float32 CPU

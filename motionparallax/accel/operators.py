@@ -294,6 +294,16 @@ def code_views(views: torch.Tensor, coding: CodingArgs, learn: bool) -> tuple[to
     return _ops().code_views(views, *coding.flat(learn))
 
 
+def code_shared(
+    first: torch.Tensor, second: torch.Tensor, which: torch.Tensor, coding: CodingArgs
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pairs that share their first views, coded without learning: pair ``m`` is ``first[which[m]]`` (``(U, S, S)``)
+    with ``second[m]`` (``(M, S, S)``), ``which`` ``(M,)`` non-decreasing → pooled activity ``(M, F)`` and errors
+    ``(M, n_scales)``, what :func:`code_views` gives for the stacked pairs (to float rounding: each first view's
+    half of the correlations is computed once and added, so a pick on a near-tie can differ)."""
+    return _ops().code_shared(first, second, which, *coding.flat(False))
+
+
 def can_act(scaler, theta: torch.Tensor) -> bool:
     """Whether :func:`policy_sample` and :func:`nac_update` can run for this scaler and actor (CPU float32)."""
     mean = scaler.mean

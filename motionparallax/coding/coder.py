@@ -223,3 +223,11 @@ class MultiScaleCoder(nn.Module):
         pooled activity and errors), where an implementation does it in one call; None here: the modules'
         path runs (an accelerated coder of :mod:`motionparallax.accel` overrides it)."""
         return None
+
+    def code_shared(
+        self, retina, first: torch.Tensor, second: torch.Tensor, which: torch.Tensor, combine: str
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """What :func:`motionparallax.envs.vergence.encode_shared` computes (the pairs ``first[which[m]]`` with
+        ``second[m]``, no learning), where an implementation shares each first view's work among its pairs; None
+        here: the pairs are stacked and coded as any other (an accelerated coder overrides it)."""
+        return None

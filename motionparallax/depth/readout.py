@@ -23,7 +23,7 @@ import torch
 from motionparallax.coding.coder import MultiScaleCoder
 from motionparallax.coding.retina import Retina
 from motionparallax.envs.parallax import carry, first_view, pair_buffer, scaled_reach, second_view, window_range
-from motionparallax.envs.vergence import encode_views
+from motionparallax.envs.vergence import encode_shared, encode_views
 from motionparallax.sources.projection import Camera, SweepGeometry
 
 PAIRS = ("all", "one")
@@ -280,19 +280,29 @@ def reconstruction_errors(
     expansion when ``geometry`` moves forward); returns ``(M, Q)``."""
     geom = geometry if geometry is not None else LATERAL
     m, nq = shifts.shape
-    idx = first_index.repeat_interleave(nq)
-    xs = cx.repeat_interleave(nq)
-    ys = cy.repeat_interleave(nq)
+    # A chunk of whole windows with all their eye states: each window's first view is cut (and, where the coder
+    # shares it, coded) once for its nq second views (encode_shared).
+    per = max(1, chunk // max(1, nq))
     qs = shifts.reshape(-1)
     out = []
-    buf = pair_buffer(retina, min(chunk, idx.numel()), flat)
-    for i in range(0, idx.numel(), chunk):
-        sl = slice(i, i + chunk)
-        n = len(idx[sl])
-        pair = buf[: 2 * n]  # the last chunk: the buffer's first 2n views, still first views then second ones
-        first_view(geom, retina, flat, idx[sl], xs[sl], ys[sl], out=pair[:n])
-        second_view(geom, retina, flat, idx[sl], xs[sl], ys[sl], qs[sl], out=pair[n:])
-        _, err = encode_views(retina, coder, combine, pair, None)
+    firsts = flat.new_empty(min(per, m), retina.view_size, retina.view_size)
+    seconds = flat.new_empty(min(per, m) * nq, retina.view_size, retina.view_size)
+    for i in range(0, m, per):
+        j = min(m, i + per)
+        n = j - i
+        first = first_view(geom, retina, flat, first_index[i:j], cx[i:j], cy[i:j], out=firsts[:n])
+        second = second_view(
+            geom,
+            retina,
+            flat,
+            first_index[i:j].repeat_interleave(nq),
+            cx[i:j].repeat_interleave(nq),
+            cy[i:j].repeat_interleave(nq),
+            qs[i * nq : j * nq],
+            out=seconds[: n * nq],
+        )
+        which = torch.arange(n, device=flat.device).repeat_interleave(nq)
+        _, err = encode_shared(retina, coder, combine, first, second, which)
         out.append(err.sum(-1))
     return torch.cat(out).reshape(m, nq)
 

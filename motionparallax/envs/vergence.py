@@ -66,6 +66,24 @@ def encode_views(
     return pooled, errors
 
 
+def encode_shared(
+    retina: Retina,
+    coder: MultiScaleCoder,
+    combine: str,
+    first: torch.Tensor,
+    second: torch.Tensor,
+    which: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`encode_views` of the pairs ``first[which[m]]`` with ``second[m]`` (``(U, S, S)``, ``(M, S, S)``,
+    ``which`` ``(M,)`` non-decreasing), without learning: pooled activity ``(M, F)`` and errors ``(M, n_scales)``.
+    Many eye states of one window (the evidence of a sweep's reading) share their first view; where the coder can
+    (:meth:`MultiScaleCoder.code_shared`), that view's part of the coding is done once."""
+    shared = coder.code_shared(retina, first, second, which, combine)
+    if shared is not None:
+        return shared
+    return encode_views(retina, coder, combine, torch.cat([first[which], second], 0), None)
+
+
 class ActiveCodingMixin:
     """Shared by the vergence and parallax envs: views → patches → codes → observation and reward.
 

@@ -384,6 +384,175 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
     return {pooled, errors};
 }
 
+// reduced[v] = the whole pyramid of the (w × w) window at (off, off) of each of the V (S × S) views, on `threads`
+// threads: banded (pyramid()) for few views or narrow scales, else retina.reduce's two batched GEMMs (code_views'
+// rule, measured there).
+void reduce_views(const at::Tensor &views, const at::Tensor &A, int64_t off, int64_t w, int threads,
+                  at::Tensor &reduced) {
+    const int64_t V = views.size(0), S = views.size(1), r = A.size(0);
+    if (V <= 128 || w < 8 * r) {
+        const float *vp = views.data_ptr<float>(), *ap = A.data_ptr<float>();
+        float *rp = reduced.data_ptr<float>();
+        if (threads > 1 && V >= 8) {
+            at::parallel_for(0, V, 1, [&](int64_t v0, int64_t v1) {
+                std::vector<float> tmp(static_cast<size_t>(r * w));
+                pyramid(vp + v0 * S * S, ap, rp + v0 * r * r, v1 - v0, S, off, w, r, tmp.data());
+            });
+        } else {
+            std::vector<float> tmp(static_cast<size_t>(r * w));
+            pyramid(vp, ap, rp, V, S, off, w, r, tmp.data());
+        }
+        return;
+    }
+    at::Tensor win = views.narrow(1, off, w).narrow(2, off, w);
+    reduced.copy_(at::matmul(at::matmul(A, win), A.t()));
+}
+
+// Pairs that share their first views, coded as code_views codes them (no learning): pair m is first[which[m]]
+// with second[m], `which` (M,) non-decreasing (each first view's pairs together: the error of one window of
+// frame t at many eye states of frame t + 1).  retina.monocular normalises each eye's half of a patch on its
+// own, so a patch's correlations with the atoms are the sum of its halves' with the atoms' halves: each first
+// view's pyramid, patches and half of the correlations are computed once for its pairs, not once a pair.  The
+// sums of the two halves round differently from one GEMM over the whole patch (float32), so a pick on a
+// near-tie can differ from code_views'.  Returns pooled activity (M, F) and errors per scale (M, scales).
+std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at::Tensor &second,
+                                               const at::Tensor &which, at::TensorList pyramids, at::TensorList dicts,
+                                               at::TensorList grams, at::IntArrayRef windows, at::IntArrayRef strides,
+                                               int64_t patch, int64_t k, at::ArrayRef<double> lrs, bool learn,
+                                               bool concat) {
+    Span op(kOps);
+    check_f32(first, "first views");
+    check_f32(second, "second views");
+    TORCH_CHECK(!learn, "code_shared codes without learning");
+    TORCH_CHECK(first.dim() == 3 && second.dim() == 3 && first.size(1) == first.size(2) &&
+                    second.size(1) == first.size(1) && second.size(2) == first.size(2),
+                "first views (U, S, S) and second views (M, S, S) of one size");
+    TORCH_CHECK(which.device().is_cpu() && which.scalar_type() == at::kLong && which.is_contiguous() &&
+                    which.numel() == second.size(0),
+                "which must be a contiguous int64 CPU tensor, one first view per second view");
+    const int64_t U = first.size(0), M = second.size(0), S = first.size(1);
+    const int64_t n_scales = static_cast<int64_t>(dicts.size());
+    TORCH_CHECK(n_scales >= 1 && static_cast<int64_t>(pyramids.size()) == n_scales &&
+                    static_cast<int64_t>(grams.size()) == n_scales && static_cast<int64_t>(windows.size()) == n_scales &&
+                    static_cast<int64_t>(strides.size()) == n_scales,
+                "one pyramid, dictionary, Gram matrix, window and stride per scale");
+    const int64_t *wp = which.data_ptr<int64_t>();
+    for (int64_t m = 0; m < M; ++m)
+        TORCH_CHECK(wp[m] >= 0 && wp[m] < U && (m == 0 || wp[m] >= wp[m - 1]),
+                    "which must be non-decreasing indices of the first views");
+    const int64_t N = dicts[0].size(0);
+    const int threads = at::get_num_threads();
+    at::Tensor pooled = at::zeros({M, concat ? N * n_scales : N}, first.options());
+    at::Tensor errors = at::empty({M, n_scales}, first.options());
+    if (M == 0) return {pooled, errors};
+    float *pool_out = pooled.data_ptr<float>(), *err_out = errors.data_ptr<float>();
+    static thread_local Workspace ws;
+    for (int64_t s = 0; s < n_scales; ++s) {
+        const at::Tensor &A = pyramids[s], &dict = dicts[s], &gram = grams[s];
+        check_f32(A, "pyramid");
+        check_f32(dict, "dictionary");
+        check_f32(gram, "gram");
+        const int64_t w = windows[s], r = A.size(0), D = dict.size(1), half = D / 2;
+        TORCH_CHECK(dict.size(0) == N && gram.size(0) == N && gram.size(1) == N && A.size(1) == w && w <= S &&
+                        r >= patch && strides[s] >= 1 && D == 2 * patch * patch,
+                    "scale sizes do not fit together");
+        const int64_t off = (S - w) / 2;
+        const int64_t P = ((r - patch) / strides[s] + 1) * ((r - patch) / strides[s] + 1);
+        at::Tensor dict_first = dict.narrow(1, 0, half), dict_second = dict.narrow(1, half, half);
+        // Groups of pairs of about kChunkRows patches each: their correlations stay in cache for the picks.
+        const int64_t group = std::max<int64_t>(1, kChunkRows / P);
+        // Buffers of a whole group (a group's pairs span at most as many first views), one set per scale, kept
+        // from call to call: narrowed, never reallocated, within a call.
+        const int64_t cap = std::min(group, M);
+        const size_t base = static_cast<size_t>(s) * 12;
+        at::Tensor pair_buf = ws.get(base + 0, {2 * cap, r, r}, first.options());
+        at::Tensor reduced_buf = ws.get(base + 1, {cap, r, r}, first.options());
+        at::Tensor x_first_buf = ws.get(base + 2, {cap * P, D}, first.options());
+        at::Tensor corr_first_buf = ws.get(base + 3, {cap * P, N}, first.options());
+        at::Tensor self_buf = ws.get(base + 4, {2 * cap, r, r}, first.options());
+        at::Tensor x_buf = ws.get(base + 5, {cap * P, D}, first.options());
+        at::Tensor corr_buf = ws.get(base + 6, {cap * P, N}, first.options());
+        at::Tensor support_buf = ws.get(base + 7, {cap * P, k}, first.options().dtype(at::kInt));
+        at::Tensor value_buf = ws.get(base + 8, {cap * P, k}, first.options());
+        at::Tensor xsq_buf = ws.get(base + 9, {cap * P}, first.options());
+        at::Tensor rsq_buf = ws.get(base + 10, {cap * P}, first.options());
+        at::Tensor pool_buf = ws.get(base + 11, {cap, N}, first.options());
+        for (int64_t m0 = 0; m0 < M; m0 += group) {
+            const int64_t nm = std::min(group, M - m0), u0 = wp[m0], nu = wp[m0 + nm - 1] - u0 + 1;
+            at::Tensor pair = pair_buf.narrow(0, 0, 2 * nm);
+            at::Tensor reduced_first = reduced_buf.narrow(0, 0, nu);
+            {
+                Span time(kPyramid);
+                reduce_views(first.narrow(0, u0, nu), A, off, w, threads, reduced_first);
+                at::Tensor rs = pair.narrow(0, nm, nm);
+                reduce_views(second.narrow(0, m0, nm), A, off, w, threads, rs);
+            }
+            // The first views' patches (each paired with itself) and their halves' correlations, once a view.
+            at::Tensor x_first = x_first_buf.narrow(0, 0, nu * P);
+            at::Tensor corr_first = corr_first_buf.narrow(0, 0, nu * P);
+            {
+                at::Tensor self_pair = self_buf.narrow(0, 0, 2 * nu);
+                self_pair.narrow(0, 0, nu).copy_(reduced_first);
+                self_pair.narrow(0, nu, nu).copy_(reduced_first);
+                Span time(kPatches);
+                mp_patches(self_pair.data_ptr<float>(), x_first.data_ptr<float>(), nu, static_cast<int>(r),
+                           static_cast<int>(patch), static_cast<int>(strides[s]), static_cast<float>(kEps), threads);
+            }
+            {
+                Span time(kCorrelations);
+                at::mm_out(corr_first, x_first.narrow(1, 0, half), dict_first.t());
+            }
+            // Each pair's patches: its first view's reduced window beside its second view's.
+            {
+                const float *rf = reduced_first.data_ptr<float>();
+                float *dst = pair.data_ptr<float>();
+                for (int64_t m = 0; m < nm; ++m)
+                    std::copy(rf + (wp[m0 + m] - u0) * r * r, rf + (wp[m0 + m] - u0 + 1) * r * r, dst + m * r * r);
+            }
+            at::Tensor x = x_buf.narrow(0, 0, nm * P);
+            {
+                Span time(kPatches);
+                mp_patches(pair.data_ptr<float>(), x.data_ptr<float>(), nm, static_cast<int>(r),
+                           static_cast<int>(patch), static_cast<int>(strides[s]), static_cast<float>(kEps), threads);
+            }
+            at::Tensor corr = corr_buf.narrow(0, 0, nm * P);
+            {
+                Span time(kCorrelations);
+                at::mm_out(corr, x.narrow(1, half, half), dict_second.t());
+                const float *cf = corr_first.data_ptr<float>();
+                float *c = corr.data_ptr<float>();
+                for (int64_t m = 0; m < nm; ++m) {
+                    const float *src = cf + (wp[m0 + m] - u0) * P * N;
+                    float *row = c + m * P * N;
+                    for (int64_t i = 0; i < P * N; ++i) row[i] += src[i];
+                }
+            }
+            at::Tensor support = support_buf.narrow(0, 0, nm * P);
+            at::Tensor value = value_buf.narrow(0, 0, nm * P);
+            at::Tensor xsq = xsq_buf.narrow(0, 0, nm * P), rsq = rsq_buf.narrow(0, 0, nm * P);
+            at::Tensor pool = pool_buf.narrow(0, 0, nm);
+            int got;
+            {
+                Span time(kPicks);
+                got = mp_encode(corr.data_ptr<float>(), gram.data_ptr<float>(), dict.data_ptr<float>(),
+                                x.data_ptr<float>(), support.data_ptr<int32_t>(), value.data_ptr<float>(),
+                                xsq.data_ptr<float>(), rsq.data_ptr<float>(), pool.data_ptr<float>(), nm * P, P,
+                                static_cast<int>(N), static_cast<int>(D), static_cast<int>(k), threads);
+            }
+            TORCH_CHECK(got > 0, "the native kernel refused N=", N, ", D=", D, ", k=", k);
+            const float *xs = xsq.data_ptr<float>(), *rsp = rsq.data_ptr<float>(), *pl = pool.data_ptr<float>();
+            for (int64_t m = 0; m < nm; ++m) {  // eq. 2.3 per pair, and its pooled activity into its place
+                double e = 0.0;
+                for (int64_t p = 0; p < P; ++p) e += rsp[m * P + p] / (xs[m * P + p] + static_cast<float>(kEps));
+                err_out[(m0 + m) * n_scales + s] = static_cast<float>(e / static_cast<double>(P));
+                float *dst = pool_out + (m0 + m) * pooled.size(1) + (concat ? s * N : 0);
+                for (int64_t n = 0; n < N; ++n) dst[n] += pl[m * N + n];
+            }
+        }
+    }
+    return {pooled, errors};
+}
+
 // A pair of views of each of the B eyes, cropped from the (n, H, W) bank and coded as code_views does: the
 // first at (x0, y0) of image index, the second at x0 + shift of image second_index (sub-pixel in x, linearly
 // interpolated).  The shift source's binocular pair (envs/vergence.py) takes both from one image (the second
@@ -777,6 +946,9 @@ TORCH_LIBRARY(motionparallax, m) {
     m.def("code_views(Tensor views, Tensor[] pyramids, Tensor(a!)[] dicts, Tensor(b!)[] grams, int[] windows, int[] strides, "
           "int patch, int k, float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)");
     m.impl("code_views", c10::DispatchKey::CPU, TORCH_FN(code_views));
+    m.def("code_shared(Tensor first, Tensor second, Tensor which, Tensor[] pyramids, Tensor[] dicts, Tensor[] grams, "
+          "int[] windows, int[] strides, int patch, int k, float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)",
+          TORCH_FN(code_shared));
     m.def("code_pairs(Tensor images, Tensor index, Tensor second_index, Tensor x0, Tensor y0, Tensor shift, int view, "
           "float[] forward, Tensor[] pyramids, Tensor(a!)[] dicts, Tensor(b!)[] grams, int[] windows, int[] strides, int patch, int k, "
           "float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)", TORCH_FN(code_pairs));
