@@ -286,6 +286,29 @@ def test_a_map_keeps_points_at_its_own_threshold(small_estimator, small_images):
     assert below.any() and np.isfinite(strict.depth_m).sum() == 64 * 64 * (has & ~below).sum()
 
 
+def test_a_map_scans_only_the_points_that_can_reach_its_threshold(small_estimator, small_images):
+    """A point whose confidence without its uniqueness (confidence_bound) stays below the map's threshold is not
+    scanned over the plausible range: its confidence is that bound, flagged in point_bounded; every other point's
+    confidence, every depth and every keep decision is what the full evidence (threshold 0: all scanned) gives."""
+    est = small_estimator
+    frames = list(_sweep(est, small_images))
+    full = est.depth_map(frames, step=16, threshold=0.0)
+    bounds = est.depth_map(frames, step=16, threshold=1.01)  # no point can reach it: every confidence a bound
+    has = np.isfinite(full.point_depth_m)
+    live = has & (bounds.point_confidence > 0)  # the others are gated to 0 (out of the calibrated range): not coded
+    assert not full.point_bounded.any() and (bounds.point_bounded == live).all() and live.sum() >= 8
+    assert (bounds.point_confidence[has] >= full.point_confidence[has] - 1e-6).all()
+    thr = float(np.median(bounds.point_confidence[live]))
+    m = est.depth_map(frames, step=16, threshold=thr)
+    np.testing.assert_array_equal(m.point_depth_m, full.point_depth_m)
+    bounded = live & (bounds.point_confidence < thr)
+    np.testing.assert_array_equal(m.point_bounded, bounded)
+    assert bounded.any() and (has & ~bounded).any()
+    np.testing.assert_allclose(m.point_confidence[has & ~bounded], full.point_confidence[has & ~bounded], atol=1e-4)
+    np.testing.assert_allclose(m.point_confidence[bounded], bounds.point_confidence[bounded], atol=1e-6)
+    np.testing.assert_array_equal(m.point_confidence[has] >= thr, full.point_confidence[has] >= thr)
+
+
 def test_depth_map_refuses_bad_input(small_estimator, small_images):
     est = small_estimator
     frames = list(_sweep(est, small_images))

@@ -3,7 +3,9 @@
 
 The sweep mode runs :meth:`motionparallax.depth.estimator.DepthEstimator.depth_map` and writes ``depth.npy``,
 ``confidence.npy``, ``depth.png``, ``confidence.png`` and ``summary.json``; with ``gt`` (a ``.npy`` of depths in
-metres in the first frame's pixels, NaN or ≤ 0 = unknown) it scores the map (:func:`depth_metrics`).
+metres in the first frame's pixels, NaN or ≤ 0 = unknown) it scores the map (:func:`depth_metrics`).  Below the
+map's ``threshold`` a confidence may be an upper bound (``SweepDepthMap.point_bounded``; ``summary.json``'s
+``bounded_points``): for another cut, run it again with that ``threshold``.
 The stereo mode:
 
 Runs :meth:`motionparallax.depth.disparity.VergenceAgent.disparity_map` on a rectified pair and writes
@@ -179,6 +181,7 @@ def run_sweep_depthmap(cfg: DictConfig) -> dict:
         "step": m.step,
         "points": int(len(m.points)),
         "threshold": m.threshold,
+        "bounded_points": int(m.point_bounded.sum()),
         "seconds": seconds,
         "coverage": m.coverage,
     }

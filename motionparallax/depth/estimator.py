@@ -16,7 +16,9 @@ from motionparallax.depth.calibration import sweep_settings
 from motionparallax.depth.head import DepthHead
 from motionparallax.depth.readout import sweep_center_range, track_sweeps
 from motionparallax.depth.sweep_confidence import (
+    confidence_bound,
     confidence_from_evidence,
+    in_calibrated_range,
     q_range,
     sweep_evidence,
     sweep_threshold,
@@ -49,7 +51,10 @@ class SweepDepthMap:
     """A sweep's depth map in its first frame's pixels: ``depth_m`` and ``confidence`` are ``(H, W)`` float32, each
     pixel its grid cell's estimate, NaN where there is none (its windows do not fit in the frames) or, in
     ``depth_m``, where the confidence is below ``threshold``.  ``points`` ``(N, 2)``: the grid points (x, y) that
-    were fixated, with their ``point_depth_m`` and ``point_confidence`` (NaN: no estimate)."""
+    were fixated, with their ``point_depth_m`` and ``point_confidence`` (NaN: no estimate).  ``point_bounded``
+    ``(N,)`` bool: where ``point_confidence`` is only an upper bound, below ``threshold`` (the map does not scan the
+    plausible range of a point whose confidence cannot reach it); to cut at a lower threshold, make the map with
+    that ``threshold``, not by cutting ``point_confidence``."""
 
     depth_m: np.ndarray
     confidence: np.ndarray
@@ -58,6 +63,7 @@ class SweepDepthMap:
     point_confidence: np.ndarray
     step: int
     threshold: float
+    point_bounded: np.ndarray
 
     @property
     def coverage(self) -> float:
@@ -245,12 +251,15 @@ class DepthEstimator:
         # maps 4–10 % of the kept points off by > 10 cm, against 0.2 % unrefined (docs/sweep_maps.md).
         settings = self.settings | {"refine": "none"}
         reading = track_sweeps(stack, centers, self.retina, self.coder, self.agent, sweep=sweep, **settings)
-        depth, conf, _ = self._evidence_and_confidence(stack, centers, reading, sweep)
+        depth = self.head(reading.shift.reshape(-1, 1).to(self.device)).reshape(-1).cpu()
+        conf, bounded = self._map_confidence(stack, centers, reading, sweep, depth, thr)
         point_depth = np.full(len(pts), np.nan, np.float32)
         point_conf = np.full(len(pts), np.nan, np.float32)
+        point_bounded = np.zeros(len(pts), bool)
         ok = ~reading.clamped.numpy()
         point_depth[sel[ok]] = depth.numpy()[ok]
         point_conf[sel[ok]] = conf.numpy()[ok]
+        point_bounded[sel[ok]] = bounded.numpy()[ok]
         nx, ny = w // step, h // step
         cell_depth = np.where(point_conf >= thr, point_depth, np.nan).reshape(ny, nx)
         cell_conf = point_conf.reshape(ny, nx)
@@ -259,7 +268,50 @@ class DepthEstimator:
         up = np.ones((step, step), np.float32)
         depth_map[: ny * step, : nx * step] = np.kron(cell_depth, up)
         conf_map[: ny * step, : nx * step] = np.kron(cell_conf, up)
-        return SweepDepthMap(depth_map, conf_map, pts.astype(np.float32), point_depth, point_conf, int(step), thr)
+        return SweepDepthMap(
+            depth_map, conf_map, pts.astype(np.float32), point_depth, point_conf, int(step), thr, point_bounded
+        )
+
+    def _map_confidence(self, stack, centers, reading, sweep, depth, threshold: float):
+        """A map's confidences ``(B,)`` and where each is only an upper bound ``(B,)`` bool.  Most of a map's cost
+        after the fixations is this evidence (the coder's error at 9 offsets and over the plausible range, a pair of
+        a point), so it codes only what can change a decision: points the confidence gates to 0 (windows moved to
+        stay in the frames, a reading outside the calibrated range) are not coded at all, and the plausible range
+        is scanned only where the confidence without its uniqueness (:func:`confidence_bound`) reaches
+        ``threshold``; elsewhere that bound, below the threshold, stands in for the confidence."""
+        s = self.settings
+        qr = q_range(self.cfg.task, self.geometry)
+        conf = torch.zeros(len(depth))
+        bounded = torch.zeros(len(depth), dtype=torch.bool)
+        live = (~reading.clamped.cpu() & in_calibrated_range(reading.shift.cpu(), qr)).nonzero().reshape(-1)
+        if len(live) == 0:
+            return conf, bounded
+        sub, sub_depth = reading.select(live), depth[live]
+        scanned = {}
+
+        def scan_where(ev):
+            scanned["mask"] = (confidence_bound(ev, sub_depth, self.geometry) >= threshold).to(ev.vertex_px.device)
+            return scanned["mask"]
+
+        ev = sweep_evidence(
+            stack,
+            centers[live],
+            sub,
+            self.retina,
+            self.coder,
+            combine=s["combine"],
+            max_shift=s["max_shift"],
+            q_range=qr,
+            average_from=s["average_from"],
+            sweep=sweep[live],
+            geometry=self.geometry,
+            scan_where=scan_where,
+        )
+        mask = scanned["mask"].cpu()
+        exact = confidence_from_evidence(ev, sub_depth, self.geometry)
+        conf[live] = torch.where(mask, exact, confidence_bound(ev, sub_depth, self.geometry))
+        bounded[live] = ~mask
+        return conf, bounded
 
 
 def sweep_depth_map(estimator: DepthEstimator, frames, step: int = 16, threshold: float | None = None):

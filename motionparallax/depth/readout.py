@@ -78,6 +78,10 @@ class SweepReading:
 
     FIELDS = ("shift", "pair_shift", "trace", "pair_x", "clamped", "pair_y")
 
+    def select(self, index: torch.Tensor) -> SweepReading:
+        """The readings of the eyes ``index`` (a long or bool tensor)."""
+        return SweepReading(*(None if (v := getattr(self, f)) is None else v[index] for f in self.FIELDS))
+
     @classmethod
     def cat(cls, parts: list[SweepReading]) -> SweepReading:
         """The readings of several batches as one (on the CPU)."""

@@ -104,11 +104,15 @@ def sweep_evidence(
     guard: float = 3.0,
     scan_step: float = 2.0,
     margin: float = 4.0,
+    scan_where=None,
 ) -> SweepEvidence:
     """The evidence of :class:`SweepEvidence` for ``reading`` (a :class:`SweepReading` of ``frames``/``centers``
     as :func:`track_sweeps` was given them, with the same ``geometry``); ``q_range``: the ``q`` of the depth head's
     farthest and nearest calibrated depths (px; forward, of the first pair: a pair ``t``'s offsets and scan are
-    taken about its own state, :meth:`~motionparallax.sources.projection.SweepGeometry.from_first`)."""
+    taken about its own state, :meth:`~motionparallax.sources.projection.SweepGeometry.from_first`).
+    ``scan_where``: ``None`` (every sweep's plausible range is scanned), or a function of the evidence without the
+    scan (its ``ambiguity`` fields NaN) → ``(B,)`` bool, the sweeps to scan; the others keep NaN ambiguities (a
+    depth map skips the scan of points whose confidence cannot reach its threshold, :func:`confidence_bound`)."""
     geom = geometry if geometry is not None else LATERAL
     n, k, h, w = frames.shape
     dev = frames.device
@@ -130,10 +134,8 @@ def sweep_evidence(
     if not (off == 0).any():
         raise ValueError("offsets must contain 0 (the reading itself)")
     no = off.numel()
-    scan_q = scan_t.unsqueeze(0).expand(b, -1, -1).reshape(b * p, -1).clamp(0, max_shift)
-    shifts = torch.cat([(q + off).clamp(0, max_shift), scan_q], 1).reshape(b, p, -1)
-    e = pair_errors(frames, reading, shifts, retina, coder, combine, geometry=geom, sweep=sweep, centers=centers)
-    local, scan = e[..., :no], e[..., no:]
+    shifts = (q + off).clamp(0, max_shift).reshape(b, p, -1)
+    local = pair_errors(frames, reading, shifts, retina, coder, combine, geometry=geom, sweep=sweep, centers=centers)
     e0 = local[..., int((off == 0).nonzero()[0])].clamp_min(1e-8)
     # Least-squares parabola e ≈ a·δ² + c·δ + e_c over the offsets: a/e0 is the sharpness of the minimum.
     basis = torch.stack([off.pow(2), off, torch.ones_like(off)], 1)  # (O, 3)
@@ -143,6 +145,52 @@ def sweep_evidence(
     offset = off[best].abs().median(1).values
     # The minimum to a fraction of a pixel: the vertex of the parabola through the lowest e and its neighbours.
     vertex = parabola_vertex(local, off).abs().median(1).values
+    spread = pair_q.std(1, unbiased=False) if p > 1 else torch.zeros(b, device=dev)
+    jitter = reading.trace[..., average_from:].to(dev).std(-1, unbiased=False).mean(1)
+    win = first_view(geom, retina, flat, sweep * k, cx[:, 0], cy[:, 0])
+    texture = win.reshape(b, -1).std(-1)
+    qs = reading.shift.to(dev)
+    in_range = in_calibrated_range(qs, q_range, margin)
+    nan = torch.full((b,), float("nan"), device=dev)
+    ambiguity, amb_median, amb_joint = nan.clone(), nan.clone(), nan.clone()
+    evidence = SweepEvidence(spread, jitter, sharp, offset, ambiguity, texture, in_range, amb_median, amb_joint, vertex)
+    todo = torch.ones(b, dtype=torch.bool, device=dev) if scan_where is None else scan_where(evidence).to(dev)
+    if bool(todo.any()):
+        sel = todo.nonzero().reshape(-1)
+        ambiguity[sel], amb_median[sel], amb_joint[sel] = _scan(
+            frames,
+            None if centers is None else centers[sel.to(centers.device)],
+            reading.select(sel.cpu()),
+            sweep[sel],
+            pair_q[sel],
+            e0[sel],
+            grid,
+            scan_t,
+            retina,
+            coder,
+            combine,
+            geom,
+            max_shift,
+            guard,
+        )
+    return SweepEvidence(*(getattr(evidence, f).cpu() for f in SweepEvidence.FIELDS))
+
+
+def in_calibrated_range(shift: torch.Tensor, q_range: tuple[float, float], margin: float = 4.0) -> torch.Tensor:
+    """Whether each reading ``shift`` (px, of the first pair) lies within the depth head's calibrated ``q_range``,
+    ± ``margin`` px: :attr:`SweepEvidence.in_range`."""
+    return (shift >= float(q_range[0]) - margin) & (shift <= float(q_range[1]) + margin)
+
+
+def _scan(frames, centers, reading, sweep, pair_q, e0, grid, scan_t, retina, coder, combine, geom, max_shift, guard):
+    """The ambiguities of :class:`SweepEvidence` (worst pair, median pair, the pairs together) of the sweeps of
+    ``reading``: ``e`` over the plausible range ``grid`` (pair 0's q; ``scan_t``: as each pair's own), against
+    ``e0``, ``e`` at each pair's reading."""
+    b, p = pair_q.shape
+    scan_q = scan_t.unsqueeze(0).expand(b, -1, -1).clamp(0, max_shift)
+    scan = pair_errors(
+        frames, reading, scan_q.contiguous(), retina, coder, combine, geometry=geom, sweep=sweep, centers=centers
+    )
     far = (grid.view(1, 1, -1) - pair_q.unsqueeze(-1)).abs() >= guard
     e_far = torch.where(far, scan, torch.full_like(scan, float("inf"))).min(-1).values
     pair_amb = e0 / e_far.clamp_min(1e-8)  # (B, P)
@@ -156,24 +204,7 @@ def sweep_evidence(
     e_far_joint = torch.where(far_joint, scan_joint, torch.full_like(scan_joint, float("inf"))).min(-1).values
     amb_joint = e0.sum(1) / e_far_joint.clamp_min(1e-8)
     amb_joint = torch.where(torch.isfinite(amb_joint), amb_joint, torch.zeros_like(amb_joint))
-    spread = pair_q.std(1, unbiased=False) if p > 1 else torch.zeros(b, device=dev)
-    jitter = reading.trace[..., average_from:].to(dev).std(-1, unbiased=False).mean(1)
-    win = first_view(geom, retina, flat, sweep * k, cx[:, 0], cy[:, 0])
-    texture = win.reshape(b, -1).std(-1)
-    qs = reading.shift.to(dev)
-    in_range = (qs >= lo) & (qs <= hi)
-    return SweepEvidence(
-        spread.cpu(),
-        jitter.cpu(),
-        sharp.cpu(),
-        offset.cpu(),
-        ambiguity.cpu(),
-        texture.cpu(),
-        in_range.cpu(),
-        amb_median.cpu(),
-        amb_joint.cpu(),
-        vertex.cpu(),
-    )
+    return ambiguity, amb_median, amb_joint
 
 
 def q_range(task_cfg, geom) -> tuple[float, float]:
@@ -199,12 +230,29 @@ def confidence_from_evidence(
     disagreement of the pairs, the policy's unrest and the sub-pixel distance from the reading to the minimum of
     ``e``, in metres at the estimated depth; ``σ₀`` = 1 cm.  0 for a reading outside the calibrated range or of
     windows that had to be moved to stay in the frames."""
+    unique = ((1.0 - ev.ambiguity_joint.cpu()) / unique_margin).clamp(0.0, 1.0)
+    return _gated(unique / _spread_term(ev, depth, geom, sigma0_m), ev, clamped)
+
+
+def confidence_bound(
+    ev: SweepEvidence, depth: torch.Tensor, geom, clamped: torch.Tensor | None = None, sigma0_m: float = 0.01
+) -> torch.Tensor:
+    """The confidence of :func:`confidence_from_evidence` without its uniqueness ``u ≤ 1`` — ``1 / (1 + σ_d/σ₀)``
+    with the same gates: an upper bound that needs no scan of the plausible range (NaN ambiguities are fine)."""
+    return _gated(1.0 / _spread_term(ev, depth, geom, sigma0_m), ev, clamped)
+
+
+def _spread_term(ev: SweepEvidence, depth: torch.Tensor, geom, sigma0_m: float) -> torch.Tensor:
+    """``1 + σ_d/σ₀`` of :func:`confidence_from_evidence`."""
     d = depth.detach().cpu().clamp_min(1e-3)
     dd_dq = geom.depth_per_px(d)  # |∂d/∂q|, m per px
-    sigma_q = torch.sqrt(ev.pair_spread_px.pow(2) + ev.jitter_px.pow(2) + ev.vertex_px.pow(2))
-    unique = ((1.0 - ev.ambiguity_joint) / unique_margin).clamp(0.0, 1.0)
-    conf = unique / (1.0 + dd_dq * sigma_q / sigma0_m)
-    conf = torch.where(ev.in_range, conf, torch.zeros_like(conf))
+    sigma_q = torch.sqrt(ev.pair_spread_px.pow(2) + ev.jitter_px.pow(2) + ev.vertex_px.pow(2)).cpu()
+    return 1.0 + dd_dq * sigma_q / sigma0_m
+
+
+def _gated(conf: torch.Tensor, ev: SweepEvidence, clamped: torch.Tensor | None) -> torch.Tensor:
+    """0 for a reading outside the calibrated range or of windows that had to be moved."""
+    conf = torch.where(ev.in_range.cpu(), conf, torch.zeros_like(conf))
     if clamped is not None:
         conf = torch.where(clamped.cpu(), torch.zeros_like(conf), conf)
     return conf
