@@ -74,7 +74,8 @@ def test_code_shared_codes_the_stacked_pairs(combine):
     retina, ref, nat = _models()
     g = torch.Generator().manual_seed(5)
     first = torch.rand(7, 128, 128, generator=g)
-    counts = torch.tensor([1, 27, 0, 3, 27, 2, 30])  # 90 pairs: four groups of 25 pairs of 81 patches
+    # 90 pairs in four groups of 25 pairs of 81 patches; first views with no pair, one in the middle of a group
+    counts = torch.tensor([1, 27, 0, 3, 27, 2, 30])
     which = torch.repeat_interleave(torch.arange(7), counts)
     second = torch.rand(len(which), 128, 128, generator=g)
     coding = ops.CodingArgs.of(retina, nat, combine)
@@ -89,6 +90,11 @@ def test_code_shared_codes_the_stacked_pairs(combine):
     # (here in one pair of 90), and the pooled activity of that pair differs
     off = ~torch.isclose(pooled, ref_pooled, atol=2e-4, rtol=1e-4)
     assert off.float().mean() < 1e-3 and off.any(1).float().mean() <= 0.02
+    # gaps: most first views have no pair (a group spans more first views than it has pairs)
+    sparse = torch.tensor([0, 0, 3, 6, 6, 6])
+    got = ops.code_shared(first, second[:6].contiguous(), sparse, coding)[1]
+    want = ops.code_views(torch.cat([first[sparse], second[:6]]).contiguous(), coding, False)[1]
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-4)
     with pytest.raises(RuntimeError, match="non-decreasing"):
         ops.code_shared(first, second, which.flip(0).contiguous(), coding)
 

@@ -464,6 +464,7 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
         // Buffers of a whole group (a group's pairs span at most as many first views), one set per scale, kept
         // from call to call: narrowed, never reallocated, within a call.
         const int64_t cap = std::min(group, M);
+        std::vector<int64_t> uniq, slot(static_cast<size_t>(cap));
         const size_t base = static_cast<size_t>(s) * 12;
         at::Tensor pair_buf = ws.get(base + 0, {2 * cap, r, r}, first.options());
         at::Tensor reduced_buf = ws.get(base + 1, {cap, r, r}, first.options());
@@ -478,12 +479,22 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
         at::Tensor rsq_buf = ws.get(base + 10, {cap * P}, first.options());
         at::Tensor pool_buf = ws.get(base + 11, {cap, N}, first.options());
         for (int64_t m0 = 0; m0 < M; m0 += group) {
-            const int64_t nm = std::min(group, M - m0), u0 = wp[m0], nu = wp[m0 + nm - 1] - u0 + 1;
+            const int64_t nm = std::min(group, M - m0);
+            // The group's distinct first views (which is sorted: runs of one index), and each pair's among them.
+            uniq.clear();
+            for (int64_t m = 0; m < nm; ++m) {
+                if (uniq.empty() || uniq.back() != wp[m0 + m]) uniq.push_back(wp[m0 + m]);
+                slot[m] = static_cast<int64_t>(uniq.size()) - 1;
+            }
+            const int64_t nu = static_cast<int64_t>(uniq.size());
+            const bool contiguous = uniq.back() - uniq.front() + 1 == nu;
+            at::Tensor firsts = contiguous ? first.narrow(0, uniq.front(), nu)
+                                           : first.index_select(0, at::tensor(uniq, which.options()));
             at::Tensor pair = pair_buf.narrow(0, 0, 2 * nm);
             at::Tensor reduced_first = reduced_buf.narrow(0, 0, nu);
             {
                 Span time(kPyramid);
-                reduce_views(first.narrow(0, u0, nu), A, off, w, threads, reduced_first);
+                reduce_views(firsts, A, off, w, threads, reduced_first);
                 at::Tensor rs = pair.narrow(0, nm, nm);
                 reduce_views(second.narrow(0, m0, nm), A, off, w, threads, rs);
             }
@@ -507,7 +518,7 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
                 const float *rf = reduced_first.data_ptr<float>();
                 float *dst = pair.data_ptr<float>();
                 for (int64_t m = 0; m < nm; ++m)
-                    std::copy(rf + (wp[m0 + m] - u0) * r * r, rf + (wp[m0 + m] - u0 + 1) * r * r, dst + m * r * r);
+                    std::copy(rf + slot[m] * r * r, rf + (slot[m] + 1) * r * r, dst + m * r * r);
             }
             at::Tensor x = x_buf.narrow(0, 0, nm * P);
             {
@@ -522,7 +533,7 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
                 const float *cf = corr_first.data_ptr<float>();
                 float *c = corr.data_ptr<float>();
                 for (int64_t m = 0; m < nm; ++m) {
-                    const float *src = cf + (wp[m0 + m] - u0) * P * N;
+                    const float *src = cf + slot[m] * P * N;
                     float *row = c + m * P * N;
                     for (int64_t i = 0; i < P * N; ++i) row[i] += src[i];
                 }
