@@ -16,7 +16,7 @@ from motionparallax.depth.sweep_confidence import (
     sparsification,
 )
 from motionparallax.runtime.schema import ConfigError
-from motionparallax.sources.images import ImageError
+from motionparallax.sources.images import ImageError, builtin_images
 from motionparallax.sources.projection import (
     Camera,
     SceneObject,
@@ -303,6 +303,9 @@ def test_a_map_scans_only_the_points_that_can_reach_its_threshold(small_estimato
     np.testing.assert_array_equal(m.point_depth_m, full.point_depth_m)
     bounded = live & (bounds.point_confidence < thr)
     np.testing.assert_array_equal(m.point_bounded, bounded)
+    i = int(np.flatnonzero(bounded)[0])  # the (H, W) mask: each pixel its cell's flag
+    x, y = m.points[i]
+    assert m.bounded[int(y), int(x)] and m.bounded.sum() == 16 * 16 * bounded.sum()
     assert bounded.any() and (has & ~bounded).any()
     np.testing.assert_allclose(m.point_confidence[has & ~bounded], full.point_confidence[has & ~bounded], atol=1e-4)
     np.testing.assert_allclose(m.point_confidence[bounded], bounds.point_confidence[bounded], atol=1e-6)
@@ -348,6 +351,7 @@ def test_evaluation_reports_kept_metrics_and_maps(tmp_path, compose):
     from hydra import compose as hcompose
     from hydra import initialize_config_dir
 
+    from motionparallax.apps.depthmap import run_depthmap
     from motionparallax.apps.evaluate import run_evaluation
     from motionparallax.apps.train import run_training
     from motionparallax.runtime.cli import CONF_DIR
@@ -386,6 +390,21 @@ def test_evaluation_reports_kept_metrics_and_maps(tmp_path, compose):
             ],
         )
         mm = run_evaluation(maps, tmp_path / "maps")
+        # the app on a sweep's frames: the maps, and where a confidence is only a bound
+        est = DepthEstimator.from_checkpoint(tmp_path / "run")
+        frames = ShiftSweeps(builtin_images(2, 200, seed=4), est.geometry).new_scene(1.4, np.random.default_rng(0))
+        for i, f in enumerate(frames):
+            cv2.imwrite(str(tmp_path / f"f{i}.png"), np.clip(np.asarray(f) * 255, 0, 255).astype(np.uint8))
+        dm = hcompose(
+            "depthmap",
+            [f"checkpoint={tmp_path / 'run'}", f"frames={tmp_path / 'f*.png'}", f"out={tmp_path / 'dm'}", "step=64"],
+        )
+        summary = run_depthmap(dm)
+    bounded = np.load(tmp_path / "dm" / "bounded.npy")
+    conf = np.load(tmp_path / "dm" / "confidence.npy")
+    assert bounded.shape == conf.shape == np.load(tmp_path / "dm" / "depth.npy").shape and bounded.dtype == bool
+    assert summary["bounded_points"] * 64 * 64 == bounded.sum()
+    assert (conf[bounded] < summary["threshold"]).all()
     assert m["depth_confidence_threshold"] == 0.2 and m["n_sweeps"] == {"training": 11, "random": 6}
     for key in ("depth_kept_fraction", "depth_random_kept_fraction"):
         assert 0.0 <= m[key] <= 1.0

@@ -4,8 +4,8 @@
 The sweep mode runs :meth:`motionparallax.depth.estimator.DepthEstimator.depth_map` and writes ``depth.npy``,
 ``confidence.npy``, ``depth.png``, ``confidence.png`` and ``summary.json``; with ``gt`` (a ``.npy`` of depths in
 metres in the first frame's pixels, NaN or ≤ 0 = unknown) it scores the map (:func:`depth_metrics`).  Below the
-map's ``threshold`` a confidence may be an upper bound (``SweepDepthMap.point_bounded``; ``summary.json``'s
-``bounded_points``): for another cut, run it again with that ``threshold``.
+map's ``threshold`` a confidence may be an upper bound (``SweepDepthMap.point_bounded``; ``bounded.npy``, ``H × W``
+bool, and ``summary.json``'s ``bounded_points``): for another cut, run it again with that ``threshold``.
 The stereo mode:
 
 Runs :meth:`motionparallax.depth.disparity.VergenceAgent.disparity_map` on a rectified pair and writes
@@ -172,6 +172,7 @@ def run_sweep_depthmap(cfg: DictConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     _save_npy(out / "depth.npy", m.depth_m)
     _save_npy(out / "confidence.npy", m.confidence)
+    _save_npy(out / "bounded.npy", m.bounded)
     plot_map(m.depth_m, out / "depth.png", "depth (m)", "m", "viridis_r")
     plot_map(m.confidence, out / "confidence.png", "confidence", "confidence", "magma")
     summary = {

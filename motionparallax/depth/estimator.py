@@ -66,6 +66,15 @@ class SweepDepthMap:
     point_bounded: np.ndarray
 
     @property
+    def bounded(self) -> np.ndarray:
+        """``(H, W)`` bool: the pixels whose ``confidence`` is only an upper bound (their cell's ``point_bounded``)."""
+        h, w = self.depth_m.shape
+        nx, ny, s = w // self.step, h // self.step, self.step
+        out = np.zeros((h, w), bool)
+        out[: ny * s, : nx * s] = self.point_bounded.reshape(ny, nx).repeat(s, 0).repeat(s, 1)
+        return out
+
+    @property
     def coverage(self) -> float:
         """The fraction of pixels with a kept estimate."""
         return float(np.isfinite(self.depth_m).mean())
@@ -230,8 +239,9 @@ class DepthEstimator:
     def depth_map(self, frames, step: int = 16, threshold: float | None = None) -> SweepDepthMap:
         """Depth of every ``step``-th point of the first frame: the eye fixates all the grid's points through the
         sweep at once (one batched :func:`track_sweeps` over points sharing the frames; the readings are not
-        refined), each reading gets its confidence, and every pixel takes its cell's estimate (NaN: no estimate,
-        or one below ``threshold``, default :attr:`map_threshold`).  Points whose windows cannot stay in the frames
+        refined), each reading gets its confidence (below ``threshold`` possibly only an upper bound:
+        :attr:`SweepDepthMap.point_bounded`), and every pixel takes its cell's estimate (NaN: no estimate, or one
+        below ``threshold``, default :attr:`map_threshold`).  Points whose windows cannot stay in the frames
         through the sweep (the left part of the first frame, which the sweep's later frames no longer see, and a
         window's half at the top and bottom) have no estimate."""
         stack = self._stack(frames)

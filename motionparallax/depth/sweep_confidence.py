@@ -111,8 +111,9 @@ def sweep_evidence(
     farthest and nearest calibrated depths (px; forward, of the first pair: a pair ``t``'s offsets and scan are
     taken about its own state, :meth:`~motionparallax.sources.projection.SweepGeometry.from_first`).
     ``scan_where``: ``None`` (every sweep's plausible range is scanned), or a function of the evidence without the
-    scan (its ``ambiguity`` fields NaN) → ``(B,)`` bool, the sweeps to scan; the others keep NaN ambiguities (a
-    depth map skips the scan of points whose confidence cannot reach its threshold, :func:`confidence_bound`)."""
+    scan (its ``ambiguity`` fields NaN; on the frames' device) → ``(B,)`` bool, the sweeps to scan; the others keep
+    NaN ambiguities (a depth map skips the scan of points whose confidence cannot reach its threshold,
+    :func:`confidence_bound`)."""
     geom = geometry if geometry is not None else LATERAL
     n, k, h, w = frames.shape
     dev = frames.device

@@ -412,7 +412,8 @@ void reduce_views(const at::Tensor &views, const at::Tensor &A, int64_t off, int
 // with second[m], `which` (M,) non-decreasing (each first view's pairs together: the error of one window of
 // frame t at many eye states of frame t + 1).  retina.monocular normalises each eye's half of a patch on its
 // own, so a patch's correlations with the atoms are the sum of its halves' with the atoms' halves: each first
-// view's pyramid, patches and half of the correlations are computed once for its pairs, not once a pair.  The
+// view's pyramid and half of the correlations are computed once for its pairs in a group of ~kChunkRows
+// patches, not once a pair (its patches are still cut beside each second view's, a small part of the cost).  The
 // sums of the two halves round differently from one GEMM over the whole patch (float32), so a pick on a
 // near-tie can differ from code_views'.  Returns pooled activity (M, F) and errors per scale (M, scales).
 std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at::Tensor &second,
@@ -463,14 +464,13 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
         const int64_t group = std::max<int64_t>(1, kChunkRows / P);
         // Buffers of a whole group (a group's pairs span at most as many first views), one set per scale, kept
         // from call to call: narrowed, never reallocated, within a call.
-        const int64_t cap = std::min(group, M);
+        const int64_t cap = group;  // a whole group's size, so that a short call does not reallocate
         std::vector<int64_t> uniq, slot(static_cast<size_t>(cap));
         const size_t base = static_cast<size_t>(s) * 12;
         at::Tensor pair_buf = ws.get(base + 0, {2 * cap, r, r}, first.options());
         at::Tensor reduced_buf = ws.get(base + 1, {cap, r, r}, first.options());
-        at::Tensor x_first_buf = ws.get(base + 2, {cap * P, D}, first.options());
+        at::Tensor x_first_buf = ws.get(base + 2, {cap * P, half}, first.options());
         at::Tensor corr_first_buf = ws.get(base + 3, {cap * P, N}, first.options());
-        at::Tensor self_buf = ws.get(base + 4, {2 * cap, r, r}, first.options());
         at::Tensor x_buf = ws.get(base + 5, {cap * P, D}, first.options());
         at::Tensor corr_buf = ws.get(base + 6, {cap * P, N}, first.options());
         at::Tensor support_buf = ws.get(base + 7, {cap * P, k}, first.options().dtype(at::kInt));
@@ -498,21 +498,6 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
                 at::Tensor rs = pair.narrow(0, nm, nm);
                 reduce_views(second.narrow(0, m0, nm), A, off, w, threads, rs);
             }
-            // The first views' patches (each paired with itself) and their halves' correlations, once a view.
-            at::Tensor x_first = x_first_buf.narrow(0, 0, nu * P);
-            at::Tensor corr_first = corr_first_buf.narrow(0, 0, nu * P);
-            {
-                at::Tensor self_pair = self_buf.narrow(0, 0, 2 * nu);
-                self_pair.narrow(0, 0, nu).copy_(reduced_first);
-                self_pair.narrow(0, nu, nu).copy_(reduced_first);
-                Span time(kPatches);
-                mp_patches(self_pair.data_ptr<float>(), x_first.data_ptr<float>(), nu, static_cast<int>(r),
-                           static_cast<int>(patch), static_cast<int>(strides[s]), static_cast<float>(kEps), threads);
-            }
-            {
-                Span time(kCorrelations);
-                at::mm_out(corr_first, x_first.narrow(1, 0, half), dict_first.t());
-            }
             // Each pair's patches: its first view's reduced window beside its second view's.
             {
                 const float *rf = reduced_first.data_ptr<float>();
@@ -525,6 +510,21 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
                 Span time(kPatches);
                 mp_patches(pair.data_ptr<float>(), x.data_ptr<float>(), nm, static_cast<int>(r),
                            static_cast<int>(patch), static_cast<int>(strides[s]), static_cast<float>(kEps), threads);
+            }
+            // Each distinct first view's half of the correlations, once: from the left halves of its first pair's rows.
+            at::Tensor x_first = x_first_buf.narrow(0, 0, nu * P);
+            at::Tensor corr_first = corr_first_buf.narrow(0, 0, nu * P);
+            {
+                const float *xp = x.data_ptr<float>();
+                float *dst = x_first.data_ptr<float>();
+                for (int64_t m = 0, u = 0; m < nm; ++m) {
+                    if (slot[m] != u) continue;  // not the view's first pair
+                    for (int64_t p = 0; p < P; ++p)
+                        std::copy(xp + (m * P + p) * D, xp + (m * P + p) * D + half, dst + (u * P + p) * half);
+                    ++u;
+                }
+                Span time(kCorrelations);
+                at::mm_out(corr_first, x_first, dict_first.t());
             }
             at::Tensor corr = corr_buf.narrow(0, 0, nm * P);
             {
