@@ -90,6 +90,13 @@ def test_code_shared_codes_the_stacked_pairs(combine):
     # (here in one pair of 90), and the pooled activity of that pair differs
     off = ~torch.isclose(pooled, ref_pooled, atol=2e-4, rtol=1e-4)
     assert off.float().mean() < 1e-3 and off.any(1).float().mean() <= 0.02
+    # prepared once (a fixation's actions): the same codes; for other first views it is refused
+    prepared = ops.prepare_shared(first, coding)
+    again = ops.code_shared(first, second, which, coding, prepared)
+    torch.testing.assert_close(again[1], errors, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(again[0], pooled, atol=2e-4, rtol=1e-4)
+    with pytest.raises(RuntimeError, match="prepare_shared"):
+        ops.code_shared(first[:3].contiguous(), second[:3].contiguous(), which[:3].clamp(max=2), coding, prepared)
     # gaps: most first views have no pair (a group spans more first views than it has pairs)
     sparse = torch.tensor([0, 0, 3, 6, 6, 6])
     got = ops.code_shared(first, second[:6].contiguous(), sparse, coding)[1]

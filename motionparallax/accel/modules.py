@@ -237,18 +237,27 @@ class NativeMultiScaleCoder(MultiScaleCoder):
         return None
 
     def code_shared(
-        self, retina, first: torch.Tensor, second: torch.Tensor, which: torch.Tensor, combine: str
+        self, retina, first: torch.Tensor, second: torch.Tensor, which: torch.Tensor, combine: str, prepared=None
     ) -> tuple[torch.Tensor, torch.Tensor] | None:
         coding = self.coding(retina, combine)
-        if coding is None:
+        if coding is None or not _views_fit(retina, first, second):
             return None
-        s = retina.view_size
-        if not all(
-            v.dim() == 3 and v.shape[-1] == v.shape[-2] == s and v.dtype == torch.float32 and v.is_contiguous()
-            for v in (first, second)
-        ):
+        return ops.code_shared(first, second, which.to(torch.long).contiguous(), coding, prepared)
+
+    def prepare_shared(self, retina, first: torch.Tensor, combine: str) -> list[torch.Tensor] | None:
+        coding = self.coding(retina, combine)
+        if coding is None or not _views_fit(retina, first):
             return None
-        return ops.code_shared(first, second, which.to(torch.long).contiguous(), coding)
+        return ops.prepare_shared(first, coding)
+
+
+def _views_fit(retina, *views: torch.Tensor) -> bool:
+    """Whether ``views`` are ``(V, S, S)`` contiguous float32 views of the retina's size (what the operators take)."""
+    s = retina.view_size
+    return all(
+        v.dim() == 3 and v.shape[-1] == v.shape[-2] == s and v.dtype == torch.float32 and v.is_contiguous()
+        for v in views
+    )
 
 
 class NativeFeatureScaler(FeatureScaler):

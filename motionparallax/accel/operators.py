@@ -295,13 +295,26 @@ def code_views(views: torch.Tensor, coding: CodingArgs, learn: bool) -> tuple[to
 
 
 def code_shared(
-    first: torch.Tensor, second: torch.Tensor, which: torch.Tensor, coding: CodingArgs
+    first: torch.Tensor,
+    second: torch.Tensor,
+    which: torch.Tensor,
+    coding: CodingArgs,
+    prepared: list[torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pairs that share their first views, coded without learning: pair ``m`` is ``first[which[m]]`` (``(U, S, S)``)
     with ``second[m]`` (``(M, S, S)``), ``which`` ``(M,)`` non-decreasing → pooled activity ``(M, F)`` and errors
     ``(M, n_scales)``, what :func:`code_views` gives for the stacked pairs (to float rounding: each first view's
-    half of the correlations is computed once and added, so a pick on a near-tie can differ)."""
-    return _ops().code_shared(first, second, which, *coding.flat(False))
+    half of the correlations is computed once and added, so a pick on a near-tie can differ).  ``prepared``:
+    :func:`prepare_shared` of these ``first`` views and dictionaries (their part is then not computed again)."""
+    return _ops().code_shared(first, second, which, *coding.flat(False), list(prepared or []))
+
+
+def prepare_shared(first: torch.Tensor, coding: CodingArgs) -> list[torch.Tensor]:
+    """Each first view's reduced windows and half of the correlations, per scale, for :func:`code_shared` calls
+    that pair the same ``first`` views with other second views (a fixation's actions); they hold for the
+    dictionaries as they are now (code without learning in between)."""
+    c = coding
+    return _ops().prepare_shared(first, c.pyramids, c.dictionaries, c.windows, c.strides, c.patch)
 
 
 def can_act(scaler, theta: torch.Tensor) -> bool:

@@ -225,9 +225,15 @@ class MultiScaleCoder(nn.Module):
         return None
 
     def code_shared(
-        self, retina, first: torch.Tensor, second: torch.Tensor, which: torch.Tensor, combine: str
+        self, retina, first: torch.Tensor, second: torch.Tensor, which: torch.Tensor, combine: str, prepared=None
     ) -> tuple[torch.Tensor, torch.Tensor] | None:
         """What :func:`motionparallax.envs.vergence.encode_shared` computes (the pairs ``first[which[m]]`` with
-        ``second[m]``, no learning), where an implementation shares each first view's work among its pairs; None
-        here: the pairs are stacked and coded as any other (an accelerated coder overrides it)."""
+        ``second[m]``, no learning), where an implementation shares each first view's work among its pairs
+        (``prepared``: what :meth:`prepare_shared` returned for these first views); None here: the pairs are
+        stacked and coded as any other (an accelerated coder overrides it)."""
+        return None
+
+    def prepare_shared(self, retina, first: torch.Tensor, combine: str):
+        """The first views' part of :meth:`code_shared`, computed once for several calls with the same ``first``
+        views and dictionaries; None here (nothing to share)."""
         return None

@@ -154,6 +154,7 @@ def track_sweeps(
     readings, traces, xs, ys = [], [], [], []
     clamped = torch.zeros(b, dtype=torch.bool, device=dev)
     pair = pair_buffer(retina, b, flat)  # first views, then second views: coded as one stacked pair
+    eyes = torch.arange(b, device=dev)  # each second view's first view: its own eye's
     for t in range(n_pairs):
         # Keep both windows inside the frames (the reading of a window that left the frame is meaningless).
         inside = cx.clamp(lo_x, hi_x)
@@ -165,11 +166,15 @@ def track_sweeps(
             cy = inside
         xs.append(cx.clone())
         ys.append(cy.clone())
-        first_view(geom, retina, flat, base + t, cx, cy, out=pair[:b])
+        first = first_view(geom, retina, flat, base + t, cx, cy, out=pair[:b])
+        prepared = coder.prepare_shared(retina, first, combine)  # the first views' part, once for the pair's actions
         tr = [q.clone()]
         for _ in range(iterations):
-            second_view(geom, retina, flat, base + t, cx, cy, q, out=pair[b:])
-            pooled, _ = encode_views(retina, coder, combine, pair, None)
+            second = second_view(geom, retina, flat, base + t, cx, cy, q, out=pair[b:])
+            if prepared is None:  # a coder with nothing to share codes the stacked pair
+                pooled, _ = encode_views(retina, coder, combine, pair, None)
+            else:
+                pooled, _ = encode_shared(retina, coder, combine, first, second, eyes, prepared)
             q = (q + agent.move(pooled)).clamp(0.0, max_shift)
             tr.append(q.clone())
         tr = torch.stack(tr, -1)

@@ -73,12 +73,14 @@ def encode_shared(
     first: torch.Tensor,
     second: torch.Tensor,
     which: torch.Tensor,
+    prepared=None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`encode_views` of the pairs ``first[which[m]]`` with ``second[m]`` (``(U, S, S)``, ``(M, S, S)``,
     ``which`` ``(M,)`` non-decreasing), without learning: pooled activity ``(M, F)`` and errors ``(M, n_scales)``.
     Many eye states of one window (the evidence of a sweep's reading) share their first view; where the coder can
-    (:meth:`MultiScaleCoder.code_shared`), that view's part of the coding is done once."""
-    shared = coder.code_shared(retina, first, second, which, combine)
+    (:meth:`MultiScaleCoder.code_shared`), that view's part of the coding is done once; ``prepared``: the coder's
+    :meth:`~MultiScaleCoder.prepare_shared` of these ``first`` views, for several calls (or None)."""
+    shared = coder.code_shared(retina, first, second, which, combine, prepared)
     if shared is not None:
         return shared
     return encode_views(retina, coder, combine, torch.cat([first[which], second], 0), None)

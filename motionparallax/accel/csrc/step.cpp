@@ -408,6 +408,53 @@ void reduce_views(const at::Tensor &views, const at::Tensor &A, int64_t off, int
     reduced.copy_(at::matmul(at::matmul(A, win), A.t()));
 }
 
+// For code_shared's `prepared`: each of the U first views' reduced window (U, r, r) and its half of the correlations
+// with the atoms (U·P, N), per scale (two tensors a scale).  A caller that codes the same first views against many
+// second views over several calls (a fixation's actions) computes them once; they hold for these dictionaries only.
+std::vector<at::Tensor> prepare_shared(const at::Tensor &first, at::TensorList pyramids, at::TensorList dicts,
+                                       at::IntArrayRef windows, at::IntArrayRef strides, int64_t patch) {
+    Span op(kOps);
+    check_f32(first, "first views");
+    TORCH_CHECK(first.dim() == 3 && first.size(1) == first.size(2), "first views must be (U, S, S)");
+    const int64_t n_scales = static_cast<int64_t>(dicts.size());
+    TORCH_CHECK(n_scales >= 1 && static_cast<int64_t>(pyramids.size()) == n_scales &&
+                    static_cast<int64_t>(windows.size()) == n_scales && static_cast<int64_t>(strides.size()) == n_scales,
+                "one pyramid, dictionary, window and stride per scale");
+    const int64_t U = first.size(0), S = first.size(1);
+    const int threads = at::get_num_threads();
+    std::vector<at::Tensor> out;
+    for (int64_t s = 0; s < n_scales; ++s) {
+        const at::Tensor &A = pyramids[s], &dict = dicts[s];
+        check_f32(A, "pyramid");
+        check_f32(dict, "dictionary");
+        const int64_t w = windows[s], r = A.size(0), D = dict.size(1), half = D / 2, N = dict.size(0);
+        TORCH_CHECK(A.size(1) == w && w <= S && r >= patch && strides[s] >= 1 && D == 2 * patch * patch,
+                    "scale sizes do not fit together");
+        const int64_t P = ((r - patch) / strides[s] + 1) * ((r - patch) / strides[s] + 1);
+        at::Tensor both = at::empty({2 * U, r, r}, first.options());  // each view beside itself: mp_patches' layout
+        at::Tensor reduced = both.narrow(0, 0, U);
+        {
+            Span time(kPyramid);
+            reduce_views(first, A, (S - w) / 2, w, threads, reduced);
+            both.narrow(0, U, U).copy_(reduced);
+        }
+        at::Tensor x = at::empty({U * P, D}, first.options());
+        {
+            Span time(kPatches);
+            mp_patches(both.data_ptr<float>(), x.data_ptr<float>(), U, static_cast<int>(r), static_cast<int>(patch),
+                       static_cast<int>(strides[s]), static_cast<float>(kEps), threads);
+        }
+        at::Tensor corr = at::empty({U * P, N}, first.options());
+        {
+            Span time(kCorrelations);
+            at::mm_out(corr, x.narrow(1, 0, half), dict.narrow(1, 0, half).t());
+        }
+        out.push_back(reduced.clone());
+        out.push_back(corr);
+    }
+    return out;
+}
+
 // Pairs that share their first views, coded as code_views codes them (no learning): pair m is first[which[m]]
 // with second[m], `which` (M,) non-decreasing (each first view's pairs together: the error of one window of
 // frame t at many eye states of frame t + 1).  retina.monocular normalises each eye's half of a patch on its
@@ -420,11 +467,13 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
                                                const at::Tensor &which, at::TensorList pyramids, at::TensorList dicts,
                                                at::TensorList grams, at::IntArrayRef windows, at::IntArrayRef strides,
                                                int64_t patch, int64_t k, at::ArrayRef<double> lrs, bool learn,
-                                               bool concat) {
+                                               bool concat, at::TensorList prepared) {
     Span op(kOps);
     check_f32(first, "first views");
     check_f32(second, "second views");
     TORCH_CHECK(!learn, "code_shared codes without learning");
+    TORCH_CHECK(prepared.empty() || prepared.size() == 2 * dicts.size(),
+                "prepared: prepare_shared's two tensors a scale, or none");
     TORCH_CHECK(first.dim() == 3 && second.dim() == 3 && first.size(1) == first.size(2) &&
                     second.size(1) == first.size(1) && second.size(2) == first.size(2),
                 "first views (U, S, S) and second views (M, S, S) of one size");
@@ -462,6 +511,15 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
         at::Tensor dict_first = dict.narrow(1, 0, half), dict_second = dict.narrow(1, half, half);
         // Groups of pairs of about kChunkRows patches each: their correlations stay in cache for the picks.
         const int64_t group = std::max<int64_t>(1, kChunkRows / P);
+        const bool ready = !prepared.empty();
+        if (ready) {
+            check_f32(prepared[2 * s], "prepared reduced views");
+            check_f32(prepared[2 * s + 1], "prepared correlations");
+            TORCH_CHECK(prepared[2 * s].dim() == 3 && prepared[2 * s].size(0) == U && prepared[2 * s].size(1) == r &&
+                            prepared[2 * s + 1].dim() == 2 && prepared[2 * s + 1].size(0) == U * P &&
+                            prepared[2 * s + 1].size(1) == N,
+                        "prepared does not fit these first views and scales: make it with prepare_shared");
+        }
         // Buffers of a whole group (a group's pairs span at most as many first views), one set per scale, kept
         // from call to call: narrowed, never reallocated, within a call.
         const int64_t cap = group;  // a whole group's size, so that a short call does not reallocate
@@ -487,23 +545,30 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
                 slot[m] = static_cast<int64_t>(uniq.size()) - 1;
             }
             const int64_t nu = static_cast<int64_t>(uniq.size());
-            const bool contiguous = uniq.back() - uniq.front() + 1 == nu;
-            at::Tensor firsts = contiguous ? first.narrow(0, uniq.front(), nu)
-                                           : first.index_select(0, at::tensor(uniq, which.options()));
             at::Tensor pair = pair_buf.narrow(0, 0, 2 * nm);
-            at::Tensor reduced_first = reduced_buf.narrow(0, 0, nu);
+            at::Tensor reduced_first;
             {
                 Span time(kPyramid);
-                reduce_views(firsts, A, off, w, threads, reduced_first);
+                if (ready) {
+                    reduced_first = prepared[2 * s];  // every first view's, by its own index
+                } else {
+                    const bool contiguous = uniq.back() - uniq.front() + 1 == nu;
+                    at::Tensor firsts = contiguous ? first.narrow(0, uniq.front(), nu)
+                                                   : first.index_select(0, at::tensor(uniq, which.options()));
+                    reduced_first = reduced_buf.narrow(0, 0, nu);
+                    reduce_views(firsts, A, off, w, threads, reduced_first);
+                }
                 at::Tensor rs = pair.narrow(0, nm, nm);
                 reduce_views(second.narrow(0, m0, nm), A, off, w, threads, rs);
             }
+            // A pair's first view among reduced_first and corr_first: its slot in the group, or (prepared) its index.
+            auto row_of = [&](int64_t m) { return ready ? uniq[slot[m]] : slot[m]; };
             // Each pair's patches: its first view's reduced window beside its second view's.
             {
                 const float *rf = reduced_first.data_ptr<float>();
                 float *dst = pair.data_ptr<float>();
                 for (int64_t m = 0; m < nm; ++m)
-                    std::copy(rf + slot[m] * r * r, rf + (slot[m] + 1) * r * r, dst + m * r * r);
+                    std::copy(rf + row_of(m) * r * r, rf + (row_of(m) + 1) * r * r, dst + m * r * r);
             }
             at::Tensor x = x_buf.narrow(0, 0, nm * P);
             {
@@ -511,10 +576,11 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
                 mp_patches(pair.data_ptr<float>(), x.data_ptr<float>(), nm, static_cast<int>(r),
                            static_cast<int>(patch), static_cast<int>(strides[s]), static_cast<float>(kEps), threads);
             }
-            // Each distinct first view's half of the correlations, once: from the left halves of its first pair's rows.
-            at::Tensor x_first = x_first_buf.narrow(0, 0, nu * P);
-            at::Tensor corr_first = corr_first_buf.narrow(0, 0, nu * P);
-            {
+            // Each distinct first view's half of the correlations, once: from the left halves of its first pair's rows
+            // (prepared: computed before the call, for every first view).
+            at::Tensor corr_first = ready ? prepared[2 * s + 1] : corr_first_buf.narrow(0, 0, nu * P);
+            if (!ready) {
+                at::Tensor x_first = x_first_buf.narrow(0, 0, nu * P);
                 const float *xp = x.data_ptr<float>();
                 float *dst = x_first.data_ptr<float>();
                 for (int64_t m = 0, u = 0; m < nm; ++m) {
@@ -533,7 +599,7 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
                 const float *cf = corr_first.data_ptr<float>();
                 float *c = corr.data_ptr<float>();
                 for (int64_t m = 0; m < nm; ++m) {
-                    const float *src = cf + slot[m] * P * N;
+                    const float *src = cf + row_of(m) * P * N;
                     float *row = c + m * P * N;
                     for (int64_t i = 0; i < P * N; ++i) row[i] += src[i];
                 }
@@ -958,8 +1024,12 @@ TORCH_LIBRARY(motionparallax, m) {
           "int patch, int k, float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)");
     m.impl("code_views", c10::DispatchKey::CPU, TORCH_FN(code_views));
     m.def("code_shared(Tensor first, Tensor second, Tensor which, Tensor[] pyramids, Tensor[] dicts, Tensor[] grams, "
-          "int[] windows, int[] strides, int patch, int k, float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)",
+          "int[] windows, int[] strides, int patch, int k, float[] lrs, bool learn, bool concat, Tensor[] prepared) "
+          "-> (Tensor, Tensor)",
           TORCH_FN(code_shared));
+    m.def("prepare_shared(Tensor first, Tensor[] pyramids, Tensor[] dicts, int[] windows, int[] strides, int patch) "
+          "-> Tensor[]",
+          TORCH_FN(prepare_shared));
     m.def("code_pairs(Tensor images, Tensor index, Tensor second_index, Tensor x0, Tensor y0, Tensor shift, int view, "
           "float[] forward, Tensor[] pyramids, Tensor(a!)[] dicts, Tensor(b!)[] grams, int[] windows, int[] strides, int patch, int k, "
           "float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)", TORCH_FN(code_pairs));
