@@ -312,6 +312,21 @@ def test_a_map_scans_only_the_points_that_can_reach_its_threshold(small_estimato
     np.testing.assert_array_equal(m.point_confidence[has] >= thr, full.point_confidence[has] >= thr)
 
 
+def test_a_map_fixates_its_points_in_chunks_as_in_one_batch(small_estimator, small_images, monkeypatch):
+    """A large map fixates its grid a chunk of points at a time (each fixation keeps its first views' coding for
+    its actions): the same map as one batch, to float rounding."""
+    from motionparallax.depth import estimator
+
+    est = small_estimator
+    frames = list(_sweep(est, small_images))
+    whole = est.depth_map(frames, step=32, threshold=0.0)
+    monkeypatch.setattr(estimator, "MAP_CHUNK", 7)
+    chunked = est.depth_map(frames, step=32, threshold=0.0)
+    assert np.isfinite(whole.point_depth_m).sum() >= 8
+    np.testing.assert_allclose(chunked.point_depth_m, whole.point_depth_m, atol=1e-4, equal_nan=True)
+    np.testing.assert_allclose(chunked.point_confidence, whole.point_confidence, atol=1e-3, equal_nan=True)
+
+
 def test_depth_map_refuses_bad_input(small_estimator, small_images):
     est = small_estimator
     frames = list(_sweep(est, small_images))

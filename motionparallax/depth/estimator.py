@@ -14,7 +14,7 @@ import torch
 
 from motionparallax.depth.calibration import sweep_settings
 from motionparallax.depth.head import DepthHead
-from motionparallax.depth.readout import sweep_center_range, track_sweeps
+from motionparallax.depth.readout import SweepReading, sweep_center_range, track_sweeps
 from motionparallax.depth.sweep_confidence import (
     confidence_bound,
     confidence_from_evidence,
@@ -44,6 +44,9 @@ class DepthResult:
     confidence: float = float("nan")
     kept: bool = True
     evidence: dict = field(default_factory=dict)
+
+
+MAP_CHUNK = 1024  # grid points a depth map fixates at once
 
 
 @dataclass
@@ -260,7 +263,13 @@ class DepthEstimator:
         # minimum for each, and moving the reading onto the nearer one made such points confident — on validation
         # maps 4–10 % of the kept points off by > 10 cm, against 0.2 % unrefined (docs/sweep_maps.md).
         settings = self.settings | {"refine": "none"}
-        reading = track_sweeps(stack, centers, self.retina, self.coder, self.agent, sweep=sweep, **settings)
+        # A chunk of points at a time: a fixation keeps its first views' coding (~0.3 MB a point) for its actions.
+        reading = SweepReading.cat(
+            [
+                track_sweeps(stack, c, self.retina, self.coder, self.agent, sweep=w, **settings)
+                for c, w in zip(centers.split(MAP_CHUNK), sweep.split(MAP_CHUNK), strict=True)
+            ]
+        )
         depth = self.head(reading.shift.reshape(-1, 1).to(self.device)).reshape(-1).cpu()
         conf, bounded = self._map_confidence(stack, centers, reading, sweep, depth, thr)
         point_depth = np.full(len(pts), np.nan, np.float32)

@@ -516,6 +516,7 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
             check_f32(prepared[2 * s], "prepared reduced views");
             check_f32(prepared[2 * s + 1], "prepared correlations");
             TORCH_CHECK(prepared[2 * s].dim() == 3 && prepared[2 * s].size(0) == U && prepared[2 * s].size(1) == r &&
+                            prepared[2 * s].size(2) == r &&
                             prepared[2 * s + 1].dim() == 2 && prepared[2 * s + 1].size(0) == U * P &&
                             prepared[2 * s + 1].size(1) == N,
                         "prepared does not fit these first views and scales: make it with prepare_shared");
