@@ -123,9 +123,10 @@ class DepthEstimator:
         value = self.cfg.task.depth.get("map_threshold")
         return self.threshold if value is None else float(value)
 
-    def _evidence_and_confidence(self, stack, centers, reading, sweep=None):
+    def _evidence(self, stack, centers, reading, sweep=None, scan_where=None):
+        """:func:`sweep_evidence` of ``reading`` with this checkpoint's settings."""
         s = self.settings
-        ev = sweep_evidence(
+        return sweep_evidence(
             stack,
             centers,
             reading,
@@ -137,7 +138,11 @@ class DepthEstimator:
             average_from=s["average_from"],
             sweep=sweep,
             geometry=self.geometry,
+            scan_where=scan_where,
         )
+
+    def _evidence_and_confidence(self, stack, centers, reading, sweep=None):
+        ev = self._evidence(stack, centers, reading, sweep)
         depth = self.head(reading.shift.reshape(-1, 1).to(self.device)).reshape(-1).cpu()
         conf = confidence_from_evidence(ev, depth, self.geometry, reading.clamped)
         return depth, conf, ev
@@ -298,35 +303,21 @@ class DepthEstimator:
         stay in the frames, a reading outside the calibrated range) are not coded at all, and the plausible range
         is scanned only where the confidence without its uniqueness (:func:`confidence_bound`) reaches
         ``threshold``; elsewhere that bound, below the threshold, stands in for the confidence."""
-        s = self.settings
-        qr = q_range(self.cfg.task, self.geometry)
         conf = torch.zeros(len(depth))
         bounded = torch.zeros(len(depth), dtype=torch.bool)
+        qr = q_range(self.cfg.task, self.geometry)
         live = (~reading.clamped.cpu() & in_calibrated_range(reading.shift.cpu(), qr)).nonzero().reshape(-1)
         if len(live) == 0:
             return conf, bounded
         sub, sub_depth = reading.select(live), depth[live]
-        scanned = {}
 
-        def scan_where(ev):
-            scanned["mask"] = (confidence_bound(ev, sub_depth, self.geometry) >= threshold).to(ev.vertex_px.device)
-            return scanned["mask"]
+        def reaches(ev):  # a function of the evidence the scan does not change: the same before and after it
+            return confidence_bound(ev, sub_depth, self.geometry) >= threshold
 
-        ev = sweep_evidence(
-            stack,
-            centers[live],
-            sub,
-            self.retina,
-            self.coder,
-            combine=s["combine"],
-            max_shift=s["max_shift"],
-            q_range=qr,
-            average_from=s["average_from"],
-            sweep=sweep[live],
-            geometry=self.geometry,
-            scan_where=scan_where,
+        ev = self._evidence(
+            stack, centers[live], sub, sweep[live], scan_where=lambda e: reaches(e).to(e.vertex_px.device)
         )
-        mask = scanned["mask"].cpu()
+        mask = reaches(ev)
         exact = confidence_from_evidence(ev, sub_depth, self.geometry)
         conf[live] = torch.where(mask, exact, confidence_bound(ev, sub_depth, self.geometry))
         bounded[live] = ~mask
