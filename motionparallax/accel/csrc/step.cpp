@@ -221,6 +221,35 @@ void refresh_gram(const at::Tensor &dict, const at::Tensor &gram, const at::Tens
     mp_gram_rows(gram.data_ptr<float>(), rows.data_ptr<float>(), idx.data_ptr<int32_t>(), n, static_cast<int>(N));
 }
 
+// reduced[v] = A · window[v] · Aᵀ, the whole pyramid of the (w × w) window at (off, off) of each of the V (S × S)
+// views, on `threads` threads.  The banded pass (the views split over the threads where there are several) visits
+// only each row's taps: 1 a row at full resolution, 5 at one level down, 27 at three (128 px → 16).  Its inner loops
+// are plain C, so retina.reduce's two batched GEMMs on every thread win where the band is wide and the batch
+// large: the three-scale pyramid measured 58 (dense) against 78 µs an agent-step (banded) at B = 1024 on two
+// threads, and 126 against 70 at B = 16 (bench --profile).  So: banded up to 128 views (64 eyes), and above for the
+// narrow scales (fewer than 8 columns a row: one or two levels); dense for the wide ones there.
+void reduce_views(const at::Tensor &views, const at::Tensor &A, int64_t off, int64_t w, int threads,
+                  at::Tensor &reduced) {
+    const int64_t V = views.size(0), S = views.size(1), r = A.size(0);
+    if (V <= 128 || w < 8 * r) {
+        const float *vp = views.data_ptr<float>(), *ap = A.data_ptr<float>();
+        float *rp = reduced.data_ptr<float>();
+        if (threads > 1 && V >= 8) {
+            at::parallel_for(0, V, 1, [&](int64_t v0, int64_t v1) {
+                std::vector<float> tmp(static_cast<size_t>(r * w));
+                pyramid(vp + v0 * S * S, ap, rp + v0 * r * r, v1 - v0, S, off, w, r, tmp.data());
+            });
+        } else {
+            static thread_local std::vector<float> tmp;  // one view's A · window, kept from call to call
+            tmp.resize(static_cast<size_t>(r * w));
+            pyramid(vp, ap, rp, V, S, off, w, r, tmp.data());
+        }
+        return;
+    }
+    at::Tensor win = views.narrow(1, off, w).narrow(2, off, w);
+    reduced.copy_(at::matmul(at::matmul(A, win), A.t()));
+}
+
 // views (2B, S, S): B left views then B right views.  Per scale s: window windows[s] (centred), pyramid
 // pyramids[s] (r × window), patches of `patch` px at strides[s]; atoms dicts[s] (N, D) with Gram grams[s].
 // With learn, every scale's dictionary takes one step of size lrs[s] (coder.lr) on eq. 2.3 and its Gram
@@ -264,31 +293,10 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
                         r >= patch && strides[s] >= 1 && D == 2 * patch * patch,
                     "scale sizes do not fit together");
         const int64_t off = (S - w) / 2;
-        at::Tensor reduced;
+        at::Tensor reduced = ws.get(0, {2 * B, r, r}, views.options());
         {
-        Span time(kPyramid);
-        // The banded pass (the views split over the threads where there are several) visits only each row's
-        // taps: 1 a row at full resolution, 5 at one level down, 27 at three (128 px → 16).  Its inner loops are
-        // plain C, so retina.reduce's two batched GEMMs on every thread win where the band is wide and the batch
-        // large: the three-scale pyramid measured 58 (dense) against 78 µs an agent-step (banded) at B = 1024 on
-        // two threads, and 126 against 70 at B = 16 (bench --profile).  So: banded up to 64 eyes, and above for
-        // the narrow scales (fewer than 8 columns a row: one or two levels); dense for the wide ones there.
-        if (B <= 64 || w < 8 * r) {
-            reduced = ws.get(0, {2 * B, r, r}, views.options());
-            const float *vp = views.data_ptr<float>(), *ap = A.data_ptr<float>();
-            float *rp = reduced.data_ptr<float>();
-            if (threads > 1 && B >= 4) {
-                at::parallel_for(0, 2 * B, 1, [&](int64_t v0, int64_t v1) {
-                    std::vector<float> tmp(static_cast<size_t>(r * w));
-                    pyramid(vp + v0 * S * S, ap, rp + v0 * r * r, v1 - v0, S, off, w, r, tmp.data());
-                });
-            } else {
-                pyramid(vp, ap, rp, 2 * B, S, off, w, r, ws.get(1, {r, w}, views.options()).data_ptr<float>());
-            }
-        } else {
-            at::Tensor win = views.narrow(1, off, w).narrow(2, off, w);
-            reduced = at::matmul(at::matmul(A, win), A.t()).contiguous();
-        }
+            Span time(kPyramid);
+            reduce_views(views, A, off, w, threads, reduced);
         }
         const int64_t per_side = (r - patch) / strides[s] + 1, P = per_side * per_side, M = B * P;
         at::Tensor x = ws.get(2, {M, D}, views.options());
@@ -382,30 +390,6 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
         }
     }
     return {pooled, errors};
-}
-
-// reduced[v] = the whole pyramid of the (w × w) window at (off, off) of each of the V (S × S) views, on `threads`
-// threads: banded (pyramid()) for few views or narrow scales, else retina.reduce's two batched GEMMs (code_views'
-// rule, measured there).
-void reduce_views(const at::Tensor &views, const at::Tensor &A, int64_t off, int64_t w, int threads,
-                  at::Tensor &reduced) {
-    const int64_t V = views.size(0), S = views.size(1), r = A.size(0);
-    if (V <= 128 || w < 8 * r) {
-        const float *vp = views.data_ptr<float>(), *ap = A.data_ptr<float>();
-        float *rp = reduced.data_ptr<float>();
-        if (threads > 1 && V >= 8) {
-            at::parallel_for(0, V, 1, [&](int64_t v0, int64_t v1) {
-                std::vector<float> tmp(static_cast<size_t>(r * w));
-                pyramid(vp + v0 * S * S, ap, rp + v0 * r * r, v1 - v0, S, off, w, r, tmp.data());
-            });
-        } else {
-            std::vector<float> tmp(static_cast<size_t>(r * w));
-            pyramid(vp, ap, rp, V, S, off, w, r, tmp.data());
-        }
-        return;
-    }
-    at::Tensor win = views.narrow(1, off, w).narrow(2, off, w);
-    reduced.copy_(at::matmul(at::matmul(A, win), A.t()));
 }
 
 // For code_shared's `prepared`: each of the U first views' reduced window (U, r, r) and its half of the correlations
