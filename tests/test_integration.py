@@ -110,6 +110,21 @@ def test_compose_evaluate_and_reload(cue_runs, tmp_path, small_images, subproces
     frames = torch.from_numpy(np.stack(sweeps))
     one, chunked = read_sweeps(est.sweeps["parallax"], frames), read_sweeps(est.sweeps["parallax"], frames, chunk=2)
     assert torch.allclose(one[0], chunked[0], atol=1e-5) and torch.allclose(one[1], chunked[1], atol=1e-5)
+    # Scenes rendered and read a chunk at a time (the evaluation, the calibration) read as all at once, each before
+    # the background drawn for it.
+    from motionparallax.depth.integration import background_picks, read_cases, render_cases
+    from motionparallax.sources.cue_conflict import cue_conflict_set
+
+    cases = cue_conflict_set(small_images, per_class=2, depth_range=(1.0, 2.0), object_size=est.head.object_size,
+                             seed=5, classes=["photo", "bars"])  # fmt: skip
+    whole = est.read_cues(render_cases(est.world, cases, small_images, np.random.default_rng(3), body=est.body))
+    picks = background_picks(len(cases), small_images, np.random.default_rng(3))
+    assert picks != [picks[0]] * len(picks)  # the scenes stand before different backgrounds
+    parts = read_cases(est, cases, small_images, picks, chunk=3)
+    assert set(parts) == set(whole) and parts["parallax_reading"].trace.shape == whole["parallax_reading"].trace.shape
+    for key in ("stereo", "parallax", "stereo_vergence"):
+        for a, b in zip(parts[key], whole[key], strict=True):
+            assert a.shape == (len(cases),) and torch.allclose(a, b, atol=1e-4, equal_nan=True), key
 
     photos = tmp_path / "photos"
     photos.mkdir()
@@ -275,7 +290,7 @@ def test_composition_draws_the_fusion_scenes_from_the_fresh_set_and_the_stereo_p
     real_cases = integ.cue_conflict_set
     monkeypatch.setattr(integ, "cue_conflict_set", cases)
     monkeypatch.setattr(integ, "calibrate_stereo", stereo)
-    monkeypatch.setattr(integ, "_render", render)
+    monkeypatch.setattr(integ, "_read", render)
     both = [f"task.cues.stereo={cue_runs['stereo']}", f"task.cues.parallax={cue_runs['parallax']}"]
     over = ["task=integrated", *both, "task.calibration.per_class=1", "task.calibration.classes=[photo]", *SMALL]
     with pytest.raises(Stop):

@@ -31,7 +31,14 @@ from motionparallax.depth.disparity import VergenceAgent
 from motionparallax.depth.estimator import DepthEstimator
 from motionparallax.depth.fusion import CueFusion, fit_fusion
 from motionparallax.depth.head import DepthHead, fit_depth_head
-from motionparallax.depth.integration import CUES, SWEEP_CUES, IntegratedEstimator, StereoCue, render_cases
+from motionparallax.depth.integration import (
+    CUES,
+    SWEEP_CUES,
+    IntegratedEstimator,
+    StereoCue,
+    background_picks,
+    read_cases,
+)
 from motionparallax.runtime.checkpoint import (
     FORMAT,
     CheckpointError,
@@ -183,17 +190,19 @@ def integrated_checkpoint(est: IntegratedEstimator, cues: dict, cfg: DictConfig,
 SOURCES = ("shift", "pybullet")
 
 
-def _render(est: IntegratedEstimator, cases, backgrounds, rng, source: str):
-    """The cases' views by exact projection (``shift``) or in the PyBullet scene (``pybullet``)."""
+def _read(est: IntegratedEstimator, cases, backgrounds, rng, source: str) -> dict:
+    """Every cue's readings of the cases' scenes (:func:`read_cases`: a chunk at a time), each before a background
+    drawn from ``rng``, rendered by exact projection (``shift``) or in the PyBullet scene (``pybullet``)."""
     if source not in SOURCES:
         raise ConfigError(f"source={source!r}: the integrated head renders with shift or pybullet")
+    picks = background_picks(len(cases), backgrounds, rng)
     if source == "shift":
-        return render_cases(est.world, cases, backgrounds, rng, body=est.body)
+        return read_cases(est, cases, backgrounds, picks)
     from motionparallax.sources.binocular import PyBulletHead
 
     scene = PyBulletHead(est.world)
     try:
-        return render_cases(est.world, cases, backgrounds, rng, scene=scene, body=est.body)
+        return read_cases(est, cases, backgrounds, picks, scene=scene)
     finally:
         scene.close()
 
@@ -298,7 +307,7 @@ def _compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
         classes=classes,
     )
     report = calibrate_stereo(est, t, images, rng, int(cfg.seed)) if est.stereo is not None else {}
-    readings = est.read_cues(_render(est, cases, fusion_images, rng, str(t.calibration.source)))
+    readings = _read(est, cases, fusion_images, rng, str(t.calibration.source))
     truth = torch.tensor([c.depth for c in cases], dtype=torch.float64)
     labels = [c.klass for c in cases]
     depth, confidence = est.table(readings)
@@ -433,7 +442,7 @@ def _evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
         classes=list(ic.classes),
     )
     t0 = time.perf_counter()
-    readings = est.read_cues(_render(est, cases, photos, rng, str(ic.source)))
+    readings = _read(est, cases, photos, rng, str(ic.source))
     depth, confidence = est.table(readings)
     fused = est.fusion(depth, confidence)
     truth = torch.tensor([c.depth for c in cases])

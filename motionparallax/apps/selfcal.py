@@ -46,12 +46,22 @@ DEFAULTS = {"every": 5000, "recalibrate": True, "scenes": 60, "tolerance": 0.1, 
 
 @dataclass
 class Looks:
-    """Scenes seen from both ends of the forward travel: ``start`` and ``end`` views; ``depth_m`` the boards' depths
-    at the start, known to the renderer and to the report, never to the recalibration."""
+    """Boards seen from both ends of the forward travel (``travel_steps`` forward steps apart): ``cases`` before
+    ``backgrounds[picks[i]]``, rendered when read, a chunk at a time (:func:`read_cases`), by the body as it is at
+    that moment; ``depth_m`` the boards' depths at the start, known to the renderer and to the report, never to the
+    recalibration."""
 
-    start: list
-    end: list
+    cases: list
+    backgrounds: list
+    picks: list
+    travel_steps: int
     depth_m: np.ndarray
+
+    def read(self, est, end: bool = False) -> dict:
+        """Every cue's readings of the boards from the start (``end``: the end) of the travel."""
+        from motionparallax.depth.integration import read_cases
+
+        return read_cases(est, self.cases, self.backgrounds, self.picks, nearer=self.travel_steps if end else 0)
 
 
 def selfcal_settings(cfg: DictConfig) -> dict:
@@ -93,9 +103,9 @@ def continue_cue(ck_path: Path, body: Perturbation, steps: int, out_dir: Path) -
 
 # --- scenes ------------------------------------------------------------------------------------------------------
 def make_looks(est, images, count: int, travel_steps: int, rng, labelled: bool = True) -> Looks:
-    """``count`` ordinary boards of ``images`` at random depths, seen (on the body as it now is) from the start and
-    the end of a forward travel of ``travel_steps`` steps; ``labelled=False`` leaves ``depth_m`` NaN."""
-    from motionparallax.depth.integration import render_cases
+    """``count`` ordinary boards of ``images`` at random depths, to be seen from the start and the end of a forward
+    travel of ``travel_steps`` steps; ``labelled=False`` leaves ``depth_m`` NaN."""
+    from motionparallax.depth.integration import background_picks
 
     lo, hi = est.depth_range
     travel = travel_steps * est.head.forward_step
@@ -107,26 +117,24 @@ def make_looks(est, images, count: int, travel_steps: int, rng, labelled: bool =
         seed=int(rng.integers(2**31)),
         classes=["photo"],
     )
-    state = rng.bit_generator.state
-    start = render_cases(est.world, cases, images, rng, body=est.body)
-    rng.bit_generator.state = state  # the same backgrounds for the end of the travel
-    end = render_cases(est.world, cases, images, rng, body=est.body, nearer=travel_steps)
+    picks = background_picks(len(cases), images, rng)  # the same backgrounds at both ends of the travel
     depth = np.array([c.depth for c in cases]) if labelled else np.full(len(cases), np.nan)
-    return Looks(start, end, depth)
+    return Looks(cases, images, picks, int(travel_steps), depth)
 
 
 def recalibration_round(recal: Recalibrator, looks: Looks):
     """One round of ``recal`` on ``looks`` (their ``depth_m`` is not read)."""
     est = recal.est
-    return recal.round(lambda: (est.read_cues(looks.start), est.read_cues(looks.end)))
+    return recal.round(lambda: (looks.read(est), looks.read(est, end=True)))
 
 
 # --- the report ----------------------------------------------------------------------------------------------------
 @torch.no_grad()
-def recovery_metrics(est, views: list, depth_m: np.ndarray, stale: dict | None = None) -> dict:
-    """Fixation errors (px) and depth MAE (m) of every cue and of the fusion on labelled ``views``; with ``stale``
-    (cue → depth head, and ``"fusion"``), the same depths read by the stale heads (``<cue>_stale``)."""
-    readings = est.read_cues(views)
+def recovery_metrics(est, looks: Looks, stale: dict | None = None) -> dict:
+    """Fixation errors (px) and depth MAE (m) of every cue and of the fusion on the labelled ``looks`` (from the
+    start of the travel); with ``stale`` (cue → depth head, and ``"fusion"``), the same depths read by the stale
+    heads (``<cue>_stale``)."""
+    readings, depth_m = looks.read(est), looks.depth_m
     truth = torch.as_tensor(depth_m, dtype=torch.float64)
     out = {"fixation_px": {}, "depth_mae_m": {}}
 
@@ -215,7 +223,7 @@ def evaluate_run(path, settings: dict, seed: int | None = None, device="cpu") ->
 
     cfg, est = load_integrated(path, device)
     looks = evaluation_looks(est, {**DEFAULTS, **settings}, int(cfg.seed if seed is None else seed))
-    return recovery_metrics(est, looks.start, looks.depth_m)
+    return recovery_metrics(est, looks)
 
 
 # --- the run -------------------------------------------------------------------------------------------------------
@@ -268,7 +276,7 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
 
     # The level before the change, on the unchanged body; then the body changes.
     eval_looks = evaluation_looks(est, settings, seed, photos)
-    before = recovery_metrics(est, eval_looks.start, eval_looks.depth_m)
+    before = recovery_metrics(est, eval_looks)
     est.body = body
     eval_looks = evaluation_looks(est, settings, seed, photos)  # the same boards, seen by the changed body
     stale = {c: copy.deepcopy(cue_head(est, c)) for c in est.cues}
@@ -281,7 +289,7 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
     for c, v in before["depth_mae_m"].items():
         writer.add_scalar(f"before/depth_mae_m/{c}", v, 0)
         writer.add_scalar(f"before/depth_mae_m/{c}", v, steps_after)
-    rows = [{"step": 0, **recovery_metrics(est, eval_looks.start, eval_looks.depth_m, stale), "round": None}]
+    rows = [{"step": 0, **recovery_metrics(est, eval_looks, stale), "round": None}]
     _log(writer, rows[-1], 0)
 
     travel = (est.head.frames - 1) * est.head.forward_step  # the forward sweep's: known to the head, unchanged
@@ -310,7 +318,7 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
         if settings["recalibrate"]:
             looks = make_looks(est, images, int(settings["scenes"]), est.head.frames - 1, rng, labelled=False)
             report = recalibration_round(recal, looks).as_dict()
-        rows.append({"step": done, **recovery_metrics(est, eval_looks.start, eval_looks.depth_m, stale),
+        rows.append({"step": done, **recovery_metrics(est, eval_looks, stale),
                      "round": report})  # fmt: skip
         _log(writer, rows[-1], done)
     writer.close()

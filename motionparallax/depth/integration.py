@@ -37,6 +37,7 @@ from motionparallax.sources.perturb import Perturbation
 
 CUES = ("stereo", "parallax", "looming")
 SWEEP_CUES = {"parallax": "lateral", "looming": "forward"}  # cue → the head's views it reads
+SCENE_CHUNK = 128  # scenes rendered and read at a time (read_cases): a multiple of read_sweeps' chunk of 64
 
 
 @dataclass
@@ -210,6 +211,25 @@ def read_sweeps(est: DepthEstimator, frames: torch.Tensor, center=None, chunk: i
     return torch.cat(depths), torch.cat(confs)
 
 
+def background_picks(count: int, backgrounds: list, rng) -> list[int]:
+    """Which of ``backgrounds`` each of ``count`` scenes stands before: one draw of ``rng`` a scene, in order."""
+    return [int(rng.integers(len(backgrounds))) for _ in range(count)]
+
+
+def render_case(head: HeadGeometry, case: ConflictCase, background: np.ndarray, scene=None, body=None, nearer=0):
+    """One case's scene (its board before ``background``) as the head sees it: by exact projection, or by ``scene``
+    (a :class:`~motionparallax.sources.binocular.PyBulletHead`) where given; ``body`` gives the right eye's defect;
+    ``nearer``: seen after that many forward steps (exact projection only)."""
+    if scene is not None:
+        views = scene.views(case.texture, background, case.depth, case.object_size)
+    else:
+        planes = head.nearer(head.scene(case.texture, background, case.depth, case.object_size), nearer)
+        views = SceneViews.render(head, planes)
+    if body is not None:
+        views.right = body.right_eye(views.right)
+    return views
+
+
 def render_cases(
     head: HeadGeometry,
     cases: list[ConflictCase],
@@ -219,19 +239,50 @@ def render_cases(
     body: Perturbation | None = None,
     nearer: int = 0,
 ) -> list[SceneViews]:
-    """Each case's scene (its board before a random background of ``backgrounds``) as the head sees it: rendered by
-    exact projection, or by ``scene`` (a :class:`~motionparallax.sources.binocular.PyBulletHead`) where given.
-    ``head`` is the body as it is (``body`` then gives the right eye's defect); ``nearer``: seen after that many
-    forward steps (exact projection only)."""
-    out = []
-    for case in cases:
-        bg = backgrounds[int(rng.integers(len(backgrounds)))]
-        if scene is not None:
-            views = scene.views(case.texture, bg, case.depth, case.object_size)
+    """Each case's scene (:func:`render_case`) before a random background of ``backgrounds``
+    (:func:`background_picks`).  ``head`` is the body as it is (``body`` then gives the right eye's defect).
+    All of them at once (a scene's views are ~15 MB at 640 × 480): :func:`read_cases` renders and reads a chunk at a
+    time."""
+    picks = background_picks(len(cases), backgrounds, rng)
+    return [render_case(head, c, backgrounds[i], scene, body, nearer) for c, i in zip(cases, picks, strict=True)]
+
+
+def merge_readings(parts: list[dict]) -> dict:
+    """:meth:`IntegratedEstimator.read_cues`' readings of several batches of scenes as one."""
+    from motionparallax.depth.readout import SweepReading
+
+    out = {}
+    for key, first in parts[0].items():
+        if isinstance(first, SweepReading):
+            out[key] = SweepReading.cat([p[key] for p in parts])
         else:
-            planes = head.nearer(head.scene(case.texture, bg, case.depth, case.object_size), nearer)
-            views = SceneViews.render(head, planes)
-        if body is not None:
-            views.right = body.right_eye(views.right)
-        out.append(views)
+            out[key] = tuple(torch.cat([p[key][i] for p in parts]) for i in range(len(first)))
     return out
+
+
+def read_cases(
+    est: IntegratedEstimator,
+    cases: list[ConflictCase],
+    backgrounds: list[np.ndarray],
+    picks: list[int],
+    scene=None,
+    nearer: int = 0,
+    chunk: int = SCENE_CHUNK,
+) -> dict:
+    """``est.read_cues`` of the cases' scenes as the head now sees them (:attr:`IntegratedEstimator.world`, the right
+    eye's defect), case ``i`` before ``backgrounds[picks[i]]``, rendered and read ``chunk`` scenes at a time, so that
+    memory does not grow with the number of scenes.  The sweeps are read in chunks of 64 either way
+    (:func:`read_sweeps`); the stereo fixation's GEMMs see another batch size, which moves its readings by float
+    rounding (1e-6 of a confidence on 2 of 140 scenes)."""
+    if len(picks) != len(cases):
+        raise ValueError(f"{len(picks)} background picks for {len(cases)} cases")
+    if not cases:
+        raise ValueError("no scenes to read")
+    parts = []
+    for i in range(0, len(cases), chunk):
+        views = [
+            render_case(est.world, c, backgrounds[b], scene, est.body, nearer)
+            for c, b in zip(cases[i : i + chunk], picks[i : i + chunk], strict=True)
+        ]
+        parts.append(est.read_cues(views))
+    return merge_readings(parts)

@@ -85,7 +85,11 @@ class SweepReading:
     @classmethod
     def cat(cls, parts: list[SweepReading]) -> SweepReading:
         """The readings of several batches as one (on the CPU)."""
-        return cls(*(torch.cat([getattr(p, f) for p in parts]).cpu() for f in cls.FIELDS))
+
+        def field(f):
+            return None if getattr(parts[0], f) is None else torch.cat([getattr(p, f) for p in parts]).cpu()
+
+        return cls(*(field(f) for f in cls.FIELDS))
 
 
 @torch.no_grad()
