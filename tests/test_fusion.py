@@ -148,3 +148,49 @@ def test_a_confident_gross_error_is_outvoted_by_two_agreeing_cues():
     assert out.weights[0, 0] == 0 and out.depth_m[0] == pytest.approx(1.505, abs=1e-4)  # stereo 10 σ off: out
     assert (out.weights[1] > 0.3).all()  # agreement: all three kept
     assert out.weights[2, :2].tolist() == pytest.approx([0.5, 0.5])  # two cues: no vote, the variances decide
+
+
+def test_fusion_learns_that_a_cue_errs_more_at_both_ends_of_the_range():
+    # Cue 0 errs 3 mm in the middle of 1–2 m and ~15 mm at both ends (log σ² quadratic in log Z); cue 1 errs 8 mm
+    # anywhere.  A power of Z cannot say that; the curvature term can, and the fusion follows it.
+    def make(seed):
+        g = torch.Generator().manual_seed(seed)
+        truth = 1.0 + torch.rand(6000, generator=g, dtype=torch.float64)
+        u = (torch.log(truth) - math.log(math.sqrt(2.0))) / math.log(math.sqrt(2.0))  # −1 at 1 m, 0, +1 at 2 m
+        s0 = 0.003 * torch.exp(1.6 * u**2)
+        d0 = truth + s0 * torch.randn(6000, generator=g, dtype=torch.float64)
+        d1 = truth + 0.008 * torch.randn(6000, generator=g, dtype=torch.float64)
+        return torch.stack([d0, d1], 1), torch.full((6000, 2), 0.5, dtype=torch.float64), truth, u
+
+    fusion = CueFusion(["stereo", "parallax"])
+    report = fit_fusion(fusion, *make(0)[:3])
+    assert report["log_depth_center"] == pytest.approx(2 * math.log(2) - 1, abs=0.01)  # the mean log Z over 1–2 m
+    h = {c: report["cues"][c]["log_var_curvature"] for c in ("stereo", "parallax")}
+    assert h["stereo"] == pytest.approx(3.2 / math.log(math.sqrt(2.0)) ** 2, rel=0.15) and abs(h["parallax"]) < 5
+    flat = CueFusion(["stereo", "parallax"])
+    flat.load_state_dict(fusion.state_dict())
+    with torch.no_grad():  # the same fit without the curvature: a power of Z only
+        fit_fusion(flat, *make(0)[:3])
+        flat.log_var_curvature.zero_()
+    depth, conf, truth, u = make(1)
+    out = fusion(depth, conf)
+    middle, ends = u.abs() < 0.3, u.abs() > 0.8
+    assert out.weights[middle, 0].mean() > 0.8 and out.weights[ends, 0].mean() < 0.45
+    mae = lambda d: float((d.double() - truth).abs().mean())  # noqa: E731
+    assert mae(out.depth_m) < 0.97 * mae(flat(depth, conf).depth_m)
+
+
+def test_a_fusion_saved_before_the_curvature_term_loads_as_it_was():
+    fusion = CueFusion(["stereo", "parallax", "looming"])
+    with torch.no_grad():
+        fusion.log_var_bias.copy_(torch.tensor([-9.0, -8.0, -10.0], dtype=torch.float64))
+        fusion.log_var_depth.copy_(torch.tensor([4.0, 3.0, 2.0], dtype=torch.float64))
+    old = {k: v for k, v in fusion.state_dict().items() if k not in ("log_var_curvature", "log_depth_center")}
+    loaded = CueFusion(["stereo", "parallax", "looming"])
+    with torch.no_grad():
+        loaded.log_var_curvature.fill_(7.0)  # whatever was there: an old fusion has none
+    loaded.load_state_dict(old)
+    assert loaded.log_var_curvature.abs().sum() == 0
+    depth = torch.tensor([[1.2, 1.25, 1.21], [1.9, 1.8, 1.95]])
+    conf = torch.full((2, 3), 0.4)
+    assert torch.equal(loaded(depth, conf).depth_m, fusion(depth, conf).depth_m)

@@ -41,7 +41,7 @@ from motionparallax.runtime.schema import ConfigError
 from motionparallax.sources.cue_conflict import cue_conflict_set
 from motionparallax.sources.perturb import Perturbation
 
-DEFAULTS = {"every": 5000, "recalibrate": True, "scenes": 60, "tolerance": 0.1, "eval_scenes": 60, "eval_images": None}
+DEFAULTS = {"every": 5000, "recalibrate": True, "scenes": 60, "tolerance": 0.1, "eval_scenes": 240, "eval_images": None}
 
 
 @dataclass

@@ -40,7 +40,8 @@ selfcal:                 # mp-train train.resume=<integrated run> perturb=NAME p
   scenes: 60             # unlabelled scenes a round reads (the cues' training images), each from both ends of the
                          # head's forward travel
   tolerance: 0.1         # a cue whose motion gain (its depth change over the known travel) is within this of 1 is valid
-  eval_scenes: 60        # labelled scenes of the recovery curves (only the report reads their depths)
+  eval_scenes: 240       # labelled scenes of the recovery curves (only the report reads their depths); 60 were
+                         # too few for bounds of 0.1 px and 1.5x (docs/selfcal.md, session 16); ~1 min an evaluation
   eval_images: null      # photographs training never saw, for the recovery curves; null: the built-in set, seed 1
 
 hydra:

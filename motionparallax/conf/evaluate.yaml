@@ -32,7 +32,7 @@ parallax:              # task=parallax checkpoints: fresh sweeps of the (test) i
   map_threshold: null  # with data.objects: keep map points of at least this confidence; null = the checkpoint's
 integrated:            # task=integrated runs: the cue-conflict set (motionparallax/sources/cue_conflict.py) of data.images
   source: shift        # render them by exact projection (shift) or in the PyBullet scene (pybullet)
-  per_class: 20        # scenes per class
+  per_class: 80        # scenes per class (20 before session 17: too few to tell a cell 10 % over, docs/integration.md)
   classes: [photo, horizontal, bars, low_contrast, small, near, far]
 tracking:              # vergence, fig. 2.13/2.14: input disparity steps, vergence follows
   steps_per_disparity: 20

@@ -3,20 +3,24 @@
 Each cue (stereo, motion parallax, looming) gives a depth ``d_c`` and a confidence ``k_c ≥ 0`` (larger: more
 trustworthy, on each cue's own scale)
 (:mod:`motionparallax.depth.confidence`, :mod:`motionparallax.depth.sweep_confidence`).  :class:`CueFusion`
-turns every reading into a predicted error variance, ``log σ²_c = a_c + b_c · log(k_c + ε) + g_c · log d_c``
-(the confidence, and the depth itself: every cue here reads an image motion ∝ 1/Z, so a fixed motion error
-becomes a depth error ∝ Z², g ≈ 4), and returns
-the inverse-variance weighted mean — the maximum-likelihood combination of independent Gaussian readings —
+turns every reading into a predicted error variance,
+``log σ²_c = a_c + b_c · log(k_c + ε) + g_c · log d_c + h_c · (log d_c − m)²``: the confidence, and the depth itself
+(every cue here reads an image motion ∝ 1/Z, so a fixed motion error becomes a depth error ∝ Z², g ≈ 4; ``h`` lets a
+cue's error grow or shrink toward both ends of the calibrated range more than a power of Z does, about ``m``, the
+mean log depth of the calibration data).  It returns the inverse-variance weighted mean — the maximum-likelihood
+combination of independent Gaussian readings —
 with its variance ``1 / Σ_c σ_c⁻²``, the weights (which cue it leaned on) and a confidence of its own.  A
 missing reading (NaN depth) gets weight 0, and so does a rejected one (confidence exactly 0: the cue's own gates)
 while another cue reads with some confidence; with three or more cues, one that disagrees with the fusion of the
 others by more than ``OUTLIER_Z`` of their combined predicted std is left out (a confident gross error: a
 vergence that ran off, a sweep locked one texture period off).
 
-:func:`fit_fusion` learns ``(a_c, b_c, g_c)`` from calibration data (the same sweeps that fit the cues' depth heads,
-with their known depths) by maximising a Student-t likelihood of each cue's residuals: the heavy tails keep a
-few gross mismatches (a periodic texture locked one period off) from inflating the variance of every reading.
-The fit is a small problem in ``3·C`` numbers, solved by L-BFGS in float64; it is deterministic.
+:func:`fit_fusion` learns ``(a_c, b_c, g_c, h_c)`` and ``m`` from calibration data (the same sweeps that fit the
+cues' depth heads, with their known depths) by maximising a Student-t likelihood of each cue's residuals: the heavy
+tails keep a few gross mismatches (a periodic texture locked one period off) from inflating the variance of every
+reading.  The fit is a small problem in ``4·C`` numbers, solved by L-BFGS in float64; it is deterministic.  (``h`` since
+session 17: on 80 validation scenes a class it lowered the fused MAE on all three seeds, 4.96 / 4.67 / 4.42 →
+4.87 / 4.63 / 3.90 cm, docs/integration.md; a fusion saved without it loads with ``h = 0``, as it was.)
 """
 
 from __future__ import annotations
@@ -64,13 +68,17 @@ class CueFusion(nn.Module):
         self.register_buffer("log_var_bias", torch.full((c,), -8.0, dtype=torch.float64))  # σ ≈ 2 cm before fitting
         self.register_buffer("log_var_slope", torch.full((c,), -1.0, dtype=torch.float64))
         self.register_buffer("log_var_depth", torch.zeros(c, dtype=torch.float64))
+        self.register_buffer("log_var_curvature", torch.zeros(c, dtype=torch.float64))  # h
+        self.register_buffer("log_depth_center", torch.zeros((), dtype=torch.float64))  # m
         self.register_buffer("reference_std", torch.tensor(0.02, dtype=torch.float64))
         self.outlier_z = OUTLIER_Z
+        self.register_load_state_dict_pre_hook(_without_curvature)
 
     def log_variance(self, depth: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
         """``(N, C)`` depths (m) and confidences → ``(N, C)`` predicted log error variances (m²)."""
-        x_conf, x_depth = _inputs(depth, confidence)
-        return self.log_var_bias + self.log_var_slope * x_conf + self.log_var_depth * x_depth
+        x = _features(depth, confidence, self.log_depth_center)
+        coef = torch.stack([self.log_var_slope, self.log_var_depth, self.log_var_curvature], -1)  # (C, 3)
+        return self.log_var_bias + (x * coef).sum(-1)
 
     def _check(self, depth: torch.Tensor, confidence: torch.Tensor) -> None:
         if depth.shape != confidence.shape or depth.dim() != 2 or depth.shape[1] != len(self.cues):
@@ -122,11 +130,24 @@ class CueFusion(nn.Module):
         return FusedDepth(fused.float(), std.float(), conf.float(), weights.float(), leaned)
 
 
+def _without_curvature(module, state_dict, prefix, *args) -> None:
+    """A fusion saved before ``h`` and ``m`` existed loads as it was fitted: ``h = 0`` (``m`` is then unused)."""
+    for name in ("log_var_curvature", "log_depth_center"):
+        if prefix + "log_var_bias" in state_dict and prefix + name not in state_dict:
+            state_dict[prefix + name] = torch.zeros_like(getattr(module, name))
+
+
 def _inputs(depth: torch.Tensor, confidence: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The variance model's inputs: ``log(k + ε)`` and ``log d`` (d clamped to [DEPTH_CLAMP]; NaN: 1 m)."""
     k = torch.nan_to_num(confidence.to(torch.float64), nan=0.0).clamp_min(0.0)
     d = torch.nan_to_num(depth.to(torch.float64), nan=1.0, posinf=1.0, neginf=1.0).clamp(*DEPTH_CLAMP)
     return torch.log(k + CONFIDENCE_EPS), torch.log(d)
+
+
+def _features(depth: torch.Tensor, confidence: torch.Tensor, center) -> torch.Tensor:
+    """``(..., 3)``: ``log(k + ε)``, ``log d`` and ``(log d − m)²`` of every reading (the terms of b, g and h)."""
+    x_conf, x_depth = _inputs(depth, confidence)
+    return torch.stack([x_conf, x_depth, (x_depth - center) ** 2], -1)
 
 
 def _student_nll(residual: torch.Tensor, log_var: torch.Tensor, nu: float) -> torch.Tensor:
@@ -135,10 +156,10 @@ def _student_nll(residual: torch.Tensor, log_var: torch.Tensor, nu: float) -> to
 
 
 def _fit_cue(residual: torch.Tensor, inputs: torch.Tensor, nu: float, max_iter: int) -> torch.Tensor:
-    """``(a, b, g)`` of one cue: ``log σ² = a + b·x_conf + g·x_depth`` (``inputs`` ``(n, 2)``) by L-BFGS on the
-    Student-t likelihood of ``residual``."""
+    """``(a, b, g, h)`` of one cue: ``log σ² = a + inputs · (b, g, h)`` (``inputs`` ``(n, 3)``, :func:`_features`) by
+    L-BFGS on the Student-t likelihood of ``residual``."""
     start = torch.log(residual.pow(2).median().clamp_min(1e-10))
-    params = torch.stack([start, torch.zeros((), dtype=torch.float64), torch.zeros((), dtype=torch.float64)])
+    params = torch.cat([start.reshape(1), torch.zeros(inputs.shape[1], dtype=torch.float64)])
     params.requires_grad_(True)
     opt = torch.optim.LBFGS([params], max_iter=max_iter, line_search_fn="strong_wolfe", tolerance_grad=1e-10)
 
@@ -165,13 +186,14 @@ def fit_fusion(
     """Fit ``fusion``'s variance model to calibration readings ``depth``, ``confidence`` ``(N, C)`` of known depths
     ``truth`` ``(N,)`` (m).  Each cue is fitted on its own finite readings (its own heteroscedastic Student-t
     likelihood), then :attr:`CueFusion.reference_std` is set to the median fused std.  Returns, per cue, the
-    number of readings, the MAE and the fitted ``(a, b)``, and the fused MAE on the same data."""
+    number of readings, the MAE and the fitted ``(a, b, g, h)``, and the fused MAE on the same data."""
     fusion._check(depth, confidence)
     truth = truth.reshape(-1).to(torch.float64)
     if truth.shape[0] != depth.shape[0] or not torch.isfinite(truth).all():
         raise ValueError(f"truth {tuple(truth.shape)}: need {depth.shape[0]} finite depths, one per row")
     d = depth.to(torch.float64)
-    x_conf, x_depth = _inputs(depth, confidence)
+    fusion.log_depth_center.copy_(torch.log(truth.clamp(*DEPTH_CLAMP)).mean())
+    x = _features(depth, confidence, fusion.log_depth_center)
     report = {"cues": {}}
     with torch.no_grad():
         for c, name in enumerate(fusion.cues):
@@ -180,18 +202,27 @@ def fit_fusion(
             if n < 3:
                 raise ValueError(f"cue {name!r}: {n} finite calibration readings; need at least 3 to fit its variance")
             r = d[ok, c] - truth[ok]
-            params = _fit_cue(r, torch.stack([x_conf[ok, c], x_depth[ok, c]], 1), nu, max_iter)
-            fusion.log_var_bias[c], fusion.log_var_slope[c], fusion.log_var_depth[c] = params
+            params = _fit_cue(r, x[ok, c], nu, max_iter)
+            set_variance(fusion, c, params)
             report["cues"][name] = {
                 "readings": n,
                 "mae_m": float(r.abs().mean()),
                 "log_var_bias": float(params[0]),
                 "log_var_slope": float(params[1]),
                 "log_var_depth": float(params[2]),
+                "log_var_curvature": float(params[3]),
             }
         fused = fusion(depth, confidence)
         finite = torch.isfinite(fused.std_m)
         fusion.reference_std.copy_(fused.std_m[finite].double().median())
         report["fused_mae_m"] = float((fused.depth_m.double() - truth)[finite].abs().mean())
         report["reference_std_m"] = float(fusion.reference_std)
+        report["log_depth_center"] = float(fusion.log_depth_center)
     return report
+
+
+def set_variance(fusion: CueFusion, cue: int, params: torch.Tensor) -> None:
+    """Cue ``cue``'s ``(a, b, g, h)`` into ``fusion``."""
+    with torch.no_grad():
+        fusion.log_var_bias[cue], fusion.log_var_slope[cue], fusion.log_var_depth[cue] = params[:3]
+        fusion.log_var_curvature[cue] = params[3]

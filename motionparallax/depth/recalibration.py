@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from motionparallax.depth.fusion import STUDENT_NU, _fit_cue, _inputs
+from motionparallax.depth.fusion import STUDENT_NU, _features, _fit_cue, set_variance
 from motionparallax.depth.head import fit_depth_head
 
 MIN_CONFIDENCE = 0.0  # a look counts towards a cue's motion gain where the cue's confidence exceeds this at both ends
@@ -186,10 +186,8 @@ class Recalibrator:
 
 
 def refit_variance(fusion, cue: str, residual: torch.Tensor, depth: torch.Tensor, confidence: torch.Tensor) -> None:
-    """A refitted cue's variance model (fusion's ``log σ² = a + b·log k + g·log d``) fitted on its residuals against the
-    reference, as :func:`~motionparallax.depth.fusion.fit_fusion` fits it on known depths."""
-    i = fusion.cues.index(cue)
-    x_conf, x_depth = _inputs(depth.reshape(-1), confidence.reshape(-1))
-    params = _fit_cue(residual.double(), torch.stack([x_conf, x_depth], 1), STUDENT_NU, 200)
-    with torch.no_grad():
-        fusion.log_var_bias[i], fusion.log_var_slope[i], fusion.log_var_depth[i] = params
+    """A refitted cue's variance model (fusion's ``log σ² = a + b·log k + g·log d + h·(log d − m)²``, ``m`` kept)
+    fitted on its residuals against the reference, as :func:`~motionparallax.depth.fusion.fit_fusion` fits it on
+    known depths."""
+    x = _features(depth.reshape(-1), confidence.reshape(-1), fusion.log_depth_center)
+    set_variance(fusion, fusion.cues.index(cue), _fit_cue(residual.double(), x, STUDENT_NU, 200))
