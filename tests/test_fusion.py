@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from motionparallax.depth.fusion import CueFusion, fit_fusion
+from motionparallax.depth.fusion import CueFusion, _features, _fit_cue, fit_fusion
 
 
 def readings(n, sigmas, seed, conf_of_sigma=None):
@@ -150,9 +150,11 @@ def test_a_confident_gross_error_is_outvoted_by_two_agreeing_cues():
     assert out.weights[2, :2].tolist() == pytest.approx([0.5, 0.5])  # two cues: no vote, the variances decide
 
 
-def test_fusion_learns_that_a_cue_errs_more_at_both_ends_of_the_range():
+def test_fusion_learns_that_a_cue_errs_more_at_both_ends_of_the_range(monkeypatch):
     # Cue 0 errs 3 mm in the middle of 1–2 m and ~15 mm at both ends (log σ² quadratic in log Z); cue 1 errs 8 mm
     # anywhere.  A power of Z cannot say that; the curvature term can, and the fusion follows it.
+    import motionparallax.depth.fusion as fusion_module
+
     def make(seed):
         g = torch.Generator().manual_seed(seed)
         truth = 1.0 + torch.rand(6000, generator=g, dtype=torch.float64)
@@ -167,17 +169,37 @@ def test_fusion_learns_that_a_cue_errs_more_at_both_ends_of_the_range():
     assert report["log_depth_center"] == pytest.approx(2 * math.log(2) - 1, abs=0.01)  # the mean log Z over 1–2 m
     h = {c: report["cues"][c]["log_var_curvature"] for c in ("stereo", "parallax")}
     assert h["stereo"] == pytest.approx(3.2 / math.log(math.sqrt(2.0)) ** 2, rel=0.15) and abs(h["parallax"]) < 5
-    flat = CueFusion(["stereo", "parallax"])
-    flat.load_state_dict(fusion.state_dict())
-    with torch.no_grad():  # the same fit without the curvature: a power of Z only
-        fit_fusion(flat, *make(0)[:3])
-        flat.log_var_curvature.zero_()
     depth, conf, truth, u = make(1)
     out = fusion(depth, conf)
     middle, ends = u.abs() < 0.3, u.abs() > 0.8
     assert out.weights[middle, 0].mean() > 0.8 and out.weights[ends, 0].mean() < 0.45
+    # The same fit with a power of Z only (the curvature's input held at 0, so h stays 0) fuses worse.
+    full = fusion_module._features
+    monkeypatch.setattr(fusion_module, "_features", lambda d, k, f: full(d, k, f) * torch.tensor([1.0, 1.0, 0.0]))
+    flat = CueFusion(["stereo", "parallax"])
+    fit_fusion(flat, *make(0)[:3])
+    assert flat.log_var_curvature.abs().sum() == 0
     mae = lambda d: float((d.double() - truth).abs().mean())  # noqa: E731
     assert mae(out.depth_m) < 0.97 * mae(flat(depth, conf).depth_m)
+    monkeypatch.undo()
+    # A reading far outside the calibrated depths (a gross error) is trusted less than the power of Z alone says.
+    lv = lambda d: fusion.log_variance(torch.tensor([[d, 1.5]]), torch.full((1, 2), 0.5))[0, 0]  # noqa: E731
+    assert float(lv(6.0) - lv(2.0)) > float(fusion.log_var_depth[0]) * math.log(3.0) + 20
+
+
+def test_the_curvature_is_never_negative():
+    # Cue 0 errs 15 mm in the middle and less toward both ends: a negative h would trust its readings the more the
+    # farther outside the calibrated depths they lie; the fit holds h at 0 instead.
+    g = torch.Generator().manual_seed(4)
+    truth = 1.0 + torch.rand(4000, generator=g, dtype=torch.float64)
+    u = (torch.log(truth) - math.log(math.sqrt(2.0))) / math.log(math.sqrt(2.0))
+    d0 = truth + 0.015 * torch.exp(-1.2 * u**2) * torch.randn(4000, generator=g, dtype=torch.float64)
+    d1 = truth + 0.01 * torch.randn(4000, generator=g, dtype=torch.float64)
+    fusion = CueFusion(["stereo", "parallax"])
+    report = fit_fusion(fusion, torch.stack([d0, d1], 1), torch.full((4000, 2), 0.5, dtype=torch.float64), truth)
+    assert report["cues"]["stereo"]["log_var_curvature"] == 0.0 and fusion.log_var_curvature[0] == 0
+    x = _features(torch.stack([d0, d1], 1), torch.full((4000, 2), 0.5, dtype=torch.float64), fusion)[:, 0]
+    assert _fit_cue(d0 - truth, x, 4.0, 200)[3] < -3  # what a free fit would have made of it
 
 
 def test_a_fusion_saved_before_the_curvature_term_loads_as_it_was():

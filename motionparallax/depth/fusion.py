@@ -1,26 +1,29 @@
 """Cue fusion: one depth from the depths and confidences of several cues (thesis, open question 4.3.2).
 
 Each cue (stereo, motion parallax, looming) gives a depth ``d_c`` and a confidence ``k_c ≥ 0`` (larger: more
-trustworthy, on each cue's own scale)
-(:mod:`motionparallax.depth.confidence`, :mod:`motionparallax.depth.sweep_confidence`).  :class:`CueFusion`
-turns every reading into a predicted error variance,
-``log σ²_c = a_c + b_c · log(k_c + ε) + g_c · log d_c + h_c · (log d_c − m)²``: the confidence, and the depth itself
-(every cue here reads an image motion ∝ 1/Z, so a fixed motion error becomes a depth error ∝ Z², g ≈ 4; ``h`` lets a
-cue's error grow or shrink toward both ends of the calibrated range more than a power of Z does, about ``m``, the
-mean log depth of the calibration data).  It returns the inverse-variance weighted mean — the maximum-likelihood
-combination of independent Gaussian readings —
-with its variance ``1 / Σ_c σ_c⁻²``, the weights (which cue it leaned on) and a confidence of its own.  A
-missing reading (NaN depth) gets weight 0, and so does a rejected one (confidence exactly 0: the cue's own gates)
-while another cue reads with some confidence; with three or more cues, one that disagrees with the fusion of the
-others by more than ``OUTLIER_Z`` of their combined predicted std is left out (a confident gross error: a
+trustworthy, on each cue's own scale; :mod:`motionparallax.depth.confidence`,
+:mod:`motionparallax.depth.sweep_confidence`).  :class:`CueFusion` turns every reading into a predicted error
+variance, ``log σ²_c = a_c + b_c · log(k_c + ε) + g_c · log d_c + h_c · (log d_c − m)²``: the confidence, and the
+depth itself.  Every cue here reads an image motion ∝ 1/Z, so a fixed motion error becomes a depth error ∝ Z²
+(g ≈ 4); ``h ≥ 0`` lets a cue's error grow toward both ends of the calibrated range, and beyond them, faster than
+a power of Z, about ``m``, the mean log depth of the calibration data.  ``h`` is held at 0 or above: a negative one
+would make a reading the more trusted the farther it lies outside the depths the cue was calibrated on (a gross
+error); fitted free on the calibration readings of the session-16 runs, ``h`` was negative for the looming cue
+on every seed.
+
+It returns the inverse-variance weighted mean — the maximum-likelihood combination of independent Gaussian
+readings — with its variance ``1 / Σ_c σ_c⁻²``, the weights (which cue it leaned on) and a confidence of its own.
+A missing reading (NaN depth) gets weight 0, and so does a rejected one (confidence exactly 0: the cue's own
+gates) while another cue reads with some confidence; with three or more cues, one that disagrees with the fusion
+of the others by more than ``OUTLIER_Z`` of their combined predicted std is left out (a confident gross error: a
 vergence that ran off, a sweep locked one texture period off).
 
 :func:`fit_fusion` learns ``(a_c, b_c, g_c, h_c)`` and ``m`` from calibration data (the same sweeps that fit the
 cues' depth heads, with their known depths) by maximising a Student-t likelihood of each cue's residuals: the heavy
 tails keep a few gross mismatches (a periodic texture locked one period off) from inflating the variance of every
-reading.  The fit is a small problem in ``4·C`` numbers, solved by L-BFGS in float64; it is deterministic.  (``h`` since
-session 17: on 80 validation scenes a class it lowered the fused MAE on all three seeds, 4.96 / 4.67 / 4.42 →
-4.87 / 4.63 / 3.90 cm, docs/integration.md; a fusion saved without it loads with ``h = 0``, as it was.)
+reading.  The fit is a small problem in ``4·C`` numbers, solved by L-BFGS in float64 (again with ``h = 0`` where
+the fit's ``h`` is negative); it is deterministic.  ``h`` came in session 17 (docs/integration.md); a fusion saved
+without it loads with ``h = 0`` and fuses as it did.
 """
 
 from __future__ import annotations
@@ -76,7 +79,7 @@ class CueFusion(nn.Module):
 
     def log_variance(self, depth: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
         """``(N, C)`` depths (m) and confidences → ``(N, C)`` predicted log error variances (m²)."""
-        x = _features(depth, confidence, self.log_depth_center)
+        x = _features(depth, confidence, self)
         coef = torch.stack([self.log_var_slope, self.log_var_depth, self.log_var_curvature], -1)  # (C, 3)
         return self.log_var_bias + (x * coef).sum(-1)
 
@@ -131,7 +134,8 @@ class CueFusion(nn.Module):
 
 
 def _without_curvature(module, state_dict, prefix, *args) -> None:
-    """A fusion saved before ``h`` and ``m`` existed loads as it was fitted: ``h = 0`` (``m`` is then unused)."""
+    """A fusion saved before ``h`` existed loads as it was fitted: ``h = 0`` (and ``m = 0``, about which a cue refitted
+    later, :func:`~motionparallax.depth.recalibration.refit_variance`, fits its ``h``)."""
     for name in ("log_var_curvature", "log_depth_center"):
         if prefix + "log_var_bias" in state_dict and prefix + name not in state_dict:
             state_dict[prefix + name] = torch.zeros_like(getattr(module, name))
@@ -144,10 +148,10 @@ def _inputs(depth: torch.Tensor, confidence: torch.Tensor) -> tuple[torch.Tensor
     return torch.log(k + CONFIDENCE_EPS), torch.log(d)
 
 
-def _features(depth: torch.Tensor, confidence: torch.Tensor, center) -> torch.Tensor:
+def _features(depth: torch.Tensor, confidence: torch.Tensor, fusion: CueFusion) -> torch.Tensor:
     """``(..., 3)``: ``log(k + ε)``, ``log d`` and ``(log d − m)²`` of every reading (the terms of b, g and h)."""
     x_conf, x_depth = _inputs(depth, confidence)
-    return torch.stack([x_conf, x_depth, (x_depth - center) ** 2], -1)
+    return torch.stack([x_conf, x_depth, (x_depth - fusion.log_depth_center) ** 2], -1)
 
 
 def _student_nll(residual: torch.Tensor, log_var: torch.Tensor, nu: float) -> torch.Tensor:
@@ -174,6 +178,16 @@ def _fit_cue(residual: torch.Tensor, inputs: torch.Tensor, nu: float, max_iter: 
     return params.detach()
 
 
+def fit_cue_variance(residual: torch.Tensor, inputs: torch.Tensor, nu: float = STUDENT_NU, max_iter: int = 200):
+    """``(a, b, g, h)`` of one cue with ``h ≥ 0``: :func:`_fit_cue`, and where its ``h`` comes out negative, the fit
+    again without the curvature (``h = 0``)."""
+    params = _fit_cue(residual, inputs, nu, max_iter)
+    if params[3] < 0:
+        flat = inputs * torch.tensor([1.0, 1.0, 0.0], dtype=inputs.dtype)  # h's input 0: it stays at its start, 0
+        params = _fit_cue(residual, flat, nu, max_iter)
+    return params
+
+
 def fit_fusion(
     fusion: CueFusion,
     depth: torch.Tensor,
@@ -193,7 +207,7 @@ def fit_fusion(
         raise ValueError(f"truth {tuple(truth.shape)}: need {depth.shape[0]} finite depths, one per row")
     d = depth.to(torch.float64)
     fusion.log_depth_center.copy_(torch.log(truth.clamp(*DEPTH_CLAMP)).mean())
-    x = _features(depth, confidence, fusion.log_depth_center)
+    x = _features(depth, confidence, fusion)
     report = {"cues": {}}
     with torch.no_grad():
         for c, name in enumerate(fusion.cues):
@@ -202,7 +216,7 @@ def fit_fusion(
             if n < 3:
                 raise ValueError(f"cue {name!r}: {n} finite calibration readings; need at least 3 to fit its variance")
             r = d[ok, c] - truth[ok]
-            params = _fit_cue(r, x[ok, c], nu, max_iter)
+            params = fit_cue_variance(r, x[ok, c], nu, max_iter)
             set_variance(fusion, c, params)
             report["cues"][name] = {
                 "readings": n,

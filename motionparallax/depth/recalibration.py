@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from motionparallax.depth.fusion import STUDENT_NU, _features, _fit_cue, set_variance
+from motionparallax.depth.fusion import _features, fit_cue_variance, set_variance
 from motionparallax.depth.head import fit_depth_head
 
 MIN_CONFIDENCE = 0.0  # a look counts towards a cue's motion gain where the cue's confidence exceeds this at both ends
@@ -186,8 +186,8 @@ class Recalibrator:
 
 
 def refit_variance(fusion, cue: str, residual: torch.Tensor, depth: torch.Tensor, confidence: torch.Tensor) -> None:
-    """A refitted cue's variance model (fusion's ``log σ² = a + b·log k + g·log d + h·(log d − m)²``, ``m`` kept)
-    fitted on its residuals against the reference, as :func:`~motionparallax.depth.fusion.fit_fusion` fits it on
-    known depths."""
-    x = _features(depth.reshape(-1), confidence.reshape(-1), fusion.log_depth_center)
-    set_variance(fusion, fusion.cues.index(cue), _fit_cue(residual.double(), x, STUDENT_NU, 200))
+    """A refitted cue's variance model (fusion's ``log σ² = a + b·log k + g·log d + h·(log d − m)²``, ``h ≥ 0``, ``m``
+    kept) fitted on its residuals against the reference, as :func:`~motionparallax.depth.fusion.fit_fusion` fits it
+    on known depths."""
+    x = _features(depth.reshape(-1), confidence.reshape(-1), fusion)
+    set_variance(fusion, fusion.cues.index(cue), fit_cue_variance(residual.double(), x))
