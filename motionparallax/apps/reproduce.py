@@ -109,7 +109,7 @@ COST_MIN = {
         "rig": (3.5, 0.2),
         "stereo": (3.5, 0.3),
         "looming": (5.0, 0.5),
-        "integrated": (1.5, 1.5),
+        "integrated": (1.5, 2.5),  # 560 cue-conflict scenes (80 a class): 110-127 s, two jobs (session 17)
     },
     "quick": {
         "vergence": (0.3, 0.2),

@@ -277,8 +277,7 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
     # The level before the change, on the unchanged body; then the body changes.
     eval_looks = evaluation_looks(est, settings, seed, photos)
     before = recovery_metrics(est, eval_looks)
-    est.body = body
-    eval_looks = evaluation_looks(est, settings, seed, photos)  # the same boards, seen by the changed body
+    est.body = body  # from here on the same boards are rendered as the changed body sees them
     stale = {c: copy.deepcopy(cue_head(est, c)) for c in est.cues}
     stale["fusion"] = copy.deepcopy(est.fusion)
     writer = SummaryWriter(str(out_dir / "tb"))
