@@ -433,3 +433,41 @@ def test_evaluation_reports_kept_metrics_and_maps(tmp_path, compose):
     assert (tmp_path / "ev" / "depth_sparsification.png").is_file()
     assert mm["depthmap_scenes"] == 1 and mm["depthmap_single_points"] > 0 and mm["depthmap_threshold"] == 0.3
     assert (tmp_path / "maps" / "depth_map.png").is_file()
+
+
+def test_track_sweeps_codes_only_the_eyes_still_moving(small_estimator, small_images):
+    """An eye whose action left q unchanged would see the same views again and make the same greedy move: it is not
+    coded for the rest of the pair, and the traces are those of coding every eye at every action."""
+    from motionparallax.envs.parallax import carry, first_view, second_view
+    from motionparallax.envs.vergence import encode_views
+
+    est = small_estimator
+    stack = est._stack(list(_sweep(est, small_images)))
+    x0, y0 = est.default_center(320, 240)
+    centers = torch.tensor([[x0 + dx, y0 + dy] for dx in (-6.0, -3.0, 0.0, 3.0, 6.0) for dy in (-4.0, 0.0, 4.0)])
+    s = est.settings | {"refine": "none", "start_shift": 4.0}
+    rows = []
+    move = est.agent.move
+    # A greedy move that only turns the eye one way (a function of the views, as the policy's): the eyes reach
+    # q = 0 at different actions and rest there.
+    est.agent.move = lambda pooled: (rows.append(pooled.shape[0]), -move(pooled).abs())[1]
+    one = torch.zeros(len(centers), dtype=torch.long)  # every eye on the one sweep
+    frames = stack.reshape(1, *stack.shape[-3:])
+    reading = track_sweeps(frames, centers, est.retina, est.coder, est.agent, sweep=one, **s)
+    b, pairs, steps = reading.trace.shape[0], reading.trace.shape[1], reading.trace.shape[2] - 1
+    assert b * steps * pairs > sum(rows) > 0  # some eyes came to rest, and were not coded again
+    assert not reading.clamped.any()
+    # The specification: every eye coded at every action.
+    flat = stack.reshape(-1, *stack.shape[-2:])
+    cx, cy = centers[:, 0].clone(), centers[:, 1].clone()
+    q = torch.full((b,), float(s["start_shift"]))
+    for t in range(pairs):
+        index = torch.full((b,), t, dtype=torch.long)
+        first = first_view(est.geometry, est.retina, flat, index, cx, cy)
+        for i in range(steps):
+            second = second_view(est.geometry, est.retina, flat, index, cx, cy, q)
+            pooled, _ = encode_views(est.retina, est.coder, s["combine"], torch.cat([first, second]), None)
+            q = (q - move(pooled).abs()).clamp(0.0, s["max_shift"])
+            assert torch.allclose(q, reading.trace[:, t, i + 1], atol=1e-5), (t, i)
+        cx, cy = carry(est.geometry, cx, cy, q)
+    est.agent.move = move

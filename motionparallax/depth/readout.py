@@ -173,13 +173,30 @@ def track_sweeps(
         first = first_view(geom, retina, flat, base + t, cx, cy, out=pair[:b])
         prepared = coder.prepare_shared(retina, first, combine)  # the first views' part, once for the pair's actions
         tr = [q.clone()]
+        # An eye whose action left q where it was sees the same views again, and the greedy move is a function of
+        # them: it would stand still for the rest of the pair.  So only the eyes still moving are coded (with the
+        # most probable action, about half of a sweep map's actions are of eyes that have come to rest).
+        moving = torch.ones(b, dtype=torch.bool, device=dev)
         for _ in range(iterations):
-            second = second_view(geom, retina, flat, base + t, cx, cy, q, out=pair[b:])
-            if prepared is None:  # a coder with nothing to share codes the stacked pair
-                pooled, _ = encode_views(retina, coder, combine, pair, None)
+            if bool(moving.all()):
+                second = second_view(geom, retina, flat, base + t, cx, cy, q, out=pair[b:])
+                if prepared is None:  # a coder with nothing to share codes the stacked pair
+                    pooled, _ = encode_views(retina, coder, combine, pair, None)
+                else:
+                    pooled, _ = encode_shared(retina, coder, combine, first, second, eyes, prepared)
+                moved = (q + agent.move(pooled)).clamp(0.0, max_shift)
             else:
-                pooled, _ = encode_shared(retina, coder, combine, first, second, eyes, prepared)
-            q = (q + agent.move(pooled)).clamp(0.0, max_shift)
+                act = moving.nonzero().reshape(-1)
+                if act.numel():
+                    second = second_view(geom, retina, flat, (base + t)[act], cx[act], cy[act], q[act],
+                                         out=pair[b : b + act.numel()])  # fmt: skip
+                    pooled, _ = encode_shared(retina, coder, combine, first, second, act, prepared)
+                    moved = q.clone()
+                    moved[act] = (q[act] + agent.move(pooled)).clamp(0.0, max_shift)
+                else:
+                    moved = q
+            moving &= moved != q
+            q = moved
             tr.append(q.clone())
         tr = torch.stack(tr, -1)
         traces.append(tr)
