@@ -87,7 +87,6 @@ typedef struct {
     float *value, *xsq, *rsq, *pooled;
     long row0, row1, group;
     int n, d, k;
-    int residual; /* 1: r kept, ‖r‖² summed from it; 0: ‖r‖² = ‖x‖² − Σ a² (no r: mp_encode_norms) */
 } job_t;
 
 /* Σ a_i·b_i over 2·W partial sums, added in a fixed order at the end (a serial float sum waits ~4 cycles an
@@ -137,8 +136,7 @@ static void *run_rows(void *arg) {
         int32_t *sup = J->support + m * K;
         float *val = J->value + m * K;
         int n_sup = 0, bad = 0;
-        double taken = 0.0; /* Σ a² of the picks (mp_encode_norms) */
-        if (J->residual) memcpy(r, J->x + m * D, sizeof(float) * (size_t)D);
+        memcpy(r, J->x + m * D, sizeof(float) * (size_t)D);
         int j = update_argmax(c, 0, 0.0f, N);
         for (int t = 0; t < K; ++t) {
             if (j < 0) { bad = 1; break; } /* NaN correlations: the row's error becomes NaN, as in torch */
@@ -148,12 +146,8 @@ static void *run_rows(void *arg) {
             while (q < n_sup && sup[q] != j) ++q;
             if (q == n_sup) { sup[n_sup] = j; val[n_sup++] = 0.0f; } /* an atom picked again accumulates */
             val[q] += v;
-            if (J->residual) {
-                const float *phi = J->dict + (long)j * D;
-                for (int i = 0; i < D; ++i) r[i] -= v * phi[i];
-            } else {
-                taken += (double)v * v;
-            }
+            const float *phi = J->dict + (long)j * D;
+            for (int i = 0; i < D; ++i) r[i] -= v * phi[i];
             if (t + 1 < K) j = update_argmax(c, J->gram + (long)j * N, v, N); /* no update after the last pick */
         }
         float *pool = J->pooled + (m / J->group) * N;
@@ -161,12 +155,7 @@ static void *run_rows(void *arg) {
         for (int q = 0; q < n_sup; ++q) pool[sup[q]] += val[q] * val[q];
         for (int q = n_sup; q < K; ++q) { sup[q] = -1; val[q] = 0.0f; }
         J->xsq[m] = sumsq(J->x + m * D, D);
-        if (bad) J->rsq[m] = NAN;
-        else if (J->residual) J->rsq[m] = sumsq(r, D);
-        else {
-            const double left = (double)J->xsq[m] - taken;
-            J->rsq[m] = left < 0.0 ? 0.0f : (float)left; /* rounding below 0: 0; NaN stays NaN */
-        }
+        J->rsq[m] = bad ? NAN : sumsq(r, D);
     }
     return 0;
 }
@@ -196,8 +185,8 @@ static int clamp_threads(int threads, long units, long min_units) {
  * rsq (M) (‖x‖², ‖r‖²; ‖r‖² is NaN for a row with NaN correlations), pooled (M/P, N) for groups of P
  * rows (M a multiple of P).  D ≤ 4096.  Threads split on group boundaries.  Returns the threads used, or
  * −1 when D is too large or the sizes are impossible. */
-static int encode(float *corr, const float *gram, const float *dict, const float *x, int32_t *support, float *value,
-                  float *xsq, float *rsq, float *pooled, long M, long P, int N, int D, int K, int threads, int residual) {
+int mp_encode(float *corr, const float *gram, const float *dict, const float *x, int32_t *support, float *value,
+              float *xsq, float *rsq, float *pooled, long M, long P, int N, int D, int K, int threads) {
     if (D > MAX_D || D < 1 || N < 1 || K < 1 || P < 1 || M % P) return -1;
     const long groups = M / P;
     threads = clamp_threads(threads, M, 160); /* a thread per at least 160 rows: below, starting one costs more */
@@ -207,25 +196,10 @@ static int encode(float *corr, const float *gram, const float *dict, const float
     const long per = (groups + threads - 1) / threads * P;
     for (int t = 0; t < threads; ++t) {
         long r0 = t * per < M ? t * per : M, r1 = r0 + per < M ? r0 + per : M;
-        jobs[t] = (job_t){corr, gram, dict, x, support, value, xsq, rsq, pooled, r0, r1, P, N, D, K, residual};
+        jobs[t] = (job_t){corr, gram, dict, x, support, value, xsq, rsq, pooled, r0, r1, P, N, D, K};
     }
     run_jobs(run_rows, jobs, sizeof(job_t), threads);
     return threads;
-}
-
-int mp_encode(float *corr, const float *gram, const float *dict, const float *x, int32_t *support, float *value,
-              float *xsq, float *rsq, float *pooled, long M, long P, int N, int D, int K, int threads) {
-    return encode(corr, gram, dict, x, support, value, xsq, rsq, pooled, M, P, N, D, K, threads, 1);
-}
-
-/* mp_encode for codes that are not learned from (inference): the residual is not formed, and ‖r‖² is
- * ‖x‖² − Σ_t a_t², exact for unit-norm atoms (each pick removes a_t·φ_j with a_t = <r_t, φ_j>, so
- * ‖r_t+1‖² = ‖r_t‖² − a_t²), summed in double and clamped at 0.  It saves the D multiply-adds of the
- * residual's update at every pick; ‖r‖² differs from mp_encode's by float rounding (~1e-6 of ‖x‖²). */
-int mp_encode_norms(float *corr, const float *gram, const float *dict, const float *x, int32_t *support,
-                    float *value, float *xsq, float *rsq, float *pooled, long M, long P, int N, int D, int K,
-                    int threads) {
-    return encode(corr, gram, dict, x, support, value, xsq, rsq, pooled, M, P, N, D, K, threads, 0);
 }
 
 typedef struct {

@@ -29,9 +29,6 @@
 extern "C" {
 int mp_encode(float *corr, const float *gram, const float *dict, const float *x, int32_t *support, float *value,
               float *xsq, float *rsq, float *pooled, long M, long P, int N, int D, int K, int threads);
-int mp_encode_norms(float *corr, const float *gram, const float *dict, const float *x, int32_t *support,
-                    float *value, float *xsq, float *rsq, float *pooled, long M, long P, int N, int D, int K,
-                    int threads);
 int mp_gradient(const float *dict, const float *x, const int32_t *support, const float *value, const float *xsq,
                 float *grad, float *scratch, long M, int N, int D, int K, float eps, int threads);
 int mp_step_atoms(float *dict, const float *grad, int N, int D, float scale, float eps, int32_t *changed);
@@ -599,11 +596,10 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
             int got;
             {
                 Span time(kPicks);
-                // No learning here: the residual itself is not needed, ‖r‖² follows from the picks.
-                got = mp_encode_norms(corr.data_ptr<float>(), gram.data_ptr<float>(), dict.data_ptr<float>(),
-                                      x.data_ptr<float>(), support.data_ptr<int32_t>(), value.data_ptr<float>(),
-                                      xsq.data_ptr<float>(), rsq.data_ptr<float>(), pool.data_ptr<float>(), nm * P, P,
-                                      static_cast<int>(N), static_cast<int>(D), static_cast<int>(k), threads);
+                got = mp_encode(corr.data_ptr<float>(), gram.data_ptr<float>(), dict.data_ptr<float>(),
+                                x.data_ptr<float>(), support.data_ptr<int32_t>(), value.data_ptr<float>(),
+                                xsq.data_ptr<float>(), rsq.data_ptr<float>(), pool.data_ptr<float>(), nm * P, P,
+                                static_cast<int>(N), static_cast<int>(D), static_cast<int>(k), threads);
             }
             TORCH_CHECK(got > 0, "the native kernel refused N=", N, ", D=", D, ", k=", k);
             const float *xs = xsq.data_ptr<float>(), *rsp = rsq.data_ptr<float>(), *pl = pool.data_ptr<float>();
