@@ -112,13 +112,13 @@ def test_compose_evaluate_and_reload(cue_runs, tmp_path, small_images, subproces
     assert torch.allclose(one[0], chunked[0], atol=1e-5) and torch.allclose(one[1], chunked[1], atol=1e-5)
     # Scenes rendered and read a chunk at a time (the evaluation, the calibration) read as all at once, each before
     # the background drawn for it.
-    from motionparallax.depth.integration import background_picks, read_cases, render_cases
+    from motionparallax.depth.integration import background_picks, read_cases, render_case
     from motionparallax.sources.cue_conflict import cue_conflict_set
 
     cases = cue_conflict_set(small_images, per_class=2, depth_range=(1.0, 2.0), object_size=est.head.object_size,
                              seed=5, classes=["photo", "bars"])  # fmt: skip
-    whole = est.read_cues(render_cases(est.world, cases, small_images, np.random.default_rng(3), body=est.body))
     picks = background_picks(len(cases), small_images, np.random.default_rng(3))
+    whole = est.read_cues([render_case(est.world, c, small_images[i], body=est.body) for c, i in zip(cases, picks)])
     assert picks != [picks[0]] * len(picks)  # the scenes stand before different backgrounds
     parts = read_cases(est, cases, small_images, picks, chunk=3)
     assert set(parts) == set(whole) and parts["parallax_reading"].trace.shape == whole["parallax_reading"].trace.shape

@@ -230,23 +230,6 @@ def render_case(head: HeadGeometry, case: ConflictCase, background: np.ndarray, 
     return views
 
 
-def render_cases(
-    head: HeadGeometry,
-    cases: list[ConflictCase],
-    backgrounds: list[np.ndarray],
-    rng,
-    scene=None,
-    body: Perturbation | None = None,
-    nearer: int = 0,
-) -> list[SceneViews]:
-    """Each case's scene (:func:`render_case`) before a random background of ``backgrounds``
-    (:func:`background_picks`).  ``head`` is the body as it is (``body`` then gives the right eye's defect).
-    All of them at once (a scene's views are ~15 MB at 640 × 480): :func:`read_cases` renders and reads a chunk at a
-    time."""
-    picks = background_picks(len(cases), backgrounds, rng)
-    return [render_case(head, c, backgrounds[i], scene, body, nearer) for c, i in zip(cases, picks, strict=True)]
-
-
 def merge_readings(parts: list[dict]) -> dict:
     """:meth:`IntegratedEstimator.read_cues`' readings of several batches of scenes as one."""
     from motionparallax.depth.readout import SweepReading

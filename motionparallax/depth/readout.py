@@ -23,7 +23,7 @@ import torch
 from motionparallax.coding.coder import MultiScaleCoder
 from motionparallax.coding.retina import Retina
 from motionparallax.envs.parallax import carry, first_view, pair_buffer, scaled_reach, second_view, window_range
-from motionparallax.envs.vergence import encode_shared, encode_views
+from motionparallax.envs.vergence import encode_shared
 from motionparallax.sources.projection import Camera, SweepGeometry
 
 PAIRS = ("all", "one")
@@ -157,7 +157,7 @@ def track_sweeps(
     q = torch.full((b,), float(start_shift), device=dev)
     readings, traces, xs, ys = [], [], [], []
     clamped = torch.zeros(b, dtype=torch.bool, device=dev)
-    pair = pair_buffer(retina, b, flat)  # first views, then second views: coded as one stacked pair
+    pair = pair_buffer(retina, b, flat)  # room for the first views, then the second views of the moving eyes
     eyes = torch.arange(b, device=dev)  # each second view's first view: its own eye's
     for t in range(n_pairs):
         # Keep both windows inside the frames (the reading of a window that left the frame is meaningless).
@@ -178,23 +178,14 @@ def track_sweeps(
         # most probable action, about half of a sweep map's actions are of eyes that have come to rest).
         moving = torch.ones(b, dtype=torch.bool, device=dev)
         for _ in range(iterations):
-            if bool(moving.all()):
-                second = second_view(geom, retina, flat, base + t, cx, cy, q, out=pair[b:])
-                if prepared is None:  # a coder with nothing to share codes the stacked pair
-                    pooled, _ = encode_views(retina, coder, combine, pair, None)
-                else:
-                    pooled, _ = encode_shared(retina, coder, combine, first, second, eyes, prepared)
-                moved = (q + agent.move(pooled)).clamp(0.0, max_shift)
-            else:
-                act = moving.nonzero().reshape(-1)
-                if act.numel():
-                    second = second_view(geom, retina, flat, (base + t)[act], cx[act], cy[act], q[act],
-                                         out=pair[b : b + act.numel()])  # fmt: skip
-                    pooled, _ = encode_shared(retina, coder, combine, first, second, act, prepared)
-                    moved = q.clone()
-                    moved[act] = (q[act] + agent.move(pooled)).clamp(0.0, max_shift)
-                else:
-                    moved = q
+            act = eyes if bool(moving.all()) else moving.nonzero().reshape(-1)
+            moved = q
+            if act.numel():
+                second = second_view(geom, retina, flat, (base + t)[act], cx[act], cy[act], q[act],
+                                     out=pair[b : b + act.numel()])  # fmt: skip
+                pooled, _ = encode_shared(retina, coder, combine, first, second, act, prepared)
+                moved = q.clone()
+                moved[act] = (q[act] + agent.move(pooled)).clamp(0.0, max_shift)
             moving &= moved != q
             q = moved
             tr.append(q.clone())
