@@ -392,6 +392,29 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
     return {pooled, errors};
 }
 
+// The first views' part of a scale's coding, shared by their pairs: each of the U (S × S) views' reduced window
+// into reduced (U, r, r) and its half of the correlations with the atoms' first halves, dict_first (N, D/2), into
+// corr (U·P, N).  retina.monocular normalises each eye's half of a patch on its own, so the view's half is the same
+// whatever second view it is paired with: its patches are cut beside itself (scratch `both` (2U, r, r), `x` (U·P, D)).
+void first_view_part(const at::Tensor &first, const at::Tensor &A, int64_t off, int64_t w, const at::Tensor &dict_first,
+                     int64_t patch, int64_t stride, int threads, at::Tensor &reduced, at::Tensor &both, at::Tensor &x,
+                     at::Tensor &corr) {
+    const int64_t U = first.size(0), r = A.size(0), half = dict_first.size(1);
+    {
+        Span time(kPyramid);
+        reduce_views(first, A, off, w, threads, reduced);
+        both.narrow(0, 0, U).copy_(reduced);
+        both.narrow(0, U, U).copy_(reduced);
+    }
+    {
+        Span time(kPatches);
+        mp_patches(both.data_ptr<float>(), x.data_ptr<float>(), U, static_cast<int>(r), static_cast<int>(patch),
+                   static_cast<int>(stride), static_cast<float>(kEps), threads);
+    }
+    Span time(kCorrelations);
+    at::mm_out(corr, x.narrow(1, 0, half), dict_first.t());
+}
+
 // For code_shared's `prepared`: each of the U first views' reduced window (U, r, r) and its half of the correlations
 // with the atoms (U·P, N), per scale (two tensors a scale).  A caller that codes the same first views against many
 // second views over several calls (a fixation's actions) computes them once; they hold for these dictionaries only.
@@ -415,25 +438,11 @@ std::vector<at::Tensor> prepare_shared(const at::Tensor &first, at::TensorList p
         TORCH_CHECK(A.size(1) == w && w <= S && r >= patch && strides[s] >= 1 && D == 2 * patch * patch,
                     "scale sizes do not fit together");
         const int64_t P = ((r - patch) / strides[s] + 1) * ((r - patch) / strides[s] + 1);
-        at::Tensor both = at::empty({2 * U, r, r}, first.options());  // each view beside itself: mp_patches' layout
-        at::Tensor reduced = both.narrow(0, 0, U);
-        {
-            Span time(kPyramid);
-            reduce_views(first, A, (S - w) / 2, w, threads, reduced);
-            both.narrow(0, U, U).copy_(reduced);
-        }
-        at::Tensor x = at::empty({U * P, D}, first.options());
-        {
-            Span time(kPatches);
-            mp_patches(both.data_ptr<float>(), x.data_ptr<float>(), U, static_cast<int>(r), static_cast<int>(patch),
-                       static_cast<int>(strides[s]), static_cast<float>(kEps), threads);
-        }
-        at::Tensor corr = at::empty({U * P, N}, first.options());
-        {
-            Span time(kCorrelations);
-            at::mm_out(corr, x.narrow(1, 0, half), dict.narrow(1, 0, half).t());
-        }
-        out.push_back(reduced.clone());
+        at::Tensor reduced = at::empty({U, r, r}, first.options()), corr = at::empty({U * P, N}, first.options());
+        at::Tensor both = at::empty({2 * U, r, r}, first.options()), x = at::empty({U * P, D}, first.options());
+        first_view_part(first, A, (S - w) / 2, w, dict.narrow(1, 0, half), patch, strides[s], threads, reduced, both,
+                        x, corr);
+        out.push_back(reduced);
         out.push_back(corr);
     }
     return out;
@@ -443,8 +452,8 @@ std::vector<at::Tensor> prepare_shared(const at::Tensor &first, at::TensorList p
 // with second[m], `which` (M,) non-decreasing (each first view's pairs together: the error of one window of
 // frame t at many eye states of frame t + 1).  retina.monocular normalises each eye's half of a patch on its
 // own, so a patch's correlations with the atoms are the sum of its halves' with the atoms' halves: each first
-// view's pyramid and half of the correlations are computed once for its pairs in a group of ~kChunkRows
-// patches, not once a pair (its patches are still cut beside each second view's, a small part of the cost).  The
+// view's part (first_view_part: its pyramid and half of the correlations) is computed once for its pairs in a group
+// of ~kChunkRows patches, or once for many calls (prepared, prepare_shared), not once a pair.  The
 // sums of the two halves round differently from one GEMM over the whole patch (float32), so a pick on a
 // near-tie can differ from code_views'.  Returns pooled activity (M, F) and errors per scale (M, scales).
 std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at::Tensor &second,
@@ -512,8 +521,9 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
         const size_t base = static_cast<size_t>(s) * 12;
         at::Tensor pair_buf = ws.get(base + 0, {2 * cap, r, r}, first.options());
         at::Tensor reduced_buf = ws.get(base + 1, {cap, r, r}, first.options());
-        at::Tensor x_first_buf = ws.get(base + 2, {cap * P, half}, first.options());
+        at::Tensor both_buf = ws.get(base + 2, {2 * cap, r, r}, first.options());
         at::Tensor corr_first_buf = ws.get(base + 3, {cap * P, N}, first.options());
+        at::Tensor x_first_buf = ws.get(base + 4, {cap * P, D}, first.options());
         at::Tensor x_buf = ws.get(base + 5, {cap * P, D}, first.options());
         at::Tensor corr_buf = ws.get(base + 6, {cap * P, N}, first.options());
         at::Tensor support_buf = ws.get(base + 7, {cap * P, k}, first.options().dtype(at::kInt));
@@ -531,18 +541,20 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
             }
             const int64_t nu = static_cast<int64_t>(uniq.size());
             at::Tensor pair = pair_buf.narrow(0, 0, 2 * nm);
-            at::Tensor reduced_first;
+            // The group's first views' part: prepared before the call (every first view's, by its own index), or
+            // computed here once for the group's distinct first views (by their slot).
+            at::Tensor reduced_first = ready ? prepared[2 * s] : reduced_buf.narrow(0, 0, nu);
+            at::Tensor corr_first = ready ? prepared[2 * s + 1] : corr_first_buf.narrow(0, 0, nu * P);
+            if (!ready) {
+                const bool contiguous = uniq.back() - uniq.front() + 1 == nu;
+                at::Tensor firsts = contiguous ? first.narrow(0, uniq.front(), nu)
+                                               : first.index_select(0, at::tensor(uniq, which.options()));
+                at::Tensor both = both_buf.narrow(0, 0, 2 * nu), x_first = x_first_buf.narrow(0, 0, nu * P);
+                first_view_part(firsts, A, off, w, dict_first, patch, strides[s], threads, reduced_first, both, x_first,
+                                corr_first);
+            }
             {
                 Span time(kPyramid);
-                if (ready) {
-                    reduced_first = prepared[2 * s];  // every first view's, by its own index
-                } else {
-                    const bool contiguous = uniq.back() - uniq.front() + 1 == nu;
-                    at::Tensor firsts = contiguous ? first.narrow(0, uniq.front(), nu)
-                                                   : first.index_select(0, at::tensor(uniq, which.options()));
-                    reduced_first = reduced_buf.narrow(0, 0, nu);
-                    reduce_views(firsts, A, off, w, threads, reduced_first);
-                }
                 at::Tensor rs = pair.narrow(0, nm, nm);
                 reduce_views(second.narrow(0, m0, nm), A, off, w, threads, rs);
             }
@@ -560,22 +572,6 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
                 Span time(kPatches);
                 mp_patches(pair.data_ptr<float>(), x.data_ptr<float>(), nm, static_cast<int>(r),
                            static_cast<int>(patch), static_cast<int>(strides[s]), static_cast<float>(kEps), threads);
-            }
-            // Each distinct first view's half of the correlations, once: from the left halves of its first pair's rows
-            // (prepared: computed before the call, for every first view).
-            at::Tensor corr_first = ready ? prepared[2 * s + 1] : corr_first_buf.narrow(0, 0, nu * P);
-            if (!ready) {
-                at::Tensor x_first = x_first_buf.narrow(0, 0, nu * P);
-                const float *xp = x.data_ptr<float>();
-                float *dst = x_first.data_ptr<float>();
-                for (int64_t m = 0, u = 0; m < nm; ++m) {
-                    if (slot[m] != u) continue;  // not the view's first pair
-                    for (int64_t p = 0; p < P; ++p)
-                        std::copy(xp + (m * P + p) * D, xp + (m * P + p) * D + half, dst + (u * P + p) * half);
-                    ++u;
-                }
-                Span time(kCorrelations);
-                at::mm_out(corr_first, x_first, dict_first.t());
             }
             at::Tensor corr = corr_buf.narrow(0, 0, nm * P);
             {
