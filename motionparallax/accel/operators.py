@@ -35,7 +35,7 @@ from motionparallax.accel.build_cache import BuildError, cached_build
 from motionparallax.agent.features import SCALINGS
 
 SOURCE = kernel.SOURCE.parent / "step.cpp"
-FLAGS = ["-O3", "-march=native", "-shared", "-fPIC", "-std=c++20", "-Wno-psabi"]
+FLAGS = ["-O3", "-march=native", "-fopenmp", "-shared", "-fPIC", "-std=c++20", "-Wno-psabi"]
 
 _loaded = False
 _error: str | None = None
@@ -72,11 +72,18 @@ def _compile(cxx: str) -> str:
         + torch.__version__.encode()
         + kernel._cpu_signature()
     )
-    try:
-        return str(cached_build("mp-step.so", key, command))
-    except BuildError:  # a compiler without -march=native for this CPU: the portable build
-        command = [f for f in command if f != "-march=native"]
-        return str(cached_build("mp-step-portable.so", key, command))
+    # -fopenmp: ATen's parallel_for (inline in its headers) then runs on torch's OpenMP pool, and so do the C
+    # kernel's jobs (mp_set_runner); at run time the library shares torch's libgomp.  Without it (a compiler
+    # with no OpenMP) both run as before: parallel_for serially, the jobs on threads of their own.
+    attempts = [("mp-step.so", command), ("mp-step-serial.so", [f for f in command if f != "-fopenmp"])]
+    attempts += [(n.replace(".so", "-portable.so"), [f for f in c if f != "-march=native"]) for n, c in attempts]
+    for name, cmd in attempts[:-1]:
+        try:
+            return str(cached_build(name, key, cmd))
+        except BuildError:
+            continue
+    name, cmd = attempts[-1]
+    return str(cached_build(name, key, cmd))
 
 
 def load() -> bool:

@@ -162,8 +162,21 @@ static void *run_rows(void *arg) {
 
 #define MAX_THREADS 64
 
+/* Who runs a call's jobs when it has more than one: by default POSIX threads started for the call (the kernel
+ * loaded alone, through ctypes).  The native step (step.cpp) hands them to torch's intra-op pool instead: its
+ * workers spin for a while after every GEMM (OpenMP's wait policy), and on two cores a thread started beside
+ * them ran the picks no faster than one thread did (a sweep map's picks: 6.7 s on two threads, 6.4 on one). */
+typedef void (*mp_runner_t)(void *(*fn)(void *), void *jobs, size_t size, int threads);
+static mp_runner_t runner = 0;
+
+void mp_set_runner(mp_runner_t r) { runner = r; }
+
 /* Runs fn on jobs[0..threads-1], jobs 1.. on their own threads (the caller runs any that failed to start). */
 static void run_jobs(void *(*fn)(void *), void *jobs, size_t size, int threads) {
+    if (runner && threads > 1) {
+        runner(fn, jobs, size, threads);
+        return;
+    }
     pthread_t tid[MAX_THREADS];
     int started = 0;
     while (started + 1 < threads &&

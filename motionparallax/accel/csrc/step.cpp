@@ -43,6 +43,9 @@ int mp_crop_scaled(const float *bank, const int64_t *index, const float *cx, con
                    int threads);
 }
 
+typedef void (*mp_runner_t)(void *(*fn)(void *), void *jobs, size_t size, int threads);
+extern "C" void mp_set_runner(mp_runner_t r);
+
 extern "C" int MKL_Set_Num_Threads_Local(int) __attribute__((weak));  // MKL's C entry, where torch has it
 extern "C" void omp_set_num_threads(int) __attribute__((weak));
 
@@ -997,6 +1000,23 @@ std::vector<at::Tensor> pair_step(
             retinal, iteration.view({B, 1}).clone(), done, at::zeros_like(done), done.clone(),
             scalar(0), scalar(1), scalar(2), scalar(3)};
 }
+
+// The C kernel's jobs on torch's intra-op pool (mp_set_runner): one task a job, as many at once as the pool has
+// threads.  Inside a parallel region (a nested call) they run one after the other on the calling thread.
+void pool_runner(void *(*fn)(void *), void *jobs, size_t size, int threads) {
+    auto job = [&](int64_t t) { fn(static_cast<char *>(jobs) + static_cast<size_t>(t) * size); };
+    if (at::in_parallel_region() || at::get_num_threads() < 2) {
+        for (int64_t t = 0; t < threads; ++t) job(t);
+        return;
+    }
+    at::parallel_for(0, threads, 1, [&](int64_t t0, int64_t t1) {
+        for (int64_t t = t0; t < t1; ++t) job(t);
+    });
+}
+
+#ifdef _OPENMP  // built with -fopenmp (operators.py): ATen's parallel_for runs on torch's pool, not serially
+const bool kPoolRunner = (mp_set_runner(pool_runner), true);
+#endif
 
 }  // namespace
 
