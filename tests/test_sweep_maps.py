@@ -286,30 +286,107 @@ def test_a_map_keeps_points_at_its_own_threshold(small_estimator, small_images):
     assert below.any() and np.isfinite(strict.depth_m).sum() == 64 * 64 * (has & ~below).sum()
 
 
-def test_a_map_scans_only_the_points_that_can_reach_its_threshold(small_estimator, small_images):
-    """A point whose confidence without its uniqueness (confidence_bound) stays below the map's threshold is not
-    scanned over the plausible range: its confidence is that bound, flagged in point_bounded; every other point's
-    confidence, every depth and every keep decision is what the full evidence (threshold 0: all scanned) gives."""
+def test_a_map_codes_only_what_can_reach_its_threshold(small_estimator, small_images):
+    """A map's point is probed at the 9 offsets only where the bound from its reading alone (uncoded_bound)
+    reaches the threshold, and scanned only where the bound without its uniqueness (confidence_bound) does; a
+    point stopped at either step has that bound, below the threshold, flagged in point_bounded.  Every other
+    point's confidence, every depth and every keep decision is what the full evidence (threshold 0) gives."""
     est = small_estimator
     frames = list(_sweep(est, small_images))
     full = est.depth_map(frames, step=16, threshold=0.0)
-    bounds = est.depth_map(frames, step=16, threshold=1.01)  # no point can reach it: every confidence a bound
+    loose = est.depth_map(frames, step=16, threshold=1.01)  # no point can reach it: none is coded
     has = np.isfinite(full.point_depth_m)
-    live = has & (bounds.point_confidence > 0)  # the others are gated to 0 (out of the calibrated range): not coded
-    assert not full.point_bounded.any() and (bounds.point_bounded == live).all() and live.sum() >= 8
-    assert (bounds.point_confidence[has] >= full.point_confidence[has] - 1e-6).all()
-    thr = float(np.median(bounds.point_confidence[live]))
+    live = has & (loose.point_confidence > 0)  # the others are gated to 0 (out of the calibrated range)
+    assert not full.point_bounded.any() and (loose.point_bounded == live).all() and live.sum() >= 8
+    assert (loose.point_confidence[has] >= full.point_confidence[has] - 1e-6).all()
+    thr = float(np.quantile(loose.point_confidence[live], 0.3))
     m = est.depth_map(frames, step=16, threshold=thr)
     np.testing.assert_array_equal(m.point_depth_m, full.point_depth_m)
-    bounded = live & (bounds.point_confidence < thr)
-    np.testing.assert_array_equal(m.point_bounded, bounded)
-    i = int(np.flatnonzero(bounded)[0])  # the (H, W) mask: each pixel its cell's flag
-    x, y = m.points[i]
-    assert m.bounded[int(y), int(x)] and m.bounded.sum() == 16 * 16 * bounded.sum()
-    assert bounded.any() and (has & ~bounded).any()
-    np.testing.assert_allclose(m.point_confidence[has & ~bounded], full.point_confidence[has & ~bounded], atol=1e-4)
-    np.testing.assert_allclose(m.point_confidence[bounded], bounds.point_confidence[bounded], atol=1e-6)
+    unprobed = live & (loose.point_confidence < thr)
+    assert unprobed.any() and (m.point_bounded[unprobed]).all()
+    np.testing.assert_allclose(m.point_confidence[unprobed], loose.point_confidence[unprobed], atol=1e-6)
+    # Probed but not scanned: the tighter bound, between the exact confidence and the loose one, below thr.
+    unscanned = live & ~unprobed & m.point_bounded
+    c = m.point_confidence[unscanned]
+    assert (c < thr).all() and (c <= loose.point_confidence[unscanned] + 1e-6).all()
+    assert (c >= full.point_confidence[unscanned] - 1e-6).all()
+    exact = live & ~m.point_bounded
+    assert exact.any()
+    np.testing.assert_allclose(m.point_confidence[exact], full.point_confidence[exact], atol=1e-4)
     np.testing.assert_array_equal(m.point_confidence[has] >= thr, full.point_confidence[has] >= thr)
+    i = int(np.flatnonzero(m.point_bounded)[0])  # the (H, W) mask: each pixel its cell's flag
+    x, y = m.points[i]
+    assert m.bounded[int(y), int(x)] and m.bounded.sum() == 16 * 16 * m.point_bounded.sum()
+
+
+def test_reconstruction_errors_code_only_the_wanted_states(small_estimator, small_images, monkeypatch):
+    """``where``: the wanted eye states' errors are those of coding every state (to float rounding), the others
+    NaN, and only the wanted second views are coded."""
+    from motionparallax.depth import readout
+
+    est = small_estimator
+    flat = torch.from_numpy(np.ascontiguousarray(_sweep(est, small_images))).float()
+    m, nq = 6, 5
+    first = torch.tensor([0, 0, 1, 2, 3, 3])
+    cx, cy = torch.full((m,), 200.0), torch.full((m,), 120.0)
+    shifts = torch.linspace(2.0, 12.0, m * nq).reshape(m, nq)
+    args = (flat, first, cx, cy, shifts, est.retina, est.coder, est.settings["combine"])
+    whole = readout.reconstruction_errors(*args)
+    where = torch.rand(m, nq, generator=torch.Generator().manual_seed(0)) < 0.5
+    where[1] = False  # a window with no wanted state
+    coded = []
+    encode = readout.encode_shared
+    monkeypatch.setattr(
+        readout, "encode_shared", lambda r, c, k, f, s, w: coded.append(len(s)) or encode(r, c, k, f, s, w)
+    )
+    part = readout.reconstruction_errors(*args, chunk=4, where=where)
+    assert sum(coded) == int(where.sum()) and max(coded) <= 4 + nq
+    assert torch.isnan(part[~where]).all()
+    torch.testing.assert_close(part[where], whole[where], atol=1e-5, rtol=1e-5)
+
+
+def test_the_joint_scan_stops_where_uniqueness_is_decided(small_estimator, small_images, monkeypatch):
+    """``joint_floor``: ``ambiguity_joint`` as ``max(ambiguity_joint, floor)`` of the full scan, from fewer
+    codings (only shifts ≥ guard px from the readings, each pair only while the sum can still be below the cap)."""
+    from motionparallax.depth import readout
+    from motionparallax.depth.sweep_confidence import q_range as calibrated
+    from motionparallax.depth.sweep_confidence import sweep_evidence
+
+    est = small_estimator
+    frames = list(_sweep(est, small_images))
+    stack = est._stack(frames)
+    pts, fits = est.grid_points(stack.shape[-1], stack.shape[-2], 24)
+    centers = torch.from_numpy(pts[fits]).float()
+    sweep = torch.zeros(len(centers), dtype=torch.long)
+    reading = track_sweeps(stack, centers, est.retina, est.coder, est.agent, sweep=sweep, **est.settings)
+    s = est.settings
+    kw = dict(
+        combine=s["combine"],
+        max_shift=s["max_shift"],
+        q_range=calibrated(est.cfg.task, est.geometry),
+        average_from=s["average_from"],
+        sweep=sweep,
+        geometry=est.geometry,
+    )
+    coded = []
+    errors = readout.reconstruction_errors
+
+    def counting(*a, where=None, **k):
+        coded.append(a[4].numel() if where is None else int(where.sum()))
+        return errors(*a, where=where, **k)
+
+    monkeypatch.setattr(readout, "reconstruction_errors", counting)
+    full = sweep_evidence(stack, centers, reading, est.retina, est.coder, **kw)
+    n_full = sum(coded)
+    coded.clear()
+    floor = float(full.ambiguity_joint.median())  # an untrained coder: its ambiguities lie near 1, on both sides
+    joint = sweep_evidence(stack, centers, reading, est.retina, est.coder, **kw, joint_floor=floor)
+    assert sum(coded) < n_full
+    assert torch.isnan(joint.ambiguity).all() and torch.isnan(joint.ambiguity_median).all()
+    torch.testing.assert_close(joint.ambiguity_joint, full.ambiguity_joint.clamp_min(floor), atol=1e-5, rtol=1e-4)
+    assert (full.ambiguity_joint > floor).any() and (full.ambiguity_joint < floor).any()  # both sides are seen
+    for f in ("vertex_px", "pair_spread_px", "jitter_px", "in_range"):
+        torch.testing.assert_close(getattr(joint, f), getattr(full, f))
 
 
 def test_a_map_fixates_its_points_in_chunks_as_in_one_batch(small_estimator, small_images, monkeypatch):

@@ -16,12 +16,14 @@ from motionparallax.depth.calibration import sweep_settings
 from motionparallax.depth.head import DepthHead
 from motionparallax.depth.readout import SweepReading, sweep_center_range, track_sweeps
 from motionparallax.depth.sweep_confidence import (
+    UNIQUE_MARGIN,
     confidence_bound,
     confidence_from_evidence,
     in_calibrated_range,
     q_range,
     sweep_evidence,
     sweep_threshold,
+    uncoded_bound,
 )
 from motionparallax.envs.parallax import SWEEP_TASKS, carry, scaled_reach
 from motionparallax.runtime.checkpoint import CheckpointError, load_state
@@ -123,7 +125,7 @@ class DepthEstimator:
         value = self.cfg.task.depth.get("map_threshold")
         return self.threshold if value is None else float(value)
 
-    def _evidence(self, stack, centers, reading, sweep=None, scan_where=None):
+    def _evidence(self, stack, centers, reading, sweep=None, scan_where=None, joint_floor=None):
         """:func:`sweep_evidence` of ``reading`` with this checkpoint's settings."""
         s = self.settings
         return sweep_evidence(
@@ -139,6 +141,7 @@ class DepthEstimator:
             sweep=sweep,
             geometry=self.geometry,
             scan_where=scan_where,
+            joint_floor=joint_floor,
         )
 
     def _evidence_and_confidence(self, stack, centers, reading, sweep=None):
@@ -299,28 +302,44 @@ class DepthEstimator:
     def _map_confidence(self, stack, centers, reading, sweep, depth, threshold: float):
         """A map's confidences ``(B,)`` and where each is only an upper bound ``(B,)`` bool.  Most of a map's cost
         after the fixations is this evidence (the coder's error at 9 offsets and over the plausible range, a pair of
-        a point), so it codes only what can change a decision: points the confidence gates to 0 (windows moved to
-        stay in the frames, a reading outside the calibrated range) are not coded at all, and the plausible range
-        is scanned only where the confidence without its uniqueness (:func:`confidence_bound`) reaches
-        ``threshold``; elsewhere that bound, below the threshold, stands in for the confidence."""
+        a point), so it codes only what can change a decision, each step on the points the one before left:
+
+        1. points the confidence gates to 0 (windows moved to stay in the frames, a reading outside the
+           calibrated range) are not coded at all;
+        2. the 9 offsets only where the bound from the reading alone (:func:`uncoded_bound`) reaches
+           ``threshold``;
+        3. the plausible range only where the confidence without its uniqueness (:func:`confidence_bound`) does,
+           and there only as far as the uniqueness can still fall below 1 (``joint_floor``).
+
+        Where a step stops, its bound, below the threshold, stands in for the confidence.  The confidences that
+        reach the threshold are those of :func:`confidence_from_evidence` on the whole evidence."""
         conf = torch.zeros(len(depth))
         bounded = torch.zeros(len(depth), dtype=torch.bool)
         qr = q_range(self.cfg.task, self.geometry)
-        live = (~reading.clamped.cpu() & in_calibrated_range(reading.shift.cpu(), qr)).nonzero().reshape(-1)
-        if len(live) == 0:
+        avg = self.settings["average_from"]
+        live = ~reading.clamped.cpu() & in_calibrated_range(reading.shift.cpu(), qr)
+        loose = uncoded_bound(reading, depth, self.geometry, qr, avg, reading.clamped)
+        conf[live], bounded[live] = loose[live], True
+        probe = (live & (loose >= threshold)).nonzero().reshape(-1)
+        if len(probe) == 0:
             return conf, bounded
-        sub, sub_depth = reading.select(live), depth[live]
+        sub, sub_depth = reading.select(probe), depth[probe]
 
         def reaches(ev):  # a function of the evidence the scan does not change: the same before and after it
             return confidence_bound(ev, sub_depth, self.geometry) >= threshold
 
         ev = self._evidence(
-            stack, centers[live], sub, sweep[live], scan_where=lambda e: reaches(e).to(e.vertex_px.device)
+            stack,
+            centers[probe],
+            sub,
+            sweep[probe],
+            scan_where=lambda e: reaches(e).to(e.vertex_px.device),
+            joint_floor=1.0 - UNIQUE_MARGIN,
         )
         mask = reaches(ev)
         exact = confidence_from_evidence(ev, sub_depth, self.geometry)
-        conf[live] = torch.where(mask, exact, confidence_bound(ev, sub_depth, self.geometry))
-        bounded[live] = ~mask
+        conf[probe] = torch.where(mask, exact, confidence_bound(ev, sub_depth, self.geometry))
+        bounded[probe] = ~mask
         return conf, bounded
 
 

@@ -260,10 +260,12 @@ def pair_errors(
     geometry=None,
     sweep: torch.Tensor | None = None,
     centers: torch.Tensor | None = None,
+    where: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``e(q)`` of every pair of every sweep ``(B, P, Q)``: pair ``t``'s window of frame ``t`` where ``reading`` put
     it (``pair_x``, ``pair_y``; a reading without ``pair_y``: the rows of ``centers``) against frame ``t+1`` at
-    each of the pair's own eye states ``shifts`` ``(B, P, Q)`` (:func:`reconstruction_errors`)."""
+    each of the pair's own eye states ``shifts`` ``(B, P, Q)`` (:func:`reconstruction_errors`); ``where``
+    ``(B, P, Q)`` bool: only those are coded, the others are NaN."""
     n, k, h, w = frames.shape
     dev = frames.device
     sweep, b = eyes_of(frames, sweep)
@@ -280,6 +282,7 @@ def pair_errors(
         coder,
         combine,
         geometry=geometry,
+        where=None if where is None else where.reshape(b * p, -1),
     ).reshape(b, p, -1)
 
 
@@ -295,37 +298,43 @@ def reconstruction_errors(
     combine: str,
     chunk: int = 2048,
     geometry=None,
+    where: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``e(q)`` summed over scales for windows ``(M,)`` of frames ``first_index`` (centred at ``cx``, ``cy``) against
     frame ``first_index + 1`` at each eye state of ``shifts`` ``(M, Q)`` (shifted; scaled about the focus of
-    expansion when ``geometry`` moves forward); returns ``(M, Q)``."""
+    expansion when ``geometry`` moves forward); returns ``(M, Q)``.  ``where`` ``(M, Q)`` bool: only those eye
+    states are coded (a window with none is not cut either), the others are NaN."""
     geom = geometry if geometry is not None else LATERAL
     m, nq = shifts.shape
-    # A chunk of whole windows with all their eye states: each window's first view is cut (and, where the coder
-    # shares it, coded) once for its nq second views (encode_shared).
-    per = max(1, chunk // max(1, nq))
-    qs = shifts.reshape(-1)
-    out = []
-    firsts = flat.new_empty(min(per, m), retina.view_size, retina.view_size)
-    seconds = flat.new_empty(min(per, m) * nq, retina.view_size, retina.view_size)
-    for i in range(0, m, per):
-        j = min(m, i + per)
-        n = j - i
-        first = first_view(geom, retina, flat, first_index[i:j], cx[i:j], cy[i:j], out=firsts[:n])
+    dev = flat.device
+    wanted = torch.ones(m, nq, dtype=torch.bool, device=dev) if where is None else where.to(dev)
+    out = torch.full((m, nq), float("nan"), device=dev)
+    rows, cols = wanted.nonzero(as_tuple=True)  # row-major: each window's eye states together, windows in order
+    if len(rows) == 0:
+        return out
+    windows, counts = torch.unique_consecutive(rows, return_counts=True)
+    # A chunk of whole windows with all their wanted eye states: each window's first view is cut (and, where the
+    # coder shares it, coded) once for its second views (encode_shared).
+    ends = torch.cumsum(counts, 0).tolist()
+    firsts = flat.new_empty(min(len(windows), max(1, chunk // max(1, nq))), retina.view_size, retina.view_size)
+    seconds = flat.new_empty(max(min(chunk, len(rows)), max(counts.tolist())), retina.view_size, retina.view_size)
+    i, start = 0, 0
+    while i < len(windows):
+        j = i + 1  # the chunk's windows: as many as fit in `chunk` eye states, at least one
+        while j < len(windows) and ends[j] - start <= chunk and j - i < len(firsts):
+            j += 1
+        stop = ends[j - 1]
+        win = windows[i:j]
+        first = first_view(geom, retina, flat, first_index[win], cx[win], cy[win], out=firsts[: j - i])
+        r = rows[start:stop]
         second = second_view(
-            geom,
-            retina,
-            flat,
-            first_index[i:j].repeat_interleave(nq),
-            cx[i:j].repeat_interleave(nq),
-            cy[i:j].repeat_interleave(nq),
-            qs[i * nq : j * nq],
-            out=seconds[: n * nq],
+            geom, retina, flat, first_index[r], cx[r], cy[r], shifts[r, cols[start:stop]], out=seconds[: stop - start]
         )
-        which = torch.arange(n, device=flat.device).repeat_interleave(nq)
+        which = torch.repeat_interleave(torch.arange(j - i, device=dev), counts[i:j])
         _, err = encode_shared(retina, coder, combine, first, second, which)
-        out.append(err.sum(-1))
-    return torch.cat(out).reshape(m, nq)
+        out[r, cols[start:stop]] = err.sum(-1)
+        i, start = j, stop
+    return out
 
 
 def fixation_errors(

@@ -41,6 +41,7 @@ import torch
 from motionparallax.depth.readout import LATERAL, VERTEX_OFFSETS, eyes_of, pair_errors, parabola_vertex
 from motionparallax.envs.parallax import first_view
 
+UNIQUE_MARGIN = 0.1  # u = 1 once the readings' e is this far below any other plausible shift's
 DEFAULT_THRESHOLD = 0.15  # the keep threshold of checkpoints whose config predates task.depth.confidence_threshold
 
 
@@ -105,6 +106,7 @@ def sweep_evidence(
     scan_step: float = 2.0,
     margin: float = 4.0,
     scan_where=None,
+    joint_floor: float | None = None,
 ) -> SweepEvidence:
     """The evidence of :class:`SweepEvidence` for ``reading`` (a :class:`SweepReading` of ``frames``/``centers``
     as :func:`track_sweeps` was given them, with the same ``geometry``); ``q_range``: the ``q`` of the depth head's
@@ -113,7 +115,11 @@ def sweep_evidence(
     ``scan_where``: ``None`` (every sweep's plausible range is scanned), or a function of the evidence without the
     scan (its ``ambiguity`` fields NaN; on the frames' device) → ``(B,)`` bool, the sweeps to scan; the others keep
     NaN ambiguities (a depth map skips the scan of points whose confidence cannot reach its threshold,
-    :func:`confidence_bound`)."""
+    :func:`confidence_bound`).  ``joint_floor``: ``None`` (every field), or the scan measures ``ambiguity_joint``
+    only, as ``max(ambiguity_joint, joint_floor)`` (``ambiguity`` and ``ambiguity_median`` NaN): it codes the
+    shifts at least ``guard`` px from the readings, pair after pair, and stops at a shift whose sum so far
+    already shows the readings ``1 − joint_floor`` below it (a depth map: what :func:`confidence_from_evidence`
+    cannot tell from ``u = 1``)."""
     geom = geometry if geometry is not None else LATERAL
     n, k, h, w = frames.shape
     dev = frames.device
@@ -146,8 +152,8 @@ def sweep_evidence(
     offset = off[best].abs().median(1).values
     # The minimum to a fraction of a pixel: the vertex of the parabola through the lowest e and its neighbours.
     vertex = parabola_vertex(local, off).abs().median(1).values
-    spread = pair_q.std(1, unbiased=False) if p > 1 else torch.zeros(b, device=dev)
-    jitter = reading.trace[..., average_from:].to(dev).std(-1, unbiased=False).mean(1)
+    spread, jitter = reading_unrest(reading, average_from)
+    spread, jitter = spread.to(dev), jitter.to(dev)
     win = first_view(geom, retina, flat, sweep * k, cx[:, 0], cy[:, 0])
     texture = win.reshape(b, -1).std(-1)
     qs = reading.shift.to(dev)
@@ -158,7 +164,7 @@ def sweep_evidence(
     todo = torch.ones(b, dtype=torch.bool, device=dev) if scan_where is None else scan_where(evidence).to(dev)
     if bool(todo.any()):
         sel = todo.nonzero().reshape(-1)
-        ambiguity[sel], amb_median[sel], amb_joint[sel] = _scan(
+        args = (
             frames,
             None if centers is None else centers[sel.to(centers.device)],
             reading.select(sel.cpu()),
@@ -174,7 +180,20 @@ def sweep_evidence(
             max_shift,
             guard,
         )
+        if joint_floor is None:
+            ambiguity[sel], amb_median[sel], amb_joint[sel] = _scan(*args)
+        else:
+            amb_joint[sel] = _scan_joint(*args, floor=float(joint_floor))
     return SweepEvidence(*(getattr(evidence, f).cpu() for f in SweepEvidence.FIELDS))
+
+
+def reading_unrest(reading, average_from: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``pair_spread_px`` and ``jitter_px`` of :class:`SweepEvidence`, ``(B,)`` each: what the reading alone
+    tells, before any coding."""
+    pair_q = reading.pair_shift
+    spread = pair_q.std(1, unbiased=False) if pair_q.shape[1] > 1 else torch.zeros(pair_q.shape[0])
+    jitter = reading.trace[..., average_from:].std(-1, unbiased=False).mean(1)
+    return spread, jitter
 
 
 def in_calibrated_range(shift: torch.Tensor, q_range: tuple[float, float], margin: float = 4.0) -> torch.Tensor:
@@ -208,6 +227,36 @@ def _scan(frames, centers, reading, sweep, pair_q, e0, grid, scan_t, retina, cod
     return ambiguity, amb_median, amb_joint
 
 
+def _scan_joint(
+    frames, centers, reading, sweep, pair_q, e0, grid, scan_t, retina, coder, combine, geom, max_shift, guard, floor
+):
+    """``max(ambiguity_joint, floor)`` of the sweeps of ``reading`` (:func:`_scan`'s third value) with less coding:
+    only the shifts at least ``guard`` px from the pairs' mean reading are coded, pair after pair, and a shift is
+    dropped once its sum over the pairs so far reaches ``cap = Σ e0 / floor`` (``e ≥ 0``, so the whole sum
+    would too: the readings are then at most ``floor`` of it).  The shifts that stay are summed as :func:`_scan`
+    sums them."""
+    b, p = pair_q.shape
+    g = grid.numel()
+    scan_q = scan_t.unsqueeze(0).expand(b, -1, -1).clamp(0, max_shift).contiguous()
+    far = (grid.view(1, -1) - pair_q.mean(1, keepdim=True)).abs() >= guard  # (B, G)
+    total = e0.sum(1)
+    cap = total / floor
+    scan = torch.full((b, p, g), float("nan"), device=frames.device)
+    partial = torch.zeros(b, g, device=frames.device)
+    alive = far.clone()
+    for t in range(p):
+        where = torch.zeros(b, p, g, dtype=torch.bool, device=frames.device)
+        where[:, t] = alive
+        scan[:, t] = pair_errors(
+            frames, reading, scan_q, retina, coder, combine, geometry=geom, sweep=sweep, centers=centers, where=where
+        )[:, t]
+        partial = partial + torch.where(alive, scan[:, t], torch.zeros_like(partial))
+        alive = alive & (partial < cap.unsqueeze(1))
+    scan_joint = torch.where(alive, scan.nan_to_num(0.0).sum(1), torch.full_like(partial, float("inf")))
+    e_far = torch.minimum(scan_joint.min(-1).values, cap)
+    return (total / e_far.clamp_min(1e-8)).clamp_min(floor)
+
+
 def q_range(task_cfg, geom) -> tuple[float, float]:
     """The first pair's ``q*`` (``f·b/d``; forward ``R·b/(d − b)``) at the task's farthest and nearest training
     depths: the range the depth head was calibrated on."""
@@ -220,7 +269,7 @@ def confidence_from_evidence(
     geom,
     clamped: torch.Tensor | None = None,
     sigma0_m: float = 0.01,
-    unique_margin: float = 0.1,
+    unique_margin: float = UNIQUE_MARGIN,
 ) -> torch.Tensor:
     """One confidence in ``[0, 1]`` per sweep from its :class:`SweepEvidence` and depth estimate (m):
     ``u / (1 + σ_d/σ₀)``.  ``u = clamp((1 − ambiguity_joint)/unique_margin, 0, 1)``: 1 when ``e`` of the pairs
@@ -243,17 +292,36 @@ def confidence_bound(
     return _gated(1.0 / _spread_term(ev, depth, geom, sigma0_m), ev, clamped)
 
 
+def uncoded_bound(
+    reading, depth: torch.Tensor, geom, q_range, average_from: int, clamped=None, sigma0_m: float = 0.01
+) -> torch.Tensor:
+    """A looser upper bound than :func:`confidence_bound`, before any coding: ``vertex_px ≥ 0`` and ``u ≤ 1``
+    leave ``1 / (1 + σ_d/σ₀)`` with ``σ_q = √(spread² + jitter²)`` (:func:`reading_unrest`), with the same gates.
+    A depth map probes the coder's error only where this reaches its threshold."""
+    spread, jitter = reading_unrest(reading, average_from)
+    term = _spread_term_px(torch.sqrt(spread.pow(2) + jitter.pow(2)), depth, geom, sigma0_m)
+    return _gate(1.0 / term, in_calibrated_range(reading.shift.cpu(), q_range), clamped)
+
+
 def _spread_term(ev: SweepEvidence, depth: torch.Tensor, geom, sigma0_m: float) -> torch.Tensor:
     """``1 + σ_d/σ₀`` of :func:`confidence_from_evidence`."""
+    sigma_q = torch.sqrt(ev.pair_spread_px.pow(2) + ev.jitter_px.pow(2) + ev.vertex_px.pow(2)).cpu()
+    return _spread_term_px(sigma_q, depth, geom, sigma0_m)
+
+
+def _spread_term_px(sigma_q: torch.Tensor, depth: torch.Tensor, geom, sigma0_m: float) -> torch.Tensor:
     d = depth.detach().cpu().clamp_min(1e-3)
     dd_dq = geom.depth_per_px(d)  # |∂d/∂q|, m per px
-    sigma_q = torch.sqrt(ev.pair_spread_px.pow(2) + ev.jitter_px.pow(2) + ev.vertex_px.pow(2)).cpu()
-    return 1.0 + dd_dq * sigma_q / sigma0_m
+    return 1.0 + dd_dq * sigma_q.cpu() / sigma0_m
 
 
 def _gated(conf: torch.Tensor, ev: SweepEvidence, clamped: torch.Tensor | None) -> torch.Tensor:
     """0 for a reading outside the calibrated range or of windows that had to be moved."""
-    conf = torch.where(ev.in_range.cpu(), conf, torch.zeros_like(conf))
+    return _gate(conf, ev.in_range, clamped)
+
+
+def _gate(conf: torch.Tensor, in_range: torch.Tensor, clamped: torch.Tensor | None) -> torch.Tensor:
+    conf = torch.where(in_range.cpu(), conf, torch.zeros_like(conf))
     if clamped is not None:
         conf = torch.where(clamped.cpu(), torch.zeros_like(conf), conf)
     return conf
