@@ -6,8 +6,10 @@
  *            c -= a·G[j, :]  (G = ΦΦᵀ), and in the same pass the next j.
  * A row's N correlations stay in L1 for all k picks, where the same loop written with whole-tensor
  * torch ops streams the (M, N) correlations through memory about six times per pick.  The argmax is
- * vectorised by hand (GCC/Clang vector extensions, 8 lanes, each keeping its best value and index);
- * compiled with -march=native.  Rows are split over POSIX threads.  float32, row-major, contiguous.
+ * vectorised by hand: with AVX-512 a max pass and a search for its first position (intrinsics), else GCC/Clang
+ * vector extensions, 8 lanes, each keeping its best value and index;
+ * compiled with -march=native.  Rows are split over threads (POSIX threads, or the native step's pool:
+ * mp_set_runner).  float32, row-major, contiguous.
  *
  * The outputs are sparse, so no dense (M, N) coefficient array is written or re-read: each row's support
  * (its distinct picked atoms) and their summed coefficients, ‖x‖² and ‖r‖², and the pooled activity
@@ -19,7 +21,7 @@
 #include <stdint.h>
 #include <string.h>
 
-#define W 8 /* lanes of one vector (a ymm register; 16-lane zmm vectors measured slower here) */
+#define W 8 /* lanes of one vector (a ymm register); update_argmax uses zmm vectors where the CPU has them */
 typedef float vf __attribute__((vector_size(4 * W)));
 typedef int32_t vi __attribute__((vector_size(4 * W)));
 
@@ -42,6 +44,62 @@ static inline void lane_step(float *c, const float *g, float v, int i0, vf *bv, 
     *bi = (idx & better) | (*bi & ~better);
 }
 
+#if defined(__AVX512F__)
+#include <immintrin.h>
+
+/* update_argmax with AVX-512 (compiled with -march=native on a CPU that has it): one pass updates c and keeps
+ * the largest |c| (vmaxps in two accumulators, no index to carry), a second finds its first position, which
+ * is usually early, 16 entries a compare.  The same c to the bit (the update is the same fused multiply-add)
+ * and the same picks; measured in a C harness of 20,736 rows × 10 picks over 288 atoms, one thread: 44–48 ns a
+ * pick against 68–70 for the lanes below (8-lane vectors, the index carried by blends). */
+static inline int update_argmax(float *c, const float *g, float v, int n) {
+    const __m512i absmask = _mm512_set1_epi32(0x7fffffff);
+    const __m512 vv = _mm512_set1_ps(v);
+    __m512 b0 = _mm512_set1_ps(-1.0f), b1 = b0;
+    __mmask16 nan = 0;
+    int i = 0;
+    for (; i + 32 <= n; i += 32) {
+        __m512 x0 = _mm512_loadu_ps(c + i), x1 = _mm512_loadu_ps(c + i + 16);
+        if (g) {
+            x0 = _mm512_fnmadd_ps(vv, _mm512_loadu_ps(g + i), x0);
+            x1 = _mm512_fnmadd_ps(vv, _mm512_loadu_ps(g + i + 16), x1);
+            _mm512_storeu_ps(c + i, x0);
+            _mm512_storeu_ps(c + i + 16, x1);
+        }
+        nan |= _mm512_cmp_ps_mask(x0, x1, _CMP_UNORD_Q); /* either is NaN */
+        b0 = _mm512_max_ps(b0, _mm512_castsi512_ps(_mm512_and_si512(_mm512_castps_si512(x0), absmask)));
+        b1 = _mm512_max_ps(b1, _mm512_castsi512_ps(_mm512_and_si512(_mm512_castps_si512(x1), absmask)));
+    }
+    for (; i + 16 <= n; i += 16) {
+        __m512 x0 = _mm512_loadu_ps(c + i);
+        if (g) {
+            x0 = _mm512_fnmadd_ps(vv, _mm512_loadu_ps(g + i), x0);
+            _mm512_storeu_ps(c + i, x0);
+        }
+        nan |= _mm512_cmp_ps_mask(x0, x0, _CMP_UNORD_Q);
+        b0 = _mm512_max_ps(b0, _mm512_castsi512_ps(_mm512_and_si512(_mm512_castps_si512(x0), absmask)));
+    }
+    float best = _mm512_reduce_max_ps(_mm512_max_ps(b0, b1));
+    int any_nan = nan != 0;
+    for (int t = i; t < n; ++t) {
+        if (g) c[t] -= v * g[t];
+        float a = fabsf(c[t]);
+        any_nan |= a != a;
+        if (a > best) best = a;
+    }
+    if (any_nan) return -1;
+    const __m512 mv = _mm512_set1_ps(best);
+    int t = 0;
+    for (; t + 16 <= n; t += 16) {
+        __m512 a = _mm512_castsi512_ps(_mm512_and_si512(_mm512_castps_si512(_mm512_loadu_ps(c + t)), absmask));
+        __mmask16 eq = _mm512_cmp_ps_mask(a, mv, _CMP_EQ_OQ);
+        if (eq) return t + __builtin_ctz((unsigned)eq);
+    }
+    for (; t < n; ++t)
+        if (fabsf(c[t]) == best) return t;
+    return -1;
+}
+#else
 /* c -= v·g (g may be NULL: no update), then the first index of max |c|; −1 when any entry is NaN. */
 static inline int update_argmax(float *c, const float *g, float v, int n) {
     vi base, nan = (vi){};
@@ -79,6 +137,7 @@ static inline int update_argmax(float *c, const float *g, float v, int n) {
     }
     return any_nan ? -1 : j;
 }
+#endif
 
 typedef struct {
     float *corr;
