@@ -182,3 +182,27 @@ def test_a_failed_build_says_why_and_leaves_nothing(cache, tmp_path):
     with pytest.raises(BuildError, match="compiling bad.so failed"):
         cached_build("bad.so", src.read_bytes(), [CC, "-shared", "-fPIC", str(src)])
     assert not [p for p in cache.iterdir() if not p.name.endswith(".lock")]
+
+
+def test_the_native_step_builds_without_openmp_where_the_compiler_has_none(cache, tmp_path):
+    """A C++ compiler that refuses ``-fopenmp`` gets the serial build (ATen's parallel_for on one thread, the C
+    kernel's jobs on threads of their own), and that library loads and runs."""
+    from motionparallax.accel import operators
+
+    cxx = shutil.which("c++") or shutil.which("g++")
+    if cxx is None:
+        pytest.skip("no C++ compiler")
+    wrapper = tmp_path / "cxx-no-openmp"
+    wrapper.write_text(f"""#!/bin/sh
+case " $* " in *" -fopenmp "*) echo "unsupported option -fopenmp" >&2; exit 1;; esac
+exec {cxx} "$@"
+""")
+    wrapper.chmod(0o755)
+    lib = operators._compile(str(wrapper))
+    assert Path(lib).name.startswith(("mp-step-serial.so-", "mp-step-serial-portable.so-"))
+    probe = (
+        "import sys, torch; torch.ops.load_library(sys.argv[1]); "
+        "p = torch.ops.motionparallax.profile(False); print(p.numel())"
+    )
+    out = subprocess.run([sys.executable, "-c", probe, lib], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
