@@ -548,3 +548,39 @@ def test_track_sweeps_codes_only_the_eyes_still_moving(small_estimator, small_im
             assert torch.allclose(q, reading.trace[:, t, i + 1], atol=1e-5), (t, i)
         cx, cy = carry(est.geometry, cx, cy, q)
     est.agent.move = move
+
+
+@pytest.mark.parametrize("case", ["random", "near_the_floor", "no_far_shift"])
+def test_the_pruned_joint_scan_is_the_full_scans_function_of_the_errors(monkeypatch, case):
+    """Given the same errors, ``_scan_joint`` equals ``max(_scan(...)[2], floor)`` to the bit: sums close to where
+    a shift is dropped, sweeps with no shift ≥ guard px away; and it codes fewer errors."""
+    from motionparallax.depth import sweep_confidence as sc
+
+    gen = torch.Generator().manual_seed({"random": 0, "near_the_floor": 1, "no_far_shift": 2}[case])
+    b, p, g, floor = 2000, 4, 18, 0.9
+    grid = torch.arange(g, dtype=torch.float32) * 2.0
+    pair_q = (torch.rand(b, 1, generator=gen) * 34.0).expand(b, p).contiguous()
+    if case == "no_far_shift":
+        grid = torch.full((g,), 10.0)
+        pair_q = torch.full((b, p), 10.0)
+    e0 = torch.rand(b, p, generator=gen) * 0.2 + 0.05
+    table = torch.rand(b, p, g, generator=gen) * 0.4 + 0.05
+    if case == "near_the_floor":  # every shift's errors sum to the readings' / floor, to a few ulps
+        table = (e0.sum(1) / floor / p).view(b, 1, 1).expand(b, p, g) * (1 + 1e-7 * torch.randn(b, p, g, generator=gen))
+    asked = []
+
+    def errors(frames, reading, shifts, *a, where=None, **k):
+        asked.append(shifts.numel() if where is None else int(where.sum()))
+        return table.clone() if where is None else torch.where(where, table, torch.full_like(table, float("nan")))
+
+    monkeypatch.setattr(sc, "pair_errors", errors)
+    frames = torch.zeros(1, p + 1, 4, 4)
+    args = (frames, None, None, None, pair_q, e0, grid, grid.expand(p, g), None, None, "concat", None, 40.0, 3.0)
+    full = sc._scan(*args)[2].clamp_min(floor)
+    n_full = sum(asked)
+    asked.clear()
+    joint = sc._scan_joint(*args, floor=floor)
+    assert torch.equal(joint, full)
+    assert sum(asked) < n_full
+    with pytest.raises(ValueError, match="joint_floor"):
+        sc._scan_joint(*args, floor=0.0)

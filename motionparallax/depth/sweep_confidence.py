@@ -34,6 +34,7 @@ frames.  Its form has no fitted parameters; the threshold that decides which est
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -191,7 +192,7 @@ def reading_unrest(reading, average_from: int) -> tuple[torch.Tensor, torch.Tens
     """``pair_spread_px`` and ``jitter_px`` of :class:`SweepEvidence`, ``(B,)`` each: what the reading alone
     tells, before any coding."""
     pair_q = reading.pair_shift
-    spread = pair_q.std(1, unbiased=False) if pair_q.shape[1] > 1 else torch.zeros(pair_q.shape[0])
+    spread = pair_q.std(1, unbiased=False) if pair_q.shape[1] > 1 else pair_q.new_zeros(pair_q.shape[0])
     jitter = reading.trace[..., average_from:].std(-1, unbiased=False).mean(1)
     return spread, jitter
 
@@ -230,31 +231,36 @@ def _scan(frames, centers, reading, sweep, pair_q, e0, grid, scan_t, retina, cod
 def _scan_joint(
     frames, centers, reading, sweep, pair_q, e0, grid, scan_t, retina, coder, combine, geom, max_shift, guard, floor
 ):
-    """``max(ambiguity_joint, floor)`` of the sweeps of ``reading`` (:func:`_scan`'s third value) with less coding:
-    only the shifts at least ``guard`` px from the pairs' mean reading are coded, pair after pair, and a shift is
-    dropped once its sum over the pairs so far reaches ``cap = Σ e0 / floor`` (``e ≥ 0``, so the whole sum
-    would too: the readings are then at most ``floor`` of it).  The shifts that stay are summed as :func:`_scan`
-    sums them."""
+    """``max(ambiguity_joint, floor)`` of the sweeps of ``reading``: :func:`_scan`'s third value, the same function of
+    the errors, from less coding.  Only the shifts at least ``guard`` px from the pairs' mean reading are coded, pair
+    after pair, and a shift is dropped once the readings' sum over its sum so far is at most ``floor`` (``e ≥ 0``:
+    the whole sum is no smaller, so its ratio is no larger; float sums of non-negative terms and float division are
+    monotone too).  The shifts that stay are summed and divided as :func:`_scan` does, and a non-finite ratio is 0,
+    as there.  The errors of checked frames are finite (images with NaN or inf are refused); a NaN error, which makes
+    :func:`_scan`'s ratio NaN and so 0, may here fall on a shift already dropped."""
+    if not (floor > 0.0 and math.isfinite(floor)):
+        raise ValueError(f"joint_floor must be a finite number > 0, got {floor}")
     b, p = pair_q.shape
     g = grid.numel()
+    dev = frames.device
     scan_q = scan_t.unsqueeze(0).expand(b, -1, -1).clamp(0, max_shift).contiguous()
     far = (grid.view(1, -1) - pair_q.mean(1, keepdim=True)).abs() >= guard  # (B, G)
-    total = e0.sum(1)
-    cap = total / floor
-    scan = torch.full((b, p, g), float("nan"), device=frames.device)
-    partial = torch.zeros(b, g, device=frames.device)
+    total = e0.sum(1).unsqueeze(1)
+    scan = torch.full((b, p, g), float("nan"), device=dev)
+    partial = torch.zeros(b, g, device=dev)
     alive = far.clone()
     for t in range(p):
-        where = torch.zeros(b, p, g, dtype=torch.bool, device=frames.device)
+        where = torch.zeros(b, p, g, dtype=torch.bool, device=dev)
         where[:, t] = alive
         scan[:, t] = pair_errors(
             frames, reading, scan_q, retina, coder, combine, geometry=geom, sweep=sweep, centers=centers, where=where
         )[:, t]
         partial = partial + torch.where(alive, scan[:, t], torch.zeros_like(partial))
-        alive = alive & (partial < cap.unsqueeze(1))
-    scan_joint = torch.where(alive, scan.nan_to_num(0.0).sum(1), torch.full_like(partial, float("inf")))
-    e_far = torch.minimum(scan_joint.min(-1).values, cap)
-    return (total / e_far.clamp_min(1e-8)).clamp_min(floor)
+        alive = alive & ~(total / partial.clamp_min(1e-8) <= floor)  # NaN compares False: such a shift stays
+    scan_joint = torch.where(alive, scan.sum(1), torch.full_like(partial, float("inf")))
+    amb_joint = total.squeeze(1) / scan_joint.min(-1).values.clamp_min(1e-8)
+    amb_joint = torch.where(torch.isfinite(amb_joint), amb_joint, torch.zeros_like(amb_joint))
+    return amb_joint.clamp_min(floor)
 
 
 def q_range(task_cfg, geom) -> tuple[float, float]:
