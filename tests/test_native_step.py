@@ -127,6 +127,29 @@ def test_code_views_on_two_threads_equals_one():
         torch.set_num_threads(before)
 
 
+def test_the_kernels_on_two_threads_give_the_same_bits():
+    """Above 4 eyes each scale runs with both threads: the banded pyramid (ATen's parallel_for), the patches, the
+    picks (the C kernel's jobs, on torch's pool where the library was built with OpenMP) and code_shared's add of
+    the first views' correlations.  The codes are the same bits as on one thread (learning's gradient is summed in
+    per-thread parts, so only coding is compared)."""
+    retina, _, coder = _models()
+    coding = ops.CodingArgs.of(retina, coder, "concat")
+    views = _views(40, seed=5)
+    g = torch.Generator().manual_seed(6)
+    first = torch.rand(24, 128, 128, generator=g)
+    second = torch.rand(120, 128, 128, generator=g)
+    which = torch.arange(24).repeat_interleave(5)
+    before = torch.get_num_threads()
+    out = {}
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            out[n] = (*ops.code_views(views, coding, False), *ops.code_shared(first, second, which, coding))
+    finally:
+        torch.set_num_threads(before)
+    assert all(torch.equal(x, y) for x, y in zip(out[1], out[2]))
+
+
 def test_profile_times_each_part_once_and_only_when_on():
     """``operators.profile``: off, coding adds nothing; on, every part of coding and learning gets time, and on one
     thread at B > 4 (the scales one after the other) the parts add up to no more than the operator's wall time."""

@@ -31,14 +31,40 @@ from pathlib import Path
 import torch
 
 from motionparallax.accel import kernel
-from motionparallax.accel.build_cache import BuildError, cached_build
+from motionparallax.accel.build_cache import BuildError, cached_build, compiler_identity
 from motionparallax.agent.features import SCALINGS
 
 SOURCE = kernel.SOURCE.parent / "step.cpp"
-FLAGS = ["-O3", "-march=native", "-fopenmp", "-shared", "-fPIC", "-std=c++20", "-Wno-psabi"]
+FLAGS = ["-O3", "-march=native", "-shared", "-fPIC", "-std=c++20", "-Wno-psabi"]
+OPENMP_PROBE = kernel.SOURCE.parent / "openmp_probe.cpp"
 
 _loaded = False
 _error: str | None = None
+
+
+def _torch_runs_gnu_openmp() -> bool:
+    """Whether torch's OpenMP runtime in this process is GNU's (a ``libgomp`` is mapped, Linux): the one a GCC build
+    with ``-fopenmp`` links, so that the library shares torch's pool instead of starting a second runtime."""
+    try:
+        maps = Path("/proc/self/maps").read_text()
+    except OSError:
+        return False
+    return any(Path(line.split()[-1]).name.startswith("libgomp") for line in maps.splitlines() if "/" in line)
+
+
+def _openmp_flags(cxx: str) -> list[str]:
+    """``["-fopenmp"]`` where the library can run ATen's ``parallel_for`` (inline in its headers) and the C
+    kernel's jobs (``mp_set_runner``) on torch's own OpenMP pool: torch runs GNU OpenMP, the compiler is GCC (clang
+    links its own libomp) and builds a probe with ``-fopenmp`` (once, cached).  Else ``[]``: ``parallel_for`` runs
+    serially and the jobs on threads of their own, as before session 18."""
+    if not _torch_runs_gnu_openmp() or "Free Software Foundation" not in compiler_identity(cxx):
+        return []
+    command = [cxx, "-fopenmp", "-shared", "-fPIC", str(OPENMP_PROBE)]
+    try:
+        cached_build("openmp-probe.so", OPENMP_PROBE.read_bytes() + " ".join(command).encode(), command)
+    except BuildError:
+        return []
+    return ["-fopenmp"]
 
 
 def _compile(cxx: str) -> str:
@@ -46,9 +72,11 @@ def _compile(cxx: str) -> str:
     includes = [f"-I{root / 'include'}", f"-I{root / 'include' / 'torch' / 'csrc' / 'api' / 'include'}"]  # setuptools
     libdir = str(root / "lib")
     abi = f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}"
+    openmp = _openmp_flags(cxx)
     command = [
         cxx,
         *FLAGS,
+        *openmp,
         abi,
         *includes,
         str(SOURCE),
@@ -72,18 +100,12 @@ def _compile(cxx: str) -> str:
         + torch.__version__.encode()
         + kernel._cpu_signature()
     )
-    # -fopenmp: ATen's parallel_for (inline in its headers) then runs on torch's OpenMP pool, and so do the C
-    # kernel's jobs (mp_set_runner); at run time the library shares torch's libgomp.  Without it (a compiler
-    # with no OpenMP) both run as before: parallel_for serially, the jobs on threads of their own.
-    attempts = [("mp-step.so", command), ("mp-step-serial.so", [f for f in command if f != "-fopenmp"])]
-    attempts += [(n.replace(".so", "-portable.so"), [f for f in c if f != "-march=native"]) for n, c in attempts]
-    for name, cmd in attempts[:-1]:
-        try:
-            return str(cached_build(name, key, cmd))
-        except BuildError:
-            continue
-    name, cmd = attempts[-1]
-    return str(cached_build(name, key, cmd))
+    name = "mp-step.so" if openmp else "mp-step-serial.so"
+    try:
+        return str(cached_build(name, key, command))
+    except BuildError:  # a compiler without -march=native for this CPU: the portable build
+        command = [f for f in command if f != "-march=native"]
+        return str(cached_build(name.replace(".so", "-portable.so"), key, command))
 
 
 def load() -> bool:
