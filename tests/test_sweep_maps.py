@@ -349,8 +349,6 @@ def test_the_joint_scan_stops_where_uniqueness_is_decided(small_estimator, small
     """``joint_floor``: ``ambiguity_joint`` as ``max(ambiguity_joint, floor)`` of the full scan, from fewer
     codings (only shifts ≥ guard px from the readings, each pair only while the sum can still be below the cap)."""
     from motionparallax.depth import readout
-    from motionparallax.depth.sweep_confidence import q_range as calibrated
-    from motionparallax.depth.sweep_confidence import sweep_evidence
 
     est = small_estimator
     frames = list(_sweep(est, small_images))
@@ -359,15 +357,6 @@ def test_the_joint_scan_stops_where_uniqueness_is_decided(small_estimator, small
     centers = torch.from_numpy(pts[fits]).float()
     sweep = torch.zeros(len(centers), dtype=torch.long)
     reading = track_sweeps(stack, centers, est.retina, est.coder, est.agent, sweep=sweep, **est.settings)
-    s = est.settings
-    kw = dict(
-        combine=s["combine"],
-        max_shift=s["max_shift"],
-        q_range=calibrated(est.cfg.task, est.geometry),
-        average_from=s["average_from"],
-        sweep=sweep,
-        geometry=est.geometry,
-    )
     coded = []
     errors = readout.reconstruction_errors
 
@@ -376,11 +365,11 @@ def test_the_joint_scan_stops_where_uniqueness_is_decided(small_estimator, small
         return errors(*a, where=where, **k)
 
     monkeypatch.setattr(readout, "reconstruction_errors", counting)
-    full = sweep_evidence(stack, centers, reading, est.retina, est.coder, **kw)
+    full = est._evidence(stack, centers, reading, sweep)  # sweep_evidence with the checkpoint's settings
     n_full = sum(coded)
     coded.clear()
     floor = float(full.ambiguity_joint.median())  # an untrained coder: its ambiguities lie near 1, on both sides
-    joint = sweep_evidence(stack, centers, reading, est.retina, est.coder, **kw, joint_floor=floor)
+    joint = est._evidence(stack, centers, reading, sweep, joint_floor=floor)
     assert sum(coded) < n_full
     assert torch.isnan(joint.ambiguity).all() and torch.isnan(joint.ambiguity_median).all()
     torch.testing.assert_close(joint.ambiguity_joint, full.ambiguity_joint.clamp_min(floor), atol=1e-5, rtol=1e-4)
