@@ -106,9 +106,16 @@ def test_code_shared_codes_the_stacked_pairs(combine):
         ops.code_shared(first, second, which.flip(0).contiguous(), coding)
 
 
-def test_code_views_on_two_threads_equals_one():
-    """With two threads the scales run side by side (B ≤ 4); the numbers are the same bits."""
+@pytest.mark.parametrize("scales", [2, 3])
+def test_code_views_on_two_threads_equals_one(scales):
+    """With two threads the scales run side by side (B ≤ 4; with three scales the last one is coded on the helper
+    and learnt on the calling thread); the numbers are the same bits."""
     retina, _, a = _models()
+    if scales == 3:  # the default tasks' coder: the thesis' two scales and a finest one
+        from motionparallax.coding.retina import Retina, ScaleSpec
+
+        retina = Retina({**retina.scales, "finest": ScaleSpec(window=40, downsample=1, stride=4)})
+        a = MultiScaleCoder(list(retina.scales), generator=torch.Generator().manual_seed(0))
     b = MultiScaleCoder(list(retina.scales))
     b.load_state_dict(a.state_dict())
     before = torch.get_num_threads()

@@ -75,6 +75,7 @@ class Helper {
         }
         cv_.notify_one();
     }
+    bool done() const { return state_.load(std::memory_order_acquire) == 2; }  // the posted job has finished
     void wait() {
         while (state_.load(std::memory_order_acquire) != 2) std::this_thread::yield();
         state_.store(0, std::memory_order_relaxed);
@@ -281,10 +282,14 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
     std::vector<Workspace> &spaces = caller_spaces;
     if (static_cast<int64_t>(spaces.size()) < n_scales) spaces.resize(n_scales);
     // Two or more threads and few rows: scale 0 runs here and the others beside it on the helper thread
-    // (each in its own core's cache); otherwise one after the other, each with every thread.
+    // (each in its own core's cache; with three scales and learning, the last one's learning comes back here);
+    // otherwise one after the other, each with every thread.
     const bool side_by_side = threads >= 2 && n_scales >= 2 && B <= 4;
     const int threads_in = side_by_side ? 1 : threads;
-    auto code_scale = [&](int64_t s) {
+    // phases: kCode (pyramid, patches, correlations, picks, errors), kLearnPhase (the dictionary's step and its
+    // Gram rows, from the codes kCode left in the scale's workspace), or both.
+    constexpr int kCode = 1, kLearnPhase = 2, kWhole = kCode | kLearnPhase;
+    auto code_scale = [&](int64_t s, int phases) {
         const int threads = threads_in;
         Workspace &ws = spaces[s];
         const at::Tensor &A = pyramids[s], &dict = dicts[s], &gram = grams[s];
@@ -296,48 +301,50 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
                         r >= patch && strides[s] >= 1 && D == 2 * patch * patch,
                     "scale sizes do not fit together");
         const int64_t off = (S - w) / 2;
-        at::Tensor reduced = ws.get(0, {2 * B, r, r}, views.options());
-        {
-            Span time(kPyramid);
-            reduce_views(views, A, off, w, threads, reduced);
-        }
         const int64_t per_side = (r - patch) / strides[s] + 1, P = per_side * per_side, M = B * P;
         at::Tensor x = ws.get(2, {M, D}, views.options());
-        {
-            Span time(kPatches);
-            mp_patches(reduced.data_ptr<float>(), x.data_ptr<float>(), B, static_cast<int>(r),
-                       static_cast<int>(patch), static_cast<int>(strides[s]), static_cast<float>(kEps), threads);
-        }
-        // The correlations a chunk of whole eyes (≥ 2048 rows) at a time, into one buffer that stays in cache.
-        const int64_t chunk = std::min(M, std::max<int64_t>(P, kChunkRows / P * P));
-        at::Tensor corr = ws.get(3, {chunk, N}, views.options());
         at::Tensor support = ws.get(4, {M, k}, views.options().dtype(at::kInt));
         at::Tensor value = ws.get(5, {M, k}, views.options());
         at::Tensor xsq = ws.get(6, {M}, views.options()), rsq = ws.get(7, {M}, views.options());
-        at::Tensor pool = ws.get(8, {B, N}, views.options());
-        int got = 1;
-        for (int64_t r0 = 0; r0 < M && got > 0; r0 += chunk) {
-            const int64_t rows = std::min(chunk, M - r0);
-            at::Tensor c = corr.narrow(0, 0, rows);
-            {
-                Span time(kCorrelations);
-                at::mm_out(c, x.narrow(0, r0, rows), dict.t());
-            }
-            Span time(kPicks);
-            got = mp_encode(c.data_ptr<float>(), gram.data_ptr<float>(), dict.data_ptr<float>(),
-                            x.data_ptr<float>() + r0 * D, support.data_ptr<int32_t>() + r0 * k,
-                            value.data_ptr<float>() + r0 * k, xsq.data_ptr<float>() + r0, rsq.data_ptr<float>() + r0,
-                            pool.data_ptr<float>() + (r0 / P) * N, rows, P, static_cast<int>(N), static_cast<int>(D),
-                            static_cast<int>(k), threads);
-        }
-        TORCH_CHECK(got > 0, "the native kernel refused N=", N, ", D=", D, ", k=", k);
         const float *xs = xsq.data_ptr<float>(), *rs = rsq.data_ptr<float>();
-        for (int64_t b = 0; b < B; ++b) {  // eq. 2.3 per eye
-            double e = 0.0;
-            for (int64_t p = 0; p < P; ++p) e += rs[b * P + p] / (xs[b * P + p] + static_cast<float>(kEps));
-            err_out[b * n_scales + s] = static_cast<float>(e / static_cast<double>(P));
+        if (phases & kCode) {
+            at::Tensor reduced = ws.get(0, {2 * B, r, r}, views.options());
+            {
+                Span time(kPyramid);
+                reduce_views(views, A, off, w, threads, reduced);
+            }
+            {
+                Span time(kPatches);
+                mp_patches(reduced.data_ptr<float>(), x.data_ptr<float>(), B, static_cast<int>(r),
+                           static_cast<int>(patch), static_cast<int>(strides[s]), static_cast<float>(kEps), threads);
+            }
+            // The correlations a chunk of whole eyes (≥ 2048 rows) at a time, into one buffer that stays in cache.
+            const int64_t chunk = std::min(M, std::max<int64_t>(P, kChunkRows / P * P));
+            at::Tensor corr = ws.get(3, {chunk, N}, views.options());
+            at::Tensor pool = ws.get(8, {B, N}, views.options());
+            int got = 1;
+            for (int64_t r0 = 0; r0 < M && got > 0; r0 += chunk) {
+                const int64_t rows = std::min(chunk, M - r0);
+                at::Tensor c = corr.narrow(0, 0, rows);
+                {
+                    Span time(kCorrelations);
+                    at::mm_out(c, x.narrow(0, r0, rows), dict.t());
+                }
+                Span time(kPicks);
+                got = mp_encode(c.data_ptr<float>(), gram.data_ptr<float>(), dict.data_ptr<float>(),
+                                x.data_ptr<float>() + r0 * D, support.data_ptr<int32_t>() + r0 * k,
+                                value.data_ptr<float>() + r0 * k, xsq.data_ptr<float>() + r0, rsq.data_ptr<float>() + r0,
+                                pool.data_ptr<float>() + (r0 / P) * N, rows, P, static_cast<int>(N), static_cast<int>(D),
+                                static_cast<int>(k), threads);
+            }
+            TORCH_CHECK(got > 0, "the native kernel refused N=", N, ", D=", D, ", k=", k);
+            for (int64_t b = 0; b < B; ++b) {  // eq. 2.3 per eye
+                double e = 0.0;
+                for (int64_t p = 0; p < P; ++p) e += rs[b * P + p] / (xs[b * P + p] + static_cast<float>(kEps));
+                err_out[b * n_scales + s] = static_cast<float>(e / static_cast<double>(P));
+            }
         }
-        if (learn) {
+        if (learn && (phases & kLearnPhase)) {
             std::optional<Span> time(std::in_place, kLearn);
             const int gt = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, M / 256)));
             const float step = static_cast<float>(2.0 * lrs[s] / static_cast<double>(M));
@@ -369,20 +376,33 @@ std::tuple<at::Tensor, at::Tensor> code_views(const at::Tensor &views, at::Tenso
     if (helper && using_helper.owns_lock()) {  // scale 0 here, the others on the helper
         // this thread's GEMMs on one thread too while the helper works (restored below)
         const int mkl_before = MKL_Set_Num_Threads_Local ? MKL_Set_Num_Threads_Local(1) : 0;
+        // Three scales or more, learning: the helper codes the last scale first and then does the middle ones
+        // whole, while this thread does scale 0 whole and then the last one's learning (its Gram rows are the
+        // largest part at B = 1), so that each thread has about half of the work, not one scale against two.
+        const bool split = learn && n_scales >= 3;
+        std::atomic<bool> last_coded{false};
         helper->post([&] {
-            for (int64_t s = 1; s < n_scales; ++s) code_scale(s);
+            if (split) {
+                code_scale(n_scales - 1, kCode);
+                last_coded.store(true, std::memory_order_release);
+            }
+            for (int64_t s = 1; s < (split ? n_scales - 1 : n_scales); ++s) code_scale(s, kWhole);
         });
         std::exception_ptr mine;
         try {
-            code_scale(0);
+            code_scale(0, kWhole);
+            if (split) {
+                while (!last_coded.load(std::memory_order_acquire) && !helper->done()) std::this_thread::yield();
+                if (last_coded.load(std::memory_order_acquire)) code_scale(n_scales - 1, kLearnPhase);
+            }
         } catch (...) {
             mine = std::current_exception();
         }
         if (MKL_Set_Num_Threads_Local) MKL_Set_Num_Threads_Local(mkl_before);
-        helper->wait();  // rethrows the helper's error
+        helper->wait();  // rethrows the helper's error (then the last scale was not coded, nor learnt here)
         if (mine) std::rethrow_exception(mine);
     } else {
-        for (int64_t s = 0; s < n_scales; ++s) code_scale(s);
+        for (int64_t s = 0; s < n_scales; ++s) code_scale(s, kWhole);
     }
     for (int64_t s = 0; s < n_scales; ++s) {  // each scale's pooled activity into its place
         if (learn) dicts[s].unsafeGetTensorImpl()->bump_version();  // written in place: codes made before can tell
