@@ -602,17 +602,13 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
                 at::mm_out(corr, x.narrow(1, half, half), dict_second.t());
                 const float *cf = corr_first.data_ptr<float>();
                 float *c = corr.data_ptr<float>();
-                auto add_first = [&](int64_t m0, int64_t m1) {  // memory-bound: both threads where there are two
+                at::parallel_for(0, nm, 1, [&](int64_t m0, int64_t m1) {  // memory-bound: on every thread
                     for (int64_t m = m0; m < m1; ++m) {
                         const float *src = cf + row_of(m) * P * N;
                         float *row = c + m * P * N;
                         for (int64_t i = 0; i < P * N; ++i) row[i] += src[i];
                     }
-                };
-                if (threads > 1)
-                    at::parallel_for(0, nm, 1, add_first);
-                else
-                    add_first(0, nm);
+                });
             }
             at::Tensor support = support_buf.narrow(0, 0, nm * P);
             at::Tensor value = value_buf.narrow(0, 0, nm * P);
