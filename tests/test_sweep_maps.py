@@ -573,3 +573,54 @@ def test_the_pruned_joint_scan_is_the_full_scans_function_of_the_errors(monkeypa
     assert sum(asked) < n_full
     with pytest.raises(ValueError, match="joint_floor"):
         sc._scan_joint(*args, floor=0.0)
+
+
+@pytest.mark.parametrize("alias", [True, False])
+def test_a_minimum_between_the_scans_grid_points_is_seen_at_the_scans_resolution(
+    small_estimator, small_images, monkeypatch, alias
+):
+    """The scan codes the plausible range 2 px apart and the eye settles to a fraction of a pixel, so the reading is
+    set against the scan at the grid's resolution: ``e`` at ±1 px about it.  Errors (given) with a second minimum as
+    deep and as sharp as the reading's, halfway between two grid points (bars locked one period off): the sweep is
+    ambiguous (``u = 0``).  Set against ``e`` at the reading itself, it looked unique (ratio 1/6).  Without that
+    minimum the reading stays unique (``u = 1``)."""
+    from motionparallax.depth import sweep_confidence as sc
+
+    est = small_estimator
+    stack = est._stack(list(_sweep(est, small_images)))
+    centers = torch.tensor([est.default_center(320, 240)], dtype=torch.float32)
+    reading = track_sweeps(stack, centers, est.retina, est.coder, est.agent, **est.settings)
+    own = torch.stack(
+        [est.geometry.from_first(reading.pair_shift[:, t], t) for t in range(reading.pair_shift.shape[1])]
+    )
+    origin = max(sc.q_range(est.cfg.task, est.geometry)[0] - 4.0, 0.0)  # the scan's first grid point (margin 4 px)
+
+    def errors(frames, rd, shifts, *a, where=None, **k):  # e = 0.1 + 0.5·(px to the nearest minimum)
+        q = own.T.unsqueeze(-1).to(shifts.device)  # (B, P, 1): each pair's reading, in its own state
+        e = 0.1 + 0.5 * (shifts - q).abs()
+        if alias:  # minima halfway between the grid's points, ≥ 4 px from the reading
+            a_ = origin + 1.0 + 2.0 * torch.round((shifts - origin - 1.0) / 2.0)
+            e_alias = torch.where((a_ - q).abs() >= 4.0, 0.1 + 0.5 * (shifts - a_).abs(), torch.full_like(e, 9.0))
+            e = torch.minimum(e, e_alias)
+        return e if where is None else torch.where(where, e, torch.full_like(e, float("nan")))
+
+    monkeypatch.setattr(sc, "pair_errors", errors)
+    ev = est._evidence(stack, centers, reading)
+    depth = torch.full((1,), 1.5)
+    conf = sc.confidence_from_evidence(ev, depth, est.geometry)
+    bound = sc.confidence_bound(ev, depth, est.geometry)
+    assert float(bound) > 0  # the spread term leaves something for u to decide
+    if alias:  # the grid sees the second minimum 1 px from its bottom, as it sees the reading: e 0.6 on both sides
+        assert float(ev.ambiguity_joint) == pytest.approx(1.0, abs=1e-6)
+        assert float(conf) == 0.0
+        pruned = est._evidence(stack, centers, reading, joint_floor=0.9)  # the map's scan decides the same
+        assert float(pruned.ambiguity_joint) == pytest.approx(1.0, abs=1e-6)
+    else:  # the nearest shift ≥ 3 px away: e ≥ 1.6 against the reading's 0.6
+        assert float(ev.ambiguity_joint) <= 0.6 / 1.6 + 1e-6
+        assert float(conf) == pytest.approx(float(bound))
+    with pytest.raises(ValueError, match="scan_step/2"):
+        sc.sweep_evidence(
+            stack, centers, reading, est.retina, est.coder, combine=est.settings["combine"],
+            max_shift=est.settings["max_shift"], q_range=sc.q_range(est.cfg.task, est.geometry),
+            average_from=est.settings["average_from"], geometry=est.geometry, offsets=(-2.0, 0.0, 2.0),
+        )  # fmt: skip

@@ -14,14 +14,21 @@ an eye that ran to the end of its range) break one of these.  :func:`sweep_evide
 * ``offset_px``: how far the lowest ``e`` of those offsets lies from the reading (the median pair);
 * ``vertex_px``: the same to a fraction of a pixel: the vertex of the parabola through the lowest ``e`` of the
   offsets and its two neighbours (the median pair);
-* ``ambiguity``: ``e`` at the reading over the lowest ``e`` at least ``guard`` px away, over the scanned range of
-  plausible ``q`` (≥ 1: another shift explains the pair as well — an aliased or flat texture; the worst pair);
+* ``ambiguity``: ``e`` at the reading, as the scan's grid sees a shift (below), over the lowest ``e`` at least
+  ``guard`` px away, over the scanned range of plausible ``q`` (≥ 1: another shift explains the pair as well — an
+  aliased or flat texture; the worst pair);
 * ``ambiguity_median``: the same, the median over the pairs;
 * ``ambiguity_joint``: the same for the pairs together: ``e`` summed over the pairs at their readings over the
   lowest sum at one shift at least ``guard`` px from their mean reading (one rigid object shifts by the same ``q``
   between every two successive frames, so a wrong shift has to explain every pair);
 * ``texture``: the standard deviation of grey levels in frame 0's window;
 * ``in_range``: whether ``q`` lies within the calibrated range of the depth head (plus a margin).
+
+The scan codes the plausible range on a grid ``scan_step`` px apart, so it sees any other minimum at most
+``scan_step/2`` px from its bottom, while the eye settles to a fraction of a pixel.  So the ambiguities take the
+reading at the grid's resolution too: its ``e`` is the mean of ``e`` at ``±scan_step/2`` about it.  Set against ``e``
+at the reading itself, a sharp minimum between the grid's points looked worse than it is: bars locked one period
+off kept a uniqueness of 1 (docs/integration.md, session 19).
 
 :func:`confidence_from_evidence` folds them into one number in ``[0, 1]``: an expected depth uncertainty
 ``σ_d`` (the pairs' disagreement, the policy's unrest and the reading's distance to the minimum of ``e``, in px,
@@ -142,9 +149,15 @@ def sweep_evidence(
     if not (off == 0).any():
         raise ValueError("offsets must contain 0 (the reading itself)")
     no = off.numel()
+    half = scan_step / 2.0
+    if not ((off == half).any() and (off == -half).any()):
+        raise ValueError(f"offsets must contain ±scan_step/2 = ±{half:g} px: the reading's e at the scan's resolution")
     shifts = (q + off).clamp(0, max_shift).reshape(b, p, -1)
     local = pair_errors(frames, reading, shifts, retina, coder, combine, geometry=geom, sweep=sweep, centers=centers)
     e0 = local[..., int((off == 0).nonzero()[0])].clamp_min(1e-8)
+    # The reading as the scan's grid would see it (the module docstring): what the ambiguities set against the scan.
+    e_grid = 0.5 * (local[..., int((off == -half).nonzero()[0])] + local[..., int((off == half).nonzero()[0])])
+    e_grid = e_grid.clamp_min(1e-8)
     # Least-squares parabola e ≈ a·δ² + c·δ + e_c over the offsets: a/e0 is the sharpness of the minimum.
     basis = torch.stack([off.pow(2), off, torch.ones_like(off)], 1)  # (O, 3)
     coef = torch.linalg.lstsq(basis, local.reshape(-1, no).T).solution  # (3, B·P)
@@ -171,7 +184,7 @@ def sweep_evidence(
             reading.select(sel.cpu()),
             sweep[sel],
             pair_q[sel],
-            e0[sel],
+            e_grid[sel],
             grid,
             scan_t,
             retina,
@@ -206,7 +219,7 @@ def in_calibrated_range(shift: torch.Tensor, q_range: tuple[float, float], margi
 def _scan(frames, centers, reading, sweep, pair_q, e0, grid, scan_t, retina, coder, combine, geom, max_shift, guard):
     """The ambiguities of :class:`SweepEvidence` (worst pair, median pair, the pairs together) of the sweeps of
     ``reading``: ``e`` over the plausible range ``grid`` (pair 0's q; ``scan_t``: as each pair's own), against
-    ``e0``, ``e`` at each pair's reading."""
+    ``e0`` ``(B, P)``, each pair's ``e`` at its reading as the grid sees a shift (:func:`sweep_evidence`)."""
     b, p = pair_q.shape
     scan_q = scan_t.unsqueeze(0).expand(b, -1, -1).clamp(0, max_shift)
     scan = pair_errors(
@@ -279,13 +292,13 @@ def confidence_from_evidence(
 ) -> torch.Tensor:
     """One confidence in ``[0, 1]`` per sweep from its :class:`SweepEvidence` and depth estimate (m):
     ``u / (1 + σ_d/σ₀)``.  ``u = clamp((1 − ambiguity_joint)/unique_margin, 0, 1)``: 1 when ``e`` of the pairs
-    together at their readings is ``unique_margin`` (10 %) below its value at any other plausible shift, 0 when some
-    other shift explains the pairs as well (one pair that is ambiguous on its own, a flat stretch of its window,
-    lowers ``u`` only as far as it lowers the pairs' sum).  ``σ_d = |∂d/∂q|·σ_q`` with
-    ``σ_q = √(spread² + jitter² + vertex²)`` px and ``|∂d/∂q| = d²/(f·b)`` (forward: ``(d − b)²/(R·b)``): the
-    disagreement of the pairs, the policy's unrest and the sub-pixel distance from the reading to the minimum of
-    ``e``, in metres at the estimated depth; ``σ₀`` = 1 cm.  0 for a reading outside the calibrated range or of
-    windows that had to be moved to stay in the frames."""
+    together at their readings (at the scan's resolution: the module docstring) is ``unique_margin`` (10 %) below
+    its value at any other plausible shift, 0 when some other shift explains the pairs as well (one pair that is
+    ambiguous on its own, a flat stretch of its window, lowers ``u`` only as far as it lowers the pairs' sum).
+    ``σ_d = |∂d/∂q|·σ_q`` with ``σ_q = √(spread² + jitter² + vertex²)`` px and ``|∂d/∂q| = d²/(f·b)`` (forward:
+    ``(d − b)²/(R·b)``): the disagreement of the pairs, the policy's unrest and the sub-pixel distance from the
+    reading to the minimum of ``e``, in metres at the estimated depth; ``σ₀`` = 1 cm.  0 for a reading outside the
+    calibrated range or of windows that had to be moved to stay in the frames."""
     unique = ((1.0 - ev.ambiguity_joint.cpu()) / unique_margin).clamp(0.0, 1.0)
     return _gated(unique / _spread_term(ev, depth, geom, sigma0_m), ev, clamped)
 
