@@ -7,6 +7,7 @@ import sys
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from motionparallax.apps.integrate import load_integrated
 from motionparallax.apps.train import run_training
@@ -302,3 +303,32 @@ def test_composition_draws_the_fusion_scenes_from_the_fresh_set_and_the_stereo_p
     with pytest.raises(Stop):
         integ.compose_run(compose(over), tmp_path / "default")
     assert seen["cases"] is seen["stereo"] is seen["backgrounds"]
+
+
+@pytest.mark.parametrize("alias", [True, False])
+def test_stereo_uniqueness_sees_the_settled_vergence_at_the_grids_resolution(alias):
+    """The reach is scanned at whole px and the vergence settles between them, so the settled vergence's error is
+    taken at ±0.5 px (the sweep confidence's rule).  Errors (given) with a second minimum as deep and as sharp,
+    halfway between two grid points: uniqueness 0 (set against ``e`` at the vergence itself it was 1); without that
+    minimum, 1."""
+    from types import SimpleNamespace
+
+    from motionparallax.depth.integration import StereoCue
+
+    start, settled = 27.7, torch.tensor([30.2, 25.05])
+    half_points = start + 0.5 + torch.arange(-20.0, 20.0)  # halfway between the reach's whole-px grid points
+
+    def errors_at(bank, lidx, lx, ridx, rx, y):  # e = 0.1 + 0.5·(px to the nearest minimum)
+        v = lx - rx
+        e = 0.1 + 0.5 * (v - settled).abs()
+        if alias:
+            d = (v.unsqueeze(1) - half_points).abs()
+            d = torch.where((half_points - settled.unsqueeze(1)).abs() >= 4.0, d, torch.full_like(d, 99.0))
+            e = torch.minimum(e, 0.1 + 0.5 * d.min(1).values)
+        return e
+
+    cue = StereoCue.__new__(StereoCue)
+    cue.agent, cue.start = SimpleNamespace(max_vergence=16.0, errors_at=errors_at), start
+    x = torch.full((2,), 100.0)
+    u = cue.uniqueness(None, torch.zeros(2, dtype=torch.long), x, torch.zeros(2, dtype=torch.long), settled)
+    assert u.tolist() == ([0.0, 0.0] if alias else [1.0, 1.0])

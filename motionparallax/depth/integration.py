@@ -106,15 +106,16 @@ class StereoCue:
 
     def uniqueness(self, bank, lidx, x, y, v, guard: float = 3.0, margin: float = 0.1) -> torch.Tensor:
         """How much better the settled vergence ``v`` explains the pair than any other of the reach (whole px, at
-        least ``guard`` px away): ``clamp((1 − e(v)/e_far)/margin, 0, 1)``, the sweep confidence's form.  A periodic
-        texture, locked one period off, has another minimum as deep: 0."""
+        least ``guard`` px away): ``clamp((1 − e_v/e_far)/margin, 0, 1)``, the sweep confidence's form.  A periodic
+        texture, locked one period off, has another minimum as deep: 0.  As there, ``e_v`` is taken at the grid's
+        resolution, the mean of ``e`` at ``v ± 0.5`` px: the grid sees another minimum up to 0.5 px from its bottom."""
         a = self.agent
         grid = torch.arange(-a.max_vergence, a.max_vergence + 1e-6, 1.0, device=v.device) + self.start
-        vs = torch.cat([v.unsqueeze(0), grid.unsqueeze(1).expand(-1, v.numel())])  # (1 + G, N)
+        vs = torch.cat([(v - 0.5).unsqueeze(0), (v + 0.5).unsqueeze(0), grid.unsqueeze(1).expand(-1, v.numel())])
         e = torch.stack([a.errors_at(bank, lidx, x, lidx + 1, x - row, y) for row in vs])  # one vergence at a time
         far = (grid.unsqueeze(1) - v.unsqueeze(0)).abs() >= guard
-        e_far = torch.where(far, e[1:], torch.full_like(e[1:], float("inf"))).min(0).values
-        ambiguity = torch.nan_to_num(e[0] / e_far.clamp_min(1e-8), nan=1.0, posinf=1.0)
+        e_far = torch.where(far, e[2:], torch.full_like(e[2:], float("inf"))).min(0).values
+        ambiguity = torch.nan_to_num(0.5 * (e[0] + e[1]) / e_far.clamp_min(1e-8), nan=1.0, posinf=1.0)
         return ((1.0 - ambiguity) / margin).clamp(0.0, 1.0)
 
 
