@@ -35,7 +35,7 @@ import torch
 from torch import nn
 
 CONFIDENCE_EPS = 1e-3  # ε in log(k + ε): a confidence of 0 predicts a large but finite variance
-STUDENT_NU = 4.0  # degrees of freedom of the residuals' likelihood in fit_fusion
+STUDENT_NU = 8.0  # degrees of freedom of the residuals' likelihood in fit_fusion (4 before session 19)
 OUTLIER_Z = 4.0  # a cue this many combined stds from the fusion of the others is left out (three or more cues)
 DEPTH_CLAMP = (0.05, 20.0)  # m: a reading's depth enters its variance within these bounds
 
