@@ -24,7 +24,7 @@ def test_fusion_recovers_the_better_cue_and_beats_both():
     depth, conf, truth = readings(4000, [0.01, 0.04], seed=0)
     fusion = CueFusion(["stereo", "parallax"])
     report = fit_fusion(fusion, depth, conf, truth)
-    # The fitted variances are the known ones (Student-t scale of Gaussian data ≈ σ·0.9 at ν = 4): their ratio
+    # The fitted variances are the known ones (a Student-t scale of Gaussian data is a fixed fraction of σ): their ratio
     # is what the weights use, and it is 1/16.
     w = fusion(depth, conf).weights.mean(0)
     assert w[0] == pytest.approx(16 / 17, abs=0.02)

@@ -331,4 +331,4 @@ def test_stereo_uniqueness_sees_the_settled_vergence_at_the_grids_resolution(ali
     cue.agent, cue.start = SimpleNamespace(max_vergence=16.0, errors_at=errors_at), start
     x = torch.full((2,), 100.0)
     u = cue.uniqueness(None, torch.zeros(2, dtype=torch.long), x, torch.zeros(2, dtype=torch.long), settled)
-    assert u.tolist() == ([0.0, 0.0] if alias else [1.0, 1.0])
+    torch.testing.assert_close(u, torch.full((2,), 0.0 if alias else 1.0), atol=1e-5, rtol=0)

@@ -353,3 +353,29 @@ def test_pybullet_camera_moving_forward_expands_the_image_about_the_principal_po
     s, tx, ty = np.linalg.lstsq(design, np.r_[p1[:, 0], p1[:, 1]], rcond=None)[0]  # p1 = s·p0 + t
     assert n >= 25 and abs(s / s_true - 1) < 1e-3
     np.testing.assert_allclose([tx / (1 - s), ty / (1 - s)], a, atol=0.15)  # the fixed point of the expansion
+
+
+def test_the_readings_error_at_the_scan_grids_resolution_follows_each_pairs_state():
+    """The scan's grid is 2 px apart in pair 0's ``q``; forward, a later pair's own states near its reading lie
+    farther apart (``from_first``), so its reading is taken at that pair's half step, read off the coded offsets by
+    linear interpolation; sideways it is ``e`` at ±1 px itself."""
+    from motionparallax.depth.readout import VERTEX_OFFSETS
+    from motionparallax.depth.sweep_confidence import grid_resolution_error
+
+    off = torch.tensor(VERTEX_OFFSETS)
+    forward = SweepGeometry(Camera.from_fov(640, 480, 60), motion="forward", edge_radius=256.0)
+    pair_q = torch.tensor([[20.0, 20.0, 20.0, 20.0]])
+    own_q = torch.stack([forward.from_first(pair_q[:, t], t) for t in range(4)], 1)
+    local = (1.0 + 0.25 * off.abs()).expand(1, 4, -1).clone()  # e = 1 + |δ|/4 about every reading
+    got = grid_resolution_error(local, off, pair_q, own_q, 1.0, forward)
+    lo = torch.stack([forward.from_first(pair_q[:, t] - 1.0, t) for t in range(4)], 1) - own_q
+    hi = torch.stack([forward.from_first(pair_q[:, t] + 1.0, t) for t in range(4)], 1) - own_q
+    torch.testing.assert_close(got, 1.0 + 0.125 * (hi - lo))  # linear between the offsets: exact here
+    assert got[0, 0] == 1.25 and bool((got[0, 1:] > got[0, :-1]).all())  # later pairs: a wider half step
+    assert float(hi[0, 3]) > 1.5  # so e at ±1 px would have set the last pair against too fine a grid
+    lateral = SweepGeometry(Camera.from_fov(640, 480, 60))
+    bumpy = torch.rand(1, 4, off.numel(), generator=torch.Generator().manual_seed(0))
+    at = [VERTEX_OFFSETS.index(-1.0), VERTEX_OFFSETS.index(1.0)]
+    assert torch.equal(
+        grid_resolution_error(bumpy, off, pair_q, pair_q, 1.0, lateral), 0.5 * (bumpy[..., at[0]] + bumpy[..., at[1]])
+    )

@@ -18,7 +18,8 @@ an eye that ran to the end of its range) break one of these.  :func:`sweep_evide
   ``guard`` px away, over the scanned range of plausible ``q`` (≥ 1: another shift explains the pair as well — an
   aliased or flat texture; the worst pair);
 * ``ambiguity_median``: the same, the median over the pairs;
-* ``ambiguity_joint``: the same for the pairs together: ``e`` summed over the pairs at their readings over the
+* ``ambiguity_joint``: the same for the pairs together: ``e`` summed over the pairs at their readings (at the
+  grid's resolution) over the
   lowest sum at one shift at least ``guard`` px from their mean reading (one rigid object shifts by the same ``q``
   between every two successive frames, so a wrong shift has to explain every pair);
 * ``texture``: the standard deviation of grey levels in frame 0's window;
@@ -26,9 +27,10 @@ an eye that ran to the end of its range) break one of these.  :func:`sweep_evide
 
 The scan codes the plausible range on a grid ``scan_step`` px apart, so it sees any other minimum at most
 ``scan_step/2`` px from its bottom, while the eye settles to a fraction of a pixel.  So the ambiguities take the
-reading at the grid's resolution too: its ``e`` is the mean of ``e`` at ``±scan_step/2`` about it.  Set against ``e``
-at the reading itself, a sharp minimum between the grid's points looked worse than it is: bars locked one period
-off kept a uniqueness of 1 (docs/integration.md, session 19).
+reading at the grid's resolution too: its ``e`` is the mean of ``e`` at ``±scan_step/2`` about it — in each pair's
+own state, where forward (looming) a later pair's grid points lie farther apart (:func:`grid_resolution_error`).
+Set against ``e`` at the reading itself, a sharp minimum between the grid's points looked worse than it is: bars
+locked one period off kept a uniqueness of 1 (docs/integration.md, session 19).
 
 :func:`confidence_from_evidence` folds them into one number in ``[0, 1]``: an expected depth uncertainty
 ``σ_d`` (the pairs' disagreement, the policy's unrest and the reading's distance to the minimum of ``e``, in px,
@@ -146,6 +148,8 @@ def sweep_evidence(
     scan_t = torch.stack([geom.from_first(grid, t) for t in range(p)], 0)  # (P, G): the grid as pair t's q
     q = own_q.reshape(-1, 1)
     off = torch.as_tensor(list(offsets), dtype=torch.float32, device=dev)
+    if not bool((off[1:] > off[:-1]).all()):
+        raise ValueError(f"offsets must ascend, got {list(offsets)}")
     if not (off == 0).any():
         raise ValueError("offsets must contain 0 (the reading itself)")
     no = off.numel()
@@ -156,8 +160,7 @@ def sweep_evidence(
     local = pair_errors(frames, reading, shifts, retina, coder, combine, geometry=geom, sweep=sweep, centers=centers)
     e0 = local[..., int((off == 0).nonzero()[0])].clamp_min(1e-8)
     # The reading as the scan's grid would see it (the module docstring): what the ambiguities set against the scan.
-    e_grid = 0.5 * (local[..., int((off == -half).nonzero()[0])] + local[..., int((off == half).nonzero()[0])])
-    e_grid = e_grid.clamp_min(1e-8)
+    e_grid = grid_resolution_error(local, off, pair_q, own_q, half, geom).clamp_min(1e-8)
     # Least-squares parabola e ≈ a·δ² + c·δ + e_c over the offsets: a/e0 is the sharpness of the minimum.
     basis = torch.stack([off.pow(2), off, torch.ones_like(off)], 1)  # (O, 3)
     coef = torch.linalg.lstsq(basis, local.reshape(-1, no).T).solution  # (3, B·P)
@@ -199,6 +202,31 @@ def sweep_evidence(
         else:
             amb_joint[sel] = _scan_joint(*args, floor=float(joint_floor))
     return SweepEvidence(*(getattr(evidence, f).cpu() for f in SweepEvidence.FIELDS))
+
+
+def grid_resolution_error(local, off, pair_q, own_q, half: float, geom) -> torch.Tensor:
+    """Each pair's ``e`` at its reading as the scan's grid sees a shift ``(B, P)``: the mean of ``e`` at the grid's
+    half step either side of it.  The grid is ``2·half`` px apart in pair 0's ``q``; in pair ``t``'s own state its
+    points near the reading lie at ``from_first(q₀ ± half, t)`` — ``±half`` sideways, wider apart forward (the
+    later pairs' scale grows faster).  ``e`` there is read off ``local`` (``e`` at the reading ``+ off``, ``off``
+    sorted) by linear interpolation, within the offsets' span: exactly ``e(±half)`` sideways, nothing more coded."""
+    if not geom.forward:  # every pair's own q is pair 0's: e at ±half itself, among the offsets
+        at = [int((off == v).nonzero()[0]) for v in (-half, half)]
+        return 0.5 * (local[..., at[0]] + local[..., at[1]])
+    lo = torch.stack([geom.from_first(pair_q[:, t] - half, t) for t in range(pair_q.shape[1])], 1) - own_q
+    hi = torch.stack([geom.from_first(pair_q[:, t] + half, t) for t in range(pair_q.shape[1])], 1) - own_q
+    return 0.5 * (_interpolate(local, off, lo) + _interpolate(local, off, hi))
+
+
+def _interpolate(values: torch.Tensor, at: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``values`` ``(B, P, O)`` given at the ascending ``at`` ``(O,)``, linearly interpolated at ``x`` ``(B, P)``
+    (clamped to ``at``'s span; NaN: its middle).  Exactly ``values`` where ``x`` is one of ``at``."""
+    x = torch.nan_to_num(x, nan=0.0).clamp(float(at[0]), float(at[-1])).contiguous()
+    i = torch.searchsorted(at, x, right=True).clamp(1, at.numel() - 1)
+    x0, x1 = at[i - 1], at[i]
+    y0 = values.gather(-1, (i - 1).unsqueeze(-1)).squeeze(-1)
+    y1 = values.gather(-1, i.unsqueeze(-1)).squeeze(-1)
+    return y0 + (x - x0) / (x1 - x0) * (y1 - y0)
 
 
 def reading_unrest(reading, average_from: int) -> tuple[torch.Tensor, torch.Tensor]:
