@@ -118,18 +118,18 @@ def sweep_evidence(
     scan_where=None,
     joint_floor: float | None = None,
 ) -> SweepEvidence:
-    """The evidence of :class:`SweepEvidence` for ``reading`` (a :class:`SweepReading` of ``frames``/``centers``
-    as :func:`track_sweeps` was given them, with the same ``geometry``); ``q_range``: the ``q`` of the depth head's
-    farthest and nearest calibrated depths (px; forward, of the first pair: a pair ``t``'s offsets and scan are
-    taken about its own state, :meth:`~motionparallax.sources.projection.SweepGeometry.from_first`).
-    ``scan_where``: ``None`` (every sweep's plausible range is scanned), or a function of the evidence without the
-    scan (its ``ambiguity`` fields NaN; on the frames' device) → ``(B,)`` bool, the sweeps to scan; the others keep
-    NaN ambiguities (a depth map skips the scan of points whose confidence cannot reach its threshold,
-    :func:`confidence_bound`).  ``joint_floor``: ``None`` (every field), or the scan measures ``ambiguity_joint``
-    only, as ``max(ambiguity_joint, joint_floor)`` (``ambiguity`` and ``ambiguity_median`` NaN): it codes the
-    shifts at least ``guard`` px from the readings, pair after pair, and stops at a shift whose sum so far
-    already shows the readings ``1 − joint_floor`` below it (a depth map: what :func:`confidence_from_evidence`
-    cannot tell from ``u = 1``)."""
+    """The evidence of :class:`SweepEvidence` for ``reading`` (a :class:`SweepReading` of ``frames``/``centers`` as
+    :func:`track_sweeps` was given them, with the same ``geometry``); ``q_range``: the ``q`` of the depth head's
+    farthest and nearest calibrated depths (px; forward, of the first pair: a pair ``t``'s offsets and scan are taken
+    about its own state, :meth:`~motionparallax.sources.projection.SweepGeometry.from_first`). ``offsets`` (px,
+    ascending) must hold 0 and ``±scan_step/2`` (the reading, and the reading at the grid's resolution: ValueError
+    otherwise).  ``scan_where``: ``None`` (every sweep's plausible range is scanned), or a function of the evidence
+    without the scan (its ``ambiguity`` fields NaN; on the frames' device) → ``(B,)`` bool, the sweeps to scan; the
+    others keep NaN ambiguities (a depth map skips the scan of points whose confidence cannot reach its threshold,
+    :func:`confidence_bound`).  ``joint_floor``: ``None`` (every field), or the scan measures ``ambiguity_joint`` only,
+    as ``max(ambiguity_joint, joint_floor)`` (``ambiguity`` and ``ambiguity_median`` NaN): it codes the shifts at least
+    ``guard`` px from the readings, pair after pair, and stops at a shift whose sum so far already shows the readings
+    ``1 − joint_floor`` below it (a depth map: what :func:`confidence_from_evidence` cannot tell from ``u = 1``)."""
     geom = geometry if geometry is not None else LATERAL
     n, k, h, w = frames.shape
     dev = frames.device
