@@ -19,9 +19,8 @@ an eye that ran to the end of its range) break one of these.  :func:`sweep_evide
   aliased or flat texture; the worst pair);
 * ``ambiguity_median``: the same, the median over the pairs;
 * ``ambiguity_joint``: the same for the pairs together: ``e`` summed over the pairs at their readings (at the
-  grid's resolution) over the
-  lowest sum at one shift at least ``guard`` px from their mean reading (one rigid object shifts by the same ``q``
-  between every two successive frames, so a wrong shift has to explain every pair);
+  grid's resolution) over the lowest sum at one shift at least ``guard`` px from their mean reading (one rigid object
+  shifts by the same ``q`` between every two successive frames, so a wrong shift has to explain every pair);
 * ``texture``: the standard deviation of grey levels in frame 0's window;
 * ``in_range``: whether ``q`` lies within the calibrated range of the depth head (plus a margin).
 
