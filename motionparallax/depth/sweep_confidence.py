@@ -212,9 +212,9 @@ def grid_resolution_error(local, off, pair_q, own_q, half: float, geom) -> torch
     if not geom.forward:  # every pair's own q is pair 0's: e at ±half itself, among the offsets
         at = [int((off == v).nonzero()[0]) for v in (-half, half)]
         return 0.5 * (local[..., at[0]] + local[..., at[1]])
-    lo = torch.stack([geom.from_first(pair_q[:, t] - half, t) for t in range(pair_q.shape[1])], 1) - own_q
-    hi = torch.stack([geom.from_first(pair_q[:, t] + half, t) for t in range(pair_q.shape[1])], 1) - own_q
-    return 0.5 * (_interpolate(local, off, lo) + _interpolate(local, off, hi))
+    steps = pair_q.new_tensor([-half, half])
+    near = torch.stack([geom.from_first(pair_q[:, t : t + 1] + steps, t) for t in range(pair_q.shape[1])], 1)
+    return 0.5 * (_interpolate(local, off, near[..., 0] - own_q) + _interpolate(local, off, near[..., 1] - own_q))
 
 
 def _interpolate(values: torch.Tensor, at: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
