@@ -207,12 +207,47 @@ def test_a_fusion_saved_before_the_curvature_term_loads_as_it_was():
     with torch.no_grad():
         fusion.log_var_bias.copy_(torch.tensor([-9.0, -8.0, -10.0], dtype=torch.float64))
         fusion.log_var_depth.copy_(torch.tensor([4.0, 3.0, 2.0], dtype=torch.float64))
-    old = {k: v for k, v in fusion.state_dict().items() if k not in ("log_var_curvature", "log_depth_center")}
+    new_keys = ("log_var_curvature", "log_depth_center", "prior_mean", "prior_var")
+    old = {k: v for k, v in fusion.state_dict().items() if k not in new_keys}
     loaded = CueFusion(["stereo", "parallax", "looming"])
     with torch.no_grad():
         loaded.log_var_curvature.fill_(7.0)  # whatever was there: an old fusion has none
     loaded.load_state_dict(old)
-    assert loaded.log_var_curvature.abs().sum() == 0
+    assert loaded.log_var_curvature.abs().sum() == 0 and torch.isinf(loaded.prior_var)  # and no depth prior
     depth = torch.tensor([[1.2, 1.25, 1.21], [1.9, 1.8, 1.95]])
     conf = torch.full((2, 3), 0.4)
-    assert torch.equal(loaded(depth, conf).depth_m, fusion(depth, conf).depth_m)
+    out = loaded(depth, conf)
+    assert torch.equal(out.depth_m, fusion(depth, conf).depth_m) and out.prior_weight.abs().sum() == 0
+
+
+def test_the_depth_prior_pulls_only_where_every_cue_rejects_its_reading():
+    # Two cues read 1–2 m to 1 and 1.5 cm with confidence 0.8; on a quarter of the scenes both reject their reading
+    # (confidence 0) and err by ~40 cm.  The calibration depths' mean and variance make the prior (μ₀ 1.5 m, σ₀ 29 cm).
+    def make(seed, n=4000):
+        g = torch.Generator().manual_seed(seed)
+        truth = 1.0 + torch.rand(n, generator=g, dtype=torch.float64)
+        blind = torch.rand(n, generator=g) < 0.25
+        sig = torch.where(blind.unsqueeze(1), 0.4, torch.tensor([[0.01, 0.015]], dtype=torch.float64))
+        depth = truth.unsqueeze(1) + sig * torch.randn(n, 2, generator=g, dtype=torch.float64)
+        conf = torch.where(blind.unsqueeze(1), 0.0, 0.8).expand(n, 2).double()
+        return depth, conf, truth, blind
+
+    fusion, without = CueFusion(["stereo", "parallax"]), CueFusion(["stereo", "parallax"])
+    report = fit_fusion(fusion, *make(0)[:3])
+    fit_fusion(without, *make(0)[:3], prior=False)
+    assert report["prior_mean_m"] == pytest.approx(1.5, abs=0.02) and report["prior_std_m"] == pytest.approx(
+        1 / math.sqrt(12), abs=0.01
+    )
+    assert torch.isinf(without.prior_var)
+    depth, conf, truth, blind = make(1)
+    out, plain = fusion(depth, conf), without(depth, conf)
+    assert torch.equal(fusion(depth, conf, prior=False).depth_m, plain.depth_m)  # the same variances, no prior
+    assert torch.allclose(out.weights, plain.weights)  # the cues' shares are the cues' alone
+    # Confident scenes: moved by about 10⁻³ of the distance to μ₀ (≤ 0.5 mm here), the prior's share as small.
+    moved = (out.depth_m - plain.depth_m).double().abs()[~blind]
+    assert float(moved.max()) < 5e-4 and float(out.prior_weight[~blind].max()) < 2e-3
+    # Where both rejected: the posterior mean errs far less than the blend of the two rejected readings.
+    mae = lambda d, rows: float((d.double() - truth)[rows].abs().mean())  # noqa: E731
+    assert mae(out.depth_m, blind) < 0.9 * mae(plain.depth_m, blind)  # 0.17 against 0.21 m
+    assert float(out.prior_weight[blind].median()) > 0.3
+    assert mae(out.depth_m, ~blind) < mae(plain.depth_m, ~blind) + 1e-5

@@ -65,7 +65,8 @@ from motionparallax.sources.projection import crop_to_aspect
 INTEGRATED_FORMAT = "motionparallax-integrated"
 CALIBRATION_CLASSES = ("photo", "horizontal", "bars", "low_contrast", "small")
 CUE_TASKS = {"stereo": "vergence", "parallax": "parallax", "looming": "looming"}
-KEEP = ("format", "version", "step", "config", "coder", "agent", "depth_head")  # what a cue needs at inference
+KEEP = ("format", "version", "step", "config", "coder", "agent", "depth_head", "depth_data")  # a cue at inference,
+# and the depth data its head was fitted on (calibrate_sweep_heads refits on it)
 
 
 # --- the body and the cues ---------------------------------------------------------------------------------
@@ -247,6 +248,58 @@ def calibrate_stereo(est: IntegratedEstimator, t, images, rng, seed: int) -> dic
     return {"stereo_calibration_pairs": len(depths), "stereo_head_test_mae_m": fit.mae_m.get("test")}
 
 
+def calibrate_sweep_heads(est: IntegratedEstimator, t, cues: dict[str, dict], seed: int) -> dict:
+    """Refit the depth head of each sweep cue named in ``t.calibration.head_sweeps`` (with a count above 0) on its
+    chapter-3 depth data — sweeps at the training depths only, 1.0, 1.1, …, 2.0 m — plus that many fresh sweeps at
+    depths spread evenly over the cue's range, read greedily from the cue's own training source.
+
+    Fitted at the training depths alone, the head's 10 sigmoid units are free between them, and a fit can bend there
+    by most of a centimetre (seed 1's parallax head: −0.78 cm at 1.05 m on ideal readings), a bias no variance model
+    of the fusion sees.  The training depths stay in the data, so the ends of the range keep their weight
+    (docs/integration.md, "Measured, session 20").  Returns, per refitted cue, the sweeps and the fit's errors."""
+    from motionparallax.depth.calibration import read_depths
+    from motionparallax.runtime.factory import build_sweep_source, close_source
+
+    counts = t.calibration.get("head_sweeps") or {}
+    unknown = sorted(set(counts) - set(SWEEP_CUES))
+    if unknown:
+        raise ConfigError(
+            f"task.calibration.head_sweeps names {unknown}: only the sweep cues {sorted(SWEEP_CUES)} have one"
+        )
+    out = {}
+    for index, (name, sweep) in enumerate(est.sweeps.items()):
+        n = int(counts.get(name) or 0)
+        if n <= 0:
+            continue
+        ccfg, data = sweep.cfg, cues[name].get("depth_data")
+        if data is None or ccfg.data.source not in ("shift", "pybullet"):
+            why = "keeps no depth data" if data is None else f"was trained on data.source={ccfg.data.source}"
+            raise ConfigError(
+                f"task.cues.{name}: the run {why}, so its head cannot be refitted here: set "
+                f"task.calibration.head_sweeps.{name}=0 to keep its own head"
+            )
+        rng = np.random.default_rng([seed, index])  # its own stream: the fusion's scenes are drawn as without it
+        depths = np.linspace(float(ccfg.task.depth_min), float(ccfg.task.depth_max), n)
+        rng.shuffle(depths)
+        source = build_sweep_source(ccfg)
+        try:
+            d, reading = read_depths(ccfg, sweep.retina, sweep.coder, sweep.agent, source, depths.tolist(), rng)
+        finally:
+            close_source(source)
+        data = torch.as_tensor(data, dtype=torch.float64)
+        q = torch.cat([data[0], reading.shift.double()])
+        truth = torch.cat([data[1], d.double()])
+        gen = torch.Generator().manual_seed(seed)
+        head = DepthHead(int(ccfg.task.depth.hidden), generator=gen)
+        fit = fit_depth_head(
+            head, q, truth, max_epochs=int(ccfg.task.depth.max_epochs), max_fail=int(ccfg.task.depth.max_fail),
+            generator=gen,
+        )  # fmt: skip
+        sweep.head = head.to(sweep.device)
+        out[name] = {"sweeps": int(q.numel()), "between_sweeps": n, "test_mae_m": fit.mae_m.get("test")}
+    return out
+
+
 def calibration_textures(t, images: list[np.ndarray], trained_seeds=(BUILTIN_SEED,)) -> list[np.ndarray]:
     """The textures of the fusion's calibration scenes: the cues' training ``images``, or with
     ``task.calibration.builtin_seed`` a fresh built-in set of 32 that none of the cues trained on (``trained_seeds``:
@@ -307,20 +360,22 @@ def _compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
         classes=classes,
     )
     report = calibrate_stereo(est, t, images, rng, int(cfg.seed)) if est.stereo is not None else {}
+    report["sweep_heads"] = calibrate_sweep_heads(est, t, cues, int(cfg.seed))
     readings = _read(est, cases, fusion_images, rng, str(t.calibration.source))
     truth = torch.tensor([c.depth for c in cases], dtype=torch.float64)
     labels = [c.klass for c in cases]
     depth, confidence = est.table(readings)
     writer = SummaryWriter(str(out_dir / "tb"))
     n = len(cases)
+    prior = bool(t.calibration.get("depth_prior", True))
     order = torch.from_numpy(rng.permutation(n))
     for frac in (0.25, 0.5, 0.75, 1.0):  # the fusion weights as the calibration data grows
         part = order[: max(len(est.cues) * 3, int(round(frac * n)))]
-        fit_fusion(est.fusion, depth[part], confidence[part], truth[part])
+        fit_fusion(est.fusion, depth[part], confidence[part], truth[part], prior=prior)
         for klass, ws in _class_weights(est, depth, confidence, labels).items():
             for cue, w in ws.items():
                 writer.add_scalar(f"fusion/{klass}/{cue}", w, len(part))
-    report.update(fit_fusion(est.fusion, depth, confidence, truth))
+    report.update(fit_fusion(est.fusion, depth, confidence, truth, prior=prior))
     report["class_fusion_weights"] = _class_weights(est, depth, confidence, labels)
     writer.close()
     payload = integrated_checkpoint(est, cues, cfg)
@@ -480,14 +535,15 @@ def _evaluate_integrated(cfg: DictConfig, out_dir: Path) -> dict:
 
 
 def write_scene_readings(path: Path, cues, labels, truth, depth, confidence, fused) -> None:
-    """One row per scene: its class and true depth, each cue's depth and confidence, the fused depth, its std
-    and the weights (NaN where the cue, or for the fusion every cue, gave no reading), float32 exact (``.9g``).
+    """One row per scene: its class and true depth, each cue's depth and confidence, the fused depth, its std,
+    the weights (NaN where the cue, or for the fusion every cue, gave no reading) and the depth prior's share,
+    float32 exact (``.9g``).
     With the run's fitted fusion (``integrated.pt``) a fusion can be studied without reading the cues again."""
     import csv
 
     num = lambda x: f"{float(x):.9g}"  # noqa: E731 - every float32 round-trips
     head = ["class", "depth_m", *(f"{c}_{k}" for c in cues for k in ("depth_m", "confidence"))]
-    head += ["fused_depth_m", "fused_std_m", *(f"weight_{c}" for c in cues)]
+    head += ["fused_depth_m", "fused_std_m", *(f"weight_{c}" for c in cues), "prior_weight"]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(head)
@@ -498,6 +554,7 @@ def write_scene_readings(path: Path, cues, labels, truth, depth, confidence, fus
             row += [num(depth[i, j]), num(confidence[i, j])]
         row += [num(fused.depth_m[i]), num(fused.std_m[i])]
         row += [num("nan" if none else fused.weights[i, j]) for j in range(len(cues))]
+        row.append(num(fused.prior_weight[i]))
         w.writerow(row)
     atomic_write_bytes(path, lambda f: f.write(buf.getvalue().encode()))
 

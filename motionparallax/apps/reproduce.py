@@ -85,7 +85,11 @@ QUICK_TRAIN = {
     "rig": ["train.steps=300", "train.log_every=50", "task.depth.calibration_sweeps=4"],
     "stereo": ["train.steps=300", "train.log_every=50"],
     "looming": ["train.steps=300", "train.log_every=50", "data.builtin_count=2", "task.depth.calibration_sweeps=4"],
-    "integrated": ["task.calibration.per_class=3", "task.calibration.stereo_per_depth=1"],
+    "integrated": [
+        "task.calibration.per_class=3",
+        "task.calibration.stereo_per_depth=1",
+        "task.calibration.head_sweeps.parallax=11",
+    ],
 }
 QUICK_EVALUATE = {
     "vergence": ["trials=22", "tracking.steps_per_disparity=12"],

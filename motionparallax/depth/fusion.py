@@ -13,6 +13,12 @@ on every seed.
 
 It returns the inverse-variance weighted mean — the maximum-likelihood combination of independent Gaussian
 readings — with its variance ``1 / Σ_c σ_c⁻²``, the weights (which cue it leaned on) and a confidence of its own.
+With a **depth prior** (session 20; :func:`fit_fusion` sets it from the calibration scenes' depths, mean ``μ₀`` and
+variance ``σ₀²``) it is the posterior mean instead, ``(Σ_c d_c/σ_c² + μ₀/σ₀²) / (Σ_c σ_c⁻² + σ₀⁻²)``, and the variance
+``1 / (Σ_c σ_c⁻² + σ₀⁻²)``.  A confident reading (σ ≈ 1 cm against σ₀ ≈ 29 cm for 1–2 m) moves by about 10⁻³ of its
+distance from ``μ₀``; where every cue rejects its reading (the variance model's extrapolation to ``k = 0``, each
+reading tens of cm off) the prior pulls the blend toward the middle of the calibrated range.  ``prior=False`` in
+:meth:`CueFusion.forward` leaves it out (a self-calibration's reference depth: the teachers' evidence only).
 A missing reading (NaN depth) gets weight 0, and so does a rejected one (confidence exactly 0: the cue's own
 gates) while another cue reads with some confidence; with three or more cues, one that disagrees with the fusion
 of the others by more than ``OUTLIER_Z`` of their combined predicted std is left out (a confident gross error: a
@@ -23,7 +29,7 @@ cues' depth heads, with their known depths) by maximising a Student-t likelihood
 tails keep a few gross mismatches (a periodic texture locked one period off) from inflating the variance of every
 reading.  The fit is a small problem in ``4·C`` numbers, solved by L-BFGS in float64 (again with ``h = 0`` where
 the fit's ``h`` is negative); it is deterministic.  ``h`` came in session 17 (docs/integration.md); a fusion saved
-without it loads with ``h = 0`` and fuses as it did.
+without it loads with ``h = 0`` and fuses as it did; one saved without the prior loads without it.
 """
 
 from __future__ import annotations
@@ -45,13 +51,16 @@ class FusedDepth:
     """``depth_m`` ``(N,)``: the fused depth (NaN where no cue read); ``std_m`` ``(N,)``: its predicted error;
     ``confidence`` ``(N,)`` in [0, 1]: ``σ_ref / (σ_ref + std_m)`` with ``σ_ref`` the median fused std of the
     calibration data (0.5 at a typical reading); ``weights`` ``(N, C)``: each cue's share (rows sum to 1);
-    ``leaned_on`` ``(N,)``: the index of the cue with the largest weight (−1 where none read)."""
+    ``leaned_on`` ``(N,)``: the index of the cue with the largest weight (−1 where none read); ``prior_weight``
+    ``(N,)``: the depth prior's share of the posterior's precision (0 without a prior; the cues share the rest in
+    the proportions of ``weights``)."""
 
     depth_m: torch.Tensor
     std_m: torch.Tensor
     confidence: torch.Tensor
     weights: torch.Tensor
     leaned_on: torch.Tensor
+    prior_weight: torch.Tensor
 
 
 class CueFusion(nn.Module):
@@ -74,6 +83,8 @@ class CueFusion(nn.Module):
         self.register_buffer("log_var_curvature", torch.zeros(c, dtype=torch.float64))  # h
         self.register_buffer("log_depth_center", torch.zeros((), dtype=torch.float64))  # m
         self.register_buffer("reference_std", torch.tensor(0.02, dtype=torch.float64))
+        self.register_buffer("prior_mean", torch.zeros((), dtype=torch.float64))  # μ₀, m
+        self.register_buffer("prior_var", torch.tensor(float("inf"), dtype=torch.float64))  # σ₀², m²; inf: no prior
         self.outlier_z = OUTLIER_Z
         self.register_load_state_dict_pre_hook(_without_curvature)
 
@@ -107,7 +118,8 @@ class CueFusion(nn.Module):
             valid = valid & ~(drop & (torch.arange(d.shape[1], device=d.device) == worst))
         return valid
 
-    def forward(self, depth: torch.Tensor, confidence: torch.Tensor) -> FusedDepth:
+    def forward(self, depth: torch.Tensor, confidence: torch.Tensor, prior: bool = True) -> FusedDepth:
+        """``prior``: with the depth prior, where the fusion has one (:attr:`prior_var` finite)."""
         self._check(depth, confidence)
         d = depth.to(torch.float64)
         valid = torch.isfinite(d)
@@ -122,6 +134,11 @@ class CueFusion(nn.Module):
         total = precision.sum(-1)
         weights = precision / total.clamp_min(1e-300).unsqueeze(-1)
         fused = (weights * torch.nan_to_num(d, nan=0.0)).sum(-1)
+        p0 = torch.zeros_like(total)
+        if prior and bool(torch.isfinite(self.prior_var)):
+            p0 = torch.full_like(total, 1.0) / self.prior_var
+            fused = (total * fused + p0 * self.prior_mean) / (total + p0)
+            total = total + p0
         none = ~valid.any(-1)
         fused[none] = float("nan")
         std = total.clamp_min(1e-300).rsqrt()
@@ -130,15 +147,22 @@ class CueFusion(nn.Module):
         conf[none] = 0.0
         leaned = weights.argmax(-1)
         leaned[none] = -1
-        return FusedDepth(fused.float(), std.float(), conf.float(), weights.float(), leaned)
+        share = p0 / total.clamp_min(1e-300)
+        share[none] = 0.0
+        return FusedDepth(fused.float(), std.float(), conf.float(), weights.float(), leaned, share.float())
 
 
 def _without_curvature(module, state_dict, prefix, *args) -> None:
     """A fusion saved before ``h`` existed loads as it was fitted: ``h = 0`` (and ``m = 0``, about which a cue refitted
-    later, :func:`~motionparallax.depth.recalibration.refit_variance`, fits its ``h``)."""
-    for name in ("log_var_curvature", "log_depth_center"):
-        if prefix + "log_var_bias" in state_dict and prefix + name not in state_dict:
+    later, :func:`~motionparallax.depth.recalibration.refit_variance`, fits its ``h``); one saved before the depth
+    prior, without a prior (``σ₀² = inf``)."""
+    if prefix + "log_var_bias" not in state_dict:
+        return
+    for name in ("log_var_curvature", "log_depth_center", "prior_mean"):
+        if prefix + name not in state_dict:
             state_dict[prefix + name] = torch.zeros_like(getattr(module, name))
+    if prefix + "prior_var" not in state_dict:
+        state_dict[prefix + "prior_var"] = torch.tensor(float("inf"), dtype=torch.float64)
 
 
 def _inputs(depth: torch.Tensor, confidence: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -196,17 +220,21 @@ def fit_fusion(
     *,
     nu: float = STUDENT_NU,
     max_iter: int = 200,
+    prior: bool = True,
 ) -> dict:
     """Fit ``fusion``'s variance model to calibration readings ``depth``, ``confidence`` ``(N, C)`` of known depths
     ``truth`` ``(N,)`` (m).  Each cue is fitted on its own finite readings (its own heteroscedastic Student-t
-    likelihood), then :attr:`CueFusion.reference_std` is set to the median fused std.  Returns, per cue, the
-    number of readings, the MAE and the fitted ``(a, b, g, h)``, and the fused MAE on the same data."""
+    likelihood); with ``prior`` the depth prior is the mean and variance of ``truth`` (without, none); then
+    :attr:`CueFusion.reference_std` is set to the median fused std.  Returns, per cue, the number of readings, the
+    MAE and the fitted ``(a, b, g, h)``, and the fused MAE on the same data."""
     fusion._check(depth, confidence)
     truth = truth.reshape(-1).to(torch.float64)
     if truth.shape[0] != depth.shape[0] or not torch.isfinite(truth).all():
         raise ValueError(f"truth {tuple(truth.shape)}: need {depth.shape[0]} finite depths, one per row")
     d = depth.to(torch.float64)
     fusion.log_depth_center.copy_(torch.log(truth.clamp(*DEPTH_CLAMP)).mean())
+    fusion.prior_mean.copy_(truth.mean() if prior else torch.zeros((), dtype=torch.float64))
+    fusion.prior_var.copy_(truth.var().clamp_min(1e-8) if prior and truth.numel() > 1 else torch.tensor(float("inf")))
     x = _features(depth, confidence, fusion)
     report = {"cues": {}}
     with torch.no_grad():
@@ -232,6 +260,8 @@ def fit_fusion(
         report["fused_mae_m"] = float((fused.depth_m.double() - truth)[finite].abs().mean())
         report["reference_std_m"] = float(fusion.reference_std)
         report["log_depth_center"] = float(fusion.log_depth_center)
+        report["prior_mean_m"] = float(fusion.prior_mean) if prior else None
+        report["prior_std_m"] = float(fusion.prior_var.sqrt()) if prior else None
     return report
 
 

@@ -58,7 +58,8 @@ class SceneViews:
 @dataclass
 class IntegratedResult:
     """``depth_m``, ``confidence``: the fused estimate; ``weights``: each cue's share; ``leaned_on``: the cue with the
-    largest; ``cues``: each cue's own ``(depth_m, confidence)``; ``stereo_disparity_px``: the vergence read."""
+    largest; ``cues``: each cue's own ``(depth_m, confidence)``; ``stereo_disparity_px``: the vergence read;
+    ``prior_weight``: the depth prior's share (:class:`~motionparallax.depth.fusion.FusedDepth`)."""
 
     depth_m: float
     confidence: float
@@ -66,6 +67,7 @@ class IntegratedResult:
     leaned_on: str | None
     cues: dict[str, tuple[float, float]] = field(default_factory=dict)
     stereo_disparity_px: float = float("nan")
+    prior_weight: float = 0.0
 
 
 class StereoCue:
@@ -186,6 +188,7 @@ class IntegratedEstimator:
             self.cues[lean] if lean >= 0 else None,
             {c: (float(readings[c][0][0]), float(readings[c][1][0])) for c in self.cues},
             float(readings["stereo_vergence"][0][0]) if "stereo_vergence" in readings else float("nan"),
+            float(f.prior_weight[0]),
         )
 
 

@@ -128,7 +128,7 @@ def reference_depth(est, readings: dict, valid: list[str]) -> torch.Tensor:
     depth, conf = est.table(readings)
     keep = torch.tensor([c in valid for c in est.cues], device=conf.device)
     conf = torch.where(keep.unsqueeze(0), conf, torch.zeros_like(conf))
-    fused = est.fusion(depth, conf)
+    fused = est.fusion(depth, conf, prior=False)  # the teachers' evidence, not pulled toward the prior's mean
     return torch.where(fused.confidence > 0, fused.depth_m, torch.full_like(fused.depth_m, float("nan")))
 
 

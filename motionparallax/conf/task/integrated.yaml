@@ -26,6 +26,11 @@ calibration:
                       # predicted variance is of textures it has not seen (the stereo head keeps the training images)
   stereo_per_depth: 10  # stereo depth head: pairs of ordinary boards per depth 1.0, 1.1, ..., 2.0 m (as chapter 3)
   classes: [photo, horizontal, bars, low_contrast, small]   # see motionparallax/sources/cue_conflict.py
+  depth_prior: true   # fusion: the calibration depths' mean and variance as a Gaussian prior (the posterior mean):
+                      # where every cue rejects its reading it pulls the blend toward the middle of the range
+  head_sweeps:        # a sweep cue's depth head refitted on its own depth data (the training depths) plus this many
+    parallax: 220     # sweeps at depths spread evenly over its range (between the training depths it can bend);
+    looming: 0        # 0 keeps the cue's own head. Looming: 0, it read worse on validation (docs/integration.md)
 train_steps: 0        # nothing is trained by gradient: the cues come trained
 num_envs: 1
 builtin_size: 640
