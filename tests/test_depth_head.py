@@ -47,3 +47,37 @@ def test_bad_depth_data():
         fit_depth_head(DepthHead(), torch.tensor([30.0, float("nan"), 40, 50]), torch.ones(4))
     with pytest.raises(ValueError, match="4 eye rotations but 3"):
         fit_depth_head(DepthHead(), torch.ones(4), torch.ones(3))
+
+
+def test_the_inverse_head_recovers_the_geometry_and_keeps_its_bounds():
+    from motionparallax.depth.head import InverseDepthHead, fit_head, fit_inverse_head, head_from_state, input_dtype
+
+    # A sideways step of 10 cm seen with f = 554 px: q = f·b/Z, plus an eye that reads 0.3 px short, plus noise.
+    g = torch.Generator().manual_seed(0)
+    z = (torch.arange(1.0, 2.01, 0.1, dtype=torch.float64)).repeat(20)
+    q = 55.4 / z - 0.3 + 0.05 * torch.randn(z.numel(), generator=g, dtype=torch.float64)
+    head = InverseDepthHead()
+    fit = fit_inverse_head(head, q, z)
+    assert float(head.slope) == pytest.approx(1 / 55.4, rel=0.01) and float(head.intercept) == pytest.approx(
+        0.3 / 55.4, abs=0.002
+    )
+    assert fit.mae_m["train"] < 0.002 and fit.stop_reason == "least_squares"
+    # Between the fitted depths it reads the geometry: no bend.
+    zs = torch.linspace(1.0, 2.0, 41, dtype=torch.float64)
+    read = head((55.4 / zs - 0.3).unsqueeze(-1)).squeeze(-1)
+    assert float((read - zs).abs().max()) < 0.003
+    # A reading beyond the eye's reach reads as a bound (half the nearest, twice the farthest depth fitted).
+    assert head(torch.tensor([[0.0], [-5.0], [500.0]], dtype=torch.float64)).reshape(-1).tolist() == pytest.approx(
+        [4.0, 4.0, 0.5]
+    )
+    # Rebuilt from its state; float32 readings in, float32 depths out; fit_head picks the least squares.
+    again = head_from_state(head.state_dict(), hidden=10)
+    assert isinstance(again, InverseDepthHead) and input_dtype(again) == torch.float64
+    assert again(torch.tensor([[30.0]])).dtype == torch.float32
+    other = InverseDepthHead()
+    fit_head(other, q, z, max_epochs=3)
+    assert torch.equal(other.slope, head.slope)
+    net = head_from_state(DepthHead(10).state_dict(), hidden=10)
+    assert isinstance(net, DepthHead) and input_dtype(net) == torch.float32
+    with pytest.raises(ValueError, match="depth ≤ 0"):
+        fit_inverse_head(InverseDepthHead(), q, -z)

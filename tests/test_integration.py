@@ -87,12 +87,12 @@ def test_compose_evaluate_and_reload(cue_runs, tmp_path, small_images, subproces
     cmd = [sys.executable, "-m", "motionparallax.apps.train", "task=integrated", f"hydra.run.dir={out}"]
     cues = [f"task.cues.stereo={cue_runs['stereo']}", f"task.cues.parallax={cue_runs['parallax']}"]
     small = ["task.calibration.per_class=3", "task.calibration.classes=[photo,horizontal]", *SMALL]
-    small.append("task.calibration.head_sweeps.parallax=4")
     r = subprocess.run([*cmd, *cues, *small], capture_output=True, text=True, env=subprocess_env, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["cues"] == ["stereo", "parallax"] and summary["calibration_scenes"] == 6
-    assert summary["calibration"]["sweep_heads"]["parallax"]["sweeps"] == 22 + 4  # 11 depths × 2, and 4 between
+    refit = summary["calibration"]["sweep_heads"]["parallax"]
+    assert refit["kind"] == "inverse" and refit["samples"] == 22 and np.isfinite(refit["mae_m"])
     assert set(summary["calibration"]["class_fusion_weights"]) == {"photo", "horizontal"}
     assert any(p.name.startswith("events") for p in (out / "tb").iterdir())
 
@@ -337,49 +337,39 @@ def test_stereo_uniqueness_sees_the_settled_vergence_at_the_grids_resolution(ali
 
 
 @pytest.mark.slow
-def test_composition_refits_a_sweep_head_on_its_depth_data_and_sweeps_between_the_training_depths(
-    cue_runs, tmp_path, compose, monkeypatch
+def test_composition_reads_the_parallax_cue_through_the_inverse_head_fitted_on_its_depth_data(
+    cue_runs, tmp_path, compose
 ):
-    """``task.calibration.head_sweeps.parallax=N``: the parallax head of the integrated run is fitted on the cue's own
-    depth data (its training depths) together with N fresh sweeps at depths spread evenly over the range, read from
-    the cue's training source; ``0`` keeps the cue's own head, bit for bit."""
-    import motionparallax.depth.calibration as calibration
+    """``task.calibration.sweep_heads.parallax=inverse`` (the default): the integrated run's parallax head is
+    ``1/Z = a·q + b``, least squares on the cue's own depth data; ``own`` keeps the cue's network head, bit for bit."""
     from motionparallax.apps.integrate import compose_run
-    from motionparallax.depth.head import DepthHead, fit_depth_head
+    from motionparallax.depth.head import InverseDepthHead
 
-    asked = []
-    real = calibration.read_depths
-
-    def spy(cfg, retina, coder, agent, source, depths, rng, **kw):
-        out = real(cfg, retina, coder, agent, source, depths, rng, **kw)
-        asked.append((list(depths), out))
-        return out
-
-    monkeypatch.setattr(calibration, "read_depths", spy)
     both = [f"task.cues.stereo={cue_runs['stereo']}", f"task.cues.parallax={cue_runs['parallax']}"]
     base = ["task=integrated", *both, "task.calibration.per_class=3", "task.calibration.classes=[photo]", *SMALL]
     cue = torch.load(cue_runs["parallax"] / "checkpoints" / "last.pt", weights_only=True)
 
-    compose_run(compose([*base, "task.calibration.head_sweeps.parallax=0"]), tmp_path / "own")
+    compose_run(compose([*base, "task.calibration.sweep_heads.parallax=own"]), tmp_path / "own")
     kept = torch.load(tmp_path / "own" / "integrated.pt", weights_only=True)["sweep_heads"]["parallax"]
-    assert not asked and all(torch.equal(kept[k], cue["depth_head"][k]) for k in kept)
+    assert set(kept) == set(cue["depth_head"]) and all(torch.equal(kept[k], cue["depth_head"][k]) for k in kept)
 
-    summary = compose_run(compose([*base, "task.calibration.head_sweeps.parallax=7"]), tmp_path / "refit")
-    ((depths, (d, reading)),) = asked
-    assert sorted(depths) == pytest.approx(np.linspace(1.0, 2.0, 7).tolist())  # between the 10 cm training depths too
-    assert summary["calibration"]["sweep_heads"]["parallax"]["sweeps"] == cue["depth_data"].shape[1] + 7
-    # The head is the chapter-3 fit (its seed's generator) on the union of the cue's depth data and those sweeps.
-    q = torch.cat([cue["depth_data"][0].double(), reading.shift.double()])
-    truth = torch.cat([cue["depth_data"][1].double(), d.double()])
-    gen = torch.Generator().manual_seed(0)
-    want = DepthHead(generator=gen)
-    fit_depth_head(want, q, truth, generator=gen)
-    saved = torch.load(tmp_path / "refit" / "integrated.pt", weights_only=True)["sweep_heads"]["parallax"]
-    assert all(torch.equal(saved[k], want.state_dict()[k]) for k in saved)
-    assert not torch.equal(saved["output_layer.weight"], cue["depth_head"]["output_layer.weight"])
+    summary = compose_run(compose(base), tmp_path / "inverse")
+    q, d = cue["depth_data"].double()
+    assert summary["calibration"]["sweep_heads"]["parallax"]["samples"] == q.numel() == 22
+    saved = torch.load(tmp_path / "inverse" / "integrated.pt", weights_only=True)["sweep_heads"]["parallax"]
+    a, b = float(saved["slope"]), float(saved["intercept"])
+    # The least-squares line of 1/Z on q: its normal equations hold.
+    r = 1.0 / d - (a * q + b)
+    assert float(r.sum()) == pytest.approx(0.0, abs=1e-9) and float((r * q).sum()) == pytest.approx(0.0, abs=1e-7)
+    assert a > 0  # a nearer board moves more
     # It is what the run reads with once loaded.
-    _, est = load_integrated(tmp_path / "refit")
-    assert all(torch.equal(v, saved[k]) for k, v in est.sweeps["parallax"].head.state_dict().items())
+    _, est = load_integrated(tmp_path / "inverse")
+    head = est.sweeps["parallax"].head
+    assert isinstance(head, InverseDepthHead) and float(head.slope) == a
+    d_read = head(torch.tensor([[float(q[0])]], dtype=torch.float32))
+    assert float(d_read) == pytest.approx(1.0 / (a * float(q[0]) + b), rel=1e-6)
 
-    with pytest.raises(ConfigError, match=r"head_sweeps names \['stereo'\]: only the sweep cues"):
-        compose_run(compose([*base, "+task.calibration.head_sweeps.stereo=3"]), tmp_path / "bad")
+    with pytest.raises(ConfigError, match=r"sweep_heads names \['stereo'\]: only the sweep cues"):
+        compose_run(compose([*base, "+task.calibration.sweep_heads.stereo=own"]), tmp_path / "bad")
+    with pytest.raises(ConfigError, match=r"sweep_heads.parallax=spline: choose from own, inverse"):
+        compose_run(compose([*base, "task.calibration.sweep_heads.parallax=spline"]), tmp_path / "bad2")

@@ -150,7 +150,6 @@ def integrated_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("integrated")
     cues = [f"task.cues.stereo={runs['stereo']}", f"task.cues.parallax={runs['parallax']}"]
     small = ["task.calibration.per_class=3", "task.calibration.classes=[photo]", "task.calibration.stereo_per_depth=2"]
-    small.append("task.calibration.head_sweeps.parallax=4")
     run_training(_compose(["task=integrated", *cues, *small, *SMALL]), out)
     return out
 

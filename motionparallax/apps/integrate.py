@@ -30,7 +30,7 @@ from torch.utils.tensorboard import SummaryWriter
 from motionparallax.depth.disparity import VergenceAgent
 from motionparallax.depth.estimator import DepthEstimator
 from motionparallax.depth.fusion import CueFusion, fit_fusion
-from motionparallax.depth.head import DepthHead, fit_depth_head
+from motionparallax.depth.head import DepthHead, InverseDepthHead, fit_depth_head, fit_inverse_head, head_from_state
 from motionparallax.depth.integration import (
     CUES,
     SWEEP_CUES,
@@ -248,55 +248,42 @@ def calibrate_stereo(est: IntegratedEstimator, t, images, rng, seed: int) -> dic
     return {"stereo_calibration_pairs": len(depths), "stereo_head_test_mae_m": fit.mae_m.get("test")}
 
 
-def calibrate_sweep_heads(est: IntegratedEstimator, t, cues: dict[str, dict], seed: int) -> dict:
-    """Refit the depth head of each sweep cue named in ``t.calibration.head_sweeps`` (with a count above 0) on its
-    chapter-3 depth data — sweeps at the training depths only, 1.0, 1.1, …, 2.0 m — plus that many fresh sweeps at
-    depths spread evenly over the cue's range, read greedily from the cue's own training source.
+HEAD_KINDS = ("own", "inverse")  # task.calibration.sweep_heads: the cue's network head, or 1/Z = a·q + b refitted
 
-    Fitted at the training depths alone, the head's 10 sigmoid units are free between them, and a fit can bend there
-    by most of a centimetre (seed 1's parallax head: −0.78 cm at 1.05 m on ideal readings), a bias no variance model
-    of the fusion sees.  The training depths stay in the data, so the ends of the range keep their weight
-    (docs/integration.md, "Measured, session 20").  Returns, per refitted cue, the sweeps and the fit's errors."""
-    from motionparallax.depth.calibration import read_depths
-    from motionparallax.runtime.factory import build_sweep_source, close_source
 
-    counts = t.calibration.get("head_sweeps") or {}
-    unknown = sorted(set(counts) - set(SWEEP_CUES))
+def calibrate_sweep_heads(est: IntegratedEstimator, t, cues: dict[str, dict]) -> dict:
+    """Each sweep cue's depth head as ``t.calibration.sweep_heads`` names it: ``own``, the head the cue run fitted
+    (chapter 3's network); ``inverse``, an :class:`~motionparallax.depth.head.InverseDepthHead` (``1/Z = a·q + b``)
+    fitted by least squares on the same depth data, the cue's sweeps at its training depths.
+
+    The network's 10 sigmoid units are free between the training depths and can bend there by most of a centimetre
+    (seed 1's parallax head: −0.78 cm at 1.05 m on ideal readings), a bias no variance model of the fusion sees; the
+    geometry's own form has two numbers and no such freedom (docs/integration.md, "Measured, session 20").  Returns,
+    per refitted cue, its kind, the samples and the fit's MAE on them."""
+    kinds = dict(t.calibration.get("sweep_heads") or {})
+    unknown = sorted(set(kinds) - set(SWEEP_CUES))
     if unknown:
         raise ConfigError(
-            f"task.calibration.head_sweeps names {unknown}: only the sweep cues {sorted(SWEEP_CUES)} have one"
+            f"task.calibration.sweep_heads names {unknown}: only the sweep cues {sorted(SWEEP_CUES)} have one"
         )
     out = {}
-    for index, (name, sweep) in enumerate(est.sweeps.items()):
-        n = int(counts.get(name) or 0)
-        if n <= 0:
+    for name, sweep in est.sweeps.items():
+        kind = str(kinds.get(name) or "own")
+        if kind not in HEAD_KINDS:
+            raise ConfigError(f"task.calibration.sweep_heads.{name}={kind}: choose from {', '.join(HEAD_KINDS)}")
+        if kind == "own":
             continue
-        ccfg, data = sweep.cfg, cues[name].get("depth_data")
-        if data is None or ccfg.data.source not in ("shift", "pybullet"):
-            why = "keeps no depth data" if data is None else f"was trained on data.source={ccfg.data.source}"
+        data = cues[name].get("depth_data")
+        if data is None:
             raise ConfigError(
-                f"task.cues.{name}: the run {why}, so its head cannot be refitted here: set "
-                f"task.calibration.head_sweeps.{name}=0 to keep its own head"
+                f"task.cues.{name}: the run keeps no depth data to refit its head on: set "
+                f"task.calibration.sweep_heads.{name}=own"
             )
-        rng = np.random.default_rng([seed, index])  # its own stream: the fusion's scenes are drawn as without it
-        depths = np.linspace(float(ccfg.task.depth_min), float(ccfg.task.depth_max), n)
-        rng.shuffle(depths)
-        source = build_sweep_source(ccfg)
-        try:
-            d, reading = read_depths(ccfg, sweep.retina, sweep.coder, sweep.agent, source, depths.tolist(), rng)
-        finally:
-            close_source(source)
         data = torch.as_tensor(data, dtype=torch.float64)
-        q = torch.cat([data[0], reading.shift.double()])
-        truth = torch.cat([data[1], d.double()])
-        gen = torch.Generator().manual_seed(seed)
-        head = DepthHead(int(ccfg.task.depth.hidden), generator=gen)
-        fit = fit_depth_head(
-            head, q, truth, max_epochs=int(ccfg.task.depth.max_epochs), max_fail=int(ccfg.task.depth.max_fail),
-            generator=gen,
-        )  # fmt: skip
+        head = InverseDepthHead()
+        fit = fit_inverse_head(head, data[0], data[1])
         sweep.head = head.to(sweep.device)
-        out[name] = {"sweeps": int(q.numel()), "between_sweeps": n, "test_mae_m": fit.mae_m.get("test")}
+        out[name] = {"kind": kind, "samples": int(data.shape[1]), "mae_m": fit.mae_m["train"]}
     return out
 
 
@@ -360,7 +347,7 @@ def _compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
         classes=classes,
     )
     report = calibrate_stereo(est, t, images, rng, int(cfg.seed)) if est.stereo is not None else {}
-    report["sweep_heads"] = calibrate_sweep_heads(est, t, cues, int(cfg.seed))
+    report["sweep_heads"] = calibrate_sweep_heads(est, t, cues)
     readings = _read(est, cases, fusion_images, rng, str(t.calibration.source))
     truth = torch.tensor([c.depth for c in cases], dtype=torch.float64)
     labels = [c.klass for c in cases]
@@ -432,9 +419,8 @@ def load_integrated(path, device="cpu") -> tuple[DictConfig, IntegratedEstimator
         est = build_estimator(cfg.task, cues, device, fusion)
         if est.stereo_head is not None:
             est.stereo_head.load_state_dict(ck["stereo_head"])
-        for name, state in (ck.get("sweep_heads") or {}).items():  # a self-calibration's refitted heads
-            head = DepthHead(int(OmegaConf.create(cues[name]["config"]).task.depth.hidden))
-            head.load_state_dict({k: v.float() for k, v in state.items()})
+        for name, state in (ck.get("sweep_heads") or {}).items():  # the composition's or a self-calibration's heads
+            head = head_from_state(state, int(OmegaConf.create(cues[name]["config"]).task.depth.hidden))
             est.sweeps[name].head = head.to(device)
         for name, state in (ck.get("starts") or {}).items():  # eyes' resting points a self-calibration moved
             if name == "stereo":

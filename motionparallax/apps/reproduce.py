@@ -85,11 +85,7 @@ QUICK_TRAIN = {
     "rig": ["train.steps=300", "train.log_every=50", "task.depth.calibration_sweeps=4"],
     "stereo": ["train.steps=300", "train.log_every=50"],
     "looming": ["train.steps=300", "train.log_every=50", "data.builtin_count=2", "task.depth.calibration_sweeps=4"],
-    "integrated": [
-        "task.calibration.per_class=3",
-        "task.calibration.stereo_per_depth=1",
-        "task.calibration.head_sweeps.parallax=11",
-    ],
+    "integrated": ["task.calibration.per_class=3", "task.calibration.stereo_per_depth=1"],
 }
 QUICK_EVALUATE = {
     "vergence": ["trials=22", "tracking.steps_per_disparity=12"],
@@ -976,7 +972,8 @@ def _open_question_sections(parts: dict, figs: dict) -> list[str]:
             f"## {TITLES['integrated']}",
             "",
             f"`mp-train task=integrated` composes each seed's {', '.join(cues)} runs, calibrates the stereo depth "
-            "head and the fusion on scenes of training images; `mp-evaluate` renders the cue-conflict set "
+            "head, refits the parallax head between its training depths and fits the fusion (with its depth prior) "
+            "on scenes of training images; `mp-evaluate` renders the cue-conflict set "
             "(`sources/cue_conflict.py`) from a fresh built-in set. Depth MAE (cm) per class, and the fusion's mean "
             "weight on each cue:",
             "",

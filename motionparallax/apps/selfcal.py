@@ -33,6 +33,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torch.utils.tensorboard import SummaryWriter
 
+from motionparallax.depth.head import input_dtype
 from motionparallax.depth.readout import fixation_errors
 from motionparallax.depth.recalibration import Recalibrator, cue_head, raw_reading
 from motionparallax.runtime.checkpoint import atomic_write_bytes, checkpoint_bytes, save_checkpoint
@@ -157,7 +158,7 @@ def recovery_metrics(est, looks: Looks, stale: dict | None = None) -> dict:
         staled = dict(readings)
         for c in est.cues:
             head = stale[c]
-            q = raw_reading(readings, c).to(head.input_mean.dtype).reshape(-1, 1)
+            q = raw_reading(readings, c).to(input_dtype(head)).reshape(-1, 1)
             staled[c] = (head(q).reshape(-1).float(), readings[c][1])
             out["depth_mae_m"][f"{c}_stale"] = mae(staled[c][0])
         out["depth_mae_m"]["fused_stale"] = mae(stale["fusion"](*est.table(staled)).depth_m)

@@ -8,6 +8,10 @@ validation error has not improved for ``max_fail`` epochs and keeping the best-v
 behaviour of MATLAB's ``trainlm``).  The network is tiny (31 weights), so each epoch solves the damped
 normal equations ``(JᵀJ + μI) δ = −Jᵀr`` exactly, with the network's Jacobian written out in closed form
 (:func:`jacobian`, checked against autograd in the tests).
+
+:class:`InverseDepthHead` is the geometry's own form instead, ``1/Z = a·q + b`` (two numbers, least squares): the
+integrated task reads the parallax cue through it (docs/integration.md, session 20).  :func:`fit_head` fits either
+kind, :func:`head_from_state` rebuilds either from its ``state_dict``.
 """
 
 from __future__ import annotations
@@ -198,3 +202,69 @@ def fit_depth_head(
         test_errors_m=(pred[split["test"]] - d[split["test"]]).tolist(),
         split_sizes={k: int(v.numel()) for k, v in split.items()},
     )
+
+
+class InverseDepthHead(nn.Module):
+    """Shape as :class:`DepthHead`: ``(..., 1)`` eye readings in px → ``(..., 1)`` depths in m, by ``1/Z = a·q + b``.
+
+    A sideways step moves the image of a plane at depth ``Z`` by ``f·b/Z``, so the eye's reading of that motion is
+    linear in ``1/Z``; ``a`` and ``b`` take up the focal length, the step and a constant offset of the eye.  With two
+    numbers, fitted by least squares on ``1/Z`` (:func:`fit_inverse_head`), nothing bends between the depths it was
+    fitted at.  The 1–10–1 network, fitted at the training depths 1.0, 1.1, …, 2.0 m only, can: seed 1's parallax head
+    was off by −0.78 cm at 1.05 m, and on sweeps at depths spread evenly over 1–2 m this form read 0.43 / 0.40 / 0.36
+    cm against the network's 0.43 / 0.43 / 0.37 (seeds 0–2), though fitted on the same data.  Depths are kept within
+    half the nearest and twice the farthest depth fitted (``depth_bounds``): a reading beyond the eye's reach (a
+    blind texture) reads as a bound, not as infinity."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("slope", torch.zeros((), dtype=torch.float64))  # a, 1/(m·px)
+        self.register_buffer("intercept", torch.ones((), dtype=torch.float64))  # b, 1/m
+        self.register_buffer("depth_bounds", torch.tensor([0.05, 20.0], dtype=torch.float64))
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        lo, hi = self.depth_bounds.double()
+        inv = (self.slope.double() * q.double() + self.intercept.double()).clamp(1.0 / hi, 1.0 / lo)
+        return (1.0 / inv).to(q.dtype)
+
+
+def fit_inverse_head(head: InverseDepthHead, q: torch.Tensor, d: torch.Tensor) -> DepthFit:
+    """Fit ``head`` in place: ``(a, b)`` by least squares of ``a·q + b`` on ``1/d`` over all the depth data ``q`` (px),
+    ``d`` (m), both ``(n,)`` (deterministic: no split is needed to stop it); the errors are reported as the network's
+    are, every sample in the ``train`` split."""
+    q = torch.as_tensor(q, dtype=torch.float64).reshape(-1)
+    d = torch.as_tensor(d, dtype=torch.float64).reshape(-1)
+    if q.shape != d.shape or q.numel() < 2:
+        raise ValueError(f"depth data: {q.numel()} eye rotations and {d.numel()} depths; need as many, at least 2")
+    if not (torch.isfinite(q).all() and torch.isfinite(d).all()) or bool((d <= 0).any()):
+        raise ValueError("depth data contains NaN, inf or a depth ≤ 0")
+    a = torch.stack([q, torch.ones_like(q)], 1)
+    sol = torch.linalg.lstsq(a, (1.0 / d).unsqueeze(1), driver="gelsd").solution.reshape(-1)
+    with torch.no_grad():
+        head.slope.copy_(sol[0])
+        head.intercept.copy_(sol[1])
+        head.depth_bounds.copy_(torch.stack([0.5 * d.min(), 2.0 * d.max()]))
+        e = head(q.unsqueeze(-1)).squeeze(-1).double() - d
+    mae, rmse = float(e.abs().mean()), float(e.pow(2).mean().sqrt())
+    return DepthFit(0, 0, "least_squares", {"train": rmse}, {"train": mae}, split_sizes={"train": int(q.numel())})
+
+
+def fit_head(head: nn.Module, q: torch.Tensor, d: torch.Tensor, **kw) -> DepthFit:
+    """Fit a depth head of either kind on ``q`` (px) → ``d`` (m): :func:`fit_inverse_head` for an
+    :class:`InverseDepthHead`, else :func:`fit_depth_head` with ``kw``."""
+    if isinstance(head, InverseDepthHead):
+        return fit_inverse_head(head, q, d)
+    return fit_depth_head(head, q, d, **kw)
+
+
+def head_from_state(state: dict, hidden: int) -> nn.Module:
+    """The depth head a ``state_dict`` is of: an :class:`InverseDepthHead` (it has ``slope``) or a
+    :class:`DepthHead` of ``hidden`` units, loaded (float32 as a network is used)."""
+    head = InverseDepthHead() if "slope" in state else DepthHead(int(hidden))
+    head.load_state_dict({k: v if "slope" in state else v.float() for k, v in state.items()})
+    return head
+
+
+def input_dtype(head: nn.Module) -> torch.dtype:
+    """The dtype a head's readings are given in (its buffers')."""
+    return next(head.buffers()).dtype

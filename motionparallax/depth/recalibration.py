@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from motionparallax.depth.fusion import _features, fit_cue_variance, set_variance
-from motionparallax.depth.head import fit_depth_head
+from motionparallax.depth.head import fit_head, input_dtype
 
 MIN_CONFIDENCE = 0.0  # a look counts towards a cue's motion gain where the cue's confidence exceeds this at both ends
 # (0: wherever the cue does not reject its own reading; the stereo confidences are small numbers, ~0.01–0.05)
@@ -174,10 +174,10 @@ class Recalibrator:
             if int(ok.sum()) < MIN_LOOKS:
                 continue
             head = cue_head(est, c)
-            fit_depth_head(head, q[ok], ref[ok], max_epochs=self.max_epochs, max_fail=self.max_fail,
-                           generator=self.generator)  # fmt: skip
+            fit_head(head, q[ok], ref[ok], max_epochs=self.max_epochs, max_fail=self.max_fail,
+                     generator=self.generator)  # fmt: skip
             with torch.no_grad():
-                d = head(q[ok].to(head.input_mean.dtype).reshape(-1, 1)).reshape(-1).double()
+                d = head(q[ok].to(input_dtype(head)).reshape(-1, 1)).reshape(-1).double()
             residual = d - ref[ok]
             report.refit_mae_m[c] = float(residual.abs().mean())
             refit_variance(est.fusion, c, residual, d, conf[ok])

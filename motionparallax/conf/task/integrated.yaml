@@ -28,9 +28,9 @@ calibration:
   classes: [photo, horizontal, bars, low_contrast, small]   # see motionparallax/sources/cue_conflict.py
   depth_prior: true   # fusion: the calibration depths' mean and variance as a Gaussian prior (the posterior mean):
                       # where every cue rejects its reading it pulls the blend toward the middle of the range
-  head_sweeps:        # a sweep cue's depth head refitted on its own depth data (the training depths) plus this many
-    parallax: 220     # sweeps at depths spread evenly over its range (between the training depths it can bend);
-    looming: 0        # 0 keeps the cue's own head. Looming: 0, it read worse on validation (docs/integration.md)
+  sweep_heads:        # a sweep cue's depth head: own (the cue run's network) or inverse (1/Z = a·q + b, least
+    parallax: inverse # squares on the cue's depth data: the network can bend between its training depths)
+    looming: own
 train_steps: 0        # nothing is trained by gradient: the cues come trained
 num_envs: 1
 builtin_size: 640
