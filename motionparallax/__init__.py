@@ -14,6 +14,7 @@ _EXPORTS = {  # public name → the module that defines it
     "DepthEstimator": "motionparallax.depth.estimator",
     "DepthResult": "motionparallax.depth.estimator",
     "DepthHead": "motionparallax.depth.head",
+    "InverseDepthHead": "motionparallax.depth.head",
     "ParallaxEnv": "motionparallax.envs.parallax",
     "VergenceEnv": "motionparallax.envs.vergence",
     "MultiScaleCoder": "motionparallax.coding.coder",

@@ -218,6 +218,14 @@ def test_a_fusion_saved_before_the_curvature_term_loads_as_it_was():
     conf = torch.full((2, 3), 0.4)
     out = loaded(depth, conf)
     assert torch.equal(out.depth_m, fusion(depth, conf).depth_m) and out.prior_weight.abs().sum() == 0
+    # and as the code before the depth prior fused it (eb73043's fusion.py on this state, bit for bit), rejected
+    # readings and a missing one included
+    depth = torch.tensor([[1.2, 1.25, 1.21], [1.9, 1.8, 1.95], [1.4, 1.5, float("nan")], [1.3, 1.6, 1.1]])
+    conf = torch.tensor([[0.4, 0.4, 0.4], [0.4, 0.4, 0.4], [0.0, 0.0, 0.2], [0.0, 0.0, 0.0]])
+    out = loaded(depth, conf)
+    before = [float.fromhex(h) for h in ("0x1.3608e2p+0", "0x1.ef377ap+0", "0x1.6df4b0p+0", "0x1.248d62p+0")]
+    before_std = [float.fromhex(h) for h in ("0x1.6999fap-7", "0x1.36e66ap-6", "0x1.27f8a4p-1", "0x1.b6f32ap-3")]
+    assert out.depth_m.tolist() == before and out.std_m.tolist() == before_std
 
 
 def test_the_depth_prior_pulls_only_where_every_cue_rejects_its_reading():

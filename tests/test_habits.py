@@ -271,7 +271,7 @@ def test_importing_the_package_changes_no_process_setting():
         text=True,
         timeout=120,
     )
-    assert lazy.returncode == 0 and int(lazy.stdout) == 17, lazy.stderr
+    assert lazy.returncode == 0 and int(lazy.stdout) == 18, lazy.stderr
 
 
 SPY = textwrap.dedent("""

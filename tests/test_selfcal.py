@@ -210,7 +210,7 @@ def test_selfcal_run_reads_no_ground_truth(integrated_run, tmp_path, monkeypatch
     b = torch.load(out2 / "integrated.pt", weights_only=True)
     orig = torch.load(integrated_run / "integrated.pt", weights_only=True)
     heads = {"stereo": (a["stereo_head"], orig["stereo_head"])}
-    heads["parallax"] = (a["sweep_heads"]["parallax"], orig["cues"]["parallax"]["depth_head"])
+    heads["parallax"] = (a["sweep_heads"]["parallax"], orig["sweep_heads"]["parallax"])
     for c in set(refits):  # a refitted head is another head than the run started with
         new, old = heads[c]
         assert not all(torch.allclose(new[k].double(), old[k].double()) for k in new), c
@@ -239,3 +239,45 @@ def test_selfcal_refuses_no_change(integrated_run, tmp_path):
     with pytest.raises(ConfigError, match="selfcal.every=0"):
         over = [f"train.resume={integrated_run}", "perturb=blur", *SELFCAL, "selfcal.every=0"]
         run_training(_compose(over), tmp_path / "y")
+
+
+def test_a_student_read_through_the_inverse_head_is_refitted_by_least_squares():
+    """The parallax cue read through ``1/Z = a·q + b`` (the integrated task's default) after the step shrank
+    10 → 7 cm: its motion gain leaves 1, it becomes a student, and its head is refitted in its own form on the
+    stereo teacher's depths — the new line, the readings then read the depths."""
+    from types import SimpleNamespace
+
+    from motionparallax.depth.fusion import CueFusion
+    from motionparallax.depth.head import InverseDepthHead, fit_inverse_head
+    from motionparallax.depth.integration import IntegratedEstimator
+    from motionparallax.depth.recalibration import Recalibrator
+
+    fb_old, fb_new, f_b = 554.0 * 0.10, 554.0 * 0.07, 554.0 * 0.065  # f·b of the old and new step, of the eyes
+    head = InverseDepthHead()
+    z0 = torch.arange(1.0, 2.01, 0.1, dtype=torch.float64)
+    fit_inverse_head(head, fb_old / z0, z0)  # fitted for the 10 cm step
+    est = SimpleNamespace(cues=("stereo", "parallax"), fusion=CueFusion(["stereo", "parallax"]))
+    est.table = lambda readings: IntegratedEstimator.table(est, readings)
+    est.stereo = SimpleNamespace(start=f_b / 1.25)
+    est.sweeps = {"parallax": SimpleNamespace(head=head, settings={"start_shift": fb_new / 1.25, "max_shift": 80.0})}
+    g = torch.Generator().manual_seed(0)
+    z = 1.2 + 0.8 * torch.rand(40, generator=g, dtype=torch.float64)  # the scenes, seen from both ends of the travel
+    travel = 0.3
+
+    def look(depth):
+        q = fb_new / depth + 0.02 * torch.randn(depth.numel(), generator=g, dtype=torch.float64)
+        ones = torch.ones_like(depth)
+        return {
+            "stereo": (depth + 0.002 * torch.randn(depth.numel(), generator=g, dtype=torch.float64), 0.9 * ones),
+            "stereo_vergence": (f_b / depth, 0.9 * ones),
+            "parallax": (head(q.unsqueeze(-1)).squeeze(-1), 0.8 * ones),
+            "parallax_reading": SimpleNamespace(shift=q),
+        }
+
+    recal = Recalibrator(est, travel)
+    report = recal.round(lambda: (look(z), look(z - travel)))
+    assert report.refit == ["parallax"] and report.valid == ["stereo"]
+    assert isinstance(est.sweeps["parallax"].head, InverseDepthHead)
+    assert float(head.slope) == pytest.approx(1 / fb_new, rel=0.01)  # refitted in place, for the 7 cm step
+    zs = torch.linspace(1.0, 2.0, 11, dtype=torch.float64)
+    assert float((head((fb_new / zs).unsqueeze(-1)).squeeze(-1) - zs).abs().max()) < 0.01

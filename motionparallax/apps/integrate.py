@@ -3,8 +3,10 @@ evaluation (``mp-evaluate checkpoint=RUN`` of such a run).
 
 Training composes cues trained on their own tasks (one run each) on one body, the binocular head of
 :class:`~motionparallax.sources.binocular.HeadGeometry`, and calibrates what is new: the stereo cue's depth head
-(vergence → metres, chapter 3's network and fit) and the fusion (:func:`~motionparallax.depth.fusion.fit_fusion`),
-both on calibration scenes made of the cues' *training* images — ordinary boards and the same boards made blind for
+(vergence → metres, chapter 3's network and fit), the sweep cues' heads as ``task.calibration.sweep_heads`` says
+(the parallax cue's ``1/Z = a·q + b`` on its own depth data, :func:`calibrate_sweep_heads`) and the fusion
+(:func:`~motionparallax.depth.fusion.fit_fusion`, with its depth prior), the stereo head and the fusion on calibration
+scenes made of the cues' *training* images — ordinary boards and the same boards made blind for
 some cues (:data:`CALIBRATION_CLASSES`).  TensorBoard shows the fusion weights per class as the calibration set
 grows (``fusion/<class>/<cue>``, the step is the number of calibration scenes).  The run directory gets
 ``integrated.pt`` (the cue checkpoints embedded, so it is one file to share), ``summary.json`` and the events.
@@ -354,7 +356,9 @@ def _compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
     depth, confidence = est.table(readings)
     writer = SummaryWriter(str(out_dir / "tb"))
     n = len(cases)
-    prior = bool(t.calibration.get("depth_prior", True))
+    prior = t.calibration.get("depth_prior", True)
+    if not isinstance(prior, bool):
+        raise ConfigError(f"task.calibration.depth_prior={prior!r}: give true or false")
     order = torch.from_numpy(rng.permutation(n))
     for frac in (0.25, 0.5, 0.75, 1.0):  # the fusion weights as the calibration data grows
         part = order[: max(len(est.cues) * 3, int(round(frac * n)))]

@@ -972,7 +972,8 @@ def _open_question_sections(parts: dict, figs: dict) -> list[str]:
             f"## {TITLES['integrated']}",
             "",
             f"`mp-train task=integrated` composes each seed's {', '.join(cues)} runs, calibrates the stereo depth "
-            "head, refits the parallax head between its training depths and fits the fusion (with its depth prior) "
+            "head, reads the parallax cue through `1/Z = a·q + b` fitted on its depth data and fits the fusion (with "
+            "its depth prior) "
             "on scenes of training images; `mp-evaluate` renders the cue-conflict set "
             "(`sources/cue_conflict.py`) from a fresh built-in set. Depth MAE (cm) per class, and the fusion's mean "
             "weight on each cue:",

@@ -239,7 +239,13 @@ def selfcal_run(cfg: DictConfig, out_dir: str | Path) -> dict:
 
 
 def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
-    from motionparallax.apps.integrate import INTEGRATED_FORMAT, integrated_checkpoint, load_integrated, reload_cue
+    from motionparallax.apps.integrate import (
+        INTEGRATED_FORMAT,
+        KEEP,
+        integrated_checkpoint,
+        load_integrated,
+        reload_cue,
+    )
 
     t0 = time.perf_counter()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -309,8 +315,7 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
             if interrupted:  # SIGINT/SIGTERM: the cue saved its state; stop here, report what was done
                 break
             cue_paths[name] = out_dir / "cues" / name / "checkpoints" / "last.pt"
-            cues[name] = {k: new[k] for k in ("format", "version", "step", "config", "coder", "agent", "depth_head")
-                          if k in new}  # fmt: skip
+            cues[name] = {k: new[k] for k in KEEP if k in new}  # what the integrated run embeds of a cue
             reload_cue(est, name, cues[name], cfg.device)
         if interrupted:
             break

@@ -86,7 +86,7 @@ class CueFusion(nn.Module):
         self.register_buffer("prior_mean", torch.zeros((), dtype=torch.float64))  # μ₀, m
         self.register_buffer("prior_var", torch.tensor(float("inf"), dtype=torch.float64))  # σ₀², m²; inf: no prior
         self.outlier_z = OUTLIER_Z
-        self.register_load_state_dict_pre_hook(_without_curvature)
+        self.register_load_state_dict_pre_hook(_older_fusion)
 
     def log_variance(self, depth: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
         """``(N, C)`` depths (m) and confidences → ``(N, C)`` predicted log error variances (m²)."""
@@ -152,7 +152,7 @@ class CueFusion(nn.Module):
         return FusedDepth(fused.float(), std.float(), conf.float(), weights.float(), leaned, share.float())
 
 
-def _without_curvature(module, state_dict, prefix, *args) -> None:
+def _older_fusion(module, state_dict, prefix, *args) -> None:
     """A fusion saved before ``h`` existed loads as it was fitted: ``h = 0`` (and ``m = 0``, about which a cue refitted
     later, :func:`~motionparallax.depth.recalibration.refit_variance`, fits its ``h``); one saved before the depth
     prior, without a prior (``σ₀² = inf``)."""

@@ -16,9 +16,10 @@ One round (:meth:`Recalibrator.round`) on unlabelled scenes, each looked at from
    shift), so a changed disparity range stays within their reach;
 3. each cue's motion gain; the cues within ``tolerance`` of 1 are valid;
 4. the reference depth of a look is the fusion of the valid cues only (the others' confidence set to 0);
-5. each invalid cue's depth head is refitted on its own readings against the reference (the chapter-3 network and
-   Levenberg–Marquardt fit) — on the looks of every round since the change — and so is its variance model in the
-   fusion.
+5. each invalid cue's depth head is refitted in its own form on its own readings against the reference
+   (:func:`~motionparallax.depth.head.fit_head`: the chapter-3 network by Levenberg–Marquardt, an
+   :class:`~motionparallax.depth.head.InverseDepthHead` by least squares) — on the looks of every round since the
+   change — and so is its variance model in the fusion.
 
 Where no cue passes, nothing is refitted and the round says so.
 """
@@ -170,7 +171,7 @@ class Recalibrator:
             conf = torch.cat([start[c][1], end[c][1]]).double()
             self.data.setdefault(c, []).append((q, refs, conf))
             q, ref, conf = (torch.cat(x) for x in zip(*self.data[c]))
-            ok = torch.isfinite(ref) & torch.isfinite(q)
+            ok = torch.isfinite(ref) & torch.isfinite(q) & (ref > 0)
             if int(ok.sum()) < MIN_LOOKS:
                 continue
             head = cue_head(est, c)
