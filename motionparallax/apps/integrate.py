@@ -217,7 +217,7 @@ def integrated_config(cfg: DictConfig) -> str:
     return OmegaConf.to_yaml(keep)
 
 
-# --- training: calibrate the stereo head and the fusion ------------------------------------------------------
+# --- training: calibrate the stereo head, the sweep heads and the fusion ----------------------------------------------
 def _class_weights(est, depth, confidence, classes: list[str]) -> dict[str, dict[str, float]]:
     w = est.fusion(depth, confidence).weights
     out = {}

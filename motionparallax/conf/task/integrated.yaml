@@ -1,6 +1,7 @@
 # Cue integration (thesis, open question 4.3.2): a binocular head on a base that steps sideways and forward.
-# Composes cues trained on their own tasks (one run each) and calibrates the stereo depth head and the fusion
-# on scenes of the cues' training images (motionparallax/apps/integrate.py); mp-evaluate runs the cue-conflict set.
+# Composes cues trained on their own tasks (one run each) and calibrates the stereo depth head, the parallax head's
+# 1/Z = a·q + b (on the cue's depth data) and the fusion with its depth prior (on scenes of the cues' training
+# images; motionparallax/apps/integrate.py); mp-evaluate runs the cue-conflict set.
 name: integrated
 cues:                 # trained runs (a run directory or a .pt); null leaves a cue out (at least two)
   stereo: null        # a task=vergence run
