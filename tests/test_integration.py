@@ -188,6 +188,9 @@ def test_compose_refuses_bad_cue_runs(cue_runs, tmp_path, compose):
     stripes = compose(["task=integrated", *both, "task.calibration.classes=[stripes]", *SMALL])
     with pytest.raises(ConfigError, match="stripes.*unknown: choose from"):
         compose_run(stripes, tmp_path / "d")
+    maybe = compose(["task=integrated", *both, "task.calibration.depth_prior=maybe", *SMALL])
+    with pytest.raises(ConfigError, match="depth_prior='maybe': give true or false"):
+        compose_run(maybe, tmp_path / "e")
 
 
 def test_pybullet_head_expands_about_the_principal_point_and_refuses_a_board_behind_the_wall():

@@ -5,8 +5,8 @@ Training composes cues trained on their own tasks (one run each) on one body, th
 :class:`~motionparallax.sources.binocular.HeadGeometry`, and calibrates what is new: the stereo cue's depth head
 (vergence → metres, chapter 3's network and fit), the sweep cues' heads as ``task.calibration.sweep_heads`` says
 (the parallax cue's ``1/Z = a·q + b`` on its own depth data, :func:`calibrate_sweep_heads`) and the fusion
-(:func:`~motionparallax.depth.fusion.fit_fusion`, with its depth prior), the stereo head and the fusion on calibration
-scenes made of the cues' *training* images — ordinary boards and the same boards made blind for
+(:func:`~motionparallax.depth.fusion.fit_fusion`, with its depth prior).  The stereo head and the fusion are fitted
+on calibration scenes made of the cues' *training* images — ordinary boards and the same boards made blind for
 some cues (:data:`CALIBRATION_CLASSES`).  TensorBoard shows the fusion weights per class as the calibration set
 grows (``fusion/<class>/<cue>``, the step is the number of calibration scenes).  The run directory gets
 ``integrated.pt`` (the cue checkpoints embedded, so it is one file to share), ``summary.json`` and the events.
@@ -322,6 +322,9 @@ def _compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
         torch.set_num_threads(int(cfg.train.threads))
     seed_everything(int(cfg.seed))
     t = cfg.task
+    prior = t.calibration.get("depth_prior", True)
+    if not isinstance(prior, bool):
+        raise ConfigError(f"task.calibration.depth_prior={prior!r}: give true or false")
     cues = _cue_checkpoints(t.cues)
     est = build_estimator(t, cues, cfg.device)
     est.body = perturbation(cfg)  # a body changed from the cues' config (the eyes' defect): calibrated as it is
@@ -356,9 +359,6 @@ def _compose_run(cfg: DictConfig, out_dir: str | Path) -> dict:
     depth, confidence = est.table(readings)
     writer = SummaryWriter(str(out_dir / "tb"))
     n = len(cases)
-    prior = t.calibration.get("depth_prior", True)
-    if not isinstance(prior, bool):
-        raise ConfigError(f"task.calibration.depth_prior={prior!r}: give true or false")
     order = torch.from_numpy(rng.permutation(n))
     for frac in (0.25, 0.5, 0.75, 1.0):  # the fusion weights as the calibration data grows
         part = order[: max(len(est.cues) * 3, int(round(frac * n)))]
