@@ -213,9 +213,8 @@ class InverseDepthHead(nn.Module):
     fitted at.  The 1–10–1 network, fitted at the training depths 1.0, 1.1, …, 2.0 m only, can: seed 1's parallax head
     was off by −0.78 cm at 1.05 m on the ideal readings ``f·b/Z``, and on sweeps at depths spread evenly over 1–2 m
     this form read 0.43 / 0.40 / 0.36 cm against the network's 0.43 / 0.43 / 0.37 (seeds 0–2), though fitted on the
-    same data.  Depths are kept within
-    half the nearest and twice the farthest depth fitted (``depth_bounds``): a reading beyond the eye's reach (a
-    blind texture) reads as a bound, not as infinity."""
+    same data.  Depths are kept within half the nearest and twice the farthest depth fitted (``depth_bounds``): a
+    reading beyond the eye's reach (a blind texture) reads as a bound, not as infinity."""
 
     def __init__(self) -> None:
         super().__init__()
