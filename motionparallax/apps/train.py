@@ -80,6 +80,7 @@ from motionparallax.runtime.resume import (  # noqa: E402
 )
 from motionparallax.runtime.rundir import take_over  # noqa: E402
 from motionparallax.runtime.schema import check_overrides  # noqa: E402
+from motionparallax.runtime.selection import BEST, select_stop, selection_record, selects  # noqa: E402
 from motionparallax.sources.perturb import Perturbation  # noqa: E402
 
 
@@ -204,9 +205,11 @@ def load_resume(cfg: DictConfig, out_dir: Path, device) -> tuple[dict | None, Pa
     asked = cfg.train.get("resume")
     if not asked:
         return None, None
-    path = latest_checkpoint(out_dir) if str(asked) == "auto" else Path(str(asked))
+    path = latest_checkpoint(out_dir) if str(asked) == "auto" else Path(str(asked)).expanduser()
     if path is None:  # auto, and nothing to resume: a fresh start
         return None, None
+    if path.is_dir():  # a run directory continues from its end (last.pt), not from its chosen stop (best.pt)
+        path = latest_checkpoint(path) or path
     ck = load_checkpoint(path, map_location=device)
     if "run_state" not in ck and changed_body(ck, cfg) is None:  # a changed body starts its world afresh
         raise ConfigError(
@@ -486,7 +489,8 @@ def calibrate(
     """Parallax: the depth head fitted on greedy sweeps (eq. 3.1); returns the checkpoint's extra entries and
     the summary's, and logs the fit."""
     t_cal = time.perf_counter()
-    head, data, fit = calibrate_depth(cfg, retina, coder, agent, env.source, calib_seed)
+    with torch.random.fork_rng(devices=[]):  # the run's RNG as training left it: a resumed last.pt goes on as if
+        head, data, fit = calibrate_depth(cfg, retina, coder, agent, env.source, calib_seed)  # never stopped
     writer.add_histogram("depth/test_error_m", torch.tensor(fit["test_errors_m"]), agent_step)
     for split, v in fit["mae_m"].items():
         writer.add_scalar(f"depth/mae_{split}_m", v, agent_step)
@@ -500,6 +504,33 @@ def calibrate(
             "calibration_s": time.perf_counter() - t_cal,
         },
     )
+
+
+def choose_stop(cfg, retina, coder, agent, env, checkpoints: Checkpoints, td, log: TrainLog, calib_seed, writer):
+    """``train.select``: the checkpoint that fixates the validation set best, with its own depth head, as
+    ``checkpoints/best.pt``; returns the summary's entries (none where only the end competes)."""
+    steps, B = int(cfg.train.steps), int(cfg.train.num_envs)
+    t_sel = time.perf_counter()
+    with torch.random.fork_rng(devices=[]):  # as calibrate's: the run's RNG as training left it
+        chosen = select_stop(cfg, checkpoints.dir, retina, coder, agent, steps, [calib_seed, 1])
+    if chosen is None:
+        return {}
+    record = selection_record(cfg, chosen)
+    for step, ame in record["curve"]:
+        writer.add_scalar("select/fixation_ame_px", ame, step * B)
+    if chosen["checkpoint"] is None:  # the end won: last.pt as it is
+        payload, fit = {**checkpoints.payload(steps, td, log), "selection": record}, None
+    else:
+        with torch.random.fork_rng(devices=[]):
+            head, data, fit = calibrate_depth(cfg, retina, chosen["coder"], chosen["agent"], env.source, calib_seed)
+        payload = {**chosen["checkpoint"], "depth_head": head.state_dict(), "depth_data": data, "selection": record}
+        for split, v in fit["mae_m"].items():
+            writer.add_scalar(f"select/depth_mae_{split}_m", v, steps * B)
+    save_checkpoint(checkpoints.dir / BEST, payload)
+    out = {"selection": record, "checkpoint": str(checkpoints.dir / BEST), "selection_s": time.perf_counter() - t_sel}
+    if fit is not None:
+        out["selected_depth_fit"] = {k: v for k, v in fit.items() if k != "test_errors_m"}
+    return out
 
 
 def run_summary(
@@ -667,7 +698,12 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
         if rig is not None:
             total = source.stats()
             summary["rig"]["calibration"] = {k: v - rig[k] for k, v in total.items() if k != "positions_mm"}
-    checkpoints.save(steps, td, log, "last.pt")
+    at_step = [f"step_{steps:08d}.pt"] if steps % checkpoint_every == 0 else []  # a run extended later selects
+    checkpoints.save(steps, td, log, "last.pt", *at_step)  # among the same step checkpoints as one never stopped
+    if selects(cfg) and "depth_fit" in summary:  # the stop chosen on validation (runtime/selection.py)
+        summary.update(choose_stop(cfg, retina, coder, agent, env, checkpoints, td, log, calib_seed, writer))
+    if "selection" not in summary:  # a best.pt of before this run (resumed) would outrank its new end
+        (ck_dir / BEST).unlink(missing_ok=True)
     write_summary(out_dir, summary)
     write_final_metrics(writer, summary, steps * B)
     writer.add_scalar("time/wall_s", wall, steps * B)

@@ -31,6 +31,14 @@ train:
                          # final: the last value (train_ame_px); mean: the mean over the run (train_ame_mean_px),
                          # low when it falls early and stays low; tail: the mean over the last objective_tail of it
   objective_tail: 0.5    # the fraction of the logged points that `tail` averages
+  select:                # parallax, looming: the stop chosen on validation (motionparallax/runtime/selection.py)
+    after: ${oc.select:task.select_after,null}  # null: the run's end is its model (the task's choice; looming 30000);
+                         # a step: the step checkpoints from it on and the end compete on greedy sweeps of the set
+                         # below, the one that fixates best becomes checkpoints/best.pt (a run directory's model)
+    builtin_seed: 1      # the validation set: fresh built-in textures of this seed (training's: data.builtin_seed)
+    builtin_count: 32
+    images: null         # or a folder of validation images instead
+    sweeps: 20           # greedy sweeps per training depth (each a new scene), the same for every candidate
 
 selfcal:                 # mp-train train.resume=<integrated run> perturb=NAME perturb.value=V train.steps=N: the cues
                          # continue N agent steps each on the changed body, recalibrating without ground truth

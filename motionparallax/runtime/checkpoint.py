@@ -92,10 +92,12 @@ def save_checkpoint(path: str | Path, payload: dict) -> int:
 
 
 def resolve_checkpoint_path(path: str | Path) -> Path:
-    """A checkpoint file, or a run directory holding ``checkpoints/last.pt``."""
+    """A checkpoint file, or a run directory: its ``checkpoints/best.pt`` (the stop chosen on validation,
+    :mod:`motionparallax.runtime.selection`) if it has one, else ``checkpoints/last.pt``."""
     p = Path(path).expanduser()
     if p.is_dir():
-        p = p / "checkpoints" / "last.pt"
+        best = p / "checkpoints" / "best.pt"
+        p = best if best.is_file() else p / "checkpoints" / "last.pt"
     if not p.is_file():
         raise CheckpointError(
             f"checkpoint={path}: no such file (give a .pt file or a run directory with checkpoints/last.pt)"

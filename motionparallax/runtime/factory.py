@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import random
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -176,6 +177,15 @@ def check_common(cfg: DictConfig) -> None:
                 f"data.eye_height={cfg.data.eye_height}: the {geom.object_size[1]:g} m high object, centred at the "
                 f"eye's height, would reach below the floor; give data.eye_height ≥ {half_height:g}"
             )
+        sel = cfg.train.get("select") or {}
+        if sel.get("after") is not None:  # the stop chosen on validation reads fresh sweeps after training
+            if cfg.data.source not in ("shift", "pybullet"):
+                raise ConfigError(
+                    f"train.select.after={sel.after}: the validation sweeps need data=shift or data=pybullet "
+                    f"(data.source={cfg.data.source!r}); set train.select.after=null"
+                )
+            if sel.get("images") and not Path(str(sel.images)).expanduser().is_dir():
+                raise ConfigError(f"train.select.images={sel.images}: no such folder; give a folder of images")
         if not cfg.task.depth_max < geom.background_depth:
             raise ConfigError(
                 f"task.depth_max={cfg.task.depth_max} must be nearer than task.background_depth={geom.background_depth}"

@@ -4,7 +4,8 @@
 policy acts on next, the loop's accumulators and every RNG (Python, NumPy, torch); ``restore_run_state``
 puts them back; ``latest_checkpoint`` is what ``train.resume=auto`` resumes.  ``config_differences``
 compares the checkpoint's config with the new one: only the run-length and bookkeeping keys in
-``RESUME_FREE`` may differ, ``selfcal.*`` (read only by a self-calibration run) and ``perturb.*`` — a change of the
+``RESUME_FREE`` may differ, ``train.select.*`` (read after training), ``selfcal.*`` (read only by a
+self-calibration run) and ``perturb.*`` — a change of the
 body, with which the run continues on the changed body rather than bit for bit (``motionparallax/apps/train.py``).
 """
 
@@ -38,6 +39,7 @@ RESUME_FREE = (
     "task.depth.refine",  # how the depth head reads a sweep, and which sweeps and map points it keeps: read
     "task.depth.confidence_threshold",  # after training, never by it
     "task.depth.map_threshold",
+    "task.select_after",  # train.select.after's default: which checkpoint a run ends with, chosen after training
 )
 
 
@@ -122,7 +124,7 @@ def config_differences(old, new) -> list[str]:
     a, b = _flat(old), _flat(new)
     diffs = []
     for k in sorted(set(a) | set(b)):
-        if k in RESUME_FREE or k.startswith(("perturb.", "selfcal.")):
+        if k in RESUME_FREE or k.startswith(("perturb.", "selfcal.", "train.select.")):
             continue
         if k in FORWARDING and (k not in a or k not in b):
             continue

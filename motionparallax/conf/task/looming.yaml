@@ -31,5 +31,7 @@ depth:
                            # depth MAE 2.9/2.0/3.2 → 1.4/0.5/1.4 cm at the training depths, docs/looming.md)
   confidence_threshold: 0.15
   map_threshold: null      # maps keep at confidence_threshold
+select_after: 30000        # train.select.after: the 30k, 40k, 50k and 60k checkpoints compete on fresh textures (the
+                           # 60k end fixated them to 0.31/0.27/0.52 px over 3 seeds, seed 2's 50k to 0.38; docs/looming.md)
 readout: mean              # without exploring the eye makes the policy's expected move (agent.readout; the mode
                            # before session 11: fixation on fresh textures 0.53/0.55/0.79 → 0.33/0.38/0.70 px)

@@ -15,7 +15,8 @@ template: |-
   Usage: mp-evaluate checkpoint=PATH [KEY=VALUE ...]
 
   Main options
-    checkpoint=PATH          a .pt file or a training run directory (its checkpoints/last.pt); required
+    checkpoint=PATH          a .pt file or a training run directory (its checkpoints/best.pt if it chose its
+                             stop on validation, train.select, else checkpoints/last.pt); required
     trials=100               vergence: stimuli, run in one batch
     seed=12345               draws the trials' images, windows and depths
     data.images=DIR          a folder of images the agent never saw (null: as in training)

@@ -23,6 +23,8 @@ template: |-
     train.num_envs=B         eyes in one batch, one shared dictionary and policy (default: the task's)
     train.threads=N          torch threads (default 1: one core per job of a parallel sweep)
     train.resume=PATH|auto   continue a run bit for bit; auto: this run directory's latest checkpoint if any
+    train.select.after=STEP  parallax, looming: the step checkpoints from STEP on and the end compete on fresh
+                             textures, the best fixating one is checkpoints/best.pt (looming: 30000; null: off)
     train.fused=true|false   the step on plain tensors (default) or TorchRL's env.step/loss/backward
     agent.alpha=0.1 agent.beta=0.01 agent.xi=0.01 agent.anneal_steps=10000   the natural actor-critic
     coder.k=10 coder.lr=0.5 coder.anneal_steps=300                           the sparse coder
