@@ -6,9 +6,9 @@
 # each pair's turned into the first pair's (q₀ = q·R/(R + t·q)).  See docs/looming.md.
 # Physical limit (first pair, ∂Z/∂q = (Z − b)²/(R·b)): 3.2 cm per px at 1 m, 14.1 cm per px at 2 m, i.e. an
 # edge error of 0.1 px is 0.32 cm at 1 m and 1.41 cm at 2 m, 0.5 px is 1.6 and 7.1 cm (lateral parallax with
-# f = 554 px: 1.8 and 7.2 cm per px).  Reached (3 seeds trained on the native step, 11 unseen photographs,
-# docs/looming.md): fixation 0.28/0.40/0.41 px at R, depth MAE 0.50/0.41/0.40 cm at the training depths and
-# 0.54/0.95/0.43 cm at random ones.
+# f = 554 px: 1.8 and 7.2 cm per px).  Reached (3 seeds, the stop chosen on validation, 11 unseen photographs,
+# docs/looming.md): fixation 0.38/0.29/0.38 px at R, depth MAE 0.52/0.41/0.54 cm at the training depths and
+# 1.10/0.96/0.62 cm at random ones.
 defaults:
   - parallax
   - _self_
