@@ -25,7 +25,7 @@ import numpy as np
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes
+from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, resolve_checkpoint_path
 from motionparallax.runtime.cli import CONF_DIR, run_app
 from motionparallax.runtime.schema import ConfigError, check_overrides
 from motionparallax.sources.images import ImageError, read_image
@@ -176,7 +176,7 @@ def run_sweep_depthmap(cfg: DictConfig) -> dict:
     plot_map(m.depth_m, out / "depth.png", "depth (m)", "m", "viridis_r")
     plot_map(m.confidence, out / "confidence.png", "confidence", "confidence", "magma")
     summary = {
-        "checkpoint": str(cfg.checkpoint),
+        "checkpoint": str(resolve_checkpoint_path(cfg.checkpoint)),  # the file read
         "frames": files,
         "size": [int(m.depth_m.shape[1]), int(m.depth_m.shape[0])],
         "step": m.step,
@@ -266,7 +266,7 @@ def run_stereo_depthmap(cfg: DictConfig) -> dict:
     plot_map(m.disparity, out / "disparity.png", "disparity (px, x_left − x_right)", "px")
     plot_map(m.confidence, out / "confidence.png", "confidence", "confidence", "magma")
     summary = {
-        "checkpoint": str(cfg.checkpoint),
+        "checkpoint": str(resolve_checkpoint_path(cfg.checkpoint)),  # the file read
         "left": str(cfg.left),
         "right": str(cfg.right),
         "size": [int(m.disparity.shape[1]), int(m.disparity.shape[0])],

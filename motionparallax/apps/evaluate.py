@@ -33,7 +33,13 @@ from motionparallax.apps.plots import plot_ame_curve, plot_depth_sparsification,
 from motionparallax.depth import confidence as conf
 from motionparallax.depth.disparity import VergenceAgent
 from motionparallax.envs.parallax import SWEEP_TASKS
-from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint, load_state
+from motionparallax.runtime.checkpoint import (
+    CheckpointError,
+    atomic_write_bytes,
+    load_checkpoint,
+    load_state,
+    resolve_checkpoint_path,
+)
 from motionparallax.runtime.cli import CONF_DIR, run_app
 from motionparallax.runtime.factory import build_geometry, build_vergence_env, load_trained, seed_everything
 from motionparallax.runtime.schema import ConfigError, check_overrides
@@ -159,7 +165,8 @@ def evaluate_parallax(cfg: DictConfig, ck: dict, tcfg, retina, coder, agent, out
 
     if "depth_head" not in ck:
         raise CheckpointError(
-            f"{cfg.checkpoint}: parallax checkpoint without a depth head; use a finished run's last.pt"
+            f"{cfg.checkpoint}: {tcfg.task.name} checkpoint without a depth head (saved before calibration "
+            "finished); use a finished run's directory"
         )
     t = tcfg.task
     head = DepthHead(int(t.depth.hidden))
@@ -368,7 +375,11 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
     if tcfg.task.name in SWEEP_TASKS:
         metrics = evaluate_parallax(cfg, ck, tcfg, retina, coder, agent, out_dir)
         metrics.update(
-            {"checkpoint": str(cfg.checkpoint), "trained_steps": ck["step"], "images": data_description(tcfg.data)}
+            {
+                "checkpoint": str(resolve_checkpoint_path(cfg.checkpoint)),  # the file read
+                "trained_steps": ck["step"],
+                "images": data_description(tcfg.data),
+            }
         )
         atomic_write_bytes(out_dir / "metrics.json", lambda f: f.write(json.dumps(metrics, indent=2).encode()))
         return metrics
@@ -390,7 +401,7 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
     ]
     metrics.update(
         {
-            "checkpoint": str(cfg.checkpoint),
+            "checkpoint": str(resolve_checkpoint_path(cfg.checkpoint)),  # the file read
             "trained_steps": ck["step"],
             "images": data_description(tcfg.data),
             "tracking_settled_mae_px": sum(settle) / len(settle) if settle else None,

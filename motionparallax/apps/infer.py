@@ -20,6 +20,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from motionparallax.depth.estimator import DepthEstimator
+from motionparallax.runtime.checkpoint import resolve_checkpoint_path
 from motionparallax.runtime.cli import CONF_DIR, run_app
 from motionparallax.runtime.schema import check_overrides
 from motionparallax.sources.images import ImageError, read_image
@@ -36,7 +37,7 @@ def run_inference(cfg: DictConfig) -> dict:
         "shift_px": res.shift_px,
         "pair_shifts_px": res.pair_shifts_px,
         "frames": paths,
-        "checkpoint": str(cfg.checkpoint),
+        "checkpoint": str(resolve_checkpoint_path(cfg.checkpoint)),  # the file read
     }
 
 

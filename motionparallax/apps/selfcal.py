@@ -98,6 +98,7 @@ def continue_cue(ck_path: Path, body: Perturbation, steps: int, out_dir: Path) -
         cfg.train.calibrate = False
         cfg.train.progress = False
         cfg.train.checkpoint_every = max(int(steps), 1)
+        cfg.train.select.after = None  # the rounds judge the heads; the state goes on as it learns
     summary = run_training(cfg, out_dir)
     return load_checkpoint(out_dir / "checkpoints" / "last.pt"), summary.get("interrupted")
 

@@ -208,9 +208,13 @@ def load_resume(cfg: DictConfig, out_dir: Path, device) -> tuple[dict | None, Pa
     path = latest_checkpoint(out_dir) if str(asked) == "auto" else Path(str(asked)).expanduser()
     if path is None:  # auto, and nothing to resume: a fresh start
         return None, None
-    if path.is_dir():  # a run directory continues from its end (last.pt), not from its chosen stop (best.pt)
-        path = latest_checkpoint(path) or path
+    run_dir = path if path.is_dir() else None
+    if run_dir is not None:  # a run directory goes on from its end (last.pt), bit for bit, not from its model (best.pt)
+        path = latest_checkpoint(run_dir) or run_dir
     ck = load_checkpoint(path, map_location=device)
+    if run_dir is not None and changed_body(ck, cfg) is not None:  # on a changed body the learnt state goes on:
+        ck = load_checkpoint(run_dir, map_location=device)  # the run's model, the one evaluated before the change
+        path = ck.path
     if "run_state" not in ck and changed_body(ck, cfg) is None:  # a changed body starts its world afresh
         raise ConfigError(
             f"train.resume={asked}: this checkpoint holds no run state (written by an "
@@ -344,9 +348,9 @@ class Checkpoints:
             "run_state": run_state(self.env, td, log.acc, log.trials),
         }
 
-    def check_disk(self, step: int, td, log: TrainLog, steps: int, every: int) -> None:
+    def check_disk(self, step: int, td, log: TrainLog, steps: int, every: int, select: bool = False) -> None:
         """Enough free disk for the checkpoints still to come (their size measured on the current state)?"""
-        count = steps // every - (step // every) + 1  # step_*.pt still to be written, and last.pt
+        count = steps // every - (step // every) + 1 + int(select)  # step_*.pt still to come, last.pt (and best.pt)
         check_disk(self.dir, len(checkpoint_bytes(self.payload(step, td, log))), count)
 
     def save(self, step: int, td, log: TrainLog, *names: str) -> None:
@@ -506,30 +510,43 @@ def calibrate(
     )
 
 
+def end_as_step(cfg: DictConfig, step: int) -> list[str]:
+    """Where a run that chooses its stop ends on a multiple of ``train.checkpoint_every``: its end also as a step
+    checkpoint, so that the same run continued later (``train.resume=auto``) has every candidate of one that never
+    stopped."""
+    return [f"step_{step:08d}.pt"] if selects(cfg) and step % int(cfg.train.checkpoint_every) == 0 else []
+
+
 def choose_stop(cfg, retina, coder, agent, env, checkpoints: Checkpoints, td, log: TrainLog, calib_seed, writer):
     """``train.select``: the checkpoint that fixates the validation set best, with its own depth head, as
     ``checkpoints/best.pt``; returns the summary's entries (none where only the end competes)."""
     steps, B = int(cfg.train.steps), int(cfg.train.num_envs)
     t_sel = time.perf_counter()
     with torch.random.fork_rng(devices=[]):  # as calibrate's: the run's RNG as training left it
-        chosen = select_stop(cfg, checkpoints.dir, retina, coder, agent, steps, [calib_seed, 1])
+        chosen = select_stop(cfg, checkpoints.dir, retina, coder, agent, steps, [calib_seed, 1], checkpoints.history)
     if chosen is None:
         return {}
     record = selection_record(cfg, chosen)
     for step, ame in record["curve"]:
         writer.add_scalar("select/fixation_ame_px", ame, step * B)
+    out = {"selection": record, "checkpoint": str(checkpoints.dir / BEST)}
     if chosen["checkpoint"] is None:  # the end won: last.pt as it is
-        payload, fit = {**checkpoints.payload(steps, td, log), "selection": record}, None
-    else:
+        payload = {**checkpoints.payload(steps, td, log), "selection": record}
+    else:  # an earlier step: its state, the run's config, a depth head of its own
         with torch.random.fork_rng(devices=[]):
             head, data, fit = calibrate_depth(cfg, retina, chosen["coder"], chosen["agent"], env.source, calib_seed)
-        payload = {**chosen["checkpoint"], "depth_head": head.state_dict(), "depth_data": data, "selection": record}
+        payload = {
+            **chosen["checkpoint"],
+            "config": checkpoints.cfg_yaml,
+            "depth_head": head.state_dict(),
+            "depth_data": data,
+            "selection": record,
+        }
         for split, v in fit["mae_m"].items():
             writer.add_scalar(f"select/depth_mae_{split}_m", v, steps * B)
+        out["depth_fit"] = {k: v for k, v in fit.items() if k != "test_errors_m"}  # the run's model's
     save_checkpoint(checkpoints.dir / BEST, payload)
-    out = {"selection": record, "checkpoint": str(checkpoints.dir / BEST), "selection_s": time.perf_counter() - t_sel}
-    if fit is not None:
-        out["selected_depth_fit"] = {k: v for k, v in fit.items() if k != "test_errors_m"}
+    out["selection_s"] = time.perf_counter() - t_sel
     return out
 
 
@@ -633,7 +650,8 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
             extra.update({k: resume[k] for k in ("depth_head", "depth_data", "body_changes") if k in resume})
         start = int(resume["step"]) + 1
         checkpoints.last_good = str(resume_path)
-    checkpoints.check_disk(start - 1, td, log, steps, int(cfg.train.checkpoint_every))
+    checkpoints.check_disk(start - 1, td, log, steps, int(cfg.train.checkpoint_every), selects(cfg))
+    (ck_dir / BEST).unlink(missing_ok=True)  # what it chose is not this run's: it exists beside its summary only
     learner = Learner(cfg, env, agent, coder, optim, fused, checkpoints)
 
     started_at = time.time()  # wall clock (epoch s): when jobs of a sweep ran, next to pid and host
@@ -677,7 +695,7 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
     if rig is not None:
         summary["rig"] = {"training": rig, "moves_per_step": rig["moves"] / max(step_done - start + 1, 1)}
     if interrupted:  # no calibration: a partly trained eye would give a meaningless depth head
-        checkpoints.save(step_done, td, log, "last.pt")
+        checkpoints.save(step_done, td, log, "last.pt", *end_as_step(cfg, step_done))
         summary.update({"interrupted": interrupted, "planned_steps": steps})
         write_summary(out_dir, summary)
         writer.close()
@@ -698,12 +716,12 @@ def _train(cfg: DictConfig, out_dir: Path, retina, coder, env, agent, calib_seed
         if rig is not None:
             total = source.stats()
             summary["rig"]["calibration"] = {k: v - rig[k] for k, v in total.items() if k != "positions_mm"}
-    at_step = [f"step_{steps:08d}.pt"] if steps % checkpoint_every == 0 else []  # a run extended later selects
-    checkpoints.save(steps, td, log, "last.pt", *at_step)  # among the same step checkpoints as one never stopped
+    checkpoints.save(steps, td, log, "last.pt", *end_as_step(cfg, steps))
     if selects(cfg) and "depth_fit" in summary:  # the stop chosen on validation (runtime/selection.py)
-        summary.update(choose_stop(cfg, retina, coder, agent, env, checkpoints, td, log, calib_seed, writer))
-    if "selection" not in summary:  # a best.pt of before this run (resumed) would outrank its new end
-        (ck_dir / BEST).unlink(missing_ok=True)
+        chosen = choose_stop(cfg, retina, coder, agent, env, checkpoints, td, log, calib_seed, writer)
+        if "depth_fit" in chosen:  # depth_fit: the model's (best.pt); the end's beside it
+            summary["end_depth_fit"] = summary["depth_fit"]
+        summary.update(chosen)
     write_summary(out_dir, summary)
     write_final_metrics(writer, summary, steps * B)
     writer.add_scalar("time/wall_s", wall, steps * B)

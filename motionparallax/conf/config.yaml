@@ -35,7 +35,8 @@ train:
     after: ${oc.select:task.select_after,null}  # null: the run's end is its model (the task's choice; looming 30000);
                          # a step: the step checkpoints from it on and the end compete on greedy sweeps of the set
                          # below, the one that fixates best becomes checkpoints/best.pt (a run directory's model)
-    builtin_seed: 1      # the validation set: fresh built-in textures of this seed (training's: data.builtin_seed)
+    builtin_seed: 2      # the validation set: fresh built-in textures of this seed, the project's validation seed
+                         # (training: data.builtin_seed; mp-evaluate's fresh set: data.builtin_seed=1)
     builtin_count: 32
     images: null         # or a folder of validation images instead
     sweeps: 20           # greedy sweeps per training depth (each a new scene), the same for every candidate

@@ -5,7 +5,7 @@ defaults:
   - override hydra/help: evaluate   # mp-evaluate --help
   - _self_
 
-checkpoint: ???        # a .pt file or a training run directory (uses checkpoints/last.pt)
+checkpoint: ???        # a .pt file or a training run directory (its checkpoints/best.pt, else last.pt)
 trials: 100            # stimuli, run greedily in one batch, no learning (eq. 2.16)
 seed: 12345            # draws the images and window positions of the trials
 device: cpu

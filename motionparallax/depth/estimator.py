@@ -102,7 +102,7 @@ class DepthEstimator:
         if "depth_head" not in ck:
             raise CheckpointError(
                 f"{ck.path}: {cfg.task.name} checkpoint without a depth head (saved before "
-                "calibration finished); use the final checkpoints/last.pt of a completed run"
+                "calibration finished); use a completed run's directory"
             )
         head = DepthHead(int(cfg.task.depth.hidden))
         load_state(head, ck["depth_head"], ck, "depth head")

@@ -194,10 +194,24 @@ ADDED_KEYS = {
 }
 
 
+# Sections added after checkpoints were written: a config whose parent section is there but which lacks the section
+# gets it whole, with the values that keep such a run's behaviour (train.select: session 21; before it a run's end was
+# its model).
+ADDED_SECTIONS = {
+    "train.select": {"after": None, "builtin_seed": 2, "builtin_count": 32, "images": None, "sweeps": 20},
+}
+
+
 def upgrade_config(cfg: DictConfig) -> DictConfig:
-    """``cfg`` (a checkpoint's config) with every :data:`ADDED_KEYS` key it lacks set to its old behaviour, so that an
-    older run evaluates, resumes and continues as it did (a key whose section the task has not, such as
-    ``task.depth`` of a vergence task, is left out)."""
+    """``cfg`` (a checkpoint's config) with every :data:`ADDED_SECTIONS` section and :data:`ADDED_KEYS` key it lacks set
+    to its old behaviour, so that an older run evaluates, resumes and continues as it did (a key whose section the task
+    has not, such as ``task.depth`` of a vergence task, is left out)."""
+    for key, section in ADDED_SECTIONS.items():
+        parent, _, name = key.rpartition(".")
+        node = OmegaConf.select(cfg, parent, default=None)
+        if isinstance(node, DictConfig) and name not in node:
+            with open_dict(cfg):
+                OmegaConf.update(cfg, key, dict(section), force_add=True)
     for key, value in ADDED_KEYS.items():
         if OmegaConf.select(cfg, key.rpartition(".")[0], default=None) is None:
             continue

@@ -26,7 +26,7 @@ from motionparallax.envs.vergence import VergenceEnv, feature_count
 from motionparallax.runtime.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, load_state
 from motionparallax.runtime.schema import ConfigError, validate_config
 from motionparallax.sources.image_bank import ImageBank, min_width
-from motionparallax.sources.images import builtin_images, load_folder
+from motionparallax.sources.images import BUILTIN_SEED, ImageError, builtin_images, load_folder
 from motionparallax.sources.perturb import Perturbation, PerturbationError
 from motionparallax.sources.projection import Camera, ShiftSweeps, SweepGeometry
 
@@ -177,15 +177,7 @@ def check_common(cfg: DictConfig) -> None:
                 f"data.eye_height={cfg.data.eye_height}: the {geom.object_size[1]:g} m high object, centred at the "
                 f"eye's height, would reach below the floor; give data.eye_height ≥ {half_height:g}"
             )
-        sel = cfg.train.get("select") or {}
-        if sel.get("after") is not None:  # the stop chosen on validation reads fresh sweeps after training
-            if cfg.data.source not in ("shift", "pybullet"):
-                raise ConfigError(
-                    f"train.select.after={sel.after}: the validation sweeps need data=shift or data=pybullet "
-                    f"(data.source={cfg.data.source!r}); set train.select.after=null"
-                )
-            if sel.get("images") and not Path(str(sel.images)).expanduser().is_dir():
-                raise ConfigError(f"train.select.images={sel.images}: no such folder; give a folder of images")
+        check_selection(cfg)
         if not cfg.task.depth_max < geom.background_depth:
             raise ConfigError(
                 f"task.depth_max={cfg.task.depth_max} must be nearer than task.background_depth={geom.background_depth}"
@@ -215,6 +207,38 @@ class Agent:
 
     def load_state_dict(self, sd: dict) -> None:
         self.loss.load_state_dict(sd["loss"])
+
+
+def check_selection(cfg: DictConfig) -> None:
+    """``train.select`` (the stop chosen on validation, read after training): a source with fresh sweeps, a
+    validation set that is not the training set, and its folder readable now rather than after the run."""
+    sel = cfg.train.get("select") or {}
+    if sel.get("after") is None:
+        return
+    if cfg.data.source not in ("shift", "pybullet"):
+        raise ConfigError(
+            f"train.select.after={sel.after}: the validation sweeps need data=shift or data=pybullet "
+            f"(data.source={cfg.data.source!r}); set train.select.after=null"
+        )
+    if sel.get("images"):
+        if (
+            cfg.data.get("images")
+            and Path(str(sel.images)).expanduser().resolve() == Path(str(cfg.data.images)).expanduser().resolve()
+        ):
+            raise ConfigError(
+                f"train.select.images={sel.images} is the training folder (data.images): give a folder of other images"
+            )
+        try:
+            load_folder(sel.images, MIN_TEXTURE, MIN_TEXTURE)
+        except (ImageError, OSError) as e:
+            why = str(e).split(": ", 1)[1] if str(e).startswith("data.images=") else str(e)  # the folder's own words
+            why = why.replace("data.images", "train.select.images")
+            raise ConfigError(f"train.select.images={sel.images}: {why}") from None
+    elif not cfg.data.get("images") and int(sel.builtin_seed) == int(cfg.data.get("builtin_seed") or BUILTIN_SEED):
+        raise ConfigError(
+            f"train.select.builtin_seed={sel.builtin_seed} is the built-in set training uses (data.builtin_seed): "
+            "give another seed"
+        )
 
 
 def build_agent(

@@ -4,15 +4,19 @@ A policy that still moves by tenths of a pixel late in training ends where the s
 fixates best: looming seed 2 fixated fresh textures to 0.38 px at 50k steps and to 0.52 px at its end, 60k
 (docs/looming.md).  With ``train.select.after`` set, the run's step checkpoints from that step on and its end
 compete on one set of greedy sweeps of a validation set that training never sees (fresh built-in textures by
-default, ``train.select.images`` a folder instead), ``train.select.sweeps`` at each training depth.  The lowest
-fixation AME (the first pair's ``|q − q*|``, as ``mp-evaluate`` reports it) wins, a tie going to the later step.
-The winner gets its own depth head, calibrated as the end's is, and is written as ``checkpoints/best.pt``; a run
-directory then resolves to it (:func:`~motionparallax.runtime.checkpoint.resolve_checkpoint_path`: evaluation,
-inference, composition).  ``last.pt`` stays the end, which ``train.resume`` continues from.  With one candidate
-only (the run shorter than ``after``) nothing is read and there is no ``best.pt``.
+default: seed 2, the project's validation seed; ``mp-evaluate``'s fresh set is seed 1), ``train.select.sweeps``
+at each training depth.  The lowest fixation AME (the first pair's ``|q − q*|``, as ``mp-evaluate`` reports it)
+wins, a tie going to the later step.  The winner gets its own depth head, calibrated as the end's is, and is
+written as ``checkpoints/best.pt`` with the run's config; a run directory then resolves to it
+(:func:`~motionparallax.runtime.checkpoint.resolve_checkpoint_path`: evaluation, inference, composition).
+``last.pt`` stays the end, which ``train.resume`` continues from on the same body.  With one candidate only (the
+run shorter than ``after``) nothing is read and there is no ``best.pt``; a run that starts training into a
+directory removes the ``best.pt`` it finds there, so one exists only beside the summary that chose it.
 
-Every candidate reads the same sweeps (one generator seeded from the run's seed), none learns while it reads, and
-the candidates are the checkpoints on disk, so a resumed run selects as the run that never stopped.
+Every candidate reads the same sweeps (one generator seeded from the run's seed) and none learns while it reads.
+The candidates are this directory's step checkpoints of this run: the same body, and a training history that the
+run's own continues.  So a run resumed in its own directory (``train.resume=auto``) selects as the run that never
+stopped; one continued into another directory has only its new checkpoints to choose from.
 """
 
 from __future__ import annotations
@@ -48,8 +52,8 @@ def validation_config(cfg: DictConfig) -> DictConfig:
 
 
 def candidates(ck_dir: Path, cfg: DictConfig, steps: int) -> list[tuple[int, Path]]:
-    """``(step, path)`` of this run's step checkpoints at ``train.select.after ≤ step < steps`` (the end competes
-    as the modules in memory), skipping any written with another config."""
+    """``(step, path)`` of the step checkpoints at ``train.select.after ≤ step < steps`` (the end competes as the
+    modules in memory); :func:`select_stop` keeps those of this run."""
     after = int(cfg.train.select.after)
     out = []
     for path in sorted(Path(ck_dir).glob("step_*.pt")):
@@ -74,19 +78,30 @@ def validation_fixation(cfg, retina, coder, agent, source, seed) -> float:
     return float(fixation_errors(reading, d, source.geometry)[:, 0].mean())
 
 
-def select_stop(cfg, ck_dir: Path, retina, coder, agent, steps: int, seed) -> dict | None:
+def of_this_run(ck: dict, cfg: DictConfig, history: list) -> bool:
+    """Was ``ck`` written by the run that ``cfg`` and its training ``history`` describe: its config (but for what a
+    resume may change), its body, and a history that this one continues?"""
+    from motionparallax.sources.perturb import Perturbation
+
+    old = checkpoint_config(ck)
+    if config_differences(old, cfg) or Perturbation.of(old) != Perturbation.of(cfg):
+        return False
+    past = ck.get("history", [])
+    return str(past) == str(history[: len(past)])  # as text: NaN-safe (the AME is NaN before the first trial)
+
+
+def select_stop(cfg, ck_dir: Path, retina, coder, agent, steps: int, seed, history: list) -> dict | None:
     """The candidates' validation fixation, and the winner; ``None`` where only the end competes.
 
     Returns ``{"curve": [[step, ame_px], ...], "step": chosen, "ame_px": its AME, "checkpoint": its ck or None
-    (the end), "coder"/"agent": its modules}``."""
+    (the end), "coder"/"agent": its modules}``.  A non-finite AME never wins."""
     from motionparallax.runtime.factory import build_sweep_source, close_source
 
     found = []
     for step, path in candidates(ck_dir, cfg, steps):
         ck = load_checkpoint(path)
-        if config_differences(checkpoint_config(ck), cfg):  # another run's file in this directory
-            continue
-        found.append((step, ck))
+        if of_this_run(ck, cfg, history):  # not another run's file, nor one of the body before a change
+            found.append((step, ck))
     if not found:
         return None
     vcfg = validation_config(cfg)
@@ -101,8 +116,9 @@ def select_stop(cfg, ck_dir: Path, retina, coder, agent, steps: int, seed) -> di
             with torch.no_grad():
                 ame = validation_fixation(vcfg, retina, c, a, source, seed)
             curve.append([step, ame])
-            if best is None or ame <= best["ame_px"]:  # a tie: the later step
-                best = {"step": step, "ame_px": ame, "checkpoint": ck, "coder": c, "agent": a}
+            score = ame if np.isfinite(ame) else float("inf")
+            if best is None or score <= best["score"]:  # a tie: the later step
+                best = {"step": step, "ame_px": ame, "score": score, "checkpoint": ck, "coder": c, "agent": a}
     finally:
         close_source(source)
     return {**best, "curve": curve}
