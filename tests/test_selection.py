@@ -84,6 +84,9 @@ def test_a_run_extended_later_selects_as_one_that_never_stopped(selected_run, tm
 
     ck, path = load_resume(compose([*TINY, "train.steps=160", f"train.resume={tmp_path}"]), tmp_path / "x", "cpu")
     assert path.name == "last.pt" and ck["step"] == 120
+    # ... but on a changed body from its model, the state that was evaluated before the change
+    moved = compose([*TINY, "train.steps=160", f"train.resume={tmp_path}", "perturb=focal", "perturb.value=0.8"])
+    assert load_resume(moved, tmp_path / "y", "cpu")[1].name == "best.pt"
     # the same run continued with the choice turned off: its old best.pt goes, the directory is its end again
     run_training(compose([*TINY, "train.steps=160", "train.resume=auto", "train.select.after=null"]), tmp_path)
     assert not (tmp_path / "checkpoints" / "best.pt").exists()
