@@ -7,8 +7,8 @@
 # Physical limit (first pair, ∂Z/∂q = (Z − b)²/(R·b)): 3.2 cm per px at 1 m, 14.1 cm per px at 2 m, i.e. an
 # edge error of 0.1 px is 0.32 cm at 1 m and 1.41 cm at 2 m, 0.5 px is 1.6 and 7.1 cm (lateral parallax with
 # f = 554 px: 1.8 and 7.2 cm per px).  Reached (3 seeds, the stop chosen on validation, 11 unseen photographs,
-# docs/looming.md): fixation 0.38/0.29/0.38 px at R, depth MAE 0.52/0.41/0.54 cm at the training depths and
-# 1.10/0.96/0.62 cm at random ones.
+# docs/looming.md): fixation 0.30/0.29/0.38 px at R, depth MAE 0.45/0.41/0.54 cm at the training depths and
+# 0.58/0.96/0.62 cm at random ones.
 defaults:
   - parallax
   - _self_
@@ -31,7 +31,7 @@ depth:
                            # depth MAE 2.9/2.0/3.2 → 1.4/0.5/1.4 cm at the training depths, docs/looming.md)
   confidence_threshold: 0.15
   map_threshold: null      # maps keep at confidence_threshold
-select_after: 30000        # train.select.after: the 30k, 40k, 50k and 60k checkpoints compete on fresh textures (the
-                           # 60k end fixated them to 0.31/0.27/0.52 px over 3 seeds, seed 2's 50k to 0.38; docs/looming.md)
+select_after: 30000        # train.select.after: the 30k, 40k, 50k and 60k checkpoints compete on fresh textures (on
+                           # those of seed 2 the ends fixate to 0.38/0.35/0.55 px, the chosen 0.38/0.31/0.36; docs/looming.md)
 readout: mean              # without exploring the eye makes the policy's expected move (agent.readout; the mode
                            # before session 11: fixation on fresh textures 0.53/0.55/0.79 → 0.33/0.38/0.70 px)
