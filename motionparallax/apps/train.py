@@ -9,7 +9,8 @@ the config as HParams with the final training AME as its metrics), checkpoints i
 
 :func:`_train` is the loop; the pieces it calls, top to bottom: :class:`StepSizes` (the annealing),
 :class:`Learner` (one step of every eye, and its checks), :class:`TrainLog` (TensorBoard and the AME
-history), :class:`Checkpoints`, :func:`calibrate` (the parallax depth head) and :func:`run_summary`.
+history), :class:`Checkpoints`, :func:`calibrate` (the sweep tasks' depth head), :func:`choose_stop` (the stop chosen
+on validation, ``train.select``) and :func:`run_summary`.
 """
 
 from __future__ import annotations
