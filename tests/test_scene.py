@@ -67,6 +67,14 @@ def test_object_shift_between_camera_positions_is_f_b_over_d(compose, depth):
 def test_parallax_env_on_pybullet(build_parts):
     env = build_parts([*FAST, "task.depth_min=1.4", "task.depth_max=1.6", "task.depth_step=0.2"], batch=2).env
     check_env_specs(env)
+
+
+def test_looming_env_on_pybullet(build_parts):
+    """The camera moving forward in the scene: the looming env's specs hold on rendered frames too."""
+    over = ["task=looming", "data=pybullet", "data.eye_height=1.0", "data.builtin_count=2", "data.builtin_size=256"]
+    env = build_parts([*over, "task.depth_min=1.4", "task.depth_max=1.6", "task.depth_step=0.2"], batch=2).env
+    assert env.source.geometry.forward
+    check_env_specs(env)
     env._shift = env._target.clone()
     a, b = env.views()
     assert (a - b).abs().mean() < 0.03  # fixated: both windows see the same part of the rendered object
