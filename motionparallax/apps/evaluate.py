@@ -33,13 +33,7 @@ from motionparallax.apps.plots import plot_ame_curve, plot_depth_sparsification,
 from motionparallax.depth import confidence as conf
 from motionparallax.depth.disparity import VergenceAgent
 from motionparallax.envs.parallax import SWEEP_TASKS
-from motionparallax.runtime.checkpoint import (
-    CheckpointError,
-    atomic_write_bytes,
-    load_checkpoint,
-    load_state,
-    resolve_checkpoint_path,
-)
+from motionparallax.runtime.checkpoint import CheckpointError, atomic_write_bytes, load_checkpoint, load_state
 from motionparallax.runtime.cli import CONF_DIR, run_app
 from motionparallax.runtime.factory import build_geometry, build_vergence_env, load_trained, seed_everything
 from motionparallax.runtime.schema import ConfigError, check_overrides
@@ -376,7 +370,7 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
         metrics = evaluate_parallax(cfg, ck, tcfg, retina, coder, agent, out_dir)
         metrics.update(
             {
-                "checkpoint": str(resolve_checkpoint_path(cfg.checkpoint)),  # the file read
+                "checkpoint": str(ck.path),  # the file read (a run directory: best.pt or last.pt)
                 "trained_steps": ck["step"],
                 "images": data_description(tcfg.data),
             }
@@ -401,7 +395,7 @@ def run_evaluation(cfg: DictConfig, out_dir: str | Path) -> dict:
     ]
     metrics.update(
         {
-            "checkpoint": str(resolve_checkpoint_path(cfg.checkpoint)),  # the file read
+            "checkpoint": str(ck.path),  # the file read (a run directory: best.pt or last.pt)
             "trained_steps": ck["step"],
             "images": data_description(tcfg.data),
             "tracking_settled_mae_px": sum(settle) / len(settle) if settle else None,

@@ -25,6 +25,7 @@ from motionparallax.envs.parallax import SWEEP_TASKS, ParallaxEnv, depth_schedul
 from motionparallax.envs.vergence import VergenceEnv, feature_count
 from motionparallax.runtime.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, load_state
 from motionparallax.runtime.schema import ConfigError, validate_config
+from motionparallax.runtime.selection import selects
 from motionparallax.sources.image_bank import ImageBank, min_width
 from motionparallax.sources.images import BUILTIN_SEED, ImageError, builtin_images, load_folder
 from motionparallax.sources.perturb import Perturbation, PerturbationError
@@ -212,9 +213,9 @@ class Agent:
 def check_selection(cfg: DictConfig) -> None:
     """``train.select`` (the stop chosen on validation, read after training): a source with fresh sweeps, a
     validation set that is not the training set, and its folder readable now rather than after the run."""
-    sel = cfg.train.get("select") or {}
-    if sel.get("after") is None:
+    if not selects(cfg):
         return
+    sel = cfg.train.select
     if cfg.data.source not in ("shift", "pybullet"):
         raise ConfigError(
             f"train.select.after={sel.after}: the validation sweeps need data=shift or data=pybullet "
