@@ -207,13 +207,14 @@ def test_a_fusion_saved_before_the_curvature_term_loads_as_it_was():
     with torch.no_grad():
         fusion.log_var_bias.copy_(torch.tensor([-9.0, -8.0, -10.0], dtype=torch.float64))
         fusion.log_var_depth.copy_(torch.tensor([4.0, 3.0, 2.0], dtype=torch.float64))
-    new_keys = ("log_var_curvature", "log_depth_center", "prior_mean", "prior_var")
+    new_keys = ("log_var_curvature", "log_depth_center", "prior_mean", "prior_var", "rejected_log_var")
     old = {k: v for k, v in fusion.state_dict().items() if k not in new_keys}
     loaded = CueFusion(["stereo", "parallax", "looming"])
     with torch.no_grad():
         loaded.log_var_curvature.fill_(7.0)  # whatever was there: an old fusion has none
     loaded.load_state_dict(old)
     assert loaded.log_var_curvature.abs().sum() == 0 and torch.isinf(loaded.prior_var)  # and no depth prior
+    assert torch.isnan(loaded.rejected_log_var).all()  # and no model of rejected readings
     depth = torch.tensor([[1.2, 1.25, 1.21], [1.9, 1.8, 1.95]])
     conf = torch.full((2, 3), 0.4)
     out = loaded(depth, conf)
@@ -259,3 +260,43 @@ def test_the_depth_prior_pulls_only_where_every_cue_rejects_its_reading():
     assert mae(out.depth_m, blind) < 0.9 * mae(plain.depth_m, blind)  # 0.17 against 0.21 m
     assert float(out.prior_weight[blind].median()) > 0.3
     assert mae(out.depth_m, ~blind) < mae(plain.depth_m, ~blind) + 1e-5
+
+
+def test_rejected_readings_get_a_variance_model_of_their_own():
+    # Two cues read confidently with σ = 1 cm / k (k in 0.05–1).  Where both reject (5 % of the scenes, k = 0) cue 0
+    # still reads within 5 cm, cue 1 by 50 cm: populations the confident model's trend in log k does not reach (it
+    # extrapolates both to the same large σ, and the blend errs by ~20 cm).
+    def make(seed, n=3000):
+        g = torch.Generator().manual_seed(seed)
+        truth = 1.0 + torch.rand(n, generator=g, dtype=torch.float64)
+        blind = torch.rand(n, generator=g) < 0.05
+        k = 0.05 + 0.95 * torch.rand(n, 2, generator=g, dtype=torch.float64)
+        sig = torch.where(blind.unsqueeze(1), torch.tensor([[0.05, 0.5]], dtype=torch.float64), 0.01 / k)
+        depth = truth.unsqueeze(1) + sig * torch.randn(n, 2, generator=g, dtype=torch.float64)
+        return depth, torch.where(blind.unsqueeze(1), 0.0, k), truth, blind
+
+    fusion = CueFusion(["stereo", "looming"])
+    report = fit_fusion(fusion, *make(0)[:3])
+    assert [report["cues"][c]["rejected_readings"] for c in fusion.cues] == [int(make(0)[3].sum())] * 2
+    # the two rejected populations' own spreads: σ' at 1.5 m within 25 % of 5 and 50 cm (the Student-t scale of
+    # Gaussian data is a little below σ)
+    x = _features(torch.full((1, 2), 1.5), torch.zeros(1, 2), fusion)[0]
+    sig = [float(torch.exp(0.5 * (r[0] + (x[i] * r[1:]).sum()))) for i, r in enumerate(fusion.rejected_log_var)]
+    assert sig[0] == pytest.approx(0.05, rel=0.25) and sig[1] == pytest.approx(0.5, rel=0.25)
+    depth, conf, truth, blind = make(1)
+    out = fusion(depth, conf)
+    extrapolated = CueFusion(["stereo", "looming"])
+    extrapolated.load_state_dict(fusion.state_dict())
+    extrapolated.rejected_log_var.fill_(float("nan"))  # what a fusion of before session 22 does
+    old = extrapolated(depth, conf)
+    mae = lambda d, rows: float((d.double() - truth)[rows].abs().mean())  # noqa: E731
+    assert mae(out.depth_m, blind) < 1.1 * mae(depth[:, 0], blind)  # it leans on the cue that still reads
+    assert float(out.weights[blind, 0].mean()) > 0.9
+    assert mae(out.depth_m, blind) < 0.3 * mae(old.depth_m, blind)  # 3.8 against 20.8 cm
+    assert torch.equal(out.depth_m[~blind], old.depth_m[~blind])  # confident readings: the model is not asked
+    # too few rejected readings in calibration: no model, the confident one extrapolates
+    few = make(0)
+    keep = ~few[3] | (torch.arange(3000) < 30)
+    sparse = CueFusion(["stereo", "looming"])
+    fit_fusion(sparse, few[0][keep], few[1][keep], few[2][keep])
+    assert int((few[3] & keep).sum()) < 10 and torch.isnan(sparse.rejected_log_var).all()

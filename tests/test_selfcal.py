@@ -216,7 +216,7 @@ def test_selfcal_run_reads_no_ground_truth(integrated_run, tmp_path, monkeypatch
         assert not all(torch.allclose(new[k].double(), old[k].double()) for k in new), c
     assert a["starts"] == b["starts"]
     for key in ("stereo_head", "fusion"):
-        assert all(torch.equal(a[key][k], b[key][k]) for k in a[key]), key
+        assert all(torch.allclose(a[key][k], b[key][k], rtol=0, atol=0, equal_nan=True) for k in a[key]), key
     for k, v in a["sweep_heads"]["parallax"].items():
         assert torch.equal(v, b["sweep_heads"]["parallax"][k])
 

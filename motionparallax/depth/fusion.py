@@ -19,17 +19,24 @@ variance ``σ₀²``) it is the posterior mean instead, ``(Σ_c d_c/σ_c² + μ�
 distance from ``μ₀``; where every cue rejects its reading (the variance model's extrapolation to ``k = 0``, each
 reading tens of cm off) the prior pulls the blend toward the middle of the calibrated range.  ``prior=False`` in
 :meth:`CueFusion.forward` leaves it out (a self-calibration's reference depth: the teachers' evidence only).
-A missing reading (NaN depth) gets weight 0, and so does a rejected one (confidence exactly 0: the cue's own
-gates) while another cue reads with some confidence; with three or more cues, one that disagrees with the fusion
-of the others by more than ``OUTLIER_Z`` of their combined predicted std is left out (a confident gross error: a
-vergence that ran off, a sweep locked one texture period off).
+A missing reading (NaN depth) gets weight 0, and so does a rejected one (confidence exactly 0: the cue's own gates)
+while another cue reads with some confidence.  Where every cue rejects its reading, a rejected reading's variance
+comes from a **model of its cue's rejected readings** (session 22), ``log σ²_c = a'_c + g'_c · log d_c + h'_c · (log
+d_c − m)²``, fitted on the calibration readings that cue rejected.  Before, the confident model was extrapolated to
+``k = 0``; but a cue's rejected readings err in a way of their own (in the calibration of session 21's runs, by a
+median 0.9–1.6 m for looming, 32–49 cm for stereo).  A cue with fewer than :data:`REJECTED_MIN` rejected calibration
+readings keeps the extrapolation.  With three or more cues, one that disagrees with the fusion of the others by more
+than ``OUTLIER_Z`` of their combined predicted std is left out (a confident gross error: a vergence that ran off, a
+sweep locked one texture period off).
 
 :func:`fit_fusion` learns ``(a_c, b_c, g_c, h_c)`` and ``m`` from calibration data (the same sweeps that fit the
 cues' depth heads, with their known depths) by maximising a Student-t likelihood of each cue's residuals: the heavy
 tails keep a few gross mismatches (a periodic texture locked one period off) from inflating the variance of every
-reading.  The fit is a small problem in ``4·C`` numbers, solved by L-BFGS in float64 (again with ``h = 0`` where
-the fit's ``h`` is negative); it is deterministic.  ``h`` came in session 17 (docs/integration.md); a fusion saved
-without it loads with ``h = 0`` and fuses as it did; one saved without the prior loads without it.
+reading.  The fit is a small problem in ``4·C`` numbers (and ``3·C`` for the rejected readings), solved by L-BFGS in
+float64 (again with ``h = 0`` where the fit's ``h`` is negative); it is deterministic.  ``h`` came in session 17
+(docs/integration.md); a fusion saved without it loads with ``h = 0`` and fuses as it did; one saved without the
+prior loads without it, and one saved without the rejected readings' model loads without it (and extrapolates, as it
+did).
 """
 
 from __future__ import annotations
@@ -44,6 +51,7 @@ CONFIDENCE_EPS = 1e-3  # ε in log(k + ε): a confidence of 0 predicts a large b
 STUDENT_NU = 8.0  # degrees of freedom of the residuals' likelihood in fit_fusion (4 before session 19)
 OUTLIER_Z = 4.0  # a cue this many combined stds from the fusion of the others is left out (three or more cues)
 DEPTH_CLAMP = (0.05, 20.0)  # m: a reading's depth enters its variance within these bounds
+REJECTED_MIN = 10  # a cue's rejected calibration readings needed to fit their own variance model
 
 
 @dataclass
@@ -85,14 +93,25 @@ class CueFusion(nn.Module):
         self.register_buffer("reference_std", torch.tensor(0.02, dtype=torch.float64))
         self.register_buffer("prior_mean", torch.zeros((), dtype=torch.float64))  # μ₀, m
         self.register_buffer("prior_var", torch.tensor(float("inf"), dtype=torch.float64))  # σ₀², m²; inf: no prior
+        # (a', 0, g', h') of each cue's rejected readings (k = 0); NaN: none fitted, the confident model extrapolates
+        self.register_buffer("rejected_log_var", torch.full((c, 4), float("nan"), dtype=torch.float64))
         self.outlier_z = OUTLIER_Z
         self.register_load_state_dict_pre_hook(_older_fusion)
 
     def log_variance(self, depth: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
-        """``(N, C)`` depths (m) and confidences → ``(N, C)`` predicted log error variances (m²)."""
+        """``(N, C)`` depths (m) and confidences → ``(N, C)`` predicted log error variances (m²): a rejected reading's
+        (``k = 0``) from its cue's model of rejected readings where one is fitted."""
         x = _features(depth, confidence, self)
         coef = torch.stack([self.log_var_slope, self.log_var_depth, self.log_var_curvature], -1)  # (C, 3)
-        return self.log_var_bias + (x * coef).sum(-1)
+        log_var = self.log_var_bias + (x * coef).sum(-1)
+        rej = self.rejected_log_var
+        fitted = torch.isfinite(rej).all(-1)  # (C,)
+        if bool(fitted.any()):
+            r = torch.nan_to_num(rej, nan=0.0)
+            rejected_var = r[:, 0] + (x * r[:, 1:]).sum(-1)  # r[:, 1] is 0: no confidence term
+            k = torch.nan_to_num(confidence.to(torch.float64), nan=0.0)
+            log_var = torch.where((k <= 0) & fitted, rejected_var, log_var)
+        return log_var
 
     def _check(self, depth: torch.Tensor, confidence: torch.Tensor) -> None:
         if depth.shape != confidence.shape or depth.dim() != 2 or depth.shape[1] != len(self.cues):
@@ -155,7 +174,7 @@ class CueFusion(nn.Module):
 def _older_fusion(module, state_dict, prefix, *args) -> None:
     """A fusion saved before ``h`` existed loads as it was fitted: ``h = 0`` (and ``m = 0``, about which a cue refitted
     later, :func:`~motionparallax.depth.recalibration.refit_variance`, fits its ``h``); one saved before the depth
-    prior, without a prior (``σ₀² = inf``)."""
+    prior, without a prior (``σ₀² = inf``); one saved before the model of rejected readings, without it (NaN)."""
     if prefix + "log_var_bias" not in state_dict:
         return
     for name in ("log_var_curvature", "log_depth_center", "prior_mean"):
@@ -163,6 +182,8 @@ def _older_fusion(module, state_dict, prefix, *args) -> None:
             state_dict[prefix + name] = torch.zeros_like(getattr(module, name))
     if prefix + "prior_var" not in state_dict:
         state_dict[prefix + "prior_var"] = torch.tensor(float("inf"), dtype=torch.float64)
+    if prefix + "rejected_log_var" not in state_dict:  # before session 22: no model of the rejected readings
+        state_dict[prefix + "rejected_log_var"] = torch.full_like(module.rejected_log_var, float("nan"))
 
 
 def _inputs(depth: torch.Tensor, confidence: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -226,7 +247,8 @@ def fit_fusion(
     ``truth`` ``(N,)`` (m).  Each cue is fitted on its own finite readings (its own heteroscedastic Student-t
     likelihood); with ``prior`` the depth prior is the mean and variance of ``truth`` (without, none); then
     :attr:`CueFusion.reference_std` is set to the median fused std.  Returns, per cue, the number of readings, the
-    MAE and the fitted ``(a, b, g, h)``, and the fused MAE on the same data."""
+    MAE and the fitted ``(a, b, g, h)`` (and of its rejected readings, ``k = 0``: their number, MAE and
+    ``(a', 0, g', h')``, :func:`fit_rejected_variance`), and the fused MAE on the same data."""
     fusion._check(depth, confidence)
     truth = truth.reshape(-1).to(torch.float64)
     if truth.shape[0] != depth.shape[0] or not torch.isfinite(truth).all():
@@ -246,6 +268,8 @@ def fit_fusion(
             r = d[ok, c] - truth[ok]
             params = fit_cue_variance(r, x[ok, c], nu, max_iter)
             set_variance(fusion, c, params)
+            rej = ok & ~(torch.nan_to_num(confidence[:, c].to(torch.float64), nan=0.0) > 0)
+            n_rej = fit_rejected_variance(fusion, c, d[rej, c] - truth[rej], d[rej, c], nu, max_iter)
             report["cues"][name] = {
                 "readings": n,
                 "mae_m": float(r.abs().mean()),
@@ -253,6 +277,9 @@ def fit_fusion(
                 "log_var_slope": float(params[1]),
                 "log_var_depth": float(params[2]),
                 "log_var_curvature": float(params[3]),
+                "rejected_readings": n_rej,
+                "rejected_mae_m": float((d[rej, c] - truth[rej]).abs().mean()) if n_rej else None,
+                "rejected_log_var": [float(v) for v in fusion.rejected_log_var[c]] if n_rej >= REJECTED_MIN else None,
             }
         fused = fusion(depth, confidence)
         finite = torch.isfinite(fused.std_m)
@@ -270,3 +297,22 @@ def set_variance(fusion: CueFusion, cue: int, params: torch.Tensor) -> None:
     with torch.no_grad():
         fusion.log_var_bias[cue], fusion.log_var_slope[cue], fusion.log_var_depth[cue] = params[:3]
         fusion.log_var_curvature[cue] = params[3]
+
+
+def fit_rejected_variance(
+    fusion: CueFusion, cue: int, residual: torch.Tensor, depth: torch.Tensor, nu: float = STUDENT_NU, max_iter=200
+) -> int:
+    """Cue ``cue``'s model of its rejected readings, ``log σ² = a' + g'·log d + h'·(log d − m)²`` (``h' ≥ 0``; no
+    confidence term: every one has ``k = 0``), fitted on their ``residual`` at ``depth`` (both ``(n,)``) by the
+    Student-t likelihood of :func:`fit_cue_variance`; with fewer than :data:`REJECTED_MIN` readings, none (NaN: the
+    confident model extrapolates).  Returns ``n``."""
+    residual = residual.reshape(-1).to(torch.float64)
+    n = int(residual.numel())
+    with torch.no_grad():
+        if n < REJECTED_MIN:
+            fusion.rejected_log_var[cue] = float("nan")
+            return n
+        x = _features(depth.reshape(-1), torch.zeros_like(residual), fusion)
+        x = x * torch.tensor([0.0, 1.0, 1.0], dtype=x.dtype)  # the confidence's input 0: b' stays at its start, 0
+        fusion.rejected_log_var[cue] = fit_cue_variance(residual, x, nu, max_iter)
+    return n

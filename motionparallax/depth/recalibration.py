@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from motionparallax.depth.fusion import _features, fit_cue_variance, set_variance
+from motionparallax.depth.fusion import _features, fit_cue_variance, fit_rejected_variance, set_variance
 from motionparallax.depth.head import fit_head, input_dtype
 
 MIN_CONFIDENCE = 0.0  # a look counts towards a cue's motion gain where the cue's confidence exceeds this at both ends
@@ -189,6 +189,10 @@ class Recalibrator:
 def refit_variance(fusion, cue: str, residual: torch.Tensor, depth: torch.Tensor, confidence: torch.Tensor) -> None:
     """A refitted cue's variance model (fusion's ``log σ² = a + b·log k + g·log d + h·(log d − m)²``, ``h ≥ 0``, ``m``
     kept) fitted on its residuals against the reference, as :func:`~motionparallax.depth.fusion.fit_fusion` fits it
-    on known depths."""
+    on known depths, and so its model of rejected readings (none, where too few of them were rejected: the old one
+    describes the old body)."""
+    c = fusion.cues.index(cue)
     x = _features(depth.reshape(-1), confidence.reshape(-1), fusion)
-    set_variance(fusion, fusion.cues.index(cue), fit_cue_variance(residual.double(), x))
+    set_variance(fusion, c, fit_cue_variance(residual.double(), x))
+    rejected = ~(torch.nan_to_num(confidence.reshape(-1).double(), nan=0.0) > 0)
+    fit_rejected_variance(fusion, c, residual.reshape(-1)[rejected], depth.reshape(-1)[rejected])
