@@ -16,8 +16,8 @@ readings — with its variance ``1 / Σ_c σ_c⁻²``, the weights (which cue it
 With a **depth prior** (session 20; :func:`fit_fusion` sets it from the calibration scenes' depths, mean ``μ₀`` and
 variance ``σ₀²``) it is the posterior mean instead, ``(Σ_c d_c/σ_c² + μ₀/σ₀²) / (Σ_c σ_c⁻² + σ₀⁻²)``, and the variance
 ``1 / (Σ_c σ_c⁻² + σ₀⁻²)``.  A confident reading (σ ≈ 1 cm against σ₀ ≈ 29 cm for 1–2 m) moves by about 10⁻³ of its
-distance from ``μ₀``; where every cue rejects its reading (the variance model's extrapolation to ``k = 0``, each
-reading tens of cm off) the prior pulls the blend toward the middle of the calibrated range.  ``prior=False`` in
+distance from ``μ₀``; where every cue rejects its reading (each rejected reading tens of cm
+off) the prior pulls the blend toward the middle of the calibrated range.  ``prior=False`` in
 :meth:`CueFusion.forward` leaves it out (a self-calibration's reference depth: the teachers' evidence only).
 A missing reading (NaN depth) gets weight 0, and so does a rejected one (confidence exactly 0: the cue's own gates)
 while another cue reads with some confidence.  Where every cue rejects its reading, a rejected reading's variance
