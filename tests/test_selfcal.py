@@ -281,3 +281,25 @@ def test_a_student_read_through_the_inverse_head_is_refitted_by_least_squares():
     assert float(head.slope) == pytest.approx(1 / fb_new, rel=0.01)  # refitted in place, for the 7 cm step
     zs = torch.linspace(1.0, 2.0, 11, dtype=torch.float64)
     assert float((head((fb_new / zs).unsqueeze(-1)).squeeze(-1) - zs).abs().max()) < 0.01
+
+
+def test_the_reference_is_the_teachers_alone():
+    """Where the only teacher rejects its reading, a look has no reference: the students' readings (stale after the
+    change) never stand in for it, whatever the fusion's variances say; where it reads, the reference is its depth."""
+    from types import SimpleNamespace
+
+    from motionparallax.depth.fusion import CueFusion
+    from motionparallax.depth.integration import IntegratedEstimator
+    from motionparallax.depth.recalibration import reference_depth
+
+    est = SimpleNamespace(cues=("stereo", "parallax", "looming"), fusion=CueFusion(["stereo", "parallax", "looming"]))
+    est.table = lambda readings: IntegratedEstimator.table(est, readings)
+    readings = {
+        "stereo": (torch.tensor([1.9, 1.9, 1.9]), torch.tensor([0.5, 0.0, 0.0])),
+        "parallax": (torch.tensor([1.8, 1.8, float("nan")]), torch.tensor([0.9, 0.0, 0.0])),
+        "looming": (torch.tensor([1.2, 1.3, 1.4]), torch.tensor([0.4, 0.0, 0.0])),
+    }
+    ref = reference_depth(est, readings, ["looming"])
+    assert ref[0] == pytest.approx(1.2) and torch.isnan(ref[1:]).all()  # the teacher rejects on looks 1 and 2
+    both = reference_depth(est, readings, ["looming", "parallax"])
+    assert 1.2 < float(both[0]) < 1.8 and torch.isnan(both[1:]).all()

@@ -15,7 +15,7 @@ One round (:meth:`Recalibrator.round`) on unlabelled scenes, each looked at from
 2. the eyes' resting points move to the middle of what they now settle on (the stereo start, the sweeps' start
    shift), so a changed disparity range stays within their reach;
 3. each cue's motion gain; the cues within ``tolerance`` of 1 are valid;
-4. the reference depth of a look is the fusion of the valid cues only (the others' confidence set to 0);
+4. the reference depth of a look is the fusion of the valid cues only (none where all of them reject it);
 5. each invalid cue's depth head is refitted in its own form on its own readings against the reference
    (:func:`~motionparallax.depth.head.fit_head`: the chapter-3 network by Levenberg–Marquardt, an
    :class:`~motionparallax.depth.head.InverseDepthHead` by least squares) — on the looks of every round since the
@@ -125,12 +125,15 @@ def cue_head(est, cue: str):
 
 @torch.no_grad()
 def reference_depth(est, readings: dict, valid: list[str]) -> torch.Tensor:
-    """The fusion of the ``valid`` cues only, ``(N,)`` (NaN where none of them is confident)."""
+    """The fusion of the ``valid`` cues only, ``(N,)``: NaN where none of them is confident (each rejects its reading,
+    or none reads).  The other cues' readings are left out as missing: before session 22 they entered with confidence
+    0, so that where every valid cue rejected, the fusion blended the invalid cues' readings into the reference."""
     depth, conf = est.table(readings)
-    keep = torch.tensor([c in valid for c in est.cues], device=conf.device)
-    conf = torch.where(keep.unsqueeze(0), conf, torch.zeros_like(conf))
+    keep = torch.tensor([c in valid for c in est.cues], device=depth.device).unsqueeze(0)
+    depth = torch.where(keep, depth, torch.full_like(depth, float("nan")))
     fused = est.fusion(depth, conf, prior=False)  # the teachers' evidence, not pulled toward the prior's mean
-    return torch.where(fused.confidence > 0, fused.depth_m, torch.full_like(fused.depth_m, float("nan")))
+    confident = (keep & torch.isfinite(depth) & (torch.nan_to_num(conf, nan=0.0) > 0)).any(-1)
+    return torch.where(confident, fused.depth_m, torch.full_like(fused.depth_m, float("nan")))
 
 
 class Recalibrator:
