@@ -172,6 +172,8 @@ def test_selfcal_run_reads_no_ground_truth(integrated_run, tmp_path, monkeypatch
         return {c: 0.7 if c == "stereo" else 1.0 for c in gains}, looks
 
     monkeypatch.setattr(recalibration, "motion_gains", fixed_gains)
+    # and the parallax teacher is confident on 3 of its 20 looks (a reference only there): enough to refit on here
+    monkeypatch.setattr(recalibration, "MIN_LOOKS", 2)
     over = [f"train.resume={integrated_run}", "perturb=eye_baseline", "perturb.value=0.08", *SELFCAL]
     out = tmp_path / "sc"
     summary = run_training(_compose(over), out)
