@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from motionparallax.depth.fusion import CueFusion, _features, _fit_cue, fit_fusion
+from motionparallax.depth.fusion import REJECTED_MIN, CueFusion, _features, _fit_cue, fit_fusion
 
 
 def readings(n, sigmas, seed, conf_of_sigma=None):
@@ -283,6 +283,7 @@ def test_rejected_readings_get_a_variance_model_of_their_own():
     x = _features(torch.full((1, 2), 1.5), torch.zeros(1, 2), fusion)[0]
     sig = [float(torch.exp(0.5 * (r[0] + (x[i] * r[1:]).sum()))) for i, r in enumerate(fusion.rejected_log_var)]
     assert sig[0] == pytest.approx(0.05, rel=0.25) and sig[1] == pytest.approx(0.5, rel=0.25)
+    assert (fusion.rejected_log_var[:, 1] == 0).all()  # no confidence term: every one of them has k = 0
     depth, conf, truth, blind = make(1)
     out = fusion(depth, conf)
     extrapolated = CueFusion(["stereo", "looming"])
@@ -299,4 +300,11 @@ def test_rejected_readings_get_a_variance_model_of_their_own():
     keep = ~few[3] | (torch.arange(3000) < 30)
     sparse = CueFusion(["stereo", "looming"])
     fit_fusion(sparse, few[0][keep], few[1][keep], few[2][keep])
-    assert int((few[3] & keep).sum()) < 10 and torch.isnan(sparse.rejected_log_var).all()
+    assert int((few[3] & keep).sum()) < REJECTED_MIN and torch.isnan(sparse.rejected_log_var).all()
+    # one cue with a model, one without: each of its rejected readings asks its own cue's
+    mixed = CueFusion(["stereo", "looming"])
+    mixed.load_state_dict(fusion.state_dict())
+    mixed.rejected_log_var[1] = float("nan")
+    d, k = torch.tensor([[1.4, 1.6]]), torch.zeros(1, 2)
+    assert mixed.log_variance(d, k)[0, 0] == fusion.log_variance(d, k)[0, 0]
+    assert mixed.log_variance(d, k)[0, 1] == extrapolated.log_variance(d, k)[0, 1]

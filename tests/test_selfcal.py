@@ -301,7 +301,26 @@ def test_the_reference_is_the_teachers_alone():
         "parallax": (torch.tensor([1.8, 1.8, float("nan")]), torch.tensor([0.9, 0.0, 0.0])),
         "looming": (torch.tensor([1.2, 1.3, 1.4]), torch.tensor([0.4, 0.0, 0.0])),
     }
+    # a fusion that would trust the students' rejected readings most (σ′ 5 cm against the teacher's 1.6 m)
+    est.fusion.rejected_log_var.copy_(torch.tensor([[-6.0, 0, 0, 0], [-6.0, 0, 0, 0], [1.0, 0, 0, 0]]))
     ref = reference_depth(est, readings, ["looming"])
     assert ref[0] == pytest.approx(1.2) and torch.isnan(ref[1:]).all()  # the teacher rejects on looks 1 and 2
     both = reference_depth(est, readings, ["looming", "parallax"])
     assert 1.2 < float(both[0]) < 1.8 and torch.isnan(both[1:]).all()
+
+
+def test_a_refitted_student_gets_a_model_of_its_rejected_readings_anew():
+    from motionparallax.depth.fusion import CueFusion
+    from motionparallax.depth.recalibration import refit_variance
+
+    fusion = CueFusion(["stereo", "looming"])
+    fusion.rejected_log_var.fill_(-3.0)  # the old body's models
+    g = torch.Generator().manual_seed(0)
+    d = 1 + torch.rand(400, generator=g, dtype=torch.float64)
+    k = torch.where(torch.arange(400) < 100, 0.0, 0.5).double()  # 100 rejected looks
+    residual = torch.where(k > 0, 0.01, 0.2) * torch.randn(400, generator=g, dtype=torch.float64)
+    refit_variance(fusion, "stereo", residual, d, k)
+    sig = float(torch.exp(0.5 * fusion.log_variance(torch.tensor([[1.5, 1.5]]), torch.zeros(1, 2))[0, 0]))
+    assert sig == pytest.approx(0.2, rel=0.25) and (fusion.rejected_log_var[1] == -3.0).all()  # looming untouched
+    refit_variance(fusion, "stereo", residual[80:], d[80:], k[80:])  # 20 rejected looks: too few for a model
+    assert torch.isnan(fusion.rejected_log_var[0]).all()

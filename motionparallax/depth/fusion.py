@@ -22,12 +22,14 @@ off) the prior pulls the blend toward the middle of the calibrated range.  ``pri
 A missing reading (NaN depth) gets weight 0, and so does a rejected one (confidence exactly 0: the cue's own gates)
 while another cue reads with some confidence.  Where every cue rejects its reading, a rejected reading's variance
 comes from a **model of its cue's rejected readings** (session 22), ``log σ²_c = a'_c + g'_c · log d_c + h'_c · (log
-d_c − m)²``, fitted on the calibration readings that cue rejected.  Before, the confident model was extrapolated to
-``k = 0``; but a cue's rejected readings err in a way of their own (in the calibration of session 21's runs, by a
-median 0.9–1.6 m for looming, 32–49 cm for stereo).  A cue with fewer than :data:`REJECTED_MIN` rejected calibration
-readings keeps the extrapolation.  With three or more cues, one that disagrees with the fusion of the others by more
-than ``OUTLIER_Z`` of their combined predicted std is left out (a confident gross error: a vergence that ran off, a
-sweep locked one texture period off).
+d_c − m)²``, fitted on all the calibration readings that cue rejected.  Before, the confident model was extrapolated
+to ``k = 0``; but a cue's rejected readings err in a way of their own (in the calibration of session 21's runs, by a
+median 0.9–1.6 m for looming, most of them small boards, and 32–49 cm for stereo).  The model is fitted on every
+rejected reading but asked only where all cues reject, a different mix of scenes (there, in the same calibration,
+mostly horizontal structure, looming erred by a median 16–29 cm).  A cue with fewer than :data:`REJECTED_MIN`
+rejected calibration readings keeps the extrapolation.  With three or more cues, one that disagrees with the fusion
+of the others by more than ``OUTLIER_Z`` of their combined predicted std is left out (a confident gross error: a
+vergence that ran off, a sweep locked one texture period off).
 
 :func:`fit_fusion` learns ``(a_c, b_c, g_c, h_c)`` and ``m`` from calibration data (the same sweeps that fit the
 cues' depth heads, with their known depths) by maximising a Student-t likelihood of each cue's residuals: the heavy
@@ -51,7 +53,7 @@ CONFIDENCE_EPS = 1e-3  # ε in log(k + ε): a confidence of 0 predicts a large b
 STUDENT_NU = 8.0  # degrees of freedom of the residuals' likelihood in fit_fusion (4 before session 19)
 OUTLIER_Z = 4.0  # a cue this many combined stds from the fusion of the others is left out (three or more cues)
 DEPTH_CLAMP = (0.05, 20.0)  # m: a reading's depth enters its variance within these bounds
-REJECTED_MIN = 10  # a cue's rejected calibration readings needed to fit their own variance model
+REJECTED_MIN = 30  # a cue's rejected calibration readings needed to fit their own variance model (3 numbers)
 
 
 @dataclass
@@ -305,7 +307,13 @@ def fit_rejected_variance(
     """Cue ``cue``'s model of its rejected readings, ``log σ² = a' + g'·log d + h'·(log d − m)²`` (``h' ≥ 0``; no
     confidence term: every one has ``k = 0``), fitted on their ``residual`` at ``depth`` (both ``(n,)``) by the
     Student-t likelihood of :func:`fit_cue_variance`; with fewer than :data:`REJECTED_MIN` readings, none (NaN: the
-    confident model extrapolates).  Returns ``n``."""
+    confident model extrapolates).  Returns ``n``.
+
+    With ``g'`` and ``h'`` free, a few readings can bend the model far outside the depths they lie at (constant 30 cm
+    errors over 1–2 m: at ``n = 10`` a fitted ``h' = 36``), hence :data:`REJECTED_MIN` = 30; the composed runs of
+    session 22 had 44–68 a cue.  Asking the model only within the fitted depths (a reading beyond them read at the
+    nearer bound) was tried and dropped: on the validation photographs it put seed 2's near boards at 1.28× the best
+    cue (docs/integration.md, session 22)."""
     residual = residual.reshape(-1).to(torch.float64)
     n = int(residual.numel())
     with torch.no_grad():
@@ -313,6 +321,6 @@ def fit_rejected_variance(
             fusion.rejected_log_var[cue] = float("nan")
             return n
         x = _features(depth.reshape(-1), torch.zeros_like(residual), fusion)
-        x = x * torch.tensor([0.0, 1.0, 1.0], dtype=x.dtype)  # the confidence's input 0: b' stays at its start, 0
-        fusion.rejected_log_var[cue] = fit_cue_variance(residual, x, nu, max_iter)
+        x = x * torch.tensor([0.0, 1.0, 1.0], dtype=x.dtype, device=x.device)  # no confidence input: b' stays 0
+        fusion.rejected_log_var[cue] = fit_cue_variance(residual, x, nu, max_iter).to(fusion.rejected_log_var)
     return n

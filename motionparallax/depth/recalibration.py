@@ -42,8 +42,8 @@ MIN_LOOKS = 8  # fewer confident looks than this: the cue's gain is unknown (NaN
 @dataclass
 class RoundReport:
     """One round's outcome: each cue's motion gain and confident looks, which cues taught (``valid``) and which were
-    refitted,
-    the eyes' new resting points, and the refitted heads' fit errors against the reference (m)."""
+    refitted, the eyes' new resting points, the refitted heads' fit errors against the reference (m), and how many
+    of the round's looks had a reference (``references``: some teacher confident of it)."""
 
     gains: dict[str, float]
     looks: dict[str, int]
@@ -51,6 +51,7 @@ class RoundReport:
     refit: list[str]
     starts: dict[str, float] = field(default_factory=dict)
     refit_mae_m: dict[str, float] = field(default_factory=dict)
+    references: int = 0
 
     def as_dict(self) -> dict:
         return {
@@ -60,6 +61,7 @@ class RoundReport:
             "refit": self.refit,
             "starts": self.starts,
             "refit_mae_m": self.refit_mae_m,
+            "references": self.references,
         }
 
 
@@ -169,6 +171,7 @@ class Recalibrator:
         if not teachers:
             return report
         refs = torch.cat([reference_depth(est, start, teachers), reference_depth(est, end, teachers)]).double()
+        report.references = int(torch.isfinite(refs).sum())
         for c in self.students:
             q = torch.cat([raw_reading(start, c), raw_reading(end, c)])
             conf = torch.cat([start[c][1], end[c][1]]).double()
