@@ -111,8 +111,7 @@ class CueFusion(nn.Module):
         if bool(fitted.any()):
             r = torch.nan_to_num(rej, nan=0.0)
             rejected_var = r[:, 0] + (x * r[:, 1:]).sum(-1)  # r[:, 1] is 0: no confidence term
-            k = torch.nan_to_num(confidence.to(torch.float64), nan=0.0)
-            log_var = torch.where((k <= 0) & fitted, rejected_var, log_var)
+            log_var = torch.where(rejected(confidence) & fitted, rejected_var, log_var)
         return log_var
 
     def _check(self, depth: torch.Tensor, confidence: torch.Tensor) -> None:
@@ -146,9 +145,9 @@ class CueFusion(nn.Module):
         valid = torch.isfinite(d)
         # A confidence of exactly 0 is a cue's own rejection (an ambiguous match, a reading outside its calibrated
         # range): no weight while another cue reads with some confidence; the variance model only where none does.
-        rejected = valid & ~(torch.nan_to_num(confidence.to(torch.float64), nan=0.0) > 0)
-        some = (valid & ~rejected).any(-1, keepdim=True)
-        valid = valid & ~(rejected & some)
+        refused = valid & rejected(confidence)
+        some = (valid & ~refused).any(-1, keepdim=True)
+        valid = valid & ~(refused & some)
         base = torch.exp(-self.log_variance(depth, confidence))
         valid = self._drop_outliers(torch.nan_to_num(d, nan=0.0), base, valid)
         precision = base * valid
@@ -171,6 +170,11 @@ class CueFusion(nn.Module):
         share = p0 / total.clamp_min(1e-300)
         share[none] = 0.0
         return FusedDepth(fused.float(), std.float(), conf.float(), weights.float(), leaned, share.float())
+
+
+def rejected(confidence: torch.Tensor) -> torch.Tensor:
+    """Where a cue rejected its reading: a confidence of 0 (its own gates), or none (NaN)."""
+    return ~(torch.nan_to_num(confidence.to(torch.float64), nan=0.0) > 0)
 
 
 def _older_fusion(module, state_dict, prefix, *args) -> None:
@@ -270,7 +274,7 @@ def fit_fusion(
             r = d[ok, c] - truth[ok]
             params = fit_cue_variance(r, x[ok, c], nu, max_iter)
             set_variance(fusion, c, params)
-            rej = ok & ~(torch.nan_to_num(confidence[:, c].to(torch.float64), nan=0.0) > 0)
+            rej = ok & rejected(confidence[:, c])
             n_rej = fit_rejected_variance(fusion, c, d[rej, c] - truth[rej], d[rej, c], nu, max_iter)
             report["cues"][name] = {
                 "readings": n,

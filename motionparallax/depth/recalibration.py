@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from motionparallax.depth.fusion import _features, fit_cue_variance, fit_rejected_variance, set_variance
+from motionparallax.depth.fusion import _features, fit_cue_variance, fit_rejected_variance, rejected, set_variance
 from motionparallax.depth.head import fit_head, input_dtype
 
 MIN_CONFIDENCE = 0.0  # a look counts towards a cue's motion gain where the cue's confidence exceeds this at both ends
@@ -134,7 +134,7 @@ def reference_depth(est, readings: dict, valid: list[str]) -> torch.Tensor:
     keep = torch.tensor([c in valid for c in est.cues], device=depth.device).unsqueeze(0)
     depth = torch.where(keep, depth, torch.full_like(depth, float("nan")))
     fused = est.fusion(depth, conf, prior=False)  # the teachers' evidence, not pulled toward the prior's mean
-    confident = (keep & torch.isfinite(depth) & (torch.nan_to_num(conf, nan=0.0) > 0)).any(-1)
+    confident = (keep & torch.isfinite(depth) & ~rejected(conf)).any(-1)
     return torch.where(confident, fused.depth_m, torch.full_like(fused.depth_m, float("nan")))
 
 
@@ -200,5 +200,5 @@ def refit_variance(fusion, cue: str, residual: torch.Tensor, depth: torch.Tensor
     c = fusion.cues.index(cue)
     x = _features(depth.reshape(-1), confidence.reshape(-1), fusion)
     set_variance(fusion, c, fit_cue_variance(residual.double(), x))
-    rejected = ~(torch.nan_to_num(confidence.reshape(-1).double(), nan=0.0) > 0)
-    fit_rejected_variance(fusion, c, residual.reshape(-1)[rejected], depth.reshape(-1)[rejected])
+    refused = rejected(confidence.reshape(-1))
+    fit_rejected_variance(fusion, c, residual.reshape(-1)[refused], depth.reshape(-1)[refused])
