@@ -275,7 +275,8 @@ def fit_fusion(
             params = fit_cue_variance(r, x[ok, c], nu, max_iter)
             set_variance(fusion, c, params)
             rej = ok & rejected(confidence[:, c])
-            n_rej = fit_rejected_variance(fusion, c, d[rej, c] - truth[rej], d[rej, c], nu, max_iter)
+            r_rej = d[rej, c] - truth[rej]
+            n_rej = fit_rejected_variance(fusion, c, r_rej, d[rej, c], nu, max_iter)
             report["cues"][name] = {
                 "readings": n,
                 "mae_m": float(r.abs().mean()),
@@ -284,7 +285,7 @@ def fit_fusion(
                 "log_var_depth": float(params[2]),
                 "log_var_curvature": float(params[3]),
                 "rejected_readings": n_rej,
-                "rejected_mae_m": float((d[rej, c] - truth[rej]).abs().mean()) if n_rej else None,
+                "rejected_mae_m": float(r_rej.abs().mean()) if n_rej else None,
                 "rejected_log_var": [float(v) for v in fusion.rejected_log_var[c]] if n_rej >= REJECTED_MIN else None,
             }
         fused = fusion(depth, confidence)
