@@ -7,9 +7,10 @@ def make_env(build_parts, small_images, batch=1, **over):
     return build_parts([f"{k}={v}" for k, v in over.items()], batch=batch, images=small_images).env
 
 
-@pytest.mark.parametrize("batch", [1, 3])
-def test_check_env_specs(build_parts, small_images, batch):
-    env = make_env(build_parts, small_images, batch)
+@pytest.mark.parametrize("batch,phase", [(1, False), (3, False), (3, True)])
+def test_check_env_specs(build_parts, small_images, batch, phase):
+    env = make_env(build_parts, small_images, batch, **{"task.subpixel_phase": str(phase).lower()})
+    assert env.subpixel_phase == phase
     check_env_specs(env)
     td = env.reset()
     scales = len(env.coder.coders)  # the default task's coarse, fine and finest
@@ -90,3 +91,39 @@ def test_a_move_in_px_steps_the_eyes_as_the_action_that_makes_it(build_parts, sm
         ta = na
     moved = b.step_moves(torch.tensor([0.1, -0.3, 0.05]))
     torch.testing.assert_close(moved["vergence"][:, 0], nb["vergence"][:, 0] + torch.tensor([0.1, -0.3, 0.05]))
+
+
+def test_the_subpixel_phase_moves_both_windows_of_a_stimulus_alike(build_parts, small_images):
+    """``task.subpixel_phase``: each stimulus draws one phase in [0, 1) from the env's generator, and both windows
+    lie that far right of where they would (the left one off whole pixels too) for its ten steps; the next
+    stimulus draws another.  It is part of the env's state (resume).  Off, the phase stays 0 and the stimuli are
+    the ones drawn before the option existed (no extra draws)."""
+    on = build_parts(["task.subpixel_phase=true", "coder.backend=torch"], batch=3, images=small_images).env
+    off = build_parts(["coder.backend=torch"], batch=3, images=small_images).env
+    td = on.reset()
+    ref = off.reset()
+    phase = on._phase.clone()
+    assert ((phase > 0) & (phase < 1)).all() and "_phase" in on.get_state() and "_phase" not in off.get_state()
+    assert torch.equal(on._index, off._index) and torch.equal(on._disparity, off._disparity)  # drawn first
+    assert torch.equal(off._phase, torch.zeros(3))
+    torch.testing.assert_close(on.left_x(), on._x0.float() + phase)
+    want = on.bank.crop(
+        torch.cat([on._index, on._index]),
+        torch.cat([on._x0, on._x0]),
+        torch.cat([on._y0, on._y0]),
+        torch.cat([phase, phase + td["retinal_disparity"].view(-1)]),
+    )
+    torch.testing.assert_close(on._views, want)
+    assert not torch.equal(ref["reconstruction_error"], td["reconstruction_error"])
+    for _ in range(9):
+        td["action"] = torch.full((3,), 2)
+        td = on.step(td)["next"]
+        assert torch.equal(on._phase, phase)  # one phase for the stimulus' ten steps
+    td["action"] = torch.full((3,), 2)
+    assert on.step(td)["next", "truncated"].all()
+    on.reset()
+    assert not torch.equal(on._phase, phase)  # a new stimulus, a new phase
+    state = on.get_state()
+    again = build_parts(["task.subpixel_phase=true", "coder.backend=torch"], batch=3, images=small_images).env
+    again.set_state(state)
+    assert torch.equal(again._phase, on._phase)

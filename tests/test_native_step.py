@@ -212,6 +212,19 @@ def test_code_shifted_pairs_crops_as_the_image_bank_and_refuses_views_outside(sm
         ops.code_shifted_pairs(
             bank, index, torch.tensor([40, 190]), y0, shift, ops.CodingArgs.of(retina, a, "concat"), False
         )
+    # a phase moves both views by it: the left one off whole pixels too
+    phase = torch.tensor([0.375, 0.8])
+    views = bank.crop(
+        torch.cat([index, index]), torch.cat([x0, x0]), torch.cat([y0, y0]), torch.cat([phase, phase + shift])
+    )
+    got = ops.code_shifted_pairs(bank, index, x0, y0, shift, ops.CodingArgs.of(retina, a, "concat"), False, None, phase)
+    want = ops.code_views(views.contiguous(), ops.CodingArgs.of(retina, b, "concat"), False)
+    for x, y in zip(got, want):
+        torch.testing.assert_close(x, y, atol=1e-5, rtol=1e-5)
+    with pytest.raises(RuntimeError, match="phase"):
+        ops.code_shifted_pairs(
+            bank, index, x0, y0, shift, ops.CodingArgs.of(retina, a, "concat"), False, None, phase[:1]
+        )
 
 
 def test_code_pairs_forward_crops_scales_and_turns_outward_as_the_python_views():
@@ -250,6 +263,7 @@ def test_code_pairs_forward_crops_scales_and_turns_outward_as_the_python_views()
         -q,
         retina.view_size,
         [*focus, radius],
+        torch.empty(0),  # no sub-pixel phase (sideways pairs only)
         *ops.CodingArgs.of(retina, a, "concat").flat(True),
     )
     assert all(torch.equal(x, y) for x, y in zip(got, want))
@@ -328,6 +342,7 @@ def test_stats_update_equals_the_torch_update(scaling, transform, b):
         (3, "mp_finest", 14, ()),
         (3, "mp", 23, ("perturb=misalign", "perturb.value=1")),
         (1, "mp", 23, ("perturb=blur", "perturb.value=2")),
+        (3, "mp", 23, ("task.subpixel_phase=true",)),
     ],
 )
 def test_one_native_vergence_step_equals_the_python_fused_step(build_parts, compose, envs, coder_cfg, steps, body):
@@ -351,7 +366,8 @@ def test_one_native_vergence_step_equals_the_python_fused_step(build_parts, comp
             ]
         )
         _, _, coder, env, agent, _ = build_parts(cfg, batch=envs, seed=1, agent=True)
-        assert env.right_offset == (3 if body else 0)
+        assert env.right_offset == (3 if any(b.startswith("perturb") for b in body) else 0)
+        assert env.subpixel_phase == ("task.subpixel_phase=true" in body)
         torch.manual_seed(3)
         obs = env.reset_arrays(torch.ones(envs, dtype=torch.bool))
         agent.scaler.update(obs["pooled_activity"])
@@ -384,6 +400,9 @@ def test_one_native_vergence_step_equals_the_python_fused_step(build_parts, comp
         torch.testing.assert_close(o0[k], o1[k], atol=5e-4, rtol=1e-4, msg=k)
     for k in ("_index", "_x0", "_y0", "_disparity", "_vergence", "_iteration"):
         assert torch.equal(e0[k], e1[k]), k
+    assert e0.keys() == e1.keys() and ("_phase" in e0) == ("task.subpixel_phase=true" in body)
+    if "_phase" in e0:
+        assert torch.equal(e0["_phase"], e1["_phase"]) and (e0["_phase"] > 0).all() and (e0["_phase"] < 1).all()
     # The feature statistics average the observations, so they may differ as much (5e-4: on an AMD EPYC the
     # misaligned-eye case's scaler mean differs by 2.3e-4 in 2 of 576 features after 23 steps; 1e-4 on a Xeon).
     for sd0, sd1, atol in ((c0, c1, 1e-4), (g0, g1, 5e-4)):

@@ -250,6 +250,24 @@ def test_a_sweep_checkpoint_from_before_depth_refine_reads_where_the_eye_stopped
     assert "depth" not in vergence.task and vergence.agent.readout == "mean"
 
 
+def test_a_vergence_run_from_before_the_subpixel_phase_resumes_without_it(compose):
+    """Session 23 gave the vergence tasks ``task.subpixel_phase`` (false). A vergence config written before lacks it:
+    it gets false and resumes under today's config; a parallax config, which has no such key, gains nothing."""
+    from motionparallax.runtime.checkpoint import upgrade_config
+    from motionparallax.runtime.resume import config_differences
+
+    for task in ("vergence", "vergence_thesis"):
+        old = OmegaConf.create(OmegaConf.to_container(compose([f"task={task}"]), resolve=True))
+        del old.task["subpixel_phase"]
+        assert upgrade_config(old).task.subpixel_phase is False
+        assert config_differences(upgrade_config(old), compose([f"task={task}"])) == []
+        assert config_differences(old, compose([f"task={task}", "task.subpixel_phase=true"])) == [
+            "task.subpixel_phase: False → True"
+        ]
+    parallax = upgrade_config(OmegaConf.create(OmegaConf.to_container(compose(["task=parallax"]), resolve=True)))
+    assert "subpixel_phase" not in parallax.task
+
+
 def test_a_looming_run_from_before_its_texture_defaults_resumes_with_them_given(compose):
     """Session 15 gave task=looming task.builtin_count and task.feature_transform (128, sqrt). A run written before
     lacks both keys and holds 32 and none where they lead (data.builtin_count, agent.feature_transform): it resumes

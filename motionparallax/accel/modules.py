@@ -312,6 +312,9 @@ class NativeNaturalActorCriticLoss(NaturalActorCriticLoss):
         return {"td_error": d[0], "avg_reward": d[1], "entropy": d[2], "natural_gradient_norm": d[3]}
 
 
+_NO_PHASE = torch.empty(0)  # pair_step's phase where the views have none
+
+
 class NativeVergenceEnv(VergenceEnv):
     """:class:`~motionparallax.envs.vergence.VergenceEnv` whose observation crops the binocular pairs and codes
     them in one operator call (``code_pairs``) where its coder can (:meth:`NativeMultiScaleCoder.coding`)
@@ -362,6 +365,7 @@ class NativeVergenceEnv(VergenceEnv):
             self._period,
             self.bank.view,
             [],
+            self._phase if self.subpixel_phase else _NO_PHASE,
         ]
 
     def pair_observation(self, pooled, errors, shift) -> dict[str, torch.Tensor]:
@@ -374,7 +378,15 @@ class NativeVergenceEnv(VergenceEnv):
             return super().observe_arrays(learn)
         retinal = self._disparity - self._vergence  # crop and code in one native call
         pooled, errors = ops.code_shifted_pairs(
-            self.bank, self._index, self._x0, self._y0, retinal, coding, learn, self._right_index()
+            self.bank,
+            self._index,
+            self._x0,
+            self._y0,
+            retinal,
+            coding,
+            learn,
+            self._right_index(),
+            self._phase if self.subpixel_phase else None,
         )
         return self._observation(pooled, errors, retinal)
 
@@ -433,6 +445,7 @@ class NativeParallaxEnv(ParallaxEnv):
             self._period,
             self.view,
             [*self.geometry.focus, float(self.geometry.edge_radius)] if self.geometry.forward else [],
+            _NO_PHASE,
         ]
 
     def pair_observation(self, pooled, errors, shift) -> dict[str, torch.Tensor]:

@@ -305,14 +305,17 @@ def code_shifted_pairs(
     coding: CodingArgs,
     learn: bool,
     second_index: torch.Tensor | None = None,
+    phase: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`code_views` of the B binocular pairs of the shift source, cropped in the same call: the left
     views at ``(x0, y0)`` of ``bank`` image ``index``, the right ones at ``x0 + shift`` of image
     ``second_index`` (default ``index``; the right eye's own copy of each image for a blurred or misaligned eye)
-    (``(B,)`` each; the crop of :meth:`ImageBank.crop`).  Raises IndexError when a view leaves the bank."""
+    (``(B,)`` each; the crop of :meth:`ImageBank.crop`); ``phase`` ``(B,)`` moves both views by it
+    (``task.subpixel_phase``).  Raises IndexError when a view leaves the bank."""
     second = index if second_index is None else second_index
+    phase = torch.empty(0) if phase is None else phase.to(torch.float32).contiguous()
     return _ops().code_pairs(
-        bank.images, index, second, x0, y0, shift.to(torch.float32), bank.view, [], *coding.flat(learn)
+        bank.images, index, second, x0, y0, shift.to(torch.float32), bank.view, [], phase, *coding.flat(learn)
     )
 
 

@@ -208,6 +208,12 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         seed: seeds the env's own ``torch.Generator``.
         right_offset: the right eye sees bank image ``index + right_offset`` (0: the left eye's image): a bank of
             ``n`` stimuli followed by their ``n`` right-eye versions (a blurred or misaligned eye) has ``n``.
+        subpixel_phase: each stimulus moves both windows by one random sub-pixel phase ``φ ∈ [0, 1)`` (the left
+            at ``x0 + φ``, the right at ``x0 + φ + d − v``).  Without it the left window is whole pixels and only the
+            right one is interpolated, so its blur depends on the eye state: linear interpolation low-passes the
+            view, a blurred patch is cheaper to code, and the coding cost is lowest a quarter to half a pixel off
+            fixation — an optimum the policy learns (docs/vergence.md).  With it, the blur does not depend on the
+            eye state on average and the cost is lowest at fixation.
     """
 
     def __init__(
@@ -228,6 +234,7 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         device="cpu",
         seed: int | None = None,
         right_offset: int = 0,
+        subpixel_phase: bool = False,
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         self._check_common(retina, coder, actions, combine)
@@ -257,8 +264,18 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         z = lambda dtype=torch.float32: torch.zeros(n, dtype=dtype, device=self.device)  # noqa: E731
         self._index, self._x0, self._y0 = z(torch.long), z(torch.long), z(torch.long)
         self._disparity, self._vergence, self._iteration = z(), z(), z(torch.long)
+        self.subpixel_phase = bool(subpixel_phase)
+        self._phase = z()  # each eye's sub-pixel phase (0 without subpixel_phase)
+        if self.subpixel_phase:
+            self._STATE = (*type(self)._STATE, "_phase")
         self.rng = torch.Generator(device=self.device)
         self._set_seed(seed)
+
+    def left_x(self) -> torch.Tensor:
+        """The left windows' x (``(B,)`` floats): ``x0``, moved by the eye's phase with ``subpixel_phase``; the right
+        ones lie at ``left_x() + d − v``."""
+        x = self._x0.to(self.bank.images.dtype)
+        return x + self._phase if self.subpixel_phase else x
 
     def set_disparity(self, disparity: float | torch.Tensor) -> TensorDict:
         """Change the input disparity of the current stimuli in place (the tracking test of fig. 2.13);
@@ -293,6 +310,8 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
             d = torch.randint(-md, md + 1, (m,), generator=self.rng, device=dev).float()
         else:
             d = (torch.rand(m, generator=self.rng, device=dev) * 2 - 1) * self.max_disparity
+        if self.subpixel_phase:
+            self._phase[idx] = torch.rand(m, generator=self.rng, device=dev)
         self._index[idx], self._x0[idx], self._y0[idx] = img, x0, y0
         self._disparity[idx] = d
         self._vergence[idx] = 0.0
@@ -301,7 +320,11 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
     def observe_arrays(self, learn: bool) -> dict[str, torch.Tensor]:
         retinal = self._disparity - self._vergence
         two = lambda t: torch.cat([t, t])  # noqa: E731  the left views, then the right ones, in one crop
-        x = two(self._x0).to(self.bank.images.dtype) + torch.cat([torch.zeros_like(retinal), retinal])  # as bank.crop
+        x = two(self._x0).to(self.bank.images.dtype)  # as bank.crop; with a phase, both views moved by it
+        if self.subpixel_phase:
+            x = x + torch.cat([self._phase, self._phase + retinal])
+        else:
+            x = x + torch.cat([torch.zeros_like(retinal), retinal])
         index = torch.cat([self._index, self._index + self.right_offset])
         views = self.retina.crop(self.bank.images, index, x, two(self._y0), out=self._views)
         self._views = views  # reused next step: the views live only inside this call

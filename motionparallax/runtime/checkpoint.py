@@ -194,6 +194,12 @@ ADDED_KEYS = {
 }
 
 
+# Keys of one task's config added after checkpoints were written: (the tasks that have it, the old behaviour).
+ADDED_TASK_KEYS = {
+    "task.subpixel_phase": (("vergence",), False),  # session 23; before it, only the right window was interpolated
+}
+
+
 # Sections added after checkpoints were written: a config whose parent section is there but which lacks the section
 # gets it whole, with the values that keep such a run's behaviour (train.select: session 21; before it a run's end was
 # its model).
@@ -203,7 +209,8 @@ ADDED_SECTIONS = {
 
 
 def upgrade_config(cfg: DictConfig) -> DictConfig:
-    """``cfg`` (a checkpoint's config) with every :data:`ADDED_SECTIONS` section and :data:`ADDED_KEYS` key it lacks set
+    """``cfg`` (a checkpoint's config) with every :data:`ADDED_SECTIONS` section, :data:`ADDED_KEYS` key and
+    :data:`ADDED_TASK_KEYS` key of its task it lacks set
     to its old behaviour, so that an older run evaluates, resumes and continues as it did (a key whose section the task
     has not, such as ``task.depth`` of a vergence task, is left out)."""
     for key, section in ADDED_SECTIONS.items():
@@ -216,6 +223,13 @@ def upgrade_config(cfg: DictConfig) -> DictConfig:
         if OmegaConf.select(cfg, key.rpartition(".")[0], default=None) is None:
             continue
         if OmegaConf.select(cfg, key, default=None) is None:
+            with open_dict(cfg):
+                OmegaConf.update(cfg, key, value, force_add=True)
+    for key, (tasks, value) in ADDED_TASK_KEYS.items():
+        if (
+            OmegaConf.select(cfg, "task.name", default=None) in tasks
+            and OmegaConf.select(cfg, key, default=None) is None
+        ):
             with open_dict(cfg):
                 OmegaConf.update(cfg, key, value, force_add=True)
     return cfg

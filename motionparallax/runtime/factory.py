@@ -355,6 +355,7 @@ def build_vergence_env(
         device=cfg.device,
         seed=seed,
         right_offset=right_offset,
+        subpixel_phase=bool(cfg.task.get("subpixel_phase", False)),
     )
     return accel.accelerate(env, backend_of(cfg))
 

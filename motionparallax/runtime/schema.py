@@ -104,6 +104,7 @@ IMAGES = {  # the sources that draw on an image set
 }
 VERGENCE = {
     "task.stimulus_period": POS_INT,
+    "task.subpixel_phase": Rule("bool"),
     "data.max_disparity": NONNEG_FLOAT,
     "data.max_vergence": NONNEG_FLOAT,
     "data.integer_disparity": Rule("bool"),

@@ -640,14 +640,16 @@ std::tuple<at::Tensor, at::Tensor> code_shared(const at::Tensor &first, const at
 // first at (x0, y0) of image index, the second at x0 + shift of image second_index (sub-pixel in x, linearly
 // interpolated).  The shift source's binocular pair (envs/vergence.py) takes both from one image (the second
 // from the right eye's own copy of it for a blurred or misaligned eye); sideways parallax (envs/parallax.py)
-// takes frame t and frame t + 1 of a sweep, shifted by −q.  With forward = (ax, ay, R), forward motion
+// takes frame t and frame t + 1 of a sweep, shifted by −q.  A phase (B,) moves both views of an eye by the same
+// sub-pixel φ (task.subpixel_phase: both views interpolated alike).  With forward = (ax, ay, R), forward motion
 // (looming): both windows are centred at (x0 + view/2, y0 + view/2), the second scaled by 1 − shift/R = 1 + q/R
 // about the focus of expansion (ax, ay) (image_bank.crop_scaled_views, by the kernel's mp_crop_scaled), and both
 // turned outward as envs/parallax.outward turns them (mirrored left-right left of the focus, upside down above).
 std::tuple<at::Tensor, at::Tensor> code_pairs(const at::Tensor &images, const at::Tensor &index,
                                               const at::Tensor &second_index, const at::Tensor &x0,
                                               const at::Tensor &y0, const at::Tensor &shift, int64_t view,
-                                              at::ArrayRef<double> forward, at::TensorList pyramids,
+                                              at::ArrayRef<double> forward, const at::Tensor &phase,
+                                              at::TensorList pyramids,
                                               at::TensorList dicts, at::TensorList grams, at::IntArrayRef windows,
                                               at::IntArrayRef strides, int64_t patch, int64_t k,
                                               at::ArrayRef<double> lrs, bool learn, bool concat) {
@@ -662,6 +664,9 @@ std::tuple<at::Tensor, at::Tensor> code_pairs(const at::Tensor &images, const at
     TORCH_CHECK(second_index.numel() == B && x0.numel() == B && y0.numel() == B && shift.numel() == B,
                 "one index, second index, x0, y0 and shift per eye");
     TORCH_CHECK(forward.empty() || forward.size() == 3, "forward is () or (focus x, focus y, edge radius)");
+    TORCH_CHECK(phase.numel() == 0 || (forward.empty() && phase.numel() == B && phase.scalar_type() == at::kFloat &&
+                                       phase.is_contiguous() && phase.device().is_cpu()),
+                "phase is empty, or one contiguous float32 CPU sub-pixel phase per eye (sideways pairs only)");
     static thread_local std::vector<int64_t> idx, col, row;
     static thread_local std::vector<float> frac;
     idx.resize(2 * B); col.resize(2 * B); row.resize(2 * B); frac.resize(2 * B);
@@ -695,9 +700,13 @@ std::tuple<at::Tensor, at::Tensor> code_pairs(const at::Tensor &images, const at
         crop_time.reset();
         return code_views(views, pyramids, dicts, grams, windows, strides, patch, k, lrs, learn, concat);
     }
-    for (int64_t v = 0; v < 2 * B; ++v) {  // as image_bank.crop: x = float(x0) + shift, split at its floor
+    // as image_bank.crop: x = float(x0) + shift, split at its floor; with a phase φ (task.subpixel_phase),
+    // x = float(x0) + φ and float(x0) + (φ + shift), as envs/vergence.py adds them
+    const float *php = phase.numel() ? phase.data_ptr<float>() : nullptr;
+    for (int64_t v = 0; v < 2 * B; ++v) {
         const int64_t b = v % B;
-        const float x = static_cast<float>(xp[b]) + (v < B ? 0.0f : sp[b]);
+        const float x = php ? static_cast<float>(xp[b]) + (v < B ? php[b] : php[b] + sp[b])
+                            : static_cast<float>(xp[b]) + (v < B ? 0.0f : sp[b]);
         const float xf = std::floor(x);
         idx[v] = v < B ? ip[b] : jp[b];
         col[v] = static_cast<int64_t>(xf);
@@ -965,7 +974,7 @@ std::vector<at::Tensor> pair_step(
     const at::Tensor &index, const at::Tensor &second_index, const at::Tensor &x0, const at::Tensor &y0,
     const at::Tensor &disparity, const at::Tensor &vergence, const at::Tensor &iteration, const at::Tensor &actions,
     double min_state, double max_state, int64_t period, int64_t view, at::ArrayRef<double> forward,
-    at::TensorList pyramids, at::TensorList dicts, at::TensorList grams,
+    const at::Tensor &phase, at::TensorList pyramids, at::TensorList dicts, at::TensorList grams,
     at::IntArrayRef windows, at::IntArrayRef strides, int64_t patch, int64_t k, at::ArrayRef<double> lrs, bool learn,
     bool concat, const at::Tensor &count, double stats_rate, bool update_stats) {
     Span op(kOps);
@@ -993,7 +1002,7 @@ std::vector<at::Tensor> pair_step(
     vergence.unsafeGetTensorImpl()->bump_version();
     iteration.unsafeGetTensorImpl()->bump_version();
     agent_time.reset();
-    auto [next_pooled, errors] = code_pairs(images, index, second_index, x0, y0, retinal, view, forward, pyramids,
+    auto [next_pooled, errors] = code_pairs(images, index, second_index, x0, y0, retinal, view, forward, phase, pyramids,
                                             dicts, grams, windows, strides, patch, k, lrs, learn, concat);
     const int64_t n_scales = errors.size(1);
     agent_time.emplace(kAgent);
@@ -1054,13 +1063,13 @@ TORCH_LIBRARY(motionparallax, m) {
           "-> Tensor[]",
           TORCH_FN(prepare_shared));
     m.def("code_pairs(Tensor images, Tensor index, Tensor second_index, Tensor x0, Tensor y0, Tensor shift, int view, "
-          "float[] forward, Tensor[] pyramids, Tensor(a!)[] dicts, Tensor(b!)[] grams, int[] windows, int[] strides, int patch, int k, "
+          "float[] forward, Tensor phase, Tensor[] pyramids, Tensor(a!)[] dicts, Tensor(b!)[] grams, int[] windows, int[] strides, int patch, int k, "
           "float[] lrs, bool learn, bool concat) -> (Tensor, Tensor)", TORCH_FN(code_pairs));
     m.def("pair_step(Tensor pooled, Tensor(j!) mean, Tensor(k!) var, int scaling, bool sqrt_transform, float gain, "
           "float bias, float eps, Tensor(a!) theta, Tensor(b!) w, Tensor(c!) v, Tensor(d!) avg_reward, float alpha, "
           "float beta, float xi, float weight_decay, Tensor images, Tensor index, Tensor second_index, Tensor x0, "
           "Tensor y0, Tensor base, Tensor(e!) state, Tensor(f!) iteration, Tensor actions, float min_state, "
-          "float max_state, int period, int view, float[] forward, Tensor[] pyramids, Tensor(g!)[] dicts, Tensor(h!)[] grams, int[] windows, "
+          "float max_state, int period, int view, float[] forward, Tensor phase, Tensor[] pyramids, Tensor(g!)[] dicts, Tensor(h!)[] grams, int[] windows, "
           "int[] strides, int patch, int k, float[] lrs, bool learn, bool concat, Tensor(i!) count, float stats_rate, "
           "bool update_stats) -> Tensor[]", TORCH_FN(pair_step));
     m.def("scale_features(Tensor pooled, Tensor mean, Tensor var, int scaling, bool sqrt_transform, float gain, "

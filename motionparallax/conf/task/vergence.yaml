@@ -18,6 +18,8 @@ builtin_count: 128  # built-in images to train on (32 before session 10: the pol
 feature_transform: sqrt  # the policy reads the square root of the pooled activity (agent.feature_transform;
                     # none before session 10, docs/depthmaps.md)
 integer_disparity: false  # continuous input disparities in ±data.max_disparity (data.integer_disparity follows it)
+subpixel_phase: false  # both windows of a stimulus moved by one random sub-pixel phase, so that the interpolation's
+                    # blur does not depend on the eye state (envs/vergence.py, docs/vergence.md)
 ame_iteration: 9    # AME (eq. 2.16) is read after this many actions of a stimulus
 readout: mean       # without exploring the eye makes the policy's expected move (agent.readout; the most probable
                     # action before session 11, which oscillates ±0.5 px about fixation, docs/depthmaps.md)

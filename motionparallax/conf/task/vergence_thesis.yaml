@@ -9,4 +9,6 @@ train_steps: 40000  # default train.steps for this task
 num_envs: 4         # default train.num_envs: 4 eyes average each update (B = 1 is the thesis' single eye)
 builtin_size: 320   # side of the built-in images (px): 128 px windows at random places
 integer_disparity: true  # whole-pixel input disparities (data.integer_disparity follows it)
+subpixel_phase: false  # both windows of a stimulus moved by one random sub-pixel phase, so that the interpolation's
+                    # blur does not depend on the eye state (envs/vergence.py, docs/vergence.md)
 ame_iteration: 9    # AME (eq. 2.16) is read after this many actions of a stimulus
