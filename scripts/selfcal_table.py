@@ -29,6 +29,13 @@ def _row(summary: dict) -> dict:
                 100 * f["depth_mae_m"][f"{c}_stale"],
             ],  # fmt: skip
         }
+    if "accepted" in b and "accepted" in f:  # runs since session 23: the looks each cue does not reject
+        for c in cues:
+            out[c]["accepted"] = {
+                "fraction": [b["accepted"][c]["fraction"], f["accepted"][c]["fraction"]],
+                "fixation_px": [b["accepted"][c]["fixation_px"], f["accepted"][c]["fixation_px"]],
+                "mae_cm": [100 * b["accepted"][c]["depth_mae_m"], 100 * f["accepted"][c]["depth_mae_m"]],
+            }
     out["fused"] = {"mae_cm": [100 * b["depth_mae_m"]["fused"], 100 * a["depth_mae_m"]["fused"],
                                100 * f["depth_mae_m"]["fused"], 100 * f["depth_mae_m"]["fused_stale"]]}  # fmt: skip
     return out
@@ -92,6 +99,21 @@ def main(argv=None) -> int:
             print(
                 f"| {ch} | {row['seed']} | {c} | {fx} | {m[0]:.2f} → {m[1]:.2f} → **{m[2]:.2f}** ({m[3]:.2f}) | {ref} |"
             )
+    accepted = [r for r in rows if any("accepted" in v for v in r.values() if isinstance(v, dict))]
+    if accepted:
+        print("\nOn the looks each cue accepts (its confidence does not reject its reading), before → after:\n")
+        print("| change | seed | cue | looks accepted, % | fixation px | MAE cm |")
+        print("|---|---|---|---|---|---|")
+        for row in accepted:
+            ch = f"{row['change']['name']} {row['change']['value']:g}"
+            for c, v in row.items():
+                if isinstance(v, dict) and "accepted" in v:
+                    a = v["accepted"]
+                    print(
+                        f"| {ch} | {row['seed']} | {c} | {100 * a['fraction'][0]:.0f} → {100 * a['fraction'][1]:.0f} | "
+                        f"{a['fixation_px'][0]:.2f} → {a['fixation_px'][1]:.2f} | "
+                        f"{a['mae_cm'][0]:.2f} → **{a['mae_cm'][1]:.2f}** |"
+                    )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))
     return 0

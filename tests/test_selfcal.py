@@ -157,6 +157,33 @@ def integrated_run(tmp_path_factory):
 SELFCAL = ["train.steps=10", "selfcal.every=10", "selfcal.scenes=10", "selfcal.eval_scenes=4", *SMALL]
 
 
+def test_recovery_metrics_report_the_readings_each_cue_accepts():
+    """Beside every look's error, ``accepted`` gives each cue's share of the looks it does not reject and its
+    fixation error and depth MAE over those alone (a rejected reading is not a depth the cue vouches for)."""
+    from types import SimpleNamespace
+
+    from motionparallax.apps.selfcal import recovery_metrics
+
+    truth = np.array([1.0, 1.5, 1.5, 2.0])
+    depth = torch.tensor([1.0, 2.5, 1.4, 2.0])  # errors 0, 1.0, 0.1, 0
+    conf = torch.tensor([0.9, 0.0, 0.5, float("nan")])  # the second rejected, the last read by no one: rejected
+    target = torch.tensor([600.0 / z for z in truth])
+    vergence = target + torch.tensor([0.1, 3.0, -0.3, 0.0])
+    readings = {"stereo": (depth, conf), "stereo_vergence": (vergence, conf)}
+    est = SimpleNamespace(
+        cues=["stereo"],
+        world=SimpleNamespace(disparity_px=lambda z: 600.0 / z),
+        fuse=lambda r: SimpleNamespace(depth_m=r["stereo"][0]),
+    )
+    looks = SimpleNamespace(read=lambda est: readings, depth_m=truth)
+    out = recovery_metrics(est, looks)
+    assert out["depth_mae_m"]["stereo"] == pytest.approx(1.1 / 4)
+    assert out["fixation_px"]["stereo"] == pytest.approx(3.4 / 4, rel=1e-6)
+    acc = out["accepted"]["stereo"]
+    assert acc["fraction"] == 0.5
+    assert acc["depth_mae_m"] == pytest.approx(0.05) and acc["fixation_px"] == pytest.approx(0.2, rel=1e-5)
+
+
 @pytest.mark.slow
 def test_selfcal_run_reads_no_ground_truth(integrated_run, tmp_path, monkeypatch):
     from motionparallax.apps import selfcal
@@ -208,6 +235,9 @@ def test_selfcal_run_reads_no_ground_truth(integrated_run, tmp_path, monkeypatch
     out2 = tmp_path / "sc_blind"
     summary2 = run_training(_compose(over), out2)
     assert np.isnan(summary2["final"]["depth_mae_m"]["fused"])
+    for cue in ("stereo", "parallax"):
+        acc = summary["final"]["accepted"][cue]
+        assert 0.0 <= acc["fraction"] <= 1.0 and (acc["fraction"] > 0) == np.isfinite(acc["depth_mae_m"])
     a = torch.load(out / "integrated.pt", weights_only=True)
     b = torch.load(out2 / "integrated.pt", weights_only=True)
     orig = torch.load(integrated_run / "integrated.pt", weights_only=True)

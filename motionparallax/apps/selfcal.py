@@ -33,6 +33,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torch.utils.tensorboard import SummaryWriter
 
+from motionparallax.depth.fusion import rejected
 from motionparallax.depth.head import input_dtype
 from motionparallax.depth.readout import fixation_errors
 from motionparallax.depth.recalibration import Recalibrator, cue_head, raw_reading
@@ -135,25 +136,34 @@ def recalibration_round(recal: Recalibrator, looks: Looks):
 def recovery_metrics(est, looks: Looks, stale: dict | None = None) -> dict:
     """Fixation errors (px) and depth MAE (m) of every cue and of the fusion on the labelled ``looks`` (from the
     start of the travel); with ``stale`` (cue → depth head, and ``"fusion"``), the same depths read by the stale
-    heads (``<cue>_stale``)."""
+    heads (``<cue>_stale``).  ``accepted``: each cue's share of the looks whose reading it does not reject (its
+    confidence), and the fixation error and depth MAE over those looks alone."""
     readings, depth_m = looks.read(est), looks.depth_m
     truth = torch.as_tensor(depth_m, dtype=torch.float64)
-    out = {"fixation_px": {}, "depth_mae_m": {}}
+    out = {"fixation_px": {}, "depth_mae_m": {}, "accepted": {}}
 
-    def mae(d):
+    def mae(d, keep=None):
         e = (d.double() - truth).abs()
-        e = e[torch.isfinite(e)]
+        e = e[torch.isfinite(e) & (True if keep is None else keep)]
         return float(e.mean()) if e.numel() else float("nan")
 
     world = est.world
     for c in est.cues:
         if c == "stereo":
             target = torch.tensor([world.disparity_px(float(z)) for z in depth_m], dtype=torch.float64)
-            out["fixation_px"][c] = float((readings["stereo_vergence"][0].double() - target).abs().mean())
+            errors = (readings["stereo_vergence"][0].double() - target).abs()  # (looks,)
         else:
             geom = est.body.sweep(est.sweeps[c].geometry)
-            out["fixation_px"][c] = float(fixation_errors(readings[f"{c}_reading"], truth, geom).mean())
+            errors = fixation_errors(readings[f"{c}_reading"], truth, geom)  # (looks, pairs)
+        out["fixation_px"][c] = float(errors.mean())
         out["depth_mae_m"][c] = mae(readings[c][0])
+        keep = ~rejected(readings[c][1]).reshape(-1).cpu()
+        per_look = errors.double().reshape(errors.shape[0], -1).mean(-1)
+        out["accepted"][c] = {
+            "fraction": float(keep.double().mean()),
+            "fixation_px": float(per_look[keep].mean()) if keep.any() else float("nan"),
+            "depth_mae_m": mae(readings[c][0], keep),
+        }
     out["depth_mae_m"]["fused"] = mae(est.fuse(readings).depth_m)
     if stale is not None:
         staled = dict(readings)
@@ -348,8 +358,8 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
         "steps_after_change": rows[-1]["step"],
         "recalibrate": bool(settings["recalibrate"]),
         "before": before,
-        "after_change": {k: rows[0][k] for k in ("fixation_px", "depth_mae_m")},
-        "final": {k: final[k] for k in ("fixation_px", "depth_mae_m")},
+        "after_change": {k: rows[0][k] for k in ("fixation_px", "depth_mae_m", "accepted")},
+        "final": {k: final[k] for k in ("fixation_px", "depth_mae_m", "accepted")},
         "last_round": final["round"],
         "checkpoint": str(out_dir / "integrated.pt"),
         "wall_time_s": time.perf_counter() - t0,
