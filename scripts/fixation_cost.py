@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -38,6 +39,9 @@ def cost_curve(path: str, images: str, phase: str, trials: int, offsets, seed: i
     cfg, retina, coder, _ = load_trained(ck, "cpu", {"images": images})
     if cfg.task.name != "vergence":
         raise ValueError(f"{path}: a {cfg.task.name!r} run; this script reads vergence runs (task=vergence)")
+    reach = float(cfg.data.max_vergence)
+    if any(abs(d) > reach for d in offsets):
+        raise ValueError(f"--offsets beyond the eye's reach: this run's vergence stays within ±{reach:g} px")
     trained = bool(cfg.task.get("subpixel_phase", False))
     used = trained if phase == "run" else phase == "on"
     with open_dict(cfg):
@@ -82,6 +86,12 @@ def main(argv=None) -> int:
         return 2
     if args.trials < 1:
         print(f"error: --trials {args.trials}: give at least 1", file=sys.stderr)
+        return 2
+    if not all(math.isfinite(d) for d in args.offsets):
+        print(f"error: --offsets {args.offsets}: give finite retinal disparities in px", file=sys.stderr)
+        return 2
+    if args.json and not Path(args.json).resolve().parent.is_dir():
+        print(f"error: --json {args.json}: its folder does not exist", file=sys.stderr)
         return 2
     torch.set_num_threads(max(1, args.threads))
     phases = ("off", "on") if args.phase == "both" else (args.phase,)

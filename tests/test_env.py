@@ -127,3 +127,22 @@ def test_the_subpixel_phase_moves_both_windows_of_a_stimulus_alike(build_parts, 
     again = build_parts(["task.subpixel_phase=true", "coder.backend=torch"], batch=3, images=small_images).env
     again.set_state(state)
     assert torch.equal(again._phase, on._phase)
+
+
+def test_the_phase_keeps_the_farthest_right_window_inside_the_bank(build_parts, small_images):
+    """With the phase the right window can lie a pixel further right (a phase of 1 − 2⁻²⁴ rounds φ + d − v up to a
+    whole pixel), so the bank keeps a pixel more margin: the window farthest right still fits."""
+    import numpy as np
+
+    env = build_parts(["task.subpixel_phase=true"], batch=2, images=small_images).env
+    env.reset()
+    lo = int(np.ceil(env.bank.margin)) + 1
+    reach = env.max_disparity + env.max_vergence
+    for phase in (0.5, 1 - 2**-24):
+        for sign in (1, -1):
+            x_hi = int(env.bank.widths[env._index].min()) - env.bank.view - lo
+            env._x0[:] = x_hi if sign > 0 else lo
+            env._disparity[:], env._vergence[:] = sign * env.max_disparity, -sign * env.max_vergence
+            env._phase[:] = phase
+            assert torch.isfinite(env.observe_arrays(False)["reconstruction_error"]).all()
+    assert env.bank.margin == reach + 1

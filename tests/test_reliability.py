@@ -261,11 +261,18 @@ def test_a_vergence_run_from_before_the_subpixel_phase_resumes_without_it(compos
         del old.task["subpixel_phase"]
         assert upgrade_config(old).task.subpixel_phase is False
         assert config_differences(upgrade_config(old), compose([f"task={task}"])) == []
-        assert config_differences(old, compose([f"task={task}", "task.subpixel_phase=true"])) == [
+        fresh = OmegaConf.create(OmegaConf.to_container(compose([f"task={task}"]), resolve=True))
+        del fresh.task["subpixel_phase"]
+        assert config_differences(upgrade_config(fresh), compose([f"task={task}", "task.subpixel_phase=true"])) == [
             "task.subpixel_phase: False → True"
         ]
     parallax = upgrade_config(OmegaConf.create(OmegaConf.to_container(compose(["task=parallax"]), resolve=True)))
     assert "subpixel_phase" not in parallax.task
+    # and a task that crops its windows otherwise refuses the key in one line
+    from motionparallax.runtime.schema import ConfigError, validate_config
+
+    with pytest.raises(ConfigError, match="task.subpixel_phase is the vergence tasks'"):
+        validate_config(compose(["task=parallax", "+task.subpixel_phase=true"]))
 
 
 def test_a_looming_run_from_before_its_texture_defaults_resumes_with_them_given(compose):

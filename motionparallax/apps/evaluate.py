@@ -73,9 +73,8 @@ def greedy_trials(cfg, retina, coder, agent, *, trials: int, seed: int) -> dict:
     trace_t = torch.stack(trace)
     # each fixation's confidence (motionparallax.depth.confidence): e(v) around where the eye settled, and settling
     va = VergenceAgent(cfg, retina, coder, agent, cfg.device)
-    x0 = env.left_x()
     curv = va.curvature_at(
-        env.bank.images, env._index, x0, env._index, x0 + td["retinal_disparity"].reshape(-1), env._y0
+        env.bank.images, env._index, env.left_x(), env._index, env.right_x(td["retinal_disparity"].reshape(-1)), env._y0
     )
     spread = conf.settle_spread(trace_t)
     confidence = conf.fixation_confidence(curv, spread).cpu()

@@ -159,9 +159,10 @@ def recovery_metrics(est, looks: Looks, stale: dict | None = None) -> dict:
         out["depth_mae_m"][c] = mae(readings[c][0])
         keep = ~rejected(readings[c][1]).reshape(-1).cpu()
         per_look = errors.double().reshape(errors.shape[0], -1).mean(-1)
+        fixed = per_look[keep & torch.isfinite(per_look)]
         out["accepted"][c] = {
             "fraction": float(keep.double().mean()),
-            "fixation_px": float(per_look[keep].mean()) if keep.any() else float("nan"),
+            "fixation_px": float(fixed.mean()) if fixed.numel() else float("nan"),
             "depth_mae_m": mae(readings[c][0], keep),
         }
     out["depth_mae_m"]["fused"] = mae(est.fuse(readings).depth_m)

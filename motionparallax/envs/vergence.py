@@ -190,7 +190,8 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
     """Batched binocular vergence on shifted images.
 
     Args:
-        bank: the :class:`ImageBank` of stimuli; its margin must cover ``max_disparity + max_vergence``.
+        bank: the :class:`ImageBank` of stimuli; its margin must cover ``max_disparity + max_vergence`` (and one
+            pixel more with ``subpixel_phase``: the right window then lies up to a pixel further right).
         retina: the :class:`Retina`.
         coder: the :class:`MultiScaleCoder` (one coder per retina scale).
 
@@ -242,8 +243,10 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
             raise ValueError(f"task.stimulus_period={stimulus_period} must be ≥ 1")
         if bank.view != retina.view_size:
             raise ValueError(f"image bank crops {bank.view} px views, the retina needs {retina.view_size}")
-        if bank.margin < max_disparity + max_vergence:
-            raise ValueError("image bank margin must cover max_disparity + max_vergence")
+        if bank.margin < max_disparity + max_vergence + (1 if subpixel_phase else 0):
+            raise ValueError(
+                "image bank margin must cover max_disparity + max_vergence (+ 1 px with task.subpixel_phase)"
+            )
         self.bank, self.retina, self.coder = bank, retina, coder
         if not 0 <= right_offset < len(bank) or (right_offset and len(bank) != 2 * right_offset):
             raise ValueError(f"right_offset={right_offset}: a bank of {len(bank)} images holds 0 or n of 2n")
@@ -272,10 +275,15 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
         self._set_seed(seed)
 
     def left_x(self) -> torch.Tensor:
-        """The left windows' x (``(B,)`` floats): ``x0``, moved by the eye's phase with ``subpixel_phase``; the right
-        ones lie at ``left_x() + d − v``."""
+        """The left windows' x (``(B,)`` floats): ``x0``, moved by the eye's phase with ``subpixel_phase``."""
         x = self._x0.to(self.bank.images.dtype)
         return x + self._phase if self.subpixel_phase else x
+
+    def right_x(self, retinal: torch.Tensor) -> torch.Tensor:
+        """The right windows' x at retinal disparity ``retinal`` (``(B,)``), summed as the crop sums it:
+        ``x0 + (φ + retinal)`` with ``subpixel_phase``, else ``x0 + retinal``."""
+        x = self._x0.to(self.bank.images.dtype)
+        return x + (self._phase + retinal if self.subpixel_phase else retinal)
 
     def set_disparity(self, disparity: float | torch.Tensor) -> TensorDict:
         """Change the input disparity of the current stimuli in place (the tracking test of fig. 2.13);

@@ -82,8 +82,8 @@ def builtin_set(data_cfg) -> list[np.ndarray]:
     )
 
 
-def load_images(data_cfg, view: int) -> list[np.ndarray]:
-    margin = shift_margin(data_cfg)
+def load_images(data_cfg, view: int, extra_margin: float = 0.0) -> list[np.ndarray]:
+    margin = shift_margin(data_cfg) + extra_margin
     if data_cfg.get("images"):
         return load_folder(data_cfg.images, view, min_width(view, margin))
     return builtin_set(data_cfg)
@@ -331,14 +331,15 @@ def build_vergence_env(
     stimulus_period: int | None = None,
 ) -> VergenceEnv:
     d = cfg.data
+    phase = bool(cfg.task.get("subpixel_phase", False))  # the right window up to a pixel further right
     if images is None:
-        images = load_images(d, retina.view_size)
+        images = load_images(d, retina.view_size, 1.0 if phase else 0.0)
     body = perturbation(cfg)
     right_offset = 0
     if body.eye_defect:  # the right eye sees its own copy of every image (blurred, moved down): index + n
         right_offset = len(images)
         images = list(images) + [body.right_eye(im) for im in images]
-    bank = ImageBank(images, retina.view_size, shift_margin(d), device=cfg.device)
+    bank = ImageBank(images, retina.view_size, shift_margin(d) + (1.0 if phase else 0.0), device=cfg.device)
     env = VergenceEnv(
         bank,
         retina,
@@ -355,7 +356,7 @@ def build_vergence_env(
         device=cfg.device,
         seed=seed,
         right_offset=right_offset,
-        subpixel_phase=bool(cfg.task.get("subpixel_phase", False)),
+        subpixel_phase=phase,
     )
     return accel.accelerate(env, backend_of(cfg))
 

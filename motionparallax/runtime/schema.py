@@ -242,6 +242,10 @@ def validate_config(cfg: DictConfig) -> None:
             raise ConfigError(f"{key}={value!r}: expected {e}") from None
         if rule.check is not None and not rule.check(v):
             raise ConfigError(f"{key}={value!r}: must be {rule.need}")
+    if task != "vergence" and OmegaConf.select(cfg, "task.subpixel_phase", default=None) is not None:
+        raise ConfigError(
+            f"task.subpixel_phase is the vergence tasks' (task={task} crops its windows otherwise): leave it out"
+        )
     k, n = OmegaConf.select(cfg, "coder.k"), OmegaConf.select(cfg, "coder.n_atoms")
     if k > n:
         raise ConfigError(f"coder.k={k} picks more atoms than the dictionary has (coder.n_atoms={n}): lower coder.k")
