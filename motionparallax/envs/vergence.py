@@ -328,11 +328,7 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
     def observe_arrays(self, learn: bool) -> dict[str, torch.Tensor]:
         retinal = self._disparity - self._vergence
         two = lambda t: torch.cat([t, t])  # noqa: E731  the left views, then the right ones, in one crop
-        x = two(self._x0).to(self.bank.images.dtype)  # as bank.crop; with a phase, both views moved by it
-        if self.subpixel_phase:
-            x = x + torch.cat([self._phase, self._phase + retinal])
-        else:
-            x = x + torch.cat([torch.zeros_like(retinal), retinal])
+        x = torch.cat([self.left_x(), self.right_x(retinal)])  # as bank.crop; with a phase, both moved by it
         index = torch.cat([self._index, self._index + self.right_offset])
         views = self.retina.crop(self.bank.images, index, x, two(self._y0), out=self._views)
         self._views = views  # reused next step: the views live only inside this call
