@@ -183,6 +183,25 @@ def test_recovery_metrics_report_the_readings_each_cue_accepts():
     assert acc["fraction"] == 0.5
     assert acc["depth_mae_m"] == pytest.approx(0.05) and acc["fixation_px"] == pytest.approx(0.2, rel=1e-5)
 
+    # a sweep cue: its fixation error is each look's mean over its pairs (the last step of each pair's trace)
+    geom = SimpleNamespace(target=lambda d, t: 50.0 / d + t)
+    trace = torch.zeros(4, 2, 3)
+    trace[..., -1] = torch.tensor([[50.0 / z + t for t in range(2)] for z in truth])  # on target ...
+    trace[1, :, -1] += torch.tensor([4.0, 6.0])  # ... but the rejected second look, 5 px off
+    trace[2, 1, -1] += 1.0  # and the third look's second pair, 1 px
+    readings.update({"parallax": (depth, conf), "parallax_reading": SimpleNamespace(trace=trace)})
+    est.cues = ["stereo", "parallax"]
+    est.body = SimpleNamespace(sweep=lambda g: g)
+    est.sweeps = {"parallax": SimpleNamespace(geometry=geom)}
+    out = recovery_metrics(est, looks)
+    assert out["fixation_px"]["parallax"] == pytest.approx(11.0 / 8, rel=1e-6)  # over every look's pairs
+    acc = out["accepted"]["parallax"]
+    # the first and third looks are accepted: errors 0 and 0.5
+    assert acc["fraction"] == 0.5 and acc["fixation_px"] == pytest.approx(0.25, rel=1e-6)
+    conf[:] = 0.0  # every reading rejected: no accepted looks
+    none = recovery_metrics(est, looks)["accepted"]["parallax"]
+    assert none["fraction"] == 0.0 and np.isnan(none["fixation_px"]) and np.isnan(none["depth_mae_m"])
+
 
 @pytest.mark.slow
 def test_selfcal_run_reads_no_ground_truth(integrated_run, tmp_path, monkeypatch):
