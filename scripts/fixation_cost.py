@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 from pathlib import Path
 
@@ -47,12 +46,11 @@ def cost_curve(path: str, images: str, phase: str, trials: int, offsets, seed: i
     with open_dict(cfg):
         cfg.task.subpixel_phase = used
     env = build_vergence_env(cfg, retina, coder, batch=trials, seed=seed, learn_coder=False)
-    env.override_disparity = torch.zeros(trials)
-    env.reset()  # the stimuli (and phases) of the seed; the eyes are then placed at d − δ
+    env.override_disparity = torch.zeros(trials)  # drawn as no disparity, so the phases are the seed's
+    env.reset()  # the stimuli (and phases) of the seed, the eyes at vergence 0
     rows = []
-    for delta in offsets:
-        env._vergence = (env._disparity - delta).clamp(-env.max_vergence, env.max_vergence)
-        cost = env.observe_arrays(learn=False)["reconstruction_error"].sum(-1)
+    for delta in offsets:  # the stimuli's disparity set to δ: the eyes δ off fixation
+        cost = env.set_disparity(delta)["reconstruction_error"].sum(-1)
         rows.append({"offset_px": float(delta), "mean": cost.mean().item(), "median": cost.median().item()})
     best = min(rows, key=lambda r: r["mean"])
     return {
@@ -115,10 +113,9 @@ def main(argv=None) -> int:
         cells = [f"**{r['mean']:.4f}**" if r["mean"] == low else f"{r['mean']:.4f}" for r in c["rows"]]
         print(f"| {c['run']} | {c['trained_with_phase']} | {c['phase']} | " + " | ".join(cells) + " |")
     if args.json:
-        out = Path(args.json)
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(json.dumps(curves, indent=2))
-        os.replace(tmp, out)
+        from motionparallax.runtime.checkpoint import atomic_write_bytes
+
+        atomic_write_bytes(args.json, lambda f: f.write(json.dumps(curves, indent=2).encode()))
     return 0
 
 

@@ -186,6 +186,9 @@ class ActiveCodingMixin:
         return TensorDict(self.step_arrays(tensordict.get("action")), batch_size=self.batch_size, device=self.device)
 
 
+PHASE_MARGIN = 1.0  # px the bank's margin grows by with subpixel_phase: the right window lies up to φ < 1 further right
+
+
 class VergenceEnv(ActiveCodingMixin, EnvBase):
     """Batched binocular vergence on shifted images.
 
@@ -243,7 +246,7 @@ class VergenceEnv(ActiveCodingMixin, EnvBase):
             raise ValueError(f"task.stimulus_period={stimulus_period} must be ≥ 1")
         if bank.view != retina.view_size:
             raise ValueError(f"image bank crops {bank.view} px views, the retina needs {retina.view_size}")
-        if bank.margin < max_disparity + max_vergence + (1 if subpixel_phase else 0):
+        if bank.margin < max_disparity + max_vergence + (PHASE_MARGIN if subpixel_phase else 0.0):
             raise ValueError(
                 "image bank margin must cover max_disparity + max_vergence (+ 1 px with task.subpixel_phase)"
             )

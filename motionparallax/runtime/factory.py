@@ -22,7 +22,7 @@ from motionparallax.agent.policy import READOUTS, GibbsPolicy, greedy_move, make
 from motionparallax.coding.coder import MultiScaleCoder
 from motionparallax.coding.retina import Retina, ScaleSpec
 from motionparallax.envs.parallax import SWEEP_TASKS, ParallaxEnv, depth_schedule
-from motionparallax.envs.vergence import VergenceEnv, feature_count
+from motionparallax.envs.vergence import PHASE_MARGIN, VergenceEnv, feature_count
 from motionparallax.runtime.checkpoint import CheckpointError, checkpoint_config, load_checkpoint, load_state
 from motionparallax.runtime.schema import ConfigError, validate_config
 from motionparallax.runtime.selection import selects
@@ -331,15 +331,16 @@ def build_vergence_env(
     stimulus_period: int | None = None,
 ) -> VergenceEnv:
     d = cfg.data
-    phase = bool(cfg.task.get("subpixel_phase", False))  # the right window up to a pixel further right
+    phase = bool(cfg.task.get("subpixel_phase", False))
+    extra = PHASE_MARGIN if phase else 0.0  # the right window up to a pixel further right
     if images is None:
-        images = load_images(d, retina.view_size, 1.0 if phase else 0.0)
+        images = load_images(d, retina.view_size, extra)
     body = perturbation(cfg)
     right_offset = 0
     if body.eye_defect:  # the right eye sees its own copy of every image (blurred, moved down): index + n
         right_offset = len(images)
         images = list(images) + [body.right_eye(im) for im in images]
-    bank = ImageBank(images, retina.view_size, shift_margin(d) + (1.0 if phase else 0.0), device=cfg.device)
+    bank = ImageBank(images, retina.view_size, shift_margin(d) + extra, device=cfg.device)
     env = VergenceEnv(
         bank,
         retina,
