@@ -310,7 +310,9 @@ def test_a_student_read_through_the_inverse_head_is_refitted_by_least_squares():
     est = SimpleNamespace(cues=("stereo", "parallax"), fusion=CueFusion(["stereo", "parallax"]))
     est.table = lambda readings: IntegratedEstimator.table(est, readings)
     est.stereo = SimpleNamespace(start=f_b / 1.25)
-    est.sweeps = {"parallax": SimpleNamespace(head=head, settings={"start_shift": fb_new / 1.25, "max_shift": 80.0})}
+    task = SimpleNamespace(depth_min=1.0, depth_max=2.0)
+    sweep = SimpleNamespace(head=head, settings={"start_shift": fb_new / 1.25, "max_shift": 80.0}, refit_q_range=None)
+    est.sweeps = {"parallax": SimpleNamespace(**vars(sweep), cfg=SimpleNamespace(task=task))}
     g = torch.Generator().manual_seed(0)
     z = 1.2 + 0.8 * torch.rand(40, generator=g, dtype=torch.float64)  # the scenes, seen from both ends of the travel
     travel = 0.3
@@ -332,6 +334,42 @@ def test_a_student_read_through_the_inverse_head_is_refitted_by_least_squares():
     assert float(head.slope) == pytest.approx(1 / fb_new, rel=0.01)  # refitted in place, for the 7 cm step
     zs = torch.linspace(1.0, 2.0, 11, dtype=torch.float64)
     assert float((head((fb_new / zs).unsqueeze(-1)).squeeze(-1) - zs).abs().max()) < 0.01
+    # and its confidence now trusts the shifts the 7 cm step makes at the training depths, 19.4–38.8 px, not the
+    # 27.7–55.4 px of the 10 cm step the agent was built for
+    lo, hi = est.sweeps["parallax"].refit_q_range
+    assert report.q_ranges["parallax"] == (lo, hi)
+    assert lo == pytest.approx(fb_new / 2.0, abs=0.2) and hi == pytest.approx(fb_new / 1.0, abs=0.2)
+
+
+def test_a_refitted_sweeps_confidence_gates_on_the_readings_its_head_calibrates(integrated_run, tmp_path):
+    """The range gate of a sweep's confidence follows :attr:`DepthEstimator.refit_q_range` where it is set (the
+    readings a self-calibration's refitted head maps into the training depths), and the integrated run keeps it."""
+    from motionparallax.apps.integrate import integrated_checkpoint, load_integrated
+    from motionparallax.depth.sweep_confidence import q_range
+
+    cfg, est = load_integrated(integrated_run)
+    sweep = est.sweeps["parallax"]
+    assert sweep.refit_q_range is None and sweep.calibrated_range == q_range(sweep.cfg.task, sweep.geometry)
+    cam = sweep.geometry.camera
+    q_true, k = 30, sweep.frames
+    texture = np.random.default_rng(0).integers(0, 256, (cam.height, cam.width + k * q_true)).astype(np.uint8)
+    frames = [texture[:, (k - 1 - t) * q_true : (k - 1 - t) * q_true + cam.width] for t in range(k)]
+    free = sweep.estimate_detail(frames)
+    around = (free.shift_px - 1.0, free.shift_px + 1.0)
+    top = sweep.settings["max_shift"]  # a head calibrated for other readings (10 px off, the gate's margin 4):
+    other = (0.0, free.shift_px - 10.0) if free.shift_px > top / 2 else (free.shift_px + 10.0, top)
+    sweep.refit_q_range = other
+    gated = sweep.estimate_detail(frames)
+    assert gated.shift_px == free.shift_px and gated.evidence["in_range"] == 0.0 and gated.confidence == 0.0
+    sweep.refit_q_range = around
+    kept = sweep.estimate_detail(frames)
+    assert kept.shift_px == free.shift_px and kept.evidence["in_range"] == 1.0
+
+    ck = torch.load(integrated_run / "integrated.pt", weights_only=True)
+    payload = integrated_checkpoint(est, ck["cues"], cfg)
+    torch.save(payload, tmp_path / "integrated.pt")
+    _, again = load_integrated(tmp_path)
+    assert again.sweeps["parallax"].refit_q_range == around
 
 
 def test_the_reference_is_the_teachers_alone():

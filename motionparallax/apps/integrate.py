@@ -152,8 +152,8 @@ def build_estimator(task_cfg, cues: dict[str, dict], device="cpu", fusion: CueFu
 
 
 def reload_cue(est: IntegratedEstimator, name: str, ck: dict, device="cpu") -> None:
-    """Put a cue's newer coder and policy (a continued training run's ``ck``) into ``est``, keeping its depth head
-    and its eye's resting point."""
+    """Put a cue's newer coder and policy (a continued training run's ``ck``) into ``est``, keeping its depth head,
+    its eye's resting point and the readings a refitted head calibrates."""
     cfg, retina, coder, agent = load_trained(ck, device)
     if name == "stereo":
         est.stereo.agent = VergenceAgent(cfg, retina, coder, agent, device)
@@ -161,6 +161,7 @@ def reload_cue(est: IntegratedEstimator, name: str, ck: dict, device="cpu") -> N
     old = est.sweeps[name]
     new = DepthEstimator(cfg, retina, coder, agent, old.head, device)
     new.settings["start_shift"] = old.settings["start_shift"]
+    new.refit_q_range = old.refit_q_range
     est.sweeps[name] = new
 
 
@@ -187,6 +188,7 @@ def integrated_checkpoint(est: IntegratedEstimator, cues: dict, cfg: DictConfig,
         "cue_names": list(est.cues),
         "sweep_heads": {n: e.head.state_dict() for n, e in est.sweeps.items()},
         "starts": eye_starts(est),
+        "q_ranges": {n: list(e.refit_q_range) for n, e in est.sweeps.items() if e.refit_q_range is not None},
     }
 
 
@@ -431,6 +433,8 @@ def load_integrated(path, device="cpu") -> tuple[DictConfig, IntegratedEstimator
                 est.stereo.start = float(state)
             else:
                 est.sweeps[name].settings["start_shift"] = float(state)
+        for name, (lo, hi) in (ck.get("q_ranges") or {}).items():  # the readings a refitted head calibrates
+            est.sweeps[name].refit_q_range = (float(lo), float(hi))
         est.body = Perturbation.of(cfg)
     except CheckpointError:
         raise

@@ -93,6 +93,16 @@ class DepthEstimator:
         self.device = torch.device(device)
         self.geometry = build_geometry(cfg.task)
         self.settings = sweep_settings(cfg, self.geometry)
+        self.refit_q_range: tuple[float, float] | None = None  # set where a self-calibration refitted the head
+
+    @property
+    def calibrated_range(self) -> tuple[float, float]:
+        """The first pair's ``q`` (px) the depth head reads as the task's training depths, beyond which (plus a
+        margin) a reading is not trusted: :func:`q_range` of the agent's geometry, or, once a self-calibration
+        refitted the head on a changed body (:attr:`refit_q_range`), the readings that head maps into those depths
+        (:func:`~motionparallax.depth.head.head_q_range`): a shorter step moves the image less, and the refitted
+        head reads the smaller shifts as the same depths."""
+        return self.refit_q_range if self.refit_q_range is not None else q_range(self.cfg.task, self.geometry)
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu") -> DepthEstimator:
@@ -136,7 +146,7 @@ class DepthEstimator:
             self.coder,
             combine=s["combine"],
             max_shift=s["max_shift"],
-            q_range=q_range(self.cfg.task, self.geometry),
+            q_range=self.calibrated_range,
             average_from=s["average_from"],
             sweep=sweep,
             geometry=self.geometry,
@@ -315,7 +325,7 @@ class DepthEstimator:
         reach the threshold are those of :func:`confidence_from_evidence` on the whole evidence."""
         conf = torch.zeros(len(depth))
         bounded = torch.zeros(len(depth), dtype=torch.bool)
-        qr = q_range(self.cfg.task, self.geometry)
+        qr = self.calibrated_range
         avg = self.settings["average_from"]
         live = ~reading.clamped.cpu() & in_calibrated_range(reading.shift.cpu(), qr)
         loose = uncoded_bound(reading, depth, self.geometry, qr, avg, reading.clamped)

@@ -265,6 +265,21 @@ def head_from_state(state: dict, hidden: int) -> nn.Module:
     return head
 
 
+@torch.no_grad()
+def head_q_range(
+    head: nn.Module, depth_min: float, depth_max: float, max_shift: float, step: float = 0.05
+) -> tuple[float, float] | None:
+    """The least and the greatest eye reading ``q`` in ``[0, max_shift]`` px (on a grid ``step`` px apart) that
+    ``head`` reads as a depth within ``[depth_min, depth_max]`` m: the readings it is calibrated for, whatever the
+    body that produced its data.  ``None`` where no reading of the grid maps into the range."""
+    q = torch.arange(0.0, float(max_shift) + 1e-9, float(step), dtype=torch.float64)
+    d = head(q.to(input_dtype(head)).reshape(-1, 1)).reshape(-1).double()
+    inside = q[torch.isfinite(d) & (d >= depth_min) & (d <= depth_max)]
+    if inside.numel() == 0:
+        return None
+    return float(inside.min()), float(inside.max())
+
+
 def input_dtype(head: nn.Module) -> torch.dtype:
     """The dtype a head's readings are given in (its buffers')."""
     return next(head.buffers()).dtype

@@ -19,7 +19,9 @@ One round (:meth:`Recalibrator.round`) on unlabelled scenes, each looked at from
 5. each invalid cue's depth head is refitted in its own form on its own readings against the reference
    (:func:`~motionparallax.depth.head.fit_head`: the chapter-3 network by Levenberg–Marquardt, an
    :class:`~motionparallax.depth.head.InverseDepthHead` by least squares) — on the looks of every round since the
-   change — and so is its variance model in the fusion.
+   change — and so is its variance model in the fusion; a refitted sweep's confidence then trusts the readings
+   its new head maps into the training depths (:attr:`~motionparallax.depth.estimator.DepthEstimator.refit_q_range`),
+   not those the agent's old geometry predicts.
 
 Where no cue passes, nothing is refitted and the round says so.
 """
@@ -32,7 +34,7 @@ import numpy as np
 import torch
 
 from motionparallax.depth.fusion import _features, fit_cue_variance, fit_rejected_variance, rejected, set_variance
-from motionparallax.depth.head import fit_head, input_dtype
+from motionparallax.depth.head import fit_head, head_q_range, input_dtype
 
 MIN_CONFIDENCE = 0.0  # a look counts towards a cue's motion gain where the cue's confidence exceeds this at both ends
 # (0: wherever the cue does not reject its own reading; the stereo confidences are small numbers, ~0.01–0.05)
@@ -43,7 +45,8 @@ MIN_LOOKS = 8  # fewer confident looks than this: the cue's gain is unknown (NaN
 class RoundReport:
     """One round's outcome: each cue's motion gain and confident looks, which cues taught (``valid``) and which were
     refitted, the eyes' new resting points, the refitted heads' fit errors against the reference (m), and how many
-    of the round's looks had a reference (``references``: some teacher confident of it)."""
+    of the round's looks had a reference (``references``: some teacher confident of it), and the readings each
+    refitted sweep's head now maps into its training depths (``q_ranges``, px: its confidence's range gate)."""
 
     gains: dict[str, float]
     looks: dict[str, int]
@@ -52,6 +55,7 @@ class RoundReport:
     starts: dict[str, float] = field(default_factory=dict)
     refit_mae_m: dict[str, float] = field(default_factory=dict)
     references: int = 0
+    q_ranges: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return {
@@ -62,6 +66,7 @@ class RoundReport:
             "starts": self.starts,
             "refit_mae_m": self.refit_mae_m,
             "references": self.references,
+            "q_ranges": {c: list(r) for c, r in self.q_ranges.items()},
         }
 
 
@@ -188,6 +193,13 @@ class Recalibrator:
             residual = d - ref[ok]
             report.refit_mae_m[c] = float(residual.abs().mean())
             refit_variance(est.fusion, c, residual, d, conf[ok])
+            if c in est.sweeps:  # the readings it now calibrates, for the sweep's confidence (its range gate)
+                sweep = est.sweeps[c]
+                task = sweep.cfg.task
+                span = head_q_range(head, float(task.depth_min), float(task.depth_max), sweep.settings["max_shift"])
+                if span is not None:
+                    sweep.refit_q_range = span
+                    report.q_ranges[c] = span
             report.refit.append(c)
         return report
 
