@@ -198,7 +198,32 @@ def test_recovery_metrics_report_the_readings_each_cue_accepts():
     acc = out["accepted"]["parallax"]
     # the first and third looks are accepted: errors 0 and 0.5
     assert acc["fraction"] == 0.5 and acc["fixation_px"] == pytest.approx(0.25, rel=1e-6)
+
+    # the stale heads' fusion: a sweep's reading outside the range its stale head calibrated is that head's rejection
+    from motionparallax.depth.fusion import CueFusion
+    from motionparallax.depth.head import InverseDepthHead
+    from motionparallax.depth.integration import IntegratedEstimator
+
+    est.table = lambda r: IntegratedEstimator.table(est, r)
+    readings["parallax_reading"].shift = torch.tensor([50.0, 33.0, 34.0, 25.0])  # read after a shorter step
+    readings["parallax"] = (depth, torch.tensor([0.9, 0.8, 0.7, 0.9]))
+    readings["stereo"] = (torch.full((4,), 1.5), torch.full((4,), 0.9))
+
+    def reads(z):  # a stale head that reads z metres whatever the eye
+        head = InverseDepthHead()
+        head.intercept.fill_(1.0 / z)
+        return head
+
+    stale = {"stereo": reads(1.5), "parallax": reads(1.25), "fusion": CueFusion(["stereo", "parallax"])}
+    gated = recovery_metrics(est, looks, {**stale, "ranges": {"parallax": (40.0, 60.0)}})["depth_mae_m"]
+    # look 0 in range: both, equally confident (1.375 m); looks 1–3 outside (±4 px): stereo's 1.5 m alone
+    assert gated["fused_stale"] == pytest.approx((0.375 + 0.0 + 0.0 + 0.5) / 4, rel=1e-5)
+    ungated = recovery_metrics(est, looks, stale)["depth_mae_m"]  # today's confidences: 1.25 m blended in
+    assert ungated["fused_stale"] > gated["fused_stale"] + 0.05
+    assert gated["parallax_stale"] == ungated["parallax_stale"] == pytest.approx(0.375, rel=1e-6)  # its own depths
+
     conf[:] = 0.0  # every reading rejected: no accepted looks
+    readings["parallax"] = (depth, conf)
     none = recovery_metrics(est, looks)["accepted"]["parallax"]
     assert none["fraction"] == 0.0 and np.isnan(none["fixation_px"]) and np.isnan(none["depth_mae_m"])
 

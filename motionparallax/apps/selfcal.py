@@ -37,6 +37,7 @@ from motionparallax.depth.fusion import rejected
 from motionparallax.depth.head import input_dtype
 from motionparallax.depth.readout import fixation_errors
 from motionparallax.depth.recalibration import Recalibrator, cue_head, raw_reading
+from motionparallax.depth.sweep_confidence import in_calibrated_range
 from motionparallax.runtime.checkpoint import atomic_write_bytes, checkpoint_bytes, save_checkpoint
 from motionparallax.runtime.factory import load_textures, perturbation, seed_everything
 from motionparallax.runtime.schema import ConfigError
@@ -135,9 +136,11 @@ def recalibration_round(recal: Recalibrator, looks: Looks):
 @torch.no_grad()
 def recovery_metrics(est, looks: Looks, stale: dict | None = None) -> dict:
     """Fixation errors (px) and depth MAE (m) of every cue and of the fusion on the labelled ``looks`` (from the
-    start of the travel); with ``stale`` (cue → depth head, and ``"fusion"``), the same depths read by the stale
-    heads (``<cue>_stale``).  ``accepted``: each cue's share of the looks whose reading it does not reject (its
-    confidence), and the fixation error and depth MAE over those looks alone."""
+    start of the travel); with ``stale`` (cue → depth head, ``"fusion"``, and ``"ranges"``: sweep → the readings its
+    head calibrated then), the same depths read by the stale heads (``<cue>_stale``), each sweep's confidence gated
+    on its stale range (the coder's scan of the plausible shifts is today's: not coded again).  ``accepted``: each
+    cue's share of the looks whose reading it does not reject (its confidence), and the fixation error and depth MAE
+    over those looks alone."""
     readings, depth_m = looks.read(est), looks.depth_m
     truth = torch.as_tensor(depth_m, dtype=torch.float64)
     out = {"fixation_px": {}, "depth_mae_m": {}, "accepted": {}}
@@ -171,7 +174,11 @@ def recovery_metrics(est, looks: Looks, stale: dict | None = None) -> dict:
         for c in est.cues:
             head = stale[c]
             q = raw_reading(readings, c).to(input_dtype(head)).reshape(-1, 1)
-            staled[c] = (head(q).reshape(-1).float(), readings[c][1])
+            conf = readings[c][1]
+            if c in stale.get("ranges", {}):  # a refitted sweep's range gate moved with its head; the stale one's not
+                inside = in_calibrated_range(raw_reading(readings, c).cpu(), stale["ranges"][c])
+                conf = torch.where(inside.to(conf.device), conf, torch.zeros_like(conf))
+            staled[c] = (head(q).reshape(-1).float(), conf)
             out["depth_mae_m"][f"{c}_stale"] = mae(staled[c][0])
         out["depth_mae_m"]["fused_stale"] = mae(stale["fusion"](*est.table(staled)).depth_m)
     return out
@@ -299,6 +306,7 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
     est.body = body  # from here on the same boards are rendered as the changed body sees them
     stale = {c: copy.deepcopy(cue_head(est, c)) for c in est.cues}
     stale["fusion"] = copy.deepcopy(est.fusion)
+    stale["ranges"] = {n: sweep.calibrated_range for n, sweep in est.sweeps.items()}
     writer = SummaryWriter(str(out_dir / "tb"))
     writer.add_text("body_change", json.dumps({"before": before_body.as_dict(), "after": body.as_dict()}), 0)
     for c, v in before["fixation_px"].items():  # the level before the change, as flat lines beside the curves
