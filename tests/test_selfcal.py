@@ -415,14 +415,10 @@ def test_the_reference_is_the_teachers_alone():
     }
     # a fusion that would trust the students' rejected readings most (σ′ 5 cm against the teacher's 1.6 m)
     est.fusion.rejected_log_var.copy_(torch.tensor([[-6.0, 0, 0, 0], [-6.0, 0, 0, 0], [1.0, 0, 0, 0]]))
-    ref, var = reference_depth(est, readings, ["looming"])
+    ref = reference_depth(est, readings, ["looming"])
     assert ref[0] == pytest.approx(1.2) and torch.isnan(ref[1:]).all()  # the teacher rejects on looks 1 and 2
-    sigma = float(
-        torch.exp(0.5 * est.fusion.log_variance(torch.tensor([[1.9, 1.8, 1.2]]), torch.ones(1, 3) * 0.4)[0, 2])
-    )
-    assert float(var[0]) == pytest.approx(sigma**2, rel=1e-4) and torch.isnan(var[1:]).all()  # the teacher's own
-    both, var2 = reference_depth(est, readings, ["looming", "parallax"])
-    assert 1.2 < float(both[0]) < 1.8 and torch.isnan(both[1:]).all() and float(var2[0]) < float(var[0])
+    both = reference_depth(est, readings, ["looming", "parallax"])
+    assert 1.2 < float(both[0]) < 1.8 and torch.isnan(both[1:]).all()
 
 
 def test_a_refitted_student_gets_a_model_of_its_rejected_readings_anew():
@@ -440,34 +436,3 @@ def test_a_refitted_student_gets_a_model_of_its_rejected_readings_anew():
     assert sig == pytest.approx(0.2, rel=0.25) and (fusion.rejected_log_var[1] == -3.0).all()  # looming untouched
     refit_variance(fusion, "stereo", residual[80:], d[80:], k[80:])  # 20 rejected looks: too few for a model
     assert torch.isnan(fusion.rejected_log_var[0]).all()
-
-
-def test_a_students_variance_leaves_out_its_references_own():
-    """Against a reference with an error of its own, a student's residuals carry both: its variance model is fitted
-    as σ² + the reference's (the teachers' fusion predicts it), so a student better than its teacher is weighted as
-    such — and never as if it made no error at all."""
-    from motionparallax.depth.fusion import OWN_FLOOR, CueFusion
-    from motionparallax.depth.recalibration import refit_variance
-
-    g = torch.Generator().manual_seed(0)
-    n, s_own, s_ref = 480, 0.003, 0.005
-    d = 1 + torch.rand(n, generator=g, dtype=torch.float64)
-    k = torch.full((n,), 0.5, dtype=torch.float64)
-
-    def sigma(fusion):
-        return float(torch.exp(0.5 * fusion.log_variance(torch.tensor([[1.5]]), torch.tensor([[0.5]]))[0, 0]))
-
-    def noise(s):
-        return s * torch.randn(n, generator=g, dtype=torch.float64)
-
-    def fitted(residual, known=None):  # the fusion's σ (a Student-t scale) of a cue with these residuals
-        fusion = CueFusion(["parallax"])
-        refit_variance(fusion, "parallax", residual, d, k, None if known is None else torch.full((n,), known))
-        return sigma(fusion)
-
-    own, ref = noise(s_own), noise(s_ref)
-    ref_var = fitted(ref) ** 2  # the teacher's variance, as its own model (fitted on known depths) predicts it
-    assert fitted(own + ref) > 1.5 * fitted(own)  # the reference's error counted as the student's
-    assert fitted(own + ref, ref_var) == pytest.approx(fitted(own), rel=0.25)  # the student's own error
-    exact = noise(s_ref)  # a student that errs by nothing of its own
-    assert fitted(exact, ref_var) == pytest.approx(OWN_FLOOR**0.5 * fitted(exact), rel=1e-6)  # the floor's share

@@ -54,7 +54,6 @@ STUDENT_NU = 8.0  # degrees of freedom of the residuals' likelihood in fit_fusio
 OUTLIER_Z = 4.0  # a cue this many combined stds from the fusion of the others is left out (three or more cues)
 DEPTH_CLAMP = (0.05, 20.0)  # m: a reading's depth enters its variance within these bounds
 REJECTED_MIN = 30  # a cue's rejected calibration readings needed to fit their own variance model (3 numbers)
-OWN_FLOOR = 0.1  # fitted against a noisy reference, a cue's own variance stays ≥ this share of its residuals'
 
 
 @dataclass
@@ -230,30 +229,13 @@ def _fit_cue(residual: torch.Tensor, inputs: torch.Tensor, nu: float, max_iter: 
     return params.detach()
 
 
-def fit_cue_variance(
-    residual: torch.Tensor,
-    inputs: torch.Tensor,
-    nu: float = STUDENT_NU,
-    max_iter: int = 200,
-    known_var: torch.Tensor | None = None,
-):
+def fit_cue_variance(residual: torch.Tensor, inputs: torch.Tensor, nu: float = STUDENT_NU, max_iter: int = 200):
     """``(a, b, g, h)`` of one cue with ``h ≥ 0``: :func:`_fit_cue`, and where its ``h`` comes out negative, the fit
-    again without the curvature (``h = 0``).
-
-    ``known_var`` ``(n,)``: a variance each residual carries besides the cue's own — its reference's, where the
-    residual is against another estimate, not a known depth.  The model keeps the shape fitted on the residuals and
-    drops to the cue's own share of them, ``1 − median(known_var / σ²)``, at least :data:`OWN_FLOOR` (the difference
-    of two noisy variances can come out near 0).  Fitting ``σ² + known_var`` instead leaves the shape unidentified
-    where the reference's share is most of it (b, g, h of 16–42 on 480 synthetic residuals)."""
+    again without the curvature (``h = 0``)."""
     params = _fit_cue(residual, inputs, nu, max_iter)
     if params[3] < 0:
         flat = inputs * torch.tensor([1.0, 1.0, 0.0], dtype=inputs.dtype)  # h's input 0: it stays at its start, 0
         params = _fit_cue(residual, flat, nu, max_iter)
-    if known_var is not None:
-        total = torch.exp(params[0] + inputs @ params[1:])
-        share = 1.0 - (known_var.to(total) / total).median()
-        params = params.clone()
-        params[0] += torch.log(share.clamp_min(OWN_FLOOR))
     return params
 
 

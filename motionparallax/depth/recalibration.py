@@ -19,10 +19,9 @@ One round (:meth:`Recalibrator.round`) on unlabelled scenes, each looked at from
 5. each invalid cue's depth head is refitted in its own form on its own readings against the reference
    (:func:`~motionparallax.depth.head.fit_head`: the chapter-3 network by Levenberg–Marquardt, an
    :class:`~motionparallax.depth.head.InverseDepthHead` by least squares) — on the looks of every round since the
-   change — and so is its variance model in the fusion, less the reference's own variance; a refitted sweep's
-   confidence then trusts the readings its new head maps into the training depths
-   (:attr:`~motionparallax.depth.estimator.DepthEstimator.refit_q_range`), not those the agent's old geometry
-   predicts.
+   change — and so is its variance model in the fusion; a refitted sweep's confidence then trusts the readings
+   its new head maps into the training depths (:attr:`~motionparallax.depth.estimator.DepthEstimator.refit_q_range`),
+   not those the agent's old geometry predicts.
 
 Where no cue passes, nothing is refitted and the round says so.
 """
@@ -132,18 +131,16 @@ def cue_head(est, cue: str):
 
 
 @torch.no_grad()
-def reference_depth(est, readings: dict, valid: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-    """The fusion of the ``valid`` cues only and its predicted variance (m²), ``(N,)`` each: NaN where none of them is
-    confident (each rejects its reading, or none reads).  The other cues' readings are left out as missing: before
-    session 22 they entered with confidence 0, so that where every valid cue rejected, the fusion blended the invalid
-    cues' readings into the reference."""
+def reference_depth(est, readings: dict, valid: list[str]) -> torch.Tensor:
+    """The fusion of the ``valid`` cues only, ``(N,)``: NaN where none of them is confident (each rejects its reading,
+    or none reads).  The other cues' readings are left out as missing: before session 22 they entered with confidence
+    0, so that where every valid cue rejected, the fusion blended the invalid cues' readings into the reference."""
     depth, conf = est.table(readings)
     keep = torch.tensor([c in valid for c in est.cues], device=depth.device).unsqueeze(0)
     depth = torch.where(keep, depth, torch.full_like(depth, float("nan")))
     fused = est.fusion(depth, conf, prior=False)  # the teachers' evidence, not pulled toward the prior's mean
     confident = (keep & torch.isfinite(depth) & ~rejected(conf)).any(-1)
-    nan = torch.full_like(fused.depth_m, float("nan"))
-    return torch.where(confident, fused.depth_m, nan), torch.where(confident, fused.std_m.pow(2), nan)
+    return torch.where(confident, fused.depth_m, torch.full_like(fused.depth_m, float("nan")))
 
 
 class Recalibrator:
@@ -159,7 +156,7 @@ class Recalibrator:
         self.est, self.travel, self.tolerance = est, float(travel), float(tolerance)
         self.generator, self.max_epochs, self.max_fail = generator, int(max_epochs), int(max_fail)
         self.students: list[str] = []
-        self.data: dict[str, list[tuple[torch.Tensor, ...]]] = {}  # (reading, reference, confidence, its variance)
+        self.data: dict[str, list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]] = {}  # (reading, ref, conf)
 
     def round(self, read_looks) -> RoundReport:
         """One round on ``read_looks() → (start, end)`` (:meth:`IntegratedEstimator.read_cues` of the scenes from
@@ -178,14 +175,13 @@ class Recalibrator:
         report = RoundReport(gains, looks, teachers, [], starts)
         if not teachers:
             return report
-        (r0, v0), (r1, v1) = reference_depth(est, start, teachers), reference_depth(est, end, teachers)
-        refs, ref_var = torch.cat([r0, r1]).double(), torch.cat([v0, v1]).double()
+        refs = torch.cat([reference_depth(est, start, teachers), reference_depth(est, end, teachers)]).double()
         report.references = int(torch.isfinite(refs).sum())
         for c in self.students:
             q = torch.cat([raw_reading(start, c), raw_reading(end, c)])
             conf = torch.cat([start[c][1], end[c][1]]).double()
-            self.data.setdefault(c, []).append((q, refs, conf, ref_var))
-            q, ref, conf, var = (torch.cat(x) for x in zip(*self.data[c]))
+            self.data.setdefault(c, []).append((q, refs, conf))
+            q, ref, conf = (torch.cat(x) for x in zip(*self.data[c]))
             ok = torch.isfinite(ref) & torch.isfinite(q) & (ref > 0)
             if int(ok.sum()) < MIN_LOOKS:
                 continue
@@ -196,7 +192,7 @@ class Recalibrator:
                 d = head(q[ok].to(input_dtype(head)).reshape(-1, 1)).reshape(-1).double()
             residual = d - ref[ok]
             report.refit_mae_m[c] = float(residual.abs().mean())
-            refit_variance(est.fusion, c, residual, d, conf[ok], var[ok])
+            refit_variance(est.fusion, c, residual, d, conf[ok])
             if c in est.sweeps:  # the readings it now calibrates, for the sweep's confidence (its range gate)
                 sweep = est.sweeps[c]
                 task = sweep.cfg.task
@@ -208,23 +204,13 @@ class Recalibrator:
         return report
 
 
-def refit_variance(
-    fusion,
-    cue: str,
-    residual: torch.Tensor,
-    depth: torch.Tensor,
-    confidence: torch.Tensor,
-    reference_var: torch.Tensor | None = None,
-) -> None:
+def refit_variance(fusion, cue: str, residual: torch.Tensor, depth: torch.Tensor, confidence: torch.Tensor) -> None:
     """A refitted cue's variance model (fusion's ``log σ² = a + b·log k + g·log d + h·(log d − m)²``, ``h ≥ 0``, ``m``
     kept) fitted on its residuals against the reference, as :func:`~motionparallax.depth.fusion.fit_fusion` fits it
     on known depths, and so its model of rejected readings (none, where too few of them were rejected: the old one
-    describes the old body).  ``reference_var``: the reference's own predicted variance per residual (the teachers'
-    fusion), which the residuals carry besides the cue's: the cue's own model leaves it out, or a student as good as
-    its teacher would be weighted as if twice as noisy."""
+    describes the old body)."""
     c = fusion.cues.index(cue)
     x = _features(depth.reshape(-1), confidence.reshape(-1), fusion)
-    known = None if reference_var is None else reference_var.reshape(-1).double()
-    set_variance(fusion, c, fit_cue_variance(residual.double(), x, known_var=known))
+    set_variance(fusion, c, fit_cue_variance(residual.double(), x))
     refused = rejected(confidence.reshape(-1))
     fit_rejected_variance(fusion, c, residual.reshape(-1)[refused], depth.reshape(-1)[refused])
