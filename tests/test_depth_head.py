@@ -81,3 +81,27 @@ def test_the_inverse_head_recovers_the_geometry_and_keeps_its_bounds():
     assert isinstance(net, DepthHead) and input_dtype(net) == torch.float32
     with pytest.raises(ValueError, match="depth ≤ 0"):
         fit_inverse_head(InverseDepthHead(), q, -z)
+
+
+def test_the_readings_a_head_calibrates_stay_within_those_it_was_fitted_on():
+    """``head_q_range``: the readings a head maps into the training depths.  A network fitted on the 7 cm step's
+    shifts at 1–2 m calibrates 19.4–38.8 px; asked only where it was fitted, it never stretches to the grid's end
+    where it goes flat; a head that reads no training depth anywhere calibrates nothing."""
+    from motionparallax.depth.head import InverseDepthHead, head_q_range
+
+    g = torch.Generator().manual_seed(0)
+    fb = 554.256 * 0.07
+    d = torch.arange(1.0, 2.001, 0.05, dtype=torch.float64).repeat(4)
+    q = fb / d + 0.05 * torch.randn(d.numel(), generator=g, dtype=torch.float64)
+    head = DepthHead(10, generator=g)
+    fit_depth_head(head, q, d, generator=g)
+    lo, hi = head_q_range(head, 1.0, 2.0, 80.0, fitted=(float(q.min()), float(q.max())))
+    assert float(q.min()) <= lo and hi <= float(q.max())
+    assert lo == pytest.approx(fb / 2.0, abs=0.5) and hi == pytest.approx(fb / 1.0, abs=0.5)
+    line = InverseDepthHead()  # 1/Z = q/(f·b): its line holds beyond the readings it was fitted on
+    line.slope.fill_(1 / fb)
+    line.intercept.fill_(0.0)
+    assert head_q_range(line, 1.0, 2.0, 80.0, fitted=(25.0, 30.0)) == pytest.approx((fb / 2.0, fb / 1.0), abs=0.05)
+    far = InverseDepthHead()
+    far.intercept.fill_(1 / 5.0)  # reads 5 m whatever the eye
+    assert head_q_range(far, 1.0, 2.0, 80.0) is None

@@ -138,7 +138,8 @@ def recovery_metrics(est, looks: Looks, stale: dict | None = None) -> dict:
     """Fixation errors (px) and depth MAE (m) of every cue and of the fusion on the labelled ``looks`` (from the
     start of the travel); with ``stale`` (cue → depth head, ``"fusion"``, and ``"ranges"``: sweep → the readings its
     head calibrated then), the same depths read by the stale heads (``<cue>_stale``), each sweep's confidence gated
-    on its stale range (the coder's scan of the plausible shifts is today's: not coded again).  ``accepted``: each
+    on its stale range too — an approximation: it stays gated on today's range as well, and the coder's scan of the
+    plausible shifts is today's (not coded again).  ``accepted``: each
     cue's share of the looks whose reading it does not reject (its confidence), and the fixation error and depth MAE
     over those looks alone."""
     readings, depth_m = looks.read(est), looks.depth_m

@@ -267,12 +267,23 @@ def head_from_state(state: dict, hidden: int) -> nn.Module:
 
 @torch.no_grad()
 def head_q_range(
-    head: nn.Module, depth_min: float, depth_max: float, max_shift: float, step: float = 0.05
+    head: nn.Module,
+    depth_min: float,
+    depth_max: float,
+    max_shift: float,
+    step: float = 0.05,
+    fitted: tuple[float, float] | None = None,
 ) -> tuple[float, float] | None:
     """The least and the greatest eye reading ``q`` in ``[0, max_shift]`` px (on a grid ``step`` px apart) that
     ``head`` reads as a depth within ``[depth_min, depth_max]`` m: the readings it is calibrated for, whatever the
-    body that produced its data.  ``None`` where no reading of the grid maps into the range."""
+    body that produced its data.  ``fitted``: the least and greatest reading a network head was fitted on, beyond
+    which its grid is not asked (the chapter-3 network goes flat outside its data, and a flat stretch inside the
+    depths would stretch the range to the grid's end); an :class:`InverseDepthHead`'s line, ``1/Z`` linear in ``q``
+    as the geometry is, holds beyond its data and is asked everywhere.  ``None`` where no reading of the grid maps
+    into the range."""
     q = torch.arange(0.0, float(max_shift) + 1e-9, float(step), dtype=torch.float64)
+    if fitted is not None and not isinstance(head, InverseDepthHead):
+        q = q[(q >= float(fitted[0])) & (q <= float(fitted[1]))]
     d = head(q.to(input_dtype(head)).reshape(-1, 1)).reshape(-1).double()
     inside = q[torch.isfinite(d) & (d >= depth_min) & (d <= depth_max)]
     if inside.numel() == 0:

@@ -46,7 +46,8 @@ class RoundReport:
     """One round's outcome: each cue's motion gain and confident looks, which cues taught (``valid``) and which were
     refitted, the eyes' new resting points, the refitted heads' fit errors against the reference (m), and how many
     of the round's looks had a reference (``references``: some teacher confident of it), and the readings each
-    refitted sweep's head now maps into its training depths (``q_ranges``, px: its confidence's range gate)."""
+    refitted sweep's head now maps into its training depths (``q_ranges``, px: its confidence's range gate; ``None``
+    where none of its fitted readings does, and the gate stays as it was)."""
 
     gains: dict[str, float]
     looks: dict[str, int]
@@ -55,7 +56,7 @@ class RoundReport:
     starts: dict[str, float] = field(default_factory=dict)
     refit_mae_m: dict[str, float] = field(default_factory=dict)
     references: int = 0
-    q_ranges: dict[str, tuple[float, float]] = field(default_factory=dict)
+    q_ranges: dict[str, tuple[float, float] | None] = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return {
@@ -66,7 +67,7 @@ class RoundReport:
             "starts": self.starts,
             "refit_mae_m": self.refit_mae_m,
             "references": self.references,
-            "q_ranges": {c: list(r) for c, r in self.q_ranges.items()},
+            "q_ranges": {c: None if r is None else list(r) for c, r in self.q_ranges.items()},
         }
 
 
@@ -194,12 +195,13 @@ class Recalibrator:
             report.refit_mae_m[c] = float(residual.abs().mean())
             refit_variance(est.fusion, c, residual, d, conf[ok])
             if c in est.sweeps:  # the readings it now calibrates, for the sweep's confidence (its range gate)
-                sweep = est.sweeps[c]
+                sweep, fitted = est.sweeps[c], (float(q[ok].min()), float(q[ok].max()))
                 task = sweep.cfg.task
-                span = head_q_range(head, float(task.depth_min), float(task.depth_max), sweep.settings["max_shift"])
-                if span is not None:
+                span = head_q_range(head, float(task.depth_min), float(task.depth_max), sweep.settings["max_shift"],
+                                    fitted=fitted)  # fmt: skip
+                if span is not None:  # None (reported): no fitted reading reads as a training depth; the gate stays
                     sweep.refit_q_range = span
-                    report.q_ranges[c] = span
+                report.q_ranges[c] = span
             report.refit.append(c)
         return report
 
