@@ -369,7 +369,7 @@ def test_a_student_read_through_the_inverse_head_is_refitted_by_least_squares():
 def test_a_refitted_sweeps_confidence_gates_on_the_readings_its_head_calibrates(integrated_run, tmp_path):
     """The range gate of a sweep's confidence follows :attr:`DepthEstimator.refit_q_range` where it is set (the
     readings a self-calibration's refitted head maps into the training depths), and the integrated run keeps it."""
-    from motionparallax.apps.integrate import integrated_checkpoint, load_integrated
+    from motionparallax.apps.integrate import integrated_checkpoint, load_integrated, reload_cue
     from motionparallax.depth.sweep_confidence import q_range
 
     cfg, est = load_integrated(integrated_run)
@@ -390,10 +390,20 @@ def test_a_refitted_sweeps_confidence_gates_on_the_readings_its_head_calibrates(
     kept = sweep.estimate_detail(frames)
     assert kept.shift_px == free.shift_px and kept.evidence["in_range"] == 1.0
 
+    # a depth map gates the same way: no point's reading lies within 0–1 px (+4), so every one is 0, not a bound
+    sweep.refit_q_range = (0.0, 1.0)
+    dmap = sweep.depth_map(frames, step=32, threshold=1e-6)
+    read = np.isfinite(dmap.point_confidence)
+    assert read.any() and (dmap.point_confidence[read] == 0.0).all() and not dmap.point_bounded.any()
+    assert np.isnan(dmap.depth_m).all()
+    sweep.refit_q_range = around
+
     ck = torch.load(integrated_run / "integrated.pt", weights_only=True)
     payload = integrated_checkpoint(est, ck["cues"], cfg)
     torch.save(payload, tmp_path / "integrated.pt")
     _, again = load_integrated(tmp_path)
+    assert again.sweeps["parallax"].refit_q_range == around
+    reload_cue(again, "parallax", ck["cues"]["parallax"])  # a continued cue keeps the range its head calibrates
     assert again.sweeps["parallax"].refit_q_range == around
 
 
