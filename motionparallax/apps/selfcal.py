@@ -139,9 +139,8 @@ def recovery_metrics(est, looks: Looks, stale: dict | None = None) -> dict:
     start of the travel); with ``stale`` (cue → depth head, ``"fusion"``, and ``"ranges"``: sweep → the readings its
     head calibrated then), the same depths read by the stale heads (``<cue>_stale``), each sweep's confidence gated
     on its stale range too — an approximation: it stays gated on today's range as well, and the coder's scan of the
-    plausible shifts is today's (not coded again).  ``accepted``: each
-    cue's share of the looks whose reading it does not reject (its confidence), and the fixation error and depth MAE
-    over those looks alone."""
+    plausible shifts is today's (not coded again).  ``accepted``: each cue's share of the looks whose reading it
+    does not reject (its confidence), and the fixation error and depth MAE over those looks alone."""
     readings, depth_m = looks.read(est), looks.depth_m
     truth = torch.as_tensor(depth_m, dtype=torch.float64)
     out = {"fixation_px": {}, "depth_mae_m": {}, "accepted": {}}
@@ -174,12 +173,11 @@ def recovery_metrics(est, looks: Looks, stale: dict | None = None) -> dict:
         staled = dict(readings)
         for c in est.cues:
             head = stale[c]
-            q = raw_reading(readings, c).to(input_dtype(head)).reshape(-1, 1)
-            conf = readings[c][1]
+            raw, conf = raw_reading(readings, c), readings[c][1]
             if c in stale.get("ranges", {}):  # a refitted sweep's range gate moved with its head; the stale one's not
-                inside = in_calibrated_range(raw_reading(readings, c).cpu(), stale["ranges"][c])
+                inside = in_calibrated_range(raw.cpu(), stale["ranges"][c])
                 conf = torch.where(inside.to(conf.device), conf, torch.zeros_like(conf))
-            staled[c] = (head(q).reshape(-1).float(), conf)
+            staled[c] = (head(raw.to(input_dtype(head)).reshape(-1, 1)).reshape(-1).float(), conf)
             out["depth_mae_m"][f"{c}_stale"] = mae(staled[c][0])
         out["depth_mae_m"]["fused_stale"] = mae(stale["fusion"](*est.table(staled)).depth_m)
     return out
