@@ -82,8 +82,10 @@ def builtin_set(data_cfg) -> list[np.ndarray]:
     )
 
 
-def load_images(data_cfg, view: int, extra_margin: float = 0.0) -> list[np.ndarray]:
-    margin = shift_margin(data_cfg) + extra_margin
+def load_images(data_cfg, view: int, margin: float | None = None) -> list[np.ndarray]:
+    """The vergence stimuli: the folder's images, each wide enough for a window of ``view`` px and ``margin`` px of
+    shifts on either side (default :func:`shift_margin`), or the built-in set."""
+    margin = shift_margin(data_cfg) if margin is None else margin
     if data_cfg.get("images"):
         return load_folder(data_cfg.images, view, min_width(view, margin))
     return builtin_set(data_cfg)
@@ -332,15 +334,15 @@ def build_vergence_env(
 ) -> VergenceEnv:
     d = cfg.data
     phase = bool(cfg.task.get("subpixel_phase", False))
-    extra = PHASE_MARGIN if phase else 0.0  # the right window up to a pixel further right
+    margin = shift_margin(d) + (PHASE_MARGIN if phase else 0.0)  # the right window up to a pixel further right
     if images is None:
-        images = load_images(d, retina.view_size, extra)
+        images = load_images(d, retina.view_size, margin)
     body = perturbation(cfg)
     right_offset = 0
     if body.eye_defect:  # the right eye sees its own copy of every image (blurred, moved down): index + n
         right_offset = len(images)
         images = list(images) + [body.right_eye(im) for im in images]
-    bank = ImageBank(images, retina.view_size, shift_margin(d) + extra, device=cfg.device)
+    bank = ImageBank(images, retina.view_size, margin, device=cfg.device)
     env = VergenceEnv(
         bank,
         retina,
