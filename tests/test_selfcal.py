@@ -11,9 +11,12 @@ import pytest
 import torch
 
 from motionparallax.apps.train import run_training
+from motionparallax.depth.estimator import DepthEstimator
 from motionparallax.depth.recalibration import motion_gains
 from motionparallax.runtime.checkpoint import load_checkpoint
 from motionparallax.sources.binocular import HeadGeometry
+from motionparallax.sources.cue_conflict import cue_conflict_set
+from motionparallax.sources.images import ImageError
 from motionparallax.sources.perturb import Perturbation, PerturbationError
 from motionparallax.sources.projection import Camera, SweepGeometry
 
@@ -335,9 +338,18 @@ def test_a_student_read_through_the_inverse_head_is_refitted_by_least_squares():
     est = SimpleNamespace(cues=("stereo", "parallax"), fusion=CueFusion(["stereo", "parallax"]))
     est.table = lambda readings: IntegratedEstimator.table(est, readings)
     est.stereo = SimpleNamespace(start=f_b / 1.25)
-    task = SimpleNamespace(depth_min=1.0, depth_max=2.0)
-    sweep = SimpleNamespace(head=head, settings={"start_shift": fb_new / 1.25, "max_shift": 80.0}, refit_q_range=None)
-    est.sweeps = {"parallax": SimpleNamespace(**vars(sweep), cfg=SimpleNamespace(task=task))}
+    task = SimpleNamespace(depth_min=1.0, depth_max=2.0, frames=5)
+
+    class Sweep:  # what the round uses of a DepthEstimator: its head, settings, geometry and frames
+        def __init__(self):
+            self.head, self.cfg, self.refit_q_range = head, SimpleNamespace(task=task), None
+            self.settings = {"start_shift": fb_new / 1.25, "max_shift": 80.0}
+            self.geometry = SweepGeometry(Camera(640, 480, 554.0), frames=5, baseline=0.10)
+
+        frames = property(lambda self: self.geometry.frames)
+        set_frames = DepthEstimator.set_frames
+
+    est.sweeps = {"parallax": Sweep()}
     g = torch.Generator().manual_seed(0)
     z = 1.2 + 0.8 * torch.rand(40, generator=g, dtype=torch.float64)  # the scenes, seen from both ends of the travel
     travel = 0.3
@@ -364,6 +376,26 @@ def test_a_student_read_through_the_inverse_head_is_refitted_by_least_squares():
     lo, hi = est.sweeps["parallax"].refit_q_range
     assert report.q_ranges["parallax"] == (lo, hi)
     assert lo == pytest.approx(fb_new / 2.0, abs=0.2) and hi == pytest.approx(fb_new / 1.0, abs=0.2)
+    # and the sweep is lengthened to see as much parallax as before: 4 pairs × 27.7/19.4 px = 5.7 → 6 pairs
+    assert report.frames == {"parallax": 7} and est.sweeps["parallax"].frames == 7
+    assert est.sweeps["parallax"].settings["geometry"].frames == 7
+
+    fit_inverse_head(head, fb_old / z0, z0)  # the same round without lengthening leaves the sweep as it was
+    est.sweeps = {"parallax": Sweep()}
+    report = Recalibrator(est, travel, lengthen=False).round(lambda: (look(z), look(z - travel)))
+    assert report.refit == ["parallax"] and report.frames == {} and est.sweeps["parallax"].frames == 5
+
+
+def test_sweep_pairs_keep_the_image_motion():
+    from motionparallax.depth.recalibration import MAX_LENGTHEN, sweep_pairs
+
+    old = (27.7, 55.4)  # a 10 cm step at 1–2 m
+    assert sweep_pairs(4, old, (19.4, 38.8)) == 6  # 7 cm: 4 × 1/0.7 = 5.7
+    assert sweep_pairs(4, old, (22.2, 44.3)) == 5  # a lens 0.8 times as long: 4 × 1.25
+    assert sweep_pairs(4, old, (27.0, 54.0)) == 4  # about the same step
+    assert sweep_pairs(4, old, (36.0, 72.0)) == 4  # a longer step: never fewer pairs than trained
+    assert sweep_pairs(4, old, (5.0, 10.0)) == int(MAX_LENGTHEN * 4)  # a step 5× shorter: at most twice as long
+    assert sweep_pairs(4, old, (10.0, 10.0)) == 4  # a head that reads no span: left alone
 
 
 def test_a_refitted_sweeps_confidence_gates_on_the_readings_its_head_calibrates(integrated_run, tmp_path):
@@ -405,6 +437,45 @@ def test_a_refitted_sweeps_confidence_gates_on_the_readings_its_head_calibrates(
     assert again.sweeps["parallax"].refit_q_range == around
     reload_cue(again, "parallax", ck["cues"]["parallax"])  # a continued cue keeps the range its head calibrates
     assert again.sweeps["parallax"].refit_q_range == around
+
+
+def test_a_lengthened_sweep_is_rendered_read_and_kept(integrated_run, tmp_path):
+    """A sideways sweep lengthened by a self-calibration: the head renders that many frames sideways (the forward
+    sweep keeps its own), the cue reads them as one sweep of more pairs, and ``integrated.pt`` keeps the length
+    through a reload and a continued cue."""
+    from motionparallax.apps.integrate import integrated_checkpoint, load_integrated, reload_cue
+    from motionparallax.depth.integration import read_cases
+
+    cfg, est = load_integrated(integrated_run)
+    sweep = est.sweeps["parallax"]
+    k = sweep.frames
+    assert est.world.sweep_frames == k and est.world.lateral_frames is None
+    backgrounds = [np.random.default_rng(1).integers(0, 256, (240, 320)).astype(np.uint8)]
+    cases = cue_conflict_set(
+        backgrounds, per_class=3, depth_range=(1.2, 1.8), object_size=est.head.object_size, seed=0, classes=["photo"]
+    )
+    before = read_cases(est, cases, backgrounds, [0, 0, 0])["parallax_reading"]
+    sweep.set_frames(k + 2)
+    assert est.world.sweep_frames == k + 2 and est.world.frames == k
+    views = est.render(est.world.scene(backgrounds[0], backgrounds[0], 1.5))
+    assert views.lateral.shape[0] == k + 2 and views.forward.shape[0] == k
+    after = read_cases(est, cases, backgrounds, [0, 0, 0])["parallax_reading"]
+    assert before.pair_shift.shape[1] == k - 1 and after.pair_shift.shape[1] == k + 1
+    assert torch.isfinite(after.shift).all()
+    step = est.world.lateral_step  # the board stands before the middle of the longer sweep
+    assert est.world.object_x == pytest.approx((k + 1) * step / 2)
+    assert est.head.object_x == pytest.approx((k - 1) * step / 2)
+    with pytest.raises(ImageError, match=f"give exactly {k + 2}"):
+        sweep.estimate_detail([views.lateral[0]] * k)
+
+    ck = torch.load(integrated_run / "integrated.pt", weights_only=True)
+    torch.save(integrated_checkpoint(est, ck["cues"], cfg), tmp_path / "integrated.pt")
+    _, again = load_integrated(tmp_path)
+    assert again.sweeps["parallax"].frames == k + 2 and again.world.sweep_frames == k + 2
+    reload_cue(again, "parallax", ck["cues"]["parallax"])
+    assert again.sweeps["parallax"].frames == k + 2
+    _, plain = load_integrated(integrated_run)  # a run saved without a length reads the task's
+    assert plain.sweeps["parallax"].frames == k
 
 
 def test_the_reference_is_the_teachers_alone():

@@ -162,6 +162,8 @@ def reload_cue(est: IntegratedEstimator, name: str, ck: dict, device="cpu") -> N
     new = DepthEstimator(cfg, retina, coder, agent, old.head, device)
     new.settings["start_shift"] = old.settings["start_shift"]
     new.refit_q_range = old.refit_q_range
+    if new.frames != old.frames:  # a sweep a self-calibration lengthened
+        new.set_frames(old.frames)
     est.sweeps[name] = new
 
 
@@ -189,6 +191,7 @@ def integrated_checkpoint(est: IntegratedEstimator, cues: dict, cfg: DictConfig,
         "sweep_heads": {n: e.head.state_dict() for n, e in est.sweeps.items()},
         "starts": eye_starts(est),
         "q_ranges": {n: list(e.refit_q_range) for n, e in est.sweeps.items() if e.refit_q_range is not None},
+        "sweep_frames": {n: e.frames for n, e in est.sweeps.items() if e.frames != int(e.cfg.task.frames)},
     }
 
 
@@ -435,6 +438,8 @@ def load_integrated(path, device="cpu") -> tuple[DictConfig, IntegratedEstimator
                 est.sweeps[name].settings["start_shift"] = float(state)
         for name, (lo, hi) in (ck.get("q_ranges") or {}).items():  # the readings a refitted head calibrates
             est.sweeps[name].refit_q_range = (float(lo), float(hi))
+        for name, frames in (ck.get("sweep_frames") or {}).items():  # sweeps a self-calibration lengthened
+            est.sweeps[name].set_frames(int(frames))
         est.body = Perturbation.of(cfg)
     except CheckpointError:
         raise

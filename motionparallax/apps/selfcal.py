@@ -44,7 +44,15 @@ from motionparallax.runtime.schema import ConfigError
 from motionparallax.sources.cue_conflict import cue_conflict_set
 from motionparallax.sources.perturb import Perturbation
 
-DEFAULTS = {"every": 5000, "recalibrate": True, "scenes": 60, "tolerance": 0.1, "eval_scenes": 240, "eval_images": None}
+DEFAULTS = {
+    "every": 5000,
+    "recalibrate": True,
+    "lengthen": True,
+    "scenes": 60,
+    "tolerance": 0.1,
+    "eval_scenes": 240,
+    "eval_images": None,
+}
 
 
 @dataclass
@@ -78,8 +86,9 @@ def selfcal_settings(cfg: DictConfig) -> dict:
     tol = out["tolerance"]
     if isinstance(tol, bool) or not isinstance(tol, int | float) or not 0 < tol < 1:
         raise ConfigError(f"selfcal.tolerance={tol!r}: must be a number in (0, 1)")
-    if not isinstance(out["recalibrate"], bool):
-        raise ConfigError(f"selfcal.recalibrate={out['recalibrate']!r}: must be true or false")
+    for key in ("recalibrate", "lengthen"):
+        if not isinstance(out[key], bool):
+            raise ConfigError(f"selfcal.{key}={out[key]!r}: must be true or false")
     return out
 
 
@@ -318,7 +327,9 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
     _log(writer, rows[-1], 0)
 
     travel = (est.head.frames - 1) * est.head.forward_step  # the forward sweep's: known to the head, unchanged
-    recal = Recalibrator(est, travel, tolerance=float(settings["tolerance"]), generator=gen)
+    recal = Recalibrator(
+        est, travel, tolerance=float(settings["tolerance"]), generator=gen, lengthen=bool(settings["lengthen"])
+    )
     cue_paths = {}
     for name, c in cues.items():  # each cue's continued run starts from its embedded checkpoint
         d = out_dir / "cues" / name

@@ -7,7 +7,7 @@ with (``task.baseline``, ``task.frames``, ``task.camera``).  The trained eye fix
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -120,7 +120,20 @@ class DepthEstimator:
 
     @property
     def frames(self) -> int:
+        """The frames of a sweep this estimator reads: the task's, or as many as a self-calibration chose
+        (:meth:`set_frames`)."""
         return self.geometry.frames
+
+    def set_frames(self, frames: int) -> None:
+        """Read sweeps of ``frames`` frames from now on (the step between them as before).  A self-calibration
+        lengthens a sideways sweep after the base's step got shorter, to see as much parallax as before
+        (:func:`~motionparallax.depth.recalibration.sweep_pairs`); the depth head reads the mean of the pairs'
+        shifts, the same ``q`` whatever their number."""
+        frames = int(frames)
+        if frames < 2:
+            raise ValueError(f"frames={frames}: a sweep needs at least 2 frames")
+        self.geometry = replace(self.geometry, frames=frames)
+        self.settings["geometry"] = self.geometry
 
     @property
     def threshold(self) -> float:
@@ -165,7 +178,7 @@ class DepthEstimator:
         frames = list(frames)
         if len(frames) != self.frames:
             raise ImageError(
-                f"got {len(frames)} frames; this checkpoint was trained on sweeps of {self.frames} frames "
+                f"got {len(frames)} frames; this checkpoint reads sweeps of {self.frames} frames "
                 f"{self.geometry.baseline * 100:g} cm apart: give exactly {self.frames}"
             )
         grey = [to_grey_float(f, f"frame {i}") for i, f in enumerate(frames)]

@@ -21,7 +21,7 @@ gives one, ``estimate(views)`` fuses one scene.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -139,8 +139,13 @@ class IntegratedEstimator:
 
     @property
     def world(self) -> HeadGeometry:
-        """The head as it now is (:attr:`head` changed by :attr:`body`): what renders the scenes it sees."""
-        return self.body.head(self.head)
+        """The head as it now is (:attr:`head` changed by :attr:`body`): what renders the scenes it sees; its sideways
+        sweep as long as the lateral cue reads (:meth:`~motionparallax.depth.estimator.DepthEstimator.set_frames`)."""
+        world = self.body.head(self.head)
+        for name, view in SWEEP_CUES.items():
+            if view == "lateral" and name in self.sweeps and self.sweeps[name].frames != world.frames:
+                world = replace(world, lateral_frames=self.sweeps[name].frames)
+        return world
 
     def render(self, planes) -> SceneViews:
         """One scene as this head now sees it: the changed body, the right eye's defect."""

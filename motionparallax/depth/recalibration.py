@@ -21,13 +21,17 @@ One round (:meth:`Recalibrator.round`) on unlabelled scenes, each looked at from
    :class:`~motionparallax.depth.head.InverseDepthHead` by least squares) — on the looks of every round since the
    change — and so is its variance model in the fusion; a refitted sweep's confidence then trusts the readings
    its new head maps into the training depths (:attr:`~motionparallax.depth.estimator.DepthEstimator.refit_q_range`),
-   not those the agent's old geometry predicts.
+   not those the agent's old geometry predicts;
+6. a refitted sideways sweep whose new head reads the training depths from a narrower span of shifts (a shorter
+   step, a wider lens) is lengthened by as many pairs (:func:`sweep_pairs`), so that it sees as much parallax as
+   before: depth precision is set by the whole sweep's image motion, and the base can take more steps.
 
 Where no cue passes, nothing is refitted and the round says so.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,10 +39,12 @@ import torch
 
 from motionparallax.depth.fusion import _features, fit_cue_variance, fit_rejected_variance, rejected, set_variance
 from motionparallax.depth.head import fit_head, head_q_range, input_dtype
+from motionparallax.depth.sweep_confidence import q_range
 
 MIN_CONFIDENCE = 0.0  # a look counts towards a cue's motion gain where the cue's confidence exceeds this at both ends
 # (0: wherever the cue does not reject its own reading; the stereo confidences are small numbers, ~0.01–0.05)
 MIN_LOOKS = 8  # fewer confident looks than this: the cue's gain is unknown (NaN), and it is not trusted
+MAX_LENGTHEN = 2.0  # a sweep is lengthened to at most this many times the pairs it was trained with
 
 
 @dataclass
@@ -47,7 +53,8 @@ class RoundReport:
     refitted, the eyes' new resting points, the refitted heads' fit errors against the reference (m), and how many
     of the round's looks had a reference (``references``: some teacher confident of it), and the readings each
     refitted sweep's head now maps into its training depths (``q_ranges``, px: its confidence's range gate; ``None``
-    where none of its fitted readings does, and the gate stays as it was)."""
+    where none of its fitted readings does, and the gate stays as it was), and the frames of each sideways sweep
+    that is read longer than it was trained (``frames``; :func:`sweep_pairs`)."""
 
     gains: dict[str, float]
     looks: dict[str, int]
@@ -57,6 +64,7 @@ class RoundReport:
     refit_mae_m: dict[str, float] = field(default_factory=dict)
     references: int = 0
     q_ranges: dict[str, tuple[float, float] | None] = field(default_factory=dict)
+    frames: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return {
@@ -68,6 +76,7 @@ class RoundReport:
             "refit_mae_m": self.refit_mae_m,
             "references": self.references,
             "q_ranges": {c: None if r is None else list(r) for c, r in self.q_ranges.items()},
+            "frames": self.frames,
         }
 
 
@@ -127,6 +136,25 @@ def settle_starts(est, start: dict, end: dict, min_move: float = 2.0) -> dict[st
     return moved
 
 
+def sweep_pairs(trained_pairs: int, trained_span: tuple[float, float], span: tuple[float, float]) -> int:
+    """How many pairs a sideways sweep takes so that its image motion over the training depths is what it was:
+    ``trained_pairs`` times the ratio of the spans of shifts (px) its head was trained on (``trained_span``) and
+    now reads them from (``span``), rounded; never fewer than it was trained with (a longer step already sees more)
+    and at most :data:`MAX_LENGTHEN` times as many.
+
+    A shift reading is as precise in px whatever the step (the coder sees the same windows), so a step ``k`` times
+    as long gives a depth error ``1/k`` times as large: after ``lateral_step 0.07`` the parallax student erred 1.65×
+    and 1.79× its level before the change on seeds 0 and 2 (docs/selfcal.md, session 24), and a sweep of 6 pairs
+    instead of 4 brought the same readings back to 1.29× and 1.51× (session 25).  The head reads the pairs' mean
+    shift, the same ``q`` for any number of pairs, so its fit stays valid."""
+    old = float(trained_span[1]) - float(trained_span[0])
+    new = float(span[1]) - float(span[0])
+    if not (old > 0 and new > 0):
+        return int(trained_pairs)
+    pairs = round(trained_pairs * old / new)
+    return int(min(max(pairs, trained_pairs), math.floor(MAX_LENGTHEN * trained_pairs)))
+
+
 def cue_head(est, cue: str):
     return est.stereo_head if cue == "stereo" else est.sweeps[cue].head
 
@@ -153,8 +181,10 @@ class Recalibrator:
     students — a refitted cue passes the test too, but teaching itself would only keep its own errors.
     """
 
-    def __init__(self, est, travel: float, *, tolerance: float = 0.1, generator=None, max_epochs=1000, max_fail=6):
-        self.est, self.travel, self.tolerance = est, float(travel), float(tolerance)
+    def __init__(
+        self, est, travel: float, *, tolerance=0.1, generator=None, max_epochs=1000, max_fail=6, lengthen=True
+    ):
+        self.est, self.travel, self.tolerance, self.lengthen = est, float(travel), float(tolerance), bool(lengthen)
         self.generator, self.max_epochs, self.max_fail = generator, int(max_epochs), int(max_fail)
         self.students: list[str] = []
         self.data: dict[str, list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]] = {}  # (reading, ref, conf)
@@ -201,6 +231,12 @@ class Recalibrator:
                                     fitted=fitted)  # fmt: skip
                 if span is not None:  # None (reported): no fitted reading reads as a training depth; the gate stays
                     sweep.refit_q_range = span
+                    if self.lengthen and sweep.geometry.motion == "lateral":
+                        pairs = sweep_pairs(int(task.frames) - 1, q_range(task, sweep.geometry), span)
+                        if pairs + 1 != sweep.frames:
+                            sweep.set_frames(pairs + 1)
+                        if sweep.frames != int(task.frames):
+                            report.frames[c] = sweep.frames
                 report.q_ranges[c] = span
             report.refit.append(c)
         return report

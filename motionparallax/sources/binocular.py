@@ -2,8 +2,8 @@
 
 The head carries two eyes ``eye_baseline`` metres apart; its base steps sideways ``lateral_step`` metres
 between frames (motion parallax) and forward ``forward_step`` metres between frames (looming), ``frames`` of
-each.  One scene — planes from :mod:`motionparallax.sources.projection`, rendered exactly — gives three sets
-of views:
+each (``lateral_frames`` sideways where a self-calibration lengthened the sweep).  One scene — planes from
+:mod:`motionparallax.sources.projection`, rendered exactly — gives three sets of views:
 
 * ``stereo``: the left and right eye at the start, at ``x = x₀ ∓ eye_baseline/2`` about the object's middle
   ``x₀``: an object at depth ``Z`` has the disparity ``x_left − x_right = f·B/Z``;
@@ -24,7 +24,9 @@ from motionparallax.sources.projection import Camera, Plane, SweepGeometry, rend
 
 @dataclass(frozen=True)
 class HeadGeometry:
-    """The head and its base's motion; ``sweep`` is the lateral sweep's :class:`SweepGeometry`."""
+    """The head and its base's motion; ``sweep`` is the lateral sweep's :class:`SweepGeometry`.  ``lateral_frames``:
+    the sideways sweep's frames where they differ from ``frames`` (``None``: as many): a self-calibration lengthens
+    the sweep after a shorter step (:func:`~motionparallax.depth.recalibration.sweep_pairs`)."""
 
     camera: Camera
     eye_baseline: float = 0.065
@@ -33,6 +35,7 @@ class HeadGeometry:
     frames: int = 5
     object_size: tuple[float, float] = (1.0, 0.75)
     background_depth: float = 4.0
+    lateral_frames: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("eye_baseline", "lateral_step", "forward_step"):
@@ -40,11 +43,18 @@ class HeadGeometry:
                 raise ValueError(f"task.{name}={getattr(self, name)} must be > 0 (metres)")
         if self.frames < 2:
             raise ValueError(f"task.frames={self.frames}: a sweep needs at least 2 frames")
+        if self.lateral_frames is not None and self.lateral_frames < 2:
+            raise ValueError(f"lateral_frames={self.lateral_frames}: a sweep needs at least 2 frames")
+
+    @property
+    def sweep_frames(self) -> int:
+        """The sideways sweep's frames."""
+        return self.frames if self.lateral_frames is None else int(self.lateral_frames)
 
     @property
     def sweep(self) -> SweepGeometry:
         return SweepGeometry(
-            self.camera, self.frames, self.lateral_step, tuple(self.object_size), float(self.background_depth)
+            self.camera, self.sweep_frames, self.lateral_step, tuple(self.object_size), float(self.background_depth)
         )
 
     @property
@@ -70,8 +80,8 @@ class HeadGeometry:
         return render(self.camera, planes, self.object_x - half), render(self.camera, planes, self.object_x + half)
 
     def lateral(self, planes: list[Plane]) -> np.ndarray:
-        """``(frames, H, W)``: the left eye's sideways sweep."""
-        return np.stack([render(self.camera, planes, k * self.lateral_step) for k in range(self.frames)])
+        """``(sweep_frames, H, W)``: the left eye's sideways sweep."""
+        return np.stack([render(self.camera, planes, k * self.lateral_step) for k in range(self.sweep_frames)])
 
     def forward(self, planes: list[Plane]) -> np.ndarray:
         """``(frames, H, W)``: the left eye moving forward, centred on the object."""
@@ -112,7 +122,7 @@ class PyBulletHead:
         cam = head.camera
         self._proj = projection_matrix(pb, cam, near, far)  # on the principal point: the forward views expand about it
         pb.loadURDF("plane.urdf", physicsClientId=self.client)
-        travel = (head.frames - 1) * head.lateral_step + 2 * head.eye_baseline  # the sweep and the stereo eyes
+        travel = (head.sweep_frames - 1) * head.lateral_step + 2 * head.eye_baseline  # the sweep and the stereo eyes
         self.wall = wall(pb, self.client, cam, head.background_depth, travel, head.object_x, self.eye_height)
         self.board = None
         self._textures, self._shapes = {}, {}
@@ -170,7 +180,7 @@ class PyBulletHead:
             pb.changeVisualShape(body, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=c)
         half = hd.eye_baseline / 2.0
         left, right = self._render(hd.object_x - half, 0.0), self._render(hd.object_x + half, 0.0)
-        lateral = np.stack([self._render(k * hd.lateral_step, 0.0) for k in range(hd.frames)])
+        lateral = np.stack([self._render(k * hd.lateral_step, 0.0) for k in range(hd.sweep_frames)])
         forward = np.stack([self._render(hd.object_x, k * hd.forward_step) for k in range(hd.frames)])
         return SceneViews(left, right, lateral, forward)
 
