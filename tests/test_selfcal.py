@@ -517,3 +517,54 @@ def test_a_refitted_student_gets_a_model_of_its_rejected_readings_anew():
     assert sig == pytest.approx(0.2, rel=0.25) and (fusion.rejected_log_var[1] == -3.0).all()  # looming untouched
     refit_variance(fusion, "stereo", residual[80:], d[80:], k[80:])  # 20 rejected looks: too few for a model
     assert torch.isnan(fusion.rejected_log_var[0]).all()
+
+
+def test_match_eyes_finds_the_blur_of_one_eye():
+    """The eyes' detail compared on the same scenes a few px apart: one eye blurred by σ is found, with its σ, and
+    the sharper eye named; eyes that differ by a shift alone (sideways or down) match."""
+    from motionparallax.depth.recalibration import MATCH_BELOW, detail, match_eyes
+    from motionparallax.sources.perturb import gaussian_blur
+
+    rng = np.random.default_rng(0)
+    scenes = gaussian_blur(rng.random((6, 120, 200)).astype(np.float32), 1.0)  # textures with fine structure
+    lefts, rights = scenes[:, :, 4:164], scenes[:, :, :160]  # 4 px of disparity
+    same = match_eyes(lefts, rights)
+    assert same.eye is None and same.ratio > 0.95 and same.sigma == 0.0
+    down = match_eyes(lefts, Perturbation("misalign", 1.0).right_eye(rights))
+    assert down.eye is None and down.ratio > MATCH_BELOW
+    for sigma in (1.0, 2.0):
+        m = match_eyes(lefts, gaussian_blur(rights, sigma))
+        assert m.eye == "left" and m.ratio < MATCH_BELOW
+        assert m.sigma == pytest.approx(sigma, abs=0.15)  # the blur that leaves it as much detail
+        assert detail(gaussian_blur(lefts, m.sigma)) == pytest.approx(detail(gaussian_blur(rights, sigma)), rel=1e-4)
+    other = match_eyes(gaussian_blur(lefts, 2.0), rights)
+    assert other.eye == "right" and other.sigma == pytest.approx(2.0, abs=0.15)
+
+
+def test_selfcal_matches_a_blurred_eye(integrated_run, tmp_path):
+    """After ``perturb=blur``, the rounds find the right eye blurred by ~2 px and blur the left to match it for the
+    stereo cue; ``integrated.pt`` keeps the match, and the stereo cue reads a pair as it reads the matched pair.
+    ``selfcal.match_eyes=false`` leaves the eyes alone."""
+    from motionparallax.apps.integrate import load_integrated
+    from motionparallax.sources.perturb import gaussian_blur
+
+    over = [f"train.resume={integrated_run}", "perturb=blur", "perturb.value=2", *SELFCAL]
+    out = tmp_path / "blur"
+    run_training(_compose(over), out)
+    match = json.loads((out / "recovery.json").read_text())["rows"][1]["round"]["eye_match"]
+    assert match["eye"] == "left" and match["sigma"] == pytest.approx(2.0, abs=0.2) and match["ratio"] < 0.5
+    _, est = load_integrated(out)
+    assert est.stereo.match == ("left", pytest.approx(match["sigma"]))
+    rng = np.random.default_rng(1)
+    cam = est.head.camera
+    lefts, rights = rng.random((2, 2, cam.height, cam.width)).astype(np.float32)
+    v, c = est.stereo.read(lefts, rights)
+    est.stereo.match = None
+    v0, c0 = est.stereo.read(gaussian_blur(lefts, match["sigma"]), rights)
+    assert torch.equal(v, v0) and torch.equal(c, c0)
+
+    run_training(_compose([*over, "selfcal.match_eyes=false"]), tmp_path / "plain")
+    plain = json.loads((tmp_path / "plain" / "recovery.json").read_text())["rows"][1]["round"]
+    assert plain["eye_match"] is None
+    _, est = load_integrated(tmp_path / "plain")
+    assert est.stereo.match is None

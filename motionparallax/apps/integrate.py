@@ -192,6 +192,7 @@ def integrated_checkpoint(est: IntegratedEstimator, cues: dict, cfg: DictConfig,
         "starts": eye_starts(est),
         "q_ranges": {n: list(e.refit_q_range) for n, e in est.sweeps.items() if e.refit_q_range is not None},
         "sweep_frames": {n: e.frames for n, e in est.sweeps.items() if e.frames != int(e.cfg.task.frames)},
+        "eye_match": None if est.stereo is None or est.stereo.match is None else list(est.stereo.match),
     }
 
 
@@ -440,6 +441,9 @@ def load_integrated(path, device="cpu") -> tuple[DictConfig, IntegratedEstimator
             est.sweeps[name].refit_q_range = (float(lo), float(hi))
         for name, frames in (ck.get("sweep_frames") or {}).items():  # sweeps a self-calibration lengthened
             est.sweeps[name].set_frames(int(frames))
+        if ck.get("eye_match") is not None:  # the eye a self-calibration blurs to match the other
+            eye, sigma = ck["eye_match"]
+            est.stereo.match = (str(eye), float(sigma))
         est.body = Perturbation.of(cfg)
     except CheckpointError:
         raise

@@ -48,6 +48,7 @@ DEFAULTS = {
     "every": 5000,
     "recalibrate": True,
     "lengthen": True,
+    "match_eyes": True,
     "scenes": 60,
     "tolerance": 0.1,
     "eval_scenes": 240,
@@ -74,6 +75,16 @@ class Looks:
 
         return read_cases(est, self.cases, self.backgrounds, self.picks, nearer=self.travel_steps if end else 0)
 
+    def stereo_pairs(self, est) -> tuple[np.ndarray, np.ndarray]:
+        """The boards' ``(N, H, W)`` left and right frames from the start of the travel, as the eyes now see them
+        (the right eye's defect included; before the stereo cue's own matching of the eyes)."""
+        world, lefts, rights = est.world, [], []
+        for case, b in zip(self.cases, self.picks, strict=True):
+            left, right = world.stereo(world.scene(case.texture, self.backgrounds[b], case.depth, case.object_size))
+            lefts.append(left)
+            rights.append(est.body.right_eye(right))
+        return np.stack(lefts), np.stack(rights)
+
 
 def selfcal_settings(cfg: DictConfig) -> dict:
     """``selfcal`` of the config (:data:`DEFAULTS` for a key it lacks), checked."""
@@ -86,7 +97,7 @@ def selfcal_settings(cfg: DictConfig) -> dict:
     tol = out["tolerance"]
     if isinstance(tol, bool) or not isinstance(tol, int | float) or not 0 < tol < 1:
         raise ConfigError(f"selfcal.tolerance={tol!r}: must be a number in (0, 1)")
-    for key in ("recalibrate", "lengthen"):
+    for key in ("recalibrate", "lengthen", "match_eyes"):
         if not isinstance(out[key], bool):
             raise ConfigError(f"selfcal.{key}={out[key]!r}: must be true or false")
     return out
@@ -138,7 +149,7 @@ def make_looks(est, images, count: int, travel_steps: int, rng, labelled: bool =
 def recalibration_round(recal: Recalibrator, looks: Looks):
     """One round of ``recal`` on ``looks`` (their ``depth_m`` is not read)."""
     est = recal.est
-    return recal.round(lambda: (looks.read(est), looks.read(est, end=True)))
+    return recal.round(lambda: (looks.read(est), looks.read(est, end=True)), lambda: looks.stereo_pairs(est))
 
 
 # --- the report ----------------------------------------------------------------------------------------------------
@@ -328,7 +339,12 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
 
     travel = (est.head.frames - 1) * est.head.forward_step  # the forward sweep's: known to the head, unchanged
     recal = Recalibrator(
-        est, travel, tolerance=float(settings["tolerance"]), generator=gen, lengthen=bool(settings["lengthen"])
+        est,
+        travel,
+        tolerance=float(settings["tolerance"]),
+        generator=gen,
+        lengthen=bool(settings["lengthen"]),
+        match=bool(settings["match_eyes"]),
     )
     cue_paths = {}
     for name, c in cues.items():  # each cue's continued run starts from its embedded checkpoint

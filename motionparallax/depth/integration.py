@@ -33,7 +33,7 @@ from motionparallax.depth.fusion import CueFusion, FusedDepth
 from motionparallax.depth.head import DepthHead
 from motionparallax.sources.binocular import HeadGeometry
 from motionparallax.sources.cue_conflict import ConflictCase
-from motionparallax.sources.perturb import Perturbation
+from motionparallax.sources.perturb import Perturbation, gaussian_blur
 
 CUES = ("stereo", "parallax", "looming")
 SWEEP_CUES = {"parallax": "lateral", "looming": "forward"}  # cue → the head's views it reads
@@ -75,6 +75,7 @@ class StereoCue:
 
     def __init__(self, agent: VergenceAgent, head: HeadGeometry, depth_range: tuple[float, float], steps: int = 10):
         self.agent, self.head, self.steps = agent, head, int(steps)
+        self.match: tuple[str, float] | None = None  # (eye, σ px): blur the sharper eye to match the other
         lo, hi = (float(v) for v in depth_range)
         self.start = head.camera.focal_px * head.eye_baseline * 0.5 * (1.0 / lo + 1.0 / hi)  # middle disparity
         reach = head.disparity_px(lo) - self.start
@@ -88,8 +89,15 @@ class StereoCue:
 
     @torch.no_grad()
     def read(self, lefts: np.ndarray, rights: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(N, H, W)`` left and right frames → ``(N,)`` vergence (px) and confidence, windows at the image centre."""
+        """``(N, H, W)`` left and right frames → ``(N,)`` vergence (px) and confidence, windows at the image centre;
+        the eye :attr:`match` names blurred first by its σ (a self-calibration found the other eye blurrier:
+        :func:`~motionparallax.depth.recalibration.match_eyes`)."""
         a, dev = self.agent, self.agent.device
+        if self.match is not None:
+            eye, sigma = self.match
+            lefts, rights = (
+                (gaussian_blur(lefts, sigma), rights) if eye == "left" else (lefts, gaussian_blur(rights, sigma))
+            )
         n, h, w = lefts.shape
         s = a.retina.view_size
         x0, y0 = float(round(w / 2.0 - s / 2)), int(round(h / 2.0 - s / 2))

@@ -26,6 +26,10 @@ One round (:meth:`Recalibrator.round`) on unlabelled scenes, each looked at from
    step, a wider lens) is lengthened by as many pairs (:func:`sweep_pairs`), so that it sees as much parallax as
    before: depth precision is set by the whole sweep's image motion, and the base can take more steps.
 
+Before all this, where the round is given the scenes' stereo pairs, the eyes' sharpness is compared
+(:func:`match_eyes`): an eye whose images carry much less fine structure than the other's (one eye blurred) has the
+other eye blurred to match it before the stereo cue reads them.
+
 Where no cue passes, nothing is refitted and the round says so.
 """
 
@@ -40,11 +44,13 @@ import torch
 from motionparallax.depth.fusion import _features, fit_cue_variance, fit_rejected_variance, rejected, set_variance
 from motionparallax.depth.head import fit_head, head_q_range, input_dtype
 from motionparallax.depth.sweep_confidence import q_range
+from motionparallax.sources.perturb import gaussian_blur
 
 MIN_CONFIDENCE = 0.0  # a look counts towards a cue's motion gain where the cue's confidence exceeds this at both ends
 # (0: wherever the cue does not reject its own reading; the stereo confidences are small numbers, ~0.01–0.05)
 MIN_LOOKS = 8  # fewer confident looks than this: the cue's gain is unknown (NaN), and it is not trusted
 MAX_LENGTHEN = 2.0  # a sweep is lengthened to at most this many times the pairs it was trained with
+MATCH_BELOW = 0.8  # the eyes are matched where the duller one keeps less than this share of the other's detail
 
 
 @dataclass
@@ -65,6 +71,7 @@ class RoundReport:
     references: int = 0
     q_ranges: dict[str, tuple[float, float] | None] = field(default_factory=dict)
     frames: dict[str, int] = field(default_factory=dict)
+    eye_match: dict | None = None
 
     def as_dict(self) -> dict:
         return {
@@ -77,6 +84,7 @@ class RoundReport:
             "references": self.references,
             "q_ranges": {c: None if r is None else list(r) for c, r in self.q_ranges.items()},
             "frames": self.frames,
+            "eye_match": self.eye_match,
         }
 
 
@@ -136,6 +144,48 @@ def settle_starts(est, start: dict, end: dict, min_move: float = 2.0) -> dict[st
     return moved
 
 
+@dataclass(frozen=True)
+class EyeMatch:
+    """The eyes' sharpness compared: ``ratio``, the duller eye's fine structure (mean squared gradient) over the
+    sharper one's; ``eye``, the sharper eye, to be blurred by ``sigma`` px to match (``None``: the eyes match)."""
+
+    eye: str | None
+    sigma: float
+    ratio: float
+
+    def as_dict(self) -> dict:
+        return {"eye": self.eye, "sigma": self.sigma, "ratio": self.ratio}
+
+
+def detail(images: np.ndarray) -> float:
+    """The mean squared difference of neighbouring pixels of ``(N, H, W)`` images, both ways: their fine structure."""
+    img = np.asarray(images, dtype=np.float64)
+    return float(np.square(np.diff(img, axis=-1)).mean() + np.square(np.diff(img, axis=-2)).mean())
+
+
+def match_eyes(lefts: np.ndarray, rights: np.ndarray, below: float = MATCH_BELOW, max_sigma: float = 8.0) -> EyeMatch:
+    """Compare the eyes on ``(N, H, W)`` stereo pairs of the same scenes and find the Gaussian blur of the sharper
+    eye that leaves it as much fine structure as the duller one (:func:`detail`, by bisection: it falls as the blur
+    grows); where the duller keeps ``below`` of the sharper's or more, the eyes match (``eye=None``).
+
+    Both eyes see the same scenes a few px apart, so their detail differs by the content at the frames' edges
+    only: on 60 scenes of seed 0's integrated run the unchanged eyes keep 0.99 of each other's, and so do the eyes
+    after ``misalign 1`` (docs/selfcal.md, session 25).  A right eye blurred by σ = 1 or 2 px keeps 0.55 or 0.28,
+    and the blur found is 1.01 or 2.01 px.  The coder and the policy learnt on two sharp eyes: the two equally
+    blurred eyes look to them more like what they learnt than one sharp and one blurred eye does."""
+    d_left, d_right = detail(lefts), detail(rights)
+    sharp, eye, dull = (lefts, "left", d_right) if d_left >= d_right else (rights, "right", d_left)
+    top = max(d_left, d_right)
+    ratio = dull / top if top > 0 else 1.0
+    if ratio >= below:
+        return EyeMatch(None, 0.0, ratio)
+    lo, hi = 0.0, float(max_sigma)
+    for _ in range(24):  # to max_sigma / 2²⁴ px
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if detail(gaussian_blur(sharp, mid)) > dull else (lo, mid)
+    return EyeMatch(eye, 0.5 * (lo + hi), ratio)
+
+
 def sweep_pairs(trained_pairs: int, trained_span: tuple[float, float], span: tuple[float, float]) -> int:
     """How many pairs a sideways sweep takes so that its image motion over the training depths is what it was:
     ``trained_pairs`` times the ratio of the spans of shifts (px) its head was trained on (``trained_span``) and
@@ -182,17 +232,24 @@ class Recalibrator:
     """
 
     def __init__(
-        self, est, travel: float, *, tolerance=0.1, generator=None, max_epochs=1000, max_fail=6, lengthen=True
-    ):
+        self, est, travel: float, *, tolerance=0.1, generator=None, max_epochs=1000, max_fail=6, lengthen=True,
+        match=True,
+    ):  # fmt: skip
         self.est, self.travel, self.tolerance, self.lengthen = est, float(travel), float(tolerance), bool(lengthen)
+        self.match = bool(match)
         self.generator, self.max_epochs, self.max_fail = generator, int(max_epochs), int(max_fail)
         self.students: list[str] = []
         self.data: dict[str, list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]] = {}  # (reading, ref, conf)
 
-    def round(self, read_looks) -> RoundReport:
+    def round(self, read_looks, stereo_pairs=None) -> RoundReport:
         """One round on ``read_looks() → (start, end)`` (:meth:`IntegratedEstimator.read_cues` of the scenes from
-        the forward travel's two ends); refits the students' heads in place."""
+        the forward travel's two ends); refits the students' heads in place.  ``stereo_pairs() → (lefts, rights)``:
+        the scenes' stereo pairs as the eyes see them, to match the eyes first (:func:`match_eyes`)."""
         est = self.est
+        match = None
+        if stereo_pairs is not None and self.match and getattr(est, "stereo", None) is not None:
+            match = match_eyes(*stereo_pairs())
+            est.stereo.match = None if match.eye is None else (match.eye, match.sigma)
         start, end = read_looks()
         starts = settle_starts(est, start, end)
         if starts:  # the eyes start elsewhere now: read again from there
@@ -203,7 +260,7 @@ class Recalibrator:
             if c not in valid and c not in self.students:
                 self.students.append(c)
         teachers = [c for c in valid if c not in self.students]
-        report = RoundReport(gains, looks, teachers, [], starts)
+        report = RoundReport(gains, looks, teachers, [], starts, eye_match=None if match is None else match.as_dict())
         if not teachers:
             return report
         refs = torch.cat([reference_depth(est, start, teachers), reference_depth(est, end, teachers)]).double()

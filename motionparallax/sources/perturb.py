@@ -38,6 +38,14 @@ KINDS = {
 EYE_DEFECTS = ("blur", "misalign")
 
 
+def gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:
+    """``image`` (``(H, W)`` or ``(N, H, W)``) blurred by a Gaussian of ``sigma`` px (edges reflected), float32."""
+    img = np.ascontiguousarray(image, dtype=np.float32)
+    if img.ndim == 3:
+        return np.stack([gaussian_blur(im, sigma) for im in img])
+    return cv2.GaussianBlur(img, (0, 0), float(sigma), borderType=cv2.BORDER_REFLECT)
+
+
 class PerturbationError(ValueError):
     """A ``perturb`` setting that names no change or gives it an impossible size."""
 
@@ -115,7 +123,7 @@ class Perturbation:
             return np.stack([self.right_eye(im) for im in image])
         img = np.ascontiguousarray(image, dtype=np.float32)
         if self.name == "blur":
-            return cv2.GaussianBlur(img, (0, 0), float(self.value), borderType=cv2.BORDER_REFLECT)
+            return gaussian_blur(img, float(self.value))
         shift = np.float32([[1, 0, 0], [0, 1, float(self.value)]])  # content moves down by value px
         return cv2.warpAffine(
             img, shift, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
