@@ -341,9 +341,9 @@ def test_a_student_read_through_the_inverse_head_is_refitted_by_least_squares():
     task = SimpleNamespace(depth_min=1.0, depth_max=2.0, frames=5)
 
     class Sweep:  # what the round uses of a DepthEstimator: its head, settings, geometry and frames
-        def __init__(self):
+        def __init__(self, pairs="all"):
             self.head, self.cfg, self.refit_q_range = head, SimpleNamespace(task=task), None
-            self.settings = {"start_shift": fb_new / 1.25, "max_shift": 80.0}
+            self.settings = {"start_shift": fb_new / 1.25, "max_shift": 80.0, "pairs": pairs}
             self.geometry = SweepGeometry(Camera(640, 480, 554.0), frames=5, baseline=0.10)
 
         frames = property(lambda self: self.geometry.frames)
@@ -383,6 +383,10 @@ def test_a_student_read_through_the_inverse_head_is_refitted_by_least_squares():
     fit_inverse_head(head, fb_old / z0, z0)  # the same round without lengthening leaves the sweep as it was
     est.sweeps = {"parallax": Sweep()}
     report = Recalibrator(est, travel, lengthen=False).round(lambda: (look(z), look(z - travel)))
+    assert report.refit == ["parallax"] and report.frames == {} and est.sweeps["parallax"].frames == 5
+    fit_inverse_head(head, fb_old / z0, z0)  # nor where the sweep reads its first pair only (pairs=one)
+    est.sweeps = {"parallax": Sweep(pairs="one")}
+    report = Recalibrator(est, travel).round(lambda: (look(z), look(z - travel)))
     assert report.refit == ["parallax"] and report.frames == {} and est.sweeps["parallax"].frames == 5
 
 
@@ -541,10 +545,11 @@ def test_match_eyes_finds_the_blur_of_one_eye():
     assert other.eye == "right" and other.sigma == pytest.approx(2.0, abs=0.15)
 
 
-def test_selfcal_matches_a_blurred_eye(integrated_run, tmp_path):
+def test_selfcal_matches_a_blurred_eye(integrated_run, tmp_path, monkeypatch):
     """After ``perturb=blur``, the rounds find the right eye blurred by ~2 px and blur the left to match it for the
-    stereo cue; ``integrated.pt`` keeps the match, and the stereo cue reads a pair as it reads the matched pair.
-    ``selfcal.match_eyes=false`` leaves the eyes alone."""
+    stereo cue, the same with every depth replaced by NaN; ``integrated.pt`` keeps the match, and the stereo cue
+    reads a pair as it reads the matched pair.  ``selfcal.match_eyes=false`` leaves the eyes alone."""
+    from motionparallax.apps import selfcal
     from motionparallax.apps.integrate import load_integrated
     from motionparallax.sources.perturb import gaussian_blur
 
@@ -553,6 +558,17 @@ def test_selfcal_matches_a_blurred_eye(integrated_run, tmp_path):
     run_training(_compose(over), out)
     match = json.loads((out / "recovery.json").read_text())["rows"][1]["round"]["eye_match"]
     assert match["eye"] == "left" and match["sigma"] == pytest.approx(2.0, abs=0.2) and match["ratio"] < 0.5
+    real = selfcal.make_looks
+
+    def blind_looks(*args, **kwargs):
+        looks = real(*args, **kwargs)
+        return replace(looks, depth_m=np.full_like(looks.depth_m, np.nan))
+
+    monkeypatch.setattr(selfcal, "make_looks", blind_looks)
+    run_training(_compose(over), tmp_path / "blind")
+    blind = torch.load(tmp_path / "blind" / "integrated.pt", weights_only=True)["eye_match"]
+    assert blind == torch.load(out / "integrated.pt", weights_only=True)["eye_match"] == ["left", match["sigma"]]
+    monkeypatch.setattr(selfcal, "make_looks", real)
     _, est = load_integrated(out)
     assert est.stereo.match == ("left", pytest.approx(match["sigma"]))
     rng = np.random.default_rng(1)

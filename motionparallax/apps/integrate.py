@@ -443,6 +443,8 @@ def load_integrated(path, device="cpu") -> tuple[DictConfig, IntegratedEstimator
             est.sweeps[name].set_frames(int(frames))
         if ck.get("eye_match") is not None:  # the eye a self-calibration blurs to match the other
             eye, sigma = ck["eye_match"]
+            if eye not in ("left", "right") or not float(sigma) > 0:
+                raise ValueError(f"eye_match {ck['eye_match']!r}: need ('left' or 'right', σ > 0)")
             est.stereo.match = (str(eye), float(sigma))
         est.body = Perturbation.of(cfg)
     except CheckpointError:

@@ -132,6 +132,8 @@ class DepthEstimator:
         frames = int(frames)
         if frames < 2:
             raise ValueError(f"frames={frames}: a sweep needs at least 2 frames")
+        if self.geometry.forward and frames != self.geometry.frames:
+            raise ValueError("a forward sweep keeps its frames: more of them would carry the eye into the object")
         self.geometry = replace(self.geometry, frames=frames)
         self.settings["geometry"] = self.geometry
 

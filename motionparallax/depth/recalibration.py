@@ -171,8 +171,9 @@ def match_eyes(lefts: np.ndarray, rights: np.ndarray, below: float = MATCH_BELOW
     Both eyes see the same scenes a few px apart, so their detail differs by the content at the frames' edges
     only: on 60 scenes of seed 0's integrated run the unchanged eyes keep 0.99 of each other's, and so do the eyes
     after ``misalign 1`` (docs/selfcal.md, session 25).  A right eye blurred by σ = 1 or 2 px keeps 0.55 or 0.28,
-    and the blur found is 1.01 or 2.01 px.  The coder and the policy learnt on two sharp eyes: the two equally
-    blurred eyes look to them more like what they learnt than one sharp and one blurred eye does."""
+    and the blur found is 1.01 or 2.01 px.  Two equally blurred eyes are a pair the binocular coder can explain
+    with one disparity again; the stereo cue's own training goes on with the eyes as the body gives them (one sharp,
+    one blurred), so the match is the reading's, not the learning's."""
     d_left, d_right = detail(lefts), detail(rights)
     sharp, eye, dull = (lefts, "left", d_right) if d_left >= d_right else (rights, "right", d_left)
     top = max(d_left, d_right)
@@ -288,7 +289,7 @@ class Recalibrator:
                                     fitted=fitted)  # fmt: skip
                 if span is not None:  # None (reported): no fitted reading reads as a training depth; the gate stays
                     sweep.refit_q_range = span
-                    if self.lengthen and sweep.geometry.motion == "lateral":
+                    if self.lengthen and sweep.geometry.motion == "lateral" and sweep.settings.get("pairs") == "all":
                         pairs = sweep_pairs(int(task.frames) - 1, q_range(task, sweep.geometry), span)
                         if pairs + 1 != sweep.frames:
                             sweep.set_frames(pairs + 1)
