@@ -194,10 +194,10 @@ def sweep_pairs(trained_pairs: int, trained_span: tuple[float, float], span: tup
     and at most :data:`MAX_LENGTHEN` times as many.
 
     A shift reading is as precise in px whatever the step (the coder sees the same windows), so a step ``k`` times
-    as long gives a depth error ``1/k`` times as large: after ``lateral_step 0.07`` the parallax student erred 1.65×
-    and 1.79× its level before the change on seeds 0 and 2 (docs/selfcal.md, session 24), and a sweep of 6 pairs
-    instead of 4 brought the same readings back to 1.29× and 1.51× (session 25).  The head reads the pairs' mean
-    shift, the same ``q`` for any number of pairs, so its fit stays valid."""
+    as long gives a depth error ``1/k`` times as large: after ``lateral_step 0.07`` the parallax student erred 1.65× /
+    1.15× / 1.79× its level before the change on its accepted boards (seeds 0–2, docs/selfcal.md, session 24), and
+    1.28× / 0.88× / 1.53× on a sweep of 6 pairs instead of 4 (session 25).  The head reads the pairs' mean shift, the
+    same ``q`` for any number of pairs, so its fit stays valid."""
     old = float(trained_span[1]) - float(trained_span[0])
     new = float(span[1]) - float(span[0])
     if not (old > 0 and new > 0):
