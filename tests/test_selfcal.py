@@ -9,7 +9,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from omegaconf import OmegaConf
 
 from motionparallax.apps.train import run_training
 from motionparallax.depth.estimator import DepthEstimator
@@ -100,32 +99,6 @@ def test_right_eye_defect_reaches_the_right_views_only():
     same = retina.crop(env.bank.images, torch.cat([idx, idx]), torch.cat([x0, x0]).float(), torch.cat([y0, y0]))
     _, errors_same = encode_views(retina, coder, cfg.task.combine, same.contiguous(), None)
     assert (errors - errors_same).abs().max() > 1e-3  # the copy's views differ from the left eye's image's
-
-
-def test_the_stereo_cue_learns_on_the_matched_eyes():
-    """``selfcal.eye_match`` (set by a self-calibration on its stereo cue's continued training): the vergence env's
-    left eye sees every image blurred by that σ, the right eye its own copy as the body gives it."""
-    from motionparallax.runtime.factory import build_coder, build_env, build_retina
-    from motionparallax.runtime.schema import ConfigError
-    from motionparallax.sources.perturb import gaussian_blur
-
-    def bank(*over):
-        cfg = _compose([*SMALL, "perturb=blur", "perturb.value=2", *over])
-        retina = build_retina(cfg.coder)
-        coder = build_coder(cfg.coder, retina, torch.Generator().manual_seed(0))
-        return build_env(cfg, retina, coder, batch=2, seed=0, learn_coder=False).bank.images.numpy()
-
-    plain, matched = bank(), bank("selfcal.eye_match=[left,2.0]")
-    n = len(plain) // 2
-    assert matched.shape == plain.shape and np.array_equal(matched[n:], plain[n:])  # the right eye: as the body gives
-    inner = (slice(8, -8), slice(8, -8))
-    for k in range(n):  # the left eye: its image blurred as the right one is
-        h, w = np.nonzero(plain[k].any(1))[0].max() + 1, np.nonzero(plain[k].any(0))[0].max() + 1
-        blurred = gaussian_blur(plain[k][:h, :w], 2.0)
-        np.testing.assert_allclose(matched[k][:h, :w][inner], blurred[inner], atol=1e-5)
-        assert not np.allclose(matched[k][:h, :w], plain[k][:h, :w])
-    with pytest.raises(ConfigError, match="selfcal.eye_match"):
-        bank("selfcal.eye_match=[middle,2.0]")
 
 
 def test_resume_onto_a_changed_body(tmp_path):
@@ -580,18 +553,11 @@ def test_selfcal_matches_a_blurred_eye(integrated_run, tmp_path, monkeypatch):
     from motionparallax.apps.integrate import load_integrated
     from motionparallax.sources.perturb import gaussian_blur
 
-    two_rounds = [o.replace("train.steps=10", "train.steps=20") for o in SELFCAL]
-    over = [f"train.resume={integrated_run}", "perturb=blur", "perturb.value=2", *two_rounds]
+    over = [f"train.resume={integrated_run}", "perturb=blur", "perturb.value=2", *SELFCAL]
     out = tmp_path / "blur"
     run_training(_compose(over), out)
     match = json.loads((out / "recovery.json").read_text())["rows"][1]["round"]["eye_match"]
     assert match["eye"] == "left" and match["sigma"] == pytest.approx(2.0, abs=0.2) and match["ratio"] < 0.5
-    # the stereo cue's second round of learning saw the eyes as matched then; the parallax cue has no eyes to match
-    stereo = load_checkpoint(out / "cues" / "stereo" / "checkpoints" / "last.pt")
-    assert list(OmegaConf.create(stereo["config"]).selfcal.eye_match) == ["left", pytest.approx(match["sigma"])]
-    sweep = load_checkpoint(out / "cues" / "parallax" / "checkpoints" / "last.pt")
-    assert OmegaConf.create(sweep["config"]).selfcal.eye_match is None
-    match = json.loads((out / "recovery.json").read_text())["rows"][-1]["round"]["eye_match"]
     real = selfcal.make_looks
 
     def blind_looks(*args, **kwargs):
@@ -613,8 +579,7 @@ def test_selfcal_matches_a_blurred_eye(integrated_run, tmp_path, monkeypatch):
     v0, c0 = est.stereo.read(gaussian_blur(lefts, match["sigma"]), rights)
     assert torch.equal(v, v0) and torch.equal(c, c0)
 
-    one_round = [f"train.resume={integrated_run}", "perturb=blur", "perturb.value=2", *SELFCAL]
-    run_training(_compose([*one_round, "selfcal.match_eyes=false"]), tmp_path / "plain")
+    run_training(_compose([*over, "selfcal.match_eyes=false"]), tmp_path / "plain")
     plain = json.loads((tmp_path / "plain" / "recovery.json").read_text())["rows"][1]["round"]
     assert plain["eye_match"] is None
     _, est = load_integrated(tmp_path / "plain")

@@ -104,13 +104,10 @@ def selfcal_settings(cfg: DictConfig) -> dict:
 
 
 # --- the cues keep learning ------------------------------------------------------------------------------------
-def continue_cue(
-    ck_path: Path, body: Perturbation, steps: int, out_dir: Path, eye_match=None
-) -> tuple[dict, str | None]:
+def continue_cue(ck_path: Path, body: Perturbation, steps: int, out_dir: Path) -> tuple[dict, str | None]:
     """Continue the cue checkpoint at ``ck_path`` on ``body`` until step ``steps`` (its coder and policy learning as
     on its own task, with its own threads and device; its depth head kept, not refitted on known depths); returns
-    the new checkpoint and the signal that interrupted the chunk (None: it ran to the end).  ``eye_match``: the
-    stereo cue learns on the eyes as its reading matches them (``selfcal.eye_match``: that eye blurred first)."""
+    the new checkpoint and the signal that interrupted the chunk (None: it ran to the end)."""
     from motionparallax.apps.train import run_training
     from motionparallax.runtime.checkpoint import checkpoint_config, load_checkpoint
 
@@ -124,9 +121,6 @@ def continue_cue(
         cfg.train.progress = False
         cfg.train.checkpoint_every = max(int(steps), 1)
         cfg.train.select.after = None  # the rounds judge the heads; the state goes on as it learns
-        if cfg.get("selfcal") is None:
-            cfg.selfcal = {}
-        cfg.selfcal.eye_match = None if eye_match is None else [str(eye_match[0]), float(eye_match[1])]
     summary = run_training(cfg, out_dir)
     return load_checkpoint(out_dir / "checkpoints" / "last.pt"), summary.get("interrupted")
 
@@ -363,8 +357,7 @@ def _selfcal_run(cfg: DictConfig, out_dir: Path) -> dict:
     while done < steps_after and interrupted is None:
         done = min(done + every, steps_after)
         for name in cues:
-            match = est.stereo.match if name == "stereo" and est.stereo is not None else None
-            new, interrupted = continue_cue(cue_paths[name], body, step0[name] + done, out_dir / "cues" / name, match)
+            new, interrupted = continue_cue(cue_paths[name], body, step0[name] + done, out_dir / "cues" / name)
             if interrupted:  # SIGINT/SIGTERM: the cue saved its state; stop here, report what was done
                 break
             cue_paths[name] = out_dir / "cues" / name / "checkpoints" / "last.pt"

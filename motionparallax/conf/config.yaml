@@ -48,7 +48,6 @@ selfcal:                 # mp-train train.resume=<integrated run> perturb=NAME p
   recalibrate: true      # false: the depth heads stay as they were at the change (the stale control)
   lengthen: true         # a refitted sideways sweep that now sees less parallax (a shorter step) takes more steps
   match_eyes: true       # an eye with much finer detail than the other is blurred to match it for the stereo cue
-  eye_match: null        # set by a self-calibration on its stereo cue's continued training: [left|right, σ px]
   scenes: 60             # unlabelled scenes a round reads (the cues' training images), each from both ends of the
                          # head's forward travel
   tolerance: 0.1         # a cue whose motion gain (its depth change over the known travel) is within this of 1 is valid

@@ -28,7 +28,7 @@ from motionparallax.runtime.schema import ConfigError, validate_config
 from motionparallax.runtime.selection import selects
 from motionparallax.sources.image_bank import ImageBank, min_width
 from motionparallax.sources.images import BUILTIN_SEED, ImageError, builtin_images, load_folder
-from motionparallax.sources.perturb import Perturbation, PerturbationError, gaussian_blur
+from motionparallax.sources.perturb import Perturbation, PerturbationError
 from motionparallax.sources.projection import Camera, ShiftSweeps, SweepGeometry
 
 
@@ -338,20 +338,10 @@ def build_vergence_env(
     if images is None:
         images = load_images(d, retina.view_size, margin)
     body = perturbation(cfg)
-    match = (cfg.get("selfcal") or {}).get("eye_match")  # a self-calibration's match of the eyes (its stereo cue)
     right_offset = 0
-    if body.eye_defect or match:  # the right eye sees its own copy of every image (blurred, moved down): index + n
-        lefts, rights = list(images), [body.right_eye(im) for im in images]
-        if match:
-            eye, sigma = str(match[0]), float(match[1])
-            if eye not in ("left", "right") or not sigma > 0:
-                raise ConfigError(f"selfcal.eye_match={list(match)}: give [left|right, σ > 0]")
-            if eye == "left":
-                lefts = [gaussian_blur(im, sigma) for im in lefts]
-            else:
-                rights = [gaussian_blur(im, sigma) for im in rights]
+    if body.eye_defect:  # the right eye sees its own copy of every image (blurred, moved down): index + n
         right_offset = len(images)
-        images = lefts + rights
+        images = list(images) + [body.right_eye(im) for im in images]
     bank = ImageBank(images, retina.view_size, margin, device=cfg.device)
     env = VergenceEnv(
         bank,
