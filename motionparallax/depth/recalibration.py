@@ -171,9 +171,10 @@ def match_eyes(lefts: np.ndarray, rights: np.ndarray, below: float = MATCH_BELOW
     Both eyes see the same scenes a few px apart, so their detail differs by the content at the frames' edges
     only: on 60 scenes of seed 0's integrated run the unchanged eyes keep 0.99 of each other's, and so do the eyes
     after ``misalign 1`` (docs/selfcal.md, session 25).  A right eye blurred by σ = 1 or 2 px keeps 0.55 or 0.28,
-    and the blur found is 1.01 or 2.01 px.  Two equally blurred eyes are a pair the binocular coder can explain
-    with one disparity again; the stereo cue's own training goes on with the eyes as the body gives them (one sharp,
-    one blurred), so the match is the reading's, not the learning's."""
+    and the blur found is 1.01 or 2.01 px.  Read through matched eyes after ``blur 2``, the stereo cue's error on
+    the boards it accepts came to 1.36× / 1.05× / 1.33× its level before the change (seeds 0–2), against 1.60× /
+    1.54× / 1.65× unmatched.  The match is the reading's: the stereo cue's own training goes on with the eyes as the
+    body gives them (learning on the matched eyes too did worse on the validation photographs; docs/selfcal.md)."""
     d_left, d_right = detail(lefts), detail(rights)
     sharp, eye, dull = (lefts, "left", d_right) if d_left >= d_right else (rights, "right", d_left)
     top = max(d_left, d_right)
@@ -233,9 +234,17 @@ class Recalibrator:
     """
 
     def __init__(
-        self, est, travel: float, *, tolerance=0.1, generator=None, max_epochs=1000, max_fail=6, lengthen=True,
+        self,
+        est,
+        travel: float,
+        *,
+        tolerance=0.1,
+        generator=None,
+        max_epochs=1000,
+        max_fail=6,
+        lengthen=True,
         match=True,
-    ):  # fmt: skip
+    ):
         self.est, self.travel, self.tolerance, self.lengthen = est, float(travel), float(tolerance), bool(lengthen)
         self.match = bool(match)
         self.generator, self.max_epochs, self.max_fail = generator, int(max_epochs), int(max_fail)
