@@ -157,6 +157,20 @@ def integrated_run(tmp_path_factory):
     return out
 
 
+def _blind_looks(monkeypatch):
+    """Every look a self-calibration makes from now on carries NaN for its depths; returns the real ``make_looks``."""
+    from motionparallax.apps import selfcal
+
+    real = selfcal.make_looks
+
+    def blind(*args, **kwargs):
+        looks = real(*args, **kwargs)
+        return replace(looks, depth_m=np.full_like(looks.depth_m, np.nan))
+
+    monkeypatch.setattr(selfcal, "make_looks", blind)
+    return real
+
+
 SELFCAL = ["train.steps=10", "selfcal.every=10", "selfcal.scenes=10", "selfcal.eval_scenes=4", *SMALL]
 
 
@@ -233,7 +247,6 @@ def test_recovery_metrics_report_the_readings_each_cue_accepts():
 
 @pytest.mark.slow
 def test_selfcal_run_reads_no_ground_truth(integrated_run, tmp_path, monkeypatch):
-    from motionparallax.apps import selfcal
     from motionparallax.apps.integrate import load_integrated
     from motionparallax.depth import recalibration
 
@@ -272,13 +285,7 @@ def test_selfcal_run_reads_no_ground_truth(integrated_run, tmp_path, monkeypatch
     assert est.head.eye_baseline == 0.065  # what the agent was built for; the world is what changed
 
     # Every depth the run could read replaced by NaN: the same heads, fusion and eyes; only the report is lost.
-    real = selfcal.make_looks
-
-    def blind(*args, **kwargs):
-        looks = real(*args, **kwargs)
-        return replace(looks, depth_m=np.full_like(looks.depth_m, np.nan))
-
-    monkeypatch.setattr(selfcal, "make_looks", blind)
+    _blind_looks(monkeypatch)
     out2 = tmp_path / "sc_blind"
     summary2 = run_training(_compose(over), out2)
     assert np.isnan(summary2["final"]["depth_mae_m"]["fused"])
@@ -558,13 +565,7 @@ def test_selfcal_matches_a_blurred_eye(integrated_run, tmp_path, monkeypatch):
     run_training(_compose(over), out)
     match = json.loads((out / "recovery.json").read_text())["rows"][1]["round"]["eye_match"]
     assert match["eye"] == "left" and match["sigma"] == pytest.approx(2.0, abs=0.2) and match["ratio"] < 0.5
-    real = selfcal.make_looks
-
-    def blind_looks(*args, **kwargs):
-        looks = real(*args, **kwargs)
-        return replace(looks, depth_m=np.full_like(looks.depth_m, np.nan))
-
-    monkeypatch.setattr(selfcal, "make_looks", blind_looks)
+    real = _blind_looks(monkeypatch)
     run_training(_compose(over), tmp_path / "blind")
     blind = torch.load(tmp_path / "blind" / "integrated.pt", weights_only=True)["eye_match"]
     assert blind == torch.load(out / "integrated.pt", weights_only=True)["eye_match"] == ["left", match["sigma"]]

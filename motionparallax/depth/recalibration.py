@@ -257,7 +257,7 @@ class Recalibrator:
         the scenes' stereo pairs as the eyes see them, to match the eyes first (:func:`match_eyes`)."""
         est = self.est
         match = None
-        if stereo_pairs is not None and self.match and getattr(est, "stereo", None) is not None:
+        if stereo_pairs is not None and self.match and est.stereo is not None:
             match = match_eyes(*stereo_pairs())
             est.stereo.match = None if match.eye is None else (match.eye, match.sigma)
         start, end = read_looks()
